@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import zipfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -69,3 +71,22 @@ def test_kernels_live_inside_the_package(tmp_path):
     code = "import importlib.util, mgwarp.kernels.fk as f; print(importlib.util.find_spec('kernels'), f.__name__)"
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["None", "mgwarp.kernels.fk"]
+
+
+def test_wheel_holds_every_subpackage_and_no_top_level_kernels(tmp_path):
+    """A non-editable install gets every ``mgwarp`` subpackage (``kernels/`` as ``mgwarp.kernels``) and nothing else."""
+    root = Path(__file__).resolve().parents[1]
+    subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(tmp_path), str(root)],
+        check=True,
+        capture_output=True,
+    )
+    (wheel,) = tmp_path.glob("mgwarp-*.whl")
+    names = zipfile.ZipFile(wheel).namelist()
+    top = {n.split("/")[0] for n in names if not n.split("/")[0].endswith(".dist-info")}
+    assert top == {"mgwarp"}
+    packages = {str(p.parent.relative_to(root)).replace("/", ".") for p in (root / "mgwarp").rglob("__init__.py")}
+    packages.add("mgwarp.kernels")
+    for package in packages:
+        assert f"{package.replace('.', '/')}/__init__.py" in names, package
+    assert "mgwarp/assets/dual_arm.urdf" in names
