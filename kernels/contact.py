@@ -280,3 +280,163 @@ def launch_point_motion(
         outputs=[point_q, point_qd],
         device=point_start.device,
     )
+
+
+@wp.kernel
+def eval_point_shape_contacts_all_pairs(
+    point_q: wp.array2d[wp.vec3],  # (n_worlds, n_points) MP positions [m]
+    point_qd: wp.array2d[wp.vec3],  # (n_worlds, n_points) MP velocities [m/s]
+    point_radius: float,  # MP sphere radius [m]
+    contact_shape: wp.array2d[int],  # (n_worlds, n_contact_shapes) Newton shape index, -1 = unused slot
+    shape_type: wp.array[int],  # (shape_count,) Newton GeoType
+    shape_scale: wp.array[wp.vec3],  # (shape_count,)
+    shape_transform: wp.array[wp.transform],  # (shape_count,) body-from-shape (world-from-shape if static)
+    shape_body: wp.array[int],  # (shape_count,) -1 = static
+    shape_mu: wp.array[float],  # (shape_count,) friction coefficient
+    body_q: wp.array[wp.transform],  # (body_count,)
+    body_qd: wp.array[wp.spatial_vector],  # (body_count,) (v_com, omega), world frame
+    body_com: wp.array[wp.vec3],  # (body_count,) COM in the body frame [m]
+    contact_ke: float,  # normal stiffness per MP [N/m]
+    contact_kd: float,  # normal and tangential damping per MP [N s/m]
+    friction_ke: float,  # tangential (stick) stiffness per MP [N/m]
+    contact_step: wp.array[int],  # (1,) contact step counter, read on the device; anchors of step - 1 continue
+    weight: float,  # scale of what is added into point_tactile and shape_wrench
+    # outputs
+    anchor_step: wp.array3d[int],  # (n_worlds, n_contact_shapes, n_points) last contact step, read and updated
+    anchor_local: wp.array3d[wp.vec3],  # (n_worlds, n_contact_shapes, n_points) anchor, shape frame [m], updated
+    point_tactile: wp.array2d[float],  # (n_worlds, n_points) += weight * fn [N]
+    point_depth: wp.array2d[float],  # (n_worlds, n_points) max(., depth) [m]
+    shape_wrench: wp.array2d[wp.spatial_vector],  # (n_worlds, n_contact_shapes) += weight * wrench on the body
+    body_f: wp.array[wp.spatial_vector],  # (body_count,) += (force [N], torque about COM [N m]), world frame
+):
+    w, j = wp.tid()
+    p = point_q[w, j]
+    if not wp.isfinite(p):
+        return  # a non-finite MP (a NaN command) touches nothing; the caller's guard reports it
+    v = point_qd[w, j]
+    step = contact_step[0]
+    for k in range(contact_shape.shape[1]):
+        s = contact_shape[w, k]
+        if s < 0:
+            continue
+        geo = shape_type[s]
+        scale = shape_scale[s]
+        body = shape_body[s]
+        X_ws = shape_transform[s]
+        com = wp.vec3(0.0)
+        v_com = wp.vec3(0.0)
+        omega = wp.vec3(0.0)
+        if body >= 0:
+            X_wb = body_q[body]
+            X_ws = X_wb * X_ws
+            com = wp.transform_point(X_wb, body_com[body])
+            v_com = wp.spatial_top(body_qd[body])
+            omega = wp.spatial_bottom(body_qd[body])
+        if wp.length(p - wp.transform_get_translation(X_ws)) > shape_bounding_radius(geo, scale) + point_radius:
+            continue
+        X_sw = wp.transform_inverse(X_ws)
+        d, n_local = sdf_shape(geo, scale, wp.transform_point(X_sw, p))
+        depth = point_radius - d
+        if depth <= 0.0:
+            continue
+        # the contact law of eval_point_shape_contacts, for one (MP, shape) pair
+        n = wp.transform_vector(X_ws, n_local)
+        x_c = p - n * d  # closest point on the shape surface
+        v_rel = v - (v_com + wp.cross(omega, x_c - com))
+        vn = wp.dot(v_rel, n)
+        fn = wp.max(contact_ke * depth - contact_kd * vn, 0.0)
+        anchor = x_c
+        if anchor_step[w, k, j] == step - 1:
+            anchor = wp.transform_point(X_ws, anchor_local[w, k, j])
+        delta = x_c - anchor
+        delta_t = delta - n * wp.dot(delta, n)
+        limit = shape_mu[s] * fn
+        spring = friction_ke * wp.length(delta_t)
+        if spring > limit:
+            delta_t = delta_t * (limit / spring)
+        anchor_step[w, k, j] = step
+        anchor_local[w, k, j] = wp.transform_point(X_sw, x_c - delta_t)
+        f_t = friction_ke * delta_t + contact_kd * (v_rel - n * vn)
+        f_t_len = wp.length(f_t)
+        if f_t_len > limit:
+            f_t = f_t * (limit / f_t_len)
+        f = f_t - n * fn  # on the object
+        wrench = wp.spatial_vector(f, wp.cross(x_c - com, f))
+        point_tactile[w, j] = point_tactile[w, j] + weight * fn  # one thread per MP: no atomics
+        point_depth[w, j] = wp.max(point_depth[w, j], depth)
+        wp.atomic_add(shape_wrench, w, k, weight * wrench)
+        if body >= 0:
+            wp.atomic_add(body_f, body, wrench)
+
+
+def launch_point_shape_contacts_all_pairs(
+    point_q: wp.array,
+    point_qd: wp.array,
+    point_radius: float,
+    contact_shape: wp.array,
+    shape_type: wp.array,
+    shape_scale: wp.array,
+    shape_transform: wp.array,
+    shape_body: wp.array,
+    shape_mu: wp.array,
+    body_q: wp.array,
+    body_qd: wp.array,
+    body_com: wp.array,
+    contact_ke: float,
+    contact_kd: float,
+    friction_ke: float,
+    contact_step: wp.array,
+    weight: float,
+    anchor_step: wp.array,
+    anchor_local: wp.array,
+    point_tactile: wp.array,
+    point_depth: wp.array,
+    shape_wrench: wp.array,
+    body_f: wp.array,
+) -> None:
+    """The contacts of ``launch_point_shape_contacts`` without a hash grid: one thread per (world, MP), looping over
+    its world's contact shapes (a bounding-sphere test, then the exact SDF).
+
+    For a few contact shapes per world this is cheaper than building a grid, needs no broad-phase structure, and is
+    capturable in a CUDA graph: the step counter is read from ``contact_step`` ``(1,)`` on the device (advance it
+    with ``launch_advance_contact_step``). ``point_q``/``point_qd`` are ``(n_worlds, n_points)``; outputs accumulate
+    as in ``launch_point_shape_contacts`` (the summation order differs, so sums agree to float rounding).
+    """
+    wp.launch(
+        eval_point_shape_contacts_all_pairs,
+        dim=point_q.shape,
+        inputs=[
+            point_q,
+            point_qd,
+            point_radius,
+            contact_shape,
+            shape_type,
+            shape_scale,
+            shape_transform,
+            shape_body,
+            shape_mu,
+            body_q,
+            body_qd,
+            body_com,
+            contact_ke,
+            contact_kd,
+            friction_ke,
+            contact_step,
+            weight,
+        ],
+        outputs=[anchor_step, anchor_local, point_tactile, point_depth, shape_wrench, body_f],
+        device=point_q.device,
+    )
+
+
+@wp.kernel
+def advance_contact_step(
+    # outputs
+    contact_step: wp.array[int],  # (1,) incremented
+):
+    contact_step[0] = contact_step[0] + 1
+
+
+def launch_advance_contact_step(contact_step: wp.array) -> None:
+    """``contact_step[0] += 1`` on the device (one launch; replayed correctly from a captured graph)."""
+    wp.launch(advance_contact_step, dim=1, outputs=[contact_step], device=contact_step.device)
