@@ -16,6 +16,9 @@ Contact law per (MP, shape) pair with penetration ``depth = r - sdf > 0`` and ou
 
 The force on the object acts at the contact point ``x_c = p - n * sdf`` (the closest surface point) and is added to
 Newton's ``body_f`` as a world-frame wrench ``(force, torque about the body COM)``.
+
+``eval_point_shape_contacts_all_pairs`` applies the same law without the hash grid (one thread per MP, looping over
+its world's few contact shapes) and reads the step counter from the device, so it can be replayed from a CUDA graph.
 """
 
 from __future__ import annotations
@@ -399,7 +402,7 @@ def launch_point_shape_contacts_all_pairs(
 
     For a few contact shapes per world this is cheaper than building a grid, needs no broad-phase structure, and is
     capturable in a CUDA graph: the step counter is read from ``contact_step`` ``(1,)`` on the device (advance it
-    with ``launch_advance_contact_step``). ``point_q``/``point_qd`` are ``(n_worlds, n_points)``; outputs accumulate
+    with ``launch_advance_step_counter``). ``point_q``/``point_qd`` are ``(n_worlds, n_points)``; outputs accumulate
     as in ``launch_point_shape_contacts`` (the summation order differs, so sums agree to float rounding).
     """
     wp.launch(
@@ -430,13 +433,13 @@ def launch_point_shape_contacts_all_pairs(
 
 
 @wp.kernel
-def advance_contact_step(
+def advance_step_counter(
     # outputs
-    contact_step: wp.array[int],  # (1,) incremented
+    counter: wp.array[int],  # (1,) incremented
 ):
-    contact_step[0] = contact_step[0] + 1
+    counter[0] = counter[0] + 1
 
 
-def launch_advance_contact_step(contact_step: wp.array) -> None:
-    """``contact_step[0] += 1`` on the device (one launch; replayed correctly from a captured graph)."""
-    wp.launch(advance_contact_step, dim=1, outputs=[contact_step], device=contact_step.device)
+def launch_advance_step_counter(counter: wp.array) -> None:
+    """``counter[0] += 1`` on the device: a step counter that a captured graph advances on every replay."""
+    wp.launch(advance_step_counter, dim=1, outputs=[counter], device=counter.device)

@@ -1,0 +1,256 @@
+"""Benchmark the closed-loop control step: one env (target: >= 1000 steps/s on an H100) and many batched envs.
+
+A control step is ``mgwarp.batched.BatchedLoop.step``: the target morphology of the current plan step, the
+controller (``dls``: 3 DLS iterations on every moving MP, as ``DLSController``; ``learned``: one MorphoGuard
+forward for all envs, as ``LearnedController``), FK of the MPs, MP contact (``all_pairs`` kernel), then Newton
+collision + ``SolverSteel`` for every substep (5 by default) - everything on the device, no host synchronisation.
+
+Scene: the default table, a box in the right hand's path and a cylinder; the plan moves the right hand forward
+through the box (a push) over the run. Each env starts perturbed (q0 + N(0, 0.01 rad), objects + N(0, 5 mm)).
+
+Modes, side by side:
+
+- ``eager``: the step's Warp / Newton / torch launches issued from Python every step.
+- ``captured``: one graph replay per step, captured once at construction (a CUDA graph; with ``learned`` a torch
+  CUDA graph holding the Warp launches, on one stream). On CPU, ``dls`` is also captured, by Warp's API capture
+  (torch CPU ops cannot be replayed, so ``learned`` is eager only there).
+
+Timing: ``--warmup`` steps first (kernel loads; capture happens before them), then ``wp.synchronize_device``
+(which waits for every stream of the device, torch's included), ``time.perf_counter``, ``--steps`` steps,
+synchronize, ``time.perf_counter``. The NaN guard (``check``) runs once after the timed region.
+``launches/step`` counts ``wp.launch`` calls in one eager step (memsets and copies not included): on a GPU a
+replayed graph costs roughly one to a few microseconds per node, so it bounds the one-env rate.
+
+    python tools/bench_control.py --device cuda:0 --envs 1 64 4096 --controller dls learned --json out.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+from mgwarp import Robot, Skin
+from mgwarp.batched import BatchedLoop, BatchedScene, Plan, make_batched_controller
+from mgwarp.kinematics import Kinematics
+from mgwarp.scene import ObjectSpec
+
+TARGET_STEPS_PER_S = 1000.0  # one env, captured, on an H100
+Q0_STD = 0.01  # [rad]
+OFFSET_STD = 0.005  # [m]
+
+
+def bench_objects() -> list[ObjectSpec]:
+    return [
+        ObjectSpec("box", "box", (0.08, 0.08, 0.1), (0.46, -0.23)),
+        ObjectSpec("cup", "cylinder", (0.035, 0.08), (0.40, 0.20)),
+    ]
+
+
+def bench_plan(robot: Robot, skin: Skin, steps: int) -> Plan:
+    """The right arm moving its hand forward through the box over ``steps`` control steps (``test_scene``'s reach)."""
+    q_from, q_to = robot.neutral_q(), robot.neutral_q()
+    for name, a, b in (
+        ("right_shoulder_pitch", 0.15, -0.45),
+        ("right_elbow", -1.75, -1.05),
+        ("right_wrist_pitch", 0.03, -0.07),
+    ):
+        q_from[robot.joint_names.index(name)], q_to[robot.joint_names.index(name)] = a, b
+    q = (q_from + np.linspace(0.0, 1.0, steps + 1)[:, None] * (q_to - q_from)).astype(np.float32)
+    hand = skin.region_indices("right_hand")
+    mp = hand[np.argmax(Kinematics(robot, skin).points(q[-1])[hand, 0])]
+    return Plan(q[1:], np.full((steps, 1), mp), q[0], bench_objects(), {"box": (0.52, -0.23)})
+
+
+def untrained_checkpoint(skin: Skin, robot: Robot, preset: str, folder: Path) -> Path:
+    """A randomly initialised model of ``preset`` saved as a checkpoint (timing does not need trained weights)."""
+    from mgwarp.model import build_model, get_preset, save_model
+
+    path = folder / "model.safetensors"
+    save_model(build_model(get_preset(preset, n_points=skin.n_points, n_dof=robot.dof_count)), path)
+    return path
+
+
+@contextlib.contextmanager
+def _count_launches():
+    """Count ``wp.launch`` calls (Newton and mgwarp call it through the ``warp`` module)."""
+    count = [0]
+    launch = wp.launch
+
+    def counted(*args, **kwargs):
+        count[0] += 1
+        return launch(*args, **kwargs)
+
+    wp.launch = counted
+    try:
+        yield count
+    finally:
+        wp.launch = launch
+
+
+def _time_steps(loop: BatchedLoop, device: str, warmup: int, steps: int) -> float:
+    for _ in range(warmup):
+        loop.step()
+    wp.synchronize_device(device)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        loop.step()
+    wp.synchronize_device(device)
+    return time.perf_counter() - t0
+
+
+def run(
+    device: str = "cpu",
+    envs=(1, 64, 4096),
+    steps: int = 200,
+    controllers=("dls",),
+    modes=("eager", "captured"),
+    warmup: int = 10,
+    checkpoint: str | Path | None = None,
+    preset: str = "medium_25m",
+    spacing: float | None = None,
+    substeps: int = 5,
+    seed: int = 0,
+) -> list[dict]:
+    """One row per (controller, envs, mode) that applies on ``device``: steps/s, env-steps/s, ms/step."""
+    device = str(wp.get_device(device))
+    is_cuda = wp.get_device(device).is_cuda
+    robot = Robot.default()
+    skin = Skin.sample(robot) if spacing is None else Skin.sample(robot, spacing=spacing)
+    plan = bench_plan(robot, skin, warmup + steps + 2)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in controllers:
+            ckpt = checkpoint
+            if name == "learned" and ckpt is None:
+                ckpt = untrained_checkpoint(skin, robot, preset, Path(tmp))
+            for n_envs in envs:
+                rng = np.random.default_rng(seed)
+                lo, hi = robot.joint_limits.T
+                q0 = np.clip(plan.q0 + rng.normal(0.0, Q0_STD, (n_envs, robot.dof_count)), lo, hi)
+                offsets = rng.normal(0.0, OFFSET_STD, (n_envs, len(plan.objects), 2))
+                for mode in modes:
+                    captured = mode == "captured"
+                    if captured and name == "learned" and not is_cuda:
+                        continue  # torch CPU ops cannot be replayed from a Warp CPU capture
+                    scene = BatchedScene(
+                        robot,
+                        skin,
+                        plan.objects,
+                        n_envs,
+                        device,
+                        object_offsets=offsets,
+                        substeps=substeps,
+                        capture=False,
+                    )
+                    controller = make_batched_controller(name, robot, skin, n_envs, device, checkpoint=ckpt)
+                    loop = BatchedLoop(scene, controller, plan, capture=captured)
+                    loop.reset(q0.astype(np.float32))
+                    launches = None
+                    if not captured:
+                        with _count_launches() as count:
+                            loop.step()
+                        launches = count[0]
+                    seconds = _time_steps(loop, device, warmup, steps)
+                    loop.check()
+                    rows.append(
+                        {
+                            "device": device,
+                            "device_name": wp.get_device(device).name,
+                            "controller": name,
+                            "envs": n_envs,
+                            "mode": mode,
+                            "steps": steps,
+                            "substeps": substeps,
+                            "n_points": skin.n_points,
+                            "seconds": seconds,
+                            "ms_per_step": 1e3 * seconds / steps,
+                            "steps_per_s": steps / seconds,
+                            "env_steps_per_s": n_envs * steps / seconds,
+                            "launches_per_step": launches,
+                        }
+                    )
+    return rows
+
+
+def format_table(rows: list[dict]) -> str:
+    """Markdown table: eager and captured side by side for each (device, controller, envs)."""
+    keys = []
+    for r in rows:
+        key = (r["device"], r["controller"], r["envs"])
+        if key not in keys:
+            keys.append(key)
+    head = (
+        "| device | controller | envs | eager steps/s | captured steps/s | speed-up | env-steps/s (best) "
+        "| ms/step (best) | launches/step |\n|---|---|---:|---:|---:|---:|---:|---:|---:|\n"
+    )
+    body = ""
+    for device, controller, envs in keys:
+        by_mode = {
+            r["mode"]: r for r in rows if (r["device"], r["controller"], r["envs"]) == (device, controller, envs)
+        }
+        eager, captured = by_mode.get("eager"), by_mode.get("captured")
+        best = max(by_mode.values(), key=lambda r: r["steps_per_s"])
+        speedup = f"{captured['steps_per_s'] / eager['steps_per_s']:.1f}x" if eager and captured else "n/a"
+        launches = next((r["launches_per_step"] for r in by_mode.values() if r["launches_per_step"]), None)
+        body += (
+            f"| {device} | {controller} | {envs} | {_f(eager, 'steps_per_s')} | {_f(captured, 'steps_per_s')} "
+            f"| {speedup} | {best['env_steps_per_s']:,.0f} | {best['ms_per_step']:.2f} "
+            f"| {'n/a' if launches is None else launches} |\n"
+        )
+    one_env = [r for r in rows if r["envs"] == 1 and r["mode"] == "captured" and r["device"].startswith("cuda")]
+    notes = "".join(
+        f"\nOne env, {r['controller']}, captured on {r['device_name']}: {r['steps_per_s']:,.0f} steps/s "
+        f"({'meets' if r['steps_per_s'] >= TARGET_STEPS_PER_S else 'misses'} the {TARGET_STEPS_PER_S:,.0f} steps/s "
+        "target)."
+        for r in one_env
+    )
+    return head + body + notes
+
+
+def _f(row: dict | None, key: str) -> str:
+    return "n/a" if row is None else f"{row[key]:,.0f}"
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--device", default="cuda:0" if wp.get_cuda_device_count() else "cpu")
+    parser.add_argument("--envs", type=int, nargs="+", default=[1, 64, 4096], help="batch sizes (environments)")
+    parser.add_argument("--steps", type=int, default=200, help="timed control steps per configuration")
+    parser.add_argument("--warmup", type=int, default=10, help="untimed control steps before timing")
+    parser.add_argument("--controller", nargs="+", choices=["dls", "learned"], default=["dls"])
+    parser.add_argument("--modes", nargs="+", choices=["eager", "captured"], default=["eager", "captured"])
+    parser.add_argument("--checkpoint", help="learned: run folder or model file (default: an untrained --preset)")
+    parser.add_argument("--preset", default="medium_25m", help="model preset of the untrained learned controller")
+    parser.add_argument("--spacing", type=float, help="skin MP spacing [m] (default: the default skin)")
+    parser.add_argument("--substeps", type=int, default=5, help="solver substeps per control step")
+    parser.add_argument("--json", type=Path, help="write the rows as JSON")
+    args = parser.parse_args(argv)
+    wp.config.log_level = wp.LOG_WARNING
+    rows = run(
+        args.device,
+        args.envs,
+        args.steps,
+        controllers=args.controller,
+        modes=args.modes,
+        warmup=args.warmup,
+        checkpoint=args.checkpoint,
+        preset=args.preset,
+        spacing=args.spacing,
+        substeps=args.substeps,
+    )
+    print(format_table(rows))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
