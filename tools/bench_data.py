@@ -7,33 +7,60 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import tempfile
 import time
+from pathlib import Path
 
 import warp as wp
 
-from mgwarp import Robot, Skin
-from mgwarp.data.store import generate_dataset
-from mgwarp.data.stream import OnTheFlyPairs
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import benchutil  # noqa: E402
+
+from mgwarp import Robot, Skin  # noqa: E402
+from mgwarp.data.store import generate_dataset  # noqa: E402
+from mgwarp.data.stream import OnTheFlyPairs  # noqa: E402
+
+TARGET_PAIRS = 1_300_000
 
 
-def run(device: str, pairs: int, traversals_per_shard: int, batch_size: int, batches: int) -> dict:
-    robot = Robot.default()
-    skin = Skin.sample(robot)
-    generate_dataset(tempfile.mkdtemp(), 2000, robot, skin, traversals_per_shard=8, device=device, progress=False)
+def run(
+    device: str,
+    pairs: int,
+    traversals_per_shard: int,
+    batch_size: int,
+    batches: int,
+    robot: Robot | None = None,
+    skin: Skin | None = None,
+) -> dict:
+    """Dataset generation of ``pairs`` pairs (shards written to a temporary folder) and on-the-fly batch rate.
+
+    Generation is one run after a small warm-up dataset (kernels compiled), timed with the synchronised wall
+    clock: it mixes host work (path planning, shard writes) and device work. On-the-fly: ``batches`` pulls after
+    one warm-up pull, synchronised at the end.
+    """
+    robot = robot or Robot.default()
+    skin = skin or Skin.sample(robot)
+    with tempfile.TemporaryDirectory() as warm:
+        generate_dataset(warm, 2000, robot, skin, traversals_per_shard=8, device=device, progress=False)
+    benchutil.log(f"data: generating {pairs} pairs, {traversals_per_shard} traversals per shard")
     with tempfile.TemporaryDirectory() as out:
+        benchutil.synchronize(device)
         t0 = time.perf_counter()
         manifest = generate_dataset(
             out, pairs, robot, skin, traversals_per_shard=traversals_per_shard, device=device, progress=False
         )
+        benchutil.synchronize(device)
         t_gen = time.perf_counter() - t0
     n_states = sum(s["n_traversals"] for s in manifest["shards"]) * manifest["config"]["traversal"]["steps"]
+    benchutil.log(f"data: {batches} on-the-fly batches of {batch_size}")
     source = iter(OnTheFlyPairs(robot, skin, batch_size, device=device, traversals=256))
     next(source)
+    benchutil.synchronize(device)
     t0 = time.perf_counter()
     for _ in range(batches):
         batch = next(source)
-    wp.synchronize_device(device)
+    benchutil.synchronize(device)
     _ = batch.m0.sum().item()
     t_fly = time.perf_counter() - t0
     return {
@@ -41,12 +68,37 @@ def run(device: str, pairs: int, traversals_per_shard: int, batch_size: int, bat
         "n_points": skin.n_points,
         "pairs": pairs,
         "states": n_states,
+        "shards": len(manifest["shards"]),
+        "traversals_per_shard": traversals_per_shard,
         "generate_s": t_gen,
         "pairs_per_s": pairs / t_gen,
+        "projected_s_for_1.3M": TARGET_PAIRS / (pairs / t_gen),
         "onthefly_batch_size": batch_size,
+        "onthefly_batches": batches,
         "onthefly_batches_per_s": batches / t_fly,
         "onthefly_pairs_per_s": batches * batch_size / t_fly,
+        "clock": "perf_counter (synchronised), one generation run after a warm-up",
     }
+
+
+def format_table(rows: list[dict]) -> str:
+    """Markdown table of :func:`run` rows."""
+    head = ["device", "MPs", "pairs", "shards", "generate [s]", "pairs/s", "1.3M pairs [s]"]
+    head += ["on-the-fly pairs/s (batch)"]
+    body = [
+        [
+            r["device"],
+            r["n_points"],
+            r["pairs"],
+            r.get("shards", "—"),
+            f"{r['generate_s']:.1f}",
+            f"{r['pairs_per_s']:.0f}",
+            f"{r['projected_s_for_1.3M']:.1f}" + ("" if r["pairs"] == TARGET_PAIRS else " (projected)"),
+            f"{r['onthefly_pairs_per_s']:.0f} ({r['onthefly_batch_size']})",
+        ]
+        for r in rows
+    ]
+    return benchutil.markdown_table(head, body)
 
 
 def main() -> None:
@@ -58,14 +110,10 @@ def main() -> None:
     parser.add_argument("--batches", type=int, default=50)
     parser.add_argument("--json")
     args = parser.parse_args()
+    wp.config.quiet = True
     wp.config.log_level = wp.LOG_WARNING
     row = run(args.device, args.pairs, args.traversals_per_shard, args.batch_size, args.batches)
-    print("| device | MPs | pairs | generate [s] | pairs/s | on-the-fly pairs/s (batch) |")
-    print("|---|---:|---:|---:|---:|---:|")
-    print(
-        f"| {row['device']} | {row['n_points']} | {row['pairs']} | {row['generate_s']:.1f} | {row['pairs_per_s']:.0f} "
-        f"| {row['onthefly_pairs_per_s']:.0f} ({row['onthefly_batch_size']}) |"
-    )
+    print(format_table([row]))
     if args.json:
         with open(args.json, "w") as f:
             json.dump(row, f, indent=1)

@@ -27,16 +27,20 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
+import sys
+from pathlib import Path
 
 import newton
 import newton.ik as nik
 import numpy as np
 import warp as wp
 
-from mgwarp import Robot, Skin
-from mgwarp.ik import IKSolver
-from mgwarp.kinematics import Kinematics
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import benchutil  # noqa: E402
+
+from mgwarp import Robot, Skin  # noqa: E402
+from mgwarp.ik import IKSolver  # noqa: E402
+from mgwarp.kinematics import Kinematics  # noqa: E402
 
 LIMB_REGIONS = ("left_hand", "right_hand", "left_forearm", "right_forearm")
 NEWTON_SETTINGS = "LM, analytic Jacobian, position + joint-limit objectives, default damping schedule"
@@ -110,21 +114,21 @@ class NewtonIK:
 
 
 def _timed(fn, device: str, repeats: int):
-    """Median wall time of ``fn()`` [s] after one warm-up call, and its last result."""
-    out = fn()
-    wp.synchronize_device(device)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        wp.synchronize_device(device)
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times)), out
+    """Timing of ``fn()`` (synchronised wall clock: host arrays in, host result out) after one warm-up call, and
+    its last result."""
+    last = []
+
+    def call():
+        last[:] = [fn()]
+
+    timing = benchutil.measure(call, device, clock="wall", warmup=1, repeats=repeats, inner=1)
+    return timing, last[0]
 
 
-def _row(solver, settings, device, k, batch, iterations, seconds, err, q, limits, start_err) -> dict:
+def _row(solver, settings, device, k, batch, iterations, timing, err, q, limits, start_err) -> dict:
     lo, hi = limits.T
     err_mm = 1e3 * err
+    seconds = timing.median_s
     return {
         "device": device,
         "solver": solver,
@@ -133,6 +137,8 @@ def _row(solver, settings, device, k, batch, iterations, seconds, err, q, limits
         "batch": batch,
         "iterations": iterations,
         "ms_per_solve": 1e3 * seconds,
+        "spread": timing.spread,
+        "repeats": timing.repeats,
         "solves_per_s": batch / seconds,
         "start_err_median_mm": float(1e3 * np.median(start_err)),
         "err_median_mm": float(np.median(err_mm)),
@@ -167,6 +173,7 @@ def run(
     for k in n_targets:
         idx = target_points(skin, k)
         for batch in batches:
+            benchutil.log(f"ik: K={k}, batch {batch}, {iterations} iterations")
             q0, targets = make_problems(robot, kin, idx, batch, noise, seed)
             start_err = target_errors(kin, idx, q0, targets)
             ours = IKSolver(robot, skin, idx, batch, device=device, **(options or {}))
@@ -228,6 +235,7 @@ def run_traverse(
     for k in n_targets:
         idx = target_points(skin, k)
         for batch in batches:
+            benchutil.log(f"ik traverse: K={k}, batch {batch}, {steps} steps")
             q0, path = make_path(robot, kin, idx, batch, steps, spacing, seed)
             step_mm = 1e3 * np.linalg.norm(np.diff(path, axis=0), axis=-1).max(axis=-1)
             path_t = torch.as_tensor(path, device=tdev)
@@ -242,7 +250,8 @@ def run_traverse(
                     s.iterate(iterations)
                     wp.copy(e, s.best_error_max, dest_offset=(i - 1) * b, count=b)
 
-            t, _ = _timed(traverse, device, repeats=1)
+            timing, _ = _timed(traverse, device, repeats=1)
+            t = timing.median_s
             err_mm = 1e3 * errors.numpy()
             rows.append(
                 {

@@ -16,15 +16,26 @@ import argparse
 import contextlib
 import gc
 import json
+import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 
-import numpy as np
 import torch
 import warp as wp
 
-from mgwarp.model import PAPER_N_DOF, PAPER_N_POINTS, SCALE_PRESETS, build_model, count_parameters, get_preset
-from mgwarp.train import TrainConfig, build_optimizer, train_step
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import benchutil  # noqa: E402
+
+from mgwarp.model import (  # noqa: E402
+    PAPER_N_DOF,
+    PAPER_N_POINTS,
+    SCALE_PRESETS,
+    build_model,
+    count_parameters,
+    get_preset,
+)
+from mgwarp.train import TrainConfig, build_optimizer, train_step  # noqa: E402
 
 #: Inference latency reported by the paper on an RTX 4090 [ms] (min, max).
 PAPER_LATENCY_MS = {
@@ -39,11 +50,17 @@ LATENCY_BATCH = 64
 Batch = tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # m0 (B, N, 3) [m], dm (B, N, 3) [m], dq (B, n_dof) [rad]
 
 
-def make_source(kind: str, batch: int, device: torch.device, spacing: float, seed: int = 0):
+def make_source(
+    kind: str, batch: int, device: torch.device, spacing: float, seed: int = 0, traversals: int | None = None
+):
     """A batch producer and its sizes.
 
+    Args:
+        traversals: ``onthefly`` only: traversals per round (default: ``OnTheFlyPairs``'s, as ``mgwarp train``).
+
     Returns:
-        ``(next_batch, n_points, n_dof)``; ``next_batch()`` returns (m0, dm, dq) on ``device``.
+        ``(next_batch, n_points, n_dof)``; ``next_batch()`` returns (m0, dm, dq) on ``device``. For ``onthefly``,
+        ``next_batch.rounds()`` counts the traversal rounds run so far (timings then span whole rounds).
     """
     if kind == "synthetic":
         g = torch.Generator().manual_seed(seed)
@@ -59,12 +76,21 @@ def make_source(kind: str, batch: int, device: torch.device, spacing: float, see
     if kind == "onthefly":
         from mgwarp.data.stream import OnTheFlyPairs
 
-        stream = iter(OnTheFlyPairs(robot, skin, batch, device=str(device), seed=seed))
+        pairs = OnTheFlyPairs(
+            robot,
+            skin,
+            batch,
+            device=str(device),
+            seed=seed,
+            **({} if traversals is None else {"traversals": traversals}),
+        )
+        stream = iter(pairs)
 
         def next_batch() -> Batch:
             b = next(stream)
             return b.m0, b.dm, b.dq
 
+        next_batch.rounds = lambda: pairs.round
         return next_batch, skin.n_points, robot.dof_count
 
     from mgwarp.kinematics import Kinematics
@@ -90,16 +116,8 @@ def _sync(device: torch.device) -> None:
 
 
 def _median_ms(fn: Callable[[], object], device: torch.device, warmup: int, repeats: int) -> float:
-    for _ in range(warmup):
-        fn()
-    _sync(device)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        _sync(device)
-        times.append(time.perf_counter() - t0)
-    return 1000.0 * float(np.median(times))
+    """Median latency of one call [ms]: torch CUDA events around each call (synchronised wall clock on CPU)."""
+    return benchutil.measure(fn, str(device), clock="torch", warmup=warmup, repeats=repeats, inner=1).ms
 
 
 def _graph(fn: Callable[[], torch.Tensor]) -> Callable[[], None]:
@@ -137,33 +155,198 @@ def bench_latency(model, m0: torch.Tensor, dm: torch.Tensor, warmup: int, repeat
     return out
 
 
+def _timed_pulls(next_batch: Callable[[], Batch], work: Callable[[Batch], None], device, pulls: int):
+    """Mean seconds per pull of ``work(next_batch())`` over at least ``pulls`` synchronised pulls.
+
+    A source with ``next_batch.rounds`` (on-the-fly: one round of traversals feeds many batches) is timed over
+    whole rounds: pulls start right after a round has begun and stop at a pull that begins a new one, so the
+    mean carries exactly one round's cost per round's worth of batches.
+    """
+    rounds = getattr(next_batch, "rounds", None)
+    if rounds is not None:
+        first = rounds()
+        while rounds() == first:  # align: the last pull here started a round
+            next_batch()
+    _sync(device)
+    n, t0 = 0, time.perf_counter()
+    while True:
+        before = rounds() if rounds else 0
+        work(next_batch())
+        n += 1
+        if n >= pulls and (rounds is None or rounds() != before):
+            break
+    _sync(device)
+    return (time.perf_counter() - t0) / n, n
+
+
 def bench_data(next_batch: Callable[[], Batch], device: torch.device, batches: int) -> float:
-    """Mean time to produce one batch [s] over ``batches`` synchronised pulls (on-the-fly rounds amortised)."""
+    """Mean time to produce one batch [s] over at least ``batches`` synchronised pulls (whole on-the-fly rounds)."""
     next_batch()
-    _sync(device)
-    t0 = time.perf_counter()
-    for _ in range(batches):
-        next_batch()
-    _sync(device)
-    return (time.perf_counter() - t0) / batches
+    seconds, _ = _timed_pulls(next_batch, lambda batch: None, device, batches)
+    return seconds
 
 
-def bench_training(model, batch: Batch, warmup: int, steps: int) -> float:
-    """Training samples/s of optimiser steps on one resident batch."""
+def _step_fn(model) -> Callable[[Batch], None]:
+    """One optimiser step on a batch, as ``mgwarp train`` runs it (bf16 autocast on CUDA, clipping, AdamW)."""
     device = model.normalizer.dq_mean.device
     config = TrainConfig(preset=None)
     optimizer = build_optimizer(model, config)
     params = list(model.parameters())
-    m0, dm, dq = batch
     model.train()
 
-    def step() -> None:
+    def step(batch: Batch) -> None:
+        m0, dm, dq = batch
         train_step(
             model.loss, optimizer, m0, dm, dq, amp=device.type == "cuda", grad_clip=config.grad_clip, params=params
         )
 
-    seconds = _median_ms(step, device, warmup, steps) / 1000.0
-    return len(m0) / seconds
+    return step
+
+
+def bench_training(model, batch: Batch, warmup: int, steps: int) -> float:
+    """Training samples/s of optimiser steps on one resident batch (no batch production)."""
+    device = model.normalizer.dq_mean.device
+    step = _step_fn(model)
+    seconds = _median_ms(lambda: step(batch), device, warmup, steps) / 1000.0
+    return len(batch[0]) / seconds
+
+
+def bench_pipeline(model, next_batch: Callable[[], Batch], warmup: int, steps: int) -> tuple[float, int]:
+    """Training samples/s of steps that each pull a fresh batch first: the mean over at least ``steps`` steps
+    (whole on-the-fly rounds), synchronised wall clock. Returns ``(samples/s, steps timed)``."""
+    device = model.normalizer.dq_mean.device
+    step = _step_fn(model)
+    for _ in range(warmup):
+        step(next_batch())
+    sizes = []
+
+    def work(batch: Batch) -> None:
+        sizes.append(len(batch[0]))
+        step(batch)
+
+    seconds, n = _timed_pulls(next_batch, work, device, steps)
+    return sizes[-1] / seconds, n
+
+
+def _build(name: str, n_points: int, n_dof: int, dev: torch.device):
+    config = get_preset(name, n_points, n_dof)
+    torch.manual_seed(0)
+    reference = torch.rand(n_points, 3) if config.backbone == "gnn" else None
+    return build_model(config, reference).to(dev)
+
+
+def _release(dev: torch.device) -> None:
+    gc.collect()
+    if dev.type == "cuda":
+        torch.cuda.empty_cache()
+
+
+def run_train(
+    presets: list[str],
+    device: str,
+    source: str = "onthefly",
+    train_batch: int = 256,
+    steps: int = 10,
+    spacing: float = 0.025,
+    data_batches: int = 50,
+    traversals: int | None = None,
+) -> list[dict]:
+    """Training with and without the Warp batch pipeline, one row per preset.
+
+    ``resident_samples_per_s``: steps on one resident batch made by the pipeline (pre-made tensors: no batch
+    production; median step, CUDA events). ``pipeline_samples_per_s``: each step pulls a fresh batch from
+    ``source`` first (mean over at least ``steps`` steps and whole on-the-fly rounds, synchronised wall clock).
+    ``batch_share`` = t_batch / (t_batch + t_step), t_batch the mean production time of at least ``data_batches``
+    batches over whole rounds; ``pipeline_share`` = 1 - pipeline / resident rate (the end-to-end cost).
+    ``traversals``: on-the-fly traversals per round (default ``OnTheFlyPairs``'s, as ``mgwarp train`` uses).
+    """
+    dev = torch.device(device)
+    next_batch, n_points, n_dof = make_source(source, train_batch, dev, spacing, traversals=traversals)
+    batch = next_batch()
+    benchutil.log(f"train: batch production from {source}, {data_batches} batches of {train_batch}")
+    data_s = bench_data(next_batch, dev, data_batches)
+    rows = []
+    for name in presets:
+        benchutil.log(f"train: {name}, batch {train_batch}, {steps} steps")
+        model = _build(name, n_points, n_dof, dev)
+        warmup = max(1, steps // 3)
+        row = {"preset": name, "params_m": count_parameters(model) / 1e6, "device": str(dev), "source": source}
+        row.update(train_batch=train_batch, n_points=n_points, steps=steps, data_batches=data_batches)
+        row["round_traversals"] = traversals
+        row["precision"] = "bf16 autocast" if dev.type == "cuda" else "fp32"
+        row["resident_samples_per_s"] = bench_training(model, batch, warmup=warmup, steps=steps)
+        row["pipeline_samples_per_s"], row["pipeline_steps"] = bench_pipeline(model, next_batch, warmup, steps)
+        step_s = train_batch / row["resident_samples_per_s"]
+        row["step_ms"], row["batch_ms"] = 1000.0 * step_s, 1000.0 * data_s
+        row["batch_share"] = data_s / (data_s + step_s)
+        row["pipeline_share"] = 1.0 - row["pipeline_samples_per_s"] / row["resident_samples_per_s"]
+        rows.append(row)
+        del model
+        _release(dev)
+    return rows
+
+
+def format_train_table(rows: list[dict]) -> str:
+    """Markdown table of :func:`run_train` rows."""
+    head = ["preset", "params [M]", "precision", "batch", "resident samples/s", "pipeline samples/s", "step [ms]"]
+    head += ["batch [ms]", "batch share", "pipeline share"]
+    body = [
+        [
+            r["preset"],
+            f"{r['params_m']:.1f}",
+            r["precision"],
+            r["train_batch"],
+            f"{r['resident_samples_per_s']:.0f}",
+            f"{r['pipeline_samples_per_s']:.0f}",
+            f"{r['step_ms']:.2f}",
+            f"{r['batch_ms']:.2f}",
+            f"{100 * r['batch_share']:.1f}%",
+            f"{100 * r['pipeline_share']:.1f}%",
+        ]
+        for r in rows
+    ]
+    note = (
+        f"\n{rows[0]['device']}, N = {rows[0]['n_points']} MPs, batches from {rows[0]['source']}. Resident: optimiser "
+        "steps on one pre-made batch (median, CUDA events on GPU); pipeline: each step pulls a fresh batch first "
+        "(mean over whole traversal rounds, synchronised wall clock); batch share = t_batch / (t_batch + t_step), "
+        f"t_batch the mean of at least {rows[0]['data_batches']} pulls over whole rounds."
+    )
+    return benchutil.markdown_table(head, body, ["l", "r", "l"] + ["r"] * 7) + note
+
+
+def run_infer(presets: list[str], device: str, repeats: int = 50, spacing: float = 0.025) -> list[dict]:
+    """Inference latency at batch 64 for each preset (see :func:`bench_latency`), on real FK morphologies."""
+    dev = torch.device(device)
+    next_batch, n_points, n_dof = make_source("fk", LATENCY_BATCH, dev, spacing)
+    m0, dm, _ = next_batch()
+    rows = []
+    for name in presets:
+        benchutil.log(f"infer: {name}, batch {LATENCY_BATCH}, {repeats} calls per variant")
+        model = _build(name, n_points, n_dof, dev).eval()
+        row = {"preset": name, "params_m": count_parameters(model) / 1e6, "device": str(dev), "batch": LATENCY_BATCH}
+        row["n_points"], row["repeats"] = n_points, repeats
+        row["latency_ms"] = bench_latency(model, m0, dm, warmup=max(3, repeats // 5), repeats=repeats)
+        row["paper_rtx4090_ms"] = PAPER_LATENCY_MS.get(name)
+        rows.append(row)
+        del model
+        _release(dev)
+    return rows
+
+
+def format_infer_table(rows: list[dict]) -> str:
+    """Markdown table of :func:`run_infer` rows with the paper's RTX-4090 latency range."""
+    variants = list(rows[0]["latency_ms"])
+    head = ["preset", "params [M]"] + [f"{v} [ms]" for v in variants] + ["paper RTX 4090 [ms]"]
+    body = []
+    for r in rows:
+        low, high = PAPER_LATENCY_MS.get(r["preset"], (None, None))
+        cells = [r["preset"], f"{r['params_m']:.1f}"] + [f"{r['latency_ms'][v]:.3f}" for v in variants]
+        body.append(cells + ["-" if low is None else f"{low}-{high}"])
+    note = (
+        f"\n{rows[0]['device']}, N = {rows[0]['n_points']} MPs, batch {LATENCY_BATCH}: median of {rows[0]['repeats']} "
+        "calls (normalise -> network -> denormalise), each timed alone (CUDA events on GPU)."
+    )
+    return benchutil.markdown_table(head, body) + note
 
 
 def run(
@@ -185,10 +368,7 @@ def run(
     m0, dm = (x.repeat(reps, 1, 1)[:LATENCY_BATCH].contiguous() for x in batch[:2])
     rows = []
     for name in presets:
-        config = get_preset(name, n_points, n_dof)
-        torch.manual_seed(0)
-        reference = torch.rand(n_points, 3) if config.backbone == "gnn" else None
-        model = build_model(config, reference).to(dev)
+        model = _build(name, n_points, n_dof, dev)
         row = {"preset": name, "params_m": count_parameters(model) / 1e6, "device": str(dev), "source": source}
         row["train_batch"], row["n_points"], row["data_batches"] = train_batch, n_points, data_batches
         row["train_samples_per_s"] = bench_training(model, batch, warmup=max(1, steps // 3), steps=steps)
@@ -199,9 +379,7 @@ def run(
         row["latency_ms"] = bench_latency(model, m0, dm, warmup=max(1, repeats // 5), repeats=repeats)
         rows.append(row)
         del model
-        gc.collect()
-        if dev.type == "cuda":
-            torch.cuda.empty_cache()
+        _release(dev)
     return rows
 
 

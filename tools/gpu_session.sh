@@ -1,16 +1,23 @@
 #!/usr/bin/env bash
-# One GPU lease: the benchmarks, then the CUDA test variants, each result written under $OUT as it finishes.
+# One GPU lease: the benchmark report (tools/bench.py), then the CUDA test variants, results written under $OUT.
 # Usage (on the GPU machine, after the wheels are installed): bash tools/gpu_session.sh
+#
+# Time: bench.py <= 270 s (sections that would start after 200 s are skipped and reported as such; the report
+# files are rewritten after every section, so a timeout keeps what finished), the CUDA tests <= 170 s: the
+# script stays under 7.5 min. The sections with project targets run first, IK (no target) last.
+# pytest -k cuda selects the device-parametrised variants (ids "test_x[cuda:0]", see tests/conftest.py).
 set -uo pipefail
 OUT=${OUT:-/tmp/gpu_out}
 mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu.txt" 2>&1
-timeout 150 python tools/bench_fk.py --device cuda:0 --batches 1 64 4096 16384 --json "$OUT/bench_fk_cuda.json" \
-  > "$OUT/bench_fk_cuda.md" 2>&1
-timeout 150 python tools/bench_data.py --device cuda:0 --pairs 1300000 --traversals-per-shard 4096 \
-  --json "$OUT/bench_data_cuda.json" > "$OUT/bench_data_cuda.md" 2>&1
-timeout 200 python -m pytest -q -k "cuda" -p no:cacheprovider tests/test_kinematics.py tests/test_ik.py \
-  tests/test_data.py tests/test_tools.py tests/test_contact.py > "$OUT/tests_cuda.txt" 2>&1
-timeout 120 python tools/bench_ik.py --device cuda:0 --json "$OUT/bench_ik_cuda.json" > "$OUT/bench_ik_cuda.md" 2>&1
-tail -n 25 "$OUT"/*.md "$OUT"/*.txt
+t0=$SECONDS
+nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=csv > "$OUT/gpu.txt" 2>&1
+timeout 270 python tools/bench.py --device cuda:0 --only fk,jacobian,data,train,infer,control,ik --budget 200 \
+  --json "$OUT/bench.json" --markdown "$OUT/bench.md" > "$OUT/bench_stdout.md" 2> "$OUT/bench_progress.txt"
+echo "bench.py rc=$? at $((SECONDS - t0)) s" >> "$OUT/gpu.txt"
+timeout 170 python -m pytest -q -k cuda -p no:cacheprovider tests/ > "$OUT/tests_cuda.txt" 2>&1
+echo "pytest -k cuda rc=$? at $((SECONDS - t0)) s" >> "$OUT/gpu.txt"
+tail -n 45 "$OUT/bench.md" | cut -c1-300
+tail -n 4 "$OUT/bench_progress.txt"
+tail -n 15 "$OUT/tests_cuda.txt" | cut -c1-300
+cat "$OUT/gpu.txt"

@@ -1,0 +1,168 @@
+"""tools/bench.py: the fk, jacobian and ik sections at --quick sizes on CPU, the report's structure, the recorded
+agreement of Warp with its baselines, target checks and failure isolation (no timing asserted)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SECTIONS = ["fk", "jacobian", "ik"]
+TOL_FK_M = 1e-5  # float32 MP positions vs float64 references [m]
+TOL_JAC = 1e-4  # float32 Jacobian entries vs float64 central differences [m/rad]
+
+
+def _load(name: str):
+    path = ROOT / "tools" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench")
+    cmd = [sys.executable, str(ROOT / "tools" / "bench.py"), "--quick", "--device", "cpu", "--only", ",".join(SECTIONS)]
+    cmd += ["--json", str(out / "bench.json"), "--markdown", str(out / "bench.md")]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    return json.loads((out / "bench.json").read_text()), (out / "bench.md").read_text(), proc
+
+
+def _finite_positive(x) -> bool:
+    return isinstance(x, int | float) and math.isfinite(x) and x > 0
+
+
+def _check_meta(meta: dict) -> None:
+    assert meta["device"] == "cpu" and meta["device_name"]
+    assert meta["date"][:4].isdigit() and "T" in meta["date"]
+    assert isinstance(meta["git"]["commit"], str) and meta["git"]["commit"]
+    assert meta["git"]["dirty"] in (True, False, None)
+    assert {"warp", "torch", "newton", "numpy", "python"} <= meta["versions"].keys()
+
+
+def test_report_structure(run):
+    report, markdown, proc = run
+    _check_meta(report["meta"])
+    assert list(report["sections"]) == SECTIONS
+    for name, sec in report["sections"].items():
+        assert sec["name"] == name and sec["status"] == "ok", sec.get("error")
+        _check_meta(sec["meta"])
+        assert isinstance(sec["rows"], list) and sec["rows"], name
+        assert sec["seconds"] >= 0 and sec["markdown"].startswith("|")
+        for t in sec["targets"]:
+            assert t["section"] == name
+    assert report["targets"] == [t for sec in report["sections"].values() for t in sec["targets"]]
+    assert "section fk: ok" in proc.stderr and "section fk" not in proc.stdout  # progress lines go to stderr
+    assert proc.stdout == markdown
+
+
+def test_fk_rows_agree_with_baselines(run):
+    report, _, _ = run
+    bench = _load("bench")
+    rows = report["sections"]["fk"]["rows"]
+    assert [r["batch"] for r in rows] == bench.SIZES["quick"]["fk"]["batches"]
+    for r in rows:
+        errors = ("max_abs_err_warp_m", "max_abs_err_torch_m", "max_abs_err_numpy_m", "max_abs_err_q_to_points_m")
+        for key in (*errors, "max_abs_diff_warp_torch_m"):
+            assert 0.0 <= r[key] < TOL_FK_M, (key, r[key])
+        for key in ("warp_ms", "warp_q_to_points_ms", "torch_ms", "numpy_ms", "copy_ms", "warp_GBps", "copy_GBps"):
+            assert _finite_positive(r[key]), (key, r[key])
+        assert r["torch_over_warp"] == pytest.approx(r["torch_ms"] / r["warp_ms"])
+        assert r["warp_timing"]["repeats"] >= 1 and r["warp_timing"]["inner"] >= 1
+        assert r["warp_frac_of_peak"] is None  # CPU: no peak table entry
+        assert r["bytes_moved"] > r["batch"] * r["n_points"] * 12
+
+
+def test_jacobian_rows_agree_with_baselines(run):
+    report, _, _ = run
+    rows = report["sections"]["jacobian"]["rows"]
+    n_points = report["sections"]["fk"]["rows"][0]["n_points"]
+    assert {r["n_points"] for r in rows} == {16, n_points}
+    for r in rows:
+        for key in ("max_abs_err_warp", "max_abs_err_torch", "max_abs_err_autodiff", "max_abs_diff_warp_torch"):
+            assert 0.0 <= r[key] < TOL_JAC, (key, r[key])
+        assert r["max_abs_err_warp_points_m"] < TOL_FK_M
+        for key in ("warp_ms", "torch_ms", "autodiff_ms", "warp_jacobians_per_s"):
+            assert _finite_positive(r[key]), (key, r[key])
+
+
+def test_ik_rows_compare_both_solvers(run):
+    report, _, _ = run
+    rows = report["sections"]["ik"]["rows"]
+    solve = [r for r in rows if r["table"] == "solve"]
+    assert {r["solver"] for r in solve} == {"ours", "newton"}
+    assert all(_finite_positive(r["ms_per_solve"]) and 0 <= r["within_1mm"] <= 1 for r in solve)
+    assert any(r["table"] == "traverse" for r in rows)
+
+
+def test_targets_have_booleans(run):
+    report, markdown, _ = run
+    fk = report["sections"]["fk"]["targets"]
+    assert len(fk) == 2 and all(not t["applicable"] and t["met"] is False for t in fk)  # GPU-only targets on CPU
+    assert fk[0]["value"] > 0  # the torch/Warp ratio is still reported
+    for t in report["targets"]:
+        assert isinstance(t["target"], str) and isinstance(t["met"], bool) and isinstance(t["applicable"], bool)
+        assert t["value"] is None or math.isfinite(t["value"])
+    assert "## Targets" in markdown and "| fk | skin FK >= 10x torch" in markdown
+    assert "## fk: " in markdown and "torch/Warp" in markdown and "torch.func/Warp" in markdown
+
+
+def test_target_helper_and_peak_table():
+    benchutil = _load("benchutil")
+    assert benchutil.target("t", 0.4, 0.5, "<=", "ms")["met"] is True
+    assert benchutil.target("t", 0.6, 0.5, "<=", "ms")["met"] is False
+    assert benchutil.target("t", 12.0, 10.0, ">=", "x", applicable=False)["met"] is False
+    assert benchutil.target("t", None, 10.0)["met"] is False
+    assert benchutil.target("t", float("nan"), 10.0)["value"] is None
+    assert benchutil.peak_bandwidth("NVIDIA H100 80GB HBM3")[1] == pytest.approx(3.35e12)
+    assert benchutil.peak_bandwidth("NVIDIA H100 PCIe")[1] == pytest.approx(2.0e12)
+    assert benchutil.peak_bandwidth("NVIDIA H200")[1] == pytest.approx(4.8e12)
+    assert benchutil.peak_bandwidth("NVIDIA GH200 480GB")[0] == "GH200"
+    assert benchutil.peak_bandwidth("Intel(R) Xeon(R)") is None
+
+
+def test_control_rate_from_rows():
+    bench = _load("bench")
+    rows = [
+        {"envs": 1, "mode": "eager", "controller": "dls", "steps_per_s": 300.0, "ms_per_step": 3.3},
+        {"envs": 1, "mode": "captured", "controller": "dls", "steps_per_s": 1500.0, "ms_per_step": 0.67},
+        {"envs": 64, "mode": "captured", "controller": "dls", "steps_per_s": 5000.0, "ms_per_step": 0.2},
+    ]
+    hz, where = bench.control_rate_hz(rows)
+    assert hz == 1500.0 and "captured" in where
+    assert bench.control_rate_hz([{"envs": 1, "ms_per_step": 2.0}])[0] == pytest.approx(500.0)
+    assert bench.control_rate_hz([{"envs": 8, "steps_per_s": 9.0}]) == (None, "")
+
+
+def test_failing_section_is_reported_and_others_run(tmp_path, monkeypatch):
+    bench = _load("bench")
+
+    def boom(ctx, rows):
+        rows.append({"partial": 1})
+        raise RuntimeError("kernel exploded")
+
+    def fine(ctx, rows):
+        rows.append({"x": 1.0})
+        return ["a note"]
+
+    sections = {
+        "fk": bench.Section("fk", "broken", boom, lambda rows: "| x |", bench.targets_fk),
+        "data": bench.Section("data", "fine", fine, lambda rows: "| x |\n|---:|\n| 1 |", bench._no_targets),
+    }
+    monkeypatch.setattr(bench, "_sections", lambda: sections)
+    out = tmp_path / "r.json"
+    assert bench.main(["--device", "cpu", "--only", "fk,data", "--json", str(out)]) == 1
+    report = json.loads(out.read_text())
+    fk, data = report["sections"]["fk"], report["sections"]["data"]
+    assert fk["status"] == "error" and "kernel exploded" in fk["error"] and fk["rows"] == [{"partial": 1}]
+    assert len(fk["targets"]) == 2 and all(t["met"] is False and "section failed" in t["note"] for t in fk["targets"])
+    assert data["status"] == "ok" and data["notes"] == ["a note"]
