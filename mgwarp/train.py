@@ -21,14 +21,24 @@ A run directory holds::
 A checkpoint folder is written under a temporary name and renamed when complete, so the newest ``epoch_*`` folder
 is always whole; ``resume`` continues from it and, for a deterministic source, repeats the losses of an
 uninterrupted run exactly (on CPU).
+
+Several processes (``torchrun --nproc-per-node N -m mgwarp.cli train --distributed ...``): inside
+:func:`init_distributed`, :func:`train` wraps the model in ``DistributedDataParallel`` and expects each rank's
+training source to yield that rank's share of every global step (``DatasetPairs``/``OnTheFlyPairs`` with
+``rank``/``world_size``); ``config.batch_size`` is the global batch. The normaliser is fitted on the union of the
+ranks' batches, each rank evaluates every N-th validation batch of the same validation source and the sums are
+all-reduced, so the logged numbers are those of one process on the same samples. Rank 0 alone writes the run
+directory; the checkpoints hold every rank's RNG state.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
 import hashlib
+import inspect
 import io
 import json
 import math
@@ -43,6 +53,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+import torch.distributed as dist
 from tqdm.auto import tqdm
 
 from mgwarp.kinematics import Kinematics
@@ -101,7 +112,8 @@ class TrainConfig:
         epochs: Number of epochs.
         steps_per_epoch: Optimiser steps per epoch; required for infinite sources, at most ``len(source)`` for
             finite ones (None: one pass over the source).
-        batch_size: Samples per batch of the sources the CLI builds (in-process sources bring their own).
+        batch_size: Samples per step of the sources the CLI builds (in-process sources bring their own); in a
+            distributed run the global batch, split evenly over the processes (it must be divisible by their number).
         lr: Peak learning rate of AdamW.
         weight_decay: AdamW weight decay, applied to weight matrices only (not biases or norms).
         warmup_steps: Steps of linear warm-up from lr / warmup_steps to lr; then cosine decay to
@@ -243,6 +255,13 @@ def evaluate_batches(model: MorphoGuard, kin: Kinematics, batches: Iterable, pro
     Raises:
         ValueError: No batch, or batches that do not match the model.
     """
+    return _eval_metrics(_eval_sums(model, kin, batches, progress))
+
+
+@torch.no_grad()
+def _eval_sums(model: MorphoGuard, kin: Kinematics, batches: Iterable, progress: bool = False) -> torch.Tensor:
+    """(5,) float64 sums over ``batches`` on the model's device: loss x samples, joint error [rad], morphology error
+    [m], samples, batches (zeros for no batch, so that ranks' sums can be all-reduced)."""
     model.eval()
     device = _model_device(model)
     norm, cfg = model.normalizer, model.config
@@ -255,9 +274,15 @@ def evaluate_batches(model: MorphoGuard, kin: Kinematics, batches: Iterable, pro
         joint, morph = joint_error(pred, dq).sum(), morphology_error(kin, q0, pred, m0 + dm).sum()
         sums += torch.stack([loss * q0.shape[0], joint, morph]).double()
         samples, count = samples + q0.shape[0], count + 1
+    return torch.cat([sums, sums.new_tensor([samples, count])])
+
+
+def _eval_metrics(sums: torch.Tensor) -> dict[str, Any]:
+    """The metrics dict of :func:`evaluate_batches` from :func:`_eval_sums` sums."""
+    samples, count = int(sums[3]), int(sums[4])
     if not samples:
         raise ValueError("the evaluation source yielded no batches")
-    loss, joint, morph = (sums / samples).tolist()
+    loss, joint, morph = (sums[:3] / samples).tolist()
     return {
         "loss": loss,
         "joint_err_deg": math.degrees(joint),
@@ -346,6 +371,204 @@ def train_step(
     return {k: v.detach() for k, v in losses.items()}
 
 
+# distributed ------------------------------------------------------------------------------------------------------
+#: Seed offset between ranks: rank r seeds its noise RNG (and, from rank 1 on, its torch RNG) with seed + r * this.
+RANK_SEED_STRIDE = 1_000_003
+_TORCHRUN_VARS = ("RANK", "LOCAL_RANK", "WORLD_SIZE")
+_BACKENDS = ("nccl", "gloo")
+
+
+@dataclasses.dataclass(frozen=True)
+class DistributedContext:
+    """One process of a distributed run (see :func:`init_distributed`).
+
+    Attributes:
+        rank: Global rank, 0 .. world_size - 1; rank 0 alone writes the run directory.
+        local_rank: Rank on this host; the index of its CUDA device.
+        world_size: Number of processes.
+        backend: ``torch.distributed`` backend, "nccl" or "gloo".
+        device: Torch and Warp device of this process, ``cuda:LOCAL_RANK`` or ``cpu``.
+    """
+
+    rank: int
+    local_rank: int
+    world_size: int
+    backend: str
+    device: str
+
+
+def torchrun_env() -> tuple[int, int, int] | None:
+    """``(rank, local_rank, world_size)`` from the variables torchrun sets, or None when none is set.
+
+    Raises:
+        ValueError: Only some of RANK, LOCAL_RANK, WORLD_SIZE are set, or they are not consistent integers.
+    """
+    values = {name: os.environ.get(name) for name in _TORCHRUN_VARS}
+    if all(v is None for v in values.values()):
+        return None
+    try:
+        rank, local_rank, world_size = (int(values[name]) for name in _TORCHRUN_VARS)
+    except (TypeError, ValueError):
+        raise ValueError(f"incomplete or invalid torchrun environment {values}") from None
+    if not (world_size >= 1 and 0 <= rank < world_size and 0 <= local_rank < world_size):
+        raise ValueError(f"invalid torchrun environment {values}: need 0 <= RANK, LOCAL_RANK < WORLD_SIZE")
+    return rank, local_rank, world_size
+
+
+def per_rank_batch_size(global_batch: int, world_size: int) -> int:
+    """Samples per step of each of ``world_size`` processes sharing a global batch of ``global_batch`` samples.
+
+    Raises:
+        ValueError: ``global_batch`` is not a multiple of ``world_size``.
+    """
+    if global_batch % world_size:
+        lower = global_batch // world_size * world_size
+        hint = f"{lower} or {lower + world_size}" if lower else str(world_size)
+        raise ValueError(
+            f"batch size {global_batch} (--batch-size, the global batch) is not divisible by the world size "
+            f"{world_size}: each process takes batch_size / world_size samples per step; try {hint}"
+        )
+    return global_batch // world_size
+
+
+@contextlib.contextmanager
+def init_distributed(device: str = "cpu", backend: str | None = None) -> Iterator[DistributedContext]:
+    """Joins the process group of a torchrun job and leaves it (``destroy_process_group``) on exit or error.
+
+    On CUDA the process uses ``cuda:LOCAL_RANK`` for torch (``torch.cuda.set_device``) and Warp (``wp.set_device``);
+    the index in ``device`` is ignored. The rendezvous comes from torchrun (MASTER_ADDR, MASTER_PORT). A process
+    group that is already initialised is used as it is and left open.
+
+    Args:
+        device: ``cpu`` or ``cuda`` (``cuda:i`` alike: only the type counts).
+        backend: "nccl" or "gloo" (None: nccl on CUDA, gloo on the CPU).
+
+    Yields:
+        This process's :class:`DistributedContext`.
+
+    Raises:
+        ValueError: Not under torchrun, a local rank without a GPU, or a backend that cannot serve the device.
+    """
+    env = torchrun_env()
+    if env is None:
+        raise ValueError(
+            "distributed training needs the environment torchrun sets (RANK, LOCAL_RANK, WORLD_SIZE); launch "
+            "`torchrun --nproc-per-node N -m mgwarp.cli train --distributed ...`"
+        )
+    rank, local_rank, world_size = env
+    kind = torch.device(device).type
+    if kind == "cuda":
+        count = torch.cuda.device_count()
+        if local_rank >= count:
+            raise ValueError(
+                f"local rank {local_rank} has no GPU: this host has {count} CUDA device(s); start at most {count} "
+                "processes per host (--nproc-per-node)"
+            )
+        device = f"cuda:{local_rank}"
+        torch.cuda.set_device(local_rank)
+        import warp as wp
+
+        wp.set_device(device)
+    elif kind == "cpu":
+        device = "cpu"
+    else:
+        raise ValueError(f"distributed training runs on cpu or cuda devices, got {device!r}")
+    backend = backend or ("nccl" if kind == "cuda" else "gloo")
+    if backend not in _BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; valid backends: {', '.join(_BACKENDS)}")
+    if backend == "nccl" and kind != "cuda":
+        raise ValueError("the nccl backend needs CUDA devices; use --backend gloo (the default) on the CPU")
+    owned = not dist.is_initialized()
+    if owned:
+        bind = {"device_id": torch.device(device)} if backend == "nccl" else {}
+        dist.init_process_group(backend=backend, rank=rank, world_size=world_size, **bind)
+    try:
+        yield DistributedContext(rank, local_rank, world_size, str(dist.get_backend()), device)
+    finally:
+        if owned and dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def _world() -> tuple[int, int]:
+    """``(rank, world_size)`` of the current process group; ``(0, 1)`` without one."""
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def _rank_seed(seed: int, rank: int) -> int:
+    return seed + RANK_SEED_STRIDE * rank
+
+
+def _all_reduce(t: torch.Tensor, op: dist.ReduceOp.RedOpType = dist.ReduceOp.SUM) -> torch.Tensor:
+    """``op`` of ``t`` over the ranks, as a new tensor on t's device (through the GPU for nccl)."""
+    nccl = dist.get_backend() == "nccl"
+    buf = t.to(torch.device("cuda", torch.cuda.current_device()) if nccl else "cpu", copy=True)
+    dist.all_reduce(buf, op=op)
+    return buf.to(t.device)
+
+
+def _barrier() -> None:
+    if dist.get_backend() == "nccl":
+        dist.barrier(device_ids=[torch.cuda.current_device()])
+    else:
+        dist.barrier()
+
+
+class _LossModule(torch.nn.Module):
+    """``model.loss`` as the forward pass, so that DistributedDataParallel sees (and syncs) the training calls."""
+
+    def __init__(self, model: MorphoGuard) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(
+        self, m0: torch.Tensor, dm: torch.Tensor, dq: torch.Tensor, generator: torch.Generator | None = None
+    ) -> dict[str, torch.Tensor]:
+        return self.model.loss(m0, dm, dq, generator=generator)
+
+
+def _wrap_ddp(model: MorphoGuard, main: bool) -> torch.nn.parallel.DistributedDataParallel:
+    """The DDP-wrapped loss of ``model`` (BatchNorm layers become SyncBatchNorm on CUDA).
+
+    Buffers are broadcast from rank 0 at every step only for BatchNorm models; the others' buffers (normaliser,
+    k-NN graph) are fixed before training and identical on every rank.
+    """
+    device = _model_device(model)
+    batch_norm = any(isinstance(m, torch.nn.modules.batchnorm._BatchNorm) for m in model.modules())
+    if batch_norm:
+        if device.type == "cuda":
+            torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)  # replaces the children, keeps the parameters
+        elif main:
+            tqdm.write(
+                "mgwarp train: BatchNorm statistics stay per process on the CPU (SyncBatchNorm needs CUDA); "
+                "this backbone does not train exactly like one process on the global batch",
+                file=sys.stderr,
+            )
+    ddp = torch.nn.parallel.DistributedDataParallel
+    # torch >= 2.13 names broadcast_buffers forward_sync_buffers (buffers are synced at construction either way)
+    sync = (
+        "forward_sync_buffers" if "forward_sync_buffers" in inspect.signature(ddp).parameters else "broadcast_buffers"
+    )
+    return ddp(
+        _LossModule(model),
+        device_ids=[device.index] if device.type == "cuda" else None,
+        find_unused_parameters=model.config.noise_std == 0,  # the noise head gets no gradient without noise
+        gradient_as_bucket_view=True,
+        **{sync: batch_norm},
+    )
+
+
+def _check_same_steps(steps: int) -> None:
+    """Raises ValueError (on every rank) unless all ranks run ``steps`` steps per epoch."""
+    both = _all_reduce(torch.tensor([steps, -steps], dtype=torch.int64), dist.ReduceOp.MAX).tolist()
+    if both[0] != -both[1]:
+        raise ValueError(
+            f"the ranks' training sources give between {-both[1]} and {both[0]} steps per epoch; every rank must "
+            "run the same number (shard the data with rank/world_size or set steps_per_epoch)"
+        )
+
+
 # sources ----------------------------------------------------------------------------------------------------------
 def _batch_tensors(batch: Any, device: torch.device) -> tuple[torch.Tensor, ...]:
     """(q0, dq, m0, dm) of a PairBatch-like object as float32 tensors on ``device`` (no copy if already there)."""
@@ -403,10 +626,28 @@ def _steps_per_epoch(source: Iterable, config: TrainConfig) -> int:
 
 @torch.no_grad()
 def fit_normalizer(model: MorphoGuard, batches: list) -> None:
-    """Fits ``model.normalizer`` on the given PairBatch-like batches (concatenated on the CPU)."""
+    """Fits ``model.normalizer`` on the given PairBatch-like batches (concatenated on the CPU).
+
+    In a process group the statistics are those of the union of every rank's batches (per-channel count, sum and
+    sum of squares in float64, all-reduced), the same on every rank.
+    """
     cpu = torch.device("cpu")
     q0, dq, m0, dm = (torch.cat(t) for t in zip(*(_batch_tensors(b, cpu) for b in batches), strict=True))
-    model.normalizer.fit(m0, dm, dq)
+    if _world()[1] == 1:
+        model.normalizer.fit(m0, dm, dq)
+        return
+    parts = [(name, x.reshape(-1, x.shape[-1]).double()) for name, x in (("m0", m0), ("dm", dm), ("dq", dq))]
+    moments = _all_reduce(
+        torch.cat([t for _, x in parts for t in (x.new_tensor([len(x)]), x.sum(0), x.square().sum(0))])
+    )
+    stats, offset = {}, 0
+    for name, x in parts:
+        c = x.shape[1]
+        count, total, squares = moments[offset], moments[offset + 1 : offset + 1 + c], moments[offset + 1 + c :][:c]
+        mean = total / count
+        stats[f"{name}_mean"], stats[f"{name}_std"] = mean, (squares / count - mean.square()).clamp(min=0.0).sqrt()
+        offset += 1 + 2 * c
+    model.normalizer.set_stats(**stats)
 
 
 # run directory: files and checkpoints -----------------------------------------------------------------------------
@@ -442,16 +683,26 @@ def list_checkpoints(run_dir: str | Path) -> list[Path]:
     return sorted(found, key=lambda p: int(p.name.split("_")[1]))
 
 
-def _rng_state(generator: torch.Generator) -> dict[str, Any]:
-    """Torch RNG states: CPU, every CUDA device, and the noise generator (sources carry their own seeds)."""
-    cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []
+def _rng_state(generator: torch.Generator, device: torch.device | None = None) -> dict[str, Any]:
+    """Torch RNG states: CPU, every CUDA device (only ``device``'s, when given: one process of a distributed run),
+    and the noise generator (sources carry their own seeds)."""
+    if device is not None:
+        cuda = [torch.cuda.get_rng_state(device)] if device.type == "cuda" else []
+    else:
+        cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []
     return {"torch": torch.get_rng_state(), "cuda": cuda, "noise": generator.get_state()}
 
 
-def _set_rng_state(state: dict[str, Any], generator: torch.Generator, fallback_seed: int) -> None:
+def _set_rng_state(
+    state: dict[str, Any], generator: torch.Generator, fallback_seed: int, device: torch.device | None = None
+) -> None:
+    """Restores :func:`_rng_state`; a single CUDA state goes to ``device`` when that is a CUDA device."""
     torch.set_rng_state(state["torch"])
     if state["cuda"] and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+        if len(state["cuda"]) == 1 and device is not None and device.type == "cuda":
+            torch.cuda.set_rng_state(state["cuda"][0], device)
+        else:
+            torch.cuda.set_rng_state_all(state["cuda"])
     try:
         generator.set_state(state["noise"])
     except RuntimeError:  # saved on another device type
@@ -467,11 +718,14 @@ def save_checkpoint(
     generator: torch.Generator,
     meta: dict[str, Any],
     keep: int,
+    rank_rng: list[dict[str, Any]] | None = None,
 ) -> Path:
     """Writes ``checkpoints/epoch_NNNN`` atomically and prunes all but the newest ``keep``.
 
     Args:
         meta: JSON-serialisable progress (``epoch`` = completed epochs, ``step``, ``history``, ...).
+        rank_rng: RNG states of every rank of a distributed run (saved as ``rng_ranks``; ``rng`` is rank 0's);
+            None: this process's state.
     """
     root = run_dir / "checkpoints"
     root.mkdir(parents=True, exist_ok=True)
@@ -481,7 +735,10 @@ def save_checkpoint(
     tmp = Path(tempfile.mkdtemp(dir=root, prefix=f".{final.name}."))
     try:
         save_model(model, tmp / "model.safetensors")
-        state = {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "rng": _rng_state(generator)}
+        state = {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict()}
+        state["rng"] = rank_rng[0] if rank_rng else _rng_state(generator)
+        if rank_rng:
+            state["rng_ranks"] = rank_rng
         torch.save(state, tmp / "state.pt")
         files = {name: _file_digest(tmp / name) for name in ("model.safetensors", "state.pt")}
         (tmp / "meta.json").write_text(json.dumps({"format": CHECKPOINT_FORMAT, **meta, "files": files}, indent=1))
@@ -663,9 +920,20 @@ class _RunState:
 
 
 def _start_run(
-    config: TrainConfig, train_source: Iterable, kin: Kinematics, steps_per_epoch: int, resume: bool
+    config: TrainConfig,
+    train_source: Iterable,
+    kin: Kinematics,
+    steps_per_epoch: int,
+    resume: bool,
+    rank: int = 0,
+    world_size: int = 1,
 ) -> tuple[_RunState, bool]:
-    """A fresh run (seeded weights, fitted normaliser) or the newest checkpoint; returns (state, resumed)."""
+    """A fresh run (seeded weights, fitted normaliser) or the newest checkpoint; returns (state, resumed).
+
+    Every rank builds the same weights (and normaliser); rank 0 writes config.json and skin.npz. Rank r > 0 seeds
+    its torch RNG (dropout) and noise RNG with :func:`_rank_seed`; on resume each rank restores its own saved RNG
+    states, or re-derives them from (seed, rank, step) when the checkpoint was written by another world size.
+    """
     robot, skin = kin.robot, kin.skin
     device, run_dir = torch.device(config.device), Path(config.out_dir)
     model_config = config.model_config(skin.n_points, robot.dof_count)
@@ -690,26 +958,52 @@ def _start_run(
         torch.manual_seed(config.seed)
         model = build_model(model_config, _reference_points(kin, robot)).to(device)
         fit_normalizer(model, _take(train_source, config.norm_batches, "training"))
-    _write_text(run_dir / "config.json", json.dumps(record, indent=1))
-    skin.save(run_dir / "skin.npz")
+        if rank:
+            torch.manual_seed(_rank_seed(config.seed, rank))
+    if rank == 0:
+        _write_text(run_dir / "config.json", json.dumps(record, indent=1))
+        skin.save(run_dir / "skin.npz")
 
     model.train()
     optimizer = build_optimizer(model, config)
     scheduler = build_scheduler(optimizer, config, config.epochs * steps_per_epoch)
-    state = _RunState(model, optimizer, scheduler, torch.Generator(device=device).manual_seed(config.seed))
+    generator = torch.Generator(device=device).manual_seed(_rank_seed(config.seed, rank))
+    state = _RunState(model, optimizer, scheduler, generator)
     if saved is not None:
         optimizer.load_state_dict(saved["optimizer"])
         scheduler.load_state_dict(saved["scheduler"])
-        _set_rng_state(saved["rng"], state.generator, config.seed + meta["step"])
+        ranks_rng = saved.get("rng_ranks") or [saved["rng"]]
+        fallback = _rank_seed(config.seed + meta["step"], rank)
+        if len(ranks_rng) == world_size or rank == 0:
+            mine = ranks_rng[rank] if len(ranks_rng) == world_size else saved["rng"]
+            _set_rng_state(mine, generator, fallback, device)
+        else:
+            torch.manual_seed(fallback)
+            generator.manual_seed(fallback)
+        if rank == 0 and len(ranks_rng) != world_size:
+            tqdm.write(
+                f"mgwarp train: {checkpoints[-1]} was written by {len(ranks_rng)} process(es), this run has "
+                f"{world_size}: ranks without a saved RNG state re-derive it from (seed, rank, step)",
+                file=sys.stderr,
+            )
         state.epoch, state.step, state.history = meta["epoch"], meta["step"], meta["history"]
         state.best_val_loss, state.checkpoint = meta["best_val_loss"], checkpoints[-1]
     return state, saved is not None
 
 
 def _train_epoch(
-    state: _RunState, batches: Iterator, steps: int, config: TrainConfig, loss_fn: Callable
+    state: _RunState,
+    batches: Iterator,
+    steps: int,
+    config: TrainConfig,
+    loss_fn: Callable,
+    progress: bool,
+    world_size: int = 1,
 ) -> dict[str, Any]:
-    """Up to ``steps`` optimiser steps on ``batches``; returns the epoch's metrics row without validation."""
+    """Up to ``steps`` optimiser steps on ``batches``; returns the epoch's metrics row without validation.
+
+    With several ranks, the losses and samples are summed over the ranks (the row is that of the global batches).
+    """
     model, device = state.model, _model_device(state.model)
     amp = config.amp and device.type == "cuda"
     params = [p for p in model.parameters() if p.requires_grad]
@@ -717,7 +1011,7 @@ def _train_epoch(
     sums = torch.zeros(3, dtype=torch.float64, device=device)
     samples, done, data_time, lr = 0, 0, 0.0, state.scheduler.get_last_lr()[0]
     desc = f"epoch {state.epoch + 1}/{config.epochs}"
-    bar = tqdm(total=steps, desc=desc, disable=not config.progress, leave=False, dynamic_ncols=True)
+    bar = tqdm(total=steps, desc=desc, disable=not progress, leave=False, dynamic_ncols=True)
     t_epoch = time.perf_counter()
     for _ in range(steps):
         t_data = time.perf_counter()
@@ -737,7 +1031,11 @@ def _train_epoch(
     bar.close()
     if done == 0:
         raise ValueError(f"the training source yielded no batches in epoch {state.epoch + 1}")
-    loss, loss_m, loss_g = (sums / samples).tolist()
+    totals = torch.cat([sums, sums.new_tensor([samples])])
+    if world_size > 1:
+        totals = _all_reduce(totals)
+    loss, loss_m, loss_g = (totals[:3] / totals[3]).tolist()
+    samples = int(totals[3])
     if not math.isfinite(loss):
         raise ValueError(f"training diverged: non-finite loss in epoch {state.epoch + 1} (lower lr or set grad_clip)")
     elapsed = time.perf_counter() - t_epoch
@@ -770,6 +1068,14 @@ def train(
     Validation reads the first ``config.val_batches`` batches of ``val_source`` after every epoch; an infinite
     validation source is read once, at the start, so that every epoch sees the same batches.
 
+    Distributed (called inside :func:`init_distributed`, or any initialised process group): ``train_source`` is this
+    rank's share -- the k-th batches of all ranks together form global step k (``DatasetPairs``/``OnTheFlyPairs``
+    with ``rank``/``world_size``, per-rank batch ``config.batch_size / world_size``); every rank must give the same
+    number of steps. ``val_source`` is the same on every rank (global batches); rank r evaluates batches r, r + N,
+    ... and the sums are all-reduced. The model is trained through ``DistributedDataParallel`` (gradients averaged
+    over the ranks); rank 0 alone writes files, logs and progress bars. Every rank returns the same losses and
+    metrics (the timing columns are each rank's own).
+
     Args:
         config: Run settings.
         train_source: PairBatch-like batches for training (see the module docstring).
@@ -788,39 +1094,52 @@ def train(
             or mismatching checkpoint.
     """
     device, run_dir = torch.device(config.device), Path(config.out_dir)
+    rank, world_size = _world()
+    main = rank == 0
+    if world_size > 1:
+        per_rank_batch_size(config.batch_size, world_size)
     kin = Kinematics(robot, skin, device=str(device) if device.type == "cuda" else "cpu")
     steps_per_epoch = _steps_per_epoch(train_source, config)
-    state, resumed = _start_run(config, train_source, kin, steps_per_epoch, resume)
-    loss_fn = torch.compile(state.model.loss) if config.compile else state.model.loss
+    if world_size > 1:
+        _check_same_steps(steps_per_epoch)
+    state, resumed = _start_run(config, train_source, kin, steps_per_epoch, resume, rank, world_size)
+    if world_size > 1:
+        ddp = _wrap_ddp(state.model, main)
+        loss_fn = torch.compile(ddp) if config.compile else ddp
+    else:
+        loss_fn = torch.compile(state.model.loss) if config.compile else state.model.loss
     per_epoch = _has_len(train_source) or hasattr(train_source, "set_epoch")
-    if resumed and not per_epoch:
+    if resumed and not per_epoch and main:
         tqdm.write("mgwarp train: the training source has no set_epoch(); the resumed run reads a new stream")
     stream = None if per_epoch else iter(train_source)
     fixed_val = None
     if val_source is not None and not _has_len(val_source):
         fixed_val = _take(val_source, config.val_batches, "validation")
-    writer = _summary_writer(run_dir, purge_step=state.step if resumed else None)
+    writer = _summary_writer(run_dir, purge_step=state.step if resumed else None) if main else None
+    progress = config.progress and main
 
     while state.epoch < config.epochs:
         batches = _fresh(train_source, state.epoch) if per_epoch else stream
-        row = _train_epoch(state, batches, steps_per_epoch, config, loss_fn)
+        row = _train_epoch(state, batches, steps_per_epoch, config, loss_fn, progress, world_size)
         if val_source is not None:
             val_batches = fixed_val or _take(val_source, config.val_batches, "validation")
-            val = evaluate_batches(state.model, kin, val_batches)
+            sums = _eval_sums(state.model, kin, val_batches[rank::world_size])
+            val = _eval_metrics(_all_reduce(sums) if world_size > 1 else sums)
             row.update(
                 val_loss=val["loss"], val_joint_err_deg=val["joint_err_deg"], val_morph_err_mm=val["morph_err_mm"]
             )
             if state.best_val_loss is None or val["loss"] < state.best_val_loss:
                 state.best_val_loss = val["loss"]
-                _atomic_write(run_dir / "best.safetensors", lambda tmp: save_model(state.model, tmp))
+                if main:
+                    _atomic_write(run_dir / "best.safetensors", lambda tmp: save_model(state.model, tmp))
         state.epoch += 1
         state.history.append(row)
         if writer is not None:
             _log_scalars(writer, row)
-        if config.progress:
+        if progress:
             tqdm.write(_epoch_line(row, config.epochs))
         if state.epoch % config.checkpoint_every == 0 or state.epoch == config.epochs:
-            _save_run(run_dir, state, steps_per_epoch, config.keep_checkpoints)
+            _save_run(run_dir, state, steps_per_epoch, config.keep_checkpoints, rank, world_size)
     if writer is not None:
         writer.close()
     state.model.eval()
@@ -835,20 +1154,33 @@ def train(
     }
 
 
-def _save_run(run_dir: Path, state: _RunState, steps_per_epoch: int, keep: int) -> None:
-    """Checkpoint, metrics.csv and loss.png of the run so far."""
+def _save_run(
+    run_dir: Path, state: _RunState, steps_per_epoch: int, keep: int, rank: int = 0, world_size: int = 1
+) -> None:
+    """Checkpoint, metrics.csv and loss.png of the run so far, written by rank 0 with every rank's RNG state;
+    the other ranks wait at a barrier until the files are complete."""
     meta = {
         "epoch": state.epoch,
         "step": state.step,
         "steps_per_epoch": steps_per_epoch,
+        "world_size": world_size,
         "history": state.history,
         "best_val_loss": state.best_val_loss,
     }
-    state.checkpoint = save_checkpoint(
-        run_dir, state.model, state.optimizer, state.scheduler, state.generator, meta, keep
-    )
-    _write_csv(run_dir / "metrics.csv", state.history)
-    _plot(run_dir / "loss.png", state.history)
+    rank_rng = None
+    if world_size > 1:
+        rank_rng = [None] * world_size
+        dist.all_gather_object(rank_rng, _rng_state(state.generator, _model_device(state.model)))
+    if rank == 0:
+        state.checkpoint = save_checkpoint(
+            run_dir, state.model, state.optimizer, state.scheduler, state.generator, meta, keep, rank_rng
+        )
+        _write_csv(run_dir / "metrics.csv", state.history)
+        _plot(run_dir / "loss.png", state.history)
+    else:
+        state.checkpoint = run_dir / "checkpoints" / f"epoch_{state.epoch:04d}"
+    if world_size > 1:
+        _barrier()
 
 
 def _log_scalars(writer: Any, row: dict[str, Any]) -> None:
@@ -919,18 +1251,29 @@ def evaluate(
 
 # command line -----------------------------------------------------------------------------------------------------
 def _open_sources(
-    data: str, batch_size: int, device: str, seed: int, skin_path: str | None, split: str | None = None
+    data: str,
+    batch_size: int,
+    device: str,
+    seed: int,
+    skin_path: str | None,
+    split: str | None = None,
+    rank: int = 0,
+    world_size: int = 1,
 ) -> tuple[Iterable, Iterable | None, Robot, Skin]:
     """(train source, val source, robot, skin) for a dataset folder or ``on-the-fly`` generation.
 
     With ``split``, only that split of the dataset is opened (returned as the first source; the second is None).
+    With ``world_size > 1``, ``batch_size`` is the global batch: the training source is this rank's share (batches
+    of ``batch_size / world_size``), the validation source the same global batches on every rank.
     """
+    per_rank = per_rank_batch_size(batch_size, world_size)
+    shard = {"rank": rank, "world_size": world_size} if world_size > 1 else {}
     if data == "on-the-fly":
         from mgwarp.data.stream import OnTheFlyPairs
 
         robot = Robot.default()
         skin = Skin.load(skin_path, robot=robot) if skin_path else Skin.sample(robot)
-        train_src = OnTheFlyPairs(robot, skin, batch_size, device=device, seed=seed)
+        train_src = OnTheFlyPairs(robot, skin, per_rank, device=device, seed=seed, **shard)
         val_src = None if split else OnTheFlyPairs(robot, skin, batch_size, device=device, seed=seed + 1_000_003)
         return train_src, val_src, robot, skin
     from mgwarp.data.stream import DatasetPairs
@@ -940,11 +1283,12 @@ def _open_sources(
     if split:
         src = DatasetPairs(data, split=split, batch_size=batch_size, device=device, shuffle=False, seed=seed)
         return src, None, src.robot, src.skin
-    train_src = DatasetPairs(data, split="train", batch_size=batch_size, device=device, shuffle=True, seed=seed)
+    train_src = DatasetPairs(data, split="train", batch_size=per_rank, device=device, shuffle=True, seed=seed, **shard)
     try:
         val_src = DatasetPairs(data, split="val", batch_size=batch_size, device=device, shuffle=False, seed=seed)
     except (FileNotFoundError, KeyError, ValueError) as exc:
-        print(f"mgwarp train: no validation split in {data} ({exc}); training without validation", file=sys.stderr)
+        if rank == 0:
+            print(f"mgwarp train: no validation split in {data} ({exc}); training without validation", file=sys.stderr)
         val_src = None
     return train_src, val_src, train_src.robot, train_src.skin
 
@@ -956,6 +1300,7 @@ _ARG_FIELDS = tuple(
 )
 _ON_THE_FLY_STEPS = 1000
 _ON_THE_FLY_EVAL_BATCHES = 16
+_LAUNCH = "torchrun --nproc-per-node N -m mgwarp.cli train --distributed ..."
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
@@ -993,15 +1338,40 @@ def _run_skin(path: str | Path) -> str | None:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    """``mgwarp train``."""
+    """``mgwarp train``; with ``--distributed``, one process of a torchrun job."""
+    env = torchrun_env()
+    if not args.distributed:
+        if env is not None and env[2] > 1:
+            raise ValueError(
+                f"started by torchrun with WORLD_SIZE={env[2]} but without --distributed: every process would train "
+                f"alone into the same run directory; add --distributed ({_LAUNCH})"
+            )
+        if args.backend:
+            raise ValueError("--backend applies to --distributed only")
+        return _train_from_args(args, config_from_args(args))
+    if env is None:
+        raise ValueError(f"--distributed needs the environment torchrun sets (RANK, LOCAL_RANK, WORLD_SIZE): {_LAUNCH}")
     config = config_from_args(args)
+    per_rank_batch_size(config.batch_size, env[2])  # fails before the rendezvous
+    with init_distributed(config.device, args.backend) as ctx:
+        return _train_from_args(args, dataclasses.replace(config, device=ctx.device), ctx)
+
+
+def _train_from_args(args: argparse.Namespace, config: TrainConfig, ctx: DistributedContext | None = None) -> int:
     skin_path = args.skin
     if config.data == "on-the-fly" and skin_path is None and args.resume:
         skin_path = _run_skin(args.out)
-    train_src, val_src, robot, skin = _open_sources(
-        config.data, config.batch_size, config.device, config.seed, skin_path
-    )
+    common = (config.data, config.batch_size, config.device, config.seed, skin_path)
+    if ctx is None:
+        train_src, val_src, robot, skin = _open_sources(*common)
+    else:
+        train_src, val_src, robot, skin = _open_sources(*common, rank=ctx.rank, world_size=ctx.world_size)
     summary = train(config, train_src, val_src, robot, skin, resume=args.resume)
+    if ctx is not None and ctx.rank != 0:
+        return 0
+    if ctx is not None:
+        per_rank = config.batch_size // ctx.world_size
+        print(f"{ctx.world_size} processes ({ctx.backend}), {per_rank} samples per process and step")
     final = summary["final"]
     print(f"run {summary['run_dir']}: {summary['epochs']} epochs, {summary['steps']} steps")
     if final is not None:
@@ -1048,7 +1418,9 @@ def add_train_commands(subparsers: argparse._SubParsersAction) -> None:
         epilog="examples:\n"
         "  mgwarp train --preset small_5m --data data/pairs --epochs 20 --out runs/small\n"
         "  mgwarp train --on-the-fly --steps-per-epoch 500 --device cuda:0 --out runs/otf\n"
-        "  mgwarp train --out runs/small --resume      # continue with the saved settings",
+        "  mgwarp train --out runs/small --resume      # continue with the saved settings\n"
+        "  torchrun --nproc-per-node 4 -m mgwarp.cli train --distributed --data data/pairs --device cuda \\\n"
+        "      --batch-size 1024 --out runs/ddp         # 4 GPUs, 256 samples per GPU and step",
     )
     src = p.add_mutually_exclusive_group()
     src.add_argument("--data", metavar="DIR", help="dataset folder (shards + manifest; train and val splits)")
@@ -1069,7 +1441,12 @@ def add_train_commands(subparsers: argparse._SubParsersAction) -> None:
         metavar="N",
         help=f"steps per epoch (default: one pass; {_ON_THE_FLY_STEPS} on the fly)",
     )
-    p.add_argument("--batch-size", type=int, metavar="N", help=f"samples per batch (default {d.batch_size})")
+    p.add_argument(
+        "--batch-size",
+        type=int,
+        metavar="N",
+        help=f"samples per step, the global batch with --distributed (split evenly; default {d.batch_size})",
+    )
     p.add_argument("--lr", type=float, metavar="X", help=f"peak AdamW learning rate (default {d.lr})")
     p.add_argument("--weight-decay", type=float, metavar="X", help=f"AdamW weight decay (default {d.weight_decay})")
     p.add_argument(
@@ -1096,6 +1473,15 @@ def add_train_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--keep-checkpoints", type=int, metavar="N", help=f"checkpoints kept (default {d.keep_checkpoints})")
     p.add_argument(
         "--progress", action=argparse.BooleanOptionalAction, help="progress bar and epoch lines (default on)"
+    )
+    p.add_argument(
+        "--distributed",
+        action="store_true",
+        help="one process of a torchrun job: DistributedDataParallel on cuda:LOCAL_RANK (or the CPU), data "
+        "sharded by rank, rank 0 writes the run",
+    )
+    p.add_argument(
+        "--backend", choices=_BACKENDS, help="torch.distributed backend (default: nccl on CUDA, gloo on the CPU)"
     )
     p.set_defaults(func=cmd_train)
 

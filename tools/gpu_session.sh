@@ -15,7 +15,7 @@ nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=c
 timeout 270 python tools/bench.py --device cuda:0 --only fk,jacobian,data,train,infer,control,ik --budget 200 \
   --json "$OUT/bench.json" --markdown "$OUT/bench.md" > "$OUT/bench_stdout.md" 2> "$OUT/bench_progress.txt"
 echo "bench.py rc=$? at $((SECONDS - t0)) s" >> "$OUT/gpu.txt"
-timeout 170 python -m pytest -q -k cuda -p no:cacheprovider tests/ > "$OUT/tests_cuda.txt" 2>&1
+timeout 170 python -m pytest -v --tb=short -k cuda -p no:cacheprovider tests/ > "$OUT/tests_cuda.txt" 2>&1
 echo "pytest -k cuda rc=$? at $((SECONDS - t0)) s" >> "$OUT/gpu.txt"
 tail -n 45 "$OUT/bench.md" | cut -c1-300
 tail -n 4 "$OUT/bench_progress.txt"

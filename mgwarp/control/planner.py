@@ -4,8 +4,15 @@ For every active push the planner picks a contact MP in the pushing region (the 
 faces the push direction), moves it over the objects to a point behind the object, and then pushes along the
 line from the object to its target, re-aimed every control step from the object's measured pose. A second,
 virtual point 5 cm inside the link behind the contact MP keeps the contact normal facing the push direction.
-Arms that are not pushing hold their hand and forearm still. The planned configuration comes from the DLS IK
-solver; the target morphology is its FK, so ``Mg`` is always the morphology of a feasible configuration.
+
+A *line* push (``Push.line``, for limb links such as a forearm) pushes with the side of the link instead: two
+virtual points on the link's long axis (its midpoint and a point towards one end) keep the axis horizontal-ish,
+parallel to the object's face and centred on it, so the MPs along the side touch the face together. The axis
+height is free within the face (the arm's reach decides it), never so low that the link touches the table.
+
+The other MPs of a line-pushing arm (wrist, hand) keep clear of the table top. Arms that are not
+pushing hold their hand and forearm still. The planned configuration comes from the DLS IK solver; the target
+morphology is its FK, so ``Mg`` is always the morphology of a feasible configuration.
 """
 
 from __future__ import annotations
@@ -30,11 +37,14 @@ class Push:
     target: tuple[float, float]
     region: str
     steer: float | None = None  # this push's steering gain (None: PlannerConfig.steer)
+    line: bool = False  # push with the side of the region's link (a limb), its axis parallel to the face
     phase: str = APPROACH
-    contact_mp: int = -1
+    contact_mp: int = -1  # the scored contact MP (line push: the side MP nearest the axis midpoint)
+    contact_mps: list[int] = field(default_factory=list)  # every scored MP (line push: the side facing the face)
     path: list[np.ndarray] = field(default_factory=list)  # remaining approach/retreat waypoints [m]
-    desired: np.ndarray | None = None  # planned contact-MP position this step [m]
+    desired: np.ndarray | None = None  # planned contact-MP (line push: axis-midpoint) position this step [m]
     direction: np.ndarray | None = None  # push direction fixed at the start (unit xy)
+    aim: np.ndarray | None = None  # steered push direction of the latest push step (unit xy)
     waiting: int = 0  # control steps the planned configuration has lagged behind the desired point
     failed: bool = False  # given up: the desired contact point could not be reached
 
@@ -59,6 +69,10 @@ class PlannerConfig:
     joint_step: float = 0.005  # largest joint change per IK iteration [rad]
     damping: float = 5e-3
     rest_weight: float = 5e-5  # pull of the planned posture towards the start posture (away from limits)
+    table_clearance: float | None = 0.005  # MP surfaces of line-pushing arms stay this far above the table [m]
+    line_standoff: float = 0.03  # start of a line push, behind the object's face [m]
+    line_steer_angle: float = 0.2  # largest steering tilt of a line push [rad]
+    line_side: float = 0.7  # a line push scores its link's MPs whose normal is within acos(0.7) of the push
 
 
 def object_extent(kind: str, size: tuple, yaw: float, direction: np.ndarray) -> float:
@@ -68,6 +82,43 @@ def object_extent(kind: str, size: tuple, yaw: float, direction: np.ndarray) -> 
     c, s = np.cos(yaw), np.sin(yaw)
     ax, ay = np.array([c, s]), np.array([-s, c])
     return float(abs(direction @ ax) * size[0] / 2 + abs(direction @ ay) * size[1] / 2)
+
+
+def _rotate(quat: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate ``v`` ``(..., 3)`` by the unit quaternion ``quat`` (x, y, z, w)."""
+    u, w = np.asarray(quat[:3], dtype=np.float64), float(quat[3])
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
+
+
+@dataclass
+class LimbAxis:
+    """Long axis of a limb link from its MPs (link frame): midpoint, unit direction, radius and half-length [m]."""
+
+    link: int
+    centre: np.ndarray
+    direction: np.ndarray
+    radius: float
+    half_length: float
+
+    @classmethod
+    def fit(cls, skin: Skin, region: str) -> LimbAxis:
+        """Principal axis of the region's MPs; the region must cover one elongated link."""
+        members = skin.region_indices(region)
+        links = np.unique(skin.link[members])
+        if links.size != 1:
+            raise ValueError(f"a line push needs a region on one link; {region!r} covers links {links.tolist()}")
+        if members.size < 6:
+            raise ValueError(f"a line push needs at least 6 MPs in {region!r}, it has {members.size}")
+        local = skin.local_position[members].astype(np.float64)
+        centre = local.mean(axis=0)
+        _, sv, vt = np.linalg.svd(local - centre, full_matrices=False)
+        if sv[0] < 1.2 * sv[1]:
+            raise ValueError(f"region {region!r} is not elongated (singular values {sv.round(4).tolist()}): no limb axis")
+        u = vt[0]
+        along = (local - centre) @ u
+        radial = np.linalg.norm(local - centre - along[:, None] * u, axis=1)
+        return cls(int(links[0]), centre, u, float(np.median(radial)), float(np.ptp(along) / 2))
 
 
 def _yaw(quat: np.ndarray) -> float:
@@ -83,7 +134,9 @@ class PushPlanner:
         objects: ``{name: (kind, size)}`` of every object on the table.
         stages: List of stages; each stage is a list of ``Push`` run at the same time.
         q0: Starting configuration ``(n_dof,)``.
+        mp_radius: Radius of the MP contact spheres [m].
         config: Planner settings.
+        table_top: Height of the table top [m] (default: the lowest object base at the first ``plan``).
     """
 
     def __init__(
@@ -95,27 +148,33 @@ class PushPlanner:
         q0: np.ndarray,
         mp_radius: float = 0.01,
         config: PlannerConfig | None = None,
+        table_top: float | None = None,
     ):
         self.robot, self.skin, self.objects, self.stages = robot, skin, objects, stages
         self.cfg = config or PlannerConfig()
         self.mp_radius = mp_radius
+        self.table_top = table_top
         self.kin = Kinematics(robot, skin)
         self.q_plan = np.asarray(q0, dtype=np.float32).copy()
         self.q_rest = self.q_plan.copy()
         self.stage = 0
-        self._solvers: dict[tuple, tuple[IKSolver, Skin]] = {}
+        self._solvers: dict[tuple, IKSolver] = {}
+        self._axes: dict[str, LimbAxis] = {}
         for stage in stages:
             for push in stage:
                 skin.region_indices(push.region)  # raises on unknown regions
                 if push.obj not in objects:
                     raise KeyError(f"unknown object {push.obj!r}; objects are: {', '.join(objects)}")
+                if push.line and push.region not in self._axes:
+                    self._axes[push.region] = LimbAxis.fit(skin, push.region)
 
     # geometry ---------------------------------------------------------------------------------------------------
     def _face_point(self, push: Push, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Push direction (unit xy) and the point on the object's back face at its centre height.
 
         Once a push has started, the direction steers the object back onto the line from its start to the
-        target: it aims at the target and tilts against the object's sideways offset from that line.
+        target: it aims at the target and tilts against the object's sideways offset from that line (at most
+        45 degrees, a line push at most ``line_steer_angle``: its limb turns with the direction).
         """
         kind, size = self.objects[push.obj]
         target = np.asarray(push.target, dtype=np.float64)
@@ -124,11 +183,16 @@ class PushPlanner:
             n = np.array([-push.direction[1], push.direction[0]])
             along = max(delta @ push.direction, 0.02)
             steer = self.cfg.steer if push.steer is None else push.steer
-            side = np.clip((delta @ n) * (1.0 + steer), -along, along)  # amplified, at most 45 degrees
+            limit = along * (np.tan(self.cfg.line_steer_angle) if push.line else 1.0)  # at most 45 degrees
+            side = np.clip((delta @ n) * (1.0 + steer), -limit, limit)
             delta = along * push.direction + side * n
         d = delta / max(np.linalg.norm(delta), 1e-9)
         half = object_extent(kind, size, _yaw(pose[3:]), d)
         return d, np.array([*(pose[:2] - d * half), pose[2]])
+
+    def _half_height(self, name: str) -> float:
+        kind, size = self.objects[name]
+        return float(size[2] if kind == "box" else size[1]) / 2
 
     def _arm(self, region: str) -> str:
         return region.split("_", 1)[0]
@@ -156,10 +220,49 @@ class PushPlanner:
         regions = [i for i, name in enumerate(self.skin.region_names) if name.split("_", 1)[0] in arms]
         return np.flatnonzero(np.isin(self.skin.region, regions)).tolist()
 
+    def _axis_points(self, q: np.ndarray, push: Push) -> tuple[np.ndarray, np.ndarray]:
+        """World midpoint and unit direction of a line push's limb axis at configuration ``q``."""
+        axis = self._axes[push.region]
+        pose = self.kin.body_transforms(q)[axis.link].astype(np.float64)
+        return pose[:3] + _rotate(pose[3:], axis.centre), _rotate(pose[3:], axis.direction)
+
+    def _line_band(self, push: Push, pose: np.ndarray) -> tuple[float, float]:
+        """Allowed height range [m] of a line push's axis: on the object's face, the link clear of the table."""
+        axis, half_h = self._axes[push.region], self._half_height(push.obj)
+        lift = axis.radius + self.mp_radius + (self.cfg.table_clearance or 0.0)
+        low = pose[2] - half_h + lift
+        return low, max(low, pose[2] + half_h - axis.radius / 2)
+
+    def _line_targets(self, push: Push, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """IK targets of a line push's two axis points: the midpoint at ``desired``, and a point along the axis
+        kept horizontal-ish and parallel to the face (its height follows the plan, so the arm may tilt it)."""
+        axis = self._axes[push.region]
+        centre, u = self._axis_points(q, push)
+        d = push.direction if push.aim is None else push.aim
+        t = np.array([-d[1], d[0], 0.0])
+        t = t if u @ t >= 0 else -t
+        reach = 0.6 * axis.half_length
+        end = push.desired + reach * t
+        end[2] = centre[2] + reach * u[2]
+        return push.desired.astype(np.float64), end
+
+    def _side_mps(self, push: Push, d: np.ndarray) -> list[int]:
+        """MPs of a line push's link whose normal faces ``d`` (the ones that touch the face), nearest first."""
+        members = self.skin.region_indices(push.region)
+        points, normals = self.kin.points(self.q_plan, normals=True)
+        d3 = np.array([d[0], d[1], 0.0])
+        side = members[normals[members] @ d3 > self.cfg.line_side]
+        if side.size == 0:
+            side = members[[int(np.argmax(normals[members] @ d3))]]
+        centre, _ = self._axis_points(self.q_plan, push)
+        return side[np.argsort(np.linalg.norm(points[side] - centre, axis=1))].tolist()
+
     def _clearance_targets(
         self, points: np.ndarray, idx: list[int], active: list[Push], poses: dict[str, np.ndarray]
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Push-out targets and weights for arm MPs inside the clearance zone of an object that arm is not pushing.
+        """Push-out targets and weights for arm MPs inside the clearance zone of an object that arm is not pushing,
+        and, on arms doing a line push, for MPs beyond the pushing limb lower than ``table_clearance`` above the
+        table top (a hand push keeps its old behaviour: its hand may graze the table).
 
         Returns targets ``(len(idx), 3)`` and weights ``(len(idx),)`` (0: the MP is free).
         """
@@ -195,6 +298,13 @@ class PushPlanner:
             rows = np.flatnonzero(inside)
             targets[rows] = out[rows] @ R.T + pose[:3]
             weights[rows] = 1.0
+        line_arms = [self._arm(p.region) for p in active if p.line]
+        if self.cfg.table_clearance is not None and self.table_top is not None and line_arms:
+            pushing = [self.skin.region_names.index(p.region) for p in active]
+            floor = self.table_top + self.mp_radius + self.cfg.table_clearance
+            low = (targets[:, 2] < floor) & ~np.isin(self.skin.region[idx], pushing) & np.isin(arm_of_point, line_arms)
+            targets[low, 2] = floor
+            weights[low] = 1.0
         return targets.astype(np.float32), weights
 
     # planning ---------------------------------------------------------------------------------------------------
@@ -206,20 +316,30 @@ class PushPlanner:
         return self.stage >= len(self.stages)
 
     def _start(self, push: Push, poses: dict[str, np.ndarray], mp_pos: np.ndarray) -> None:
-        d, face = self._face_point(push, poses[push.obj])
+        pose = poses[push.obj]
+        d, face = self._face_point(push, pose)
         push.direction = d
-        push.contact_mp = self._choose_contact(push, d)
-        top = max(poses[o][2] + (s[2] if k == "box" else s[1]) / 2 for o, (k, s) in self.objects.items())
+        top = max(poses[o][2] + self._half_height(o) for o in self.objects)
         z_lift = top + self.cfg.lift
-        start = mp_pos[push.contact_mp].astype(np.float64)
-        pre = face - np.array([*d, 0.0]) * (self.cfg.standoff + self.mp_radius)
+        if push.line:
+            axis = self._axes[push.region]
+            start, _ = self._axis_points(self.q_plan, push)
+            push.contact_mp = self._side_mps(push, d)[0]
+            behind = self.cfg.line_standoff + axis.radius + self.mp_radius
+            pre = face - np.array([*d, 0.0]) * behind
+            pre[2] = self._line_band(push, pose)[1]
+        else:
+            push.contact_mp = self._choose_contact(push, d)
+            start = mp_pos[push.contact_mp].astype(np.float64)
+            pre = face - np.array([*d, 0.0]) * (self.cfg.standoff + self.mp_radius)
         push.path = [np.array([*start[:2], z_lift]), np.array([*pre[:2], z_lift]), pre]
         push.desired = start
 
-    def _advance(self, push: Push, poses: dict[str, np.ndarray], planned_mp: np.ndarray) -> None:
+    def _advance(self, push: Push, poses: dict[str, np.ndarray], planned: np.ndarray) -> None:
+        """Move ``push.desired`` one control step on; ``planned`` is where the plan has the pushing point now."""
         cfg = self.cfg
         if push.phase in (APPROACH, RETREAT):
-            if np.linalg.norm(planned_mp - push.desired) > cfg.track_tolerance:
+            if np.linalg.norm(planned - push.desired) > cfg.track_tolerance:
                 push.waiting += 1  # the IK has not caught up with the path: wait, or give up
                 if push.waiting > cfg.max_wait:
                     push.phase, push.failed = DONE, push.phase == APPROACH
@@ -238,7 +358,7 @@ class PushPlanner:
             if not push.path:
                 push.phase = PUSH if push.phase == APPROACH else DONE
             return
-        if np.linalg.norm(planned_mp - push.desired) > 2 * cfg.track_tolerance:
+        if np.linalg.norm(planned - push.desired) > 2 * cfg.track_tolerance:
             push.waiting += 1  # the arm cannot follow the push (limits, reach): give up after max_wait steps
             if push.waiting > cfg.max_wait:
                 push.phase, push.failed = DONE, True
@@ -247,6 +367,7 @@ class PushPlanner:
             push.waiting = 0
         pose = poses[push.obj]
         d, face = self._face_point(push, pose)
+        push.aim = d
         to_target = np.asarray(push.target) - pose[:2]
         remaining = to_target @ push.direction
         aim = to_target @ push.direction / max(np.linalg.norm(to_target), 1e-9)
@@ -256,42 +377,55 @@ class PushPlanner:
             push.phase = RETREAT
             return
         d3 = np.array([*d, 0.0])
-        contact = face - d3 * (self.mp_radius - cfg.push_depth)  # MP centre touching the face, slightly in
+        offset = self.mp_radius - cfg.push_depth  # MP centre touching the face, slightly in
+        if push.line:
+            offset += self._axes[push.region].radius  # the axis is one link radius further back
+        contact = face - d3 * offset
         along = (push.desired - contact) @ d3
         lateral = (push.desired - contact) - along * d3
         along = min(along + cfg.push_step, cfg.max_lead)
         push.desired = contact + along * d3 + 0.5 * lateral  # re-aim at the face centre
+        if push.line:  # the axis height is free on the face (the arm's reach decides it)
+            push.desired[2] = np.clip(planned[2], *self._line_band(push, pose))
+            push.contact_mps = self._side_mps(push, d)
+            push.contact_mp = push.contact_mps[0]
 
-    def _solver(self, contacts: list[int], hold: list[int], avoid: list[int]) -> tuple[IKSolver, Skin]:
-        key = (tuple(contacts), tuple(hold), tuple(avoid))
+    def _solver(self, contacts: list[int], hold: list[int], avoid: list[int], lines: list[str]) -> IKSolver:
+        """IK on: contact MPs, held MPs, clearance MPs, a virtual point behind each contact MP (its normal), and
+        two virtual axis points per line push (midpoint, a point along the axis)."""
+        key = (tuple(contacts), tuple(hold), tuple(avoid), tuple(lines))
         if key not in self._solvers:
             s = self.skin
             idx = np.array(contacts + hold + avoid, dtype=np.int64)
-            virtual = s.local_position[contacts] - 0.05 * s.local_normal[contacts]
+            axes = [self._axes[r] for r in lines]
+            link = [s.link[idx], s.link[contacts]] + [np.array([a.link, a.link]) for a in axes]
+            local = [s.local_position[idx], s.local_position[contacts] - 0.05 * s.local_normal[contacts]]
+            local += [np.array([a.centre, a.centre + 0.6 * a.half_length * a.direction]) for a in axes]
+            normal = [s.local_normal[idx], s.local_normal[contacts]] + [np.zeros((2, 3)) for _ in axes]
+            n = len(idx) + len(contacts) + 2 * len(axes)
             control_skin = Skin(
-                link=np.concatenate([s.link[idx], s.link[contacts]]).astype(np.int32),
-                local_position=np.concatenate([s.local_position[idx], virtual]).astype(np.float32),
-                local_normal=np.concatenate([s.local_normal[idx], s.local_normal[contacts]]).astype(np.float32),
-                region=np.zeros(len(idx) + len(contacts), dtype=np.int32),
+                link=np.concatenate(link).astype(np.int32),
+                local_position=np.concatenate(local).astype(np.float32),
+                local_normal=np.concatenate(normal).astype(np.float32),
+                region=np.zeros(n, dtype=np.int32),
                 region_names=["control"],
-                ids=np.arange(len(idx) + len(contacts)),
+                ids=np.arange(n),
                 link_names=s.link_names,
                 robot_fingerprint=s.robot_fingerprint,
                 spacing=s.spacing,
                 seed=s.seed,
             )
-            points = np.arange(control_skin.n_points)
             solver = IKSolver(
                 self.robot,
                 control_skin,
-                points,
+                np.arange(n),
                 1,
                 damping=self.cfg.damping,
                 max_step=self.cfg.joint_step,
                 rest_weight=self.cfg.rest_weight,
             )
             solver.set_rest(self.q_rest[None])
-            self._solvers[key] = (solver, control_skin)
+            self._solvers[key] = solver
         return self._solvers[key]
 
     def plan(self, poses: dict[str, np.ndarray]) -> tuple[np.ndarray, dict[int, np.ndarray]]:
@@ -302,8 +436,11 @@ class PushPlanner:
 
         Returns:
             The planned configuration ``(n_dof,)`` and the planned contact points ``{MP index: (3,)}`` of pushes in
-            their push phase (the points whose tracking the contact-point error measures).
+            their push phase (the points whose tracking the contact-point error measures; for a line push, every
+            MP on the side facing the push, at its planned position).
         """
+        if self.table_top is None and poses:
+            self.table_top = min(float(poses[o][2]) - self._half_height(o) for o in self.objects)
         while not self.finished and not self.active():
             self.stage += 1
         if self.finished:
@@ -312,25 +449,33 @@ class PushPlanner:
         for push in self.active():
             if push.contact_mp < 0:
                 self._start(push, poses, mp_pos)
-            self._advance(push, poses, mp_pos[push.contact_mp])
+            planned = self._axis_points(self.q_plan, push)[0] if push.line else mp_pos[push.contact_mp]
+            self._advance(push, poses, planned)
         active = [p for p in self.active() if p.desired is not None]
-        contacts = [p.contact_mp for p in active]
+        points = [p for p in active if not p.line]
+        lines = [p for p in active if p.line]
+        contacts = [p.contact_mp for p in points]
         busy = {self._arm(p.region) for p in active}
         hold = self._hold_points(busy)
         avoid = self._arm_points(busy)
-        if contacts:
-            solver, _ = self._solver(contacts, hold, avoid)
+        if active:
+            solver = self._solver(contacts, hold, avoid, [p.region for p in lines])
             clear_targets, clear_weights = self._clearance_targets(mp_pos, avoid, active, poses)
-            want = [p.desired for p in active] + [mp_pos[h] for h in hold]
-            normal_dir = []
-            for p in active:
-                d, _ = self._face_point(p, poses[p.obj])
-                normal_dir.append(p.desired - 0.05 * np.array([*d, 0.0]))
-            targets = np.concatenate([np.array(want, dtype=np.float32), clear_targets, np.array(normal_dir)])[None]
+            want = [p.desired for p in points] + [mp_pos[h] for h in hold]
+            normal_dir = [p.desired - 0.05 * np.array([*self._face_point(p, poses[p.obj])[0], 0.0]) for p in points]
+            line_targets = [x for p in lines for x in self._line_targets(p, self.q_plan)]
+            targets = np.concatenate(
+                [np.array(want).reshape(-1, 3), clear_targets, np.array(normal_dir).reshape(-1, 3)]
+                + [np.array(line_targets).reshape(-1, 3)]
+            ).astype(np.float32)[None]
             weights = np.ones(targets.shape[:2], dtype=np.float32)
-            weights[0, len(want) : len(want) + len(avoid)] = clear_weights
-            weights[0, len(want) + len(avoid) :] = self.cfg.orientation_weight  # a hint: position comes first
+            n_want, n_avoid = len(want), len(avoid)
+            weights[0, n_want : n_want + n_avoid] = clear_weights
+            weights[0, n_want + n_avoid : n_want + n_avoid + len(points)] = self.cfg.orientation_weight  # a hint
             res = solver.solve(self.q_plan[None], targets, weights=weights, iterations=self.cfg.ik_iterations)
             self.q_plan = res.q[0]
-        planned = {p.contact_mp: p.desired.astype(np.float32) for p in active if p.phase == PUSH}
+        planned = {p.contact_mp: p.desired.astype(np.float32) for p in points if p.phase == PUSH}
+        if any(p.phase == PUSH for p in lines):
+            mg = self.kin.points(self.q_plan)
+            planned.update({mp: mg[mp] for p in lines if p.phase == PUSH for mp in p.contact_mps})
         return self.q_plan.copy(), planned

@@ -67,12 +67,12 @@ def make_task(name: str, robot: Robot) -> TaskSpec:
         ]
     elif name == "simultaneous":  # the left forearm and the right hand push one box each, at the same time
         objects = [
-            ObjectSpec("box_a", "box", (0.07, 0.07, 0.07), (0.34, 0.16)),
+            ObjectSpec("box_a", "box", (0.07, 0.12, 0.12), (0.24, 0.17)),
             ObjectSpec("box_b", "box", (0.07, 0.07, 0.07), (0.36, -0.20)),
         ]
         stages = [
             [
-                Push("box_a", (0.44, 0.16), "left_forearm", steer=3.0),
+                Push("box_a", (0.24, 0.07), "left_forearm", steer=3.0, line=True),
                 Push("box_b", (0.46, -0.20), "right_hand", steer=3.0),
             ]
         ]
@@ -108,7 +108,9 @@ def run_task(
     kin = Kinematics(robot, skin)
     names = [o.name for o in spec.objects]
     shapes = {o.name: (o.kind, tuple(o.size)) for o in spec.objects}
-    planner = PushPlanner(robot, skin, shapes, spec.stages, spec.q0, scene.mp_radius, planner_config)
+    planner = PushPlanner(
+        robot, skin, shapes, spec.stages, spec.q0, scene.mp_radius, planner_config, table_top=scene.table_height
+    )
     scene.reset(spec.q0)
     if recorder is not None:
         for o in spec.objects:
@@ -120,7 +122,7 @@ def run_task(
     for step in range(limit):
         poses = scene.object_poses()
         t0 = time.perf_counter()
-        q_plan, _ = planner.plan(poses)
+        q_plan, planned = planner.plan(poses)
         if planner.finished:
             break
         m0, mg = kin.points(q), kin.points(q_plan)
@@ -128,7 +130,7 @@ def run_task(
         log["step_ms"].append(1e3 * (time.perf_counter() - t0))
         info = scene.step(q_next)
         achieved = kin.points(q_next)
-        active = {p.contact_mp: p for p in planner.active() if p.phase == "push"}
+        active = sorted(planned)  # the scored contact MPs of pushes in their push phase
         errors = {int(mp): float(np.linalg.norm(achieved[mp] - mg[mp])) for mp in active}
         log["t"].append(step * scene.control_dt)
         log["contact_error"].append(errors)
@@ -137,15 +139,15 @@ def run_task(
         stray = [n for i, n in enumerate(names) if n not in pushing and info.object_force[i] > 1e-3]
         log["stray_contact"].append(stray)
         if recorder is not None:
-            planned = mg[list(active)] if active else None
+            planned_points = mg[active] if active else None
             recorder.record(
                 step * scene.control_dt,
                 q_next,
                 mp_values=info.tactile,
                 object_poses=scene.object_poses(),
                 targets=np.array([[*p.target, poses[p.obj][2]] for s in spec.stages for p in s], dtype=np.float32),
-                planned_contacts=planned,
-                achieved_contacts=achieved[list(active)] if active else None,
+                planned_contacts=planned_points,
+                achieved_contacts=achieved[active] if active else None,
             )
         q = q_next
     final = scene.object_poses()

@@ -40,6 +40,11 @@ class PairBatch:
     dm: torch.Tensor
 
 
+def _check_rank(rank: int, world_size: int) -> None:
+    if not (isinstance(world_size, int) and world_size >= 1 and isinstance(rank, int) and 0 <= rank < world_size):
+        raise ValueError(f"need an int world_size >= 1 and 0 <= rank < world_size, got rank={rank}, {world_size=}")
+
+
 class _PairSource:
     """Turns state tensors and pair indices into PairBatch objects on one device."""
 
@@ -83,6 +88,11 @@ class DatasetPairs(_PairSource):
         device: Warp/torch device of the batches.
         shuffle: Shuffle pairs each epoch, in an order fixed by ``(seed, epoch)``.
         seed: Shuffle seed.
+        rank: This process's rank in a distributed run (0 .. world_size - 1).
+        world_size: Processes of the run. With ``world_size > 1`` every rank shuffles alike, cuts the order into
+            batches of ``batch_size`` and takes every ``world_size``-th batch from ``rank`` on, keeping whole
+            rounds only: the ranks read disjoint pairs, the same number of full batches, and together their k-th
+            batches hold exactly the k-th batch of ``world_size * batch_size`` pairs of a single process.
     """
 
     def __init__(
@@ -93,7 +103,10 @@ class DatasetPairs(_PairSource):
         device: wp.context.Devicelike = "cpu",
         shuffle: bool = True,
         seed: int = 0,
+        rank: int = 0,
+        world_size: int = 1,
     ):
+        _check_rank(rank, world_size)
         self.dataset = Dataset(path)
         super().__init__(self.dataset.robot, self.dataset.skin, batch_size, device)
         data = self.dataset.split(split)
@@ -104,9 +117,18 @@ class DatasetPairs(_PairSource):
         self.pairs = torch.as_tensor(data.pairs, device=self.torch_device)
         self.morphology = None if data.morphology is None else torch.as_tensor(data.morphology)
         self.shuffle, self.seed, self.epoch = shuffle, seed, 0
+        self.rank, self.world_size = rank, world_size
+        if len(self) == 0:
+            raise ValueError(
+                f"split {split!r} of {path} has {len(self.pairs)} pairs, fewer than one round of {world_size} x "
+                f"{batch_size} (world_size x batch_size); use a smaller batch or more pairs"
+            )
 
     def __len__(self) -> int:
-        return (len(self.pairs) + self.batch_size - 1) // self.batch_size
+        """Batches per epoch of this rank (the last one may be partial when ``world_size == 1``)."""
+        if self.world_size == 1:
+            return (len(self.pairs) + self.batch_size - 1) // self.batch_size
+        return len(self.pairs) // (self.batch_size * self.world_size)
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
@@ -118,7 +140,8 @@ class DatasetPairs(_PairSource):
         else:
             order = np.arange(n)
         order = torch.as_tensor(order, device=self.torch_device)
-        for i in range(0, n, self.batch_size):
+        for k in range(len(self)):
+            i = (k * self.world_size + self.rank) * self.batch_size  # global batch k * world_size + rank
             p = self.pairs[order[i : i + self.batch_size]]
             yield self.make_batch(self.q, p[:, 0], p[:, 1], self.morphology)
 
@@ -129,6 +152,11 @@ class OnTheFlyPairs(_PairSource):
     Each round runs ``traversals`` traversals in parallel (ids continue from round to round, so the stream is
     reproducible from ``seed``), builds their pairs with the interval mixture, and yields shuffled batches that
     use each pair once. The recorded q stays on the device: ``wp.to_torch`` views it without a copy.
+
+    In a distributed run each rank passes its ``rank`` and the ``world_size``: the ranks run disjoint traversal ids
+    (round r of rank k runs ids ``((epoch * 1_000_003 + r) * world_size + k) * traversals + ...``), so their streams
+    are distinct and each is reproducible from ``(seed, rank, world_size)``; ``world_size = 1`` is the
+    single-process stream.
     """
 
     def __init__(
@@ -141,9 +169,13 @@ class OnTheFlyPairs(_PairSource):
         traversals: int = 64,
         traversal: TraversalConfig | None = None,
         mixture: IntervalMixture | None = None,
+        rank: int = 0,
+        world_size: int = 1,
     ):
+        _check_rank(rank, world_size)
         super().__init__(robot, skin, batch_size, device)
         self.seed, self.traversals = seed, traversals
+        self.rank, self.world_size = rank, world_size
         self.traversal = traversal or TraversalConfig(steps=200)
         self.mixture = mixture or IntervalMixture()
         self.round = 0
@@ -156,7 +188,8 @@ class OnTheFlyPairs(_PairSource):
 
     def next_round(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Run one round of traversals: states ``(n_states, n_dof)`` (a view of Warp memory) and pairs."""
-        first = (self.epoch * 1_000_003 + self.round) * self.traversals  # disjoint ids per (epoch, round)
+        # disjoint ids per (epoch, round, rank)
+        first = ((self.epoch * 1_000_003 + self.round) * self.world_size + self.rank) * self.traversals
         ids = np.arange(first, first + self.traversals)
         self.round += 1
         batch = run_traversals(self.robot, self.skin, ids, self.traversal, self.seed, self.device)
