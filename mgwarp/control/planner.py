@@ -5,10 +5,16 @@ faces the push direction), moves it over the objects to a point behind the objec
 line from the object to its target, re-aimed every control step from the object's measured pose. A second,
 virtual point 5 cm inside the link behind the contact MP keeps the contact normal facing the push direction.
 
-A *line* push (``Push.line``, for limb links such as a forearm) pushes with the side of the link instead: two
-virtual points on the link's long axis (its midpoint and a point towards one end) keep the axis horizontal-ish,
-parallel to the object's face and centred on it, so the MPs along the side touch the face together. The axis
-height is free within the face (the arm's reach decides it), never so low that the link touches the table.
+``Push.mode`` chooses how the region touches the object:
+
+- ``"point"``: the contact MP alone, as above.
+- ``"face"``: the flat face of the link that holds the contact MP (the MPs whose link-frame normal is that MP's)
+  is kept flat against the object's face: every face MP is targeted onto the plane through the contact MP
+  perpendicular to the push direction. A flat pusher does not let the object spin as a point contact does.
+- ``"line"`` (a limb link such as a forearm): the side of the link pushes. Two virtual points on the link's long
+  axis (its midpoint and a point towards one end) keep the axis level and parallel to the object's face, centred
+  on it, so the MPs along the side touch the face together. The axis height is free within the face (the arm's
+  reach decides it), never so low that the link touches the table.
 
 The other MPs of a line-pushing arm (wrist, hand) keep clear of the table top. Arms that are not
 pushing hold their hand and forearm still. The planned configuration comes from the DLS IK solver; the target
@@ -27,6 +33,7 @@ from ..robot import Robot
 from ..skin import Skin
 
 APPROACH, PUSH, RETREAT, DONE = "approach", "push", "retreat", "done"
+MODES = ("point", "face", "line")
 
 
 @dataclass
@@ -37,10 +44,10 @@ class Push:
     target: tuple[float, float]
     region: str
     steer: float | None = None  # this push's steering gain (None: PlannerConfig.steer)
-    line: bool = False  # push with the side of the region's link (a limb), its axis parallel to the face
+    mode: str = "point"  # "point", "face" or "line" (see the module docstring)
     phase: str = APPROACH
-    contact_mp: int = -1  # the scored contact MP (line push: the side MP nearest the axis midpoint)
-    contact_mps: list[int] = field(default_factory=list)  # every scored MP (line push: the side facing the face)
+    contact_mp: int = -1  # the contact MP (line push: the side MP nearest the axis midpoint)
+    contact_mps: list[int] = field(default_factory=list)  # the scored MPs: contact MP, face MPs or side MPs
     path: list[np.ndarray] = field(default_factory=list)  # remaining approach/retreat waypoints [m]
     desired: np.ndarray | None = None  # planned contact-MP (line push: axis-midpoint) position this step [m]
     direction: np.ndarray | None = None  # push direction fixed at the start (unit xy)
@@ -73,6 +80,7 @@ class PlannerConfig:
     line_standoff: float = 0.03  # start of a line push, behind the object's face [m]
     line_steer_angle: float = 0.2  # largest steering tilt of a line push [rad]
     line_side: float = 0.7  # a line push scores its link's MPs whose normal is within acos(0.7) of the push
+    face_normal: float = 0.95  # face push: MPs whose link-frame normal is within acos(0.95) of the contact MP's
 
 
 def object_extent(kind: str, size: tuple, yaw: float, direction: np.ndarray) -> float:
@@ -114,7 +122,7 @@ class LimbAxis:
         centre = local.mean(axis=0)
         _, sv, vt = np.linalg.svd(local - centre, full_matrices=False)
         if sv[0] < 1.2 * sv[1]:
-            raise ValueError(f"region {region!r} is not elongated (singular values {sv.round(4).tolist()}): no limb axis")
+            raise ValueError(f"region {region!r} is not elongated (MP spread {sv.round(3).tolist()}): no limb axis")
         u = vt[0]
         along = (local - centre) @ u
         radial = np.linalg.norm(local - centre - along[:, None] * u, axis=1)
@@ -165,7 +173,9 @@ class PushPlanner:
                 skin.region_indices(push.region)  # raises on unknown regions
                 if push.obj not in objects:
                     raise KeyError(f"unknown object {push.obj!r}; objects are: {', '.join(objects)}")
-                if push.line and push.region not in self._axes:
+                if push.mode not in MODES:
+                    raise ValueError(f"push of {push.obj!r}: unknown mode {push.mode!r}; modes are {', '.join(MODES)}")
+                if push.mode == "line" and push.region not in self._axes:
                     self._axes[push.region] = LimbAxis.fit(skin, push.region)
 
     # geometry ---------------------------------------------------------------------------------------------------
@@ -183,7 +193,7 @@ class PushPlanner:
             n = np.array([-push.direction[1], push.direction[0]])
             along = max(delta @ push.direction, 0.02)
             steer = self.cfg.steer if push.steer is None else push.steer
-            limit = along * (np.tan(self.cfg.line_steer_angle) if push.line else 1.0)  # at most 45 degrees
+            limit = along * (np.tan(self.cfg.line_steer_angle) if push.mode == "line" else 1.0)  # at most 45 degrees
             side = np.clip((delta @ n) * (1.0 + steer), -limit, limit)
             delta = along * push.direction + side * n
         d = delta / max(np.linalg.norm(delta), 1e-9)
@@ -298,7 +308,7 @@ class PushPlanner:
             rows = np.flatnonzero(inside)
             targets[rows] = out[rows] @ R.T + pose[:3]
             weights[rows] = 1.0
-        line_arms = [self._arm(p.region) for p in active if p.line]
+        line_arms = [self._arm(p.region) for p in active if p.mode == "line"]
         if self.cfg.table_clearance is not None and self.table_top is not None and line_arms:
             pushing = [self.skin.region_names.index(p.region) for p in active]
             floor = self.table_top + self.mp_radius + self.cfg.table_clearance
@@ -321,19 +331,34 @@ class PushPlanner:
         push.direction = d
         top = max(poses[o][2] + self._half_height(o) for o in self.objects)
         z_lift = top + self.cfg.lift
-        if push.line:
+        if push.mode == "line":
             axis = self._axes[push.region]
             start, _ = self._axis_points(self.q_plan, push)
-            push.contact_mp = self._side_mps(push, d)[0]
+            push.contact_mps = self._side_mps(push, d)
+            push.contact_mp = push.contact_mps[0]
             behind = self.cfg.line_standoff + axis.radius + self.mp_radius
             pre = face - np.array([*d, 0.0]) * behind
             pre[2] = self._line_band(push, pose)[1]
         else:
             push.contact_mp = self._choose_contact(push, d)
+            push.contact_mps = [push.contact_mp]
+            if push.mode == "face":
+                members = self.skin.region_indices(push.region)
+                normals = self.skin.local_normal
+                same = members[normals[members] @ normals[push.contact_mp] > self.cfg.face_normal]
+                push.contact_mps += [int(i) for i in same if i != push.contact_mp]
             start = mp_pos[push.contact_mp].astype(np.float64)
             pre = face - np.array([*d, 0.0]) * (self.cfg.standoff + self.mp_radius)
         push.path = [np.array([*start[:2], z_lift]), np.array([*pre[:2], z_lift]), pre]
         push.desired = start
+
+    def _face_targets(self, push: Push, mp_pos: np.ndarray) -> list[np.ndarray]:
+        """Targets of a face push's other face MPs: where they are relative to the contact MP, flattened onto the
+        plane through ``desired`` perpendicular to the push direction."""
+        d = push.direction if push.aim is None else push.aim
+        d3 = np.array([d[0], d[1], 0.0])
+        offsets = mp_pos[push.contact_mps[1:]] - mp_pos[push.contact_mp]
+        return [push.desired + o - (o @ d3) * d3 for o in offsets.astype(np.float64)]
 
     def _advance(self, push: Push, poses: dict[str, np.ndarray], planned: np.ndarray) -> None:
         """Move ``push.desired`` one control step on; ``planned`` is where the plan has the pushing point now."""
@@ -378,25 +403,27 @@ class PushPlanner:
             return
         d3 = np.array([*d, 0.0])
         offset = self.mp_radius - cfg.push_depth  # MP centre touching the face, slightly in
-        if push.line:
+        if push.mode == "line":
             offset += self._axes[push.region].radius  # the axis is one link radius further back
         contact = face - d3 * offset
         along = (push.desired - contact) @ d3
         lateral = (push.desired - contact) - along * d3
         along = min(along + cfg.push_step, cfg.max_lead)
         push.desired = contact + along * d3 + 0.5 * lateral  # re-aim at the face centre
-        if push.line:  # the axis height is free on the face (the arm's reach decides it)
+        if push.mode == "line":  # the axis height is free on the face (the arm's reach decides it)
             push.desired[2] = np.clip(planned[2], *self._line_band(push, pose))
             push.contact_mps = self._side_mps(push, d)
             push.contact_mp = push.contact_mps[0]
 
-    def _solver(self, contacts: list[int], hold: list[int], avoid: list[int], lines: list[str]) -> IKSolver:
-        """IK on: contact MPs, held MPs, clearance MPs, a virtual point behind each contact MP (its normal), and
-        two virtual axis points per line push (midpoint, a point along the axis)."""
-        key = (tuple(contacts), tuple(hold), tuple(avoid), tuple(lines))
+    def _solver(
+        self, contacts: list[int], extras: list[int], hold: list[int], avoid: list[int], lines: list[str]
+    ) -> IKSolver:
+        """IK on: contact MPs, other face MPs, held MPs, clearance MPs, a virtual point behind each contact MP (its
+        normal), and two virtual axis points per line push (midpoint, a point along the axis)."""
+        key = (tuple(contacts), tuple(extras), tuple(hold), tuple(avoid), tuple(lines))
         if key not in self._solvers:
             s = self.skin
-            idx = np.array(contacts + hold + avoid, dtype=np.int64)
+            idx = np.array(contacts + extras + hold + avoid, dtype=np.int64)
             axes = [self._axes[r] for r in lines]
             link = [s.link[idx], s.link[contacts]] + [np.array([a.link, a.link]) for a in axes]
             local = [s.local_position[idx], s.local_position[contacts] - 0.05 * s.local_normal[contacts]]
@@ -436,8 +463,8 @@ class PushPlanner:
 
         Returns:
             The planned configuration ``(n_dof,)`` and the planned contact points ``{MP index: (3,)}`` of pushes in
-            their push phase (the points whose tracking the contact-point error measures; for a line push, every
-            MP on the side facing the push, at its planned position).
+            their push phase (the points whose tracking the contact-point error measures: the contact MP, every
+            face MP of a face push, every side MP of a line push).
         """
         if self.table_top is None and poses:
             self.table_top = min(float(poses[o][2]) - self._half_height(o) for o in self.objects)
@@ -449,19 +476,23 @@ class PushPlanner:
         for push in self.active():
             if push.contact_mp < 0:
                 self._start(push, poses, mp_pos)
-            planned = self._axis_points(self.q_plan, push)[0] if push.line else mp_pos[push.contact_mp]
+            line = push.mode == "line"
+            planned = self._axis_points(self.q_plan, push)[0] if line else mp_pos[push.contact_mp]
             self._advance(push, poses, planned)
         active = [p for p in self.active() if p.desired is not None]
-        points = [p for p in active if not p.line]
-        lines = [p for p in active if p.line]
+        points = [p for p in active if p.mode != "line"]
+        lines = [p for p in active if p.mode == "line"]
         contacts = [p.contact_mp for p in points]
+        extras = [mp for p in points for mp in p.contact_mps[1:]]
         busy = {self._arm(p.region) for p in active}
         hold = self._hold_points(busy)
         avoid = self._arm_points(busy)
+        planned: dict[int, np.ndarray] = {}
         if active:
-            solver = self._solver(contacts, hold, avoid, [p.region for p in lines])
+            solver = self._solver(contacts, extras, hold, avoid, [p.region for p in lines])
             clear_targets, clear_weights = self._clearance_targets(mp_pos, avoid, active, poses)
-            want = [p.desired for p in points] + [mp_pos[h] for h in hold]
+            face = [x for p in points for x in self._face_targets(p, mp_pos)]
+            want = [p.desired for p in points] + face + [mp_pos[h] for h in hold]
             normal_dir = [p.desired - 0.05 * np.array([*self._face_point(p, poses[p.obj])[0], 0.0]) for p in points]
             line_targets = [x for p in lines for x in self._line_targets(p, self.q_plan)]
             targets = np.concatenate(
@@ -474,7 +505,8 @@ class PushPlanner:
             weights[0, n_want + n_avoid : n_want + n_avoid + len(points)] = self.cfg.orientation_weight  # a hint
             res = solver.solve(self.q_plan[None], targets, weights=weights, iterations=self.cfg.ik_iterations)
             self.q_plan = res.q[0]
-        planned = {p.contact_mp: p.desired.astype(np.float32) for p in points if p.phase == PUSH}
+            scored = dict(zip(contacts + extras, [p.desired for p in points] + face, strict=True))
+            planned = {mp: scored[mp].astype(np.float32) for p in points if p.phase == PUSH for mp in p.contact_mps}
         if any(p.phase == PUSH for p in lines):
             mg = self.kin.points(self.q_plan)
             planned.update({mp: mg[mp] for p in lines if p.phase == PUSH for mp in p.contact_mps})
