@@ -1,0 +1,205 @@
+"""Multi-process training throughput: samples/s of ``mgwarp train --distributed`` at 1, 2, 4, 8 processes.
+
+For each world size N, ``torchrun --standalone --nproc-per-node N -m mgwarp.cli train --distributed`` trains the
+same model on the same dataset with a fixed batch per process (weak scaling: global batch = N x
+``--batch-per-rank``) for ``--warmup-epochs`` + ``--epochs`` epochs of ``--steps`` steps. The warm-up epochs
+(kernel loading, allocator, cuBLAS heuristics, ``torch.compile``) are dropped; samples/s is the mean
+``samples_per_s`` of the timed epochs in ``metrics.csv`` (global samples over the wall time of rank 0's training
+loop, batch production and gradient all-reduce included; validation and checkpoints are outside it). Scaling
+efficiency = samples/s(N) / (N x samples/s(1)). Without ``--data`` a dataset of just enough pairs is generated
+first (``mgwarp data generate``).
+
+    python tools/bench_ddp.py                                   # 1 2 4 8 processes, as many as there are GPUs
+    python tools/bench_ddp.py --preset medium_25m --batch-per-rank 512 --world-sizes 1 2 4 8
+    python tools/bench_ddp.py --device cpu --world-sizes 1 2 --tiny --batch-per-rank 32 --steps 20   # gloo, CPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+#: A model small enough for CPU runs (``--tiny``).
+TINY_MODEL = {"preset": None, "backbone": "mlp", "width": 64, "depth": 2, "encoder_hidden": 32}
+WORLD_SIZES = (1, 2, 4, 8)
+#: Share of a generated dataset's pairs assumed to land in the train split (98/1/1 by traversal, lumpy when small).
+TRAIN_SHARE = 0.8
+
+
+def _python_env(device: str, threads: int | None) -> dict[str, str]:
+    env = dict(os.environ)
+    if threads:
+        env["OMP_NUM_THREADS"] = str(threads)
+    if device == "cpu":
+        env["CUDA_VISIBLE_DEVICES"] = ""
+    return env
+
+
+def _check(cmd: list[str], env: dict[str, str]) -> subprocess.CompletedProcess:
+    run = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    if run.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed ({run.returncode}):\n{run.stdout[-2000:]}\n{run.stderr[-4000:]}")
+    return run
+
+
+def make_dataset(out: Path, pairs: int, device: str, spacing: float | None, threads: int | None) -> Path:
+    """Generates a dataset of ``pairs`` pairs (traversals of 200 steps) with ``mgwarp data generate``."""
+    cmd = [sys.executable, "-m", "mgwarp.cli", "data", "generate", "--pairs", str(pairs), "--out", str(out)]
+    cmd += ["--steps", "200", "--device", "cuda:0" if device == "cuda" else "cpu"]
+    if spacing is not None:
+        cmd += ["--spacing", str(spacing)]
+    _check(cmd, _python_env(device, threads))
+    return out
+
+
+def run_world_size(
+    world_size: int,
+    data: Path,
+    out: Path,
+    device: str,
+    model: dict,
+    batch_per_rank: int,
+    steps: int,
+    epochs: int,
+    warmup_epochs: int,
+    threads: int | None,
+    backend: str | None = None,
+    compile_loss: bool = False,
+) -> dict:
+    """One torchrun job of ``world_size`` processes; returns its row (samples/s of the timed epochs, ...)."""
+    config = out / "model.json"
+    config.write_text(json.dumps(model))
+    run_dir = out / f"run_{world_size}"
+    total = warmup_epochs + epochs
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={world_size}"]
+    cmd += ["-m", "mgwarp.cli", "train", "--distributed", "--data", str(data), "--config", str(config)]
+    cmd += ["--device", device, "--batch-size", str(batch_per_rank * world_size), "--epochs", str(total)]
+    cmd += ["--steps-per-epoch", str(steps), "--warmup-steps", "1", "--val-batches", "1", "--norm-batches", "1"]
+    cmd += ["--checkpoint-every", str(total), "--no-progress", "--out", str(run_dir)]
+    cmd += ["--compile" if compile_loss else "--no-compile"]
+    if backend:
+        cmd += ["--backend", backend]
+    t0 = time.perf_counter()
+    launch = _check(cmd, _python_env(device, threads))
+    wall = time.perf_counter() - t0
+    with open(run_dir / "metrics.csv", newline="") as f:
+        rows = list(csv.DictReader(f))[warmup_epochs:]
+    rates = [float(r["samples_per_s"]) for r in rows]
+    backend_used = "nccl" if "(nccl)" in launch.stdout else "gloo" if "(gloo)" in launch.stdout else "-"
+    return {
+        "world_size": world_size,
+        "device": device,
+        "backend": backend_used if world_size > 1 else "-",
+        "batch_per_rank": batch_per_rank,
+        "global_batch": batch_per_rank * world_size,
+        "timed_steps": steps * epochs,
+        "samples_per_s": sum(rates) / len(rates),
+        "data_frac": sum(float(r["data_frac"]) for r in rows) / len(rows),
+        "job_wall_s": wall,
+    }
+
+
+def add_efficiency(rows: list[dict]) -> list[dict]:
+    """Sets ``efficiency`` = samples/s(N) / (N x samples/s(1)) on every row (None without a 1-process row)."""
+    base = next((r["samples_per_s"] for r in rows if r["world_size"] == 1), None)
+    for r in rows:
+        r["efficiency"] = None if base is None else r["samples_per_s"] / (r["world_size"] * base)
+    return rows
+
+
+def format_table(rows: list[dict]) -> str:
+    """Markdown table, one row per world size."""
+    lines = [
+        "| processes | device | backend | global batch | samples/s | samples/s per process | scaling efficiency "
+        "| data share | job wall [s] |",
+        "|---:|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        eff = "—" if r.get("efficiency") is None else f"{100 * r['efficiency']:.0f}%"
+        lines.append(
+            f"| {r['world_size']} | {r['device']} | {r['backend']} | {r['global_batch']} | {r['samples_per_s']:.0f} "
+            f"| {r['samples_per_s'] / r['world_size']:.0f} | {eff} | {100 * r['data_frac']:.0f}% "
+            f"| {r['job_wall_s']:.1f} |"
+        )
+    return "\n".join(lines)
+
+
+def _machine(device: str) -> str:
+    import torch
+
+    if device == "cuda":
+        return f"{torch.cuda.device_count()} x {torch.cuda.get_device_name(0)}"
+    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__
+    )
+    parser.add_argument("--device", choices=("cuda", "cpu"), help="cuda (one GPU per process, nccl) or cpu (gloo)")
+    parser.add_argument(
+        "--world-sizes", type=int, nargs="+", metavar="N", help="process counts (default: 1 2 4 8 up to the GPUs)"
+    )
+    parser.add_argument("--data", metavar="DIR", help="dataset folder (default: generate one in a temporary folder)")
+    parser.add_argument("--preset", default="small_5m", help="model preset (default %(default)s)")
+    parser.add_argument("--tiny", action="store_true", help=f"tiny model instead of --preset: {TINY_MODEL}")
+    parser.add_argument("--batch-per-rank", type=int, default=256, help="samples per process and step (%(default)s)")
+    parser.add_argument("--steps", type=int, default=50, help="steps per epoch (default %(default)s)")
+    parser.add_argument("--epochs", type=int, default=2, help="timed epochs (default %(default)s)")
+    parser.add_argument("--warmup-epochs", type=int, default=1, help="untimed first epochs (default %(default)s)")
+    parser.add_argument("--spacing", type=float, help="skin MP spacing [m] of a generated dataset (default skin)")
+    parser.add_argument("--threads", type=int, help="OMP_NUM_THREADS per process (default: 1 on cpu, unset on cuda)")
+    parser.add_argument("--backend", choices=("nccl", "gloo"), help="override the backend (nccl on cuda, gloo on cpu)")
+    parser.add_argument("--compile", action="store_true", help="torch.compile the loss")
+    parser.add_argument("--out", metavar="DIR", help="keep the runs (and a generated dataset) here")
+    parser.add_argument("--json", metavar="FILE", help="also write the rows as JSON")
+    args = parser.parse_args(argv)
+
+    import torch
+
+    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    gpus = torch.cuda.device_count() if device == "cuda" else 0
+    if device == "cuda" and gpus == 0:
+        parser.error("--device cuda but no CUDA device is visible")
+    limit = gpus if device == "cuda" else min(2, os.cpu_count() or 1)
+    sizes = args.world_sizes or [n for n in WORLD_SIZES if n <= limit]
+    if device == "cuda" and max(sizes) > gpus:
+        parser.error(f"--world-sizes {max(sizes)} needs {max(sizes)} GPUs; {gpus} visible")
+    threads = args.threads if args.threads is not None else (1 if device == "cpu" else None)
+    model = TINY_MODEL if args.tiny else {"preset": args.preset}
+
+    with tempfile.TemporaryDirectory(prefix="bench_ddp_") as tmp:
+        out = Path(args.out) if args.out else Path(tmp)
+        out.mkdir(parents=True, exist_ok=True)
+        data = Path(args.data) if args.data else out / "data"
+        if not args.data and not (data / "manifest.json").is_file():
+            train_pairs = args.steps * args.batch_per_rank * max(sizes) + args.batch_per_rank
+            pairs = math.ceil(train_pairs / TRAIN_SHARE)
+            print(f"generating {pairs} pairs in {data} ...", file=sys.stderr)
+            make_dataset(data, pairs, device, args.spacing, threads)
+        rows = []
+        for n in sizes:
+            print(f"{n} process(es) ...", file=sys.stderr)
+            run_args = (args.batch_per_rank, args.steps, args.epochs, args.warmup_epochs, threads)
+            rows.append(run_world_size(n, data, out, device, model, *run_args, args.backend, args.compile))
+    add_efficiency(rows)
+    name = "tiny" if args.tiny else args.preset
+    print(f"model {name}, {args.batch_per_rank} samples per process and step, {args.steps * args.epochs} timed steps")
+    print(f"machine: {_machine(device)}; torch {torch.__version__}\n")
+    print(format_table(rows))
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
