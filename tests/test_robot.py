@@ -77,7 +77,7 @@ def test_wheel_holds_every_subpackage_and_no_top_level_kernels(tmp_path):
     """A non-editable install gets every ``mgwarp`` subpackage (``kernels/`` as ``mgwarp.kernels``) and nothing else."""
     root = Path(__file__).resolve().parents[1]
     subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(tmp_path), str(root)],
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(tmp_path), root],
         check=True,
         capture_output=True,
     )

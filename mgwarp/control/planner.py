@@ -66,7 +66,7 @@ class PlannerConfig:
     standoff: float = 0.05  # start of a push, behind the object's face
     push_depth: float = 0.004  # planned penetration of the contact MP into the face (makes the push force)
     max_lead: float = 0.004  # how far the planned contact may run ahead of the object face
-    tolerance: float = 0.01  # object position tolerance [m] that ends a push
+    tolerance: float = 0.005  # object position tolerance [m] that ends a push
     steer: float = 5.0  # extra gain on the sideways part of the push direction (0: aim straight at the target)
     clearance: float = 0.02  # arm MPs keep this far from objects they are not pushing [m]
     orientation_weight: float = 0.05  # weight of the virtual point that turns the contact normal to the push
@@ -78,8 +78,11 @@ class PlannerConfig:
     rest_weight: float = 5e-5  # pull of the planned posture towards the start posture (away from limits)
     table_clearance: float | None = 0.005  # MP surfaces of line-pushing arms stay this far above the table [m]
     line_standoff: float = 0.03  # start of a line push, behind the object's face [m]
-    line_steer_angle: float = 0.2  # largest steering tilt of a line push [rad]
+    flat_steer_angle: float = 0.2  # largest steering tilt of a face or line push from its push line [rad]
     line_side: float = 0.7  # a line push scores its link's MPs whose normal is within acos(0.7) of the push
+    face_turn: float = 0.1  # a face or line push turns its pusher at most this far from the box face [rad]
+    face_recentre: float = 0.05  # fraction of its sideways offset a face or line pusher slides back per step
+    face_weight: float = 1.0  # IK weight of a face push's other face MPs (1: as the contact MP)
     face_normal: float = 0.95  # face push: MPs whose link-frame normal is within acos(0.95) of the contact MP's
 
 
@@ -184,7 +187,7 @@ class PushPlanner:
 
         Once a push has started, the direction steers the object back onto the line from its start to the
         target: it aims at the target and tilts against the object's sideways offset from that line (at most
-        45 degrees, a line push at most ``line_steer_angle``: its limb turns with the direction).
+        45 degrees; a face or line push at most ``flat_steer_angle``: the object turns with its flat pusher).
         """
         kind, size = self.objects[push.obj]
         target = np.asarray(push.target, dtype=np.float64)
@@ -193,12 +196,33 @@ class PushPlanner:
             n = np.array([-push.direction[1], push.direction[0]])
             along = max(delta @ push.direction, 0.02)
             steer = self.cfg.steer if push.steer is None else push.steer
-            limit = along * (np.tan(self.cfg.line_steer_angle) if push.mode == "line" else 1.0)  # at most 45 degrees
+            limit = along * (1.0 if push.mode == "point" else np.tan(self.cfg.flat_steer_angle))  # at most 45 deg
             side = np.clip((delta @ n) * (1.0 + steer), -limit, limit)
             delta = along * push.direction + side * n
         d = delta / max(np.linalg.norm(delta), 1e-9)
         half = object_extent(kind, size, _yaw(pose[3:]), d)
         return d, np.array([*(pose[:2] - d * half), pose[2]])
+
+    def _push_frame(self, push: Push, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Pusher normal (unit xy), the point it aims at (at the object's centre height) and the normal (unit xy)
+        of the object's surface there.
+
+        A point push, or any push of a cylinder: the steered direction and the face point of ``_face_point``. A
+        face or line push of a box pushes flat on the box face that faces the steered direction: at the face's
+        centre, its normal that face's, turned towards the steered direction by at most ``face_turn`` (a flush
+        pusher turns the box with it).
+        """
+        d, face = self._face_point(push, pose)
+        kind, size = self.objects[push.obj]
+        if push.mode == "point" or kind != "box":
+            return d, face, d
+        yaw = _yaw(pose[3:])
+        k = int(np.argmax([np.cos(yaw + j * np.pi / 2 - np.arctan2(d[1], d[0])) for j in range(4)]))
+        heading = yaw + k * np.pi / 2
+        nf = np.array([np.cos(heading), np.sin(heading)])
+        turn = np.clip(np.arctan2(nf[0] * d[1] - nf[1] * d[0], nf @ d), -self.cfg.face_turn, self.cfg.face_turn)
+        n = np.array([np.cos(heading + turn), np.sin(heading + turn)])
+        return n, np.array([*(pose[:2] - nf * size[k % 2] / 2), pose[2]]), nf
 
     def _half_height(self, name: str) -> float:
         kind, size = self.objects[name]
@@ -327,7 +351,7 @@ class PushPlanner:
 
     def _start(self, push: Push, poses: dict[str, np.ndarray], mp_pos: np.ndarray) -> None:
         pose = poses[push.obj]
-        d, face = self._face_point(push, pose)
+        d, face, _ = self._push_frame(push, pose)
         push.direction = d
         top = max(poses[o][2] + self._half_height(o) for o in self.objects)
         z_lift = top + self.cfg.lift
@@ -391,12 +415,14 @@ class PushPlanner:
         else:
             push.waiting = 0
         pose = poses[push.obj]
-        d, face = self._face_point(push, pose)
+        d, face, nf = self._push_frame(push, pose)
         push.aim = d
         to_target = np.asarray(push.target) - pose[:2]
         remaining = to_target @ push.direction
         aim = to_target @ push.direction / max(np.linalg.norm(to_target), 1e-9)
         if remaining < cfg.tolerance or aim < 0.3:  # there, or passed it along the push line
+            if push.mode != "point":
+                push.desired = np.asarray(planned, dtype=np.float64).copy()  # retreat from where the plan is
             back = push.desired - np.array([*push.direction, 0.0]) * cfg.standoff
             push.path = [back, back + np.array([0.0, 0.0, cfg.lift])]
             push.phase = RETREAT
@@ -405,11 +431,12 @@ class PushPlanner:
         offset = self.mp_radius - cfg.push_depth  # MP centre touching the face, slightly in
         if push.mode == "line":
             offset += self._axes[push.region].radius  # the axis is one link radius further back
-        contact = face - d3 * offset
+        contact = face - np.array([*nf, 0.0]) * offset  # on the object's normal through the face point
         along = (push.desired - contact) @ d3
         lateral = (push.desired - contact) - along * d3
         along = min(along + cfg.push_step, cfg.max_lead)
-        push.desired = contact + along * d3 + 0.5 * lateral  # re-aim at the face centre
+        recentre = 0.5 if push.mode == "point" else cfg.face_recentre  # a flush pusher slides slowly (friction)
+        push.desired = contact + along * d3 + recentre * lateral  # re-aim at the face centre
         if push.mode == "line":  # the axis height is free on the face (the arm's reach decides it)
             push.desired[2] = np.clip(planned[2], *self._line_band(push, pose))
             push.contact_mps = self._side_mps(push, d)
@@ -493,7 +520,7 @@ class PushPlanner:
             clear_targets, clear_weights = self._clearance_targets(mp_pos, avoid, active, poses)
             face = [x for p in points for x in self._face_targets(p, mp_pos)]
             want = [p.desired for p in points] + face + [mp_pos[h] for h in hold]
-            normal_dir = [p.desired - 0.05 * np.array([*self._face_point(p, poses[p.obj])[0], 0.0]) for p in points]
+            normal_dir = [p.desired - 0.05 * np.array([*self._push_frame(p, poses[p.obj])[0], 0.0]) for p in points]
             line_targets = [x for p in lines for x in self._line_targets(p, self.q_plan)]
             targets = np.concatenate(
                 [np.array(want).reshape(-1, 3), clear_targets, np.array(normal_dir).reshape(-1, 3)]
@@ -501,8 +528,12 @@ class PushPlanner:
             ).astype(np.float32)[None]
             weights = np.ones(targets.shape[:2], dtype=np.float32)
             n_want, n_avoid = len(want), len(avoid)
+            weights[0, len(points) : len(points) + len(face)] = self.cfg.face_weight
             weights[0, n_want : n_want + n_avoid] = clear_weights
             weights[0, n_want + n_avoid : n_want + n_avoid + len(points)] = self.cfg.orientation_weight  # a hint
+            for i, p in enumerate(lines):  # a retreating limb may turn as it likes
+                if p.phase == RETREAT:
+                    weights[0, targets.shape[1] - 2 * len(lines) + 2 * i + 1] = 0.0
             res = solver.solve(self.q_plan[None], targets, weights=weights, iterations=self.cfg.ik_iterations)
             self.q_plan = res.q[0]
             scored = dict(zip(contacts + extras, [p.desired for p in points] + face, strict=True))

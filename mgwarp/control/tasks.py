@@ -73,7 +73,7 @@ def make_task(name: str, robot: Robot) -> TaskSpec:
         stages = [
             [
                 Push("box_a", (0.24, 0.07), "left_forearm", steer=3.0, mode="line"),
-                Push("box_b", (0.46, -0.20), "right_hand", steer=3.0),
+                Push("box_b", (0.46, -0.20), "right_hand", steer=3.0, mode="face"),
             ]
         ]
     else:
