@@ -7,6 +7,7 @@ import pytest
 
 from mgwarp import Skin
 from mgwarp.control.controllers import make_controller
+from mgwarp.control.planner import LimbAxis, Push, PushPlanner
 from mgwarp.control.tasks import TASKS, make_task, plot_result, run_task, summary_table
 from mgwarp.data.store import generate_dataset
 from mgwarp.data.stream import DatasetPairs
@@ -84,3 +85,40 @@ def test_tasks_run_closed_loop_for_a_few_hundred_steps(robot, small_skin, task, 
     assert np.isfinite(xy).all()
     assert task in summary_table([result])
     assert all(p.is_file() for p in plot_result(result, spec, tmp_path))
+
+
+def test_forearm_line_push_drives_the_box_along_its_push_line(robot, skin):
+    """The simultaneous task's left-forearm push alone, to its end: the box goes to its target along the push
+    line, pushed by the forearm (the scored MPs are forearm MPs, tracked by the plan), touching nothing else."""
+    spec = make_task("simultaneous", robot)
+    push = next(p for p in spec.stages[0] if p.obj == "box_a")
+    assert (push.region, push.mode) == ("left_forearm", "line")
+    spec.stages = [[push]]
+    start = np.asarray(next(o.position for o in spec.objects if o.name == "box_a"), dtype=float)
+    result = run_task(spec, robot, skin, make_controller("dls", robot, skin), max_steps=400)
+    s = result.summary
+    assert s["finished"] and not s["failed_pushes"], s
+    assert s["object_final_error_mm"]["box_a"] < 15.0, s
+    xy = np.array(result.log["object_xy"])[:, [o.name for o in spec.objects].index("box_a")]
+    d = (np.asarray(push.target) - start) / np.linalg.norm(np.asarray(push.target) - start)
+    sideways = (xy - start) @ np.array([-d[1], d[0]])
+    assert (xy[-1] - start) @ d > 0.085 and np.abs(sideways).max() < 0.012, (xy[-1], np.abs(sideways).max())
+    scored = sorted({mp for row in result.log["contact_error"] for mp in row})
+    assert scored and set(skin.region[scored]) == {skin.region_names.index("left_forearm")}
+    errors = [e for row in result.log["contact_error"] for e in row.values()]
+    assert len(result.log["contact_error"]) > 100 and max(errors) < 0.01
+    assert s["stray_contact_steps"] == 0
+
+
+def test_line_and_face_pushes_need_a_fitting_region(robot, skin):
+    axis = LimbAxis.fit(skin, "left_forearm")  # the shipped forearm: a capsule of radius 4 cm, 14 cm long
+    assert abs(axis.radius - 0.04) < 0.002 and abs(abs(axis.direction[2]) - 1.0) < 1e-3
+    assert abs(axis.half_length - 0.07) < 0.005
+    with pytest.raises(ValueError, match="not elongated"):
+        LimbAxis.fit(skin, "left_hand")
+    objects = {"box": ("box", (0.07, 0.07, 0.07))}
+    q0 = make_task("sequential", robot).q0
+    with pytest.raises(ValueError, match="unknown mode"):
+        PushPlanner(robot, skin, objects, [[Push("box", (0.3, 0.0), "left_hand", mode="edge")]], q0)
+    with pytest.raises(ValueError, match="not elongated"):
+        PushPlanner(robot, skin, objects, [[Push("box", (0.3, 0.0), "left_hand", mode="line")]], q0, 0.01)

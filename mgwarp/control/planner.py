@@ -8,17 +8,21 @@ virtual point 5 cm inside the link behind the contact MP keeps the contact norma
 ``Push.mode`` chooses how the region touches the object:
 
 - ``"point"``: the contact MP alone, as above.
-- ``"face"``: the flat face of the link that holds the contact MP (the MPs whose link-frame normal is that MP's)
-  is kept flat against the object's face: every face MP is targeted onto the plane through the contact MP
-  perpendicular to the push direction. A flat pusher does not let the object spin as a point contact does.
-- ``"line"`` (a limb link such as a forearm): the side of the link pushes. Two virtual points on the link's long
-  axis (its midpoint and a point towards one end) keep the axis level and parallel to the object's face, centred
-  on it, so the MPs along the side touch the face together. The axis height is free within the face (the arm's
-  reach decides it), never so low that the link touches the table.
+- ``"face"``: a flat face of the link (the MPs whose link-frame normal is the contact MP's) pushes flush: while
+  pushing, every face MP is targeted onto the plane through the contact MP perpendicular to the pusher normal,
+  which is the box face's normal turned towards the steered direction by at most ``face_turn``. A flat pusher
+  turns the box with it instead of letting it spin about a point contact.
+- ``"line"`` (a limb link such as a forearm): the side of the link pushes. Two virtual points on the link's
+  long axis (a cylinder fitted to its MPs, ``LimbAxis``) keep the axis, seen from above, perpendicular to the
+  steered push direction and centred on the box face; its height and tilt are free within the face (the arm's
+  reach decides them), never so low that the link touches the table, and the arm's other MPs (wrist, hand) keep
+  clear of the table top.
 
-The other MPs of a line-pushing arm (wrist, hand) keep clear of the table top. Arms that are not
-pushing hold their hand and forearm still. The planned configuration comes from the DLS IK solver; the target
-morphology is its FK, so ``Mg`` is always the morphology of a feasible configuration.
+Face and line pushes steer at most ``flat_steer_angle`` off their push line. When both arms push, each arm's
+configuration comes from its own IK solve (the solver scales every joint's step by the largest one, so in one
+joint solve a slow arm would slow the other). Arms that are not pushing hold their hand and forearm still. The
+planned configuration comes from the DLS IK solver; the target morphology is its FK, so ``Mg`` is always the
+morphology of a feasible configuration.
 """
 
 from __future__ import annotations
@@ -80,9 +84,10 @@ class PlannerConfig:
     line_standoff: float = 0.03  # start of a line push, behind the object's face [m]
     flat_steer_angle: float = 0.2  # largest steering tilt of a face or line push from its push line [rad]
     line_side: float = 0.7  # a line push scores its link's MPs whose normal is within acos(0.7) of the push
-    face_turn: float = 0.1  # a face or line push turns its pusher at most this far from the box face [rad]
-    face_recentre: float = 0.05  # fraction of its sideways offset a face or line pusher slides back per step
-    face_weight: float = 1.0  # IK weight of a face push's other face MPs (1: as the contact MP)
+    face_turn: float = 0.15  # a face push turns its flat pusher at most this far from the box face [rad]
+    face_recentre: float = 0.05  # fraction of its sideways offset a face pusher slides back per step
+    line_recentre: float = 0.2  # the same for a line pusher
+    face_weight: float = 0.5  # IK weight of a face push's other face MPs while pushing (the contact MP: 1)
     face_normal: float = 0.95  # face push: MPs whose link-frame normal is within acos(0.95) of the contact MP's
 
 
@@ -114,7 +119,11 @@ class LimbAxis:
 
     @classmethod
     def fit(cls, skin: Skin, region: str) -> LimbAxis:
-        """Principal axis of the region's MPs; the region must cover one elongated link."""
+        """Cylinder fitted to the region's MPs; the region must cover one elongated link (a capsule or cylinder).
+
+        The axis is the direction most perpendicular to the normals of the MPs on the link's side (first guess:
+        the principal axis of the positions), the radius and axis point the least-squares fit of ``p = c + R n``.
+        """
         members = skin.region_indices(region)
         links = np.unique(skin.link[members])
         if links.size != 1:
@@ -122,14 +131,26 @@ class LimbAxis:
         if members.size < 6:
             raise ValueError(f"a line push needs at least 6 MPs in {region!r}, it has {members.size}")
         local = skin.local_position[members].astype(np.float64)
-        centre = local.mean(axis=0)
-        _, sv, vt = np.linalg.svd(local - centre, full_matrices=False)
+        normal = skin.local_normal[members].astype(np.float64)
+        _, sv, vt = np.linalg.svd(local - local.mean(axis=0), full_matrices=False)
         if sv[0] < 1.2 * sv[1]:
             raise ValueError(f"region {region!r} is not elongated (MP spread {sv.round(3).tolist()}): no limb axis")
         u = vt[0]
-        along = (local - centre) @ u
-        radial = np.linalg.norm(local - centre - along[:, None] * u, axis=1)
-        return cls(int(links[0]), centre, u, float(np.median(radial)), float(np.ptp(along) / 2))
+        for limit in (0.5, 0.2, 0.05):  # the side MPs' normals are perpendicular to the axis
+            side = np.abs(normal @ u) < limit
+            if side.sum() < 4:
+                break
+            u = np.linalg.eigh(normal[side].T @ normal[side])[1][:, 0]
+        side = np.abs(normal @ u) < 0.2
+        e1 = np.linalg.svd(np.eye(3) - np.outer(u, u))[0][:, 0]
+        e2 = np.cross(u, e1)
+        basis = np.stack([e1, e2], axis=1)  # (3, 2): the plane perpendicular to the axis
+        x, m = local[side] @ basis, normal[side] @ basis
+        lhs = np.concatenate([np.tile(np.eye(2), (len(x), 1)), m.reshape(-1, 1)], axis=1)
+        (c1, c2, radius), *_ = np.linalg.lstsq(lhs, x.reshape(-1), rcond=None)
+        along = local @ u
+        centre = basis @ np.array([c1, c2]) + u * (along.max() + along.min()) / 2
+        return cls(int(links[0]), centre, u, float(radius), float(np.ptp(along) / 2))
 
 
 def _yaw(quat: np.ndarray) -> float:
@@ -171,6 +192,7 @@ class PushPlanner:
         self.stage = 0
         self._solvers: dict[tuple, IKSolver] = {}
         self._axes: dict[str, LimbAxis] = {}
+        self._joints: dict[tuple, dict[str, np.ndarray]] = {}
         for stage in stages:
             for push in stage:
                 skin.region_indices(push.region)  # raises on unknown regions
@@ -208,9 +230,10 @@ class PushPlanner:
         of the object's surface there.
 
         A point push, or any push of a cylinder: the steered direction and the face point of ``_face_point``. A
-        face or line push of a box pushes flat on the box face that faces the steered direction: at the face's
-        centre, its normal that face's, turned towards the steered direction by at most ``face_turn`` (a flush
-        pusher turns the box with it).
+        face or line push of a box aims at the centre of the box face that faces the steered direction; a face
+        pusher's normal is that face's, turned towards the steered direction by at most ``face_turn`` (a flat pusher
+        turns the box with it), a line pusher's is the steered direction (its rounded side would only slew with
+        the box).
         """
         d, face = self._face_point(push, pose)
         kind, size = self.objects[push.obj]
@@ -220,7 +243,8 @@ class PushPlanner:
         k = int(np.argmax([np.cos(yaw + j * np.pi / 2 - np.arctan2(d[1], d[0])) for j in range(4)]))
         heading = yaw + k * np.pi / 2
         nf = np.array([np.cos(heading), np.sin(heading)])
-        turn = np.clip(np.arctan2(nf[0] * d[1] - nf[1] * d[0], nf @ d), -self.cfg.face_turn, self.cfg.face_turn)
+        limit = self.cfg.face_turn if push.mode == "face" else np.pi  # a line pusher holds the steered heading
+        turn = np.clip(np.arctan2(nf[0] * d[1] - nf[1] * d[0], nf @ d), -limit, limit)
         n = np.array([np.cos(heading + turn), np.sin(heading + turn)])
         return n, np.array([*(pose[:2] - nf * size[k % 2] / 2), pose[2]]), nf
 
@@ -295,8 +319,8 @@ class PushPlanner:
         self, points: np.ndarray, idx: list[int], active: list[Push], poses: dict[str, np.ndarray]
     ) -> tuple[np.ndarray, np.ndarray]:
         """Push-out targets and weights for arm MPs inside the clearance zone of an object that arm is not pushing,
-        and, on arms doing a line push, for MPs beyond the pushing limb lower than ``table_clearance`` above the
-        table top (a hand push keeps its old behaviour: its hand may graze the table).
+        and, on an arm doing a line push, for its other MPs lower than ``table_clearance`` above the table top (the
+        wrist and hand beyond a pushing forearm; hand pushes are left as they were).
 
         Returns targets ``(len(idx), 3)`` and weights ``(len(idx),)`` (0: the MP is free).
         """
@@ -435,7 +459,7 @@ class PushPlanner:
         along = (push.desired - contact) @ d3
         lateral = (push.desired - contact) - along * d3
         along = min(along + cfg.push_step, cfg.max_lead)
-        recentre = 0.5 if push.mode == "point" else cfg.face_recentre  # a flush pusher slides slowly (friction)
+        recentre = {"point": 0.5, "face": cfg.face_recentre, "line": cfg.line_recentre}[push.mode]
         push.desired = contact + along * d3 + recentre * lateral  # re-aim at the face centre
         if push.mode == "line":  # the axis height is free on the face (the arm's reach decides it)
             push.desired[2] = np.clip(planned[2], *self._line_band(push, pose))
@@ -482,6 +506,63 @@ class PushPlanner:
             self._solvers[key] = solver
         return self._solvers[key]
 
+    def _arm_joints(self, arms: set[str]) -> dict[str, np.ndarray]:
+        """Joints (indices into ``q``) that move each arm's MPs; empty when two arms share a joint."""
+        key = tuple(sorted(arms))
+        if key not in self._joints:
+            moving = {}
+            for arm in key:
+                jac = np.abs(np.asarray(self.kin.jacobians(self.q_rest, self._arm_points({arm}))[1]))
+                moving[arm] = np.flatnonzero(jac.reshape(-1, self.robot.dof_count).sum(axis=0) > 0)
+            counts = np.bincount(np.concatenate(list(moving.values())), minlength=self.robot.dof_count)
+            self._joints[key] = {} if counts.max(initial=0) > 1 else moving
+        return self._joints[key]
+
+    def _solve(
+        self,
+        group: list[Push],
+        hold: list[int],
+        poses: dict[str, np.ndarray],
+        mp_pos: np.ndarray,
+        still: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, dict[int, np.ndarray]]:
+        """Plan the next configuration for one group of pushes (and the held MPs); returns it and the scored
+        contact points of its point and face pushes in their push phase. Joints ``still`` have their rest at the
+        current plan (no pull: the solver scales its whole step by the largest joint change)."""
+        points = [p for p in group if p.mode != "line"]
+        lines = [p for p in group if p.mode == "line"]
+        contacts = [p.contact_mp for p in points]
+        extras = [mp for p in points for mp in p.contact_mps[1:]]
+        avoid = self._arm_points({self._arm(p.region) for p in group})
+        solver = self._solver(contacts, extras, hold, avoid, [p.region for p in lines])
+        clear_targets, clear_weights = self._clearance_targets(mp_pos, avoid, group, poses)
+        face = [x for p in points for x in self._face_targets(p, mp_pos)]
+        want = [p.desired for p in points] + face + [mp_pos[h] for h in hold]
+        normal_dir = [p.desired - 0.05 * np.array([*self._push_frame(p, poses[p.obj])[0], 0.0]) for p in points]
+        line_targets = [x for p in lines for x in self._line_targets(p, self.q_plan)]
+        targets = np.concatenate(
+            [np.array(want).reshape(-1, 3), clear_targets, np.array(normal_dir).reshape(-1, 3)]
+            + [np.array(line_targets).reshape(-1, 3)]
+        ).astype(np.float32)[None]
+        weights = np.ones(targets.shape[:2], dtype=np.float32)
+        n_want, n_avoid = len(want), len(avoid)
+        face_w = [self.cfg.face_weight if p.phase == PUSH else self.cfg.orientation_weight for p in points]
+        face_w = np.repeat(face_w, [len(p.contact_mps) - 1 for p in points])  # firm only while pushing
+        weights[0, len(points) : len(points) + len(face)] = face_w
+        weights[0, n_want : n_want + n_avoid] = clear_weights
+        weights[0, n_want + n_avoid : n_want + n_avoid + len(points)] = self.cfg.orientation_weight  # a hint
+        for i, p in enumerate(lines):  # a retreating limb may turn as it likes
+            if p.phase == RETREAT:
+                weights[0, targets.shape[1] - 2 * len(lines) + 2 * i + 1] = 0.0
+        rest = self.q_rest.copy()
+        if still is not None:
+            rest[still] = self.q_plan[still]
+        solver.set_rest(rest[None])
+        res = solver.solve(self.q_plan[None], targets, weights=weights, iterations=self.cfg.ik_iterations)
+        scored = dict(zip(contacts + extras, [p.desired for p in points] + face, strict=True))
+        planned = {mp: scored[mp].astype(np.float32) for p in points if p.phase == PUSH for mp in p.contact_mps}
+        return res.q[0], planned
+
     def plan(self, poses: dict[str, np.ndarray]) -> tuple[np.ndarray, dict[int, np.ndarray]]:
         """Advance every active push by one control step.
 
@@ -503,42 +584,27 @@ class PushPlanner:
         for push in self.active():
             if push.contact_mp < 0:
                 self._start(push, poses, mp_pos)
-            line = push.mode == "line"
-            planned = self._axis_points(self.q_plan, push)[0] if line else mp_pos[push.contact_mp]
-            self._advance(push, poses, planned)
+            at = self._axis_points(self.q_plan, push)[0] if push.mode == "line" else mp_pos[push.contact_mp]
+            self._advance(push, poses, at)
         active = [p for p in self.active() if p.desired is not None]
-        points = [p for p in active if p.mode != "line"]
-        lines = [p for p in active if p.mode == "line"]
-        contacts = [p.contact_mp for p in points]
-        extras = [mp for p in points for mp in p.contact_mps[1:]]
         busy = {self._arm(p.region) for p in active}
-        hold = self._hold_points(busy)
-        avoid = self._arm_points(busy)
         planned: dict[int, np.ndarray] = {}
-        if active:
-            solver = self._solver(contacts, extras, hold, avoid, [p.region for p in lines])
-            clear_targets, clear_weights = self._clearance_targets(mp_pos, avoid, active, poses)
-            face = [x for p in points for x in self._face_targets(p, mp_pos)]
-            want = [p.desired for p in points] + face + [mp_pos[h] for h in hold]
-            normal_dir = [p.desired - 0.05 * np.array([*self._push_frame(p, poses[p.obj])[0], 0.0]) for p in points]
-            line_targets = [x for p in lines for x in self._line_targets(p, self.q_plan)]
-            targets = np.concatenate(
-                [np.array(want).reshape(-1, 3), clear_targets, np.array(normal_dir).reshape(-1, 3)]
-                + [np.array(line_targets).reshape(-1, 3)]
-            ).astype(np.float32)[None]
-            weights = np.ones(targets.shape[:2], dtype=np.float32)
-            n_want, n_avoid = len(want), len(avoid)
-            weights[0, len(points) : len(points) + len(face)] = self.cfg.face_weight
-            weights[0, n_want : n_want + n_avoid] = clear_weights
-            weights[0, n_want + n_avoid : n_want + n_avoid + len(points)] = self.cfg.orientation_weight  # a hint
-            for i, p in enumerate(lines):  # a retreating limb may turn as it likes
-                if p.phase == RETREAT:
-                    weights[0, targets.shape[1] - 2 * len(lines) + 2 * i + 1] = 0.0
-            res = solver.solve(self.q_plan[None], targets, weights=weights, iterations=self.cfg.ik_iterations)
-            self.q_plan = res.q[0]
-            scored = dict(zip(contacts + extras, [p.desired for p in points] + face, strict=True))
-            planned = {mp: scored[mp].astype(np.float32) for p in points if p.phase == PUSH for mp in p.contact_mps}
-        if any(p.phase == PUSH for p in lines):
+        groups = [[p for p in active if self._arm(p.region) == arm] for arm in sorted(busy)]
+        if len(groups) > 1 and not self._arm_joints(busy):
+            groups = [active]  # the arms share joints: one solve
+        q_next = self.q_plan.copy()
+        hold = self._hold_points(busy)  # none when every arm pushes
+        for group in groups:
+            if len(groups) == 1:
+                q_next, scored = self._solve(group, hold, poses, mp_pos)
+            else:  # each busy arm moves only its own joints
+                joints = self._arm_joints(busy)[self._arm(group[0].region)]
+                q_group, scored = self._solve(group, hold, poses, mp_pos, np.setdiff1d(np.arange(len(q_next)), joints))
+                q_next[joints] = q_group[joints]
+            planned.update(scored)
+        self.q_plan = q_next
+        lines = [p for p in active if p.mode == "line" and p.phase == PUSH]
+        if lines:
             mg = self.kin.points(self.q_plan)
-            planned.update({mp: mg[mp] for p in lines if p.phase == PUSH for mp in p.contact_mps})
+            planned.update({mp: mg[mp] for p in lines for mp in p.contact_mps})
         return self.q_plan.copy(), planned

@@ -2,7 +2,9 @@
 
 - ``sequential``: two objects; the first, once delivered, stands next to the second's path, so the arm must go
   over and around it to reach and push the second.
-- ``simultaneous``: two objects pushed at the same time by two body parts (left forearm and right hand).
+- ``simultaneous``: two objects pushed at the same time by two body parts: the side of the left forearm sweeps a
+  tall box sideways towards the midline (a line push) while the flat fingertips of the right hand push a small box
+  forward (a face push).
 
 Each control step: the planner gives the target morphology Mg (FK of its planned configuration), the controller
 turns (M0, Mg) into the next joint command, and the scene moves the robot and the objects. The contact-point
@@ -66,6 +68,11 @@ def make_task(name: str, robot: Robot) -> TaskSpec:
             [Push("cylinder_b", (0.44, 0.04), "right_hand")],
         ]
     elif name == "simultaneous":  # the left forearm and the right hand push one box each, at the same time
+        # The shipped arm cannot lay its forearm (4 cm radius) on a 7 cm box on this table: with the wrist and hand
+        # clear of the table, the forearm's axis comes no lower than 0.82-0.85 m (7-10 cm above the top) over the
+        # table, lying forward along x near its front edge; a forward (+x) push with its side is out of reach. So it
+        # sweeps box_a sideways (-y), and box_a is 12 cm tall (its face reaches the forearm) and 12 cm deep along
+        # the push (no tipping under a push 9-10 cm up: half-depth 6 cm > mu 0.5 x 10 cm).
         objects = [
             ObjectSpec("box_a", "box", (0.07, 0.12, 0.12), (0.24, 0.17)),
             ObjectSpec("box_b", "box", (0.07, 0.07, 0.07), (0.36, -0.20)),
