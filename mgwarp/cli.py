@@ -120,6 +120,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     robot = _load_robot(None)
     skin = _load_or_sample_skin(robot, None, args.spacing, args.seed)
     print(f"[1/4] robot {robot.name}: {robot.dof_count} DoF, skin {skin.n_points} MPs")
+    _check_demo_skin(robot, skin)
     data_dir = out / "data"
     generate_dataset(
         data_dir, args.pairs, robot=robot, skin=skin, seed=args.seed, device=args.device, resume=data_dir.exists()
@@ -149,6 +150,20 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"[4/4] closed-loop tasks: {_demo_tasks(robot, skin, summary['run_dir'], out, args)}")
     print(f"done in {time.perf_counter() - t0:.0f} s; outputs under {out}")
     return 0
+
+
+def _check_demo_skin(robot, skin) -> None:
+    """Fail before any data or training if the tasks' planners cannot use this skin (e.g. too coarse a forearm)."""
+    from .control.planner import PushPlanner
+    from .control.tasks import TASKS, make_task
+
+    for name in TASKS:
+        spec = make_task(name, robot)
+        shapes = {o.name: (o.kind, tuple(o.size)) for o in spec.objects}
+        try:
+            PushPlanner(robot, skin, shapes, spec.stages, spec.q0)
+        except ValueError as e:
+            raise ValueError(f"task {name!r} cannot run on this skin ({skin.spacing} m spacing): {e}") from e
 
 
 def _demo_tasks(robot, skin, checkpoint, out: Path, args: argparse.Namespace) -> str:

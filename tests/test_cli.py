@@ -25,13 +25,19 @@ def test_skin_build_then_info_reads_it(tmp_path, capsys, robot):
 
 def test_demo_runs_the_whole_pipeline(tmp_path, capsys):
     args = ["demo", "--out", str(tmp_path), "--pairs", "3000", "--epochs", "1", "--width", "32", "--depth", "1"]
-    assert main([*args, "--max-steps", "20", "--spacing", "0.06"]) == 0
+    assert main([*args, "--max-steps", "20", "--spacing", "0.045"]) == 0
     out = capsys.readouterr().out
     assert "[4/4]" in out and "| sequential | hybrid |" in out and "| simultaneous | dls |" in out
     assert (tmp_path / "data" / "manifest.json").is_file() and (tmp_path / "data" / "split_distributions.png").is_file()
     assert (tmp_path / "model" / "best.safetensors").is_file()
     assert (tmp_path / "sequential_hybrid.usd").is_file() and (tmp_path / "sequential_hybrid_preview.png").is_file()
     assert len(list((tmp_path / "plots").glob("*.png"))) == 12 and (tmp_path / "summary.md").is_file()
+
+
+def test_demo_rejects_a_skin_its_tasks_cannot_use_before_any_work(tmp_path, capsys):
+    assert main(["demo", "--out", str(tmp_path), "--pairs", "3000", "--spacing", "0.06"]) == 2
+    assert "cannot run on this skin" in capsys.readouterr().err
+    assert not (tmp_path / "data").exists()
 
 
 def test_errors_are_reported_not_raised(tmp_path, capsys):
