@@ -97,6 +97,52 @@ def shape_bounding_radius(geo_type: int, scale: wp.vec3) -> float:
     return 0.0
 
 
+@wp.func
+def point_contact_law(
+    p: wp.vec3,  # MP centre [m], world
+    v: wp.vec3,  # MP velocity [m/s]
+    d: float,  # signed distance of p to the shape [m]
+    n_local: wp.vec3,  # outward shape normal at the closest point, shape frame
+    depth: float,  # point_radius - d > 0 [m]
+    X_ws: wp.transform,  # world-from-shape
+    X_sw: wp.transform,  # its inverse
+    com: wp.vec3,  # body COM, world [m]
+    v_com: wp.vec3,  # body COM velocity [m/s]
+    omega: wp.vec3,  # body angular velocity [rad/s]
+    mu: float,
+    contact_ke: float,
+    contact_kd: float,
+    friction_ke: float,
+    anchored: bool,  # the pair was in contact at the previous step
+    anchor_prev: wp.vec3,  # its anchor, shape frame [m]
+):
+    """Penalty normal force and stick-slip friction spring of one (MP, shape) contact.
+
+    Returns the force on the object [N], the contact point x_c [m], the normal force fn [N] and the new anchor
+    (shape frame) [m].
+    """
+    n = wp.transform_vector(X_ws, n_local)
+    x_c = p - n * d  # closest point on the shape surface
+    v_rel = v - (v_com + wp.cross(omega, x_c - com))
+    vn = wp.dot(v_rel, n)
+    fn = wp.max(contact_ke * depth - contact_kd * vn, 0.0)
+    # stick-slip friction spring, anchored on the shape
+    anchor = x_c
+    if anchored:
+        anchor = wp.transform_point(X_ws, anchor_prev)
+    delta = x_c - anchor
+    delta_t = delta - n * wp.dot(delta, n)
+    limit = mu * fn
+    spring = friction_ke * wp.length(delta_t)
+    if spring > limit:
+        delta_t = delta_t * (limit / spring)
+    f_t = friction_ke * delta_t + contact_kd * (v_rel - n * vn)
+    f_t_len = wp.length(f_t)
+    if f_t_len > limit:
+        f_t = f_t * (limit / f_t_len)
+    return f_t - n * fn, x_c, fn, wp.transform_point(X_sw, x_c - delta_t)
+
+
 @wp.kernel
 def eval_point_shape_contacts(
     grid: wp.uint64,  # hash grid over point_q, grouped by world
@@ -157,28 +203,12 @@ def eval_point_shape_contacts(
         depth = point_radius - d
         if depth <= 0.0:
             continue
-        n = wp.transform_vector(X_ws, n_local)
-        x_c = p - n * d  # closest point on the shape surface
-        v_rel = point_qd[i] - (v_com + wp.cross(omega, x_c - com))
-        vn = wp.dot(v_rel, n)
-        fn = wp.max(contact_ke * depth - contact_kd * vn, 0.0)
-        # stick-slip friction spring, anchored on the shape
-        anchor = x_c
-        if anchor_step[w, k, j] == step - 1:
-            anchor = wp.transform_point(X_ws, anchor_local[w, k, j])
-        delta = x_c - anchor
-        delta_t = delta - n * wp.dot(delta, n)
-        limit = mu * fn
-        spring = friction_ke * wp.length(delta_t)
-        if spring > limit:
-            delta_t = delta_t * (limit / spring)
+        f, x_c, fn, anchor = point_contact_law(
+            p, point_qd[i], d, n_local, depth, X_ws, X_sw, com, v_com, omega, mu, contact_ke, contact_kd,
+            friction_ke, anchor_step[w, k, j] == step - 1, anchor_local[w, k, j],
+        )  # fmt: skip
         anchor_step[w, k, j] = step
-        anchor_local[w, k, j] = wp.transform_point(X_sw, x_c - delta_t)
-        f_t = friction_ke * delta_t + contact_kd * (v_rel - n * vn)
-        f_t_len = wp.length(f_t)
-        if f_t_len > limit:
-            f_t = f_t * (limit / f_t_len)
-        f = f_t - n * fn  # on the object
+        anchor_local[w, k, j] = anchor
         force += f
         torque += wp.cross(x_c - com, f)
         wp.atomic_add(point_tactile, w, j, weight * fn)
@@ -342,28 +372,12 @@ def eval_point_shape_contacts_all_pairs(
         depth = point_radius - d
         if depth <= 0.0:
             continue
-        # the contact law of eval_point_shape_contacts, for one (MP, shape) pair
-        n = wp.transform_vector(X_ws, n_local)
-        x_c = p - n * d  # closest point on the shape surface
-        v_rel = v - (v_com + wp.cross(omega, x_c - com))
-        vn = wp.dot(v_rel, n)
-        fn = wp.max(contact_ke * depth - contact_kd * vn, 0.0)
-        anchor = x_c
-        if anchor_step[w, k, j] == step - 1:
-            anchor = wp.transform_point(X_ws, anchor_local[w, k, j])
-        delta = x_c - anchor
-        delta_t = delta - n * wp.dot(delta, n)
-        limit = shape_mu[s] * fn
-        spring = friction_ke * wp.length(delta_t)
-        if spring > limit:
-            delta_t = delta_t * (limit / spring)
+        f, x_c, fn, anchor = point_contact_law(
+            p, v, d, n_local, depth, X_ws, X_sw, com, v_com, omega, shape_mu[s], contact_ke, contact_kd,
+            friction_ke, anchor_step[w, k, j] == step - 1, anchor_local[w, k, j],
+        )  # fmt: skip
         anchor_step[w, k, j] = step
-        anchor_local[w, k, j] = wp.transform_point(X_sw, x_c - delta_t)
-        f_t = friction_ke * delta_t + contact_kd * (v_rel - n * vn)
-        f_t_len = wp.length(f_t)
-        if f_t_len > limit:
-            f_t = f_t * (limit / f_t_len)
-        f = f_t - n * fn  # on the object
+        anchor_local[w, k, j] = anchor
         wrench = wp.spatial_vector(f, wp.cross(x_c - com, f))
         point_tactile[w, j] = point_tactile[w, j] + weight * fn  # one thread per MP: no atomics
         point_depth[w, j] = wp.max(point_depth[w, j], depth)
