@@ -44,7 +44,7 @@ from .kernels.contact import (
 from .kernels.fk import launch_skin_points
 from .kinematics import Kinematics
 from .robot import Robot
-from .scene import DEFAULT_DT, ObjectSpec, Scene, SceneError, _bounding_radius, _volume
+from .scene import DEFAULT_DT, ObjectSpec, Scene, SceneError, _bounding_radius, _volume, check_scene_arguments
 from .skin import Skin
 
 wp.set_module_options({"enable_backward": False})
@@ -202,25 +202,17 @@ class BatchedScene:
             raise ValueError(f"n_envs must be >= 1, got {n_envs}")
         if contact not in CONTACT_METHODS:
             raise ValueError(f"unknown contact method {contact!r}; expected one of {CONTACT_METHODS}")
-        for name, value in (
-            ("table_height", table_height),
-            ("mp_radius", mp_radius),
-            ("dt", dt),
-            ("contact_stiffness", contact_stiffness),
-            ("max_speed", max_speed),
-            ("max_angular_speed", max_angular_speed),
-        ):
-            if not (np.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a positive number, got {value}")
-        if not (np.isfinite(contact_damping) and contact_damping >= 0):
-            raise ValueError(f"contact_damping must be >= 0, got {contact_damping}")
-        if int(substeps) < 1:
-            raise ValueError(f"substeps must be >= 1, got {substeps}")
-        names = [o.name for o in objects]
-        if len(set(names)) != len(names):
-            raise ValueError(f"object names must be unique, got {names}")
-        for o in objects:
-            o.validate()
+        names = check_scene_arguments(
+            objects,
+            table_height,
+            mp_radius,
+            dt,
+            contact_stiffness,
+            contact_damping,
+            substeps,
+            max_speed,
+            max_angular_speed,
+        )
         skin.check_robot(robot)
         self.robot, self.skin, self.n_envs = robot, skin, int(n_envs)
         self.device = str(wp.get_device(device))

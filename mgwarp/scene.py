@@ -113,6 +113,44 @@ class StepInfo:
     time: float
 
 
+def check_scene_arguments(
+    objects: list[ObjectSpec],
+    table_height: float,
+    mp_radius: float,
+    dt: float,
+    contact_stiffness: float,
+    contact_damping: float,
+    substeps: int,
+    max_speed: float,
+    max_angular_speed: float,
+) -> list[str]:
+    """Validate the settings shared by ``Scene`` and ``mgwarp.batched.BatchedScene``; returns the object names.
+
+    Raises:
+        ValueError: A setting is out of range, object names repeat, or an object spec is invalid.
+    """
+    for name, value in (
+        ("table_height", table_height),
+        ("mp_radius", mp_radius),
+        ("dt", dt),
+        ("contact_stiffness", contact_stiffness),
+        ("max_speed", max_speed),
+        ("max_angular_speed", max_angular_speed),
+    ):
+        if not (np.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be a positive number, got {value}")
+    if not (np.isfinite(contact_damping) and contact_damping >= 0):
+        raise ValueError(f"contact_damping must be >= 0, got {contact_damping}")
+    if int(substeps) < 1:
+        raise ValueError(f"substeps must be >= 1, got {substeps}")
+    names = [o.name for o in objects]
+    if len(set(names)) != len(names):
+        raise ValueError(f"object names must be unique, got {names}")
+    for o in objects:
+        o.validate()
+    return names
+
+
 class Scene:
     """A table, rigid objects and the robot's skin MPs, simulated by a Newton solver.
 
@@ -172,25 +210,17 @@ class Scene:
         max_speed: float = 8.0,
         max_angular_speed: float = 100.0,
     ):
-        for name, value in (
-            ("table_height", table_height),
-            ("mp_radius", mp_radius),
-            ("dt", dt),
-            ("contact_stiffness", contact_stiffness),
-            ("max_speed", max_speed),
-            ("max_angular_speed", max_angular_speed),
-        ):
-            if not (np.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a positive number, got {value}")
-        if not (np.isfinite(contact_damping) and contact_damping >= 0):
-            raise ValueError(f"contact_damping must be >= 0, got {contact_damping}")
-        if int(substeps) < 1:
-            raise ValueError(f"substeps must be >= 1, got {substeps}")
-        names = [o.name for o in objects]
-        if len(set(names)) != len(names):
-            raise ValueError(f"object names must be unique, got {names}")
-        for o in objects:
-            o.validate()
+        names = check_scene_arguments(
+            objects,
+            table_height,
+            mp_radius,
+            dt,
+            contact_stiffness,
+            contact_damping,
+            substeps,
+            max_speed,
+            max_angular_speed,
+        )
         self.robot, self.skin = robot, skin
         self.device = str(wp.get_device(device))
         self.objects = list(objects)
