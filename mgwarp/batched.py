@@ -670,7 +670,7 @@ class BatchedDLS(BatchedController):
         wp.launch(clamp_rows, dim=q.shape, inputs=[q, s.lower, s.upper], outputs=[s.q], device=self.device)
         s.converged.zero_()  # IKSolver.retarget (the best-so-far is not used: the last iterate is the command)
         for _ in range(self.iterations):
-            s._iteration(s.active)
+            s.launch_iteration()
         wp.launch(
             limit_joint_step,
             dim=q.shape,

@@ -185,6 +185,11 @@ class IKSolver:
         self.best_error_sq.fill_(np.inf)
         self.best_error_max.fill_(np.inf)
 
+    def launch_iteration(self) -> None:
+        """Launch one DLS iteration of the active problems directly (no graph, no host work): for callers that
+        capture a larger CUDA graph around it, such as ``mgwarp.batched.BatchedDLS``."""
+        self._iteration(self.active)
+
     def iterate(self, iterations: int) -> None:
         """Run ``iterations`` DLS steps from the current state, then evaluate the last configuration."""
         for _ in range(iterations):
