@@ -29,6 +29,7 @@ from mgwarp.kinematics import Kinematics
 from mgwarp.model import ModelConfig, build_model, save_model
 from mgwarp.scene import ObjectSpec, Scene, SceneError
 from tests import test_contact as tc
+from tests.test_scene import _right_arm
 
 # Envs are compared with a Scene driven by the same inputs. With the same contact kernel (contact="grid") a world of
 # the batched model reproduces a single-world Scene bit for bit on CPU (measured 0.0). The all-pairs kernel sums the
@@ -40,17 +41,6 @@ TACTILE_TOL = 0.02  # [N] per MP (a pushing MP reads ~0.1-0.5 N)
 EXACT_TOL = 1e-6  # [m], [N] same kernels, same device (CPU)
 REST_TOL = 1e-4  # [m] as test_scene: objects nobody touches stay put
 CONTROL_TOL = 1e-5  # [rad] batched vs single-env controller commands (batched BLAS / reduction order)
-
-
-def _right_arm(robot, shoulder_pitch: float, elbow: float, wrist_pitch: float) -> np.ndarray:
-    q = robot.neutral_q()
-    for name, value in (
-        ("right_shoulder_pitch", shoulder_pitch),
-        ("right_elbow", elbow),
-        ("right_wrist_pitch", wrist_pitch),
-    ):
-        q[robot.joint_names.index(name)] = value
-    return q
 
 
 @pytest.fixture(scope="module")

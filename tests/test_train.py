@@ -249,7 +249,7 @@ def test_cli_train_resume_and_eval(tmp_path, monkeypatch, capsys, pairs, robot, 
 
 def test_cli_on_real_sources(tmp_path, capsys, robot, small_skin):
     """`--data` (DatasetPairs over generated shards) and `--on-the-fly` (OnTheFlyPairs) through the CLI."""
-    store = pytest.importorskip("mgwarp.data.store")
+    from mgwarp.data import store
     from mgwarp.data.traversal import TraversalConfig
 
     data = tmp_path / "pairs"
