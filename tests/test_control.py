@@ -8,7 +8,7 @@ import pytest
 from mgwarp import Skin
 from mgwarp.control.controllers import make_controller
 from mgwarp.control.planner import LimbAxis, Push, PushPlanner
-from mgwarp.control.tasks import TASKS, make_task, plot_result, run_task, summary_table
+from mgwarp.control.tasks import TASKS, make_task, plot_result, run_task, summary_table, table_depth
 from mgwarp.data.store import generate_dataset
 from mgwarp.data.stream import DatasetPairs
 from mgwarp.data.traversal import TraversalConfig
@@ -108,6 +108,33 @@ def test_forearm_line_push_drives_the_box_along_its_push_line(robot, skin):
     errors = [e for row in result.log["contact_error"] for e in row.values()]
     assert len(result.log["contact_error"]) > 100 and max(errors) < 0.01
     assert s["stray_contact_steps"] == 0
+
+
+@pytest.mark.parametrize("mode", ["point", "face"])
+def test_hand_push_of_the_cylinder_reaches_its_target(robot, skin, mode):
+    """The sequential task's cylinder push alone, by a point push and by a face push: the cylinder reaches its
+    target; the flat (face) pusher keeps the hand off the table (its MP spheres dip < 2 mm below the top)."""
+    spec = make_task("sequential", robot)
+    push = spec.stages[1][0]
+    assert (push.obj, push.region, push.mode) == ("cylinder_b", "right_hand", "face")
+    push.mode = mode
+    spec.stages = [[push]]
+    result = run_task(spec, robot, skin, make_controller("dls", robot, skin), max_steps=600)
+    s = result.summary
+    assert s["finished"] and not s["failed_pushes"], s
+    assert s["object_final_error_mm"]["cylinder_b"] < 20.0, s
+    assert s["stray_contact_steps"] == 0
+    if mode == "face":
+        assert s["table_depth_max_mm"] < 2.0, s
+
+
+def test_table_depth_counts_mp_spheres_below_the_table_top():
+    class _Scene:  # the table geometry run_task reads from a Scene
+        table_center, table_size, table_height, mp_radius = (0.45, 0.0), (0.5, 1.0, 0.05), 0.75, 0.01
+
+    points = np.array([[0.45, 0.0, 0.80], [0.30, 0.2, 0.756], [0.10, 0.0, 0.70], [0.45, 0.6, 0.70]])
+    assert table_depth(_Scene, points) == pytest.approx(0.004, abs=1e-9)  # only the second dips (4 mm)
+    assert table_depth(_Scene, points[[0, 2, 3]]) == 0.0  # off the footprint or above the top: no depth
 
 
 def test_line_and_face_pushes_need_a_fitting_region(robot, skin):

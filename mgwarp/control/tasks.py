@@ -64,8 +64,8 @@ def make_task(name: str, robot: Robot) -> TaskSpec:
             ObjectSpec("cylinder_b", "cylinder", (0.035, 0.08), (0.44, -0.10)),
         ]
         stages = [
-            [Push("box_a", (0.30, 0.08), "left_hand")],
-            [Push("cylinder_b", (0.44, 0.04), "right_hand")],
+            [Push("box_a", (0.30, 0.08), "left_hand", mode="face")],
+            [Push("cylinder_b", (0.44, 0.04), "right_hand", mode="face")],
         ]
     elif name == "simultaneous":  # the left forearm and the right hand push one box each, at the same time
         # The shipped arm cannot lay its forearm (4 cm radius) on a 7 cm box on this table: with the wrist and hand
@@ -123,7 +123,14 @@ def run_task(
         for o in spec.objects:
             recorder.add_object(o.name, o.kind, o.size)
     q = spec.q0.copy()
-    log: dict[str, list] = {"t": [], "contact_error": [], "object_xy": [], "step_ms": [], "stray_contact": []}
+    log: dict[str, list] = {
+        "t": [],
+        "contact_error": [],
+        "object_xy": [],
+        "step_ms": [],
+        "stray_contact": [],
+        "table_depth": [],
+    }
     limit = max_steps or spec.max_steps
     step = 0
     for step in range(limit):
@@ -139,6 +146,7 @@ def run_task(
         achieved = kin.points(q_next)
         active = sorted(planned)  # the scored contact MPs of pushes in their push phase
         errors = {int(mp): float(np.linalg.norm(achieved[mp] - mg[mp])) for mp in active}
+        log["table_depth"].append(table_depth(scene, achieved))
         log["t"].append(step * scene.control_dt)
         log["contact_error"].append(errors)
         log["object_xy"].append([poses[n][:2].tolist() for n in names])
@@ -177,16 +185,30 @@ def run_task(
         ),
         "failed_pushes": [p.obj for stage in spec.stages for p in stage if p.failed],
         "stray_contact_steps": int(sum(bool(s) for s in log["stray_contact"])),
+        "table_depth_max_mm": float(1e3 * max(log["table_depth"], default=0.0)),
+        "table_press_steps": int(sum(d > 1e-3 for d in log["table_depth"])),
         "control_step_ms_median": float(np.median(log["step_ms"])) if log["step_ms"] else None,
     }
     return TaskResult(spec.name, controller.name, step + 1, summary, log)
+
+
+def table_depth(scene: Scene, points: np.ndarray) -> float:
+    """Deepest reach [m] of an MP sphere below the table top, over the MPs above the table's footprint (0: none).
+
+    ``points``: MP centres ``(N, 3)`` [m]; each MP is a sphere of ``scene.mp_radius``.
+    """
+    (cx, cy), (sx, sy, _) = scene.table_center, scene.table_size
+    over = (np.abs(points[:, 0] - cx) <= sx / 2) & (np.abs(points[:, 1] - cy) <= sy / 2)
+    depth = scene.table_height - (points[over, 2] - scene.mp_radius)
+    return float(max(depth.max(initial=0.0), 0.0))
 
 
 def summary_table(results: list[TaskResult]) -> str:
     """Markdown table of task summaries."""
     head = (
         "| task | controller | steps | success | contact err median / p95 / max [mm] | final object error [mm] "
-        "| stray-contact steps | control step [ms] |\n|---|---|---:|---|---|---|---:|---:|\n"
+        "| stray-contact steps | table press max [mm] / steps > 1 mm | control step [ms] |\n"
+        "|---|---|---:|---|---|---|---:|---|---:|\n"
     )
 
     def f(x):
@@ -199,7 +221,8 @@ def summary_table(results: list[TaskResult]) -> str:
         rows += (
             f"| {s['task']} | {s['controller']} | {s['steps']} | {'yes' if s['success'] else 'no'} "
             f"| {f(s['contact_error_median_mm'])} / {f(s['contact_error_p95_mm'])} / {f(s['contact_error_max_mm'])} "
-            f"| {finals} | {s['stray_contact_steps']} | {f(s['control_step_ms_median'])} |\n"
+            f"| {finals} | {s['stray_contact_steps']} | {f(s['table_depth_max_mm'])} / {s['table_press_steps']} "
+            f"| {f(s['control_step_ms_median'])} |\n"
         )
     return head + rows
 
