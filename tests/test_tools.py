@@ -53,3 +53,30 @@ def test_dual_arm_asset_is_generated_by_its_tool():
     tool = _load("make_dual_arm")
     shipped = Path(__file__).resolve().parents[1] / "mgwarp" / "assets" / "dual_arm.urdf"
     assert tool.make_urdf() == shipped.read_text()
+
+
+def test_robustness_perturbs_within_bounds_and_resumes(tmp_path, capsys):
+    from mgwarp import Robot
+
+    tool = _load("robustness")
+    robot = Robot.default()
+    spec0, off0, yaw0 = tool.perturbed_spec("sequential", robot, 0, 0, 0.005, 0.05)
+    assert not off0.any() and not yaw0.any()
+    spec1, off1, yaw1 = tool.perturbed_spec("sequential", robot, 0, 1, 0.005, 0.05)
+    again = tool.perturbed_spec("sequential", robot, 0, 1, 0.005, 0.05)[1]
+    assert (off1 == again).all() and 0 < abs(off1).max() <= 0.005 and 0 < abs(yaw1).max() <= 0.05
+    for o0, o1, d, y in zip(spec0.objects, spec1.objects, off1, yaw1, strict=True):
+        assert abs(o1.position[0] - o0.position[0] - d[0]) < 1e-12 and abs(o1.yaw - o0.yaw - y) < 1e-12
+
+    argv = ["--task", "sequential", "--skin-seeds", "1", "--trials", "2", "--max-steps", "3"]
+    argv += ["--out", str(tmp_path), "--no-progress"]
+    assert tool.main(argv) == 0
+    rows = tool.read_rows(tmp_path / "runs.csv")
+    assert [(r["skin_seed"], r["trial"]) for r in rows] == [("0", "0"), ("0", "1")]
+    assert all(r["steps"] == "3" and r["success"] == "False" for r in rows)  # 3 steps cannot finish a push
+    first = (tmp_path / "runs.csv").read_text()
+    capsys.readouterr()
+    assert tool.main(argv) == 0  # everything done: nothing re-run, the rows unchanged
+    assert "0 of 2 runs to go" in capsys.readouterr().out
+    assert (tmp_path / "runs.csv").read_text() == first
+    assert "| sequential | dls | 2 | 0 |" in (tmp_path / "table.md").read_text()
