@@ -110,22 +110,51 @@ def test_forearm_line_push_drives_the_box_along_its_push_line(robot, skin):
     assert s["stray_contact_steps"] == 0
 
 
-@pytest.mark.parametrize("mode", ["point", "face"])
-def test_hand_push_of_the_cylinder_reaches_its_target(robot, skin, mode):
-    """The sequential task's cylinder push alone, by a point push and by a face push: the cylinder reaches its
-    target; the flat (face) pusher keeps the hand off the table (its MP spheres dip < 2 mm below the top)."""
-    spec = make_task("sequential", robot)
-    push = spec.stages[1][0]
-    assert (push.obj, push.region, push.mode) == ("cylinder_b", "right_hand", "face")
-    push.mode = mode
-    spec.stages = [[push]]
-    result = run_task(spec, robot, skin, make_controller("dls", robot, skin), max_steps=600)
-    s = result.summary
-    assert s["finished"] and not s["failed_pushes"], s
-    assert s["object_final_error_mm"]["cylinder_b"] < 20.0, s
-    assert s["stray_contact_steps"] == 0
-    if mode == "face":
-        assert s["table_depth_max_mm"] < 2.0, s
+def test_hand_pushes_of_the_cylinder_reach_its_target_and_the_flat_hand_dips_less(robot, skin):
+    """The sequential task's cylinder push alone, as a point push and as a face push: both bring the cylinder to its
+    target; the face-pushing hand is held with its MP centres above the table top (face_table_clearance), so its
+    spheres dip far less below the top than the free hand of the point push (measured: 15 vs 32 mm)."""
+    dips = {}
+    for mode in ("point", "face"):
+        spec = make_task("sequential", robot)
+        push = spec.stages[1][0]
+        assert (push.obj, push.region, push.mode) == ("cylinder_b", "right_hand", "face")
+        push.mode = mode
+        spec.stages = [[push]]
+        s = run_task(spec, robot, skin, make_controller("dls", robot, skin), max_steps=600).summary
+        assert s["finished"] and not s["failed_pushes"], (mode, s)
+        assert s["object_final_error_mm"]["cylinder_b"] < 20.0, (mode, s)
+        assert s["stray_contact_steps"] == 0
+        dips[mode] = s["table_depth_max_mm"]
+    assert dips["face"] < 20.0 and dips["face"] < 0.6 * dips["point"], dips
+
+
+def test_pushing_arms_are_held_above_the_table_except_their_pushing_mps(robot, skin):
+    """The table floor of the planner's clearance targets: a line-pushing arm's MPs (not its forearm) are lifted to
+    table_clearance, a face-pushing arm's (not its scored face MPs) to face_table_clearance, a point-pushing or idle
+    arm not at all; the objects are far away, so no object clearance interferes."""
+    spec = make_task("simultaneous", robot)
+    shapes = {o.name: (o.kind, tuple(o.size)) for o in spec.objects}
+    planner = PushPlanner(robot, skin, shapes, spec.stages, spec.q0, 0.01, table_top=0.75)
+    line, face = spec.stages[0]
+    face.contact_mps = skin.region_indices("right_hand")[:5].tolist()
+    poses = {n: np.array([5.0, 5.0, 0.8, 0.0, 0.0, 0.0, 1.0]) for n in shapes}
+    idx = list(range(len(skin.ids)))
+    points = Kinematics(robot, skin).points(spec.q0)
+    points[:, 2] = 0.70  # every MP below the table top
+    names = np.array(skin.region_names)[skin.region]
+    arm = np.array([n.split("_", 1)[0] for n in names])
+    cfg = planner.cfg
+    targets, weights = planner._clearance_targets(points, idx, [line, face], poses)
+    lifted_left = (arm == "left") & (names != "left_forearm")
+    lifted_right = (arm == "right") & ~np.isin(np.arange(len(idx)), face.contact_mps)
+    assert np.allclose(targets[lifted_left, 2], 0.75 + 0.01 + cfg.table_clearance) and weights[lifted_left].all()
+    assert np.allclose(targets[lifted_right, 2], 0.75 + 0.01 + cfg.face_table_clearance) and weights[lifted_right].all()
+    free = ~(lifted_left | lifted_right)
+    assert free.any() and not weights[free].any() and np.allclose(targets[free], points[free])
+    face.mode = "point"  # a point pusher's arm is left free
+    _, weights = planner._clearance_targets(points, idx, [line, face], poses)
+    assert not weights[arm == "right"].any() and weights[lifted_left].all()
 
 
 def test_table_depth_counts_mp_spheres_below_the_table_top():

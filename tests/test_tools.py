@@ -80,3 +80,13 @@ def test_robustness_perturbs_within_bounds_and_resumes(tmp_path, capsys):
     assert "0 of 2 runs to go" in capsys.readouterr().out
     assert (tmp_path / "runs.csv").read_text() == first
     assert "| sequential | dls | 2 | 0 |" in (tmp_path / "table.md").read_text()
+
+
+def test_robustness_summary_counts_successes():
+    tool = _load("robustness")
+    row = dict.fromkeys(tool.FIELDS, "0")
+    rows = [
+        {**row, "task": "t", "controller": "dls", "success": ok, "object_errors_mm": errs, "table_depth_max_mm": d}
+        for ok, errs, d in [("True", "3.0;5.0", "0.5"), ("False", "40.0;nan", "2.0"), ("True", "1.0;2.0", "0.0")]
+    ]
+    assert "| t | dls | 3 | 2 | 3.0 / 40.0 | 0.00 | 2.0 | 0 |" in tool.summarize(rows)

@@ -31,6 +31,7 @@ from tqdm import tqdm
 
 from mgwarp import Robot, Skin
 from mgwarp.control.controllers import CONTROLLERS, make_controller
+from mgwarp.control.planner import PlannerConfig
 from mgwarp.control.tasks import TASKS, make_task, run_task
 
 FIELDS = [
@@ -66,6 +67,25 @@ def perturbed_spec(task: str, robot: Robot, skin_seed: int, trial: int, offset: 
         for o, (dx, dy), dyaw in zip(spec.objects, offsets, yaws, strict=True)
     ]
     return spec, offsets, yaws
+
+
+def planner_overrides(items: list[str]) -> PlannerConfig:
+    """``PlannerConfig`` with ``FIELD=VALUE`` overrides (a number, ``none``, or a comma list for a tuple field)."""
+    fields = {f.name for f in dataclasses.fields(PlannerConfig)}
+    values = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        if not sep or name not in fields:
+            raise ValueError(f"--planner {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(sorted(fields))}")
+        default = getattr(PlannerConfig(), name)
+        try:
+            if isinstance(default, tuple):
+                values[name] = tuple(t for t in text.split(",") if t)
+            else:
+                values[name] = None if text.lower() == "none" else type(default or 0.0)(text)
+        except ValueError:
+            raise ValueError(f"--planner {item!r}: {text!r} is not a number") from None
+    return PlannerConfig(**values)
 
 
 def _mm(value: float | None) -> str:
@@ -128,6 +148,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--yaw", type=float, default=3.0, help="largest object yaw change [deg] (default 3)")
     parser.add_argument("--max-steps", type=int, help="control steps per run (default: the task's)")
+    parser.add_argument(
+        "--planner",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a PlannerConfig field, e.g. table_clearance=none, table_clearance_modes=line (repeatable)",
+    )
     parser.add_argument("--device", default="cpu", help="torch device of a learned model (default cpu)")
     parser.add_argument("--out", type=Path, default=Path("runs/robustness"), help="(default %(default)s)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -143,6 +170,10 @@ def main(argv: list[str] | None = None) -> int:
         print("a checkpoint fixes the skin: --skin-seeds 1", file=sys.stderr)
         args.skin_seeds = 1
 
+    try:
+        planner_config = planner_overrides(args.planner)
+    except ValueError as e:
+        parser.error(str(e))
     robot = Robot.default()
     tasks = list(TASKS) if args.task == "all" else [args.task]
     args.out.mkdir(parents=True, exist_ok=True)
@@ -172,23 +203,22 @@ def main(argv: list[str] | None = None) -> int:
         skin = skins[seed]
         spec, offsets, yaws = perturbed_spec(task, robot, seed, trial, args.offset, np.radians(args.yaw))
         controller = make_controller(args.controller, robot, skin, checkpoint=args.checkpoint, device=args.device)
-        s = run_task(spec, robot, skin, controller, max_steps=args.max_steps).summary
-        rows.append(
-            {
-                "task": task,
-                "controller": args.controller,
-                "skin_seed": seed,
-                "trial": trial,
-                "offsets_mm": ";".join(f"{1e3 * v:.2f}" for v in offsets.reshape(-1)),
-                "yaws_deg": ";".join(f"{np.degrees(v):.2f}" for v in yaws),
-                "success": s["success"],
-                "steps": s["steps"],
-                "object_errors_mm": ";".join(_mm(e) for e in s["object_final_error_mm"].values()),
-                "contact_error_max_mm": "" if s["contact_error_max_mm"] is None else f"{s['contact_error_max_mm']:.4f}",
-                "table_depth_max_mm": f"{s['table_depth_max_mm']:.2f}",
-                "stray_contact_steps": s["stray_contact_steps"],
-            }
-        )
+        s = run_task(spec, robot, skin, controller, planner_config=planner_config, max_steps=args.max_steps).summary
+        row = {
+            "task": task,
+            "controller": args.controller,
+            "skin_seed": seed,
+            "trial": trial,
+            "offsets_mm": ";".join(f"{1e3 * v:.2f}" for v in offsets.reshape(-1)),
+            "yaws_deg": ";".join(f"{np.degrees(v):.2f}" for v in yaws),
+            "success": s["success"],
+            "steps": s["steps"],
+            "object_errors_mm": ";".join(_mm(e) for e in s["object_final_error_mm"].values()),
+            "contact_error_max_mm": "" if s["contact_error_max_mm"] is None else f"{s['contact_error_max_mm']:.4f}",
+            "table_depth_max_mm": f"{s['table_depth_max_mm']:.2f}",
+            "stray_contact_steps": s["stray_contact_steps"],
+        }
+        rows.append({k: str(v) for k, v in row.items()})  # as read back from runs.csv
         write_atomic(runs_path, rows_csv(rows))
     table = summarize(rows)
     write_atomic(args.out / "table.md", table)

@@ -80,7 +80,8 @@ class PlannerConfig:
     joint_step: float = 0.005  # largest joint change per IK iteration [rad]
     damping: float = 5e-3
     rest_weight: float = 5e-5  # pull of the planned posture towards the start posture (away from limits)
-    table_clearance: float | None = 0.005  # MP surfaces of pushing arms stay this far above the table [m]
+    table_clearance: float | None = 0.005  # MP surfaces of line-pushing arms stay this far above the table [m]
+    face_table_clearance: float | None = -0.01  # the same for face-pushing arms (< 0: the MP spheres may dip in)
     line_standoff: float = 0.03  # start of a line push, behind the object's face [m]
     flat_steer_angle: float = 0.2  # largest steering tilt of a face or line push from its push line [rad]
     line_side: float = 0.7  # a line push scores its link's MPs whose normal is within acos(0.7) of the push
@@ -319,10 +320,11 @@ class PushPlanner:
         self, points: np.ndarray, idx: list[int], active: list[Push], poses: dict[str, np.ndarray]
     ) -> tuple[np.ndarray, np.ndarray]:
         """Push-out targets and weights for arm MPs inside the clearance zone of an object that arm is not pushing,
-        and for the MPs lower than ``table_clearance`` above the table top on arms doing a line or face push, except
-        the pushing link of a line push and the scored face MPs of a face push (the wrist and hand beyond a pushing
-        forearm and a flat pushing hand stay off the table; an arm doing a point push is left free, and its hand may
-        press into the table).
+        and for the MPs of arms doing a line push (face push) lower than ``table_clearance``
+        (``face_table_clearance``) above the table top, except the pushing link of a line push and the scored face
+        MPs of a face push: the wrist and hand beyond a pushing forearm stay off the table, a flat pushing hand
+        keeps its MP centres above the top (the defaults; holding it higher makes face pushes fail on some skins),
+        and an arm doing a point push is left free (its hand may press into the table).
 
         Returns targets ``(len(idx), 3)`` and weights ``(len(idx),)`` (0: the MP is free).
         """
@@ -358,15 +360,18 @@ class PushPlanner:
             rows = np.flatnonzero(inside)
             targets[rows] = out[rows] @ R.T + pose[:3]
             weights[rows] = 1.0
-        if self.cfg.table_clearance is not None and self.table_top is not None and active:
+        clearance = {"line": self.cfg.table_clearance, "face": self.cfg.face_table_clearance}
+        floors = {}  # arm -> lowest MP centre height [m]; a line push's clearance wins over a face push's
+        for p in sorted(active, key=lambda p: p.mode == "line"):
+            if clearance.get(p.mode) is not None and self.table_top is not None:
+                floors[self._arm(p.region)] = self.table_top + self.mp_radius + clearance[p.mode]
+        if floors:
             # a line pusher's link and a face pusher's scored face MPs may touch the table; a point pusher's arm too
-            floored = [self._arm(p.region) for p in active if p.mode != "point"]
             lines = [self.skin.region_names.index(p.region) for p in active if p.mode == "line"]
             faces = [mp for p in active if p.mode == "face" for mp in p.contact_mps]
-            free = np.isin(self.skin.region[idx], lines) | np.isin(idx, faces) | ~np.isin(arm_of_point, floored)
-            floor = self.table_top + self.mp_radius + self.cfg.table_clearance
-            low = (targets[:, 2] < floor) & ~free
-            targets[low, 2] = floor
+            floor = np.array([floors.get(a, -np.inf) for a in arm_of_point])
+            low = (targets[:, 2] < floor) & ~np.isin(self.skin.region[idx], lines) & ~np.isin(idx, faces)
+            targets[low, 2] = floor[low]
             weights[low] = 1.0
         return targets.astype(np.float32), weights
 
