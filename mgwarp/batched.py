@@ -44,7 +44,7 @@ from .kernels.contact import (
 from .kernels.fk import launch_skin_points
 from .kinematics import Kinematics
 from .robot import Robot
-from .scene import DEFAULT_DT, ObjectSpec, Scene, SceneError, _bounding_radius, _volume, check_scene_arguments
+from .scene import DEFAULT_DT, ObjectSpec, Scene, SceneError, _bounding_radius, _volume, init_scene_settings
 from .skin import Skin
 
 wp.set_module_options({"enable_backward": False})
@@ -202,32 +202,24 @@ class BatchedScene:
             raise ValueError(f"n_envs must be >= 1, got {n_envs}")
         if contact not in CONTACT_METHODS:
             raise ValueError(f"unknown contact method {contact!r}; expected one of {CONTACT_METHODS}")
-        names = check_scene_arguments(
+        init_scene_settings(
+            self,
             objects,
+            device,
             table_height,
+            table_center,
+            table_size,
             mp_radius,
             dt,
+            substeps,
             contact_stiffness,
             contact_damping,
-            substeps,
+            friction_stiffness,
             max_speed,
             max_angular_speed,
         )
         skin.check_robot(robot)
         self.robot, self.skin, self.n_envs = robot, skin, int(n_envs)
-        self.device = str(wp.get_device(device))
-        self.objects, self.object_names = list(objects), names
-        self.table_height = float(table_height)
-        self.table_center = (float(table_center[0]), float(table_center[1]))
-        self.table_size = tuple(float(s) for s in table_size)
-        self.mp_radius = float(mp_radius)
-        self.control_dt = float(dt)
-        self.substeps = int(substeps)
-        self.sim_dt = self.control_dt / self.substeps
-        self.contact_stiffness = float(contact_stiffness)
-        self.contact_damping = float(contact_damping)
-        self.friction_stiffness = float(contact_stiffness if friction_stiffness is None else friction_stiffness)
-        self.max_speed, self.max_angular_speed = float(max_speed), float(max_angular_speed)
         self.contact = contact
         is_cuda = wp.get_device(self.device).is_cuda
         self.capture = is_cuda if capture is None else bool(capture)

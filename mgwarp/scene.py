@@ -113,18 +113,24 @@ class StepInfo:
     time: float
 
 
-def check_scene_arguments(
+def init_scene_settings(
+    scene,
     objects: list[ObjectSpec],
+    device: wp.context.Devicelike,
     table_height: float,
+    table_center: tuple[float, float],
+    table_size: tuple[float, float, float],
     mp_radius: float,
     dt: float,
+    substeps: int,
     contact_stiffness: float,
     contact_damping: float,
-    substeps: int,
+    friction_stiffness: float | None,
     max_speed: float,
     max_angular_speed: float,
-) -> list[str]:
-    """Validate the settings shared by ``Scene`` and ``mgwarp.batched.BatchedScene``; returns the object names.
+) -> None:
+    """Validate the settings shared by ``Scene`` and ``mgwarp.batched.BatchedScene`` and store them on ``scene``
+    (``objects``, ``object_names``, ``device``, the table, MP, time-step, contact and speed-limit attributes).
 
     Raises:
         ValueError: A setting is out of range, object names repeat, or an object spec is invalid.
@@ -148,7 +154,19 @@ def check_scene_arguments(
         raise ValueError(f"object names must be unique, got {names}")
     for o in objects:
         o.validate()
-    return names
+    scene.objects, scene.object_names = list(objects), names
+    scene.device = str(wp.get_device(device))
+    scene.table_height = float(table_height)
+    scene.table_center = (float(table_center[0]), float(table_center[1]))
+    scene.table_size = tuple(float(s) for s in table_size)
+    scene.mp_radius = float(mp_radius)
+    scene.control_dt = float(dt)
+    scene.substeps = int(substeps)
+    scene.sim_dt = scene.control_dt / scene.substeps
+    scene.contact_stiffness = float(contact_stiffness)
+    scene.contact_damping = float(contact_damping)
+    scene.friction_stiffness = float(contact_stiffness if friction_stiffness is None else friction_stiffness)
+    scene.max_speed, scene.max_angular_speed = float(max_speed), float(max_angular_speed)
 
 
 class Scene:
@@ -210,32 +228,23 @@ class Scene:
         max_speed: float = 8.0,
         max_angular_speed: float = 100.0,
     ):
-        names = check_scene_arguments(
+        init_scene_settings(
+            self,
             objects,
+            device,
             table_height,
+            table_center,
+            table_size,
             mp_radius,
             dt,
+            substeps,
             contact_stiffness,
             contact_damping,
-            substeps,
+            friction_stiffness,
             max_speed,
             max_angular_speed,
         )
         self.robot, self.skin = robot, skin
-        self.device = str(wp.get_device(device))
-        self.objects = list(objects)
-        self.object_names = names
-        self.table_height = float(table_height)
-        self.table_center = (float(table_center[0]), float(table_center[1]))
-        self.table_size = tuple(float(s) for s in table_size)
-        self.mp_radius = float(mp_radius)
-        self.control_dt = float(dt)
-        self.substeps = int(substeps)
-        self.sim_dt = self.control_dt / self.substeps
-        self.contact_stiffness = float(contact_stiffness)
-        self.contact_damping = float(contact_damping)
-        self.friction_stiffness = float(contact_stiffness if friction_stiffness is None else friction_stiffness)
-        self.max_speed, self.max_angular_speed = float(max_speed), float(max_angular_speed)
         self.kinematics = Kinematics(robot, skin, self.device)
 
         self.model, self.object_bodies, contact_shapes = self._build(float(table_friction))
