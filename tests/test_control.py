@@ -67,11 +67,14 @@ def test_controllers_reduce_the_morphology_error(robot, small_skin, checkpoint, 
     assert np.mean(after) < bound * np.mean(before), (name, np.mean(before), np.mean(after))
 
 
-def test_unknown_controller_and_missing_checkpoint(robot, small_skin):
+def test_unknown_controller_missing_checkpoint_and_gain(robot, small_skin, checkpoint):
     with pytest.raises(ValueError, match="unknown controller"):
         make_controller("pid", robot, small_skin)
     with pytest.raises(ValueError, match="checkpoint"):
         make_controller("learned", robot, small_skin)
+    with pytest.raises(ValueError, match="gain"):
+        make_controller("learned", robot, small_skin, checkpoint=checkpoint, gain=float("nan"))
+    assert make_controller("hybrid", robot, small_skin, checkpoint=checkpoint, gain=0.7).learned.gain == 0.7
 
 
 @pytest.mark.parametrize("task", TASKS)

@@ -195,9 +195,9 @@ def main(argv: list[str] | None = None) -> int:
         bar.set_description(f"{task} skin {seed} trial {trial}")
         if seed not in skins:
             if args.checkpoint is not None:
-                from mgwarp.control.example import _checkpoint_skin
+                from mgwarp.control.controllers import checkpoint_skin
 
-                skins[seed] = _checkpoint_skin(args.checkpoint, robot)
+                skins[seed] = checkpoint_skin(args.checkpoint, robot)
             else:
                 skins[seed] = Skin.sample(robot, seed=seed)
         skin = skins[seed]

@@ -18,6 +18,7 @@ from ..robot import Robot
 from ..skin import Skin
 
 CONTROLLERS = ("learned", "dls", "hybrid")
+DEFAULT_GAIN = 0.2  # fraction of the learned Δq applied per control step (``tools/probe_learned.py`` compares gains)
 
 
 class Controller:
@@ -67,8 +68,12 @@ class LearnedController(Controller):
 
     name = "learned"
 
-    def __init__(self, robot: Robot, skin: Skin, checkpoint: str | Path, device: str = "cpu", gain: float = 0.2, **kw):
+    def __init__(
+        self, robot: Robot, skin: Skin, checkpoint: str | Path, device: str = "cpu", gain: float = DEFAULT_GAIN, **kw
+    ):
         super().__init__(robot, skin, **kw)
+        if not (np.isfinite(gain) and gain >= 0):
+            raise ValueError(f"gain must be a finite fraction >= 0, got {gain}")
         self.gain = gain  # fraction of the predicted Δq applied per control step (closed-loop P gain)
         from ..model import load_model
         from ..train import resolve_model_file
@@ -80,11 +85,15 @@ class LearnedController(Controller):
             raise ValueError(f"checkpoint {checkpoint} expects {n_points} MPs, the skin has {skin.n_points}")
         self.device = device
 
-    @torch.no_grad()
     def command(self, q: np.ndarray, m0: np.ndarray, mg: np.ndarray) -> np.ndarray:
-        m0_t = torch.as_tensor(m0, dtype=torch.float32, device=self.device)[None]
-        dm_t = torch.as_tensor(mg - m0, dtype=torch.float32, device=self.device)[None]
-        dq = self.model(m0_t, dm_t)[0].cpu().numpy()
+        return self.command_batch(q[None], m0[None], mg[None])[0]
+
+    @torch.no_grad()
+    def command_batch(self, q: np.ndarray, m0: np.ndarray, mg: np.ndarray) -> np.ndarray:
+        """``command`` for B envs at once: q ``(B, n_dof)``, morphologies ``(B, N, 3)`` -> ``(B, n_dof)``."""
+        m0_t = torch.as_tensor(m0, dtype=torch.float32, device=self.device)
+        dm_t = torch.as_tensor(mg - m0, dtype=torch.float32, device=self.device)
+        dq = self.model(m0_t, dm_t).cpu().numpy()
         return self._limit(q, q + self.gain * dq)
 
 
@@ -93,9 +102,18 @@ class HybridController(Controller):
 
     name = "hybrid"
 
-    def __init__(self, robot: Robot, skin: Skin, checkpoint: str | Path, iterations: int = 2, device="cpu", **kw):
+    def __init__(
+        self,
+        robot: Robot,
+        skin: Skin,
+        checkpoint: str | Path,
+        iterations: int = 2,
+        device: str = "cpu",
+        gain: float = DEFAULT_GAIN,
+        **kw,
+    ):
         super().__init__(robot, skin, **kw)
-        self.learned = LearnedController(robot, skin, checkpoint, device=device, **kw)
+        self.learned = LearnedController(robot, skin, checkpoint, device=device, gain=gain, **kw)
         self.dls = DLSController(robot, skin, iterations=iterations, **kw)
         self.iterations = iterations
 
@@ -117,10 +135,25 @@ def moving_points(robot: Robot, skin: Skin) -> np.ndarray:
     return np.flatnonzero(moves[skin.link])
 
 
+def checkpoint_skin(checkpoint: str | Path | None, robot: Robot) -> Skin:
+    """The skin a training run saved beside ``checkpoint`` (its model expects those MPs), else the default skin."""
+    if checkpoint is not None:
+        path = Path(checkpoint)
+        for candidate in (path / "skin.npz", path.parent / "skin.npz", path.parent.parent / "skin.npz"):
+            if candidate.is_file():
+                return Skin.load(candidate, robot=robot)
+    return Skin.sample(robot)
+
+
 def make_controller(
-    name: str, robot: Robot, skin: Skin, checkpoint: str | Path | None = None, device: str = "cpu"
+    name: str,
+    robot: Robot,
+    skin: Skin,
+    checkpoint: str | Path | None = None,
+    device: str = "cpu",
+    gain: float = DEFAULT_GAIN,
 ) -> Controller:
-    """Controller by name (``learned`` and ``hybrid`` need a checkpoint)."""
+    """Controller by name (``learned`` and ``hybrid`` need a checkpoint; ``gain`` is their learned-step gain)."""
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
     if name == "dls":
@@ -128,5 +161,5 @@ def make_controller(
     if checkpoint is None:
         raise ValueError(f"controller {name!r} needs --checkpoint (a training run folder or model file)")
     if name == "learned":
-        return LearnedController(robot, skin, checkpoint, device=device)
-    return HybridController(robot, skin, checkpoint, device=device)
+        return LearnedController(robot, skin, checkpoint, device=device, gain=gain)
+    return HybridController(robot, skin, checkpoint, device=device, gain=gain)

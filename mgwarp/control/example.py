@@ -10,7 +10,7 @@ import numpy as np
 from ..robot import Robot
 from ..scene import DEFAULT_DT
 from ..skin import Skin
-from .controllers import CONTROLLERS, make_controller
+from .controllers import CONTROLLERS, DEFAULT_GAIN, checkpoint_skin, make_controller
 from .tasks import make_task, plot_result, run_task, save_result, summary_table
 
 
@@ -23,16 +23,26 @@ class Example:
         checkpoint: Training run folder or model file (learned and hybrid).
         device: Warp/torch device.
         output_path: USD file to write (optional); a preview PNG lands beside it.
-        skin: Skin file matching the checkpoint (default: sample the default skin).
+        skin: Skin file matching the checkpoint (default: the checkpoint's, else the default skin).
+        gain: Fraction of the learned Δq applied per control step (learned and hybrid).
     """
 
     def __init__(
-        self, task: str, controller: str = "dls", checkpoint=None, device: str = "cpu", output_path=None, skin=None
+        self,
+        task: str,
+        controller: str = "dls",
+        checkpoint=None,
+        device: str = "cpu",
+        output_path=None,
+        skin=None,
+        gain: float = DEFAULT_GAIN,
     ):
         self.robot = Robot.default()
-        self.skin = Skin.load(skin, robot=self.robot) if skin else _checkpoint_skin(checkpoint, self.robot)
+        self.skin = Skin.load(skin, robot=self.robot) if skin else checkpoint_skin(checkpoint, self.robot)
         self.spec = make_task(task, self.robot)
-        self.controller = make_controller(controller, self.robot, self.skin, checkpoint=checkpoint, device=device)
+        self.controller = make_controller(
+            controller, self.robot, self.skin, checkpoint=checkpoint, device=device, gain=gain
+        )
         self.output_path = Path(output_path) if output_path else None
 
     def run(self, num_frames: int) -> dict:
@@ -56,22 +66,15 @@ class Example:
         assert np.isfinite(errors).all(), "contact errors became non-finite"
 
 
-def _checkpoint_skin(checkpoint, robot: Robot) -> Skin:
-    """The skin a training run saved (its model expects those MPs), else the default skin."""
-    if checkpoint is not None:
-        path = Path(checkpoint)
-        for candidate in (path / "skin.npz", path.parent / "skin.npz", path.parent.parent / "skin.npz"):
-            if candidate.is_file():
-                return Skin.load(candidate, robot=robot)
-    return Skin.sample(robot)
-
-
 def main(task: str, argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=f"The {task} multi-object pushing task, headless.")
     parser.add_argument("--device", default="cpu", help="Warp/torch device (default %(default)s)")
     parser.add_argument("--controller", choices=CONTROLLERS, default="dls", help="(default %(default)s)")
     parser.add_argument("--checkpoint", help="training run folder or model file (learned, hybrid)")
     parser.add_argument("--skin", help="skin file (default: the checkpoint's, else the default skin)")
+    parser.add_argument(
+        "--gain", type=float, default=DEFAULT_GAIN, help="learned-step gain (learned, hybrid; default %(default)s)"
+    )
     parser.add_argument("--viewer", choices=["null", "usd"], default="null", help="usd: write --output-path")
     parser.add_argument("--output-path", help="USD stage to write (implies --viewer usd)")
     parser.add_argument("--num-frames", type=int, default=1500, help="control steps at most (default %(default)s)")
@@ -79,7 +82,7 @@ def main(task: str, argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.viewer == "usd" and not args.output_path:
         args.output_path = str(Path(args.out) / f"{task}_{args.controller}.usd")
-    example = Example(task, args.controller, args.checkpoint, args.device, args.output_path, args.skin)
+    example = Example(task, args.controller, args.checkpoint, args.device, args.output_path, args.skin, args.gain)
     example.run(args.num_frames)
     example.test_final()
     out = Path(args.out)
