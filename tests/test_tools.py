@@ -90,3 +90,74 @@ def test_robustness_summary_counts_successes():
         for ok, errs, d in [("True", "3.0;5.0", "0.5"), ("False", "40.0;nan", "2.0"), ("True", "1.0;2.0", "0.0")]
     ]
     assert "| t | dls | 3 | 2 | 3.0 / 40.0 | 0.00 | 2.0 | 0 |" in tool.summarize(rows)
+
+
+def test_probe_learned_law_tables_and_skin_check(tmp_path):
+    import dataclasses
+    import json
+
+    import numpy as np
+    import pytest
+    import torch
+
+    from mgwarp import Robot, Skin
+    from mgwarp.control.controllers import LearnedController
+    from mgwarp.data.store import generate_dataset
+    from mgwarp.data.stream import DatasetPairs
+    from mgwarp.data.traversal import TraversalConfig
+    from mgwarp.kinematics import Kinematics
+    from mgwarp.train import TrainConfig, train
+
+    tool = _load("probe_learned")
+    robot = Robot.default()
+    skin = Skin.sample(robot, spacing=0.08)
+    generate_dataset(
+        tmp_path / "data",
+        2000,
+        robot,
+        skin,
+        traversal=TraversalConfig(steps=200),
+        traversals_per_shard=16,
+        progress=False,
+    )
+    config = TrainConfig(
+        preset=None,
+        model={"width": 32, "depth": 1, "encoder_hidden": 0},
+        epochs=1,
+        batch_size=128,
+        out_dir=str(tmp_path / "run"),
+        progress=False,
+    )
+    run = train(config, DatasetPairs(tmp_path / "data", "train", batch_size=128), None, robot, skin)["run_dir"]
+
+    controller = LearnedController(robot, skin, run, gain=0.5)
+    kin = Kinematics(robot, skin)
+    q0, qg, intervals = tool.goal_pairs(robot, skin, str(tmp_path / "data"), 4, seed=0)
+    assert q0.shape == qg.shape == (4, robot.dof_count) and ((10 <= intervals) & (intervals <= 150)).all()
+    m0, mg = kin.points(q0), kin.points(qg)
+    batch = controller.command_batch(q0, m0, mg)
+    for i in range(4):  # the batch path is the per-env law
+        assert np.allclose(batch[i], controller.command(q0[i], m0[i], mg[i]), atol=1e-6)
+        with torch.no_grad():
+            dq = controller.model(torch.as_tensor(m0[i])[None], torch.as_tensor(mg[i] - m0[i])[None])[0].numpy()
+        expected = np.clip(q0[i] + np.clip(0.5 * dq, -0.02, 0.02), *robot.joint_limits.T)
+        assert np.allclose(batch[i], expected, atol=1e-6)
+
+    results = tool.probe(controller, kin, q0, qg, [0.0, 0.5], steps=3)
+    assert results[0.0]["error"].shape == (4, 4)
+    assert np.array_equal(results[0.0]["error"][-1], results[0.0]["error"][0])  # gain 0 never moves
+    assert not np.array_equal(results[0.5]["q_final"], q0)
+
+    out = tmp_path / "probe"
+    argv = ["--checkpoint", run, "--data", str(tmp_path / "data"), "--gains", "0,0.5", "--steps", "2", "--pairs", "3"]
+    assert tool.main(argv + ["--out", str(out)]) == 0
+    text = (out / "probe.md").read_text()
+    assert "| gain | pairs | start error median [mm] | final median [mm] |" in text
+    assert all(f"| {name} |" in text for name in robot.joint_names) and (out / "convergence.png").stat().st_size > 0
+    record = json.loads((out / "probe.json").read_text())
+    assert record["gains"]["0"]["final_error_mm"] == record["gains"]["0"]["start_error_mm"]
+
+    other = dataclasses.replace(skin, local_position=skin.local_position + np.float32(0.01))
+    other.save(tmp_path / "other.npz")
+    with pytest.raises(SystemExit, match="another skin"):
+        tool.main(argv + ["--skin", str(tmp_path / "other.npz"), "--out", str(out)])
