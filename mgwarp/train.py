@@ -56,6 +56,7 @@ import torch
 import torch.distributed as dist
 from tqdm.auto import tqdm
 
+from mgwarp.fileio import atomic_write, write_text_atomic
 from mgwarp.kinematics import Kinematics
 from mgwarp.model import (
     DEFAULT_PRESET,
@@ -651,23 +652,6 @@ def fit_normalizer(model: MorphoGuard, batches: list) -> None:
 
 
 # run directory: files and checkpoints -----------------------------------------------------------------------------
-def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    """Writes ``path`` through ``write(tmp)`` into a temporary file of the same folder, then ``os.replace``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(Path(tmp))
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
-def _write_text(path: Path, text: str) -> None:
-    _atomic_write(path, lambda tmp: tmp.write_text(text))
-
-
 def _file_digest(path: Path) -> dict[str, Any]:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -853,7 +837,7 @@ def _write_csv(path: Path, history: list[dict[str, Any]]) -> None:
     writer = csv.DictWriter(buf, fieldnames=METRIC_COLUMNS, extrasaction="ignore", lineterminator="\n")
     writer.writeheader()
     writer.writerows({k: "" if v is None else v for k, v in row.items()} for row in history)
-    _write_text(path, buf.getvalue())
+    write_text_atomic(path, buf.getvalue())
 
 
 def _plot(path: Path, history: list[dict[str, Any]]) -> None:
@@ -878,7 +862,7 @@ def _plot(path: Path, history: list[dict[str, Any]]) -> None:
     ax_joint.set(xlabel="epoch", title="validation error")
     ax_joint.set_ylabel("joint error [deg]", color="C0")
     ax_morph.set_ylabel("morphology error [mm]", color="C3")
-    _atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=100))
+    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=100))
 
 
 def _summary_writer(run_dir: Path, purge_step: int | None):
@@ -961,7 +945,7 @@ def _start_run(
         if rank:
             torch.manual_seed(_rank_seed(config.seed, rank))
     if rank == 0:
-        _write_text(run_dir / "config.json", json.dumps(record, indent=1))
+        write_text_atomic(run_dir / "config.json", json.dumps(record, indent=1))
         skin.save(run_dir / "skin.npz")
 
     model.train()
@@ -1131,7 +1115,7 @@ def train(
             if state.best_val_loss is None or val["loss"] < state.best_val_loss:
                 state.best_val_loss = val["loss"]
                 if main:
-                    _atomic_write(run_dir / "best.safetensors", lambda tmp: save_model(state.model, tmp))
+                    atomic_write(run_dir / "best.safetensors", lambda tmp: save_model(state.model, tmp))
         state.epoch += 1
         state.history.append(row)
         if writer is not None:
@@ -1392,7 +1376,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     title = "on-the-fly" if args.on_the_fly else f"{Path(args.data).name} / {args.split}"
     print(format_metrics_table(metrics, title))
     if args.json:
-        _write_text(Path(args.json), json.dumps(metrics, indent=1))
+        write_text_atomic(Path(args.json), json.dumps(metrics, indent=1))
     return 0
 
 

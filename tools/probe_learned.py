@@ -18,9 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +29,7 @@ from mgwarp.control.controllers import LearnedController, checkpoint_skin, movin
 from mgwarp.data.pairs import IntervalMixture, build_pairs
 from mgwarp.data.store import Dataset
 from mgwarp.data.traversal import TraversalConfig, run_traversals
+from mgwarp.fileio import atomic_write, write_text_atomic
 from mgwarp.kinematics import Kinematics
 from mgwarp.skin import Skin
 
@@ -38,12 +37,13 @@ FRESH_SEED = 7_919  # seed of the probe's own traversals (the dataset tools defa
 
 
 def goal_pairs(
-    robot: Robot, skin: Skin, data: str | None, n_pairs: int, seed: int
+    robot: Robot, skin: Skin, data: Dataset | str | None, n_pairs: int, seed: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``n_pairs`` start and goal configurations ``(n_pairs, n_dof)`` each and their step intervals ``(n_pairs,)``."""
+    """``n_pairs`` start and goal configurations ``(n_pairs, n_dof)`` each and their step intervals ``(n_pairs,)``:
+    from the test split of ``data`` (a dataset or its folder), else from fresh traversals of ``skin``."""
     rng = np.random.default_rng(seed)
     if data is not None:
-        split = Dataset(data).split("test")
+        split = (Dataset(data) if not isinstance(data, Dataset) else data).split("test")
         pick = rng.choice(len(split.pairs), size=min(n_pairs, len(split.pairs)), replace=False)
         start, goal = split.pairs[pick].T
         return split.q[start], split.q[goal], split.interval[pick]
@@ -128,15 +128,8 @@ def plot(results: dict[float, dict], path: Path) -> None:
     ax.set_title("learned controller on fixed goals (median, p10-p90)")
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=120))
     plt.close(fig)
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
 
 
 def parse_gains(text: str) -> list[float]:
@@ -167,19 +160,17 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--steps and --pairs must be >= 1")
 
     robot = Robot.default()
+    data = Dataset(args.data) if args.data is not None else None
     if args.skin:
         skin = Skin.load(args.skin, robot=robot)
-    elif args.data and not any((Path(args.checkpoint) / up / "skin.npz").is_file() for up in (".", "..", "../..")):
-        skin = Dataset(args.data, verify=False).skin
     else:
-        skin = checkpoint_skin(args.checkpoint, robot)
+        skin = checkpoint_skin(args.checkpoint, robot, default=data.skin if data is not None else None)
     controller = LearnedController(robot, skin, args.checkpoint, device=args.device)
-    if args.data is not None:
-        data_skin = Dataset(args.data, verify=False).skin
-        if data_skin.n_points != skin.n_points or not np.allclose(data_skin.local_position, skin.local_position):
+    if data is not None:
+        if data.skin.n_points != skin.n_points or not np.allclose(data.skin.local_position, skin.local_position):
             raise SystemExit(f"error: the dataset {args.data} has another skin than the checkpoint {args.checkpoint}")
     kin = Kinematics(robot, skin)
-    q0, qg, intervals = goal_pairs(robot, skin, args.data, args.pairs, args.seed)
+    q0, qg, intervals = goal_pairs(robot, skin, data, args.pairs, args.seed)
     results = probe(controller, kin, q0, qg, args.gains, args.steps)
 
     out = Path(args.out)
@@ -191,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
         "Morphology error: mean distance to Mg over the movable MPs."
     )
     text = report(results, qg, robot.joint_names, header)
-    _write_atomic(out / "probe.md", text)
+    write_text_atomic(out / "probe.md", text)
     record = {
         "checkpoint": str(args.checkpoint),
         "source": source,
@@ -206,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
             for g, r in results.items()
         },
     }
-    _write_atomic(out / "probe.json", json.dumps(record, indent=1))
+    write_text_atomic(out / "probe.json", json.dumps(record, indent=1))
     plot(results, out / "convergence.png")
     print(text)
     print(f"wrote {out / 'probe.md'}, {out / 'probe.json'}, {out / 'convergence.png'}")

@@ -22,7 +22,6 @@ import argparse
 import csv
 import dataclasses
 import io
-import os
 import sys
 from pathlib import Path
 
@@ -30,9 +29,10 @@ import numpy as np
 from tqdm import tqdm
 
 from mgwarp import Robot, Skin
-from mgwarp.control.controllers import CONTROLLERS, make_controller
+from mgwarp.control.controllers import CONTROLLERS, Controller, checkpoint_skin, make_controller
 from mgwarp.control.planner import PlannerConfig
 from mgwarp.control.tasks import TASKS, make_task, run_task
+from mgwarp.fileio import write_text_atomic
 
 FIELDS = [
     "task",
@@ -100,12 +100,6 @@ def read_rows(path: Path) -> list[dict]:
     if rows and set(rows[0]) != set(FIELDS):
         raise SystemExit(f"{path}: not a robustness runs file (columns {sorted(rows[0])}); use another --out")
     return rows
-
-
-def write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def rows_csv(rows: list[dict]) -> str:
@@ -189,20 +183,16 @@ def main(argv: list[str] | None = None) -> int:
     ]
     if len(todo) < args.skin_seeds * len(tasks) * args.trials:
         print(f"{runs_path}: resuming, {len(todo)} of {args.skin_seeds * len(tasks) * args.trials} runs to go")
-    skins: dict[int, Skin] = {}
+    controllers: dict[int, tuple[Skin, Controller]] = {}  # skin seed -> (skin, controller), built once per skin
     bar = tqdm(todo, unit="run", disable=args.no_progress)
     for task, seed, trial in bar:
         bar.set_description(f"{task} skin {seed} trial {trial}")
-        if seed not in skins:
-            if args.checkpoint is not None:
-                from mgwarp.control.controllers import checkpoint_skin
-
-                skins[seed] = checkpoint_skin(args.checkpoint, robot)
-            else:
-                skins[seed] = Skin.sample(robot, seed=seed)
-        skin = skins[seed]
+        if seed not in controllers:
+            skin = checkpoint_skin(args.checkpoint, robot) if args.checkpoint else Skin.sample(robot, seed=seed)
+            controller = make_controller(args.controller, robot, skin, checkpoint=args.checkpoint, device=args.device)
+            controllers[seed] = skin, controller
+        skin, controller = controllers[seed]
         spec, offsets, yaws = perturbed_spec(task, robot, seed, trial, args.offset, np.radians(args.yaw))
-        controller = make_controller(args.controller, robot, skin, checkpoint=args.checkpoint, device=args.device)
         s = run_task(spec, robot, skin, controller, planner_config=planner_config, max_steps=args.max_steps).summary
         row = {
             "task": task,
@@ -219,9 +209,9 @@ def main(argv: list[str] | None = None) -> int:
             "stray_contact_steps": s["stray_contact_steps"],
         }
         rows.append({k: str(v) for k, v in row.items()})  # as read back from runs.csv
-        write_atomic(runs_path, rows_csv(rows))
+        write_text_atomic(runs_path, rows_csv(rows))
     table = summarize(rows)
-    write_atomic(args.out / "table.md", table)
+    write_text_atomic(args.out / "table.md", table)
     print(table, end="")
     print(f"rows: {runs_path}")
     return 0

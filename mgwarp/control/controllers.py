@@ -135,14 +135,15 @@ def moving_points(robot: Robot, skin: Skin) -> np.ndarray:
     return np.flatnonzero(moves[skin.link])
 
 
-def checkpoint_skin(checkpoint: str | Path | None, robot: Robot) -> Skin:
-    """The skin a training run saved beside ``checkpoint`` (its model expects those MPs), else the default skin."""
+def checkpoint_skin(checkpoint: str | Path | None, robot: Robot, default: Skin | None = None) -> Skin:
+    """The skin a training run saved beside ``checkpoint`` (its model expects those MPs), else ``default``, else
+    the default skin."""
     if checkpoint is not None:
         path = Path(checkpoint)
         for candidate in (path / "skin.npz", path.parent / "skin.npz", path.parent.parent / "skin.npz"):
             if candidate.is_file():
                 return Skin.load(candidate, robot=robot)
-    return Skin.sample(robot)
+    return default if default is not None else Skin.sample(robot)
 
 
 def make_controller(
