@@ -122,44 +122,6 @@ def eval_skin_points_normals(
     normal_world[b, i] = wp.transform_vector(X, point_local_normal[i])
 
 
-@wp.kernel
-def eval_skin_point_coordinates(
-    point_body: wp.array[int],  # (n_points,)
-    point_local: wp.array[wp.vec3],  # (n_points,) offset in the body frame [m]
-    point_local_normal: wp.array[wp.vec3],  # (n_points,) or (0,) when no normals are asked for
-    body_q: wp.array2d[wp.transform],  # (batch, body_count)
-    # outputs
-    point_coord: wp.array2d[float],  # (batch, 3 * n_points) [m]: the (batch, n_points, 3) positions, flat
-    normal_coord: wp.array2d[float],  # (batch, 3 * n_points) or (0, 0)
-):
-    """One thread per output coordinate: a warp's 32 stores fill 128 contiguous bytes (coalesced on CUDA)."""
-    b, k = wp.tid()
-    i = k // 3
-    c = k - 3 * i
-    X = body_q[b, point_body[i]]
-    point_coord[b, k] = wp.transform_point(X, point_local[i])[c]
-    if normal_coord.shape[0] > 0:
-        normal_coord[b, k] = wp.transform_vector(X, point_local_normal[i])[c]
-
-
-def _flat_coordinates(a: wp.array) -> wp.array | None:
-    """``(batch, n)`` vec3 array -> a ``(batch, 3 n)`` float view of the same memory (None unless contiguous)."""
-    if a.ndim != 2 or a.strides[1] != 12 or a.strides[0] != 12 * a.shape[1]:
-        return None
-    return wp.array(ptr=a.ptr, dtype=float, shape=(a.shape[0], 3 * a.shape[1]), device=a.device, copy=False)
-
-
-_NO_NORMALS: dict[str, tuple[wp.array, wp.array]] = {}
-
-
-def _no_normals(device: wp.context.Device) -> tuple[wp.array, wp.array]:
-    """Empty normal arrays (one pair per device, so launches allocate nothing)."""
-    key = str(device)
-    if key not in _NO_NORMALS:
-        _NO_NORMALS[key] = (wp.empty(0, dtype=wp.vec3, device=device), wp.empty((0, 0), dtype=float, device=device))
-    return _NO_NORMALS[key]
-
-
 def launch_skin_points(
     point_body: wp.array,
     point_local: wp.array,
@@ -170,28 +132,11 @@ def launch_skin_points(
 ) -> None:
     """World positions (and normals, when both normal arrays are given) of every MP for every batch item.
 
-    On CUDA, contiguous outputs are written one coordinate per thread (``eval_skin_point_coordinates``): the
-    12-byte ``vec3`` stores of the per-MP kernels leave each warp store scattered over three times as many
-    L2 sectors, which caps the kernel at about 40% of HBM bandwidth. On CPU the per-MP kernels are faster (a
-    thread there is a loop iteration, and per-coordinate threads would triple the arithmetic).
+    One thread per MP and batch item on every device. (A one-thread-per-coordinate layout, meant to coalesce the
+    12-byte ``vec3`` stores on CUDA, measured 4.6x slower on an H100 at batch 65536: BENCHMARKS.md.)
     """
     dim = (body_q.shape[0], point_body.shape[0])
     device = body_q.device
-    if device.is_cuda:
-        coord = _flat_coordinates(point_world)
-        ncoord = None if normal_world is None else _flat_coordinates(normal_world)
-        if coord is not None and (normal_world is None or ncoord is not None):
-            local_n = point_local_normal
-            if ncoord is None:
-                local_n, ncoord = _no_normals(device)
-            wp.launch(
-                eval_skin_point_coordinates,
-                dim=(dim[0], 3 * dim[1]),
-                inputs=[point_body, point_local, local_n, body_q],
-                outputs=[coord, ncoord],
-                device=device,
-            )
-            return
     if normal_world is None:
         wp.launch(
             eval_skin_points,

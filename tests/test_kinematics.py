@@ -54,50 +54,6 @@ def test_skin_points_match_numpy_urdf_chain(robot, skin, device):
         np.testing.assert_allclose(nrm[b], np.einsum("nij,nj->ni", R, skin.local_normal), atol=1e-5)
 
 
-@pytest.mark.parametrize("normals", [False, True])
-def test_per_coordinate_skin_kernel_matches_urdf_chain(robot, skin, device, normals):
-    """The CUDA layout (one thread per output coordinate), launched on every device, vs the float64 chain.
-
-    Outputs start as NaN, so a coordinate the launch never wrote fails the comparison.
-    """
-    from mgwarp.kernels.fk import _flat_coordinates, _no_normals, eval_skin_point_coordinates
-
-    chain = UrdfChain(default_robot_path())
-    q = robot.sample_q(4, seed=17)
-    kin = Kinematics(robot, skin, device=device)
-    body_q = kin._bodies(wp.array(q, dtype=float, device=device))
-    link, local, local_n = skin.arrays(device)
-    nan = np.full((4, skin.n_points, 3), np.nan, dtype=np.float32)
-    pos = wp.array(nan, dtype=wp.vec3, device=device)
-    nrm = wp.array(nan, dtype=wp.vec3, device=device)
-    ncoord = _flat_coordinates(nrm) if normals else _no_normals(wp.get_device(device))[1]
-    wp.launch(
-        eval_skin_point_coordinates,
-        dim=(4, 3 * skin.n_points),
-        inputs=[link, local, local_n if normals else _no_normals(wp.get_device(device))[0], body_q],
-        outputs=[_flat_coordinates(pos), ncoord],
-        device=device,
-    )
-    for b in range(4):
-        ref = chain.points(_q_dict(robot, q[b]), robot.link_names, skin.link, skin.local_position)
-        np.testing.assert_allclose(pos.numpy()[b], ref, atol=FK_TOL)
-        frames = chain.link_frames(_q_dict(robot, q[b]))
-        R = np.stack([frames[robot.link_names[k]][:3, :3] for k in skin.link])
-        if normals:
-            np.testing.assert_allclose(nrm.numpy()[b], np.einsum("nij,nj->ni", R, skin.local_normal), atol=1e-5)
-        else:
-            assert np.isnan(nrm.numpy()).all()  # not asked for: left untouched
-
-
-def test_flat_coordinate_view_only_for_contiguous_outputs(device):
-    from mgwarp.kernels.fk import _flat_coordinates
-
-    a = wp.zeros((3, 5), dtype=wp.vec3, device=device)
-    flat = _flat_coordinates(a)
-    assert flat.shape == (3, 15) and flat.ptr == a.ptr
-    assert _flat_coordinates(a[:, 1:3]) is None  # strided rows: the per-MP kernel is used
-
-
 def test_skin_points_write_every_entry(robot, skin, device):
     """A NaN-filled output buffer comes back fully written (no entry skipped by the launch)."""
     kin = Kinematics(robot, skin, device=device)

@@ -38,7 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import benchutil  # noqa: E402
 
 from mgwarp import Robot, Skin  # noqa: E402
-from mgwarp.kernels.fk import eval_skin_points, launch_skin_points  # noqa: E402
+from mgwarp.kernels.fk import launch_skin_points  # noqa: E402
 from mgwarp.kernels.jacobian import launch_point_jacobians  # noqa: E402
 from mgwarp.kinematics import Kinematics  # noqa: E402
 
@@ -277,15 +277,6 @@ class FkBench:
             ]
             t_warp = benchutil.measure(_cycle(warp_calls), device, clock="warp", **common)
             err_warp = max(err_warp, self.check_warp(body[0], out[0], ref))  # the timed kernel computes the same
-            t_per_mp = None
-            if benchutil.is_cuda(device):  # the per-MP layout (12-byte stores) that the CUDA launcher replaces
-                per_mp_calls = [
-                    lambda b=b, o=o: wp.launch(
-                        eval_skin_points, dim=(batch, n), inputs=[link, local, b], outputs=[o], device=device
-                    )
-                    for b, o in zip(body, out, strict=True)
-                ]
-                t_per_mp = benchutil.measure(_cycle(per_mp_calls), device, clock="warp", **common)
             kin = self.kin
             full_calls = [lambda q=q, o=o: kin.points(q, out=o) for q, o in zip(q_t, out_t, strict=True)]
             t_full = benchutil.measure(_cycle(full_calls), device, clock="warp", **common)
@@ -319,8 +310,6 @@ class FkBench:
             **t_torch.fields("torch"),
             **(t_numpy.fields("numpy") if t_numpy else {"numpy_ms": float("nan")}),
             "torch_over_warp": t_torch.median_s / t_warp.median_s,
-            "warp_per_mp_layout_ms": 1e3 * t_per_mp.median_s if t_per_mp else None,
-            "per_mp_layout_over_warp": t_per_mp.median_s / t_warp.median_s if t_per_mp else None,
             "numpy_over_warp": t_numpy.median_s / t_warp.median_s if t_numpy else float("nan"),
             "warp_points_per_s": batch * n / t_warp.median_s,
             "warp_q_to_points_per_s": batch * n / t_full.median_s,
@@ -378,8 +367,7 @@ def format_table(rows: list[dict]) -> str:
     has_peak = any(r.get("warp_frac_of_peak") is not None for r in rows)
     head = ["device", "batch", "MPs", "Warp [ms]", "spread", "Warp q->MP [ms]", "torch [ms]", "numpy [ms]"]
     head += ["torch/Warp", "numpy/Warp", "Warp GB/s", "copy GB/s", "Warp/copy"] + ["Warp/peak"] * has_peak
-    has_layout = any(r.get("warp_per_mp_layout_ms") is not None for r in rows)
-    head += ["per-MP layout [ms]"] * has_layout + ["max err [m]"]
+    head += ["max err [m]"]
     body = []
     for r in rows:
         cells = [r["device"], r["batch"], r["n_points"], benchutil.fmt(r["warp_ms"])]
@@ -391,8 +379,6 @@ def format_table(rows: list[dict]) -> str:
         if has_peak:
             f = r.get("warp_frac_of_peak")
             cells.append("—" if f is None else f"{100 * f:.0f}%")
-        if has_layout:
-            cells.append(benchutil.fmt(r.get("warp_per_mp_layout_ms")))
         errs = [r["max_abs_err_warp_m"], r["max_abs_err_torch_m"], r.get("max_abs_err_q_to_points_m") or 0.0]
         cells.append(f"{max(errs):.1e}")
         body.append([str(c) for c in cells])
@@ -579,9 +565,9 @@ def format_jacobian_table(rows: list[dict]) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cpu", help="Warp/torch device (default %(default)s)")
-    parser.add_argument("--batches", type=int, nargs="+", default=[1, 64, 4096])
-    parser.add_argument("--repeats", type=int, default=30)
-    parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--batches", type=int, nargs="+", default=[1, 64, 4096], help="batch sizes (default 1 64 4096)")
+    parser.add_argument("--repeats", type=int, default=30, help="timed calls per row, median reported (default 30)")
+    parser.add_argument("--warmup", type=int, default=3, help="untimed calls before timing (default 3)")
     parser.add_argument("--spacing", type=float, default=0.025, help="skin spacing [m] (default: ~1,000 MPs)")
     parser.add_argument("--jacobian", action="store_true", help="also benchmark the point Jacobians")
     parser.add_argument("--jacobian-points", type=int, nargs="+", default=[64, 0], help="K per row; 0 = all MPs")
