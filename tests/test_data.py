@@ -68,6 +68,20 @@ def test_interval_histogram_follows_the_mixture():
     assert interval.min() >= 10 and interval.max() <= 150 and pairs[:, 1].max() < 400
 
 
+def test_several_pairs_per_state_reuse_states_without_repeats():
+    mixture = IntervalMixture()
+    one = build_pairs(300, mixture, np.random.default_rng(3))
+    np.testing.assert_array_equal(one, build_pairs(300, mixture, np.random.default_rng(3), per_state=1))
+    four = build_pairs(300, mixture, np.random.default_rng(3), per_state=4)
+    k = four[:, 1] - four[:, 0]
+    assert k.min() >= mixture.low and k.max() <= mixture.high and four[:, 1].max() < 300
+    assert len(np.unique(four, axis=0)) == len(four)  # no pair twice
+    assert 3.0 * len(one) < len(four) <= 4 * len(one) + 100
+    assert np.bincount(four[:, 0]).max() <= 4
+    with pytest.raises(ValueError, match="per_state"):
+        build_pairs(300, mixture, np.random.default_rng(3), per_state=0)
+
+
 def test_splits_are_98_1_1_and_deterministic():
     split = assign_splits(1000, seed=3)
     assert np.bincount(split).tolist() == [980, 10, 10]
@@ -149,6 +163,19 @@ def test_on_the_fly_batches_are_zero_copy_views_of_warp_memory(robot, small_skin
     assert batch.m0.device == torch.device(wp.device_to_torch(device))
     kin = Kinematics(robot, small_skin)
     np.testing.assert_allclose(batch.m0.cpu().numpy(), kin.points(batch.q0.cpu().numpy()), atol=1e-5)
+
+
+def test_on_the_fly_round_size_defaults_by_device(robot, small_skin, device):
+    source = OnTheFlyPairs(robot, small_skin, batch_size=8, device=device)
+    wide = wp.get_device(device).is_cuda
+    assert (source.traversals, source.pairs_per_state) == ((4096, 4) if wide else (64, 1))
+    few = OnTheFlyPairs(robot, small_skin, 8, device=device, traversals=3, traversal=SMALL, pairs_per_state=1)
+    more = OnTheFlyPairs(robot, small_skin, 8, device=device, traversals=3, traversal=SMALL, pairs_per_state=3)
+    (q1, p1), (q3, p3) = few.next_round(), more.next_round()
+    torch.testing.assert_close(q1, q3)  # the same traversals, more pairs drawn from their states
+    assert len(p3) > 2 * len(p1) and len(torch.unique(p3, dim=0)) == len(p3)
+    with pytest.raises(ValueError, match="traversals >= 1"):
+        OnTheFlyPairs(robot, small_skin, 8, device=device, traversals=0)
 
 
 def test_cli_generate_and_report(tmp_path, capsys):

@@ -51,15 +51,24 @@ class IntervalMixture:
         return {key: list(v) if isinstance(v, tuple) else v for key, v in asdict(self).items()}
 
 
-def build_pairs(steps: int, mixture: IntervalMixture, rng: np.random.Generator) -> np.ndarray:
+def build_pairs(steps: int, mixture: IntervalMixture, rng: np.random.Generator, per_state: int = 1) -> np.ndarray:
     """Pairs of one traversal: every start step ``i`` draws an interval ``k``; kept when ``i + k < steps``.
+
+    ``per_state > 1`` draws that many intervals for every start step and drops repeated pairs (the states are
+    reused, so a round of traversals gives more pairs; ``per_state = 1`` is the dataset's rule).
 
     Returns ``(n_pairs, 2)`` int32 of (start step, goal step).
     """
-    start = np.arange(steps)
-    goal = start + mixture.sample(rng, steps)
+    if int(per_state) < 1:
+        raise ValueError(f"per_state must be >= 1, got {per_state}")
+    start = np.repeat(np.arange(steps), int(per_state))
+    goal = start + mixture.sample(rng, len(start))
     keep = goal < steps
-    return np.stack([start[keep], goal[keep]], axis=1).astype(np.int32)
+    start, goal = start[keep], goal[keep]
+    if per_state > 1:
+        code = np.unique(start.astype(np.int64) * steps + goal)
+        start, goal = code // steps, code % steps
+    return np.stack([start, goal], axis=1).astype(np.int32)
 
 
 def expected_pairs_per_traversal(steps: int, mixture: IntervalMixture) -> float:

@@ -150,8 +150,14 @@ class OnTheFlyPairs(_PairSource):
     """An endless stream of batches from traversals generated on the device, never touching disk.
 
     Each round runs ``traversals`` traversals in parallel (ids continue from round to round, so the stream is
-    reproducible from ``seed``), builds their pairs with the interval mixture, and yields shuffled batches that
-    use each pair once. The recorded q stays on the device: ``wp.to_torch`` views it without a copy.
+    reproducible from ``seed`` and the device's defaults), builds their pairs with the interval mixture
+    (``pairs_per_state`` intervals drawn per start state, see ``build_pairs``), and yields shuffled batches that use
+    each pair once. The recorded q stays on the device: ``wp.to_torch`` views it without a copy.
+
+    Defaults by device: on CPU 64 traversals and one pair per state; on CUDA 4096 traversals and 4 pairs per
+    state. A round of 64 left an H100 waiting on batches for 91% of a training step (a round is some 600
+    dependent IK launches whatever its width, and 64 traversals fill a small part of the GPU); wider rounds and
+    reused states give more pairs per launch.
 
     In a distributed run each rank passes its ``rank`` and the ``world_size``: the ranks run disjoint traversal ids
     (round r of rank k runs ids ``((epoch * 1_000_003 + r) * world_size + k) * traversals + ...``), so their streams
@@ -166,15 +172,21 @@ class OnTheFlyPairs(_PairSource):
         batch_size: int,
         device: wp.context.Devicelike = "cpu",
         seed: int = 0,
-        traversals: int = 64,
+        traversals: int | None = None,
         traversal: TraversalConfig | None = None,
         mixture: IntervalMixture | None = None,
         rank: int = 0,
         world_size: int = 1,
+        pairs_per_state: int | None = None,
     ):
         _check_rank(rank, world_size)
         super().__init__(robot, skin, batch_size, device)
-        self.seed, self.traversals = seed, traversals
+        is_cuda = self.torch_device.type == "cuda"
+        traversals = (4096 if is_cuda else 64) if traversals is None else int(traversals)
+        pairs_per_state = (4 if is_cuda else 1) if pairs_per_state is None else int(pairs_per_state)
+        if traversals < 1 or pairs_per_state < 1:
+            raise ValueError(f"need traversals >= 1 and pairs_per_state >= 1, got {traversals}, {pairs_per_state}")
+        self.seed, self.traversals, self.pairs_per_state = seed, traversals, pairs_per_state
         self.rank, self.world_size = rank, world_size
         self.traversal = traversal or TraversalConfig(steps=200)
         self.mixture = mixture or IntervalMixture()
@@ -198,7 +210,7 @@ class OnTheFlyPairs(_PairSource):
         steps, n = q.shape[0], q.shape[1]
         pairs = []
         for row, tid in enumerate(ids):
-            p = build_pairs(steps, self.mixture, np.random.default_rng([self.seed, int(tid), 1]))
+            p = build_pairs(steps, self.mixture, np.random.default_rng([self.seed, int(tid), 1]), self.pairs_per_state)
             pairs.append(p.astype(np.int64) * n + row)  # state index = step * n + row in the (steps, n) layout
         return q.reshape(steps * n, -1), torch.as_tensor(np.concatenate(pairs), device=self.torch_device)
 
