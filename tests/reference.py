@@ -69,3 +69,28 @@ class UrdfChain:
         frames = self.link_frames(q)
         T = np.stack([frames[link_names[b]] for b in link])
         return np.einsum("nij,nj->ni", T[:, :3, :3], local.astype(np.float64)) + T[:, :3, 3]
+
+
+def plan_traversal_sequential(robot, kin, points: np.ndarray, config, seed: int, traversal_id: int):
+    """One traversal's start ``(n_dof,)`` and targets ``(steps, n_tracked, 3)``, planned on its own, segment by
+    segment: the straightforward form of ``mgwarp.data.traversal.plan_traversals``, which plans many at once."""
+    from mgwarp.data.traversal import DENSE
+
+    rng = np.random.default_rng([seed, traversal_id])
+    lo, hi = robot.joint_limits.T
+    lo, hi = lo + config.margin, hi - config.margin
+    q_start = rng.uniform(lo, hi).astype(np.float32)
+    qs = [q_start, *rng.uniform(lo, hi, size=(8, robot.dof_count)).astype(np.float32)]
+    out, n, j = [kin.points(q_start[None])[:, points]], 1, 0
+    s = np.linspace(0.0, 1.0, DENSE + 1)
+    while n < config.steps:
+        if j + 1 >= len(qs):
+            qs.extend(rng.uniform(lo, hi, size=(8, robot.dof_count)).astype(np.float32))
+        qa, qb = qs[j], qs[j + 1]
+        p = kin.points(qa + s[:, None] * (qb - qa))[:, points].astype(np.float64)
+        reach = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=2).max(axis=1))])
+        count = max(1, int(np.ceil(reach[-1] / config.spacing)))
+        s_i = np.interp(np.linspace(0.0, reach[-1], count + 1)[1:], reach, s)
+        out.append(kin.points((qa + s_i[:, None] * (qb - qa)).astype(np.float32))[:, points])
+        n, j = n + count, j + 1
+    return q_start, np.concatenate(out)[: config.steps].astype(np.float32)

@@ -16,7 +16,7 @@ from mgwarp.data.pairs import IntervalMixture, assign_splits, build_pairs
 from mgwarp.data.report import split_report
 from mgwarp.data.store import Dataset, DatasetError, generate_dataset
 from mgwarp.data.stream import DatasetPairs, OnTheFlyPairs
-from mgwarp.data.traversal import TraversalConfig, plan_traversal, run_traversals, tracked_points
+from mgwarp.data.traversal import TraversalConfig, plan_traversal, plan_traversals, run_traversals, tracked_points
 from mgwarp.kinematics import Kinematics
 
 SMALL = TraversalConfig(steps=200)
@@ -42,6 +42,23 @@ def test_targets_are_2mm_apart(robot, skin):
     assert targets.shape == (SMALL.steps, 4, 3)
     assert step.max() <= 0.002 * 1.01  # 2 mm, measured on a 128-sample path per segment
     assert abs(np.median(step) - 0.002) < 2e-5
+
+
+def test_batched_planning_equals_planning_each_traversal_alone(robot, skin):
+    from tests.reference import plan_traversal_sequential
+
+    points = tracked_points(skin, SMALL.tracked_regions)
+    kin = Kinematics(robot, skin)
+    config = TraversalConfig(steps=300, spacing=0.05)  # 11-14 segments: every traversal draws waypoints twice
+    ids = [5, 0, 11, 3]
+    q_start, targets = plan_traversals(robot, kin, points, config, seed=2, traversal_ids=ids)
+    assert q_start.shape == (4, robot.dof_count) and targets.shape == (300, 4, len(points), 3)
+    for col, t in enumerate(ids):
+        q_ref, targets_ref = plan_traversal_sequential(robot, kin, points, config, seed=2, traversal_id=t)
+        np.testing.assert_array_equal(q_start[col], q_ref)
+        np.testing.assert_array_equal(targets[:, col], targets_ref)
+    _, alone = plan_traversals(robot, kin, points, config, seed=2, traversal_ids=[11])
+    np.testing.assert_array_equal(alone[:, 0], targets[:, 2])  # independent of the batch it is planned in
 
 
 def test_traversal_tracks_targets_and_records_states(robot, small_skin, device):

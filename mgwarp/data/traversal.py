@@ -75,44 +75,62 @@ def tracked_points(skin: Skin, regions: tuple[str, ...]) -> np.ndarray:
 DENSE = 128  # samples per waypoint segment used to measure the tracked MPs' paths
 
 
-def _waypoint_targets(kin: Kinematics, points: np.ndarray, qs: np.ndarray, steps: int, spacing: float) -> np.ndarray:
-    """Target positions ``(steps, n_tracked, 3)`` between waypoint configurations.
+def plan_traversals(
+    robot: Robot, kin: Kinematics, points: np.ndarray, config: TraversalConfig, seed: int, traversal_ids
+) -> tuple[np.ndarray, np.ndarray]:
+    """Start configurations ``(n, n_dof)`` and target sequences ``(steps, n, n_tracked, 3)`` of traversals.
 
-    Each segment interpolates the joints linearly from one waypoint to the next, so every target set is the
+    Traversal ``t`` draws its start and its waypoints (8 at a time, as many as it needs) from
+    ``default_rng([seed, t])``. Each waypoint segment interpolates the joints linearly, so every target set is the
     morphology of a feasible configuration (straight lines in space for several MPs of one chain would not be).
-    The segment is resampled so that the largest move of any tracked MP between consecutive targets is
-    ``spacing``: the path of each MP is measured on ``DENSE`` samples, and targets are spaced evenly in the
-    cumulative largest-MP-move along the segment.
+    A segment is resampled so that the largest move of any tracked MP between consecutive targets is
+    ``spacing``: the MPs' paths are measured on ``DENSE`` samples and targets are spaced evenly in the cumulative
+    largest-MP-move. The FK runs for all traversals at once (one ``kin.points`` call per stage and segment
+    index), so a traversal's targets do not depend on the batch it is planned in.
     """
-    out = [kin.points(qs[:1])[:, points]]
-    n = 1
+    ids = [int(t) for t in np.asarray(traversal_ids, dtype=np.int64).reshape(-1)]
+    n, steps, dof = len(ids), config.steps, robot.dof_count
+    lo, hi = robot.joint_limits.T
+    lo, hi = lo + config.margin, hi - config.margin
+    rngs = [np.random.default_rng([seed, t]) for t in ids]
+    q_start = np.stack([rng.uniform(lo, hi).astype(np.float32) for rng in rngs]) if n else np.zeros((0, dof))
+    waypoints = [[q_start[i], *rng.uniform(lo, hi, size=(8, dof)).astype(np.float32)] for i, rng in enumerate(rngs)]
+    first = kin.points(q_start)[:, points] if n else np.zeros((0, len(points), 3), np.float32)
+    out = [[first[i : i + 1]] for i in range(n)]
+    count = np.ones(n, dtype=np.int64)
     s = np.linspace(0.0, 1.0, DENSE + 1)
-    for qa, qb in zip(qs[:-1], qs[1:], strict=True):
-        p = kin.points(qa + s[:, None] * (qb - qa))[:, points].astype(np.float64)  # (DENSE+1, K, 3)
-        reach = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=2).max(axis=1))])
-        count = max(1, int(np.ceil(reach[-1] / spacing)))
-        s_i = np.interp(np.linspace(0.0, reach[-1], count + 1)[1:], reach, s)
-        out.append(kin.points((qa + s_i[:, None] * (qb - qa)).astype(np.float32))[:, points])
-        n += count
-        if n >= steps:
-            break
-    return np.concatenate(out)[:steps].astype(np.float32)
+    segment = 0
+    while (active := np.flatnonzero(count < steps)).size:
+        for i in active:  # a traversal that used all its waypoints draws 8 more
+            if segment + 1 >= len(waypoints[i]):
+                waypoints[i].extend(rngs[i].uniform(lo, hi, size=(8, dof)).astype(np.float32))
+        qa = np.stack([waypoints[i][segment] for i in active])
+        qb = np.stack([waypoints[i][segment + 1] for i in active])
+        dense = qa[:, None] + s[None, :, None] * (qb - qa)[:, None]  # (m, DENSE+1, dof) float64
+        p = kin.points(dense.reshape(-1, dof))[:, points].astype(np.float64).reshape(len(active), DENSE + 1, -1, 3)
+        sampled = []
+        for row, i in enumerate(active):
+            reach = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p[row], axis=0), axis=2).max(axis=1))])
+            k = max(1, int(np.ceil(reach[-1] / config.spacing)))
+            s_i = np.interp(np.linspace(0.0, reach[-1], k + 1)[1:], reach, s)
+            sampled.append((qa[row] + s_i[:, None] * (qb[row] - qa[row])).astype(np.float32))
+            count[i] += k
+        targets = kin.points(np.concatenate(sampled))[:, points]
+        split = np.cumsum([len(x) for x in sampled])[:-1]
+        for i, t in zip(active, np.split(targets, split), strict=True):
+            out[i].append(t)
+        segment += 1
+    plans = [np.concatenate(o)[:steps].astype(np.float32) for o in out]
+    targets = np.stack(plans, axis=1) if n else np.zeros((steps, 0, len(points), 3), np.float32)
+    return q_start.astype(np.float32), np.ascontiguousarray(targets)
 
 
 def plan_traversal(
     robot: Robot, kin: Kinematics, points: np.ndarray, config: TraversalConfig, seed: int, traversal_id: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """Start configuration ``(n_dof,)`` and target sequence ``(steps, n_tracked, 3)`` of one traversal."""
-    rng = np.random.default_rng([seed, traversal_id])
-    lo, hi = robot.joint_limits.T
-    lo, hi = lo + config.margin, hi - config.margin
-    q_start = rng.uniform(lo, hi).astype(np.float32)
-    chunks = [q_start[None]]
-    targets = None
-    while targets is None or len(targets) < config.steps:
-        chunks.append(rng.uniform(lo, hi, size=(8, robot.dof_count)).astype(np.float32))
-        targets = _waypoint_targets(kin, points, np.concatenate(chunks), config.steps, config.spacing)
-    return q_start, targets
+    q_start, targets = plan_traversals(robot, kin, points, config, seed, [traversal_id])
+    return q_start[0], targets[:, 0]
 
 
 @dataclass
@@ -142,9 +160,7 @@ def run_traversals(
     ids = np.asarray(traversal_ids, dtype=np.int64)
     points = tracked_points(skin, config.tracked_regions)
     kin = Kinematics(robot, skin.subset(points), device="cpu")  # planning needs the tracked MPs only
-    plans = [plan_traversal(robot, kin, np.arange(len(points)), config, seed, int(t)) for t in ids]
-    q_start = np.stack([p[0] for p in plans])
-    targets = np.ascontiguousarray(np.stack([p[1] for p in plans], axis=1))  # (steps, n, K, 3)
+    q_start, targets = plan_traversals(robot, kin, np.arange(len(points)), config, seed, ids)  # (steps, n, K, 3)
     n, k, steps = len(ids), len(points), config.steps
     dev = wp.get_device(device)
     solver = IKSolver(robot, skin, points, n, device=dev, damping=config.damping, max_step=config.max_step)
