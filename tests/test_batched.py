@@ -404,3 +404,22 @@ def test_bench_control_runs(device):
     assert rows[0]["launches_per_step"] > 10
     table = bench.format_table(rows)
     assert "| dls | 2 |" in table and "captured steps/s" in table
+
+
+def test_bench_control_kernel_breakdown(device):
+    path = Path(__file__).resolve().parents[1] / "tools" / "bench_control.py"
+    spec = importlib.util.spec_from_file_location("bench_control", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    (row,) = bench.run(device, [1], steps=2, warmup=1, spacing=0.05, modes=("eager",), kernel_steps=3)
+    kernels = row["kernels"]
+    names = [k["name"] for k in kernels]
+    assert any("solve_damped_step" in n for n in names) and any("accumulate_normal_equations" in n for n in names)
+    assert sum(k["share"] for k in kernels) == pytest.approx(1.0)
+    assert [k["ms_per_step"] for k in kernels] == sorted((k["ms_per_step"] for k in kernels), reverse=True)
+    launches = sum(k["calls_per_step"] for k in kernels)
+    if wp.get_device(device).is_cuda:
+        assert launches >= row["launches_per_step"]  # memcpy and memset are timed too
+    else:
+        assert launches == pytest.approx(row["launches_per_step"])
+    assert kernels[0]["name"] in bench.format_kernels(row)

@@ -94,6 +94,59 @@ def _count_launches():
         wp.launch = launch
 
 
+def kernel_breakdown(loop: BatchedLoop, device: str, steps: int) -> list[dict]:
+    """Where an eager control step's time goes, per kernel: ``calls_per_step``, ``ms_per_step`` and ``share``.
+
+    On CUDA, Warp's activity timing (CUDA events around every kernel, memcpy and memset: device time, torch kernels
+    not included). On CPU, wall time of each ``wp.launch`` (CPU launches run to completion before returning).
+    Sorted by time, largest first.
+    """
+    totals: dict[str, list[float]] = {}
+    if wp.get_device(device).is_cuda:
+        wp.timing_begin(cuda_filter=wp.TIMING_KERNEL | wp.TIMING_MEMCPY | wp.TIMING_MEMSET)
+        for _ in range(steps):
+            loop.step()
+        for r in wp.timing_end():
+            t = totals.setdefault(r.name, [0, 0.0])
+            t[0], t[1] = t[0] + 1, t[1] + r.elapsed
+    else:
+        launch = wp.launch
+
+        def timed(kernel, *args, **kwargs):
+            t0 = time.perf_counter()
+            result = launch(kernel, *args, **kwargs)
+            t = totals.setdefault(getattr(kernel, "key", str(kernel)), [0, 0.0])
+            t[0], t[1] = t[0] + 1, t[1] + 1e3 * (time.perf_counter() - t0)
+            return result
+
+        wp.launch = timed
+        try:
+            for _ in range(steps):
+                loop.step()
+        finally:
+            wp.launch = launch
+    whole = sum(ms for _, ms in totals.values()) or 1.0
+    rows = [
+        {"name": name, "calls_per_step": n / steps, "ms_per_step": ms / steps, "share": ms / whole}
+        for name, (n, ms) in totals.items()
+    ]
+    return sorted(rows, key=lambda r: -r["ms_per_step"])
+
+
+def format_kernels(row: dict, top: int = 12) -> str:
+    """Markdown table of the largest entries of ``row["kernels"]`` (see :func:`kernel_breakdown`)."""
+    kernels = row["kernels"]
+    total = sum(k["ms_per_step"] for k in kernels)
+    text = (
+        f"\nKernels of one eager step, {row['controller']}, {row['envs']} env(s) on {row['device_name']}: "
+        f"{total:.3f} ms in {sum(k['calls_per_step'] for k in kernels):.0f} timed calls\n\n"
+        "| kernel | calls/step | ms/step | share |\n|---|---:|---:|---:|\n"
+    )
+    for k in kernels[:top]:
+        text += f"| {k['name']} | {k['calls_per_step']:.1f} | {k['ms_per_step']:.4f} | {100 * k['share']:.1f}% |\n"
+    return text
+
+
 def _time_steps(loop: BatchedLoop, device: str, warmup: int, steps: int) -> float:
     for _ in range(warmup):
         loop.step()
@@ -117,8 +170,12 @@ def run(
     spacing: float | None = None,
     substeps: int = 5,
     seed: int = 0,
+    kernel_steps: int = 0,
 ) -> list[dict]:
-    """One row per (controller, envs, mode) that applies on ``device``: steps/s, env-steps/s, ms/step."""
+    """One row per (controller, envs, mode) that applies on ``device``: steps/s, env-steps/s, ms/step.
+
+    ``kernel_steps > 0`` adds ``kernels`` to the eager rows: :func:`kernel_breakdown` over that many more steps.
+    """
     device = str(wp.get_device(device))
     is_cuda = wp.get_device(device).is_cuda
     robot = Robot.default()
@@ -158,6 +215,7 @@ def run(
                             loop.step()
                         launches = count[0]
                     seconds = _time_steps(loop, device, warmup, steps)
+                    kernels = kernel_breakdown(loop, device, kernel_steps) if kernel_steps and not captured else None
                     loop.check()
                     rows.append(
                         {
@@ -174,6 +232,7 @@ def run(
                             "steps_per_s": steps / seconds,
                             "env_steps_per_s": n_envs * steps / seconds,
                             "launches_per_step": launches,
+                            **({"kernels": kernels} if kernels else {}),
                         }
                     )
     return rows
@@ -230,8 +289,17 @@ def main(argv=None) -> int:
     parser.add_argument("--preset", default="medium_25m", help="model preset of the untrained learned controller")
     parser.add_argument("--spacing", type=float, help="skin MP spacing [m] (default: the default skin)")
     parser.add_argument("--substeps", type=int, default=5, help="solver substeps per control step")
+    parser.add_argument(
+        "--kernel-times",
+        type=int,
+        default=0,
+        metavar="STEPS",
+        help="also time every kernel of STEPS eager steps and print the largest (default 0: off)",
+    )
     parser.add_argument("--json", type=Path, help="write the rows as JSON")
     args = parser.parse_args(argv)
+    if args.kernel_times < 0:
+        parser.error("--kernel-times must be >= 0")
     wp.config.log_level = wp.LOG_WARNING
     rows = run(
         args.device,
@@ -244,8 +312,12 @@ def main(argv=None) -> int:
         preset=args.preset,
         spacing=args.spacing,
         substeps=args.substeps,
+        kernel_steps=args.kernel_times,
     )
     print(format_table(rows))
+    for row in rows:
+        if "kernels" in row:
+            print(format_kernels(row))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(rows, indent=1))
