@@ -2,9 +2,10 @@
 # One GPU lease: the benchmark report (tools/bench.py), then the CUDA test variants, results written under $OUT.
 # Usage (on the GPU machine, after the wheels are installed): bash tools/gpu_session.sh
 #
-# Time: bench.py <= 270 s, the per-kernel control-step breakdown <= 90 s (sections that would start after 200 s are skipped and reported as such; the report
-# files are rewritten after every section, so a timeout keeps what finished), the CUDA tests <= 170 s: the
-# script stays under 9 min. The sections with project targets run first, IK (no target) last.
+# Time: bench.py <= 270 s (sections that would start after 200 s are skipped and reported as such; the report
+# files are rewritten after every section, so a timeout keeps what finished), the per-kernel breakdown of a
+# one-env control step <= 90 s, the CUDA tests <= 170 s: the script stays under 9 min. The sections with
+# project targets run first, IK (no target) last.
 # pytest -k cuda selects the device-parametrised variants (ids "test_x[cuda:0]", see tests/conftest.py).
 set -uo pipefail
 OUT=${OUT:-/tmp/gpu_out}
