@@ -58,16 +58,68 @@ def cmd_skin_build(args: argparse.Namespace) -> int:
 
     robot = _load_robot(args.path)
     skin = Skin.sample(robot, spacing=args.spacing, seed=args.seed)
-    path = skin.save(args.out)
+    out = Path(args.out)
+    path = skin.save(out / "skin.npz" if out.is_dir() else out)
     print(f"wrote {path}: {skin.n_points} MPs on {robot.name} ({len(skin.region_names)} regions)")
     return 0
 
 
+#: ``data generate`` options that default to the dataset's saved settings with ``--resume`` (else to these).
+_GENERATE_DEFAULTS = {
+    "pairs": 20000,
+    "steps": 400,
+    "ik_iterations": 3,
+    "traversals_per_shard": 256,
+    "store_morphology": False,
+    "seed": 0,
+}
+
+
+def _generate_settings(args: argparse.Namespace) -> argparse.Namespace:
+    """``data generate`` options with the ones not given filled in: from the dataset's manifest when resuming one
+    (the saved robot and skin too), else from the defaults. Options given explicitly are kept, so that a
+    difference from the saved settings is reported by ``generate_dataset``."""
+    from .data.store import MANIFEST, read_manifest
+    from .skin import DEFAULT_SPACING
+
+    args = argparse.Namespace(**vars(args))
+    saved = {}
+    if args.resume and (Path(args.out) / MANIFEST).is_file():
+        config = read_manifest(args.out)["config"]
+        saved = {
+            "pairs": config["n_pairs"],
+            "steps": config["traversal"]["steps"],
+            "ik_iterations": config["traversal"]["ik_iterations"],
+            "traversals_per_shard": config["traversals_per_shard"],
+            "store_morphology": config["store_morphology"],
+            "seed": config["seed"],
+        }
+        if args.robot is None and config["robot"] != "default":
+            args.robot = config["robot"]
+        if args.skin is None and args.spacing is None:
+            args.skin = str(Path(args.out) / "skin.npz")
+    for key, default in _GENERATE_DEFAULTS.items():
+        if getattr(args, key) is None:
+            setattr(args, key, saved.get(key, default))
+    if args.spacing is None:
+        args.spacing = DEFAULT_SPACING
+    return args
+
+
 def cmd_data_generate(args: argparse.Namespace) -> int:
+    import warp as wp
+
     from .data.store import generate_dataset
     from .data.traversal import TraversalConfig
 
+    args = _generate_settings(args)
+    try:  # fail before loading, sampling or writing anything
+        wp.get_device(args.device)
+    except ValueError as exc:
+        raise ValueError(f"unknown Warp device {args.device!r} ({exc}); use e.g. 'cpu' or 'cuda:0'") from None
+    traversal = TraversalConfig(steps=args.steps, ik_iterations=args.ik_iterations)
     robot = _load_robot(args.robot)
+    robot.require_dof("data generation")
     skin = _load_or_sample_skin(robot, args.skin, args.spacing, args.seed)
     t0 = time.perf_counter()
     manifest = generate_dataset(
@@ -76,7 +128,7 @@ def cmd_data_generate(args: argparse.Namespace) -> int:
         robot=robot,
         skin=skin,
         seed=args.seed,
-        traversal=TraversalConfig(steps=args.steps, ik_iterations=args.ik_iterations),
+        traversal=traversal,
         traversals_per_shard=args.traversals_per_shard,
         device=args.device,
         resume=args.resume,
@@ -84,7 +136,9 @@ def cmd_data_generate(args: argparse.Namespace) -> int:
         max_shards=args.max_shards,
     )
     done = sum(s["n_pairs"] for s in manifest["shards"])
-    by_split = np.sum([s["n_pairs_by_split"] for s in manifest["shards"]], axis=0)
+    by_split = np.zeros(3, dtype=np.int64)
+    for shard in manifest["shards"]:
+        by_split += shard["n_pairs_by_split"]
     state = "complete" if manifest["complete"] else "incomplete (run again with --resume)"
     print(f"{args.out}: {done} pairs in {len(manifest['shards'])} shards, {state}")
     print(f"  train/val/test pairs: {by_split[0]}/{by_split[1]}/{by_split[2]}; {time.perf_counter() - t0:.1f} s")
@@ -93,6 +147,7 @@ def cmd_data_generate(args: argparse.Namespace) -> int:
 
 def cmd_data_report(args: argparse.Namespace) -> int:
     from .data.report import split_report
+    from .data.store import incomplete_warning, read_manifest
 
     report = split_report(args.path, args.out)
     print("| feature | split | mean | std | KS p vs train |\n|---|---|---:|---:|---:|")
@@ -104,6 +159,9 @@ def cmd_data_report(args: argparse.Namespace) -> int:
             p = s.get("ks_pvalue_vs_train")
             print(f"| {key} | {split} | {s['mean']:.4g} | {s['std']:.4g} | {'' if p is None else f'{p:.3f}'} |")
     print(f"plot: {Path(args.out or args.path) / 'split_distributions.png'}")
+    warning = incomplete_warning(read_manifest(args.path), args.path)
+    if warning:
+        print(f"mgwarp: {warning}", file=sys.stderr)
     return 0
 
 
@@ -192,6 +250,17 @@ def _demo_tasks(robot, skin, checkpoint, out: Path, args: argparse.Namespace) ->
     return f"summary {out / 'summary.md'}, plots {out / 'plots'}, USD {out}/*_hybrid.usd"
 
 
+def _positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .skin import DEFAULT_SPACING
 
@@ -212,24 +281,26 @@ def build_parser() -> argparse.ArgumentParser:
     skin = sub.add_parser("skin", help="build skins").add_subparsers(dest="skin_command", required=True)
     build = skin.add_parser("build", help="sample MPs over a robot's collision geometry and save them")
     build.add_argument("path", nargs="?", help="URDF/MJCF/USD file (default: the shipped dual-arm robot)")
-    build.add_argument("--out", required=True, help="output .npz file")
+    build.add_argument("--out", required=True, help="output .npz file, or a folder to write skin.npz into")
     skin_options(build)
     build.set_defaults(func=cmd_skin_build)
 
     data = sub.add_parser("data", help="datasets").add_subparsers(dest="data_command", required=True)
     gen = data.add_parser("generate", help="traverse the workspace with DLS IK and store training pairs")
-    gen.add_argument("--pairs", type=int, default=20000, help="pairs to generate (paper: 1300000; default %(default)s)")
+    resumed = "; with --resume: the dataset's"
+    gen.add_argument("--pairs", type=_positive_int, help=f"pairs to generate (paper: 1300000; default 20000{resumed})")
     gen.add_argument("--out", required=True, help="dataset folder")
-    gen.add_argument("--robot", help="robot file (default: the shipped dual-arm robot)")
-    gen.add_argument("--skin", help="skin file (default: sample one with --spacing/--seed)")
-    gen.add_argument("--steps", type=int, default=400, help="states per traversal (default %(default)s)")
-    gen.add_argument("--ik-iterations", type=int, default=3, help="DLS iterations per step (default %(default)s)")
-    gen.add_argument("--traversals-per-shard", type=int, default=256, help="(default %(default)s)")
+    gen.add_argument("--robot", help=f"robot file (default: the shipped dual-arm robot{resumed})")
+    gen.add_argument("--skin", help=f"skin file (default: sample one with --spacing/--seed{resumed})")
+    gen.add_argument("--steps", type=_positive_int, help=f"states per traversal (default 400{resumed})")
+    gen.add_argument("--ik-iterations", type=_positive_int, help=f"DLS iterations per step (default 3{resumed})")
+    gen.add_argument("--traversals-per-shard", type=_positive_int, help=f"(default 256{resumed})")
     gen.add_argument("--device", default="cpu", help="Warp device (default %(default)s)")
     gen.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
-    gen.add_argument("--store-morphology", action="store_true", help="also store M per state (large)")
-    gen.add_argument("--max-shards", type=int, help="stop after this many new shards (resume later)")
-    skin_options(gen)
+    gen.add_argument("--store-morphology", action="store_true", default=None, help="also store M per state (large)")
+    gen.add_argument("--max-shards", type=_positive_int, help="stop after this many new shards (resume later)")
+    gen.add_argument("--spacing", type=float, help=f"MP spacing [m] (default {DEFAULT_SPACING}{resumed} skin)")
+    gen.add_argument("--seed", type=int, help=f"sampling seed (default 0{resumed})")
     gen.set_defaults(func=cmd_data_generate)
     rep = data.add_parser("report", help="per-split motion-feature distributions and KS tests")
     rep.add_argument("path", help="dataset folder")

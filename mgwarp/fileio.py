@@ -1,5 +1,9 @@
 """Atomic file writes: a temporary file in the target's folder, then ``os.replace`` (readers see the old file or
-the new one, never a part)."""
+the new one, never a part).
+
+``tempfile.mkstemp``/``mkdtemp`` create their files 0600 and folders 0700 whatever the umask; the helpers here give
+them the permissions of an ordinary ``open``/``mkdir`` (``0666``/``0777`` less the umask) before they are renamed.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +11,42 @@ import os
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
+
+
+def current_umask() -> int:
+    """The process's umask, read without changing it where the OS allows (``/proc/self/status`` on Linux)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)  # no read-only query elsewhere: set, then restore at once
+    os.umask(mask)
+    return mask
+
+
+def default_mode(directory: bool = False) -> int:
+    """Permissions an ordinary new file (``0o666``) or folder (``0o777``) gets under the current umask."""
+    return (0o777 if directory else 0o666) & ~current_umask()
+
+
+def apply_default_mode(path: str | Path | int, directory: bool = False) -> None:
+    """Give a file or folder made by ``mkstemp``/``mkdtemp`` (a path, or an open file descriptor) the permissions
+    of an ordinary new one."""
+    mode = default_mode(directory)
+    if isinstance(path, int):
+        os.fchmod(path, mode)
+    else:
+        os.chmod(path, mode)
+
+
+def make_temp_dir(parent: Path, prefix: str) -> Path:
+    """``tempfile.mkdtemp`` in ``parent``, with the permissions of an ordinary new folder."""
+    tmp = Path(tempfile.mkdtemp(dir=parent, prefix=prefix))
+    apply_default_mode(tmp, directory=True)
+    return tmp
 
 
 def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
@@ -17,6 +57,7 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
     os.close(fd)
     try:
         write(Path(tmp))
+        apply_default_mode(tmp)  # after write: a writer may have replaced the file
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

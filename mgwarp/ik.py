@@ -64,6 +64,7 @@ class IKSolver:
         tolerance: float = 1e-5,
         rest_weight: float = 0.0,
     ):
+        robot.require_dof("IK")
         skin.check_robot(robot)
         idx = np.asarray(points, dtype=np.int64).reshape(-1)
         if idx.size == 0 or idx.min() < 0 or idx.max() >= skin.n_points:
@@ -101,7 +102,7 @@ class IKSolver:
         self.converged = wp.zeros(batch, dtype=int, device=dev)
         self.active = wp.ones(batch, dtype=int, device=dev)
         self.frozen = wp.zeros(batch, dtype=int, device=dev)
-        centre = robot.joint_limits.mean(axis=1).astype(np.float32)
+        centre = robot.sampling_limits.mean(axis=1).astype(np.float32)
         self.rest_q = wp.array(np.tile(centre, (batch, 1)), dtype=float, device=dev)
         self._graphs: dict[bool, Any] = {}
 

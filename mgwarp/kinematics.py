@@ -16,7 +16,7 @@ from .kernels.jacobian import launch_point_jacobians
 from .robot import Robot
 from .skin import Skin
 
-Array = Any  # numpy.ndarray or torch.Tensor
+Array = Any  # numpy.ndarray or torch.Tensor (lists and tuples are read as numpy)
 
 
 def _is_torch(x: Any) -> bool:
@@ -53,6 +53,14 @@ class Kinematics:
         """Validate ``q`` and view it as a Warp ``(B, dof)`` float32 array. Returns (array, was_torch, was_1d)."""
         n = self.robot.dof_count
         torch_in = _is_torch(q)
+        if not torch_in and not hasattr(q, "shape"):  # lists, tuples: through numpy
+            try:
+                q = np.asarray(q, dtype=np.float32)
+            except (TypeError, ValueError) as exc:
+                raise TypeError(
+                    f"q must be a numpy array, a torch tensor or a (nested) sequence of numbers, got {type(q).__name__}"
+                    f" ({exc})"
+                ) from None
         shape = tuple(q.shape)
         if len(shape) not in (1, 2) or shape[-1] != n:
             raise ValueError(f"q must have shape ({n},) or (batch, {n}) for robot {self.robot.name}, got {shape}")

@@ -7,10 +7,12 @@ joints parents-first, and keeps one finalized model per Warp device.
 from __future__ import annotations
 
 import hashlib
+import re
 import warnings
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
+from xml.etree import ElementTree
 
 import newton
 import numpy as np
@@ -22,6 +24,11 @@ SUPPORTED_JOINTS = (newton.JointType.REVOLUTE, newton.JointType.PRISMATIC, newto
 URDF_SUFFIXES = (".urdf",)
 MJCF_SUFFIXES = (".xml", ".mjcf")
 USD_SUFFIXES = (".usd", ".usda", ".usdc", ".usdz")
+#: A joint whose lower and upper limits are both at least this far from 0 [rad or m] is unbounded: URDF
+#: ``continuous`` joints come from Newton's importer with limits of +/-1e10.
+UNBOUNDED_LIMIT = 1e6
+#: Range that configurations of unbounded joints are sampled from [rad] (one full turn).
+CONTINUOUS_RANGE = (-np.pi, np.pi)
 
 
 class RobotError(ValueError):
@@ -76,7 +83,9 @@ class Robot:
         builder: The ``newton.ModelBuilder`` holding this robot alone (replicate it into scenes).
         link_names: Body names, ``(body_count,)``, in Newton's body order.
         joint_names: Names of the movable joints, in the order of ``q``.
-        joint_limits: ``(dof_count, 2)`` lower/upper limits [rad or m], float64.
+        joint_limits: ``(dof_count, 2)`` lower/upper limits [rad or m], float64 (as loaded: huge for continuous
+            joints; clamping to them is harmless, sampling within them is not: see ``sampling_limits``).
+        continuous: ``(dof_count,)`` bool, joints without limits (URDF ``continuous``).
     """
 
     def __init__(self, builder: newton.ModelBuilder, name: str, source: Path | None = None):
@@ -113,6 +122,7 @@ class Robot:
         self.joint_limits = np.stack([model.joint_limit_lower.numpy(), model.joint_limit_upper.numpy()], axis=1).astype(
             np.float64
         )
+        self.continuous = np.all(np.abs(self.joint_limits) >= UNBOUNDED_LIMIT, axis=1)
         self.joint_order = _parents_first(model.joint_parent.numpy(), model.joint_child.numpy())
         self.body_joint = np.full(model.body_count, -1, dtype=np.int32)
         self.body_joint[model.joint_child.numpy()] = np.arange(model.joint_count, dtype=np.int32)
@@ -131,7 +141,8 @@ class Robot:
 
         Raises:
             FileNotFoundError: The file does not exist.
-            RobotError: The file cannot be parsed, or the robot has unsupported joints.
+            RobotError: The file cannot be parsed, refers to a mesh file that does not exist, or the robot has
+                unsupported joints.
         """
         path = Path(path).expanduser().resolve()
         if not path.is_file():
@@ -139,8 +150,8 @@ class Robot:
         suffix = path.suffix.lower()
         builder = newton.ModelBuilder()
         try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
                 if suffix in URDF_SUFFIXES:
                     builder.add_urdf(str(path), floating=floating, **importer_kwargs)
                 elif suffix in MJCF_SUFFIXES:
@@ -156,6 +167,11 @@ class Robot:
             raise
         except Exception as exc:  # importers raise many kinds (ParseError, KeyError, ValueError ...)
             raise RobotError(f"{path}: cannot load robot description: {type(exc).__name__}: {exc}") from exc
+        missing = [m.group(1) for w in caught if (m := _MISSING_ASSET.match(str(w.message)))]
+        if missing:  # the importer skips such a mesh: the link would have no geometry and no skin
+            where = _mesh_links(path, missing) if suffix in URDF_SUFFIXES else {}
+            files = ", ".join(f"{f}" + (f" (link {', '.join(where[f])})" if where.get(f) else "") for f in missing)
+            raise RobotError(f"{path}: mesh file not found: {files}")
         return cls(builder, name=path.stem, source=path)
 
     @classmethod
@@ -213,9 +229,22 @@ class Robot:
         lo, hi = self.joint_limits.T
         return np.clip(0.0, lo, hi).astype(np.float32)
 
+    @property
+    def sampling_limits(self) -> np.ndarray:
+        """``(dof_count, 2)`` range to draw configurations from: the joint limits, with [-pi, pi] for continuous
+        joints (their +/-1e10 limits would give angles of ~1e9 rad, meaningless in float32)."""
+        limits = self.joint_limits.copy()
+        limits[self.continuous] = CONTINUOUS_RANGE
+        return limits
+
+    def require_dof(self, what: str) -> None:
+        """Raise ``RobotError`` if the robot has no movable joints (``what`` names the operation that needs them)."""
+        if self.dof_count == 0:
+            raise RobotError(f"{self._where()}: robot has no movable joints; {what} needs at least one")
+
     def sample_q(self, n: int, seed: int = 0, margin: float = 0.0) -> np.ndarray:
-        """``n`` configurations drawn uniformly within the limits (shrunk by ``margin``), ``(n, dof_count)``."""
-        lo, hi = self.joint_limits.T
+        """``n`` configurations drawn uniformly within ``sampling_limits`` (shrunk by ``margin``), ``(n, dof)``."""
+        lo, hi = self.sampling_limits.T
         lo, hi = lo + margin, hi - margin
         rng = np.random.default_rng(seed)
         return rng.uniform(lo, hi, size=(n, self.dof_count)).astype(np.float32)
@@ -236,13 +265,32 @@ class Robot:
         if self.source is not None:
             lines.append(f"source: {self.source}")
         lines.append("joints (q order)            lower [rad|m]  upper [rad|m]")
-        for name, (lo, hi) in zip(self.joint_names, self.joint_limits, strict=True):
-            lines.append(f"  {name:<26s} {lo:>12.3f}  {hi:>12.3f}")
+        for name, (lo, hi), free in zip(self.joint_names, self.joint_limits, self.continuous, strict=True):
+            lines.append(f"  {name:<26s} {'continuous':>27s}" if free else f"  {name:<26s} {lo:>12.3f}  {hi:>12.3f}")
         lines.append("links: " + ", ".join(self.link_names))
         return "\n".join(lines)
 
     def _where(self) -> str:
         return str(self.source) if self.source is not None else self.name
+
+
+_MISSING_ASSET = re.compile(r"Asset file (.+) does not exist$")  # Newton importers' warning for a missing mesh
+
+
+def _mesh_links(urdf: Path, files: list[str]) -> dict[str, list[str]]:
+    """Names of the URDF links whose ``<mesh filename>`` refers to each of ``files`` (matched by file name)."""
+    try:
+        root = ElementTree.parse(urdf).getroot()
+    except (OSError, ElementTree.ParseError):
+        return {}
+    found: dict[str, list[str]] = {}
+    for link in root.iter("link"):
+        for mesh in link.iter("mesh"):
+            name = Path(mesh.get("filename", "")).name
+            for f in files:
+                if name and Path(f).name == name and link.get("name") not in found.setdefault(f, []):
+                    found[f].append(link.get("name", "?"))
+    return found
 
 
 def _short(label: str) -> str:

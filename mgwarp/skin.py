@@ -18,6 +18,7 @@ import trimesh
 import warp as wp
 from scipy.spatial import cKDTree
 
+from .fileio import apply_default_mode
 from .robot import Robot
 
 DEFAULT_SPACING = 0.025  # [m]; about 1,000 MPs on the shipped dual-arm robot
@@ -178,6 +179,7 @@ class Skin:
         }
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
         try:
+            apply_default_mode(fd)
             with os.fdopen(fd, "wb") as f:
                 np.savez(
                     f,

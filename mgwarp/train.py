@@ -46,7 +46,6 @@ import os
 import re
 import shutil
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
@@ -56,7 +55,7 @@ import torch
 import torch.distributed as dist
 from tqdm.auto import tqdm
 
-from mgwarp.fileio import atomic_write, write_text_atomic
+from mgwarp.fileio import atomic_write, make_temp_dir, write_text_atomic
 from mgwarp.kinematics import Kinematics
 from mgwarp.model import (
     DEFAULT_PRESET,
@@ -716,7 +715,7 @@ def save_checkpoint(
     for stale in root.glob(".epoch_*"):
         shutil.rmtree(stale, ignore_errors=True)
     final = root / f"epoch_{meta['epoch']:04d}"
-    tmp = Path(tempfile.mkdtemp(dir=root, prefix=f".{final.name}."))
+    tmp = make_temp_dir(root, prefix=f".{final.name}.")
     try:
         save_model(model, tmp / "model.safetensors")
         state = {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict()}
@@ -1346,6 +1345,12 @@ def _train_from_args(args: argparse.Namespace, config: TrainConfig, ctx: Distrib
     if config.data == "on-the-fly" and skin_path is None and args.resume:
         skin_path = _run_skin(args.out)
     common = (config.data, config.batch_size, config.device, config.seed, skin_path)
+    if config.data != "on-the-fly" and (ctx is None or ctx.rank == 0):
+        from mgwarp.data.store import incomplete_warning, read_manifest
+
+        warning = incomplete_warning(read_manifest(config.data), config.data)
+        if warning:
+            print(f"mgwarp train: {warning}", file=sys.stderr)
     if ctx is None:
         train_src, val_src, robot, skin = _open_sources(*common)
     else:

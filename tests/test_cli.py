@@ -23,6 +23,13 @@ def test_skin_build_then_info_reads_it(tmp_path, capsys, robot):
     assert f"{skin.n_points} MPs" in capsys.readouterr().out
 
 
+def test_skin_build_into_an_existing_folder_writes_skin_npz(tmp_path, capsys, robot):
+    assert main(["skin", "build", "--out", str(tmp_path), "--spacing", "0.06"]) == 0
+    assert f"wrote {tmp_path / 'skin.npz'}" in capsys.readouterr().out
+    assert Skin.load(tmp_path / "skin.npz", robot=robot).spacing == 0.06
+    assert not tmp_path.with_suffix(".npz").exists()
+
+
 def test_demo_runs_the_whole_pipeline(tmp_path, capsys):
     args = ["demo", "--out", str(tmp_path), "--pairs", "3000", "--epochs", "1", "--width", "32", "--depth", "1"]
     assert main([*args, "--max-steps", "20", "--spacing", "0.045"]) == 0

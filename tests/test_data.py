@@ -144,13 +144,70 @@ def test_corrupt_or_missing_dataset_files_give_clear_errors(robot, small_skin, t
         f.write(b"\x00garbage\x00")
     with pytest.raises(DatasetError, match="shard_00001.npz is corrupt"):
         Dataset(tmp_path / "ds")
-    with pytest.raises(DatasetError, match="corrupt"):
-        _generate(tmp_path / "ds", robot, small_skin, resume=True)
     with pytest.raises(DatasetError, match="not a dataset folder"):
         Dataset(tmp_path)
     (tmp_path / "ds" / "manifest.json").write_text("{broken")
     with pytest.raises(DatasetError, match="not valid JSON"):
         Dataset(tmp_path / "ds")
+
+
+def test_resume_regenerates_corrupt_and_missing_shards(robot, small_skin, tmp_path, capsys):
+    full = _generate(tmp_path / "full", robot, small_skin)
+    part = _generate(tmp_path / "part", robot, small_skin, max_shards=2)
+    assert not part["complete"] and len(part["shards"]) == 2 < len(full["shards"])
+    (tmp_path / "part" / "shard_00000.npz").write_bytes((tmp_path / "part" / "shard_00000.npz").read_bytes()[:500])
+    (tmp_path / "part" / "shard_00001.npz").unlink()
+    with pytest.raises(DatasetError, match="shard_00000.npz is corrupt .*--resume"):
+        Dataset(tmp_path / "part")  # reading (train, report) still refuses it
+    capsys.readouterr()
+    resumed = _generate(tmp_path / "part", robot, small_skin, resume=True)
+    err = capsys.readouterr().err
+    assert "shard_00000.npz is corrupt (checksum mismatch); regenerating it" in err
+    assert "shard_00001.npz is missing; regenerating it" in err
+    assert resumed["complete"]
+    assert resumed["shards"] == full["shards"]  # same files, pairs and checksums: none lost, none duplicated
+    for split in ("train", "val", "test"):
+        a, b = Dataset(tmp_path / "part").split(split), Dataset(tmp_path / "full").split(split)
+        np.testing.assert_array_equal(a.q, b.q)
+        np.testing.assert_array_equal(a.pairs, b.pairs)
+
+
+def test_generate_validates_everything_before_writing(robot, small_skin, tmp_path, capsys):
+    out = tmp_path / "ds"
+    for kw, name in ((dict(traversals_per_shard=0), "traversals_per_shard"), (dict(max_shards=0), "max_shards")):
+        with pytest.raises(ValueError, match=name):
+            generate_dataset(out, 100, robot, small_skin, progress=False, **kw)
+    with pytest.raises(ValueError, match="unknown Warp device 'foo'"):
+        generate_dataset(out, 100, robot, small_skin, device="foo", progress=False)
+    assert not out.exists()
+    args = ["data", "generate", "--out", str(out), "--pairs", "300", "--steps", "200", "--spacing", "0.05"]
+    for option in ("--max-shards", "--traversals-per-shard", "--pairs"):
+        with pytest.raises(SystemExit):
+            main([*args, option, "0"])
+        assert f"argument {option}: must be >= 1, got 0" in capsys.readouterr().err
+    assert main([*args, "--device", "foo"]) == 2
+    assert "unknown Warp device 'foo'" in capsys.readouterr().err
+    assert main([*args, "--steps", "1"]) == 2
+    assert not out.exists()  # nothing written: the corrected run needs no --resume
+    assert main([*args, "--traversals-per-shard", "4"]) == 0
+    assert "300 pairs" in capsys.readouterr().out
+
+
+def test_cli_resume_takes_the_saved_settings(tmp_path, capsys):
+    out = tmp_path / "ds"
+    args = ["data", "generate", "--out", str(out), "--pairs", "600", "--steps", "200", "--spacing", "0.05"]
+    assert main([*args, "--seed", "3", "--traversals-per-shard", "4", "--max-shards", "1"]) == 0
+    assert main(["data", "report", str(out)]) == 0
+    report = capsys.readouterr()
+    assert "incomplete: 1 of about 2 shards" in report.err and f"--out {out} --resume" in report.err
+    assert main(["data", "generate", "--out", str(out), "--resume", "--pairs", "700"]) == 2
+    assert "different settings (n_pairs" in capsys.readouterr().err
+    assert main(["data", "generate", "--out", str(out), "--resume"]) == 0
+    assert "600 pairs in 2 shards, complete" in capsys.readouterr().out
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["config"]["seed"] == 3 and manifest["config"]["traversals_per_shard"] == 4
+    assert main(["data", "report", str(out)]) == 0
+    assert "incomplete" not in capsys.readouterr().err
 
 
 def test_dataset_batches_rebuild_morphology_with_the_fk_kernel(robot, small_skin, tmp_path, device):

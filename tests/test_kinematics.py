@@ -140,6 +140,17 @@ def test_bad_inputs_give_clear_errors(robot, skin, tmp_path):
         Kinematics(robot).points(robot.sample_q(1))
 
 
+def test_plain_lists_are_accepted_like_numpy(robot, skin):
+    kin = Kinematics(robot, skin)
+    q = robot.sample_q(2, seed=3)
+    np.testing.assert_array_equal(kin.points(q.tolist()), kin.points(q))
+    np.testing.assert_array_equal(kin.points([0.0] * robot.dof_count), kin.points(np.zeros(robot.dof_count)))
+    assert kin.points([[0.0] * robot.dof_count]).shape == (1, skin.n_points, 3)
+    assert kin.jacobians(tuple(q[0]))[1].shape == (skin.n_points, 3, robot.dof_count)
+    with pytest.raises(TypeError, match="numpy array, a torch tensor or a .* sequence of numbers, got list"):
+        kin.points([["a"] * robot.dof_count])
+
+
 @pytest.mark.parametrize(
     "relative", ["panda_description/urdf/panda_collision.urdf", "baxter_description/urdf/baxter.urdf"]
 )

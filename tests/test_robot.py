@@ -90,3 +90,82 @@ def test_wheel_holds_every_subpackage_and_no_top_level_kernels(tmp_path):
     for package in packages:
         assert f"{package.replace('.', '/')}/__init__.py" in names, package
     assert "mgwarp/assets/dual_arm.urdf" in names
+
+
+BOX = '<collision><geometry><box size="0.1 0.1 0.1"/></geometry></collision>'
+
+
+def _write_urdf(path: Path, joints: str, links: str = "") -> Path:
+    path.write_text(
+        f'<robot name="{path.stem}"><link name="base">{BOX}</link>'
+        f'<link name="arm"><collision><origin xyz="0 0 0.1"/><geometry><box size="0.04 0.04 0.2"/></geometry>'
+        f"</collision></link>{links}{joints}</robot>"
+    )
+    return path
+
+
+CONTINUOUS = (
+    '<joint name="spin" type="continuous"><parent link="base"/><child link="arm"/><origin xyz="0 0 0.05"/>'
+    '<axis xyz="0 0 1"/></joint>'
+    '<link name="hand"><collision><origin xyz="0 0 0.05"/><geometry><box size="0.04 0.04 0.1"/></geometry>'
+    "</collision></link>"
+    '<joint name="bend" type="revolute"><parent link="arm"/><child link="hand"/><origin xyz="0 0 0.2"/>'
+    '<axis xyz="0 1 0"/><limit lower="-1" upper="1" effort="1" velocity="1"/></joint>'
+)
+
+
+def test_continuous_joints_are_sampled_within_one_turn(tmp_path, capsys):
+    from mgwarp import Skin
+    from mgwarp.cli import main
+    from mgwarp.data.traversal import TraversalConfig, run_traversals
+    from mgwarp.ik import IKSolver
+
+    path = _write_urdf(tmp_path / "spinner.urdf", CONTINUOUS)
+    robot = Robot.from_file(path)
+    assert robot.continuous.tolist() == [True, False]
+    assert np.all(np.abs(robot.joint_limits[0]) >= 1e6)  # kept as loaded: clamping to them is harmless
+    np.testing.assert_array_equal(robot.sampling_limits, [[-np.pi, np.pi], [-1.0, 1.0]])
+    q = robot.sample_q(500, seed=0)
+    assert np.all(np.abs(q[:, 0]) <= np.pi) and np.ptp(q[:, 0]) > 5.0
+    assert "continuous" in robot.summary()
+    assert main(["robot", "info", str(path), "--spacing", "0.03"]) == 0
+    assert "spin" in (out := capsys.readouterr().out) and "continuous" in out and "1e+10" not in out
+    skin = Skin.sample(robot, spacing=0.03)
+    batch = run_traversals(robot, skin, np.arange(3), TraversalConfig(steps=20, margin=0.0), seed=0)
+    assert np.all(np.abs(batch.q.numpy()[:, :, 0]) < 2 * np.pi)  # not ~1e9 rad
+    ik = IKSolver(robot, skin, [0], batch=2)
+    ik.reset(np.array([[3.0, 0.5], [-3.0, 5.0]], dtype=np.float32))  # clipped to the limits: 5 -> 1, 3 kept
+    np.testing.assert_allclose(ik.q.numpy(), [[3.0, 0.5], [-3.0, 1.0]])
+
+
+def test_missing_mesh_file_is_an_error_naming_file_and_link(tmp_path):
+    mesh = '<link name="gripper"><collision><geometry><mesh filename="missing.stl"/></geometry></collision></link>'
+    joint = (
+        '<joint name="j" type="revolute"><parent link="arm"/><child link="gripper"/><axis xyz="0 0 1"/>'
+        '<limit lower="-1" upper="1" effort="1" velocity="1"/></joint>'
+    )
+    base = '<joint name="j0" type="fixed"><parent link="base"/><child link="arm"/></joint>'
+    path = _write_urdf(tmp_path / "meshy.urdf", base + joint, links=mesh)
+    with pytest.raises(RobotError, match=r"mesh file not found: .*missing\.stl \(link gripper\)"):
+        Robot.from_file(path)
+
+
+def test_robot_without_movable_joints_is_refused_clearly(tmp_path, capsys):
+    from mgwarp import Skin
+    from mgwarp.cli import main
+    from mgwarp.data.store import generate_dataset
+    from mgwarp.ik import IKSolver
+
+    path = _write_urdf(
+        tmp_path / "onelink.urdf", '<joint name="j0" type="fixed"><parent link="base"/><child link="arm"/></joint>'
+    )
+    robot = Robot.from_file(path)
+    assert robot.dof_count == 0
+    skin = Skin.sample(robot, spacing=0.03)
+    with pytest.raises(RobotError, match="no movable joints"):
+        IKSolver(robot, skin, [0], batch=1)
+    with pytest.raises(RobotError, match="no movable joints"):
+        generate_dataset(tmp_path / "d", 100, robot, skin, progress=False)
+    assert main(["data", "generate", "--robot", str(path), "--out", str(tmp_path / "d0"), "--pairs", "1000"]) == 2
+    assert "robot has no movable joints" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists() and not (tmp_path / "d0").exists()

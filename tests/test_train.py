@@ -274,6 +274,22 @@ def test_cli_on_real_sources(tmp_path, capsys, robot, small_skin):
     assert "| on-the-fly | value |" in capsys.readouterr().out
 
 
+def test_cli_train_warns_about_an_incomplete_dataset(tmp_path, capsys, robot, small_skin):
+    from mgwarp.data import store
+    from mgwarp.data.traversal import TraversalConfig
+
+    data = tmp_path / "pairs"
+    traversal = TraversalConfig(steps=60)
+    store.generate_dataset(data, 2000, robot, small_skin, traversal=traversal, traversals_per_shard=8, max_shards=1)
+    config = tmp_path / "model.json"
+    config.write_text(json.dumps(TINY_MODEL))
+    common = ["--config", str(config), "--epochs", "1", "--batch-size", "32", "--no-progress", "--val-batches", "1"]
+    capsys.readouterr()
+    assert _cli(["train", "--data", str(data), "--out", str(tmp_path / "run"), *common]) == 0
+    err = capsys.readouterr().err
+    assert f"dataset {data} is incomplete: 1 of about" in err and "of 2000 pairs" in err and "--resume" in err
+
+
 def test_bench_train_rows():
     import importlib.util
 

@@ -96,7 +96,7 @@ def make_source(
     from mgwarp.kinematics import Kinematics
 
     kin = Kinematics(robot, skin, device=str(device), check_finite=False)
-    lo, hi = (torch.as_tensor(x, device=device) for x in robot.joint_limits.T)
+    lo, hi = (torch.as_tensor(x, device=device) for x in robot.sampling_limits.T)
     g = torch.Generator(device=device).manual_seed(seed)
 
     def next_batch() -> Batch:

@@ -6,7 +6,8 @@ group of traversals: ``traversal_id (T,)``, ``split (T,)`` (0 train, 1 val, 2 te
 ``morphology (T, steps, N, 3)``. Morphology is otherwise rebuilt from q by the FK kernel at batch time (in
 simulation M = T(q)·P_e exactly). Shards and the manifest are written atomically and carry SHA-256 checksums;
 a shard's content depends only on the seed and its index, so ``resume`` continues with no lost or duplicated
-pairs and gives the same files as an uninterrupted run.
+pairs and gives the same files as an uninterrupted run (and can regenerate a missing or corrupt shard). The skin
+and manifest are written with the first shard, so a run that fails before it leaves nothing to resume.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
+from ..fileio import apply_default_mode
 from ..robot import Robot, default_robot_path
 from ..skin import Skin
 from .pairs import SPLITS, IntervalMixture, assign_splits, build_pairs, expected_pairs_per_traversal
@@ -37,6 +40,7 @@ class DatasetError(ValueError):
 def _atomic_write(path: Path, write) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
     try:
+        apply_default_mode(fd)
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()
@@ -88,16 +92,25 @@ def generate_dataset(
         traversal: Traversal settings; mixture: interval distribution.
         traversals_per_shard: Traversals run as one IK batch and stored as one shard.
         device: Warp device for the traversals.
-        resume: Continue a dataset in ``out`` made with the same settings.
+        resume: Continue a dataset in ``out`` made with the same settings; shards that are missing or corrupt are
+            regenerated (with a notice on stderr), since each depends only on the seed and its index.
         store_morphology: Also store M per state (float32), as real-robot or noisy data would be.
         max_shards: Stop after writing this many new shards (for time-boxed runs); resume later.
         progress: Show a progress bar with pairs/s.
     """
     from tqdm import tqdm
 
-    if n_pairs < 1:
-        raise ValueError(f"n_pairs must be >= 1, got {n_pairs}")
+    for name, value in (("n_pairs", n_pairs), ("traversals_per_shard", traversals_per_shard)):
+        if int(value) != value or value < 1:
+            raise ValueError(f"{name} must be an integer >= 1, got {value}")
+    if max_shards is not None and (int(max_shards) != max_shards or max_shards < 1):
+        raise ValueError(f"max_shards must be an integer >= 1 or None, got {max_shards}")
+    try:
+        device = str(wp.get_device(device))
+    except ValueError as exc:
+        raise ValueError(f"unknown Warp device {device!r} ({exc}); use e.g. 'cpu' or 'cuda:0'") from None
     robot = robot or Robot.default()
+    robot.require_dof("data generation")
     skin = skin or Skin.sample(robot)
     skin.check_robot(robot)
     traversal = traversal or TraversalConfig()
@@ -122,33 +135,14 @@ def generate_dataset(
         "planned_traversals": planned,
         "store_morphology": bool(store_morphology),
     }
-    manifest_path = out / MANIFEST
-    if manifest_path.exists():
-        if not resume:
-            raise DatasetError(f"{out} already holds a dataset; pass resume=True (--resume) or choose another folder")
-        manifest = read_manifest(out)
-        diff = [k for k in config if manifest["config"].get(k) != config[k]]
-        if diff:
-            raise DatasetError(f"{out} was generated with different settings ({', '.join(diff)}); cannot resume")
-        for shard in manifest["shards"]:
-            _check_shard(out, shard)
-        if not np.array_equal(Skin.load(out / "skin.npz", robot=robot).local_position, skin.local_position):
-            raise DatasetError(f"{out}/skin.npz differs from the skin of this run; cannot resume")
-    else:
-        out.mkdir(parents=True, exist_ok=True)
-        skin.save(out / "skin.npz")
-        manifest = {"format": DATASET_FORMAT, "config": config, "shards": [], "complete": False}
-        _write_manifest(out, manifest)
-
     # val/test come from the traversals certain to be generated, so small datasets get all three splits
     needed = min(planned, int(np.ceil(n_pairs / per_traversal)))
     splits = np.zeros(planned, dtype=np.int8)
     splits[:needed] = assign_splits(needed, seed)
-    done_pairs = sum(s["n_pairs"] for s in manifest["shards"])
-    new_shards = 0
-    bar = tqdm(total=n_pairs, initial=done_pairs, unit="pair", unit_scale=True, disable=not progress, desc="pairs")
-    while done_pairs < n_pairs and (max_shards is None or new_shards < max_shards):
-        index = len(manifest["shards"])
+
+    def make_shard(index: int, done_pairs: int) -> dict:
+        """Run, write and describe shard ``index``; its content depends only on the seed, the index and the pairs
+        already in the shards before it (the last shard is trimmed)."""
         first = index * traversals_per_shard
         if first >= planned:
             raise DatasetError("planned traversals exhausted before reaching n_pairs (interval mixture too long?)")
@@ -177,23 +171,69 @@ def generate_dataset(
             arrays["morphology"] = kin.points(q.reshape(-1, robot.dof_count)).reshape(*q.shape[:2], skin.n_points, 3)
         name = f"shard_{index:05d}.npz"
         _atomic_write(out / name, lambda f, a=arrays: np.savez(f, **a))
-        manifest["shards"].append(
-            {
-                "file": name,
-                "sha256": _sha256(out / name),
-                "n_traversals": len(ids),
-                "n_pairs": len(pairs),
-                "n_pairs_by_split": [int(np.sum(splits[ids][pairs[:, 0]] == s)) for s in range(len(SPLITS))],
-                "first_traversal": int(first),
-            }
-        )
-        done_pairs += len(pairs)
+        return {
+            "file": name,
+            "sha256": _sha256(out / name),
+            "n_traversals": len(ids),
+            "n_pairs": len(pairs),
+            "n_pairs_by_split": [int(np.sum(splits[ids][pairs[:, 0]] == s)) for s in range(len(SPLITS))],
+            "first_traversal": int(first),
+        }
+
+    manifest_path = out / MANIFEST
+    if manifest_path.exists():
+        if not resume:
+            raise DatasetError(f"{out} already holds a dataset; pass resume=True (--resume) or choose another folder")
+        manifest = read_manifest(out)
+        diff = [k for k in config if manifest["config"].get(k) != config[k]]
+        if diff:
+            raise DatasetError(f"{out} was generated with different settings ({', '.join(diff)}); cannot resume")
+        if not np.array_equal(Skin.load(out / "skin.npz", robot=robot).local_position, skin.local_position):
+            raise DatasetError(f"{out}/skin.npz differs from the skin of this run; cannot resume")
+        _repair_shards(out, manifest, make_shard)
+        fresh = False
+    else:
+        manifest = {"format": DATASET_FORMAT, "config": config, "shards": [], "complete": False}
+        fresh = True  # skin and manifest are written with the first shard: a run that fails before leaves none
+
+    done_pairs = sum(s["n_pairs"] for s in manifest["shards"])
+    new_shards = 0
+    bar = tqdm(total=n_pairs, initial=done_pairs, unit="pair", unit_scale=True, disable=not progress, desc="pairs")
+    while done_pairs < n_pairs and (max_shards is None or new_shards < max_shards):
+        if fresh:
+            out.mkdir(parents=True, exist_ok=True)
+        shard = make_shard(len(manifest["shards"]), done_pairs)
+        if fresh:
+            skin.save(out / "skin.npz")
+            fresh = False
+        manifest["shards"].append(shard)
+        done_pairs += shard["n_pairs"]
         manifest["complete"] = done_pairs >= n_pairs
         _write_manifest(out, manifest)
         new_shards += 1
-        bar.update(len(pairs))
+        bar.update(shard["n_pairs"])
     bar.close()
     return manifest
+
+
+def _repair_shards(out: Path, manifest: dict, make_shard) -> None:
+    """Regenerate the shards of ``manifest`` that are missing or corrupt (resume), checking that each new one
+    holds the same traversals and pairs as its manifest entry; prints a notice per shard."""
+    done_pairs = 0
+    for index, entry in enumerate(manifest["shards"]):
+        problem = _shard_problem(out, entry)
+        if problem is not None:
+            print(f"mgwarp: shard {out / entry['file']} is {problem}; regenerating it", file=sys.stderr)
+            shard = make_shard(index, done_pairs)
+            keys = ("file", "n_traversals", "n_pairs", "n_pairs_by_split", "first_traversal")
+            if any(shard[k] != entry[k] for k in keys):
+                raise DatasetError(
+                    f"regenerated shard {out / entry['file']} does not match its manifest entry; regenerate the "
+                    "dataset in a new folder"
+                )
+            entry["sha256"] = shard["sha256"]  # same pairs; q may differ in the last bits on another device
+            _write_manifest(out, manifest)
+        done_pairs += entry["n_pairs"]
 
 
 def _write_manifest(out: Path, manifest: dict) -> None:
@@ -215,14 +255,42 @@ def read_manifest(path: str | Path) -> dict:
     return manifest
 
 
-def _check_shard(root: Path, shard: dict) -> None:
+def _shard_problem(root: Path, shard: dict) -> str | None:
+    """Why shard ``shard`` of the dataset in ``root`` cannot be used ("missing", "corrupt ..."), or None."""
     path = root / shard["file"]
     if not path.is_file():
-        raise DatasetError(f"shard {path} listed in the manifest is missing")
+        return "missing"
     if _sha256(path) != shard["sha256"]:
+        return "corrupt (checksum mismatch)"
+    return None
+
+
+def _check_shard(root: Path, shard: dict) -> None:
+    problem = _shard_problem(root, shard)
+    if problem == "missing":
+        raise DatasetError(f"shard {root / shard['file']} listed in the manifest is missing")
+    if problem is not None:
         raise DatasetError(
-            f"shard {path} is corrupt (checksum mismatch); delete it and its manifest entry, or regenerate"
+            f"shard {root / shard['file']} is {problem}; regenerate it with `mgwarp data generate --resume` "
+            "(same options) or generate_dataset(..., resume=True)"
         )
+
+
+def incomplete_warning(manifest: dict, path: str | Path) -> str | None:
+    """A warning for a dataset whose generation was interrupted (None when complete): shards and pairs so far,
+    and how to finish it."""
+    if manifest.get("complete", False):
+        return None
+    shards = manifest["shards"]
+    done, total = sum(s["n_pairs"] for s in shards), manifest["config"]["n_pairs"]
+    estimate = ""
+    if shards and done:
+        per_shard = done / len(shards)
+        estimate = f" of about {len(shards) + int(np.ceil((total - done) / per_shard))}"
+    return (
+        f"warning: dataset {path} is incomplete: {len(shards)}{estimate} shards, {done} of {total} pairs; finish it "
+        f"with `mgwarp data generate --out {path} --resume`"
+    )
 
 
 @dataclass

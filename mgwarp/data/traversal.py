@@ -90,7 +90,7 @@ def plan_traversals(
     """
     ids = [int(t) for t in np.asarray(traversal_ids, dtype=np.int64).reshape(-1)]
     n, steps, dof = len(ids), config.steps, robot.dof_count
-    lo, hi = robot.joint_limits.T
+    lo, hi = robot.sampling_limits.T  # continuous joints: one turn, not +/-1e10
     lo, hi = lo + config.margin, hi - config.margin
     rngs = [np.random.default_rng([seed, t]) for t in ids]
     q_start = np.stack([rng.uniform(lo, hi).astype(np.float32) for rng in rngs]) if n else np.zeros((0, dof))

@@ -8,6 +8,7 @@ from pathlib import Path
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
+from mgwarp.fileio import apply_default_mode
 from mgwarp.model.config import ModelConfig
 from mgwarp.model.morphoguard import MorphoGuard
 
@@ -16,6 +17,7 @@ def save_model(model: MorphoGuard, path: str | Path) -> None:
     """Writes the state dict (normaliser and gnn graph included) with the config as JSON metadata."""
     tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     save_file(tensors, str(path), metadata={"config": json.dumps(model.config.to_dict())})
+    apply_default_mode(path)  # safetensors creates the file 0600 whatever the umask
 
 
 def load_model(path: str | Path, device: str = "cpu") -> MorphoGuard:
