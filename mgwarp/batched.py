@@ -688,19 +688,18 @@ class BatchedLearned(BatchedController):
         super().__init__(robot, skin, n_envs, device, **kw)
         import torch
 
-        from .model import load_model
-        from .train import resolve_model_file
+        from .train import check_run_skin, load_trained_model
 
         if checkpoint is None:
             raise ValueError("the learned controller needs a checkpoint (a training run folder or model file)")
         self.gain = float(gain)
         self.torch_device = wp.device_to_torch(self.device)
-        self.model = load_model(resolve_model_file(checkpoint), device=self.torch_device)
-        self.model.eval()
+        self.model = load_trained_model(checkpoint, device=self.torch_device)
         if self.model.config.n_points != skin.n_points:
             raise ValueError(
                 f"checkpoint {checkpoint} expects {self.model.config.n_points} MPs, the skin has {skin.n_points}"
             )
+        check_run_skin(checkpoint, skin)
         self._dtype = self.model.normalizer.dq_mean.dtype
         self._lower_t = wp.to_torch(self.lower)
         self._upper_t = wp.to_torch(self.upper)
@@ -1019,6 +1018,8 @@ def evaluate_batched(
         capture: As ``BatchedLoop``.
         success_tolerance: Final object distance to its target counted as a success [m].
     """
+    if isinstance(n_envs, bool) or not isinstance(n_envs, int | np.integer) or n_envs < 1:
+        raise ValueError(f"n_envs must be an int >= 1, got {n_envs!r}")
     rng = np.random.default_rng(seed)
     E, n_obj, n_dof = int(n_envs), len(plan.objects), robot.dof_count
     lo, hi = robot.joint_limits.T

@@ -22,11 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
+from .cliutil import quiet_warp, run_command
 
-def _quiet_warp() -> None:
-    import warp as wp
-
-    wp.config.log_level = wp.LOG_WARNING if hasattr(wp, "LOG_WARNING") else wp.config.log_level
+#: What Ctrl-C leaves behind: every file is written atomically, every finished shard/checkpoint is kept.
+INTERRUPTED = "what was written is complete — rerun with --resume to continue (mgwarp demo: rerun the same command)"
 
 
 def _load_robot(path: str | None):
@@ -168,9 +167,9 @@ def cmd_data_report(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     """The whole pipeline on the embedded defaults: data -> model -> closed-loop tasks -> tables, plots, USD."""
     from .data.report import split_report
-    from .data.store import generate_dataset
+    from .data.store import DatasetError, generate_dataset
     from .data.stream import DatasetPairs
-    from .train import TrainConfig, evaluate, format_metrics_table, train
+    from .train import CheckpointError, TrainConfig, evaluate, format_metrics_table, train
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -180,9 +179,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"[1/4] robot {robot.name}: {robot.dof_count} DoF, skin {skin.n_points} MPs")
     _check_demo_skin(robot, skin)
     data_dir = out / "data"
-    generate_dataset(
-        data_dir, args.pairs, robot=robot, skin=skin, seed=args.seed, device=args.device, resume=data_dir.exists()
-    )
+    try:
+        generate_dataset(
+            data_dir, args.pairs, robot=robot, skin=skin, seed=args.seed, device=args.device, resume=data_dir.exists()
+        )
+    except DatasetError as exc:
+        raise DatasetError(f"{exc}{_demo_hint(out)}") from exc
     report = split_report(data_dir)
     print(f"[2/4] dataset {data_dir}: {args.pairs} pairs, split pairs {report['pairs']}")
     config = TrainConfig(
@@ -200,7 +202,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
     source = DatasetPairs(data_dir, "train", batch_size=config.batch_size, device=args.device, seed=args.seed)
     val = DatasetPairs(data_dir, "val", batch_size=512, device=args.device, shuffle=False)
     resume = (out / "model" / "checkpoints").is_dir()
-    summary = train(config, source, val, robot, skin, resume=resume)
+    try:
+        summary = train(config, source, val, robot, skin, resume=resume)
+    except CheckpointError as exc:
+        raise CheckpointError(f"{exc}{_demo_hint(out)}") from exc
     test = DatasetPairs(data_dir, "test", batch_size=512, device=args.device, shuffle=False)
     metrics = evaluate(summary["run_dir"], test, robot, skin, device=args.device)
     print("[3/4] model trained; test split:")
@@ -208,6 +213,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"[4/4] closed-loop tasks: {_demo_tasks(robot, skin, summary['run_dir'], out, args)}")
     print(f"done in {time.perf_counter() - t0:.0f} s; outputs under {out}")
     return 0
+
+
+def _demo_hint(out: Path) -> str:
+    """What to do when ``out`` holds a demo made with other options."""
+    return (
+        f"\n  mgwarp demo resumes from what {out} holds, so its options must match the earlier run's: "
+        f"give a new folder (--out NEW_DIR) to run with other options, or rerun with the earlier ones"
+    )
 
 
 def _check_demo_skin(robot, skin) -> None:
@@ -313,8 +326,17 @@ def build_parser() -> argparse.ArgumentParser:
     add_train_commands(sub)
     add_export_commands(sub)
 
-    demo = sub.add_parser("demo", help="the main job on the embedded defaults")
-    demo.add_argument("--out", default="runs/demo", help="output folder (default %(default)s)")
+    demo = sub.add_parser(
+        "demo",
+        help="the main job on the embedded defaults",
+        description="Data -> model -> closed-loop tasks -> tables, plots and USD, on the embedded defaults. An "
+        "existing --out is resumed (the dataset and training continue where they stopped), so rerunning after "
+        "an interruption continues; to change --pairs, --epochs, --width, --depth, --spacing or --seed, give a "
+        "new --out.",
+    )
+    demo.add_argument(
+        "--out", default="runs/demo", help="output folder; an existing one is resumed (default %(default)s)"
+    )
     demo.add_argument("--device", default="cpu", help="Warp device (default %(default)s)")
     demo.add_argument("--pairs", type=int, default=100000, help="dataset size, ~400 traversals (default %(default)s)")
     demo.add_argument("--epochs", type=int, default=2, help="training epochs (default %(default)s)")
@@ -328,12 +350,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    _quiet_warp()
-    try:
-        return args.func(args)
-    except (FileNotFoundError, ValueError, KeyError) as exc:
-        print(f"mgwarp: error: {exc}", file=sys.stderr)
-        return 2
+    quiet_warp()
+    return run_command("mgwarp", args.func, args, interrupted=INTERRUPTED)
 
 
 if __name__ == "__main__":

@@ -45,6 +45,7 @@ class Skin:
         robot_fingerprint: ``Robot.fingerprint()`` of the robot it was made for.
         spacing: Minimum distance between MPs on one link [m].
         seed: Sampling seed.
+        source: The file it was loaded from (None: sampled or derived), for messages.
     """
 
     link: np.ndarray
@@ -58,6 +59,7 @@ class Skin:
     spacing: float
     seed: int
     _device_arrays: dict = field(default_factory=dict, repr=False, compare=False)
+    source: str | None = field(default=None, repr=False, compare=False)
 
     # construction -----------------------------------------------------------------------------------------------
     @classmethod
@@ -142,6 +144,23 @@ class Skin:
     def point_link_names(self) -> list[str]:
         """Link name of each MP."""
         return [self.link_names[b] for b in self.link]
+
+    def point_difference(self, other: Skin) -> str | None:
+        """How ``other``'s MPs differ from these (count, ids, links or local positions, in order); None if the same.
+
+        A model trained on one skin reads its i-th input as the i-th MP of that skin, so a skin with the same count
+        but other MPs is not interchangeable.
+        """
+        if self.n_points != other.n_points:
+            return f"{other.n_points} MPs instead of {self.n_points}"
+        differ = (
+            (self.ids != other.ids)
+            | (self.link != other.link)
+            | ~np.isclose(self.local_position, other.local_position, rtol=0.0, atol=1e-6).all(axis=1)
+        )
+        if differ.any():
+            return f"{int(differ.sum())} of the {self.n_points} MPs differ (id, link or local position)"
+        return None
 
     def check_robot(self, robot: Robot) -> None:
         """Raise ``SkinError`` if this skin was made for another robot."""
@@ -229,6 +248,7 @@ class Skin:
             robot_fingerprint=meta["robot_fingerprint"],
             spacing=float(meta["spacing"]),
             seed=int(meta["seed"]),
+            source=str(path),
         )
         if robot is not None:
             skin.check_robot(robot)

@@ -55,6 +55,7 @@ import torch
 import torch.distributed as dist
 from tqdm.auto import tqdm
 
+from mgwarp.cliutil import int_at_least
 from mgwarp.fileio import atomic_write, make_temp_dir, write_text_atomic
 from mgwarp.kinematics import Kinematics
 from mgwarp.model import (
@@ -73,7 +74,7 @@ from mgwarp.model import (
 )
 from mgwarp.model.config import is_int, is_real, require
 from mgwarp.robot import Robot
-from mgwarp.skin import Skin
+from mgwarp.skin import Skin, SkinError
 
 RUN_FORMAT = "mgwarp-train/1"
 CHECKPOINT_FORMAT = "mgwarp-checkpoint/1"
@@ -806,6 +807,16 @@ def resolve_model_file(path: str | Path) -> Path:
     raise FileNotFoundError(f"no model at {path}: expected a .safetensors file, a checkpoint folder or a run directory")
 
 
+def load_trained_model(path: str | Path, device: str | torch.device = "cpu") -> MorphoGuard:
+    """The model behind ``path`` (see :func:`resolve_model_file`), in eval mode on ``device``.
+
+    Raises:
+        FileNotFoundError: Nothing loadable at ``path``.
+        CheckpointError: The model file is truncated or corrupt (the message names it).
+    """
+    return _load_model_file(resolve_model_file(path), device)
+
+
 def _run_record(config: TrainConfig, model_config: ModelConfig, robot: Robot, skin: Skin) -> dict[str, Any]:
     return {
         "format": RUN_FORMAT,
@@ -1085,6 +1096,13 @@ def train(
     steps_per_epoch = _steps_per_epoch(train_source, config)
     if world_size > 1:
         _check_same_steps(steps_per_epoch)
+    total_steps = config.epochs * steps_per_epoch
+    if main and config.warmup_steps > 0 and total_steps <= config.warmup_steps + 1:
+        tqdm.write(
+            f"mgwarp train: the warm-up ({config.warmup_steps} steps) covers the whole run ({total_steps} steps): "
+            "the learning rate never decays; lower --warmup-steps or train longer",
+            file=sys.stderr,
+        )
     state, resumed = _start_run(config, train_source, kin, steps_per_epoch, resume, rank, world_size)
     if world_size > 1:
         ddp = _wrap_ddp(state.model, main)
@@ -1216,6 +1234,7 @@ def evaluate(
     else:
         where = resolve_model_file(checkpoint)
         model = _load_model_file(where, device)
+        check_run_skin(where, skin)
     cfg = model.config
     if (cfg.n_points, cfg.n_dof) != (skin.n_points, robot.dof_count):
         raise ValueError(
@@ -1290,14 +1309,24 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     """The TrainConfig of ``mgwarp train`` arguments; with ``--resume``, the saved run's config updated by the
     options given explicitly."""
     saved = Path(args.out) / "config.json"
+    data = None
+    if args.data or args.on_the_fly:
+        data = "on-the-fly" if args.on_the_fly else str(Path(args.data).resolve())
     if args.resume and saved.is_file():
         base = TrainConfig.from_dict(_read_json(saved, "run config")["train"])
+        if data is not None and base.data and data != base.data:
+            raise CheckpointError(
+                f"{saved}: the data differ from the saved run: saved {base.data!r}, now {data!r}; resume without "
+                "--data/--on-the-fly to continue on the saved run's data, or give a new --out"
+            )
+    elif args.resume and data is None:
+        raise ValueError(f"no run to resume in {args.out} (no config.json); start one with --data DIR or --on-the-fly")
     else:
         base = TrainConfig()
     changes: dict[str, Any] = {k: getattr(args, k) for k in _ARG_FIELDS if getattr(args, k) is not None}
     changes["out_dir"] = args.out
-    if args.data or args.on_the_fly:
-        changes["data"] = "on-the-fly" if args.on_the_fly else str(Path(args.data).resolve())
+    if data is not None:
+        changes["data"] = data
     if args.config:
         overrides = _read_json(Path(args.config), "model config")
         changes["preset"] = overrides.pop("preset", None)
@@ -1318,6 +1347,22 @@ def _run_skin(path: str | Path) -> str | None:
         if (folder / "skin.npz").is_file() and (folder / "config.json").is_file():
             return str(folder / "skin.npz")
     return None
+
+
+def check_run_skin(checkpoint: str | Path, skin: Skin) -> None:
+    """Raises SkinError if the training run holding ``checkpoint`` (a run, checkpoint or model file) saved a
+    skin.npz whose MPs differ from ``skin``'s (count, ids, links or local positions): the model reads its i-th
+    input as the i-th MP of its own skin. A model file outside a run directory is not checked."""
+    saved = _run_skin(checkpoint)
+    if saved is None or (skin.source and Path(skin.source).resolve() == Path(saved).resolve()):
+        return
+    difference = Skin.load(saved).point_difference(skin)
+    if difference is not None:
+        given = skin.source or "the given skin"
+        raise SkinError(
+            f"{given} is not the skin {checkpoint} was trained for ({saved}): {difference}; use {saved} (or a "
+            "dataset made with it), or a model trained for this skin"
+        )
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -1355,6 +1400,11 @@ def _train_from_args(args: argparse.Namespace, config: TrainConfig, ctx: Distrib
         train_src, val_src, robot, skin = _open_sources(*common)
     else:
         train_src, val_src, robot, skin = _open_sources(*common, rank=ctx.rank, world_size=ctx.world_size)
+    if args.resume:
+        try:
+            check_run_skin(args.out, skin)
+        except SkinError as exc:
+            raise SkinError(f"{Path(args.out) / 'config.json'}: the data differ from the saved run: {exc}") from exc
     summary = train(config, train_src, val_src, robot, skin, resume=args.resume)
     if ctx is not None and ctx.rank != 0:
         return 0
@@ -1486,7 +1536,10 @@ def add_train_commands(subparsers: argparse._SubParsersAction) -> None:
     e.add_argument("--split", default="test", help="dataset split (default %(default)s)")
     e.add_argument("--skin", metavar="FILE", help="skin .npz for --on-the-fly (default: the run's skin.npz)")
     e.add_argument(
-        "--batches", type=int, default=0, help=f"batches to evaluate, 0 = all ({_ON_THE_FLY_EVAL_BATCHES} on the fly)"
+        "--batches",
+        type=int_at_least(0),
+        default=0,
+        help=f"batches to evaluate, 0 = all ({_ON_THE_FLY_EVAL_BATCHES} on the fly)",
     )
     e.add_argument("--batch-size", type=int, default=d.batch_size, help="samples per batch (default %(default)s)")
     e.add_argument("--device", default="cpu", help="torch device (default %(default)s)")

@@ -379,6 +379,11 @@ def test_loop_rejects_a_capturing_scene_and_mismatched_controllers(robot, skin, 
         make_batched_controller("learned", robot, skin, 2)
 
 
+def test_evaluate_batched_needs_one_env_or_more(robot, skin):
+    with pytest.raises(ValueError, match="n_envs must be an int >= 1, got 0"):
+        evaluate_batched(robot, skin, None, n_envs=0)
+
+
 def test_record_plan(robot, skin):
     """A few planner steps of the sequential task: one configuration per step, contact slots, spec untouched."""
     spec = make_task("sequential", robot)

@@ -55,3 +55,32 @@ def test_errors_are_reported_not_raised(tmp_path, capsys):
     assert main(["robot", "info", str(bad)]) == 2
     assert "cannot load" in capsys.readouterr().err
     np.testing.assert_equal(main(["skin", "build", "--out", str(tmp_path / "s.npz"), "--spacing", "0"]), 2)
+
+
+def test_ctrl_c_is_one_line_and_exit_code_130(monkeypatch, capsys):
+    from mgwarp import cli
+
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "cmd_robot_info", interrupted)
+    assert main(["robot", "info"]) == 130
+    err = capsys.readouterr().err
+    assert err.startswith("mgwarp: interrupted; what was written is complete") and "--resume" in err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_demo_help_says_it_resumes_and_a_settings_mismatch_suggests_a_new_out(tmp_path, capsys, robot):
+    import pytest
+
+    from mgwarp.data.store import generate_dataset
+    from mgwarp.data.traversal import TraversalConfig
+
+    with pytest.raises(SystemExit):
+        main(["demo", "--help"])
+    assert "is resumed" in " ".join(capsys.readouterr().out.split())
+    skin = Skin.sample(robot, spacing=0.045)
+    generate_dataset(tmp_path / "data", 300, robot, skin, traversal=TraversalConfig(steps=60), progress=False)
+    assert main(["demo", "--out", str(tmp_path), "--pairs", "3000", "--spacing", "0.045"]) == 2
+    err = capsys.readouterr().err
+    assert "cannot resume" in err and "--out NEW_DIR" in err

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -75,6 +77,30 @@ def test_unknown_controller_missing_checkpoint_and_gain(robot, small_skin, check
     with pytest.raises(ValueError, match="gain"):
         make_controller("learned", robot, small_skin, checkpoint=checkpoint, gain=float("nan"))
     assert make_controller("hybrid", robot, small_skin, checkpoint=checkpoint, gain=0.7).learned.gain == 0.7
+
+
+def test_another_skin_with_the_same_count_and_a_truncated_model_are_refused(robot, small_skin, checkpoint, tmp_path):
+    """The run's skin.npz, not only the MP count, must match; an unreadable model file is a CheckpointError."""
+    import dataclasses
+    import shutil
+
+    from mgwarp.skin import SkinError
+    from mgwarp.train import CheckpointError, resolve_model_file
+
+    moved = dataclasses.replace(small_skin, local_position=small_skin.local_position + np.float32(0.01))
+    moved.save(tmp_path / "moved.npz")
+    moved = Skin.load(tmp_path / "moved.npz", robot=robot)
+    for name in ("learned", "hybrid"):
+        with pytest.raises(SkinError, match=r"moved\.npz is not the skin .*/skin\.npz\): \d+ of the \d+ MPs differ"):
+            make_controller(name, robot, moved, checkpoint=checkpoint)
+    make_controller("learned", robot, Skin.load(Path(checkpoint) / "skin.npz"), checkpoint=checkpoint)  # its own
+
+    model = tmp_path / "run" / "model.safetensors"
+    model.parent.mkdir()
+    shutil.copy(resolve_model_file(checkpoint), model)
+    model.write_bytes(model.read_bytes()[:1000])
+    with pytest.raises(CheckpointError, match="not a readable MorphoGuard model"):
+        make_controller("learned", robot, small_skin, checkpoint=model)
 
 
 @pytest.mark.parametrize("task", TASKS)

@@ -29,3 +29,46 @@ def test_scene_script_help(monkeypatch, capsys):
     with pytest.raises(SystemExit):
         runpy.run_path(str(SCENES / "sequential.py"), run_name="__main__")
     assert "--checkpoint" in capsys.readouterr().out
+
+
+def _scene(argv: list[str], monkeypatch) -> int:
+    monkeypatch.setattr(sys, "argv", ["sequential.py", *argv])
+    with pytest.raises(SystemExit) as done:
+        runpy.run_path(str(SCENES / "sequential.py"), run_name="__main__")
+    return done.value.code
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--controller", "learned"], "needs --checkpoint"),
+        (["--controller", "learned", "--checkpoint", "no/such/run"], "no model at no/such/run"),
+        (["--device", "cuda:97"], "device 'cuda:97' is not available"),
+    ],
+)
+def test_scene_script_reports_user_errors_in_one_line(argv, message, tmp_path, monkeypatch, capsys):
+    assert _scene([*argv, "--num-frames", "1", "--out", str(tmp_path)], monkeypatch) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("sequential.py: error: ") and message in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("frames", ["0", "-3"])
+def test_scene_script_rejects_frame_counts_below_one(frames, monkeypatch, capsys):
+    assert _scene(["--num-frames", frames], monkeypatch) == 2
+    assert "--num-frames: must be >= 1" in capsys.readouterr().err
+
+
+def test_scene_script_help_says_what_runs_where(monkeypatch, capsys):
+    assert _scene(["--help"], monkeypatch) == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "the scene, planner and DLS IK run on the CPU" in text and "default: the task's length" in text
+
+
+def test_scene_script_hides_warp_module_loads(tmp_path):
+    """In a fresh process (the test process has loaded the kernels already): no ``Module ... load`` lines."""
+    import subprocess
+
+    cmd = [sys.executable, str(SCENES / "sequential.py"), "--num-frames", "1", "--out", str(tmp_path)]
+    run = subprocess.run(cmd, capture_output=True, text=True, cwd=SCENES.parent, timeout=300)
+    assert run.returncode == 0, run.stderr
+    assert "| sequential | dls |" in run.stdout and "Module" not in run.stdout + run.stderr

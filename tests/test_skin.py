@@ -102,3 +102,15 @@ def test_subset_keeps_the_chosen_points(robot, skin):
     assert part.n_points == 5 and part.ids.tolist() == skin.ids[idx].tolist()
     full, sub = Kinematics(robot, skin).points(robot.neutral_q()), Kinematics(robot, part).points(robot.neutral_q())
     np.testing.assert_array_equal(sub, full[idx])
+
+
+def test_point_difference_compares_the_mps_not_only_their_count(robot, tmp_path):
+    import dataclasses
+
+    skin = Skin.sample(robot, spacing=0.08)
+    loaded = Skin.load(skin.save(tmp_path / "s.npz"))
+    assert skin.point_difference(loaded) is None and loaded.source == str(tmp_path / "s.npz")
+    moved = dataclasses.replace(skin, local_position=skin.local_position.copy())
+    moved.local_position[3] += 0.001
+    assert skin.point_difference(moved) == f"1 of the {skin.n_points} MPs differ (id, link or local position)"
+    assert "MPs instead of" in skin.point_difference(skin.subset(np.arange(5)))

@@ -167,6 +167,8 @@ def test_summarize_on_fixed_runs():
     assert s["better"]["p_value"] == pytest.approx(stats.ttest_ind([0.29, 0.33], [0.20, 0.22], equal_var=False).pvalue)
     assert s["better"]["train_loss"] == pytest.approx(0.1) and s["better"]["seeds"] == 2
     assert s["missing"]["seeds"] == 0 and math.isnan(s["missing"]["val_loss"]) and s["missing"]["sig"] == ""
+    one_seed = sweep.summarize({"base": runs["base"][:1], "better": runs["better"][:1]}, "base")
+    assert math.isnan(one_seed["better"]["p_value"]) and one_seed["better"]["sig"] == "—"  # no p-value: no "ns"
 
 
 def test_shrink_keeps_depths_and_divides_widths():

@@ -90,14 +90,63 @@ def test_robustness_summary_counts_successes():
         for ok, errs, d in [("True", "3.0;5.0", "0.5"), ("False", "40.0;nan", "2.0"), ("True", "1.0;2.0", "0.0")]
     ]
     assert "| t | dls | 3 | 2 | 3.0 / 40.0 | 0.00 | 2.0 | 0 |" in tool.summarize(rows)
+    no_contact = [{**r, "contact_error_max_mm": ""} for r in rows]  # no scored contact in any run: n/a, not nan
+    assert "| t | dls | 3 | 2 | 3.0 / 40.0 | n/a | 2.0 | 0 |" in tool.summarize(no_contact)
 
 
-def test_probe_learned_law_tables_and_skin_check(tmp_path):
+def test_robustness_rejects_step_counts_below_one(capsys):
+    import pytest
+
+    tool = _load("robustness")
+    with pytest.raises(SystemExit) as done:
+        tool.main(["--max-steps", "0"])
+    assert done.value.code == 2 and "--max-steps: must be >= 1" in capsys.readouterr().err
+
+
+def test_bench_ddp_regenerates_until_the_train_split_is_big_enough(tmp_path, monkeypatch):
+    import json
+
+    import pytest
+
+    tool = _load("bench_ddp")
+    made = []
+
+    def fake_dataset(out, pairs, device, spacing, threads):  # a lumpy split: 60% of the pairs in train
+        made.append(pairs)
+        out.mkdir(parents=True)
+        shard = {"n_pairs": pairs, "n_pairs_by_split": [int(0.6 * pairs), pairs - int(0.6 * pairs), 0]}
+        (out / "manifest.json").write_text(json.dumps({"shards": [shard]}))
+        return out
+
+    monkeypatch.setattr(tool, "make_dataset", fake_dataset)
+    data = tool.make_dataset_for(tmp_path / "data", 640, "cpu", None, 1)
+    assert len(made) == 2 and tool.train_split_pairs(data) >= 640
+    with pytest.raises(RuntimeError, match="no dataset with 640 train pairs after 1 tries"):
+        tool.make_dataset_for(tmp_path / "again", 640, "cpu", None, 1, tries=1)
+
+
+def test_bench_help_describes_every_option_without_the_warp_banner():
+    import subprocess
+    import sys
+
+    tools = Path(__file__).resolve().parents[1] / "tools"
+    for name, options in [
+        ("bench_control", ["--device", "--controller", "--modes"]),
+        ("bench_data", ["--device", "--pairs", "--traversals-per-shard", "--batch-size", "--batches"]),
+    ]:
+        run = subprocess.run([sys.executable, str(tools / f"{name}.py"), "--help"], capture_output=True, text=True)
+        assert run.returncode == 0 and "initialized" not in run.stdout + run.stderr, name
+        lines = run.stdout.split("options:")[1].splitlines()
+        for option in options:
+            line = next(i for i, text in enumerate(lines) if text.strip().startswith(option))
+            assert "default" in " ".join(lines[line : line + 3]), (name, option)
+
+
+def test_probe_learned_law_tables_and_skin_check(tmp_path, capsys):
     import dataclasses
     import json
 
     import numpy as np
-    import pytest
     import torch
 
     from mgwarp import Robot, Skin
@@ -159,5 +208,5 @@ def test_probe_learned_law_tables_and_skin_check(tmp_path):
 
     other = dataclasses.replace(skin, local_position=skin.local_position + np.float32(0.01))
     other.save(tmp_path / "other.npz")
-    with pytest.raises(SystemExit, match="another skin"):
-        tool.main(argv + ["--skin", str(tmp_path / "other.npz"), "--out", str(out)])
+    assert tool.main(argv + ["--skin", str(tmp_path / "other.npz"), "--out", str(out)]) == 2
+    assert "has another skin than" in capsys.readouterr().err

@@ -301,3 +301,37 @@ def test_bench_train_rows():
     assert rows[0]["train_samples_per_s"] > 0 and 0 < rows[0]["batch_share"] < 1
     table = bench.format_table(rows)
     assert "| small_5m |" in table and "0.8-1.2" in table and "eager fp32 [ms]" in table and "batch share" in table
+
+
+def test_cli_resume_names_a_missing_run_and_other_data_first(tmp_path, monkeypatch, pairs, robot, small_skin):
+    def open_sources(data, batch_size, device, seed, skin_path, split=None):
+        skin = Skin.load(skin_path, robot=robot) if skin_path else small_skin
+        return pairs[0], (None if split else pairs[1]), robot, skin
+
+    monkeypatch.setattr(train, "_open_sources", open_sources)
+    with pytest.raises(ValueError, match=r"no run to resume in \S+none \(no config\.json\)"):
+        _cli(["train", "--out", str(tmp_path / "none"), "--resume"])
+    config = tmp_path / "model.json"
+    config.write_text(json.dumps(TINY_MODEL))
+    out = tmp_path / "run"
+    base = ["train", "--on-the-fly", "--config", str(config), "--out", str(out), "--no-progress", "--epochs", "1"]
+    assert _cli([*base, "--steps-per-epoch", "2", "--batch-size", "16", "--warmup-steps", "1"]) == 0
+    # another dataset: named before the steps-per-epoch check of its (here: too few) batches
+    with pytest.raises(CheckpointError, match="the data differ from the saved run: saved 'on-the-fly', now '/"):
+        _cli(["train", "--out", str(out), "--resume", "--data", str(tmp_path / "other"), "--steps-per-epoch", "9"])
+    moved = dataclasses.replace(small_skin, local_position=small_skin.local_position + np.float32(0.01))
+    moved_path = moved.save(tmp_path / "moved.npz")
+    with pytest.raises(ValueError, match=r"the data differ from the saved run: \S+moved\.npz is not the skin"):
+        _cli(["train", "--out", str(out), "--resume", "--skin", str(moved_path)])
+    # eval: the same count of MPs is not enough, the run's skin.npz must match
+    with pytest.raises(ValueError, match=r"moved\.npz is not the skin .*run/skin\.npz"):
+        _cli(["eval", str(out), "--on-the-fly", "--skin", str(moved_path), "--batches", "1"])
+    with pytest.raises(SystemExit):
+        _cli(["eval", str(out), "--on-the-fly", "--batches", "-1"])
+
+
+def test_warmup_covering_the_whole_run_is_reported(tmp_path, pairs, robot, small_skin, capsys):
+    train.train(tiny_config(tmp_path / "a", epochs=1, warmup_steps=10), *pairs, robot, small_skin)
+    assert "covers the whole run (4 steps)" in capsys.readouterr().err
+    train.train(tiny_config(tmp_path / "b", epochs=1, warmup_steps=2), *pairs, robot, small_skin)
+    assert "covers the whole run" not in capsys.readouterr().err

@@ -268,8 +268,13 @@ def test_export_cli(tmp_path, robot, skin, capsys):
     for b, link in enumerate(robot.link_names):
         assert_matrix_close(world(stage, f"/World/Robot/{link}", 0), gf_transform(body[b]))
 
-    args = parser.parse_args(["export", "robot", "--out", str(tmp_path / "fresh.usda"), "--spacing", "0.08"])
-    assert args.func(args) == 0  # default robot, freshly sampled skin
+    far = robot.neutral_q().astype(np.float64)
+    far[3] = robot.joint_limits[3, 1] + 2.0
+    fresh = ["export", "robot", "--out", str(tmp_path / "fresh.usda"), "--spacing", "0.08", "--q", *map(str, far)]
+    args = parser.parse_args(fresh)
+    assert args.func(args) == 0  # default robot, freshly sampled skin; q outside the limits: exported, with a warning
+    err = capsys.readouterr().err
+    assert f"outside the joint limits: {robot.joint_names[3]} = " in err and ";" not in err
     assert (tmp_path / "fresh_preview.png").is_file()
     args = parser.parse_args(["export", "robot", "--out", str(tmp_path / "bad.usda"), "--q", "0.1", "0.2"])
     with pytest.raises(ValueError, match="--q needs 14 values"):

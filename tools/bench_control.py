@@ -279,16 +279,40 @@ def _f(row: dict | None, key: str) -> str:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--device", default="cuda:0" if wp.get_cuda_device_count() else "cpu")
-    parser.add_argument("--envs", type=int, nargs="+", default=[1, 64, 4096], help="batch sizes (environments)")
-    parser.add_argument("--steps", type=int, default=200, help="timed control steps per configuration")
-    parser.add_argument("--warmup", type=int, default=10, help="untimed control steps before timing")
-    parser.add_argument("--controller", nargs="+", choices=["dls", "learned"], default=["dls"])
-    parser.add_argument("--modes", nargs="+", choices=["eager", "captured"], default=["eager", "captured"])
+    parser.add_argument(
+        "--device", help="Warp device, e.g. cuda:0 or cpu (default: cuda:0 if there is a GPU, else cpu)"
+    )
+    parser.add_argument(
+        "--envs", type=int, nargs="+", default=[1, 64, 4096], help="batch sizes (environments) (default 1 64 4096)"
+    )
+    parser.add_argument(
+        "--steps", type=int, default=200, help="timed control steps per configuration (default %(default)s)"
+    )
+    parser.add_argument(
+        "--warmup", type=int, default=10, help="untimed control steps before timing (default %(default)s)"
+    )
+    parser.add_argument(
+        "--controller",
+        nargs="+",
+        choices=["dls", "learned"],
+        default=["dls"],
+        help="controllers to time, one or both (default dls)",
+    )
+    parser.add_argument(
+        "--modes",
+        nargs="+",
+        choices=["eager", "captured"],
+        default=["eager", "captured"],
+        help="eager: launches from Python every step; captured: one graph replay per step (default: both)",
+    )
     parser.add_argument("--checkpoint", help="learned: run folder or model file (default: an untrained --preset)")
-    parser.add_argument("--preset", default="medium_25m", help="model preset of the untrained learned controller")
+    parser.add_argument(
+        "--preset", default="medium_25m", help="model preset of the untrained learned controller (default %(default)s)"
+    )
     parser.add_argument("--spacing", type=float, help="skin MP spacing [m] (default: the default skin)")
-    parser.add_argument("--substeps", type=int, default=5, help="solver substeps per control step")
+    parser.add_argument(
+        "--substeps", type=int, default=5, help="solver substeps per control step (default %(default)s)"
+    )
     parser.add_argument(
         "--kernel-times",
         type=int,
@@ -300,7 +324,9 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.kernel_times < 0:
         parser.error("--kernel-times must be >= 0")
-    wp.config.log_level = wp.LOG_WARNING
+    wp.config.log_level = wp.LOG_WARNING  # before Warp initialises (below): no start-up banner
+    if args.device is None:
+        args.device = "cuda:0" if wp.get_cuda_device_count() else "cpu"
     rows = run(
         args.device,
         args.envs,

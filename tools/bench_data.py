@@ -101,15 +101,24 @@ def format_table(rows: list[dict]) -> str:
     return benchutil.markdown_table(head, body)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--pairs", type=int, default=100_000)
-    parser.add_argument("--traversals-per-shard", type=int, default=512)
-    parser.add_argument("--batch-size", type=int, default=1024)
-    parser.add_argument("--batches", type=int, default=50)
-    parser.add_argument("--json")
-    args = parser.parse_args()
+    parser.add_argument("--device", default="cpu", help="Warp device, e.g. cuda:0 (default %(default)s)")
+    parser.add_argument(
+        "--pairs", type=int, default=100_000, help="pairs to generate in the timed run (default %(default)s)"
+    )
+    parser.add_argument(
+        "--traversals-per-shard",
+        type=int,
+        default=512,
+        help="IK traversals per shard file: the batch of one generation launch (default %(default)s)",
+    )
+    parser.add_argument("--batch-size", type=int, default=1024, help="pairs per on-the-fly batch (default %(default)s)")
+    parser.add_argument(
+        "--batches", type=int, default=50, help="timed on-the-fly batches, after one warm-up (default %(default)s)"
+    )
+    parser.add_argument("--json", metavar="FILE", help="also write the row as JSON")
+    args = parser.parse_args(argv)
     wp.config.quiet = True
     wp.config.log_level = wp.LOG_WARNING
     row = run(args.device, args.pairs, args.traversals_per_shard, args.batch_size, args.batches)
@@ -117,7 +126,8 @@ def main() -> None:
     if args.json:
         with open(args.json, "w") as f:
             json.dump(row, f, indent=1)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -22,6 +22,7 @@ import json
 import math
 import os
 import platform
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -59,6 +60,33 @@ def make_dataset(out: Path, pairs: int, device: str, spacing: float | None, thre
         cmd += ["--spacing", str(spacing)]
     _check(cmd, _python_env(device, threads))
     return out
+
+
+def train_split_pairs(data: Path) -> int:
+    """Pairs in the train split of the dataset folder ``data`` (from its manifest)."""
+    manifest = json.loads((data / "manifest.json").read_text())
+    return sum(int(s["n_pairs_by_split"][0]) for s in manifest["shards"])
+
+
+def make_dataset_for(
+    out: Path, need_train: int, device: str, spacing: float | None, threads: int | None, tries: int = 6
+) -> Path:
+    """A generated dataset in ``out`` whose train split holds at least ``need_train`` pairs.
+
+    The split is drawn per traversal, so a dataset of a few traversals may put far less than 98% of its pairs in
+    the train split: the dataset is regenerated, larger, until the train split is big enough.
+    """
+    pairs = math.ceil(need_train / TRAIN_SHARE)
+    for _ in range(tries):
+        print(f"generating {pairs} pairs in {out} ...", file=sys.stderr)
+        make_dataset(out, pairs, device, spacing, threads)
+        have = train_split_pairs(out)
+        if have >= need_train:
+            return out
+        print(f"  its train split has {have} pairs, {need_train} needed: generating more", file=sys.stderr)
+        shutil.rmtree(out)
+        pairs = math.ceil(1.2 * pairs * need_train / max(have, 1))
+    raise RuntimeError(f"no dataset with {need_train} train pairs after {tries} tries (last: {pairs} pairs)")
 
 
 def run_world_size(
@@ -181,11 +209,15 @@ def main(argv: list[str] | None = None) -> int:
         out = Path(args.out) if args.out else Path(tmp)
         out.mkdir(parents=True, exist_ok=True)
         data = Path(args.data) if args.data else out / "data"
+        need = args.steps * args.batch_per_rank * max(sizes)  # every rank's share of --steps global batches
         if not args.data and not (data / "manifest.json").is_file():
-            train_pairs = args.steps * args.batch_per_rank * max(sizes) + args.batch_per_rank
-            pairs = math.ceil(train_pairs / TRAIN_SHARE)
-            print(f"generating {pairs} pairs in {data} ...", file=sys.stderr)
-            make_dataset(data, pairs, device, args.spacing, threads)
+            make_dataset_for(data, need, device, args.spacing, threads)
+        if (data / "manifest.json").is_file() and (have := train_split_pairs(data)) < need:
+            raise SystemExit(
+                f"bench_ddp.py: error: the train split of {data} has {have} pairs, --steps {args.steps} x "
+                f"--batch-per-rank {args.batch_per_rank} x {max(sizes)} processes need {need}: use fewer steps, "
+                "a larger dataset" + ("" if args.data else f", or delete {data} to generate one")
+            )
         rows = []
         for n in sizes:
             print(f"{n} process(es) ...", file=sys.stderr)

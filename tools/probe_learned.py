@@ -25,6 +25,7 @@ import numpy as np
 from tqdm import tqdm
 
 from mgwarp import Robot
+from mgwarp.cliutil import check_device, quiet_warp, run_command
 from mgwarp.control.controllers import LearnedController, checkpoint_skin, moving_points
 from mgwarp.data.pairs import IntervalMixture, build_pairs
 from mgwarp.data.store import Dataset
@@ -158,17 +159,22 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.steps < 1 or args.pairs < 1:
         parser.error("--steps and --pairs must be >= 1")
+    quiet_warp()
+    return run_command(parser.prog, _run, args)
 
+
+def _run(args: argparse.Namespace) -> int:
     robot = Robot.default()
     data = Dataset(args.data) if args.data is not None else None
     if args.skin:
         skin = Skin.load(args.skin, robot=robot)
     else:
         skin = checkpoint_skin(args.checkpoint, robot, default=data.skin if data is not None else None)
-    controller = LearnedController(robot, skin, args.checkpoint, device=args.device)
-    if data is not None:
-        if data.skin.n_points != skin.n_points or not np.allclose(data.skin.local_position, skin.local_position):
-            raise SystemExit(f"error: the dataset {args.data} has another skin than the checkpoint {args.checkpoint}")
+    if data is not None and (difference := skin.point_difference(data.skin)) is not None:
+        raise ValueError(
+            f"the dataset {args.data} has another skin than {skin.source or args.checkpoint}: {difference}"
+        )
+    controller = LearnedController(robot, skin, args.checkpoint, device=check_device(args.device))
     kin = Kinematics(robot, skin)
     q0, qg, intervals = goal_pairs(robot, skin, data, args.pairs, args.seed)
     results = probe(controller, kin, q0, qg, args.gains, args.steps)

@@ -29,6 +29,7 @@ import numpy as np
 from tqdm import tqdm
 
 from mgwarp import Robot, Skin
+from mgwarp.cliutil import check_device, positive_int, quiet_warp, run_command
 from mgwarp.control.controllers import CONTROLLERS, Controller, checkpoint_skin, make_controller
 from mgwarp.control.planner import PlannerConfig
 from mgwarp.control.tasks import TASKS, make_task, run_task
@@ -120,9 +121,10 @@ def summarize(rows: list[dict]) -> str:
         group = [r for r in rows if (r["task"], r["controller"]) == (task, controller)]
         errors = np.array([float(e) for r in group for e in r["object_errors_mm"].split(";")])
         contact = [float(r["contact_error_max_mm"]) for r in group if r["contact_error_max_mm"] != ""]
+        contact_max = f"{max(contact):.2f}" if contact else "n/a"  # no scored contact in any run (as run_task's table)
         out += (
             f"| {task} | {controller} | {len(group)} | {sum(r['success'] == 'True' for r in group)} "
-            f"| {np.nanmedian(errors):.1f} / {np.nanmax(errors):.1f} | {max(contact, default=float('nan')):.2f} "
+            f"| {np.nanmedian(errors):.1f} / {np.nanmax(errors):.1f} | {contact_max} "
             f"| {max(float(r['table_depth_max_mm']) for r in group):.1f} "
             f"| {sum(int(r['stray_contact_steps']) > 0 for r in group)} |\n"
         )
@@ -141,7 +143,12 @@ def main(argv: list[str] | None = None) -> int:
         "--offset", type=float, default=0.005, help="largest object offset per axis [m] (default 0.005)"
     )
     parser.add_argument("--yaw", type=float, default=3.0, help="largest object yaw change [deg] (default 3)")
-    parser.add_argument("--max-steps", type=int, help="control steps per run (default: the task's)")
+    parser.add_argument(
+        "--max-steps",
+        type=positive_int,
+        metavar="N",
+        help="control steps per run at most, >= 1 (default: the task's length, until every push is done)",
+    )
     parser.add_argument(
         "--planner",
         action="append",
@@ -153,6 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("runs/robustness"), help="(default %(default)s)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
+    quiet_warp()
     for name in ("skin_seeds", "trials"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1")
@@ -168,6 +176,11 @@ def main(argv: list[str] | None = None) -> int:
         planner_config = planner_overrides(args.planner)
     except ValueError as e:
         parser.error(str(e))
+    return run_command(parser.prog, _run, args, planner_config, interrupted="rerun the same command to resume")
+
+
+def _run(args: argparse.Namespace, planner_config: PlannerConfig) -> int:
+    device = check_device(args.device)
     robot = Robot.default()
     tasks = list(TASKS) if args.task == "all" else [args.task]
     args.out.mkdir(parents=True, exist_ok=True)
@@ -189,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
         bar.set_description(f"{task} skin {seed} trial {trial}")
         if seed not in controllers:
             skin = checkpoint_skin(args.checkpoint, robot) if args.checkpoint else Skin.sample(robot, seed=seed)
-            controller = make_controller(args.controller, robot, skin, checkpoint=args.checkpoint, device=args.device)
+            controller = make_controller(args.controller, robot, skin, checkpoint=args.checkpoint, device=device)
             controllers[seed] = skin, controller
         skin, controller = controllers[seed]
         spec, offsets, yaws = perturbed_spec(task, robot, seed, trial, args.offset, np.radians(args.yaw))

@@ -235,7 +235,8 @@ def summarize(runs: dict[str, list[dict[str, Any]]], baseline: str) -> dict[str,
 
     Returns:
         Variant name -> ``{"val_loss", "val_std", "val_std_epochs", "train_loss", "rel_improvement", "p_value",
-        "sig", "seeds"}``; NaN where there are no runs (``sig`` "—" for the baseline and "" without runs).
+        "sig", "seeds"}``; NaN where there are no runs (``sig`` "—" for the baseline and where there is no
+        p-value, e.g. one seed, and "" without runs).
     """
     finals = {name: [r["val"][-1] for r in rs] for name, rs in runs.items()}
     base = finals.get(baseline, [])
@@ -252,7 +253,7 @@ def summarize(runs: dict[str, list[dict[str, Any]]], baseline: str) -> dict[str,
             "train_loss": float(np.mean([r["train"][-1] for r in rs])) if rs else math.nan,
             "rel_improvement": relative_improvement(base_mean, mean) if values else math.nan,
             "p_value": p,
-            "sig": "—" if name == baseline else significance(p) if values else "",
+            "sig": "—" if name == baseline else "" if not values else "—" if math.isnan(p) else significance(p),
             "seeds": len(values),
         }
     return out

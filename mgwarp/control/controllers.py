@@ -75,14 +75,13 @@ class LearnedController(Controller):
         if not (np.isfinite(gain) and gain >= 0):
             raise ValueError(f"gain must be a finite fraction >= 0, got {gain}")
         self.gain = gain  # fraction of the predicted Δq applied per control step (closed-loop P gain)
-        from ..model import load_model
-        from ..train import resolve_model_file
+        from ..train import check_run_skin, load_trained_model
 
-        self.model = load_model(resolve_model_file(checkpoint), device=device)
-        self.model.eval()
+        self.model = load_trained_model(checkpoint, device=device)
         n_points = self.model.config.n_points
         if n_points != skin.n_points:
             raise ValueError(f"checkpoint {checkpoint} expects {n_points} MPs, the skin has {skin.n_points}")
+        check_run_skin(checkpoint, skin)
         self.device = device
 
     def command(self, q: np.ndarray, m0: np.ndarray, mg: np.ndarray) -> np.ndarray:

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..cliutil import check_device, positive_int, quiet_warp, run_command
 from ..robot import Robot
 from ..scene import DEFAULT_DT
 from ..skin import Skin
@@ -21,7 +22,7 @@ class Example:
         task: "sequential" or "simultaneous".
         controller: "learned", "dls" or "hybrid".
         checkpoint: Training run folder or model file (learned and hybrid).
-        device: Warp/torch device.
+        device: Torch device of the learned model; the scene, planner and DLS IK run on the CPU.
         output_path: USD file to write (optional); a preview PNG lands beside it.
         skin: Skin file matching the checkpoint (default: the checkpoint's, else the default skin).
         gain: Fraction of the learned Δq applied per control step (learned and hybrid).
@@ -45,7 +46,10 @@ class Example:
         )
         self.output_path = Path(output_path) if output_path else None
 
-    def run(self, num_frames: int) -> dict:
+    def run(self, num_frames: int | None = None) -> dict:
+        """Runs the task for at most ``num_frames`` control steps (None: the task's ``max_steps``)."""
+        if num_frames is not None and num_frames < 1:
+            raise ValueError(f"num_frames must be >= 1 (or None: the task's length), got {num_frames}")
         recorder = None
         if self.output_path is not None:
             from ..usd import UsdRecorder
@@ -67,8 +71,14 @@ class Example:
 
 
 def main(task: str, argv: list[str] | None = None) -> int:
+    """The scene script of ``task``: user errors as one ``PROG: error: MESSAGE`` line (exit code 2)."""
     parser = argparse.ArgumentParser(description=f"The {task} multi-object pushing task, headless.")
-    parser.add_argument("--device", default="cpu", help="Warp/torch device (default %(default)s)")
+    parser.add_argument(
+        "--device",
+        default="cpu",
+        help="torch device of the learned model (learned, hybrid), e.g. cuda:0; the scene, planner and DLS IK "
+        "run on the CPU (default %(default)s)",
+    )
     parser.add_argument("--controller", choices=CONTROLLERS, default="dls", help="(default %(default)s)")
     parser.add_argument("--checkpoint", help="training run folder or model file (learned, hybrid)")
     parser.add_argument("--skin", help="skin file (default: the checkpoint's, else the default skin)")
@@ -76,13 +86,26 @@ def main(task: str, argv: list[str] | None = None) -> int:
         "--gain", type=float, default=DEFAULT_GAIN, help="learned-step gain (learned, hybrid; default %(default)s)"
     )
     parser.add_argument("--viewer", choices=["null", "usd"], default="null", help="usd: write --output-path")
-    parser.add_argument("--output-path", help="USD stage to write (implies --viewer usd)")
-    parser.add_argument("--num-frames", type=int, default=1500, help="control steps at most (default %(default)s)")
+    parser.add_argument("--output-path", help="USD stage to write (.usd, .usda or .usdc; implies --viewer usd)")
+    parser.add_argument(
+        "--num-frames",
+        type=positive_int,
+        metavar="N",
+        help="control steps at most, >= 1 (default: the task's length, until every push is done)",
+    )
     parser.add_argument("--out", default=f"runs/{task}", help="folder for the summary and plots")
+    parser.add_argument("--verbose", action="store_true", help="show Warp's start-up and module-load messages")
     args = parser.parse_args(argv)
+    if not args.verbose:
+        quiet_warp()
     if args.viewer == "usd" and not args.output_path:
         args.output_path = str(Path(args.out) / f"{task}_{args.controller}.usd")
-    example = Example(task, args.controller, args.checkpoint, args.device, args.output_path, args.skin, args.gain)
+    return run_command(parser.prog, _run, task, args)
+
+
+def _run(task: str, args: argparse.Namespace) -> int:
+    device = check_device(args.device)
+    example = Example(task, args.controller, args.checkpoint, device, args.output_path, args.skin, args.gain)
     example.run(args.num_frames)
     example.test_final()
     out = Path(args.out)

@@ -1,0 +1,72 @@
+"""Shared command-line plumbing of ``mgwarp``, the scene scripts and the tools.
+
+- :func:`run_command`: user errors as one ``PROG: error: MESSAGE`` line (exit 2), Ctrl-C as one line (exit 130).
+- :func:`quiet_warp`: no Warp start-up banner or module-load lines.
+- :func:`int_at_least`, :data:`positive_int`: argparse types for counts with a lower bound.
+- :func:`check_device`: a Warp/torch device name that exists on this machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+from typing import Any
+
+#: Exceptions that report a problem with the user's input (files, settings, data) rather than a bug.
+USER_ERRORS: tuple[type[BaseException], ...] = (OSError, ValueError, KeyError)
+
+
+def quiet_warp() -> None:
+    """Warp logs warnings and errors only: no start-up banner, no ``Module ... load on device`` lines."""
+    import warp as wp
+
+    wp.config.log_level = wp.LOG_WARNING
+
+
+def run_command(prog: str, func: Callable[..., int], *args: Any, interrupted: str | None = None) -> int:
+    """``func(*args)``, with :data:`USER_ERRORS` printed as ``PROG: error: MESSAGE`` (exit code 2) and Ctrl-C
+    (KeyboardInterrupt) as ``PROG: interrupted`` plus the ``interrupted`` hint (exit code 130) instead of a
+    traceback."""
+    try:
+        return func(*args)
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted" + (f"; {interrupted}" if interrupted else ""), file=sys.stderr)
+        return 130
+    except USER_ERRORS as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def int_at_least(minimum: int) -> Callable[[str], int]:
+    """argparse type: an integer >= ``minimum``."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
+        return value
+
+    parse.__name__ = f"int >= {minimum}"
+    return parse
+
+
+#: argparse type: an integer >= 1 (counts of steps, frames, envs).
+positive_int = int_at_least(1)
+
+
+def check_device(device: str) -> str:
+    """``device`` if Warp knows it and, for CUDA, torch can use it; else ValueError naming it."""
+    import torch
+    import warp as wp
+
+    try:
+        name = str(wp.get_device(device))
+    except (ValueError, RuntimeError) as exc:
+        raise ValueError(f"device {device!r} is not available here ({exc})") from None
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"device {device!r}: this torch build or machine has no CUDA")
+    return name
