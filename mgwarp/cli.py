@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .cliutil import quiet_warp, run_command
+from .cliutil import positive_int, quiet_warp, run_command
 
 #: What Ctrl-C leaves behind: every file is written atomically, every finished shard/checkpoint is kept.
 INTERRUPTED = "what was written is complete — rerun with --resume to continue (mgwarp demo: rerun the same command)"
@@ -263,17 +263,6 @@ def _demo_tasks(robot, skin, checkpoint, out: Path, args: argparse.Namespace) ->
     return f"summary {out / 'summary.md'}, plots {out / 'plots'}, USD {out}/*_hybrid.usd"
 
 
-def _positive_int(text: str) -> int:
-    """argparse type: an integer >= 1."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
-
-
 def build_parser() -> argparse.ArgumentParser:
     from .skin import DEFAULT_SPACING
 
@@ -301,17 +290,21 @@ def build_parser() -> argparse.ArgumentParser:
     data = sub.add_parser("data", help="datasets").add_subparsers(dest="data_command", required=True)
     gen = data.add_parser("generate", help="traverse the workspace with DLS IK and store training pairs")
     resumed = "; with --resume: the dataset's"
-    gen.add_argument("--pairs", type=_positive_int, help=f"pairs to generate (paper: 1300000; default 20000{resumed})")
+    gen.add_argument("--pairs", type=positive_int, help=f"pairs to generate (paper: 1300000; default 20000{resumed})")
     gen.add_argument("--out", required=True, help="dataset folder")
     gen.add_argument("--robot", help=f"robot file (default: the shipped dual-arm robot{resumed})")
     gen.add_argument("--skin", help=f"skin file (default: sample one with --spacing/--seed{resumed})")
-    gen.add_argument("--steps", type=_positive_int, help=f"states per traversal (default 400{resumed})")
-    gen.add_argument("--ik-iterations", type=_positive_int, help=f"DLS iterations per step (default 3{resumed})")
-    gen.add_argument("--traversals-per-shard", type=_positive_int, help=f"(default 256{resumed})")
+    gen.add_argument("--steps", type=positive_int, help=f"states per traversal (default 400{resumed})")
+    gen.add_argument("--ik-iterations", type=positive_int, help=f"DLS iterations per step (default 3{resumed})")
+    gen.add_argument(
+        "--traversals-per-shard",
+        type=positive_int,
+        help=f"traversals run as one IK batch and stored per shard (default 256{resumed})",
+    )
     gen.add_argument("--device", default="cpu", help="Warp device (default %(default)s)")
     gen.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
     gen.add_argument("--store-morphology", action="store_true", default=None, help="also store M per state (large)")
-    gen.add_argument("--max-shards", type=_positive_int, help="stop after this many new shards (resume later)")
+    gen.add_argument("--max-shards", type=positive_int, help="stop after this many new shards (resume later)")
     gen.add_argument("--spacing", type=float, help=f"MP spacing [m] (default {DEFAULT_SPACING}{resumed} skin)")
     gen.add_argument("--seed", type=int, help=f"sampling seed (default 0{resumed})")
     gen.set_defaults(func=cmd_data_generate)
