@@ -1276,7 +1276,13 @@ def _open_sources(
         robot = Robot.default()
         skin = Skin.load(skin_path, robot=robot) if skin_path else Skin.sample(robot)
         train_src = OnTheFlyPairs(robot, skin, per_rank, device=device, seed=seed, **shard)
-        val_src = None if split else OnTheFlyPairs(robot, skin, batch_size, device=device, seed=seed + 1_000_003)
+        # validation reads a few batches: a 64-traversal round, one pair per state, on every device (the stream
+        # earlier runs were validated on), not the wide rounds of training on CUDA
+        val_src = None
+        if not split:
+            val_src = OnTheFlyPairs(
+                robot, skin, batch_size, device=device, seed=seed + 1_000_003, traversals=64, pairs_per_state=1
+            )
         return train_src, val_src, robot, skin
     from mgwarp.data.stream import DatasetPairs
 
