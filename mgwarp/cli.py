@@ -166,8 +166,9 @@ def cmd_data_report(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """The whole pipeline on the embedded defaults: data -> model -> closed-loop tasks -> tables, plots, USD."""
+    from .data.pairs import SPLITS
     from .data.report import split_report
-    from .data.store import DatasetError, generate_dataset
+    from .data.store import DatasetError, generate_dataset, read_manifest
     from .data.stream import DatasetPairs
     from .train import CheckpointError, TrainConfig, evaluate, format_metrics_table, train
 
@@ -185,8 +186,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
         )
     except DatasetError as exc:
         raise DatasetError(f"{exc}{_demo_hint(out)}") from exc
-    report = split_report(data_dir)
-    print(f"[2/4] dataset {data_dir}: {args.pairs} pairs, split pairs {report['pairs']}")
+    split_report(data_dir)  # split_report.json + split_distributions.png beside the shards
+    shards = read_manifest(data_dir)["shards"]
+    by_split = dict(zip(SPLITS, np.sum([s["n_pairs_by_split"] for s in shards], axis=0).tolist(), strict=True))
+    print(f"[2/4] dataset {data_dir}: {args.pairs} pairs, by split {by_split}")
     config = TrainConfig(
         preset=None,
         model={"width": args.width, "depth": args.depth, "encoder_hidden": 0},

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import ast
+
 import numpy as np
 
 from mgwarp import Skin
@@ -35,6 +37,8 @@ def test_demo_runs_the_whole_pipeline(tmp_path, capsys):
     assert main([*args, "--max-steps", "20", "--spacing", "0.045"]) == 0
     out = capsys.readouterr().out
     assert "[4/4]" in out and "| sequential | hybrid |" in out and "| simultaneous | dls |" in out
+    shown = ast.literal_eval(out.split("by split ")[1].split("\n")[0])  # the whole dataset's split counts
+    assert sum(shown.values()) == 3000 and shown["train"] > shown["val"] + shown["test"]
     assert (tmp_path / "data" / "manifest.json").is_file() and (tmp_path / "data" / "split_distributions.png").is_file()
     assert (tmp_path / "model" / "best.safetensors").is_file()
     assert (tmp_path / "sequential_hybrid.usd").is_file() and (tmp_path / "sequential_hybrid_preview.png").is_file()
