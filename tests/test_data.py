@@ -242,7 +242,7 @@ def test_on_the_fly_batches_are_zero_copy_views_of_warp_memory(robot, small_skin
 def test_on_the_fly_round_size_defaults_by_device(robot, small_skin, device):
     source = OnTheFlyPairs(robot, small_skin, batch_size=8, device=device)
     wide = wp.get_device(device).is_cuda
-    assert (source.traversals, source.pairs_per_state) == ((4096, 4) if wide else (64, 1))
+    assert (source.traversals, source.pairs_per_state) == ((4096, 4) if wide else (512, 1))
     few = OnTheFlyPairs(robot, small_skin, 8, device=device, traversals=3, traversal=SMALL, pairs_per_state=1)
     more = OnTheFlyPairs(robot, small_skin, 8, device=device, traversals=3, traversal=SMALL, pairs_per_state=3)
     (q1, p1), (q3, p3) = few.next_round(), more.next_round()

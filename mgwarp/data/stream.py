@@ -154,10 +154,11 @@ class OnTheFlyPairs(_PairSource):
     (``pairs_per_state`` intervals drawn per start state, see ``build_pairs``), and yields shuffled batches that use
     each pair once. The recorded q stays on the device: ``wp.to_torch`` views it without a copy.
 
-    Defaults by device: on CPU 64 traversals and one pair per state; on CUDA 4096 traversals and 4 pairs per
-    state. A round of 64 left an H100 waiting on batches for 91% of a training step (a round is some 600
-    dependent IK launches whatever its width, and 64 traversals fill a small part of the GPU); wider rounds and
-    reused states give more pairs per launch.
+    Defaults by device: on CPU 512 traversals and one pair per state; on CUDA 4096 traversals and 4 pairs per
+    state. Wide rounds matter twice. For the model: a batch drawn from few traversals is correlated, and the
+    normaliser is fitted on the first batches; the same model and step budget reached a fixed-goal error of
+    10.6 mm with 512-traversal rounds and 19.9 mm with 64 (RESULTS.md). For speed: a round of 64 left an H100
+    waiting on batches for 91% of a training step (a round is some 600 dependent IK launches whatever its width).
 
     In a distributed run each rank passes its ``rank`` and the ``world_size``: the ranks run disjoint traversal ids
     (round r of rank k runs ids ``((epoch * 1_000_003 + r) * world_size + k) * traversals + ...``), so their streams
@@ -182,7 +183,7 @@ class OnTheFlyPairs(_PairSource):
         _check_rank(rank, world_size)
         super().__init__(robot, skin, batch_size, device)
         is_cuda = self.torch_device.type == "cuda"
-        traversals = (4096 if is_cuda else 64) if traversals is None else int(traversals)
+        traversals = (4096 if is_cuda else 512) if traversals is None else int(traversals)
         pairs_per_state = (4 if is_cuda else 1) if pairs_per_state is None else int(pairs_per_state)
         if traversals < 1 or pairs_per_state < 1:
             raise ValueError(f"need traversals >= 1 and pairs_per_state >= 1, got {traversals}, {pairs_per_state}")
