@@ -11,6 +11,7 @@ import os
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
+from typing import BinaryIO
 
 
 def current_umask() -> int:
@@ -58,10 +59,22 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
     try:
         write(Path(tmp))
         apply_default_mode(tmp)  # after write: a writer may have replaced the file
+        with open(tmp, "rb") as f:  # on disk before the rename, so a crash leaves the old file or the new one
+            os.fsync(f.fileno())
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def write_stream_atomic(path: Path, write: Callable[[BinaryIO], None]) -> None:
+    """``write(f)`` into a binary file object, atomically (see :func:`atomic_write`)."""
+
+    def to_file(tmp: Path) -> None:
+        with open(tmp, "wb") as f:
+            write(f)
+
+    atomic_write(path, to_file)
 
 
 def write_text_atomic(path: Path, text: str) -> None:

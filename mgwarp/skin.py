@@ -7,8 +7,6 @@ MPs are sampled evenly (Poisson-disk, minimum spacing) over each link's collisio
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -18,7 +16,7 @@ import trimesh
 import warp as wp
 from scipy.spatial import cKDTree
 
-from .fileio import apply_default_mode
+from .fileio import write_stream_atomic
 from .robot import Robot
 
 DEFAULT_SPACING = 0.025  # [m]; about 1,000 MPs on the shipped dual-arm robot
@@ -196,23 +194,18 @@ class Skin:
             "spacing": self.spacing,
             "seed": self.seed,
         }
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-        try:
-            apply_default_mode(fd)
-            with os.fdopen(fd, "wb") as f:
-                np.savez(
-                    f,
-                    meta=np.array(json.dumps(meta)),
-                    link=self.link,
-                    local_position=self.local_position,
-                    local_normal=self.local_normal,
-                    region=self.region,
-                    ids=self.ids,
-                )
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        write_stream_atomic(
+            path,
+            lambda f: np.savez(
+                f,
+                meta=np.array(json.dumps(meta)),
+                link=self.link,
+                local_position=self.local_position,
+                local_normal=self.local_normal,
+                region=self.region,
+                ids=self.ids,
+            ),
+        )
         return path
 
     @classmethod

@@ -9,8 +9,7 @@ import pytest
 import torch
 
 from mgwarp import Skin
-from mgwarp.data import store
-from mgwarp.fileio import atomic_write, current_umask, make_temp_dir, write_text_atomic
+from mgwarp.fileio import atomic_write, current_umask, make_temp_dir, write_stream_atomic, write_text_atomic
 from mgwarp.model import ModelConfig, build_model
 from mgwarp.train import save_checkpoint
 
@@ -34,7 +33,7 @@ def test_current_umask_reads_without_changing_it(umask_022):
 def test_atomic_writes_follow_the_umask(tmp_path, umask_022, robot):
     write_text_atomic(tmp_path / "a.txt", "x")
     atomic_write(tmp_path / "b.bin", lambda tmp: tmp.write_bytes(b"y"))
-    store._atomic_write(tmp_path / "c.json", lambda f: f.write(b"{}"))
+    write_stream_atomic(tmp_path / "c.json", lambda f: f.write(b"{}"))
     Skin.sample(robot, spacing=0.08).save(tmp_path / "skin.npz")
     for name in ("a.txt", "b.bin", "c.json", "skin.npz"):
         assert _mode(tmp_path / name) == 0o644, name

@@ -78,18 +78,21 @@ def untrained_checkpoint(skin: Skin, robot: Robot, preset: str, folder: Path) ->
 
 
 @contextlib.contextmanager
-def _count_launches():
-    """Count ``wp.launch`` calls (Newton and mgwarp call it through the ``warp`` module)."""
-    count = [0]
+def _launch_log():
+    """Record every ``wp.launch`` call as ``(kernel name, wall seconds)`` (Newton and mgwarp call it through the
+    ``warp`` module). CPU launches run to completion before returning, so on CPU the seconds are kernel time."""
+    log: list[tuple[str, float]] = []
     launch = wp.launch
 
-    def counted(*args, **kwargs):
-        count[0] += 1
-        return launch(*args, **kwargs)
+    def logged(kernel, *args, **kwargs):
+        t0 = time.perf_counter()
+        result = launch(kernel, *args, **kwargs)
+        log.append((getattr(kernel, "key", str(kernel)), time.perf_counter() - t0))
+        return result
 
-    wp.launch = counted
+    wp.launch = logged
     try:
-        yield count
+        yield log
     finally:
         wp.launch = launch
 
@@ -98,34 +101,23 @@ def kernel_breakdown(loop: BatchedLoop, device: str, steps: int) -> list[dict]:
     """Where an eager control step's time goes, per kernel: ``calls_per_step``, ``ms_per_step`` and ``share``.
 
     On CUDA, Warp's activity timing (CUDA events around every kernel, memcpy and memset: device time, torch kernels
-    not included). On CPU, wall time of each ``wp.launch`` (CPU launches run to completion before returning).
-    Sorted by time, largest first.
+    not included). On CPU, wall time of each ``wp.launch`` (:func:`_launch_log`). Sorted by time, largest first.
     """
-    totals: dict[str, list[float]] = {}
     if wp.get_device(device).is_cuda:
         wp.timing_begin(cuda_filter=wp.TIMING_KERNEL | wp.TIMING_MEMCPY | wp.TIMING_MEMSET)
         for _ in range(steps):
             loop.step()
-        for r in wp.timing_end():
-            t = totals.setdefault(r.name, [0, 0.0])
-            t[0], t[1] = t[0] + 1, t[1] + r.elapsed
+        calls = [(r.name, r.elapsed) for r in wp.timing_end()]  # [ms]
     else:
-        launch = wp.launch
-
-        def timed(kernel, *args, **kwargs):
-            t0 = time.perf_counter()
-            result = launch(kernel, *args, **kwargs)
-            t = totals.setdefault(getattr(kernel, "key", str(kernel)), [0, 0.0])
-            t[0], t[1] = t[0] + 1, t[1] + 1e3 * (time.perf_counter() - t0)
-            return result
-
-        wp.launch = timed
-        try:
+        with _launch_log() as log:
             for _ in range(steps):
                 loop.step()
-        finally:
-            wp.launch = launch
-    whole = sum(ms for _, ms in totals.values()) or 1.0
+        calls = [(name, 1e3 * seconds) for name, seconds in log]
+    totals: dict[str, list[float]] = {}
+    for name, ms in calls:
+        t = totals.setdefault(name, [0, 0.0])
+        t[0], t[1] = t[0] + 1, t[1] + ms
+    whole = sum(ms for _, ms in calls) or 1.0
     rows = [
         {"name": name, "calls_per_step": n / steps, "ms_per_step": ms / steps, "share": ms / whole}
         for name, (n, ms) in totals.items()
@@ -211,9 +203,9 @@ def run(
                     loop.reset(q0.astype(np.float32))
                     launches = None
                     if not captured:
-                        with _count_launches() as count:
+                        with _launch_log() as log:
                             loop.step()
-                        launches = count[0]
+                        launches = len(log)
                     seconds = _time_steps(loop, device, warmup, steps)
                     kernels = kernel_breakdown(loop, device, kernel_steps) if kernel_steps and not captured else None
                     loop.check()

@@ -14,16 +14,14 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import sys
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import warp as wp
 
-from ..fileio import apply_default_mode
+from ..fileio import write_stream_atomic
 from ..robot import Robot, default_robot_path
 from ..skin import Skin
 from .pairs import SPLITS, IntervalMixture, assign_splits, build_pairs, expected_pairs_per_traversal
@@ -35,20 +33,6 @@ MANIFEST = "manifest.json"
 
 class DatasetError(ValueError):
     """A dataset folder that is missing, corrupt, or inconsistent with the requested settings."""
-
-
-def _atomic_write(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        apply_default_mode(fd)
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def _sha256(path: Path) -> str:
@@ -170,7 +154,7 @@ def generate_dataset(
             kin = Kinematics(robot, skin, device=device)
             arrays["morphology"] = kin.points(q.reshape(-1, robot.dof_count)).reshape(*q.shape[:2], skin.n_points, 3)
         name = f"shard_{index:05d}.npz"
-        _atomic_write(out / name, lambda f, a=arrays: np.savez(f, **a))
+        write_stream_atomic(out / name, lambda f, a=arrays: np.savez(f, **a))
         return {
             "file": name,
             "sha256": _sha256(out / name),
@@ -237,7 +221,7 @@ def _repair_shards(out: Path, manifest: dict, make_shard) -> None:
 
 
 def _write_manifest(out: Path, manifest: dict) -> None:
-    _atomic_write(out / MANIFEST, lambda f: f.write(json.dumps(manifest, indent=1).encode()))
+    write_stream_atomic(out / MANIFEST, lambda f: f.write(json.dumps(manifest, indent=1).encode()))
 
 
 def read_manifest(path: str | Path) -> dict:

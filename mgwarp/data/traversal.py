@@ -89,13 +89,15 @@ def plan_traversals(
     index), so a traversal's targets do not depend on the batch it is planned in.
     """
     ids = [int(t) for t in np.asarray(traversal_ids, dtype=np.int64).reshape(-1)]
+    if not ids:
+        raise ValueError("plan_traversals needs at least one traversal id")
     n, steps, dof = len(ids), config.steps, robot.dof_count
     lo, hi = robot.sampling_limits.T  # continuous joints: one turn, not +/-1e10
     lo, hi = lo + config.margin, hi - config.margin
     rngs = [np.random.default_rng([seed, t]) for t in ids]
-    q_start = np.stack([rng.uniform(lo, hi).astype(np.float32) for rng in rngs]) if n else np.zeros((0, dof))
+    q_start = np.stack([rng.uniform(lo, hi).astype(np.float32) for rng in rngs])
     waypoints = [[q_start[i], *rng.uniform(lo, hi, size=(8, dof)).astype(np.float32)] for i, rng in enumerate(rngs)]
-    first = kin.points(q_start)[:, points] if n else np.zeros((0, len(points), 3), np.float32)
+    first = kin.points(q_start)[:, points]
     out = [[first[i : i + 1]] for i in range(n)]
     count = np.ones(n, dtype=np.int64)
     s = np.linspace(0.0, 1.0, DENSE + 1)
@@ -120,9 +122,8 @@ def plan_traversals(
         for i, t in zip(active, np.split(targets, split), strict=True):
             out[i].append(t)
         segment += 1
-    plans = [np.concatenate(o)[:steps].astype(np.float32) for o in out]
-    targets = np.stack(plans, axis=1) if n else np.zeros((steps, 0, len(points), 3), np.float32)
-    return q_start.astype(np.float32), np.ascontiguousarray(targets)
+    targets = np.stack([np.concatenate(o)[:steps] for o in out], axis=1).astype(np.float32)
+    return q_start, np.ascontiguousarray(targets)
 
 
 def plan_traversal(
