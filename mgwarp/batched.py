@@ -23,6 +23,7 @@ import copy
 import inspect
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -860,8 +861,7 @@ class BatchedLoop:
         self._t = wp.zeros(1, dtype=int, device=scene.device)
         self._targets = wp.zeros((E, n), dtype=wp.vec3, device=scene.device)
         self._error = wp.zeros((T, E, plan.contact_mp.shape[1]), dtype=float, device=scene.device)
-        self._graph = None
-        self._torch_graph = None
+        self._replay = None
         self._streams = contextlib.nullcontext
         if dev.is_cuda and controller.uses_torch:
             import torch
@@ -876,44 +876,58 @@ class BatchedLoop:
         self.step_index = 0
         self.reset(plan.q0)
         if self.capture:
-            with self._streams():
-                self._device_step()  # warm-up: modules, lazy buffers, cuBLAS handles
-                if controller.uses_torch:
-                    self._capture_torch()
-                else:
-                    with wp.ScopedCapture(device=scene.device) as capture:
-                        self._device_step()
-                    self._graph = capture.graph
+            self._replay = self.capture_launches(self._device_step)
             self.reset(plan.q0)
 
-    def _capture_torch(self) -> None:
+    def capture_launches(self, launches: Callable[[], None]) -> Callable[[], None]:
+        """Capture the device work of ``launches()`` once, after one warm-up call (modules, lazy buffers, cuBLAS
+        handles), and return a function that replays it on the loop's stream. A Warp graph, or with a torch
+        controller a torch CUDA graph that Warp joins. The warm-up call changes state: ``reset`` after capturing.
+        """
+        dev = self.scene.device
+        if self.controller.uses_torch and not wp.get_device(dev).is_cuda:
+            raise ValueError("torch CPU ops cannot be replayed from a Warp CPU capture")
+        if not self.controller.uses_torch:
+            graph = capture_graph(launches, dev, warm_up=True)
+            return lambda: wp.capture_launch(graph)
         import torch
 
-        graph = torch.cuda.CUDAGraph()
-        # torch opens the capture (its allocator must know about it); Warp joins it in the same mode
-        with torch.cuda.graph(graph, stream=self._torch_stream, capture_error_mode="thread_local"):
-            wp.capture_begin(
-                device=self.scene.device,
-                force_module_load=False,
-                external=True,
-                capture_mode=wp.CaptureMode.THREAD_LOCAL,
-            )
-            try:
-                self._device_step()
-            finally:
-                wp.capture_end(device=self.scene.device)
-        self._torch_graph = graph
+        with self._streams():
+            launches()
 
-    def _device_step(self) -> None:
-        s, dev = self.scene, self.scene.device
+            torch_graph = torch.cuda.CUDAGraph()
+            # torch opens the capture (its allocator must know about it); Warp joins it in the same mode
+            with torch.cuda.graph(torch_graph, stream=self._torch_stream, capture_error_mode="thread_local"):
+                wp.capture_begin(
+                    device=dev, force_module_load=False, external=True, capture_mode=wp.CaptureMode.THREAD_LOCAL
+                )
+                try:
+                    launches()
+                finally:
+                    wp.capture_end(device=dev)
+
+        def replay() -> None:
+            with self._streams():
+                torch_graph.replay()
+
+        return replay
+
+    def command(self) -> None:
+        """Launch the controller's share of a step: Mg from the plan, then the command from (q, M0, Mg) into
+        ``scene.command``. Launches only (capturable); what a robot would compute per control cycle."""
+        s = self.scene
         wp.launch(
             broadcast_plan_row,
             dim=self._targets.shape,
             inputs=[self._plan_points, self._t],
             outputs=[self._targets],
-            device=dev,
+            device=s.device,
         )
         self.controller.command(s.q, s.mp_positions(), self._targets, s.command)
+
+    def _device_step(self) -> None:
+        s, dev = self.scene, self.scene.device
+        self.command()
         s.simulate()
         wp.launch(
             record_contact_errors,
@@ -936,12 +950,10 @@ class BatchedLoop:
 
     def step(self) -> None:
         """One closed-loop control step of every env (graph replay on CUDA; no host synchronisation)."""
-        with self._streams():
-            if self._torch_graph is not None:
-                self._torch_graph.replay()
-            elif self._graph is not None:
-                wp.capture_launch(self._graph)
-            else:
+        if self._replay is not None:
+            self._replay()
+        else:
+            with self._streams():
                 self._device_step()
         self.scene.steps += 1
         self.step_index += 1

@@ -379,6 +379,24 @@ def test_loop_rejects_a_capturing_scene_and_mismatched_controllers(robot, skin, 
         make_batched_controller("learned", robot, skin, 2)
 
 
+def test_captured_command_equals_eager(robot, skin, plan, device):
+    """``capture_launches(loop.command)`` replays the controller's share of a step: the same command as eager,
+    the scene (q, plan step) untouched."""
+    scene = BatchedScene(robot, skin, plan.objects, 2, device, capture=False)
+    loop = BatchedLoop(scene, make_batched_controller("dls", robot, skin, 2, device), plan, capture=False)
+    loop.reset(plan.q0 + np.float32(0.01))
+    loop.command()
+    eager = scene.command.numpy().copy()
+    q_before = scene.q.numpy().copy()
+    replay = loop.capture_launches(loop.command)
+    scene.command.zero_()
+    replay()
+    np.testing.assert_array_equal(scene.command.numpy(), eager)
+    assert not np.allclose(eager, q_before), "the command moves the robot"
+    np.testing.assert_array_equal(scene.q.numpy(), q_before)
+    assert loop.step_index == 0
+
+
 def test_evaluate_batched_needs_one_env_or_more(robot, skin):
     with pytest.raises(ValueError, match="n_envs must be an int >= 1, got 0"):
         evaluate_batched(robot, skin, None, n_envs=0)
@@ -407,8 +425,9 @@ def test_bench_control_runs(device):
         r["steps_per_s"] > 0 and r["env_steps_per_s"] == pytest.approx(r["envs"] * r["steps_per_s"]) for r in rows
     )
     assert rows[0]["launches_per_step"] > 10
+    assert all(r["controller_steps_per_s"] > r["steps_per_s"] for r in rows), "the controller is part of a step"
     table = bench.format_table(rows)
-    assert "| dls | 2 |" in table and "captured steps/s" in table
+    assert "| dls | 2 |" in table and "captured steps/s" in table and "controller alone" in table
 
 
 def test_bench_control_kernel_breakdown(device):

@@ -18,6 +18,9 @@ Modes, side by side:
 Timing: ``--warmup`` steps first (kernel loads; capture happens before them), then ``wp.synchronize_device``
 (which waits for every stream of the device, torch's included), ``time.perf_counter``, ``--steps`` steps,
 synchronize, ``time.perf_counter``. The NaN guard (``check``) runs once after the timed region.
+``controller alone``: the controller's share of the step (``BatchedLoop.command``: the plan row's target
+morphology and the controller's command from (q, M0, Mg); what a robot computes per control cycle, the physics
+being the real world there), timed the same way, captured in ``captured`` mode.
 ``launches/step`` counts ``wp.launch`` calls in one eager step (memsets and copies not included): on a GPU a
 replayed graph costs roughly one to a few microseconds per node, so it bounds the one-env rate.
 
@@ -139,13 +142,14 @@ def format_kernels(row: dict, top: int = 12) -> str:
     return text
 
 
-def _time_steps(loop: BatchedLoop, device: str, warmup: int, steps: int) -> float:
+def _time_calls(fn, device: str, warmup: int, calls: int) -> float:
+    """Seconds of ``calls`` calls of ``fn()`` after ``warmup`` untimed ones, device synchronised at both ends."""
     for _ in range(warmup):
-        loop.step()
+        fn()
     wp.synchronize_device(device)
     t0 = time.perf_counter()
-    for _ in range(steps):
-        loop.step()
+    for _ in range(calls):
+        fn()
     wp.synchronize_device(device)
     return time.perf_counter() - t0
 
@@ -206,7 +210,9 @@ def run(
                         with _launch_log() as log:
                             loop.step()
                         launches = len(log)
-                    seconds = _time_steps(loop, device, warmup, steps)
+                    seconds = _time_calls(loop.step, device, warmup, steps)
+                    command = loop.capture_launches(loop.command) if captured else loop.command
+                    command_seconds = _time_calls(command, device, warmup, steps)
                     kernels = kernel_breakdown(loop, device, kernel_steps) if kernel_steps and not captured else None
                     loop.check()
                     rows.append(
@@ -224,6 +230,8 @@ def run(
                             "steps_per_s": steps / seconds,
                             "env_steps_per_s": n_envs * steps / seconds,
                             "launches_per_step": launches,
+                            "controller_ms": 1e3 * command_seconds / steps,
+                            "controller_steps_per_s": steps / command_seconds,
                             **({"kernels": kernels} if kernels else {}),
                         }
                     )
@@ -239,7 +247,8 @@ def format_table(rows: list[dict]) -> str:
             keys.append(key)
     head = (
         "| device | controller | envs | eager steps/s | captured steps/s | speed-up | env-steps/s (best) "
-        "| ms/step (best) | launches/step |\n|---|---|---:|---:|---:|---:|---:|---:|---:|\n"
+        "| ms/step (best) | launches/step | controller alone steps/s (best) |\n"
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|\n"
     )
     body = ""
     for device, controller, envs in keys:
@@ -253,13 +262,15 @@ def format_table(rows: list[dict]) -> str:
         body += (
             f"| {device} | {controller} | {envs} | {_f(eager, 'steps_per_s')} | {_f(captured, 'steps_per_s')} "
             f"| {speedup} | {best['env_steps_per_s']:,.0f} | {best['ms_per_step']:.2f} "
-            f"| {'n/a' if launches is None else launches} |\n"
+            f"| {'n/a' if launches is None else launches} "
+            f"| {max(r['controller_steps_per_s'] for r in by_mode.values()):,.0f} |\n"
         )
     one_env = [r for r in rows if r["envs"] == 1 and r["mode"] == "captured" and r["device"].startswith("cuda")]
     notes = "".join(
         f"\nOne env, {r['controller']}, captured on {r['device_name']}: {r['steps_per_s']:,.0f} steps/s "
         f"({'meets' if r['steps_per_s'] >= TARGET_STEPS_PER_S else 'misses'} the {TARGET_STEPS_PER_S:,.0f} steps/s "
-        "target)."
+        f"target); the controller alone (plan row + controller, no simulation) {r['controller_steps_per_s']:,.0f} "
+        "steps/s."
         for r in one_env
     )
     return head + body + notes
