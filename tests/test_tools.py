@@ -16,11 +16,16 @@ def _load(name: str):
 
 def test_bench_fk_rows_agree(device):
     bench = _load("bench_fk")
-    rows = bench.run(device, [1, 3], repeats=1, spacing=0.05)
-    assert [r["batch"] for r in rows] == [1, 3]
+    rows = bench.run(device, [1, 3, 4], repeats=1, spacing=0.05)
+    assert [r["batch"] for r in rows] == [1, 3, 4]
     for r in rows:
         assert r["max_abs_err_warp_m"] < 1e-5 and r["max_abs_err_torch_m"] < 1e-5
-    assert "torch/Warp" in bench.format_table(rows)
+        # candidate layouts: every entry written (poisoned first), same points; vec4 stores need 3 * B * n % 4 == 0
+        expect = [c for c in bench.CANDIDATES if c != "vec4/thread" or (3 * r["batch"] * r["n_points"]) % 4 == 0]
+        assert list(r["candidates"]) == expect
+        assert all(c["max_abs_err_m"] < 1e-5 and c["ms"] > 0 for c in r["candidates"].values())
+    assert "vec4/thread" in rows[2]["candidates"], "a batch of 4 always allows 16-byte stores"
+    assert "torch/Warp" in bench.format_table(rows) and "4 MPs/thread [ms]" in bench.format_table(rows)
 
 
 def test_bench_jacobian_rows_agree(device):

@@ -45,6 +45,97 @@ from mgwarp.kinematics import Kinematics  # noqa: E402
 CHECK_BATCH = 256  # batch items compared with the float64 references (all items are checked for being written)
 
 
+# Candidate skin-FK layouts, timed beside the launcher's per-MP kernel (same inputs, same output, checked the same
+# way); the launcher adopts one only if it is faster on the GPU (BENCHMARKS.md). ``p`` is a flat MP index b * n + i.
+@wp.func
+def _flat_point(
+    point_body: wp.array[int], point_local: wp.array[wp.vec3], body_q: wp.array2d[wp.transform], n_points: int, p: int
+):
+    b = p // n_points
+    i = p - b * n_points
+    return wp.transform_point(body_q[b, point_body[i]], point_local[i])
+
+
+@wp.kernel
+def skin_points_four_per_thread(
+    point_body: wp.array[int],
+    point_local: wp.array[wp.vec3],
+    body_q: wp.array2d[wp.transform],
+    n_points: int,
+    total: int,  # batch * n_points
+    # outputs: two views of the (batch, n_points) vec3 output
+    out4: wp.array[wp.vec4],  # (3 * total // 4,)
+    out1: wp.array[float],  # (3 * total,)
+):
+    """Four consecutive flat MPs per thread, written as three 16-byte stores (scalar stores for a partial group)."""
+    t = wp.tid()
+    p = 4 * t
+    if p + 4 <= total:
+        x0 = _flat_point(point_body, point_local, body_q, n_points, p)
+        x1 = _flat_point(point_body, point_local, body_q, n_points, p + 1)
+        x2 = _flat_point(point_body, point_local, body_q, n_points, p + 2)
+        x3 = _flat_point(point_body, point_local, body_q, n_points, p + 3)
+        out4[3 * t] = wp.vec4(x0[0], x0[1], x0[2], x1[0])
+        out4[3 * t + 1] = wp.vec4(x1[1], x1[2], x2[0], x2[1])
+        out4[3 * t + 2] = wp.vec4(x2[2], x3[0], x3[1], x3[2])
+    else:
+        for k in range(total - p):
+            x = _flat_point(point_body, point_local, body_q, n_points, p + k)
+            for c in range(3):
+                out1[3 * (p + k) + c] = x[c]
+
+
+@wp.kernel
+def skin_points_vec4_per_thread(
+    point_body: wp.array[int],
+    point_local: wp.array[wp.vec3],
+    body_q: wp.array2d[wp.transform],
+    n_points: int,
+    # output: a vec4 view of the (batch, n_points) vec3 output (3 * batch * n_points divisible by 4)
+    out4: wp.array[wp.vec4],
+):
+    """One 16-byte store per thread (a warp writes 512 contiguous bytes), from the two MPs its four floats span."""
+    v = wp.tid()
+    p = (4 * v) // 3
+    c = 4 * v - 3 * p
+    x0 = _flat_point(point_body, point_local, body_q, n_points, p)
+    x1 = _flat_point(point_body, point_local, body_q, n_points, p + 1)
+    if c == 0:
+        out4[v] = wp.vec4(x0[0], x0[1], x0[2], x1[0])
+    elif c == 1:
+        out4[v] = wp.vec4(x0[1], x0[2], x1[0], x1[1])
+    else:
+        out4[v] = wp.vec4(x0[2], x1[0], x1[1], x1[2])
+
+
+def _float_views(out: wp.array) -> tuple[wp.array, wp.array]:
+    """vec4 and float views of a contiguous vec3 array (they share its memory; keep ``out`` alive)."""
+    floats = 3 * out.size
+    view = dict(ptr=out.ptr, device=out.device, copy=False)
+    return wp.array(dtype=wp.vec4, shape=(floats // 4,), **view), wp.array(dtype=float, shape=(floats,), **view)
+
+
+def launch_candidate(name: str, point_body: wp.array, point_local: wp.array, body_q: wp.array, out: wp.array) -> None:
+    """Launch candidate layout ``name`` (:data:`CANDIDATES`) writing ``out`` (batch, n_points) vec3."""
+    n, total = point_body.shape[0], out.size
+    out4, out1 = _float_views(out)
+    if name == "4 MPs/thread":
+        inputs = [point_body, point_local, body_q, n, total]
+        wp.launch(
+            skin_points_four_per_thread, dim=(total + 3) // 4, inputs=inputs, outputs=[out4, out1], device=out.device
+        )
+    elif name == "vec4/thread":
+        if (3 * total) % 4:
+            raise ValueError("vec4/thread needs 3 * batch * n_points divisible by 4")
+        inputs = [point_body, point_local, body_q, n]
+        wp.launch(skin_points_vec4_per_thread, dim=out4.shape[0], inputs=inputs, outputs=[out4], device=out.device)
+    else:
+        raise ValueError(f"unknown candidate layout {name!r}")
+
+
+CANDIDATES = ("4 MPs/thread", "vec4/thread")
+
+
 def _rotations(body_q: np.ndarray) -> np.ndarray:
     """(..., 7) transforms -> (..., 3, 3) rotation matrices."""
     x, y, z, w = (body_q[..., i] for i in range(3, 7))
@@ -225,10 +316,14 @@ class FkBench:
         """The torch baseline: gather the MPs' body rotations and translations, one batched matmul."""
         return torch.matmul(R[:, self.link_t], self.local_t.unsqueeze(-1)).squeeze(-1) + p[:, self.link_t]
 
-    def check_warp(self, body: wp.array, out: wp.array, ref: np.ndarray) -> float:
-        """Max |Warp - ref| over the first ``len(ref)`` items, after poisoning ``out``; every entry must be written."""
+    def check_warp(self, body: wp.array, out: wp.array, ref: np.ndarray, candidate: str | None = None) -> float:
+        """Max |Warp - ref| over the first ``len(ref)`` items, after poisoning ``out``; every entry must be written.
+        ``candidate``: a layout of :data:`CANDIDATES` instead of the launcher."""
         out.fill_(float("nan"))
-        launch_skin_points(self.link, self.local, body, out)
+        if candidate is None:
+            launch_skin_points(self.link, self.local, body, out)
+        else:
+            launch_candidate(candidate, self.link, self.local, body, out)
         got = out.numpy()
         if not np.isfinite(got).all():
             raise RuntimeError(f"skin FK left {np.size(got) - np.isfinite(got).sum()} entries unwritten")
@@ -277,6 +372,17 @@ class FkBench:
             ]
             t_warp = benchutil.measure(_cycle(warp_calls), device, clock="warp", **common)
             err_warp = max(err_warp, self.check_warp(body[0], out[0], ref))  # the timed kernel computes the same
+            candidates = {}
+            for name in CANDIDATES:
+                if name == "vec4/thread" and (3 * batch * n) % 4:
+                    continue
+                err = self.check_warp(body[0], out[0], ref, name)
+                calls = [
+                    lambda b=b, o=o, c=name: launch_candidate(c, link, local, b, o)
+                    for b, o in zip(body, out, strict=True)
+                ]
+                t = benchutil.measure(_cycle(calls), device, clock="warp", **common)
+                candidates[name] = {"ms": t.ms, "spread": t.spread, "max_abs_err_m": err}
             kin = self.kin
             full_calls = [lambda q=q, o=o: kin.points(q, out=o) for q, o in zip(q_t, out_t, strict=True)]
             t_full = benchutil.measure(_cycle(full_calls), device, clock="warp", **common)
@@ -322,6 +428,7 @@ class FkBench:
             "peak_GBps": peak[1] / 1e9 if peak else None,
             "peak_source": f"datasheet ({peak[0]})" if peak else None,
             "warp_frac_of_peak": warp_Bps / peak[1] if peak else None,
+            "candidates": candidates,
             "max_abs_err_warp_m": err_warp,
             "max_abs_err_torch_m": err_torch,
             "max_abs_diff_warp_torch_m": diff_warp_torch,
@@ -367,7 +474,8 @@ def format_table(rows: list[dict]) -> str:
     has_peak = any(r.get("warp_frac_of_peak") is not None for r in rows)
     head = ["device", "batch", "MPs", "Warp [ms]", "spread", "Warp q->MP [ms]", "torch [ms]", "numpy [ms]"]
     head += ["torch/Warp", "numpy/Warp", "Warp GB/s", "copy GB/s", "Warp/copy"] + ["Warp/peak"] * has_peak
-    head += ["max err [m]"]
+    names = [c for c in CANDIDATES if any(c in r.get("candidates", {}) for r in rows)]
+    head += [f"{c} [ms]" for c in names] + ["max err [m]"]
     body = []
     for r in rows:
         cells = [r["device"], r["batch"], r["n_points"], benchutil.fmt(r["warp_ms"])]
@@ -379,7 +487,10 @@ def format_table(rows: list[dict]) -> str:
         if has_peak:
             f = r.get("warp_frac_of_peak")
             cells.append("—" if f is None else f"{100 * f:.0f}%")
+        found = r.get("candidates", {})
+        cells += [benchutil.fmt(found[c]["ms"]) if c in found else "—" for c in names]
         errs = [r["max_abs_err_warp_m"], r["max_abs_err_torch_m"], r.get("max_abs_err_q_to_points_m") or 0.0]
+        errs += [c["max_abs_err_m"] for c in found.values()]
         cells.append(f"{max(errs):.1e}")
         body.append([str(c) for c in cells])
     return benchutil.markdown_table(head, body, ["l"] + ["r"] * (len(head) - 1))
