@@ -291,16 +291,53 @@ def test_cli_train_warns_about_an_incomplete_dataset(tmp_path, capsys, robot, sm
 
 
 def test_bench_train_rows():
+    bench = _bench_train()
+    rows = bench.run(["small_5m"], "cpu", "fk", train_batch=2, steps=1, repeats=1, spacing=0.06, data_batches=1)
+    assert rows[0]["train_samples_per_s"] > 0 and 0 < rows[0]["batch_share"] < 1
+    table = bench.format_table(rows)
+    assert "| small_5m |" in table and "0.8-1.2" in table and "eager fp32 [ms]" in table and "batch share" in table
+
+
+def _bench_train():
     import importlib.util
 
     path = Path(__file__).resolve().parents[1] / "tools" / "bench_train.py"
     spec = importlib.util.spec_from_file_location("bench_train", path)
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
-    rows = bench.run(["small_5m"], "cpu", "fk", train_batch=2, steps=1, repeats=1, spacing=0.06, data_batches=1)
-    assert rows[0]["train_samples_per_s"] > 0 and 0 < rows[0]["batch_share"] < 1
-    table = bench.format_table(rows)
-    assert "| small_5m |" in table and "0.8-1.2" in table and "eager fp32 [ms]" in table and "batch share" in table
+    return bench
+
+
+def test_bench_train_spreads_a_round_over_the_batches_it_feeds(monkeypatch):
+    """On a fake clock: a round costs 100 s once per 1000 batches, a pull 1 s; the mean per batch is 1.1 s after
+    timing only the round's first pull and 5 more."""
+    bench = _bench_train()
+    clock, calls = [0.0], []
+
+    def next_batch():
+        clock[0] += 101.0 if state["fresh"] else 1.0
+        state["fresh"] = False
+        calls.append(1)
+        return None
+
+    state = {"fresh": False}
+    next_batch.new_round = lambda: state.update(fresh=True)
+    next_batch.batches_per_round = lambda: 1000
+    monkeypatch.setattr(bench.time, "perf_counter", lambda: clock[0])
+    seconds, pulls = bench._timed_pulls(next_batch, lambda b: None, torch.device("cpu"), 5)
+    assert pulls == len(calls) == 6 and seconds == pytest.approx(1.1)
+    plain = lambda: clock.__setitem__(0, clock[0] + 2.0)  # noqa: E731
+    assert bench._timed_pulls(plain, lambda b: None, torch.device("cpu"), 3) == (pytest.approx(2.0), 3)
+
+
+def test_bench_train_on_the_fly_rows():
+    bench = _bench_train()
+    rows = bench.run_train(
+        ["mlp_1_5m"], "cpu", "onthefly", train_batch=4, steps=2, spacing=0.06, data_batches=3, traversals=2
+    )
+    r = rows[0]
+    assert 0 < r["batch_share"] < 1 and r["pipeline_samples_per_s"] > 0 and r["pipeline_steps"] == 3
+    assert "from onthefly" in bench.format_train_table(rows)
 
 
 def test_cli_resume_names_a_missing_run_and_other_data_first(tmp_path, monkeypatch, pairs, robot, small_skin):

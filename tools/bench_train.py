@@ -60,7 +60,8 @@ def make_source(
 
     Returns:
         ``(next_batch, n_points, n_dof)``; ``next_batch()`` returns (m0, dm, dq) on ``device``. For ``onthefly``,
-        ``next_batch.rounds()`` counts the traversal rounds run so far (timings then span whole rounds).
+        ``next_batch.new_round()`` makes the next pull run a new round of traversals, and
+        ``next_batch.batches_per_round()`` is how many batches the last round feeds (see :func:`_timed_pulls`).
     """
     if kind == "synthetic":
         g = torch.Generator().manual_seed(seed)
@@ -84,13 +85,17 @@ def make_source(
             seed=seed,
             **({} if traversals is None else {"traversals": traversals}),
         )
-        stream = iter(pairs)
+        stream = [iter(pairs)]
 
         def next_batch() -> Batch:
-            b = next(stream)
+            b = next(stream[0])
             return b.m0, b.dm, b.dq
 
-        next_batch.rounds = lambda: pairs.round
+        def new_round() -> None:
+            stream[0] = iter(pairs)  # a fresh iterator starts with a new round (ids continue)
+
+        next_batch.new_round = new_round
+        next_batch.batches_per_round = lambda: len(pairs.last_pairs) // batch
         return next_batch, skin.n_points, robot.dof_count
 
     from mgwarp.kinematics import Kinematics
@@ -156,31 +161,39 @@ def bench_latency(model, m0: torch.Tensor, dm: torch.Tensor, warmup: int, repeat
 
 
 def _timed_pulls(next_batch: Callable[[], Batch], work: Callable[[Batch], None], device, pulls: int):
-    """Mean seconds per pull of ``work(next_batch())`` over at least ``pulls`` synchronised pulls.
+    """Mean seconds per pull of ``work(next_batch())``, synchronised wall clock, and the pulls timed.
 
-    A source with ``next_batch.rounds`` (on-the-fly: one round of traversals feeds many batches) is timed over
-    whole rounds: pulls start right after a round has begun and stop at a pull that begins a new one, so the
-    mean carries exactly one round's cost per round's worth of batches.
+    Plain sources: the mean of ``pulls`` pulls. On-the-fly sources (``next_batch.new_round``) pay a round of
+    traversals once per ``R = next_batch.batches_per_round()`` pulls, and a wide round feeds far more batches
+    than a benchmark can pull. So the pull that starts a round is timed on its own (``t_first``: round + one
+    pull), then up to ``pulls`` further pulls of that round (mean ``t_pull``), and the mean over the whole round
+    is ``(t_first + (R - 1) * t_pull) / R``: the round's cost spread over the batches it feeds.
     """
-    rounds = getattr(next_batch, "rounds", None)
-    if rounds is not None:
-        first = rounds()
-        while rounds() == first:  # align: the last pull here started a round
-            next_batch()
-    _sync(device)
-    n, t0 = 0, time.perf_counter()
-    while True:
-        before = rounds() if rounds else 0
+    new_round = getattr(next_batch, "new_round", None)
+    t_first, first = 0.0, 0
+    if new_round is not None:
+        new_round()
+        _sync(device)
+        t0 = time.perf_counter()
         work(next_batch())
-        n += 1
-        if n >= pulls and (rounds is None or rounds() != before):
-            break
+        _sync(device)
+        t_first, first = time.perf_counter() - t0, 1
+        pulls = max(1, min(pulls, next_batch.batches_per_round() - 1))
     _sync(device)
-    return (time.perf_counter() - t0) / n, n
+    t0 = time.perf_counter()
+    for _ in range(pulls):
+        work(next_batch())
+    _sync(device)
+    t_pull = (time.perf_counter() - t0) / pulls
+    if new_round is None:
+        return t_pull, pulls
+    per_round = max(next_batch.batches_per_round(), 1)
+    return (t_first + (per_round - 1) * t_pull) / per_round, pulls + first
 
 
 def bench_data(next_batch: Callable[[], Batch], device: torch.device, batches: int) -> float:
-    """Mean time to produce one batch [s] over at least ``batches`` synchronised pulls (whole on-the-fly rounds)."""
+    """Mean time to produce one batch [s] from ``batches`` synchronised pulls (on the fly: a whole round's mean,
+    see :func:`_timed_pulls`)."""
     next_batch()
     seconds, _ = _timed_pulls(next_batch, lambda batch: None, device, batches)
     return seconds
@@ -212,8 +225,8 @@ def bench_training(model, batch: Batch, warmup: int, steps: int) -> float:
 
 
 def bench_pipeline(model, next_batch: Callable[[], Batch], warmup: int, steps: int) -> tuple[float, int]:
-    """Training samples/s of steps that each pull a fresh batch first: the mean over at least ``steps`` steps
-    (whole on-the-fly rounds), synchronised wall clock. Returns ``(samples/s, steps timed)``."""
+    """Training samples/s of steps that each pull a fresh batch first: the mean of ``steps`` steps (on the fly: a
+    whole round's mean, see :func:`_timed_pulls`), synchronised wall clock. Returns ``(samples/s, steps timed)``."""
     device = model.normalizer.dq_mean.device
     step = _step_fn(model)
     for _ in range(warmup):
@@ -255,9 +268,9 @@ def run_train(
 
     ``resident_samples_per_s``: steps on one resident batch made by the pipeline (pre-made tensors: no batch
     production; median step, CUDA events). ``pipeline_samples_per_s``: each step pulls a fresh batch from
-    ``source`` first (mean over at least ``steps`` steps and whole on-the-fly rounds, synchronised wall clock).
-    ``batch_share`` = t_batch / (t_batch + t_step), t_batch the mean production time of at least ``data_batches``
-    batches over whole rounds; ``pipeline_share`` = 1 - pipeline / resident rate (the end-to-end cost).
+    ``source`` first (mean over ``steps`` steps, or a whole on-the-fly round's mean, synchronised wall clock).
+    ``batch_share`` = t_batch / (t_batch + t_step), t_batch the mean production time of a batch (``data_batches``
+    pulls; on the fly a whole round's mean); ``pipeline_share`` = 1 - pipeline / resident rate (the end-to-end cost).
     ``traversals``: on-the-fly traversals per round (default ``OnTheFlyPairs``'s, as ``mgwarp train`` uses).
     """
     dev = torch.device(device)
@@ -308,8 +321,9 @@ def format_train_table(rows: list[dict]) -> str:
     note = (
         f"\n{rows[0]['device']}, N = {rows[0]['n_points']} MPs, batches from {rows[0]['source']}. Resident: optimiser "
         "steps on one pre-made batch (median, CUDA events on GPU); pipeline: each step pulls a fresh batch first "
-        "(mean over whole traversal rounds, synchronised wall clock); batch share = t_batch / (t_batch + t_step), "
-        f"t_batch the mean of at least {rows[0]['data_batches']} pulls over whole rounds."
+        "(synchronised wall clock; on the fly a round's mean: the pull that runs the round timed alone, spread over "
+        "the batches the round feeds, plus the mean of the round's next pulls); batch share = t_batch / (t_batch + "
+        f"t_step), t_batch from {rows[0]['data_batches']} pulls."
     )
     return benchutil.markdown_table(head, body, ["l", "r", "l"] + ["r"] * 7) + note
 

@@ -164,6 +164,9 @@ class OnTheFlyPairs(_PairSource):
     (round r of rank k runs ids ``((epoch * 1_000_003 + r) * world_size + k) * traversals + ...``), so their streams
     are distinct and each is reproducible from ``(seed, rank, world_size)``; ``world_size = 1`` is the
     single-process stream.
+
+    After each round, ``last_traversals`` is its ``TraversalBatch`` and ``last_pairs`` its ``(n_pairs, 2)`` pairs of
+    state indices (``step * traversals + row``).
     """
 
     def __init__(
@@ -213,7 +216,8 @@ class OnTheFlyPairs(_PairSource):
         for row, tid in enumerate(ids):
             p = build_pairs(steps, self.mixture, np.random.default_rng([self.seed, int(tid), 1]), self.pairs_per_state)
             pairs.append(p.astype(np.int64) * n + row)  # state index = step * n + row in the (steps, n) layout
-        return q.reshape(steps * n, -1), torch.as_tensor(np.concatenate(pairs), device=self.torch_device)
+        self.last_pairs = torch.as_tensor(np.concatenate(pairs), device=self.torch_device)
+        return q.reshape(steps * n, -1), self.last_pairs
 
     def __iter__(self) -> Iterator[PairBatch]:
         while True:
