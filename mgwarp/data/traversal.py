@@ -110,16 +110,18 @@ def plan_traversals(
         qb = np.stack([waypoints[i][segment + 1] for i in active])
         dense = qa[:, None] + s[None, :, None] * (qb - qa)[:, None]  # (m, DENSE+1, dof) float64
         p = kin.points(dense.reshape(-1, dof))[:, points].astype(np.float64).reshape(len(active), DENSE + 1, -1, 3)
-        sampled = []
-        for row, i in enumerate(active):
-            reach = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p[row], axis=0), axis=2).max(axis=1))])
-            k = max(1, int(np.ceil(reach[-1] / config.spacing)))
-            s_i = np.interp(np.linspace(0.0, reach[-1], k + 1)[1:], reach, s)
-            sampled.append((qa[row] + s_i[:, None] * (qb[row] - qa[row])).astype(np.float32))
-            count[i] += k
-        targets = kin.points(np.concatenate(sampled))[:, points]
-        split = np.cumsum([len(x) for x in sampled])[:-1]
-        for i, t in zip(active, np.split(targets, split), strict=True):
+        # cumulative largest-MP move along each segment, (m, DENSE + 1) [m], and targets per segment
+        moves = np.cumsum(np.linalg.norm(np.diff(p, axis=1), axis=3).max(axis=2), axis=1)
+        reach = np.concatenate([np.zeros((len(active), 1)), moves], axis=1)
+        k = np.maximum(1, np.ceil(reach[:, -1] / config.spacing).astype(np.int64))
+        s_all = np.concatenate(
+            [np.interp(np.linspace(0.0, r[-1], n + 1)[1:], r, s) for r, n in zip(reach, k.tolist(), strict=True)]
+        )
+        row = np.repeat(np.arange(len(active)), k)
+        sampled = (qa[row] + s_all[:, None] * (qb[row] - qa[row])).astype(np.float32)
+        count[active] += k
+        targets = kin.points(sampled)[:, points]
+        for i, t in zip(active, np.split(targets, np.cumsum(k)[:-1]), strict=True):
             out[i].append(t)
         segment += 1
     targets = np.stack([np.concatenate(o)[:steps] for o in out], axis=1).astype(np.float32)
@@ -157,13 +159,13 @@ def run_traversals(
     seed: int,
     device: wp.context.Devicelike = "cpu",
 ) -> TraversalBatch:
-    """Run the given traversals in parallel and record every step."""
+    """Run the given traversals in parallel and record every step (planned with FK on ``device`` too)."""
     ids = np.asarray(traversal_ids, dtype=np.int64)
     points = tracked_points(skin, config.tracked_regions)
-    kin = Kinematics(robot, skin.subset(points), device="cpu")  # planning needs the tracked MPs only
+    dev = wp.get_device(device)
+    kin = Kinematics(robot, skin.subset(points), device=dev)  # planning needs the tracked MPs only
     q_start, targets = plan_traversals(robot, kin, np.arange(len(points)), config, seed, ids)  # (steps, n, K, 3)
     n, k, steps = len(ids), len(points), config.steps
-    dev = wp.get_device(device)
     solver = IKSolver(robot, skin, points, n, device=dev, damping=config.damping, max_step=config.max_step)
     solver.reset(q_start)
     all_targets = wp.array(targets, dtype=wp.vec3, device=dev)
