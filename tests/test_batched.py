@@ -380,8 +380,8 @@ def test_loop_rejects_a_capturing_scene_and_mismatched_controllers(robot, skin, 
 
 
 def test_captured_command_equals_eager(robot, skin, plan, device):
-    """``capture_launches(loop.command)`` replays the controller's share of a step: the same command as eager,
-    the scene (q, plan step) untouched."""
+    """``capture_launches(loop.command)`` replays the controller's share of a step: the same command as eager
+    (bit-equal on CPU; on CUDA the JᵀJ atomics add in a varying order), the scene (q, plan step) untouched."""
     scene = BatchedScene(robot, skin, plan.objects, 2, device, capture=False)
     loop = BatchedLoop(scene, make_batched_controller("dls", robot, skin, 2, device), plan, capture=False)
     loop.reset(plan.q0 + np.float32(0.01))
@@ -391,7 +391,7 @@ def test_captured_command_equals_eager(robot, skin, plan, device):
     replay = loop.capture_launches(loop.command)
     scene.command.zero_()
     replay()
-    np.testing.assert_array_equal(scene.command.numpy(), eager)
+    np.testing.assert_allclose(scene.command.numpy(), eager, rtol=0, atol=0 if device == "cpu" else 1e-5)
     assert not np.allclose(eager, q_before), "the command moves the robot"
     np.testing.assert_array_equal(scene.q.numpy(), q_before)
     assert loop.step_index == 0
