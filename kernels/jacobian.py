@@ -30,6 +30,23 @@ class ChainJacobian:
 
 
 @wp.func
+def joint_world_frame(
+    joint: int,
+    b: int,
+    joint_parent: wp.array[int],
+    joint_X_p: wp.array[wp.transform],
+    root_transform: wp.transform,
+    body_q: wp.array2d[wp.transform],
+) -> wp.transform:
+    """World frame of ``joint`` in batch item ``b`` (anchor and axes before its motion): ``X_wp * X_pj``."""
+    parent = joint_parent[joint]
+    X_wp = root_transform
+    if parent >= 0:
+        X_wp = body_q[b, parent]
+    return X_wp * joint_X_p[joint]
+
+
+@wp.func
 def point_jacobian_column(
     joint: int,
     p: wp.vec3,
@@ -46,11 +63,7 @@ def point_jacobian_column(
     jt = joint_type[joint]
     if jt != JOINT_REVOLUTE and jt != JOINT_PRISMATIC:
         return wp.vec3(0.0)
-    parent = joint_parent[joint]
-    X_wp = root_transform
-    if parent >= 0:
-        X_wp = body_q[b, parent]
-    X_wj = X_wp * joint_X_p[joint]
+    X_wj = joint_world_frame(joint, b, joint_parent, joint_X_p, root_transform, body_q)
     axis_w = wp.transform_vector(X_wj, joint_axis[joint_qd_start[joint]])
     if jt == JOINT_PRISMATIC:
         return axis_w
@@ -84,6 +97,67 @@ def point_chain_jacobian(
             out.cx[out.n] = col[0]
             out.cy[out.n] = col[1]
             out.cz[out.n] = col[2]
+            out.dof[out.n] = joint_qd_start[joint]
+            out.n = out.n + 1
+        parent = joint_parent[joint]
+        joint = -1
+        if parent >= 0:
+            joint = body_joint[parent]
+    return out
+
+
+@wp.struct
+class ChainAxes:
+    """Movable joints on the chain from a body to the root: world axis ``a`` (ax, ay, az), ``g`` (gx, gy, gz) and
+    ``revolute`` (1 or 0) such that a point p on the body has Jacobian column ``revolute * a × (p - c) + g`` for
+    ``dof[k]``, c the body origin (revolute: ``g = a × (c - anchor)``; prismatic: ``g = a``)."""
+
+    ax: vec_chain
+    ay: vec_chain
+    az: vec_chain
+    gx: vec_chain
+    gy: vec_chain
+    gz: vec_chain
+    revolute: vec_chain
+    dof: vec_chain_i
+    n: int
+
+
+@wp.func
+def body_chain_axes(
+    body: int,
+    c: wp.vec3,
+    b: int,
+    body_joint: wp.array[int],
+    joint_type: wp.array[int],
+    joint_parent: wp.array[int],
+    joint_qd_start: wp.array[int],
+    joint_X_p: wp.array[wp.transform],
+    joint_axis: wp.array[wp.vec3],
+    root_transform: wp.transform,
+    body_q: wp.array2d[wp.transform],
+) -> ChainAxes:
+    """The :class:`ChainAxes` of ``body`` (origin ``c`` [m]) in batch item ``b``."""
+    out = ChainAxes()
+    out.n = 0
+    joint = body_joint[body]
+    while joint >= 0:
+        jt = joint_type[joint]
+        if (jt == JOINT_REVOLUTE or jt == JOINT_PRISMATIC) and out.n < MAX_CHAIN_DOF:
+            X_wj = joint_world_frame(joint, b, joint_parent, joint_X_p, root_transform, body_q)
+            a = wp.transform_vector(X_wj, joint_axis[joint_qd_start[joint]])
+            g = a
+            rev = float(0.0)
+            if jt == JOINT_REVOLUTE:
+                g = wp.cross(a, c - wp.transform_get_translation(X_wj))
+                rev = 1.0
+            out.ax[out.n] = a[0]
+            out.ay[out.n] = a[1]
+            out.az[out.n] = a[2]
+            out.gx[out.n] = g[0]
+            out.gy[out.n] = g[1]
+            out.gz[out.n] = g[2]
+            out.revolute[out.n] = rev
             out.dof[out.n] = joint_qd_start[joint]
             out.n = out.n + 1
         parent = joint_parent[joint]

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import warp as wp
 
-from .kernels.ik import launch_accumulate, launch_solve
+from .kernels.ik import MOMENT_COUNT, launch_accumulate, launch_solve, targeted_bodies
 from .robot import Robot
 from .skin import Skin
 
@@ -91,6 +91,10 @@ class IKSolver:
         self.q = wp.zeros((batch, n), dtype=float, device=dev)
         self.best_q = wp.zeros((batch, n), dtype=float, device=dev)
         self.body_q = wp.zeros((batch, robot.body_count), dtype=wp.transform, device=dev)
+        bodies, slots = targeted_bodies(skin.link[idx])
+        self.targeted_body = wp.array(bodies, dtype=int, device=dev)
+        self.target_slot = wp.array(slots, dtype=int, device=dev)
+        self.moments = wp.zeros((batch, len(bodies), MOMENT_COUNT), dtype=float, device=dev)
         self.jtj = wp.zeros((batch, n, n), dtype=float, device=dev)
         self.jtr = wp.zeros((batch, n), dtype=float, device=dev)
         self.chol = wp.zeros((batch, n, n), dtype=float, device=dev)
@@ -113,10 +117,13 @@ class IKSolver:
         launch_accumulate(
             a,
             self.target_body,
+            self.target_slot,
+            self.targeted_body,
             self.target_local,
             self.targets,
             self.weights,
             self.body_q,
+            self.moments,
             self.jtj,
             self.jtr,
             self.error_sq,

@@ -8,6 +8,7 @@ import torch
 
 from mgwarp import default_robot_path
 from mgwarp.ik import IKSolver
+from mgwarp.kernels.ik import launch_accumulate, targeted_bodies
 from mgwarp.kinematics import Kinematics
 
 from .reference import UrdfChain
@@ -79,6 +80,62 @@ def test_one_step_matches_float64_numpy_reference(robot, skin, device, rest_weig
         step = np.linalg.solve(A, J.T @ r + rest_weight * (rest[b] - q))
         expected = np.clip(q + step, *robot.joint_limits.T)
         np.testing.assert_allclose(got[b], expected, atol=2e-4)
+
+
+def test_normal_equations_match_float64_central_differences(robot, skin, device):
+    """JᵀWJ, JᵀWr, Σw|r|² and max|r| of many weighted MPs, several per link on both arms, one disabled (w = 0)
+    and one on the fixed torso (error only): the per-body moments give the same sums as float64 numpy with J
+    from central differences of the URDF chain."""
+    chain = UrdfChain(default_robot_path())
+    regions = {"left_hand": 6, "left_forearm": 5, "right_hand": 4, "right_upper_arm": 3, "torso": 1}
+    points = np.concatenate([skin.region_indices(name)[:count] for name, count in regions.items()])
+    batch, k = 3, len(points)
+    rng = np.random.default_rng(5)
+    q = robot.sample_q(batch, seed=6)
+    kin = Kinematics(robot, skin)
+    targets = (kin.points(q)[:, points] + rng.normal(0.0, 0.02, (batch, k, 3))).astype(np.float32)
+    weights = rng.uniform(0.2, 2.0, (batch, k)).astype(np.float32)
+    weights[:, 2] = 0.0
+    solver = IKSolver(robot, skin, points, batch, device=device)
+    solver.set_targets(targets, weights)
+    solver.reset(q)
+    solver.arrays.body_transforms(solver.q, solver.body_q)
+    launch_accumulate(
+        solver.arrays,
+        solver.target_body,
+        solver.target_slot,
+        solver.targeted_body,
+        solver.target_local,
+        solver.targets,
+        solver.weights,
+        solver.body_q,
+        solver.moments,
+        solver.jtj,
+        solver.jtr,
+        solver.error_sq,
+        solver.error_max,
+    )
+
+    def fk(qb):
+        d = dict(zip(robot.joint_names, qb, strict=True))
+        return chain.points(d, robot.link_names, skin.link[points], skin.local_position[points]).reshape(-1)
+
+    for b in range(batch):
+        qb = q[b].astype(np.float64)
+        J = np.stack([(fk(qb + e) - fk(qb - e)) / 2e-6 for e in np.eye(len(qb)) * 1e-6], axis=1)
+        r = targets[b].reshape(-1).astype(np.float64) - fk(qb)
+        w = np.repeat(weights[b].astype(np.float64), 3)
+        np.testing.assert_allclose(solver.jtj.numpy()[b], J.T @ (w[:, None] * J), rtol=1e-4, atol=2e-5)
+        np.testing.assert_allclose(solver.jtr.numpy()[b], J.T @ (w * r), rtol=1e-4, atol=2e-6)
+        dist = np.linalg.norm(r.reshape(k, 3), axis=1)
+        assert solver.error_sq.numpy()[b] == pytest.approx(np.sum(weights[b] * dist**2), rel=1e-4)
+        assert solver.error_max.numpy()[b] == pytest.approx(dist[weights[b] > 0].max(), rel=1e-4)
+
+
+def test_targeted_bodies_in_first_seen_order():
+    bodies, slots = targeted_bodies([5, 3, 5, 7, 3])
+    np.testing.assert_array_equal(bodies, [5, 3, 7])
+    np.testing.assert_array_equal(slots, [0, 1, 0, 2, 1])
 
 
 def test_bad_inputs(robot, skin):
