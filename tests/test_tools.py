@@ -14,18 +14,17 @@ def _load(name: str):
     return module
 
 
-def test_bench_fk_rows_agree(device):
+def test_bench_fk_rows_agree(device, monkeypatch):
     bench = _load("bench_fk")
-    rows = bench.run(device, [1, 3, 4], repeats=1, spacing=0.05)
-    assert [r["batch"] for r in rows] == [1, 3, 4]
+    monkeypatch.setattr(bench, "LOOP_THREADS", 1000)  # 5 chunks of a 249-MP skin: batch 7 loops unevenly
+    rows = bench.run(device, [1, 3, 7], repeats=1, spacing=0.05)
+    assert [r["batch"] for r in rows] == [1, 3, 7] and rows[0]["n_points"] == 249
     for r in rows:
         assert r["max_abs_err_warp_m"] < 1e-5 and r["max_abs_err_torch_m"] < 1e-5
-        # candidate layouts: every entry written (poisoned first), same points; vec4 stores need 3 * B * n % 4 == 0
-        expect = [c for c in bench.CANDIDATES if c != "vec4/thread" or (3 * r["batch"] * r["n_points"]) % 4 == 0]
-        assert list(r["candidates"]) == expect
+        # candidate layouts: every entry written (poisoned first), the same points as the float64 reference
+        assert list(r["candidates"]) == list(bench.CANDIDATES)
         assert all(c["max_abs_err_m"] < 1e-5 and c["ms"] > 0 for c in r["candidates"].values())
-    assert "vec4/thread" in rows[2]["candidates"], "a batch of 4 always allows 16-byte stores"
-    assert "torch/Warp" in bench.format_table(rows) and "4 MPs/thread [ms]" in bench.format_table(rows)
+    assert "torch/Warp" in bench.format_table(rows) and "batch loop [ms]" in bench.format_table(rows)
 
 
 def test_bench_jacobian_rows_agree(device):

@@ -46,94 +46,41 @@ CHECK_BATCH = 256  # batch items compared with the float64 references (all items
 
 
 # Candidate skin-FK layouts, timed beside the launcher's per-MP kernel (same inputs, same output, checked the same
-# way); the launcher adopts one only if it is faster on the GPU (BENCHMARKS.md). ``p`` is a flat MP index b * n + i.
-@wp.func
-def _flat_point(
-    point_body: wp.array[int], point_local: wp.array[wp.vec3], body_q: wp.array2d[wp.transform], n_points: int, p: int
-):
-    b = p // n_points
-    i = p - b * n_points
-    return wp.transform_point(body_q[b, point_body[i]], point_local[i])
+# way); the launcher adopts one only if it is faster on the GPU (BENCHMARKS.md). Measured slower on an H100 and
+# removed (commit eeedd1e): four MPs per thread with 16-byte stores, one 16-byte store per thread.
+LOOP_THREADS = 1 << 18  # threads of the batch-loop layout (~2 per H100 thread slot), spread over chunks of items
 
 
 @wp.kernel
-def skin_points_four_per_thread(
+def skin_points_batch_loop(
     point_body: wp.array[int],
     point_local: wp.array[wp.vec3],
     body_q: wp.array2d[wp.transform],
-    n_points: int,
-    total: int,  # batch * n_points
-    # outputs: two views of the (batch, n_points) vec3 output
-    out4: wp.array[wp.vec4],  # (3 * total // 4,)
-    out1: wp.array[float],  # (3 * total,)
+    chunks: int,
+    # output
+    point_world: wp.array2d[wp.vec3],  # (batch, n_points) [m]
 ):
-    """Four consecutive flat MPs per thread, written as three 16-byte stores (scalar stores for a partial group)."""
-    t = wp.tid()
-    p = 4 * t
-    if p + 4 <= total:
-        x0 = _flat_point(point_body, point_local, body_q, n_points, p)
-        x1 = _flat_point(point_body, point_local, body_q, n_points, p + 1)
-        x2 = _flat_point(point_body, point_local, body_q, n_points, p + 2)
-        x3 = _flat_point(point_body, point_local, body_q, n_points, p + 3)
-        out4[3 * t] = wp.vec4(x0[0], x0[1], x0[2], x1[0])
-        out4[3 * t + 1] = wp.vec4(x1[1], x1[2], x2[0], x2[1])
-        out4[3 * t + 2] = wp.vec4(x2[2], x3[0], x3[1], x3[2])
-    else:
-        for k in range(total - p):
-            x = _flat_point(point_body, point_local, body_q, n_points, p + k)
-            for c in range(3):
-                out1[3 * (p + k) + c] = x[c]
-
-
-@wp.kernel
-def skin_points_vec4_per_thread(
-    point_body: wp.array[int],
-    point_local: wp.array[wp.vec3],
-    body_q: wp.array2d[wp.transform],
-    n_points: int,
-    # output: a vec4 view of the (batch, n_points) vec3 output (3 * batch * n_points divisible by 4)
-    out4: wp.array[wp.vec4],
-):
-    """One 16-byte store per thread (a warp writes 512 contiguous bytes), from the two MPs its four floats span."""
-    v = wp.tid()
-    p = (4 * v) // 3
-    c = 4 * v - 3 * p
-    x0 = _flat_point(point_body, point_local, body_q, n_points, p)
-    x1 = _flat_point(point_body, point_local, body_q, n_points, p + 1)
-    if c == 0:
-        out4[v] = wp.vec4(x0[0], x0[1], x0[2], x1[0])
-    elif c == 1:
-        out4[v] = wp.vec4(x0[1], x0[2], x1[0], x1[1])
-    else:
-        out4[v] = wp.vec4(x0[2], x1[0], x1[1], x1[2])
-
-
-def _float_views(out: wp.array) -> tuple[wp.array, wp.array]:
-    """vec4 and float views of a contiguous vec3 array (they share its memory; keep ``out`` alive)."""
-    floats = 3 * out.size
-    view = dict(ptr=out.ptr, device=out.device, copy=False)
-    return wp.array(dtype=wp.vec4, shape=(floats // 4,), **view), wp.array(dtype=float, shape=(floats,), **view)
+    """One thread per (chunk, MP), looping over the batch items b = chunk, chunk + chunks, ...: the thread index
+    division and the MP's link and offset loads happen once per thread, not once per item."""
+    c, i = wp.tid()
+    body = point_body[i]
+    local = point_local[i]
+    for b in range(c, body_q.shape[0], chunks):
+        point_world[b, i] = wp.transform_point(body_q[b, body], local)
 
 
 def launch_candidate(name: str, point_body: wp.array, point_local: wp.array, body_q: wp.array, out: wp.array) -> None:
     """Launch candidate layout ``name`` (:data:`CANDIDATES`) writing ``out`` (batch, n_points) vec3."""
-    n, total = point_body.shape[0], out.size
-    out4, out1 = _float_views(out)
-    if name == "4 MPs/thread":
-        inputs = [point_body, point_local, body_q, n, total]
-        wp.launch(
-            skin_points_four_per_thread, dim=(total + 3) // 4, inputs=inputs, outputs=[out4, out1], device=out.device
-        )
-    elif name == "vec4/thread":
-        if (3 * total) % 4:
-            raise ValueError("vec4/thread needs 3 * batch * n_points divisible by 4")
-        inputs = [point_body, point_local, body_q, n]
-        wp.launch(skin_points_vec4_per_thread, dim=out4.shape[0], inputs=inputs, outputs=[out4], device=out.device)
+    n, batch = point_body.shape[0], body_q.shape[0]
+    if name == "batch loop":
+        chunks = max(1, min(batch, -(-LOOP_THREADS // n)))
+        inputs = [point_body, point_local, body_q, chunks]
+        wp.launch(skin_points_batch_loop, dim=(chunks, n), inputs=inputs, outputs=[out], device=out.device)
     else:
         raise ValueError(f"unknown candidate layout {name!r}")
 
 
-CANDIDATES = ("4 MPs/thread", "vec4/thread")
+CANDIDATES = ("batch loop",)
 
 
 def _rotations(body_q: np.ndarray) -> np.ndarray:
@@ -374,8 +321,6 @@ class FkBench:
             err_warp = max(err_warp, self.check_warp(body[0], out[0], ref))  # the timed kernel computes the same
             candidates = {}
             for name in CANDIDATES:
-                if name == "vec4/thread" and (3 * batch * n) % 4:
-                    continue
                 err = self.check_warp(body[0], out[0], ref, name)
                 calls = [
                     lambda b=b, o=o, c=name: launch_candidate(c, link, local, b, o)
