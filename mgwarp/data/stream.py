@@ -158,7 +158,9 @@ class OnTheFlyPairs(_PairSource):
     state. Wide rounds matter twice. For the model: a batch drawn from few traversals is correlated, and the
     normaliser is fitted on the first batches; the same model and step budget reached a fixed-goal error of
     10.6 mm with 512-traversal rounds and 19.9 mm with 64 (RESULTS.md). For speed: a round of 64 left an H100
-    waiting on batches for 91% of a training step (a round is some 600 dependent IK launches whatever its width).
+    waiting on batches for 91% of a training step (a round is some 600 dependent IK launches whatever its width);
+    the CUDA defaults measured 5-6% of a step (BENCHMARKS.md, commit eeedd1e). The first batch of a round waits
+    for the whole round (planning and IK of every traversal), the others only for their FK.
 
     In a distributed run each rank passes its ``rank`` and the ``world_size``: the ranks run disjoint traversal ids
     (round r of rank k runs ids ``((epoch * 1_000_003 + r) * world_size + k) * traversals + ...``), so their streams
