@@ -18,17 +18,6 @@ vec_chain = wp.types.vector(length=MAX_CHAIN_DOF, dtype=wp.float32)
 vec_chain_i = wp.types.vector(length=MAX_CHAIN_DOF, dtype=wp.int32)
 
 
-@wp.struct
-class ChainJacobian:
-    """Non-zero columns of one point's position Jacobian: column k is (cx[k], cy[k], cz[k]) for dof[k]."""
-
-    cx: vec_chain
-    cy: vec_chain
-    cz: vec_chain
-    dof: vec_chain_i
-    n: int
-
-
 @wp.func
 def joint_world_frame(
     joint: int,
@@ -44,66 +33,6 @@ def joint_world_frame(
     if parent >= 0:
         X_wp = body_q[b, parent]
     return X_wp * joint_X_p[joint]
-
-
-@wp.func
-def point_jacobian_column(
-    joint: int,
-    p: wp.vec3,
-    b: int,
-    joint_type: wp.array[int],
-    joint_parent: wp.array[int],
-    joint_qd_start: wp.array[int],
-    joint_X_p: wp.array[wp.transform],
-    joint_axis: wp.array[wp.vec3],
-    root_transform: wp.transform,
-    body_q: wp.array2d[wp.transform],
-) -> wp.vec3:
-    """dp/dq for the single coordinate of a revolute/prismatic ``joint`` (world frame); zero otherwise."""
-    jt = joint_type[joint]
-    if jt != JOINT_REVOLUTE and jt != JOINT_PRISMATIC:
-        return wp.vec3(0.0)
-    X_wj = joint_world_frame(joint, b, joint_parent, joint_X_p, root_transform, body_q)
-    axis_w = wp.transform_vector(X_wj, joint_axis[joint_qd_start[joint]])
-    if jt == JOINT_PRISMATIC:
-        return axis_w
-    return wp.cross(axis_w, p - wp.transform_get_translation(X_wj))
-
-
-@wp.func
-def point_chain_jacobian(
-    body: int,
-    p: wp.vec3,
-    b: int,
-    body_joint: wp.array[int],
-    joint_type: wp.array[int],
-    joint_parent: wp.array[int],
-    joint_qd_start: wp.array[int],
-    joint_X_p: wp.array[wp.transform],
-    joint_axis: wp.array[wp.vec3],
-    root_transform: wp.transform,
-    body_q: wp.array2d[wp.transform],
-) -> ChainJacobian:
-    """Walk from ``body`` to the root and collect dp/dq of world point ``p`` for every movable joint."""
-    out = ChainJacobian()
-    out.n = 0
-    joint = body_joint[body]
-    while joint >= 0:
-        jt = joint_type[joint]
-        if (jt == JOINT_REVOLUTE or jt == JOINT_PRISMATIC) and out.n < MAX_CHAIN_DOF:
-            col = point_jacobian_column(
-                joint, p, b, joint_type, joint_parent, joint_qd_start, joint_X_p, joint_axis, root_transform, body_q
-            )
-            out.cx[out.n] = col[0]
-            out.cy[out.n] = col[1]
-            out.cz[out.n] = col[2]
-            out.dof[out.n] = joint_qd_start[joint]
-            out.n = out.n + 1
-        parent = joint_parent[joint]
-        joint = -1
-        if parent >= 0:
-            joint = body_joint[parent]
-    return out
 
 
 @wp.struct
@@ -190,14 +119,14 @@ def eval_point_jacobians(
     for d in range(jacobian.shape[3]):
         for r in range(3):
             jacobian[b, i, r, d] = 0.0
-    chain = point_chain_jacobian(
+    chain = body_chain_axes(  # about the point itself (c = p), g is its Jacobian column
         body, p, b, body_joint, joint_type, joint_parent, joint_qd_start, joint_X_p, joint_axis, root_transform, body_q
     )
     for k in range(chain.n):
         d = chain.dof[k]
-        jacobian[b, i, 0, d] = chain.cx[k]
-        jacobian[b, i, 1, d] = chain.cy[k]
-        jacobian[b, i, 2, d] = chain.cz[k]
+        jacobian[b, i, 0, d] = chain.gx[k]
+        jacobian[b, i, 1, d] = chain.gy[k]
+        jacobian[b, i, 2, d] = chain.gz[k]
 
 
 def launch_point_jacobians(

@@ -85,14 +85,15 @@ def make_source(
             seed=seed,
             **({} if traversals is None else {"traversals": traversals}),
         )
-        stream = [iter(pairs)]
+        stream = iter(pairs)
 
         def next_batch() -> Batch:
-            b = next(stream[0])
+            b = next(stream)
             return b.m0, b.dm, b.dq
 
         def new_round() -> None:
-            stream[0] = iter(pairs)  # a fresh iterator starts with a new round (ids continue)
+            nonlocal stream
+            stream = iter(pairs)  # a fresh iterator starts with a new round (ids continue)
 
         next_batch.new_round = new_round
         next_batch.batches_per_round = lambda: len(pairs.last_pairs) // batch
