@@ -4,11 +4,11 @@ One iteration for a batch of independent problems, each with position targets fo
 
 1. ``accumulate_target_moments`` (dim ``(batch, n_targets)``): each target's weighted moments (of its MP's
    offset from the body origin and of its residual) added onto its body, 18 numbers per (problem, body).
-2. ``accumulate_normal_equations`` (dim ``(batch, n_targeted_bodies)``): each body's Jacobian columns along its chain,
-   once, and from the moments the exact sums of its MPs' terms added into ``JᵀWJ`` ``(batch, n_dof, n_dof)`` and
-   ``JᵀWr`` ``(batch, n_dof)`` (no dense Jacobian is stored), plus the weighted squared error and the largest
-   target distance of each problem. Many MPs of one problem thus share a few atomics per body instead of all
-   adding into the same n_dof² entries (which serialised on a GPU: 0.21 ms per call for one env, BENCHMARKS.md).
+2. ``assemble_normal_equations`` (dim ``(batch, n_dof (n_dof + 1) / 2)``): one entry of ``JᵀWJ``
+   ``(batch, n_dof, n_dof)`` per thread (and ``JᵀWr`` ``(batch, n_dof)`` on the diagonal), summed over the targeted
+   bodies from their moments (exact: no dense Jacobian is stored), plus the weighted squared error and the
+   largest target distance of each problem. Per-MP atomics into the n_dof² entries serialised on a GPU (0.21 ms
+   per call for one env), and so did a per-body chain walk kept in a 1 KB local struct (0.25 ms): BENCHMARKS.md.
 3. ``solve_damped_step`` (dim ``batch``): keeps the best configuration seen, solves
    ``(JᵀWJ + (λ² + μ)I) Δq = JᵀWr + μ(q_rest − q)`` by Cholesky (μ ≥ 0 pulls towards a rest posture, away from
    joint limits and singular poses; μ = 0 is plain DLS), limits the step, and projects ``q + Δq`` onto the limits.
@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .jacobian import body_chain_axes
+from .jacobian import dof_column, dof_is_revolute, dof_world_axis
 
 wp.set_module_options({"enable_backward": False})
 
@@ -65,60 +65,71 @@ def accumulate_target_moments(
 
 
 @wp.kernel
-def accumulate_normal_equations(
-    body_joint: wp.array[int],
+def assemble_normal_equations(
+    dof_joint: wp.array[int],  # (n_dof,)
+    body_dof_mask: wp.array2d[int],  # (body_count, n_dof) 1 where the dof's joint carries the body
+    dof_pair_row: wp.array[int],  # (n_pairs,) i of each upper-triangle entry (i <= j); pair 0 is (0, 0)
+    dof_pair_col: wp.array[int],  # (n_pairs,) j
     joint_type: wp.array[int],
     joint_parent: wp.array[int],
-    joint_qd_start: wp.array[int],
     joint_X_p: wp.array[wp.transform],
     joint_axis: wp.array[wp.vec3],
     root_transform: wp.transform,
     body_q: wp.array2d[wp.transform],  # (batch, body_count)
     targeted_body: wp.array[int],  # (n_targeted_bodies,) the bodies with targets
     moments: wp.array3d[float],  # (batch, n_targeted_bodies, MOMENT_COUNT) from accumulate_target_moments
-    # outputs (accumulated: zero them first)
+    # outputs (every entry written)
     jtj: wp.array3d[float],  # (batch, n_dof, n_dof)
     jtr: wp.array2d[float],  # (batch, n_dof)
     error_sq: wp.array[float],  # (batch,) sum of w * |target - p|^2 [m^2]
     error_max: wp.array[float],  # (batch,) max |target - p| over targets with w > 0 [m]
 ):
-    """One body's targets at once. A column of an MP's Jacobian is ``s a × d + g`` (revolute: s = 1,
-    ``g = a × (c - o)``; prismatic: s = 0, ``g = a``; a the world axis, o the anchor), so the sums over the
-    body's MPs of ``w colᵢ·colⱼ`` and ``w colᵢ·r`` follow from the moments exactly:
-    ``sᵢsⱼ((aᵢ·aⱼ) tr S₂ - aᵢ·S₂aⱼ) + sᵢ gⱼ·(aᵢ × S₁) + sⱼ gᵢ·(aⱼ × S₁) + S₀ gᵢ·gⱼ`` and ``sᵢ aᵢ·R₁ + gᵢ·R₀``."""
-    b, slot = wp.tid()
-    body = targeted_body[slot]
-    s0 = moments[b, slot, 0]
-    if s0 <= 0.0:
-        return
-    s1 = wp.vec3(moments[b, slot, 1], moments[b, slot, 2], moments[b, slot, 3])
-    xy, xz, yz = moments[b, slot, 5], moments[b, slot, 6], moments[b, slot, 8]
-    s2 = wp.mat33(moments[b, slot, 4], xy, xz, xy, moments[b, slot, 7], yz, xz, yz, moments[b, slot, 9])
-    r0 = wp.vec3(moments[b, slot, 10], moments[b, slot, 11], moments[b, slot, 12])
-    r1 = wp.vec3(moments[b, slot, 13], moments[b, slot, 14], moments[b, slot, 15])
-    wp.atomic_add(error_sq, b, moments[b, slot, 16])
-    wp.atomic_max(error_max, b, moments[b, slot, 17])
-    trace = s2[0, 0] + s2[1, 1] + s2[2, 2]
-    c = wp.transform_get_translation(body_q[b, body])
-    chain = body_chain_axes(
-        body, c, b, body_joint, joint_type, joint_parent, joint_qd_start, joint_X_p, joint_axis, root_transform, body_q
-    )
-    for i in range(chain.n):
-        ai = wp.vec3(chain.ax[i], chain.ay[i], chain.az[i])
-        gi = wp.vec3(chain.gx[i], chain.gy[i], chain.gz[i])
-        si = chain.revolute[i]
-        di = chain.dof[i]
-        wp.atomic_add(jtr, b, di, si * wp.dot(ai, r1) + wp.dot(gi, r0))
-        # entry (i, j) = sⱼ aⱼ·pᵢ + gⱼ·hᵢ (S₂ symmetric, triple products rearranged), for j >= i
-        pi = si * (trace * ai - s2 * ai) + wp.cross(s1, gi)
-        hi = si * wp.cross(ai, s1) + s0 * gi
-        for j in range(i, chain.n):
-            aj = wp.vec3(chain.ax[j], chain.ay[j], chain.az[j])
-            gj = wp.vec3(chain.gx[j], chain.gy[j], chain.gz[j])
-            value = chain.revolute[j] * wp.dot(aj, pi) + wp.dot(gj, hi)
-            wp.atomic_add(jtj, b, di, chain.dof[j], value)
-            if j != i:
-                wp.atomic_add(jtj, b, chain.dof[j], di, value)
+    """One entry pair ``(i, j)``, ``(j, i)`` of ``JᵀWJ`` per thread (and ``JᵀWr[i]`` where i = j), summed over
+    the targeted bodies that both dofs carry. A column of an MP's Jacobian is ``s a × d + g`` (revolute: s = 1,
+    ``g = a × (c - o)``; prismatic: s = 0, ``g = a``; a the world axis, o the anchor, c the body origin, d = p - c),
+    so each body's sum of ``w colᵢ·colⱼ`` and ``w colᵢ·r`` follows from its moments exactly:
+    ``sᵢsⱼ((aᵢ·aⱼ) tr S₂ - aᵢ·S₂aⱼ) + sᵢ gⱼ·(aᵢ × S₁) + sⱼ gᵢ·(aⱼ × S₁) + S₀ gᵢ·gⱼ`` and ``sᵢ aᵢ·R₁ + gᵢ·R₀``.
+    No atomics: the outputs need no zeroing."""
+    b, pair = wp.tid()
+    i, j = dof_pair_row[pair], dof_pair_col[pair]
+    ai, oi = dof_world_axis(i, b, dof_joint, joint_parent, joint_X_p, joint_axis, root_transform, body_q)
+    aj, oj = dof_world_axis(j, b, dof_joint, joint_parent, joint_X_p, joint_axis, root_transform, body_q)
+    si = dof_is_revolute(i, dof_joint, joint_type)
+    sj = dof_is_revolute(j, dof_joint, joint_type)
+    value = float(0.0)
+    rhs = float(0.0)
+    err_sq = float(0.0)
+    err_max = float(0.0)
+    for slot in range(targeted_body.shape[0]):
+        body = targeted_body[slot]
+        s0 = moments[b, slot, 0]
+        if s0 > 0.0:
+            if pair == 0:
+                err_sq += moments[b, slot, 16]
+                err_max = wp.max(err_max, moments[b, slot, 17])
+            if body_dof_mask[body, i] != 0 and body_dof_mask[body, j] != 0:
+                c = wp.transform_get_translation(body_q[b, body])
+                gi = dof_column(ai, oi, si, c)
+                gj = dof_column(aj, oj, sj, c)
+                s1 = wp.vec3(moments[b, slot, 1], moments[b, slot, 2], moments[b, slot, 3])
+                xx, xy, xz = moments[b, slot, 4], moments[b, slot, 5], moments[b, slot, 6]
+                yy, yz, zz = moments[b, slot, 7], moments[b, slot, 8], moments[b, slot, 9]
+                s2 = wp.mat33(xx, xy, xz, xy, yy, yz, xz, yz, zz)
+                # entry = sⱼ aⱼ·pᵢ + gⱼ·hᵢ (S₂ symmetric, triple products rearranged)
+                pi = si * ((xx + yy + zz) * ai - s2 * ai) + wp.cross(s1, gi)
+                hi = si * wp.cross(ai, s1) + s0 * gi
+                value += sj * wp.dot(aj, pi) + wp.dot(gj, hi)
+                if i == j:
+                    r0 = wp.vec3(moments[b, slot, 10], moments[b, slot, 11], moments[b, slot, 12])
+                    r1 = wp.vec3(moments[b, slot, 13], moments[b, slot, 14], moments[b, slot, 15])
+                    rhs += si * wp.dot(ai, r1) + wp.dot(gi, r0)
+    jtj[b, i, j] = value
+    jtj[b, j, i] = value
+    if i == j:
+        jtr[b, i] = rhs
+    if pair == 0:
+        error_sq[b] = err_sq
+        error_max[b] = err_max
 
 
 @wp.kernel
@@ -207,12 +218,11 @@ def launch_accumulate(
     error_sq: wp.array,
     error_max: wp.array,
 ) -> None:
-    """Zero the accumulators, gather every target's moments on its body, then add each targeted body's block into
-    the normal equations. ``targeted_body`` ``(n_b,)``: the distinct bodies of the targets, ``target_slot``
-    ``(n_targets,)``: each target's index into it (:func:`targeted_bodies`), ``moments``: ``(batch, n_b,
-    MOMENT_COUNT)`` scratch; ``arrays``: ``RobotArrays``-like."""
-    for a in (moments, jtj, jtr, error_sq, error_max):
-        a.zero_()
+    """Gather every target's moments on its body (``moments`` zeroed first), then assemble the normal equations
+    from them, one upper-triangle entry per thread. ``targeted_body`` ``(n_b,)``: the distinct bodies of the
+    targets, ``target_slot`` ``(n_targets,)``: each target's index into it (:func:`targeted_bodies`),
+    ``moments``: ``(batch, n_b, MOMENT_COUNT)`` scratch; ``arrays``: ``RobotArrays``."""
+    moments.zero_()
     device = body_q.device
     wp.launch(
         accumulate_target_moments,
@@ -222,13 +232,15 @@ def launch_accumulate(
         device=device,
     )
     wp.launch(
-        accumulate_normal_equations,
-        dim=(body_q.shape[0], targeted_body.shape[0]),
+        assemble_normal_equations,
+        dim=(body_q.shape[0], arrays.dof_pair_row.shape[0]),
         inputs=[
-            arrays.body_joint,
+            arrays.dof_joint,
+            arrays.body_dof_mask,
+            arrays.dof_pair_row,
+            arrays.dof_pair_col,
             arrays.joint_type,
             arrays.joint_parent,
-            arrays.joint_qd_start,
             arrays.joint_X_p,
             arrays.joint_axis,
             arrays.root_transform,

@@ -9,13 +9,9 @@ from __future__ import annotations
 
 import warp as wp
 
-from .fk import JOINT_PRISMATIC, JOINT_REVOLUTE
+from .fk import JOINT_REVOLUTE
 
 wp.set_module_options({"enable_backward": False})
-
-MAX_CHAIN_DOF = 32  # movable joints on one chain from a body to the root
-vec_chain = wp.types.vector(length=MAX_CHAIN_DOF, dtype=wp.float32)
-vec_chain_i = wp.types.vector(length=MAX_CHAIN_DOF, dtype=wp.int32)
 
 
 @wp.func
@@ -35,73 +31,44 @@ def joint_world_frame(
     return X_wp * joint_X_p[joint]
 
 
-@wp.struct
-class ChainAxes:
-    """Movable joints on the chain from a body to the root: world axis ``a`` (ax, ay, az), ``g`` (gx, gy, gz) and
-    ``revolute`` (1 or 0) such that a point p on the body has Jacobian column ``revolute * a × (p - c) + g`` for
-    ``dof[k]``, c the body origin (revolute: ``g = a × (c - anchor)``; prismatic: ``g = a``)."""
-
-    ax: vec_chain
-    ay: vec_chain
-    az: vec_chain
-    gx: vec_chain
-    gy: vec_chain
-    gz: vec_chain
-    revolute: vec_chain
-    dof: vec_chain_i
-    n: int
-
-
 @wp.func
-def body_chain_axes(
-    body: int,
-    c: wp.vec3,
+def dof_world_axis(
+    dof: int,
     b: int,
-    body_joint: wp.array[int],
-    joint_type: wp.array[int],
+    dof_joint: wp.array[int],
     joint_parent: wp.array[int],
-    joint_qd_start: wp.array[int],
     joint_X_p: wp.array[wp.transform],
     joint_axis: wp.array[wp.vec3],
     root_transform: wp.transform,
     body_q: wp.array2d[wp.transform],
-) -> ChainAxes:
-    """The :class:`ChainAxes` of ``body`` (origin ``c`` [m]) in batch item ``b``."""
-    out = ChainAxes()
-    out.n = 0
-    joint = body_joint[body]
-    while joint >= 0:
-        jt = joint_type[joint]
-        if (jt == JOINT_REVOLUTE or jt == JOINT_PRISMATIC) and out.n < MAX_CHAIN_DOF:
-            X_wj = joint_world_frame(joint, b, joint_parent, joint_X_p, root_transform, body_q)
-            a = wp.transform_vector(X_wj, joint_axis[joint_qd_start[joint]])
-            g = a
-            rev = float(0.0)
-            if jt == JOINT_REVOLUTE:
-                g = wp.cross(a, c - wp.transform_get_translation(X_wj))
-                rev = 1.0
-            out.ax[out.n] = a[0]
-            out.ay[out.n] = a[1]
-            out.az[out.n] = a[2]
-            out.gx[out.n] = g[0]
-            out.gy[out.n] = g[1]
-            out.gz[out.n] = g[2]
-            out.revolute[out.n] = rev
-            out.dof[out.n] = joint_qd_start[joint]
-            out.n = out.n + 1
-        parent = joint_parent[joint]
-        joint = -1
-        if parent >= 0:
-            joint = body_joint[parent]
-    return out
+):
+    """World axis ``a`` and anchor ``o`` [m] of ``dof`` in batch item ``b``."""
+    X_wj = joint_world_frame(dof_joint[dof], b, joint_parent, joint_X_p, root_transform, body_q)
+    return wp.transform_vector(X_wj, joint_axis[dof]), wp.transform_get_translation(X_wj)
+
+
+@wp.func
+def dof_column(a: wp.vec3, o: wp.vec3, revolute: float, p: wp.vec3) -> wp.vec3:
+    """Jacobian column of point ``p`` for a dof of world axis ``a`` and anchor ``o``: ``a × (p - o)``
+    (revolute = 1) or ``a`` (revolute = 0, prismatic)."""
+    return revolute * wp.cross(a, p - o) + (1.0 - revolute) * a
+
+
+@wp.func
+def dof_is_revolute(dof: int, dof_joint: wp.array[int], joint_type: wp.array[int]) -> float:
+    """1.0 for a revolute dof, 0.0 for a prismatic one."""
+    revolute = float(0.0)
+    if joint_type[dof_joint[dof]] == JOINT_REVOLUTE:
+        revolute = 1.0
+    return revolute
 
 
 @wp.kernel
 def eval_point_jacobians(
-    body_joint: wp.array[int],  # (body_count,) joint whose child is the body, -1 for none
+    dof_joint: wp.array[int],  # (n_dof,) the joint of each dof
+    body_dof_mask: wp.array2d[int],  # (body_count, n_dof) 1 where the dof's joint carries the body
     joint_type: wp.array[int],
     joint_parent: wp.array[int],
-    joint_qd_start: wp.array[int],
     joint_X_p: wp.array[wp.transform],
     joint_axis: wp.array[wp.vec3],
     root_transform: wp.transform,
@@ -117,44 +84,39 @@ def eval_point_jacobians(
     p = wp.transform_point(body_q[b, body], point_local[i])
     point_world[b, i] = p
     for d in range(jacobian.shape[3]):
-        for r in range(3):
-            jacobian[b, i, r, d] = 0.0
-    chain = body_chain_axes(  # about the point itself (c = p), g is its Jacobian column
-        body, p, b, body_joint, joint_type, joint_parent, joint_qd_start, joint_X_p, joint_axis, root_transform, body_q
-    )
-    for k in range(chain.n):
-        d = chain.dof[k]
-        jacobian[b, i, 0, d] = chain.gx[k]
-        jacobian[b, i, 1, d] = chain.gy[k]
-        jacobian[b, i, 2, d] = chain.gz[k]
+        column = wp.vec3(0.0)
+        if body_dof_mask[body, d] != 0:
+            a, o = dof_world_axis(d, b, dof_joint, joint_parent, joint_X_p, joint_axis, root_transform, body_q)
+            column = dof_column(a, o, dof_is_revolute(d, dof_joint, joint_type), p)
+        jacobian[b, i, 0, d] = column[0]
+        jacobian[b, i, 1, d] = column[1]
+        jacobian[b, i, 2, d] = column[2]
 
 
 def launch_point_jacobians(
-    body_joint: wp.array,
-    joint_type: wp.array,
-    joint_parent: wp.array,
-    joint_qd_start: wp.array,
-    joint_X_p: wp.array,
-    joint_axis: wp.array,
-    root_transform: wp.transform,
+    arrays,
     point_body: wp.array,
     point_local: wp.array,
     body_q: wp.array,
     point_world: wp.array,
     jacobian: wp.array,
 ) -> None:
-    """Positions ``(B, n_sel)`` and position Jacobians ``(B, n_sel, 3, n_dof)`` of the selected MPs."""
+    """Positions ``(B, n_sel)`` and position Jacobians ``(B, n_sel, 3, n_dof)`` of the selected MPs.
+
+    ``arrays``: the robot's ``RobotArrays`` (``Robot.arrays``). One thread per (item, MP), looping over the dofs:
+    the columns of the dofs that carry the MP's body (``body_dof_mask``) from their world axes, the rest 0."""
+    a = arrays
     wp.launch(
         eval_point_jacobians,
         dim=(body_q.shape[0], point_body.shape[0]),
         inputs=[
-            body_joint,
-            joint_type,
-            joint_parent,
-            joint_qd_start,
-            joint_X_p,
-            joint_axis,
-            root_transform,
+            a.dof_joint,
+            a.body_dof_mask,
+            a.joint_type,
+            a.joint_parent,
+            a.joint_X_p,
+            a.joint_axis,
+            a.root_transform,
             point_body,
             point_local,
             body_q,

@@ -168,13 +168,7 @@ class Kinematics:
         jac, jac_wp = self._empty(q_wp, (B, K, 3, n), torch_in, dtype=wp.float32)
         a = self.robot.arrays(dev)
         launch_point_jacobians(
-            a.body_joint,
-            a.joint_type,
-            a.joint_parent,
-            a.joint_qd_start,
-            a.joint_X_p,
-            a.joint_axis,
-            a.root_transform,
+            a,
             sel_link,
             sel_local,
             body_q,

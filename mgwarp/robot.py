@@ -54,6 +54,10 @@ class RobotArrays:
     joint_X_c: wp.array
     joint_axis: wp.array
     body_joint: wp.array  # (body_count,) int, joint whose child is the body (-1: none)
+    dof_joint: wp.array  # (dof_count,) int, the (one-dof) joint of each dof
+    body_dof_mask: wp.array  # (body_count, dof_count) int, 1 where the dof's joint carries the body
+    dof_pair_row: wp.array  # (dof_count (dof_count + 1) / 2,) int, row i of each upper-triangle entry (i <= j)
+    dof_pair_col: wp.array  # same shape, column j; entry 0 is (0, 0)
     root_transform: wp.transform
 
     def body_transforms(self, joint_q: wp.array, body_q: wp.array) -> None:
@@ -86,6 +90,10 @@ class Robot:
         joint_limits: ``(dof_count, 2)`` lower/upper limits [rad or m], float64 (as loaded: huge for continuous
             joints; clamping to them is harmless, sampling within them is not: see ``sampling_limits``).
         continuous: ``(dof_count,)`` bool, joints without limits (URDF ``continuous``).
+        body_joint: ``(body_count,)`` joint whose child is the body (-1: none).
+        dof_joint: ``(dof_count,)`` joint of each dof (every movable joint has one).
+        body_dof_mask: ``(body_count, dof_count)`` bool, True where the dof's joint lies on the chain from the body
+            to the root (the nonzero columns of the body's point Jacobians).
     """
 
     def __init__(self, builder: newton.ModelBuilder, name: str, source: Path | None = None):
@@ -128,6 +136,15 @@ class Robot:
         self.body_joint[model.joint_child.numpy()] = np.arange(model.joint_count, dtype=np.int32)
         self.body_parent = np.full(model.body_count, -1, dtype=np.int32)
         self.body_parent[model.joint_child.numpy()] = model.joint_parent.numpy()
+        self.dof_joint = np.asarray(movable, dtype=np.int32).reshape(-1)  # one dof per joint: dof d = qd_start
+        self.body_dof_mask = np.zeros((model.body_count, len(movable)), dtype=bool)
+        joint_parent = model.joint_parent.numpy()
+        for body in range(model.body_count):
+            joint = self.body_joint[body]
+            while joint >= 0:
+                if joint_type[joint] != newton.JointType.FIXED:
+                    self.body_dof_mask[body, qd_start[joint]] = True
+                joint = self.body_joint[joint_parent[joint]] if joint_parent[joint] >= 0 else -1
 
     # construction -----------------------------------------------------------------------------------------------
     @classmethod
@@ -192,6 +209,7 @@ class Robot:
         key = str(wp.get_device(device))
         if key not in self._arrays:
             m = self.model(key)
+            rows, cols = np.triu_indices(self.dof_count)
             self._arrays[key] = RobotArrays(
                 joint_order=wp.array(self.joint_order, dtype=int, device=key),
                 joint_type=m.joint_type,
@@ -203,6 +221,10 @@ class Robot:
                 joint_X_c=m.joint_X_c,
                 joint_axis=m.joint_axis,
                 body_joint=wp.array(self.body_joint, dtype=int, device=key),
+                dof_joint=wp.array(self.dof_joint, dtype=int, device=key),
+                body_dof_mask=wp.array(self.body_dof_mask.astype(np.int32), dtype=int, device=key),
+                dof_pair_row=wp.array(rows.astype(np.int32), dtype=int, device=key),
+                dof_pair_col=wp.array(cols.astype(np.int32), dtype=int, device=key),
                 root_transform=wp.transform_identity(),
             )
         return self._arrays[key]

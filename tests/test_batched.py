@@ -438,7 +438,7 @@ def test_bench_control_kernel_breakdown(device):
     (row,) = bench.run(device, [1], steps=2, warmup=1, spacing=0.05, modes=("eager",), kernel_steps=3)
     kernels = row["kernels"]
     names = [k["name"] for k in kernels]
-    assert any("solve_damped_step" in n for n in names) and any("accumulate_normal_equations" in n for n in names)
+    assert any("solve_damped_step" in n for n in names) and any("assemble_normal_equations" in n for n in names)
     assert sum(k["share"] for k in kernels) == pytest.approx(1.0)
     assert [k["ms_per_step"] for k in kernels] == sorted((k["ms_per_step"] for k in kernels), reverse=True)
     launches = sum(k["calls_per_step"] for k in kernels)

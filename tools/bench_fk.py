@@ -47,40 +47,49 @@ CHECK_BATCH = 256  # batch items compared with the float64 references (all items
 
 # Candidate skin-FK layouts, timed beside the launcher's per-MP kernel (same inputs, same output, checked the same
 # way); the launcher adopts one only if it is faster on the GPU (BENCHMARKS.md). Measured slower on an H100 and
-# removed (commit eeedd1e): four MPs per thread with 16-byte stores, one 16-byte store per thread.
-LOOP_THREADS = 1 << 18  # threads of the batch-loop layout (~2 per H100 thread slot), spread over chunks of items
+# removed: four MPs per thread with 16-byte stores, one 16-byte store per thread (commit eeedd1e), one thread per
+# (batch chunk, MP) looping over items (commit e6d08e5).
 
 
 @wp.kernel
-def skin_points_batch_loop(
+def skin_points_flat(
     point_body: wp.array[int],
     point_local: wp.array[wp.vec3],
-    body_q: wp.array2d[wp.transform],
-    chunks: int,
+    body_q: wp.array[wp.transform],  # (batch * body_count,) flat view
+    body_count: int,
+    inv_points: float,  # 1 / n_points
     # output
-    point_world: wp.array2d[wp.vec3],  # (batch, n_points) [m]
+    point_world: wp.array[wp.vec3],  # (batch * n_points,) flat view [m]
 ):
-    """One thread per (chunk, MP), looping over the batch items b = chunk, chunk + chunks, ...: the thread index
-    division and the MP's link and offset loads happen once per thread, not once per item."""
-    c, i = wp.tid()
-    body = point_body[i]
-    local = point_local[i]
-    for b in range(c, body_q.shape[0], chunks):
-        point_world[b, i] = wp.transform_point(body_q[b, body], local)
+    """One thread per (item, MP) on a one-dimensional launch: the item and MP come from 32-bit arithmetic (a float
+    reciprocal, then an exact correction), not from the 64-bit division and remainder by which a two-dimensional
+    launch unravels its index."""
+    t = wp.tid()
+    n = point_body.shape[0]
+    b = int(float(t) * inv_points)
+    i = t - b * n
+    while i < 0:
+        b -= 1
+        i += n
+    while i >= n:
+        b += 1
+        i -= n
+    point_world[t] = wp.transform_point(body_q[b * body_count + point_body[i]], point_local[i])
 
 
 def launch_candidate(name: str, point_body: wp.array, point_local: wp.array, body_q: wp.array, out: wp.array) -> None:
     """Launch candidate layout ``name`` (:data:`CANDIDATES`) writing ``out`` (batch, n_points) vec3."""
-    n, batch = point_body.shape[0], body_q.shape[0]
-    if name == "batch loop":
-        chunks = max(1, min(batch, -(-LOOP_THREADS // n)))
-        inputs = [point_body, point_local, body_q, chunks]
-        wp.launch(skin_points_batch_loop, dim=(chunks, n), inputs=inputs, outputs=[out], device=out.device)
+    n, (batch, body_count) = point_body.shape[0], body_q.shape
+    if name == "flat index":
+        if batch * n >= 2**31:
+            raise ValueError(f"flat index: batch * n_points = {batch * n} exceeds a 32-bit thread index")
+        inputs = [point_body, point_local, body_q.flatten(), body_count, 1.0 / n]
+        wp.launch(skin_points_flat, dim=batch * n, inputs=inputs, outputs=[out.flatten()], device=out.device)
     else:
         raise ValueError(f"unknown candidate layout {name!r}")
 
 
-CANDIDATES = ("batch loop",)
+CANDIDATES = ("flat index",)
 
 
 def _rotations(body_q: np.ndarray) -> np.ndarray:
@@ -471,13 +480,7 @@ class JacobianBench:
         a = self.arrays
         a.body_transforms(q, body)
         launch_point_jacobians(
-            a.body_joint,
-            a.joint_type,
-            a.joint_parent,
-            a.joint_qd_start,
-            a.joint_X_p,
-            a.joint_axis,
-            a.root_transform,
+            a,
             sel_link,
             sel_local,
             body,

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import newton
 import numpy as np
 import torch
 
@@ -123,15 +122,7 @@ class HybridController(Controller):
 
 def moving_points(robot: Robot, skin: Skin) -> np.ndarray:
     """Indices of the MPs on bodies that some movable joint carries."""
-    model = robot.model("cpu")
-    types, parent = model.joint_type.numpy(), model.joint_parent.numpy()
-    moves = np.zeros(robot.body_count, dtype=bool)
-    for body in range(robot.body_count):
-        j = robot.body_joint[body]
-        while j >= 0 and not moves[body]:
-            moves[body] = types[j] != newton.JointType.FIXED
-            j = robot.body_joint[parent[j]] if parent[j] >= 0 else -1
-    return np.flatnonzero(moves[skin.link])
+    return np.flatnonzero(robot.body_dof_mask.any(axis=1)[skin.link])
 
 
 def checkpoint_skin(checkpoint: str | Path | None, robot: Robot, default: Skin | None = None) -> Skin:
