@@ -5,6 +5,12 @@ from __future__ import annotations
 import importlib.util
 from pathlib import Path
 
+import numpy as np
+import pytest
+import warp as wp
+
+from mgwarp.kernels.fk import launch_skin_points
+
 
 def _load(name: str):
     path = Path(__file__).resolve().parents[1] / "tools" / f"{name}.py"
@@ -16,7 +22,6 @@ def _load(name: str):
 
 def test_bench_fk_rows_agree(device, monkeypatch):
     bench = _load("bench_fk")
-    monkeypatch.setattr(bench, "LOOP_THREADS", 1000)  # 5 chunks of a 249-MP skin: batch 7 loops unevenly
     rows = bench.run(device, [1, 3, 7], repeats=1, spacing=0.05)
     assert [r["batch"] for r in rows] == [1, 3, 7] and rows[0]["n_points"] == 249
     for r in rows:
@@ -24,7 +29,26 @@ def test_bench_fk_rows_agree(device, monkeypatch):
         # candidate layouts: every entry written (poisoned first), the same points as the float64 reference
         assert list(r["candidates"]) == list(bench.CANDIDATES)
         assert all(c["max_abs_err_m"] < 1e-5 and c["ms"] > 0 for c in r["candidates"].values())
-    assert "torch/Warp" in bench.format_table(rows) and "batch loop [ms]" in bench.format_table(rows)
+    assert "torch/Warp" in bench.format_table(rows) and "flat index [ms]" in bench.format_table(rows)
+
+
+@pytest.mark.parametrize("reciprocal_error", [0.0, 0.02, -0.02])
+def test_bench_fk_flat_index_recovers_item_and_point(device, robot, skin, reciprocal_error):
+    """The flat-index candidate's item/MP split stays exact when its float reciprocal is off (here by 2%, so the
+    first guess misses by up to a few items and the correction loops run), matching the launcher's kernel."""
+    bench = _load("bench_fk")
+    batch, n = 40, skin.n_points
+    body_q = wp.empty((batch, robot.body_count), dtype=wp.transform, device=device)
+    q = wp.array(robot.sample_q(batch, seed=2), dtype=float, device=device)
+    robot.arrays(device).body_transforms(q, body_q)
+    link = wp.array(skin.link, dtype=int, device=device)
+    local = wp.array(skin.local_position, dtype=wp.vec3, device=device)
+    expected = wp.empty((batch, n), dtype=wp.vec3, device=device)
+    launch_skin_points(link, local, body_q, expected)
+    got = wp.full((batch, n), wp.vec3(np.nan), dtype=wp.vec3, device=device)
+    inputs = [link, local, body_q.flatten(), robot.body_count, (1.0 + reciprocal_error) / n]
+    wp.launch(bench.skin_points_flat, dim=batch * n, inputs=inputs, outputs=[got.flatten()], device=device)
+    np.testing.assert_array_equal(got.numpy(), expected.numpy())
 
 
 def test_bench_jacobian_rows_agree(device):

@@ -167,8 +167,12 @@ def run(
     substeps: int = 5,
     seed: int = 0,
     kernel_steps: int = 0,
+    solver: str = "steel",
+    solver_iterations: int | None = None,
 ) -> list[dict]:
     """One row per (controller, envs, mode) that applies on ``device``: steps/s, env-steps/s, ms/step.
+
+    ``solver`` / ``solver_iterations``: the scene's Newton solver (``BatchedScene``; default Steel, 12 iterations).
 
     ``kernel_steps > 0`` adds ``kernels`` to the eager rows: :func:`kernel_breakdown` over that many more steps.
     """
@@ -201,6 +205,8 @@ def run(
                         object_offsets=offsets,
                         substeps=substeps,
                         capture=False,
+                        solver=solver,
+                        solver_iterations=solver_iterations,
                     )
                     controller = make_batched_controller(name, robot, skin, n_envs, device, checkpoint=ckpt)
                     loop = BatchedLoop(scene, controller, plan, capture=captured)
@@ -224,6 +230,8 @@ def run(
                             "mode": mode,
                             "steps": steps,
                             "substeps": substeps,
+                            "solver": solver,
+                            "solver_iterations": solver_iterations,
                             "n_points": skin.n_points,
                             "seconds": seconds,
                             "ms_per_step": 1e3 * seconds / steps,
@@ -242,32 +250,35 @@ def format_table(rows: list[dict]) -> str:
     """Markdown table: eager and captured side by side for each (device, controller, envs)."""
     keys = []
     for r in rows:
-        key = (r["device"], r["controller"], r["envs"])
+        key = (r["device"], r.get("solver", "steel"), r["controller"], r["envs"])
         if key not in keys:
             keys.append(key)
     head = (
-        "| device | controller | envs | eager steps/s | captured steps/s | speed-up | env-steps/s (best) "
+        "| device | solver | controller | envs | eager steps/s | captured steps/s | speed-up | env-steps/s (best) "
         "| ms/step (best) | launches/step | controller alone steps/s (best) |\n"
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|\n"
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|\n"
     )
     body = ""
-    for device, controller, envs in keys:
+    for key in keys:
+        device, solver, controller, envs = key
         by_mode = {
-            r["mode"]: r for r in rows if (r["device"], r["controller"], r["envs"]) == (device, controller, envs)
+            r["mode"]: r for r in rows if (r["device"], r.get("solver", "steel"), r["controller"], r["envs"]) == key
         }
         eager, captured = by_mode.get("eager"), by_mode.get("captured")
         best = max(by_mode.values(), key=lambda r: r["steps_per_s"])
         speedup = f"{captured['steps_per_s'] / eager['steps_per_s']:.1f}x" if eager and captured else "n/a"
         launches = next((r["launches_per_step"] for r in by_mode.values() if r["launches_per_step"]), None)
         body += (
-            f"| {device} | {controller} | {envs} | {_f(eager, 'steps_per_s')} | {_f(captured, 'steps_per_s')} "
+            f"| {device} | {solver} | {controller} | {envs} "
+            f"| {_f(eager, 'steps_per_s')} | {_f(captured, 'steps_per_s')} "
             f"| {speedup} | {best['env_steps_per_s']:,.0f} | {best['ms_per_step']:.2f} "
             f"| {'n/a' if launches is None else launches} "
             f"| {max(r['controller_steps_per_s'] for r in by_mode.values()):,.0f} |\n"
         )
     one_env = [r for r in rows if r["envs"] == 1 and r["mode"] == "captured" and r["device"].startswith("cuda")]
     notes = "".join(
-        f"\nOne env, {r['controller']}, captured on {r['device_name']}: {r['steps_per_s']:,.0f} steps/s "
+        f"\nOne env, {r['controller']}, {r.get('solver', 'steel')}, captured on {r['device_name']}: "
+        f"{r['steps_per_s']:,.0f} steps/s "
         f"({'meets' if r['steps_per_s'] >= TARGET_STEPS_PER_S else 'misses'} the {TARGET_STEPS_PER_S:,.0f} steps/s "
         f"target); the controller alone (plan row + controller, no simulation) {r['controller_steps_per_s']:,.0f} "
         "steps/s."
@@ -323,6 +334,15 @@ def main(argv=None) -> int:
         metavar="STEPS",
         help="also time every kernel of STEPS eager steps and print the largest (default 0: off)",
     )
+    parser.add_argument(
+        "--solver",
+        choices=("steel", "xpbd"),
+        default="steel",
+        help="the scene's Newton solver (default %(default)s; xpbd is faster but its static friction creeps)",
+    )
+    parser.add_argument(
+        "--solver-iterations", type=int, help="solver iterations per substep (default: 12 for steel, 4 for xpbd)"
+    )
     parser.add_argument("--json", type=Path, help="write the rows as JSON")
     args = parser.parse_args(argv)
     if args.kernel_times < 0:
@@ -342,6 +362,8 @@ def main(argv=None) -> int:
         spacing=args.spacing,
         substeps=args.substeps,
         kernel_steps=args.kernel_times,
+        solver=args.solver,
+        solver_iterations=args.solver_iterations,
     )
     print(format_table(rows))
     for row in rows:
