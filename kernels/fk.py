@@ -94,6 +94,22 @@ def launch_body_transforms(
     )
 
 
+@wp.func
+def item_and_point(t: int, n: int, inv_n: float):
+    """Batch item ``b`` and MP ``i`` of the flat index ``t = b * n + i``: a float-reciprocal guess, corrected
+    exactly (32-bit arithmetic; a two-dimensional launch unravels its index by a 64-bit division and remainder,
+    which dominated the per-MP kernel's instructions on an H100, BENCHMARKS.md)."""
+    b = int(float(t) * inv_n)
+    i = t - b * n
+    while i < 0:
+        b -= 1
+        i += n
+    while i >= n:
+        b += 1
+        i -= n
+    return b, i
+
+
 @wp.kernel
 def eval_skin_points(
     point_body: wp.array[int],  # (n_points,)
@@ -102,7 +118,22 @@ def eval_skin_points(
     # outputs
     point_world: wp.array2d[wp.vec3],  # (batch, n_points) [m]
 ):
+    """Two-dimensional launch ``(batch, n_points)`` (the CPU layout)."""
     b, i = wp.tid()
+    point_world[b, i] = wp.transform_point(body_q[b, point_body[i]], point_local[i])
+
+
+@wp.kernel
+def eval_skin_points_flat(
+    point_body: wp.array[int],  # (n_points,)
+    point_local: wp.array[wp.vec3],  # (n_points,) offset in the body frame [m]
+    body_q: wp.array2d[wp.transform],  # (batch, body_count)
+    inv_points: float,  # 1 / n_points
+    # outputs
+    point_world: wp.array2d[wp.vec3],  # (batch, n_points) [m]
+):
+    """One-dimensional launch ``batch * n_points`` (the CUDA layout)."""
+    b, i = item_and_point(wp.tid(), point_body.shape[0], inv_points)
     point_world[b, i] = wp.transform_point(body_q[b, point_body[i]], point_local[i])
 
 
@@ -112,11 +143,12 @@ def eval_skin_points_normals(
     point_local: wp.array[wp.vec3],
     point_local_normal: wp.array[wp.vec3],  # (n_points,) unit outward normal in the body frame
     body_q: wp.array2d[wp.transform],
+    inv_points: float,
     # outputs
     point_world: wp.array2d[wp.vec3],  # (batch, n_points) [m]
     normal_world: wp.array2d[wp.vec3],  # (batch, n_points)
 ):
-    b, i = wp.tid()
+    b, i = item_and_point(wp.tid(), point_body.shape[0], inv_points)
     X = body_q[b, point_body[i]]
     point_world[b, i] = wp.transform_point(X, point_local[i])
     normal_world[b, i] = wp.transform_vector(X, point_local_normal[i])
@@ -132,24 +164,37 @@ def launch_skin_points(
 ) -> None:
     """World positions (and normals, when both normal arrays are given) of every MP for every batch item.
 
-    One thread per MP and batch item on every device. (A one-thread-per-coordinate layout, meant to coalesce the
-    12-byte ``vec3`` stores on CUDA, measured 4.6x slower on an H100 at batch 65536: BENCHMARKS.md.)
-    """
-    dim = (body_q.shape[0], point_body.shape[0])
+    One thread per MP and batch item. On CUDA a one-dimensional launch of ``batch * n_points`` threads (fewer than
+    2³¹): on an H200 it (with flat array views) took 26% less time than the two-dimensional launch at batch 65536;
+    on the CPU the two-dimensional launch is ~13% faster, so positions use it there. (Several MPs, 16-byte stores
+    or a batch loop per thread were slower on an H100.) BENCHMARKS.md has the numbers."""
+    batch, n = body_q.shape[0], point_body.shape[0]
+    if batch * n == 0:
+        return
+    if batch * n >= 2**31:
+        raise ValueError(f"batch * n_points = {batch} * {n} exceeds the 2^31 threads of one launch; split the batch")
     device = body_q.device
-    if normal_world is None:
+    if normal_world is None and not device.is_cuda:
         wp.launch(
             eval_skin_points,
-            dim=dim,
+            dim=(batch, n),
             inputs=[point_body, point_local, body_q],
+            outputs=[point_world],
+            device=device,
+        )
+    elif normal_world is None:
+        wp.launch(
+            eval_skin_points_flat,
+            dim=batch * n,
+            inputs=[point_body, point_local, body_q, 1.0 / n],
             outputs=[point_world],
             device=device,
         )
     else:
         wp.launch(
             eval_skin_points_normals,
-            dim=dim,
-            inputs=[point_body, point_local, point_local_normal, body_q],
+            dim=batch * n,
+            inputs=[point_body, point_local, point_local_normal, body_q, 1.0 / n],
             outputs=[point_world, normal_world],
             device=device,
         )

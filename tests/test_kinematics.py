@@ -9,6 +9,7 @@ import torch
 import warp as wp
 
 from mgwarp import Robot, Skin, default_robot_path
+from mgwarp.kernels.fk import eval_skin_points_flat, launch_skin_points
 from mgwarp.kinematics import Kinematics
 
 from .conftest import robot_data_file
@@ -63,6 +64,24 @@ def test_skin_points_write_every_entry(robot, skin, device):
     assert got.data_ptr() == out.data_ptr()
     assert torch.isfinite(out).all()
     np.testing.assert_allclose(out.cpu().numpy(), kin.points(q.cpu().numpy()), atol=1e-6)
+
+
+@pytest.mark.parametrize("reciprocal_error", [0.02, -0.02])
+def test_skin_points_item_split_is_exact_with_an_inexact_reciprocal(robot, skin, device, reciprocal_error):
+    """The 1-D launch (the CUDA layout, run here on every device) splits its index into (item, MP) from a float
+    reciprocal and corrects it: with the reciprocal off by 2% (first guesses miss by up to a few items, so the
+    correction loops run) it writes the same points as the launcher."""
+    batch, n = 40, skin.n_points
+    body_q = wp.empty((batch, robot.body_count), dtype=wp.transform, device=device)
+    robot.arrays(device).body_transforms(wp.array(robot.sample_q(batch, seed=2), dtype=float, device=device), body_q)
+    link = wp.array(skin.link, dtype=int, device=device)
+    local = wp.array(skin.local_position, dtype=wp.vec3, device=device)
+    expected = wp.empty((batch, n), dtype=wp.vec3, device=device)
+    launch_skin_points(link, local, body_q, expected)
+    got = wp.full((batch, n), wp.vec3(np.nan), dtype=wp.vec3, device=device)
+    inputs = [link, local, body_q, (1.0 + reciprocal_error) / n]
+    wp.launch(eval_skin_points_flat, dim=batch * n, inputs=inputs, outputs=[got], device=device)
+    np.testing.assert_array_equal(got.numpy(), expected.numpy())
 
 
 def test_jacobians_match_central_differences(robot, skin, device):

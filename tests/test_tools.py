@@ -7,9 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import warp as wp
-
-from mgwarp.kernels.fk import launch_skin_points
 
 
 def _load(name: str):
@@ -29,26 +26,7 @@ def test_bench_fk_rows_agree(device, monkeypatch):
         # candidate layouts: every entry written (poisoned first), the same points as the float64 reference
         assert list(r["candidates"]) == list(bench.CANDIDATES)
         assert all(c["max_abs_err_m"] < 1e-5 and c["ms"] > 0 for c in r["candidates"].values())
-    assert "torch/Warp" in bench.format_table(rows) and "flat index [ms]" in bench.format_table(rows)
-
-
-@pytest.mark.parametrize("reciprocal_error", [0.0, 0.02, -0.02])
-def test_bench_fk_flat_index_recovers_item_and_point(device, robot, skin, reciprocal_error):
-    """The flat-index candidate's item/MP split stays exact when its float reciprocal is off (here by 2%, so the
-    first guess misses by up to a few items and the correction loops run), matching the launcher's kernel."""
-    bench = _load("bench_fk")
-    batch, n = 40, skin.n_points
-    body_q = wp.empty((batch, robot.body_count), dtype=wp.transform, device=device)
-    q = wp.array(robot.sample_q(batch, seed=2), dtype=float, device=device)
-    robot.arrays(device).body_transforms(q, body_q)
-    link = wp.array(skin.link, dtype=int, device=device)
-    local = wp.array(skin.local_position, dtype=wp.vec3, device=device)
-    expected = wp.empty((batch, n), dtype=wp.vec3, device=device)
-    launch_skin_points(link, local, body_q, expected)
-    got = wp.full((batch, n), wp.vec3(np.nan), dtype=wp.vec3, device=device)
-    inputs = [link, local, body_q.flatten(), robot.body_count, (1.0 + reciprocal_error) / n]
-    wp.launch(bench.skin_points_flat, dim=batch * n, inputs=inputs, outputs=[got.flatten()], device=device)
-    np.testing.assert_array_equal(got.numpy(), expected.numpy())
+    assert "torch/Warp" in bench.format_table(rows) and "1-D launch [ms]" in bench.format_table(rows)
 
 
 def test_bench_jacobian_rows_agree(device):
@@ -123,7 +101,6 @@ def test_robustness_summary_counts_successes():
 
 
 def test_robustness_rejects_step_counts_below_one(capsys):
-    import pytest
 
     tool = _load("robustness")
     with pytest.raises(SystemExit) as done:
@@ -133,8 +110,6 @@ def test_robustness_rejects_step_counts_below_one(capsys):
 
 def test_bench_ddp_regenerates_until_the_train_split_is_big_enough(tmp_path, monkeypatch):
     import json
-
-    import pytest
 
     tool = _load("bench_ddp")
     made = []
@@ -174,7 +149,6 @@ def test_probe_learned_law_tables_and_skin_check(tmp_path, capsys):
     import dataclasses
     import json
 
-    import numpy as np
     import torch
 
     from mgwarp import Robot, Skin

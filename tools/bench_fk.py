@@ -38,58 +38,32 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import benchutil  # noqa: E402
 
 from mgwarp import Robot, Skin  # noqa: E402
-from mgwarp.kernels.fk import launch_skin_points  # noqa: E402
+from mgwarp.kernels.fk import eval_skin_points, eval_skin_points_flat, launch_skin_points  # noqa: E402
 from mgwarp.kernels.jacobian import launch_point_jacobians  # noqa: E402
 from mgwarp.kinematics import Kinematics  # noqa: E402
 
 CHECK_BATCH = 256  # batch items compared with the float64 references (all items are checked for being written)
 
 
-# Candidate skin-FK layouts, timed beside the launcher's per-MP kernel (same inputs, same output, checked the same
-# way); the launcher adopts one only if it is faster on the GPU (BENCHMARKS.md). Measured slower on an H100 and
-# removed: four MPs per thread with 16-byte stores, one 16-byte store per thread (commit eeedd1e), one thread per
-# (batch chunk, MP) looping over items (commit e6d08e5).
-
-
-@wp.kernel
-def skin_points_flat(
-    point_body: wp.array[int],
-    point_local: wp.array[wp.vec3],
-    body_q: wp.array[wp.transform],  # (batch * body_count,) flat view
-    body_count: int,
-    inv_points: float,  # 1 / n_points
-    # output
-    point_world: wp.array[wp.vec3],  # (batch * n_points,) flat view [m]
-):
-    """One thread per (item, MP) on a one-dimensional launch: the item and MP come from 32-bit arithmetic (a float
-    reciprocal, then an exact correction), not from the 64-bit division and remainder by which a two-dimensional
-    launch unravels its index."""
-    t = wp.tid()
-    n = point_body.shape[0]
-    b = int(float(t) * inv_points)
-    i = t - b * n
-    while i < 0:
-        b -= 1
-        i += n
-    while i >= n:
-        b += 1
-        i -= n
-    point_world[t] = wp.transform_point(body_q[b * body_count + point_body[i]], point_local[i])
+# Skin-FK layouts timed beside the launcher (same inputs, same output, checked the same way): the launcher uses
+# the 1-D launch on CUDA and the 2-D launch on the CPU, as measured (BENCHMARKS.md). Measured slower on an H100
+# and removed: four MPs per thread with 16-byte stores, one 16-byte store per thread (commit eeedd1e), one thread
+# per (batch chunk, MP) looping over items (commit e6d08e5).
+CANDIDATES = ("2-D launch", "1-D launch")
 
 
 def launch_candidate(name: str, point_body: wp.array, point_local: wp.array, body_q: wp.array, out: wp.array) -> None:
-    """Launch candidate layout ``name`` (:data:`CANDIDATES`) writing ``out`` (batch, n_points) vec3."""
-    n, (batch, body_count) = point_body.shape[0], body_q.shape
-    if name == "flat index":
-        if batch * n >= 2**31:
-            raise ValueError(f"flat index: batch * n_points = {batch * n} exceeds a 32-bit thread index")
-        inputs = [point_body, point_local, body_q.flatten(), body_count, 1.0 / n]
-        wp.launch(skin_points_flat, dim=batch * n, inputs=inputs, outputs=[out.flatten()], device=out.device)
+    """Launch layout ``name`` (:data:`CANDIDATES`) writing ``out`` (batch, n_points) vec3."""
+    batch, n = body_q.shape[0], point_body.shape[0]
+    if name == "2-D launch":
+        wp.launch(
+            eval_skin_points, dim=(batch, n), inputs=[point_body, point_local, body_q], outputs=[out], device=out.device
+        )
+    elif name == "1-D launch":
+        inputs = [point_body, point_local, body_q, 1.0 / n]
+        wp.launch(eval_skin_points_flat, dim=batch * n, inputs=inputs, outputs=[out], device=out.device)
     else:
         raise ValueError(f"unknown candidate layout {name!r}")
-
-
-CANDIDATES = ("flat index",)
 
 
 def _rotations(body_q: np.ndarray) -> np.ndarray:
