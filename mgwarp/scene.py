@@ -248,6 +248,7 @@ class Scene:
         self.kinematics = Kinematics(robot, skin, self.device)
 
         self.model, self.object_bodies, contact_shapes = self._build(float(table_friction))
+        self.solver_name = solver
         if solver == "steel":
             self.solver = newton.solvers.SolverSteel(self.model, iterations=solver_iterations or 12)
         elif solver == "xpbd":

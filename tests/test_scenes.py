@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import runpy
 import sys
 from pathlib import Path
@@ -11,10 +12,10 @@ import pytest
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 
 
-@pytest.mark.parametrize("task", ["sequential", "simultaneous"])
-def test_scene_script_runs_a_few_frames(task, tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize("task, solver", [("sequential", "steel"), ("simultaneous", "xpbd")])
+def test_scene_script_runs_a_few_frames(task, solver, tmp_path, monkeypatch, capsys):
     usd = tmp_path / f"{task}.usda"
-    argv = [f"{task}.py", "--num-frames", "15", "--out", str(tmp_path), "--output-path", str(usd)]
+    argv = [f"{task}.py", "--num-frames", "15", "--out", str(tmp_path), "--output-path", str(usd), "--solver", solver]
     monkeypatch.setattr(sys, "argv", argv)
     with pytest.raises(SystemExit) as done:
         runpy.run_path(str(SCENES / f"{task}.py"), run_name="__main__")
@@ -22,6 +23,7 @@ def test_scene_script_runs_a_few_frames(task, tmp_path, monkeypatch, capsys):
     assert usd.is_file() and (tmp_path / f"{task}_preview.png").is_file()
     assert (tmp_path / f"{task}_dls_trajectories.png").is_file()
     assert f"| {task} | dls |" in capsys.readouterr().out
+    assert json.loads((tmp_path / f"{task}_dls_summary.json").read_text())["solver"] == solver
 
 
 def test_scene_script_help(monkeypatch, capsys):

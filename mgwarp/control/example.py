@@ -26,6 +26,8 @@ class Example:
         output_path: USD file to write (optional); a preview PNG lands beside it.
         skin: Skin file matching the checkpoint (default: the checkpoint's, else the default skin).
         gain: Fraction of the learned Δq applied per control step (learned and hybrid).
+        solver: The scene's Newton solver, "steel" (default) or "xpbd" (faster; objects creep under friction, so
+            their final positions are less accurate: BENCHMARKS.md).
     """
 
     def __init__(
@@ -37,7 +39,9 @@ class Example:
         output_path=None,
         skin=None,
         gain: float = DEFAULT_GAIN,
+        solver: str = "steel",
     ):
+        self.solver = solver
         self.robot = Robot.default()
         self.skin = Skin.load(skin, robot=self.robot) if skin else checkpoint_skin(checkpoint, self.robot)
         self.spec = make_task(task, self.robot)
@@ -56,7 +60,13 @@ class Example:
 
             recorder = UsdRecorder(self.output_path, self.robot, self.skin, fps=1.0 / DEFAULT_DT)
         self.result = run_task(
-            self.spec, self.robot, self.skin, self.controller, recorder=recorder, max_steps=num_frames
+            self.spec,
+            self.robot,
+            self.skin,
+            self.controller,
+            scene_kwargs={"solver": self.solver},
+            recorder=recorder,
+            max_steps=num_frames,
         )
         if recorder is not None:
             recorder.close()
@@ -85,6 +95,12 @@ def main(task: str, argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--gain", type=float, default=DEFAULT_GAIN, help="learned-step gain (learned, hybrid; default %(default)s)"
     )
+    parser.add_argument(
+        "--solver",
+        choices=["steel", "xpbd"],
+        default="steel",
+        help="the scene's Newton solver (default %(default)s; xpbd is faster, but objects creep under friction)",
+    )
     parser.add_argument("--viewer", choices=["null", "usd"], default="null", help="usd: write --output-path")
     parser.add_argument("--output-path", help="USD stage to write (.usd, .usda or .usdc; implies --viewer usd)")
     parser.add_argument(
@@ -105,7 +121,9 @@ def main(task: str, argv: list[str] | None = None) -> int:
 
 def _run(task: str, args: argparse.Namespace) -> int:
     device = check_device(args.device)
-    example = Example(task, args.controller, args.checkpoint, device, args.output_path, args.skin, args.gain)
+    example = Example(
+        task, args.controller, args.checkpoint, device, args.output_path, args.skin, args.gain, args.solver
+    )
     example.run(args.num_frames)
     example.test_final()
     out = Path(args.out)

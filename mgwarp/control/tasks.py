@@ -172,6 +172,7 @@ def run_task(
     summary = {
         "task": spec.name,
         "controller": controller.name,
+        "solver": scene.solver_name,
         "steps": step + 1,
         "finished": planner.finished,
         "contact_error_median_mm": float(1e3 * np.median(err)) if err.size else None,
