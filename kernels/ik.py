@@ -7,8 +7,9 @@ One iteration for a batch of independent problems, each with position targets fo
 2. ``assemble_normal_equations`` (dim ``(batch, n_dof (n_dof + 1) / 2)``): one entry of ``JᵀWJ``
    ``(batch, n_dof, n_dof)`` per thread (and ``JᵀWr`` ``(batch, n_dof)`` on the diagonal), summed over the targeted
    bodies from their moments (exact: no dense Jacobian is stored), plus the weighted squared error and the
-   largest target distance of each problem. Per-MP atomics into the n_dof² entries serialised on a GPU (0.21 ms
-   per call for one env), and so did a per-body chain walk kept in a 1 KB local struct (0.25 ms): BENCHMARKS.md.
+   largest target distance of each problem. Before, per-MP atomics into the n_dof² entries serialised on a GPU
+   (0.21 ms per call for one env), then a per-body chain walk through a 1 KB per-thread struct in local memory
+   took 0.25 ms per call: BENCHMARKS.md.
 3. ``solve_damped_step`` (dim ``batch``): keeps the best configuration seen, solves
    ``(JᵀWJ + (λ² + μ)I) Δq = JᵀWr + μ(q_rest − q)`` by Cholesky (μ ≥ 0 pulls towards a rest posture, away from
    joint limits and singular poses; μ = 0 is plain DLS), limits the step, and projects ``q + Δq`` onto the limits.
