@@ -97,8 +97,8 @@ def launch_body_transforms(
 @wp.func
 def item_and_point(t: int, n: int, inv_n: float):
     """Batch item ``b`` and MP ``i`` of the flat index ``t = b * n + i``: a float-reciprocal guess, corrected
-    exactly (32-bit arithmetic; a two-dimensional launch unravels its index by a 64-bit division and remainder,
-    which dominated the per-MP kernel's instructions on an H100, BENCHMARKS.md)."""
+    exactly, in 32-bit arithmetic (a two-dimensional launch unravels its index by a 64-bit division and remainder;
+    the per-MP kernel was SM-bound, and this split took 26% less time on an H200: BENCHMARKS.md)."""
     b = int(float(t) * inv_n)
     i = t - b * n
     while i < 0:

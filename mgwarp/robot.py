@@ -53,7 +53,6 @@ class RobotArrays:
     joint_X_p: wp.array
     joint_X_c: wp.array
     joint_axis: wp.array
-    body_joint: wp.array  # (body_count,) int, joint whose child is the body (-1: none)
     dof_joint: wp.array  # (dof_count,) int, the (one-dof) joint of each dof
     body_dof_mask: wp.array  # (body_count, dof_count) int, 1 where the dof's joint carries the body
     dof_pair_row: wp.array  # (dof_count (dof_count + 1) / 2,) int, row i of each upper-triangle entry (i <= j)
@@ -220,7 +219,6 @@ class Robot:
                 joint_X_p=m.joint_X_p,
                 joint_X_c=m.joint_X_c,
                 joint_axis=m.joint_axis,
-                body_joint=wp.array(self.body_joint, dtype=int, device=key),
                 dof_joint=wp.array(self.dof_joint, dtype=int, device=key),
                 body_dof_mask=wp.array(self.body_dof_mask.astype(np.int32), dtype=int, device=key),
                 dof_pair_row=wp.array(rows.astype(np.int32), dtype=int, device=key),

@@ -167,16 +167,8 @@ class TorchChain:
 
     def chain_mask(self, link: np.ndarray) -> torch.Tensor:
         """``(K, dof)`` 1 where the dof's joint lies on the chain from the MP's body to the root."""
-        body_mask = np.zeros((self.body_count, self.dof))
-        m = self.robot.model("cpu")
-        parent, qd_start, types = m.joint_parent.numpy(), m.joint_qd_start.numpy(), m.joint_type.numpy()
-        for body in range(self.body_count):
-            joint = self.robot.body_joint[body]
-            while joint >= 0:
-                if types[joint] != newton.JointType.FIXED:
-                    body_mask[body, qd_start[joint]] = 1.0
-                joint = self.robot.body_joint[parent[joint]] if parent[joint] >= 0 else -1
-        return torch.as_tensor(body_mask[link], dtype=self.dtype, device=self.device)
+        mask = self.robot.body_dof_mask[link]
+        return torch.as_tensor(mask, dtype=self.dtype, device=self.device)
 
     def jacobians(self, q, link, local, mask, prismatic=None):
         """Analytic positions ``(B, K, 3)`` and Jacobians ``(B, K, 3, dof)``: ``axis x (p - anchor)`` per dof."""
