@@ -47,6 +47,7 @@ import re
 import shutil
 import sys
 import time
+import warnings
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
@@ -79,7 +80,7 @@ from mgwarp.skin import Skin, SkinError
 RUN_FORMAT = "mgwarp-train/1"
 CHECKPOINT_FORMAT = "mgwarp-checkpoint/1"
 #: TrainConfig fields that may differ when a run is resumed; all others must match the saved run.
-RESUMABLE_FIELDS = ("device", "out_dir", "progress", "compile")
+RESUMABLE_FIELDS = ("device", "out_dir", "progress", "compile", "cuda_graph")
 #: Columns of metrics.csv, in order.
 METRIC_COLUMNS = tuple(
     "epoch step lr train_loss train_loss_m train_loss_g val_loss val_joint_err_deg val_morph_err_mm "
@@ -123,6 +124,9 @@ class TrainConfig:
         grad_clip: Maximum global gradient norm (0: no clipping).
         amp: bf16 autocast for the training forward pass on CUDA (ignored on CPU).
         compile: Wrap the training loss in ``torch.compile``.
+        cuda_graph: On CUDA, replay each optimiser step (forward, backward, clipping, AdamW) from one CUDA graph
+            captured after a few eager steps (:class:`GraphedTrainStep`); ignored on CPU, with ``compile`` and in
+            distributed runs. Batches of another size run eagerly.
         seed: Seed of the weights, the noise injection and dropout.
         device: Torch device, e.g. ``cpu`` or ``cuda:0``.
         out_dir: Run directory.
@@ -146,6 +150,7 @@ class TrainConfig:
     grad_clip: float = 1.0
     amp: bool = True
     compile: bool = False
+    cuda_graph: bool = True
     seed: int = 0
     device: str = "cpu"
     out_dir: str = "runs/train"
@@ -170,7 +175,7 @@ class TrainConfig:
         ):
             value = getattr(self, name)
             require("TrainConfig", name, value, is_real(value) and check(value), f"a number {expected}")
-        for name in ("amp", "compile", "progress"):
+        for name in ("amp", "compile", "cuda_graph", "progress"):
             require("TrainConfig", name, getattr(self, name), isinstance(getattr(self, name), bool), "a bool")
         if self.preset is not None and self.preset not in PRESETS:
             raise ValueError(f"TrainConfig.preset: unknown preset {self.preset!r}; valid presets: {', '.join(PRESETS)}")
@@ -349,8 +354,10 @@ def train_step(
     amp: bool = False,
     grad_clip: float = 0.0,
     params: list[torch.nn.Parameter] | None = None,
+    autocast_cache: bool = True,
 ) -> dict[str, torch.Tensor]:
-    """One optimiser step on a batch; returns the detached losses (no host synchronisation).
+    """One optimiser step on a batch; returns the detached losses (no host synchronisation beyond the loss's input
+    checks, which a CUDA-graph capture skips).
 
     Args:
         loss_fn: ``MorphoGuard.loss`` or a compiled wrapper of it.
@@ -360,9 +367,10 @@ def train_step(
         amp: bf16 autocast of the forward pass (CUDA).
         grad_clip: Maximum global gradient norm (0: none).
         params: Parameters to clip (default: all of the optimiser's).
+        autocast_cache: Autocast's weight-cast cache (must be off inside a CUDA-graph capture).
     """
     optimizer.zero_grad(set_to_none=True)
-    with torch.autocast(m0.device.type, dtype=torch.bfloat16, enabled=amp):
+    with torch.autocast(m0.device.type, dtype=torch.bfloat16, enabled=amp, cache_enabled=autocast_cache):
         losses = loss_fn(m0, dm, dq, generator=generator)
     losses["loss"].backward()
     if grad_clip > 0:
@@ -370,6 +378,146 @@ def train_step(
         torch.nn.utils.clip_grad_norm_(params, grad_clip)
     optimizer.step()
     return {k: v.detach() for k, v in losses.items()}
+
+
+class GraphedTrainStep:
+    """:func:`train_step` replayed from one CUDA graph: one graph launch per optimiser step instead of hundreds of
+    kernel launches (a training step of these models is bound by the host's launches on a GPU, BENCHMARKS.md).
+
+    The first ``warmup`` calls are eager steps on a side stream (they create the optimiser state and the autocast
+    and cuBLAS workspaces). The next call captures forward, backward, clipping and the AdamW update into a graph:
+    the optimiser becomes ``capturable`` with its learning rate in a device tensor, which the scheduler fills in
+    place, and the noise generator is registered with the graph. From then on every call copies its batch into the
+    graph's input tensors and replays it. Each call is one optimiser step on its batch, as :func:`train_step`.
+    Batches of another shape than the captured one run eagerly, and so does every step after a capture that
+    failed (with a warning naming the reason). Inside the graph the loss does not check its inputs for NaN/Inf;
+    a non-finite loss still stops training at the end of the epoch.
+
+    Args:
+        loss_fn, optimizer, generator, amp, grad_clip, params: As :func:`train_step`.
+        warmup: Eager steps before the capture.
+    """
+
+    def __init__(
+        self,
+        loss_fn: Callable[..., dict[str, torch.Tensor]],
+        optimizer: torch.optim.Optimizer,
+        generator: torch.Generator | None = None,
+        amp: bool = False,
+        grad_clip: float = 0.0,
+        params: list[torch.nn.Parameter] | None = None,
+        warmup: int = 3,
+    ) -> None:
+        self.loss_fn, self.optimizer, self.generator = loss_fn, optimizer, generator
+        self.amp, self.grad_clip, self.warmup = amp, grad_clip, int(warmup)
+        self.params = params if params is not None else [p for g in optimizer.param_groups for p in g["params"]]
+        self.calls, self.replays = 0, 0
+        self.graph: torch.cuda.CUDAGraph | None = None
+        self.failure: str | None = None
+        self._inputs: tuple[torch.Tensor, ...] = ()
+        self._losses: dict[str, torch.Tensor] = {}
+        self._side: torch.cuda.Stream | None = None
+
+    def _eager(self, m0: torch.Tensor, dm: torch.Tensor, dq: torch.Tensor) -> dict[str, torch.Tensor]:
+        return train_step(
+            self.loss_fn,
+            self.optimizer,
+            m0,
+            dm,
+            dq,
+            self.generator,
+            self.amp,
+            self.grad_clip,
+            self.params,
+            autocast_cache=False,
+        )
+
+    def __call__(self, m0: torch.Tensor, dm: torch.Tensor, dq: torch.Tensor) -> dict[str, torch.Tensor]:
+        """One optimiser step on (m0, dm, dq); the returned losses are the graph's outputs, valid until the next
+        call (read them, or copy them, before then)."""
+        self.calls += 1
+        batch = (m0, dm, dq)
+        if self.failure is not None or m0.device.type != "cuda":
+            return self._eager(*batch)
+        if self.graph is not None:
+            if any(x.shape != s.shape for x, s in zip(batch, self._inputs, strict=True)):
+                return self._eager(*batch)
+            return self._replay(batch)
+        if self.calls <= self.warmup:
+            return self._warm_up(batch)
+        try:
+            self._capture(batch)
+        except Exception as exc:  # capture is an optimisation: report it and go on eagerly
+            self.failure = f"{type(exc).__name__}: {exc}".splitlines()[0]
+            self.graph = None
+            warnings.warn(
+                f"CUDA-graph capture of the training step failed ({self.failure}); training goes on eagerly",
+                stacklevel=2,
+            )
+            torch.cuda.synchronize(m0.device)
+            return self._eager(*batch)
+        return self._replay(batch)
+
+    def _replay(self, batch: tuple[torch.Tensor, ...]) -> dict[str, torch.Tensor]:
+        for static, x in zip(self._inputs, batch, strict=True):
+            static.copy_(x)
+        self.graph.replay()
+        self.replays += 1
+        return self._losses
+
+    def _warm_up(self, batch: tuple[torch.Tensor, ...]) -> dict[str, torch.Tensor]:
+        device = batch[0].device
+        if self._side is None:
+            self._side = torch.cuda.Stream(device=device)
+        current = torch.cuda.current_stream(device)
+        self._side.wait_stream(current)
+        with torch.cuda.stream(self._side):
+            losses = self._eager(*batch)
+        for x in batch:
+            x.record_stream(self._side)
+        current.wait_stream(self._side)
+        return losses
+
+    def _capture(self, batch: tuple[torch.Tensor, ...]) -> None:
+        device = batch[0].device
+        for group in self.optimizer.param_groups:
+            group["capturable"] = True
+            if not torch.is_tensor(group["lr"]):
+                group["lr"] = torch.tensor(float(group["lr"]), device=device)
+        self._inputs = tuple(x.detach().clone() for x in batch)
+        graph = torch.cuda.CUDAGraph()
+        if self.generator is not None:
+            graph.register_generator_state(self.generator)
+        self.optimizer.zero_grad(set_to_none=True)
+        torch.cuda.synchronize(device)
+        with torch.cuda.graph(graph):
+            self._losses = self._eager(*self._inputs)
+        self.graph = graph
+
+
+def scheduled_lr(scheduler: torch.optim.lr_scheduler.LambdaLR, group: int = 0) -> float:
+    """The learning rate ``scheduler`` sets for its current step, as a Python float (no device read, also when the
+    optimiser holds its learning rate in a device tensor)."""
+    return float(scheduler.base_lrs[group] * scheduler.lr_lambdas[group](scheduler.last_epoch))
+
+
+def _host_floats(state: dict[str, Any]) -> dict[str, Any]:
+    """An optimiser or scheduler state dict with its 0-d learning-rate tensors as floats and ``capturable`` off,
+    so a checkpoint written by a graphed run loads into any optimiser (CPU or GPU, eager or graphed)."""
+    state = dict(state)
+    if "param_groups" in state:
+        groups = []
+        for g in state["param_groups"]:
+            g = dict(g)
+            if torch.is_tensor(g.get("lr")):
+                g["lr"] = float(g["lr"])
+            if "capturable" in g:
+                g["capturable"] = False
+            groups.append(g)
+        state["param_groups"] = groups
+    if "_last_lr" in state:
+        state["_last_lr"] = [float(v) if torch.is_tensor(v) else v for v in state["_last_lr"]]
+    return state
 
 
 # distributed ------------------------------------------------------------------------------------------------------
@@ -719,7 +867,7 @@ def save_checkpoint(
     tmp = make_temp_dir(root, prefix=f".{final.name}.")
     try:
         save_model(model, tmp / "model.safetensors")
-        state = {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict()}
+        state = {"optimizer": _host_floats(optimizer.state_dict()), "scheduler": _host_floats(scheduler.state_dict())}
         state["rng"] = rank_rng[0] if rank_rng else _rng_state(generator)
         if rank_rng:
             state["rng_ranks"] = rank_rng
@@ -993,17 +1141,25 @@ def _train_epoch(
     loss_fn: Callable,
     progress: bool,
     world_size: int = 1,
+    step_fn: Callable[..., dict[str, torch.Tensor]] | None = None,
 ) -> dict[str, Any]:
     """Up to ``steps`` optimiser steps on ``batches``; returns the epoch's metrics row without validation.
 
-    With several ranks, the losses and samples are summed over the ranks (the row is that of the global batches).
+    ``step_fn(m0, dm, dq)``: the optimiser step (a :class:`GraphedTrainStep`); None: :func:`train_step` with
+    ``loss_fn``. With several ranks, the losses and samples are summed over the ranks (the row is that of the
+    global batches).
     """
     model, device = state.model, _model_device(state.model)
     amp = config.amp and device.type == "cuda"
     params = [p for p in model.parameters() if p.requires_grad]
+    if step_fn is None:
+
+        def step_fn(m0, dm, dq):
+            return train_step(loss_fn, state.optimizer, m0, dm, dq, state.generator, amp, config.grad_clip, params)
+
     model.train()
     sums = torch.zeros(3, dtype=torch.float64, device=device)
-    samples, done, data_time, lr = 0, 0, 0.0, state.scheduler.get_last_lr()[0]
+    samples, done, data_time, lr = 0, 0, 0.0, scheduled_lr(state.scheduler)
     desc = f"epoch {state.epoch + 1}/{config.epochs}"
     bar = tqdm(total=steps, desc=desc, disable=not progress, leave=False, dynamic_ncols=True)
     t_epoch = time.perf_counter()
@@ -1014,8 +1170,8 @@ def _train_epoch(
             break
         q0, dq, m0, dm = _batch_tensors(batch, device)
         data_time += time.perf_counter() - t_data
-        lr = state.scheduler.get_last_lr()[0]
-        losses = train_step(loss_fn, state.optimizer, m0, dm, dq, state.generator, amp, config.grad_clip, params)
+        lr = scheduled_lr(state.scheduler)
+        losses = step_fn(m0, dm, dq)
         state.scheduler.step()
         sums += torch.stack([losses["loss"], losses["loss_m"], losses["loss_g"]]).double() * q0.shape[0]
         samples, done, state.step = samples + q0.shape[0], done + 1, state.step + 1
@@ -1109,6 +1265,10 @@ def train(
         loss_fn = torch.compile(ddp) if config.compile else ddp
     else:
         loss_fn = torch.compile(state.model.loss) if config.compile else state.model.loss
+    step_fn = None
+    if config.cuda_graph and device.type == "cuda" and world_size == 1 and not config.compile:
+        trainable = [p for p in state.model.parameters() if p.requires_grad]
+        step_fn = GraphedTrainStep(loss_fn, state.optimizer, state.generator, config.amp, config.grad_clip, trainable)
     per_epoch = _has_len(train_source) or hasattr(train_source, "set_epoch")
     if resumed and not per_epoch and main:
         tqdm.write("mgwarp train: the training source has no set_epoch(); the resumed run reads a new stream")
@@ -1121,7 +1281,7 @@ def train(
 
     while state.epoch < config.epochs:
         batches = _fresh(train_source, state.epoch) if per_epoch else stream
-        row = _train_epoch(state, batches, steps_per_epoch, config, loss_fn, progress, world_size)
+        row = _train_epoch(state, batches, steps_per_epoch, config, loss_fn, progress, world_size, step_fn)
         if val_source is not None:
             val_batches = fixed_val or _take(val_source, config.val_batches, "validation")
             sums = _eval_sums(state.model, kin, val_batches[rank::world_size])
@@ -1303,7 +1463,8 @@ def _open_sources(
 
 #: CLI options that map one-to-one onto TrainConfig fields.
 _ARG_FIELDS = tuple(
-    "epochs steps_per_epoch batch_size lr weight_decay warmup_steps min_lr_ratio grad_clip amp compile seed device "
+    "epochs steps_per_epoch batch_size lr weight_decay warmup_steps min_lr_ratio grad_clip amp compile cuda_graph seed "
+    "device "
     "val_batches norm_batches checkpoint_every keep_checkpoints progress".split()
 )
 _ON_THE_FLY_STEPS = 1000
@@ -1504,6 +1665,12 @@ def add_train_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--grad-clip", type=float, metavar="X", help=f"max gradient norm, 0 = off (default {d.grad_clip})")
     p.add_argument("--amp", action=argparse.BooleanOptionalAction, help="bf16 autocast on CUDA (default on)")
     p.add_argument("--compile", action=argparse.BooleanOptionalAction, help="torch.compile the loss (default off)")
+    p.add_argument(
+        "--cuda-graph",
+        action=argparse.BooleanOptionalAction,
+        help="on CUDA, replay each optimiser step from one captured CUDA graph (default on; no effect on CPU, "
+        "with --compile or --distributed)",
+    )
     p.add_argument("--seed", type=int, metavar="N", help=f"seed of weights, noise and data order (default {d.seed})")
     p.add_argument("--device", metavar="DEV", help=f"torch device, e.g. cuda:0 (default {d.device})")
     p.add_argument(

@@ -35,7 +35,7 @@ from mgwarp.model import (  # noqa: E402
     count_parameters,
     get_preset,
 )
-from mgwarp.train import TrainConfig, build_optimizer, train_step  # noqa: E402
+from mgwarp.train import GraphedTrainStep, TrainConfig, build_optimizer, train_step  # noqa: E402
 
 #: Inference latency reported by the paper on an RTX 4090 [ms] (min, max).
 PAPER_LATENCY_MS = {
@@ -200,36 +200,52 @@ def bench_data(next_batch: Callable[[], Batch], device: torch.device, batches: i
     return seconds
 
 
-def _step_fn(model) -> Callable[[Batch], None]:
-    """One optimiser step on a batch, as ``mgwarp train`` runs it (bf16 autocast on CUDA, clipping, AdamW)."""
+def _step_fn(model, graphed: bool = False) -> Callable[[Batch], None]:
+    """One optimiser step on a batch, as ``mgwarp train`` runs it (bf16 autocast on CUDA, clipping, AdamW);
+    ``graphed``: replayed from a CUDA graph after a few eager steps (``GraphedTrainStep``, ``mgwarp train``'s
+    default on CUDA)."""
     device = model.normalizer.dq_mean.device
     config = TrainConfig(preset=None)
     optimizer = build_optimizer(model, config)
     params = list(model.parameters())
+    amp = device.type == "cuda"
     model.train()
+    if graphed:
+        graph_step = GraphedTrainStep(model.loss, optimizer, amp=amp, grad_clip=config.grad_clip, params=params)
+
+        def step(batch: Batch) -> None:
+            graph_step(*batch)
+
+        step.graphed = graph_step
+        return step
 
     def step(batch: Batch) -> None:
         m0, dm, dq = batch
-        train_step(
-            model.loss, optimizer, m0, dm, dq, amp=device.type == "cuda", grad_clip=config.grad_clip, params=params
-        )
+        train_step(model.loss, optimizer, m0, dm, dq, amp=amp, grad_clip=config.grad_clip, params=params)
 
     return step
 
 
-def bench_training(model, batch: Batch, warmup: int, steps: int) -> float:
+def bench_training(model, batch: Batch, warmup: int, steps: int, graphed: bool = False) -> float:
     """Training samples/s of optimiser steps on one resident batch (no batch production)."""
     device = model.normalizer.dq_mean.device
-    step = _step_fn(model)
+    step = _step_fn(model, graphed)
     seconds = _median_ms(lambda: step(batch), device, warmup, steps) / 1000.0
+    _check_graphed(step)
     return len(batch[0]) / seconds
 
 
-def bench_pipeline(model, next_batch: Callable[[], Batch], warmup: int, steps: int) -> tuple[float, int]:
+def _check_graphed(step) -> None:
+    graph_step = getattr(step, "graphed", None)
+    if graph_step is not None and graph_step.failure is not None:
+        raise RuntimeError(f"the CUDA-graph training step fell back to eager steps: {graph_step.failure}")
+
+
+def bench_pipeline(model, next_batch: Callable[[], Batch], warmup: int, steps: int, graphed: bool = False):
     """Training samples/s of steps that each pull a fresh batch first: the mean of ``steps`` steps (on the fly: a
     whole round's mean, see :func:`_timed_pulls`), synchronised wall clock. Returns ``(samples/s, steps timed)``."""
     device = model.normalizer.dq_mean.device
-    step = _step_fn(model)
+    step = _step_fn(model, graphed)
     for _ in range(warmup):
         step(next_batch())
     sizes = []
@@ -239,6 +255,7 @@ def bench_pipeline(model, next_batch: Callable[[], Batch], warmup: int, steps: i
         step(batch)
 
     seconds, n = _timed_pulls(next_batch, work, device, steps)
+    _check_graphed(step)
     return sizes[-1] / seconds, n
 
 
@@ -288,8 +305,18 @@ def run_train(
         row.update(train_batch=train_batch, n_points=n_points, steps=steps, data_batches=data_batches)
         row["round_traversals"] = traversals
         row["precision"] = "bf16 autocast" if dev.type == "cuda" else "fp32"
-        row["resident_samples_per_s"] = bench_training(model, batch, warmup=warmup, steps=steps)
-        row["pipeline_samples_per_s"], row["pipeline_steps"] = bench_pipeline(model, next_batch, warmup, steps)
+        graphed = dev.type == "cuda"  # as mgwarp train runs on CUDA
+        row["step_kind"] = "CUDA graph" if graphed else "eager"
+        row["eager_samples_per_s"] = bench_training(model, batch, warmup=warmup, steps=steps)
+        if graphed:
+            del model
+            _release(dev)
+            model = _build(name, n_points, n_dof, dev)
+            row["resident_samples_per_s"] = bench_training(model, batch, warmup, steps, graphed=True)
+        else:
+            row["resident_samples_per_s"] = row["eager_samples_per_s"]
+        row["graph_speedup"] = row["resident_samples_per_s"] / row["eager_samples_per_s"] if graphed else None
+        row["pipeline_samples_per_s"], row["pipeline_steps"] = bench_pipeline(model, next_batch, warmup, steps, graphed)
         step_s = train_batch / row["resident_samples_per_s"]
         row["step_ms"], row["batch_ms"] = 1000.0 * step_s, 1000.0 * data_s
         row["batch_share"] = data_s / (data_s + step_s)
@@ -302,15 +329,18 @@ def run_train(
 
 def format_train_table(rows: list[dict]) -> str:
     """Markdown table of :func:`run_train` rows."""
-    head = ["preset", "params [M]", "precision", "batch", "resident samples/s", "pipeline samples/s", "step [ms]"]
-    head += ["batch [ms]", "batch share", "pipeline share"]
+    head = ["preset", "params [M]", "precision", "batch", "step", "eager samples/s", "resident samples/s"]
+    head += ["graph/eager", "pipeline samples/s", "step [ms]", "batch [ms]", "batch share", "pipeline share"]
     body = [
         [
             r["preset"],
             f"{r['params_m']:.1f}",
             r["precision"],
             r["train_batch"],
+            r["step_kind"],
+            f"{r['eager_samples_per_s']:.0f}",
             f"{r['resident_samples_per_s']:.0f}",
+            "—" if r["graph_speedup"] is None else f"{r['graph_speedup']:.2f}x",
             f"{r['pipeline_samples_per_s']:.0f}",
             f"{r['step_ms']:.2f}",
             f"{r['batch_ms']:.2f}",
@@ -320,13 +350,15 @@ def format_train_table(rows: list[dict]) -> str:
         for r in rows
     ]
     note = (
-        f"\n{rows[0]['device']}, N = {rows[0]['n_points']} MPs, batches from {rows[0]['source']}. Resident: optimiser "
+        f"\n{rows[0]['device']}, N = {rows[0]['n_points']} MPs, batches from {rows[0]['source']}. Step: how "
+        "resident and pipeline steps run (as mgwarp train: CUDA graph on GPU); eager samples/s: the same step "
+        "launched op by op. Resident: optimiser "
         "steps on one pre-made batch (median, CUDA events on GPU); pipeline: each step pulls a fresh batch first "
         "(synchronised wall clock; on the fly a round's mean: the pull that runs the round timed alone, spread over "
         "the batches the round feeds, plus the mean of the round's next pulls); batch share = t_batch / (t_batch + "
         f"t_step), t_batch from {rows[0]['data_batches']} pulls."
     )
-    return benchutil.markdown_table(head, body, ["l", "r", "l"] + ["r"] * 7) + note
+    return benchutil.markdown_table(head, body, ["l", "r", "l", "r", "l"] + ["r"] * 8) + note
 
 
 def run_infer(presets: list[str], device: str, repeats: int = 50, spacing: float = 0.025) -> list[dict]:

@@ -131,7 +131,8 @@ class MorphoGuard(nn.Module):
                 f"{name} must have shape {expected} with B >= 1 (n_points={self.config.n_points}, "
                 f"n_dof={self.config.n_dof}), got {tuple(x.shape)}"
             )
-        if not torch.isfinite(x).all():
+        capturing = x.is_cuda and torch.cuda.is_current_stream_capturing()  # a value check would sync
+        if not capturing and not torch.isfinite(x).all():
             raise ValueError(f"{name} contains non-finite values (NaN or Inf)")
         return x.to(self.normalizer.dq_mean.dtype)
 
