@@ -45,7 +45,16 @@ from .kernels.contact import (
 from .kernels.fk import launch_skin_points
 from .kinematics import Kinematics
 from .robot import Robot
-from .scene import DEFAULT_DT, ObjectSpec, Scene, SceneError, _bounding_radius, _volume, init_scene_settings
+from .scene import (
+    DEFAULT_DT,
+    ObjectSpec,
+    Scene,
+    SceneError,
+    _bounding_radius,
+    _volume,
+    init_scene_settings,
+    make_solver,
+)
 from .skin import Skin
 
 wp.set_module_options({"enable_backward": False})
@@ -196,6 +205,8 @@ class BatchedScene:
         solver_iterations: int | None = None,
         max_speed: float = 8.0,
         max_angular_speed: float = 100.0,
+        solver_options: dict | None = None,
+        collide_every: int = 1,
         contact: str = "all_pairs",
         capture: bool | None = None,
     ):
@@ -218,6 +229,7 @@ class BatchedScene:
             friction_stiffness,
             max_speed,
             max_angular_speed,
+            collide_every,
         )
         skin.check_robot(robot)
         self.robot, self.skin, self.n_envs = robot, skin, int(n_envs)
@@ -229,12 +241,8 @@ class BatchedScene:
 
         self.model = self._build(float(table_friction))
         self._index_worlds()
-        if solver == "steel":
-            self.solver = newton.solvers.SolverSteel(self.model, iterations=solver_iterations or 12)
-        elif solver == "xpbd":
-            self.solver = newton.solvers.SolverXPBD(self.model, iterations=solver_iterations or 4)
-        else:
-            raise ValueError(f"unknown solver {solver!r}; expected 'steel' or 'xpbd'")
+        self.solver_name = solver
+        self.solver = make_solver(self.model, solver, solver_iterations, solver_options)
         self.pipeline = newton.CollisionPipeline(self.model)
         self.contacts = self.pipeline.contacts()
         self.state, self._next = self.model.state(), self.model.state()
@@ -423,7 +431,8 @@ class BatchedScene:
             launch_point_motion(f["start"], f["end"], (s + 1) / self.substeps, 1.0 / self.control_dt, f["q"], f["qd"])
             self.state.clear_forces()
             self._contacts(weight)
-            self.pipeline.collide(self.state, self.contacts)
+            if s % self.collide_every == 0:
+                self.pipeline.collide(self.state, self.contacts)
             self.solver.step(self.state, self._next, self._control, self.contacts, self.sim_dt)
             if s == self.substeps - 1 and self.substeps % 2 == 1:
                 self.state.assign(self._next)  # the result stays in self.state's arrays (what a graph replays)

@@ -18,6 +18,7 @@ box-cylinder manifold). ``SolverSemiImplicit`` (penalty contacts) flipped the re
 
 from __future__ import annotations
 
+import inspect
 import math
 from dataclasses import dataclass
 
@@ -128,9 +129,11 @@ def init_scene_settings(
     friction_stiffness: float | None,
     max_speed: float,
     max_angular_speed: float,
+    collide_every: int = 1,
 ) -> None:
     """Validate the settings shared by ``Scene`` and ``mgwarp.batched.BatchedScene`` and store them on ``scene``
-    (``objects``, ``object_names``, ``device``, the table, MP, time-step, contact and speed-limit attributes).
+    (``objects``, ``object_names``, ``device``, the table, MP, time-step, collision, contact and speed-limit
+    attributes).
 
     Raises:
         ValueError: A setting is out of range, object names repeat, or an object spec is invalid.
@@ -149,6 +152,8 @@ def init_scene_settings(
         raise ValueError(f"contact_damping must be >= 0, got {contact_damping}")
     if int(substeps) < 1:
         raise ValueError(f"substeps must be >= 1, got {substeps}")
+    if int(collide_every) < 1:
+        raise ValueError(f"collide_every must be >= 1 (substeps between Newton collision passes), got {collide_every}")
     names = [o.name for o in objects]
     if len(set(names)) != len(names):
         raise ValueError(f"object names must be unique, got {names}")
@@ -163,10 +168,32 @@ def init_scene_settings(
     scene.control_dt = float(dt)
     scene.substeps = int(substeps)
     scene.sim_dt = scene.control_dt / scene.substeps
+    scene.collide_every = int(collide_every)
     scene.contact_stiffness = float(contact_stiffness)
     scene.contact_damping = float(contact_damping)
     scene.friction_stiffness = float(contact_stiffness if friction_stiffness is None else friction_stiffness)
     scene.max_speed, scene.max_angular_speed = float(max_speed), float(max_angular_speed)
+
+
+SOLVERS = ("steel", "xpbd")
+
+
+def make_solver(model: newton.Model, solver: str, iterations: int | None, options: dict | None):
+    """The Newton solver of a scene: ``"steel"`` (``SolverSteel``, 12 iterations by default) or ``"xpbd"``
+    (``SolverXPBD``, 4); ``options`` are further keyword arguments of its constructor.
+
+    Raises:
+        ValueError: An unknown solver, or an option its constructor does not take.
+    """
+    if solver not in SOLVERS:
+        raise ValueError(f"unknown solver {solver!r}; expected one of {SOLVERS}")
+    cls = newton.solvers.SolverSteel if solver == "steel" else newton.solvers.SolverXPBD
+    options = dict(options or {})
+    known = set(inspect.signature(cls.__init__).parameters) - {"self", "model", "iterations"}
+    unknown = sorted(set(options) - known)
+    if unknown:
+        raise ValueError(f"{cls.__name__} has no option(s) {unknown}; it takes {sorted(known)}")
+    return cls(model, iterations=iterations or (12 if solver == "steel" else 4), **options)
 
 
 class Scene:
@@ -194,8 +221,13 @@ class Scene:
         friction_stiffness: Stick stiffness of the MP friction spring per MP [N/m] (default: ``contact_stiffness``).
         solver: ``"steel"`` (``SolverSteel``) or ``"xpbd"`` (``SolverXPBD``; faster, but static friction creeps).
         solver_iterations: Solver iterations per substep (default: 12 for Steel, 4 for XPBD).
+        solver_options: Further keyword arguments of the solver's constructor (e.g. ``{"double_buffer": True}``).
         max_speed: Largest allowed object speed [m/s]; beyond it ``step`` raises ``SceneError``.
         max_angular_speed: Largest allowed object angular speed [rad/s].
+        collide_every: Substeps between Newton's collision passes (object-table and object-object contacts):
+            1 (default) every substep; ``substeps``: once per control step, at its start (the solver then works
+            with contact points held in the bodies' frames for the rest of the step). The MP contacts are found
+            every substep either way.
 
     Attributes:
         model: The ``newton.Model`` (table, floor, objects; not the robot).
@@ -227,6 +259,8 @@ class Scene:
         solver_iterations: int | None = None,
         max_speed: float = 8.0,
         max_angular_speed: float = 100.0,
+        solver_options: dict | None = None,
+        collide_every: int = 1,
     ):
         init_scene_settings(
             self,
@@ -243,18 +277,14 @@ class Scene:
             friction_stiffness,
             max_speed,
             max_angular_speed,
+            collide_every,
         )
         self.robot, self.skin = robot, skin
         self.kinematics = Kinematics(robot, skin, self.device)
 
         self.model, self.object_bodies, contact_shapes = self._build(float(table_friction))
         self.solver_name = solver
-        if solver == "steel":
-            self.solver = newton.solvers.SolverSteel(self.model, iterations=solver_iterations or 12)
-        elif solver == "xpbd":
-            self.solver = newton.solvers.SolverXPBD(self.model, iterations=solver_iterations or 4)
-        else:
-            raise ValueError(f"unknown solver {solver!r}; expected 'steel' or 'xpbd'")
+        self.solver = make_solver(self.model, solver, solver_iterations, solver_options)
         self.pipeline = newton.CollisionPipeline(self.model)
         self.contacts = self.pipeline.contacts()
         self.state, self._next = self.model.state(), self.model.state()
@@ -410,7 +440,8 @@ class Scene:
                 self._wrench,
                 self.state.body_f,
             )
-            self.pipeline.collide(self.state, self.contacts)
+            if s % self.collide_every == 0:
+                self.pipeline.collide(self.state, self.contacts)
             self.solver.step(self.state, self._next, self._control, self.contacts, self.sim_dt)
             self.state, self._next = self._next, self.state
         wp.copy(self._point_start, self._point_end)

@@ -244,6 +244,23 @@ def test_each_env_evolves_like_a_single_scene(robot, skin, push_path, device):
     assert np.all(np.stack([tactile for _, tactile in eager])[:, 2] == 0.0), "env 2's MPs never touch anything"
 
 
+def test_scene_settings_carry_over_to_the_batched_scene(robot, skin, push_path, device):
+    """Newton's collision once per control step, two substeps and a solver option: one env of BatchedScene
+    (replayed on CUDA) follows a Scene with the same settings through the push. The two sum the MP forces in
+    another order (all-pairs vs hash grid), to which the box's yaw at first contact is sensitive, so the bounds are
+    looser than POSE_TOL."""
+    settings = {"substeps": 2, "collide_every": 2, "solver_options": {"warn_constraint_overflow": False}}
+    scene = Scene(robot, skin, _objects(), device=device, **settings)
+    scene.reset(push_path[0])
+    reference = [np.stack([scene.step(q).object_poses[n] for n in ("box", "cup")]) for q in push_path[1:]]
+    qs = push_path[:, None, :]
+    out = _run_batched(robot, skin, np.zeros((1, 2, 2)), qs, device, **settings)
+    for t, ((pose, _), ref) in enumerate(zip(out, reference, strict=True)):  # measured <= 0.7 mm, 1.5e-3
+        np.testing.assert_allclose(pose[0][:, :3], ref[:, :3], atol=2 * POSE_TOL, err_msg=f"position, step {t}")
+        np.testing.assert_allclose(pose[0][:, 3:], ref[:, 3:], atol=5e-3, err_msg=f"orientation, step {t}")
+    assert reference[-1][0, 0] - reference[0][0, 0] > 0.015, "the hand pushed the box"
+
+
 def test_inputs_and_guard(robot, skin, push_path, device):
     """Warp / torch / numpy commands give the same step; wrong shapes, devices and NaN resets are named; a NaN
     command and an exploding object are reported by check() with their env (like Scene's guard)."""

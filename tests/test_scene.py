@@ -37,13 +37,19 @@ def _right_arm(robot, shoulder_pitch: float, elbow: float, wrist_pitch: float) -
     return q
 
 
-def test_objects_rest_on_table(robot, skin):
+#: Scene settings the physics tests hold for: the defaults, Newton's collision pass once per control step, and
+#: two substeps per control step (sim_dt = 5 ms, the 1-env speed setting of BENCHMARKS.md).
+SETTINGS = {"default": {}, "collide_once": {"collide_every": 5}, "two_substeps": {"substeps": 2}}
+
+
+@pytest.mark.parametrize("settings", SETTINGS.values(), ids=SETTINGS.keys())
+def test_objects_rest_on_table(robot, skin, settings):
     """A yawed box and a cylinder left on the table for 2 s do not drift, sink or turn; no MP touches anything."""
     objects = [
         ObjectSpec("box", "box", (0.08, 0.06, 0.1), (0.45, 0.2), yaw=0.4),
         ObjectSpec("cylinder", "cylinder", (0.035, 0.08), (0.42, -0.2), mass=0.3),
     ]
-    scene = Scene(robot, skin, objects)
+    scene = Scene(robot, skin, objects, **settings)
     start = scene.object_poses()
     assert start["box"][2] == pytest.approx(scene.table_height + 0.05, abs=1e-6)
     q = robot.neutral_q()
@@ -56,12 +62,13 @@ def test_objects_rest_on_table(robot, skin):
     assert info.time == pytest.approx(2.0)
 
 
-def test_push_moves_object_and_friction_stops_it(robot, skin):
+@pytest.mark.parametrize("settings", SETTINGS.values(), ids=SETTINGS.keys())
+def test_push_moves_object_and_friction_stops_it(robot, skin, settings):
     """A moving MP plate pushes a yawed box along the push direction; the skin feels the sliding friction
     (mu m g); MP penetration stays below PENETRATION_TOL; once the plate retreats, friction stops the box."""
     yaw, mass = 0.5, 0.5
     box = ObjectSpec("box", "box", (0.08, 0.08, 0.1), (0.42, 0.05), yaw=yaw, mass=mass, friction=0.6)
-    scene = Scene(robot, skin, [box], table_friction=0.4)
+    scene = Scene(robot, skin, [box], table_friction=0.4, **settings)
     d = np.array([np.cos(yaw), np.sin(yaw), 0.0])  # normal of the box's back face, pointing forward
     start = scene.object_poses()["box"]
     center = start[:3] - d * (0.04 + scene.mp_radius + 0.01)  # 1 cm gap
@@ -233,3 +240,13 @@ def test_xpbd_solver_option_pushes(robot, skin):
     assert scene.object_poses()["box"][0] - start[0] > 0.02
     with pytest.raises(ValueError, match="unknown solver"):
         Scene(robot, skin, [box], solver="mujoco")
+
+
+def test_solver_options_reach_the_solver_and_unknown_ones_are_named(robot, skin):
+    box = ObjectSpec("box", "box", (0.08, 0.08, 0.1), (0.45, 0.0))
+    scene = Scene(robot, skin, [box], solver_options={"enable_restitution": False})
+    scene.step(robot.neutral_q())
+    with pytest.raises(ValueError, match=r"SolverSteel has no option\(s\) \['restitution'\]"):
+        Scene(robot, skin, [box], solver_options={"restitution": False})
+    with pytest.raises(ValueError, match="collide_every must be >= 1"):
+        Scene(robot, skin, [box], collide_every=0)

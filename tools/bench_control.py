@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import itertools
 import json
 import tempfile
 import time
@@ -45,6 +46,7 @@ from mgwarp.kinematics import Kinematics
 from mgwarp.scene import ObjectSpec
 
 TARGET_STEPS_PER_S = 1000.0  # one env, captured, on an H100
+COLLIDE_MODES = ("substep", "step")
 Q0_STD = 0.01  # [rad]
 OFFSET_STD = 0.005  # [m]
 
@@ -164,15 +166,21 @@ def run(
     checkpoint: str | Path | None = None,
     preset: str = "medium_25m",
     spacing: float | None = None,
-    substeps: int = 5,
+    substeps: int | list[int] = 5,
     seed: int = 0,
     kernel_steps: int = 0,
     solver: str = "steel",
     solver_iterations: int | None = None,
+    collide: str = "substep",
+    solver_options: dict | None = None,
 ) -> list[dict]:
-    """One row per (controller, envs, mode) that applies on ``device``: steps/s, env-steps/s, ms/step.
+    """One row per (scene setting, controller, envs, mode) that applies on ``device``: steps/s, env-steps/s,
+    ms/step.
 
-    ``solver`` / ``solver_iterations``: the scene's Newton solver (``BatchedScene``; default Steel, 12 iterations).
+    ``substeps``: one value or several (timed one after the other, side by side in the table). ``collide``:
+    Newton's collision pass every ``"substep"`` (the scenes' default) or once per control ``"step"``
+    (``collide_every = substeps``). ``solver`` / ``solver_iterations`` / ``solver_options``: the scene's Newton
+    solver (``BatchedScene``; default Steel, 12 iterations, its own defaults).
 
     ``kernel_steps > 0`` adds ``kernels`` to the eager rows: :func:`kernel_breakdown` over that many more steps.
     """
@@ -181,13 +189,16 @@ def run(
     robot = Robot.default()
     skin = Skin.sample(robot) if spacing is None else Skin.sample(robot, spacing=spacing)
     plan = bench_plan(robot, skin, warmup + steps + 2)
+    if collide not in COLLIDE_MODES:
+        raise ValueError(f"collide must be one of {COLLIDE_MODES}, got {collide!r}")
+    substeps_list = [int(substeps)] if np.isscalar(substeps) else [int(v) for v in substeps]
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for name in controllers:
             ckpt = checkpoint
             if name == "learned" and ckpt is None:
                 ckpt = untrained_checkpoint(skin, robot, preset, Path(tmp))
-            for n_envs in envs:
+            for n_sub, n_envs in itertools.product(substeps_list, envs):
                 rng = np.random.default_rng(seed)
                 lo, hi = robot.joint_limits.T
                 q0 = np.clip(plan.q0 + rng.normal(0.0, Q0_STD, (n_envs, robot.dof_count)), lo, hi)
@@ -203,10 +214,12 @@ def run(
                         n_envs,
                         device,
                         object_offsets=offsets,
-                        substeps=substeps,
+                        substeps=n_sub,
                         capture=False,
                         solver=solver,
                         solver_iterations=solver_iterations,
+                        solver_options=solver_options,
+                        collide_every=n_sub if collide == "step" else 1,
                     )
                     controller = make_batched_controller(name, robot, skin, n_envs, device, checkpoint=ckpt)
                     loop = BatchedLoop(scene, controller, plan, capture=captured)
@@ -229,9 +242,11 @@ def run(
                             "envs": n_envs,
                             "mode": mode,
                             "steps": steps,
-                            "substeps": substeps,
+                            "substeps": n_sub,
+                            "collide": collide,
                             "solver": solver,
                             "solver_iterations": solver_iterations,
+                            "solver_options": dict(solver_options or {}),
                             "n_points": skin.n_points,
                             "seconds": seconds,
                             "ms_per_step": 1e3 * seconds / steps,
@@ -250,20 +265,18 @@ def format_table(rows: list[dict]) -> str:
     """Markdown table: eager and captured side by side for each (device, controller, envs)."""
     keys = []
     for r in rows:
-        key = (r["device"], r.get("solver", "steel"), r["controller"], r["envs"])
+        key = (r["device"], scene_label(r), r["controller"], r["envs"])
         if key not in keys:
             keys.append(key)
     head = (
-        "| device | solver | controller | envs | eager steps/s | captured steps/s | speed-up | env-steps/s (best) "
+        "| device | scene | controller | envs | eager steps/s | captured steps/s | speed-up | env-steps/s (best) "
         "| ms/step (best) | launches/step | controller alone steps/s (best) |\n"
         "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|\n"
     )
     body = ""
     for key in keys:
         device, solver, controller, envs = key
-        by_mode = {
-            r["mode"]: r for r in rows if (r["device"], r.get("solver", "steel"), r["controller"], r["envs"]) == key
-        }
+        by_mode = {r["mode"]: r for r in rows if (r["device"], scene_label(r), r["controller"], r["envs"]) == key}
         eager, captured = by_mode.get("eager"), by_mode.get("captured")
         best = max(by_mode.values(), key=lambda r: r["steps_per_s"])
         speedup = f"{captured['steps_per_s'] / eager['steps_per_s']:.1f}x" if eager and captured else "n/a"
@@ -277,7 +290,7 @@ def format_table(rows: list[dict]) -> str:
         )
     one_env = [r for r in rows if r["envs"] == 1 and r["mode"] == "captured" and r["device"].startswith("cuda")]
     notes = "".join(
-        f"\nOne env, {r['controller']}, {r.get('solver', 'steel')}, captured on {r['device_name']}: "
+        f"\nOne env, {r['controller']}, {scene_label(r)}, captured on {r['device_name']}: "
         f"{r['steps_per_s']:,.0f} steps/s "
         f"({'meets' if r['steps_per_s'] >= TARGET_STEPS_PER_S else 'misses'} the {TARGET_STEPS_PER_S:,.0f} steps/s "
         f"target); the controller alone (plan row + controller, no simulation) {r['controller_steps_per_s']:,.0f} "
@@ -285,6 +298,27 @@ def format_table(rows: list[dict]) -> str:
         for r in one_env
     )
     return head + body + notes
+
+
+def scene_label(row: dict) -> str:
+    """The scene settings of a row in a few words: solver, substeps, collision cadence, solver options."""
+    label = f"{row.get('solver', 'steel')}, {row.get('substeps', 5)} substeps"
+    if row.get("collide", "substep") == "step":
+        label += ", collide once"
+    if row.get("solver_options"):
+        label += ", " + ", ".join(f"{k}={v}" for k, v in sorted(row["solver_options"].items()))
+    return label
+
+
+def _solver_option(text: str) -> tuple[str, object]:
+    """``KEY=VALUE`` of ``--solver-option``; VALUE read as JSON (true, 3, 0.5, "x"), else kept as a string."""
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
 
 
 def _f(row: dict | None, key: str) -> str:
@@ -325,7 +359,25 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--spacing", type=float, help="skin MP spacing [m] (default: the default skin)")
     parser.add_argument(
-        "--substeps", type=int, default=5, help="solver substeps per control step (default %(default)s)"
+        "--substeps",
+        type=int,
+        nargs="+",
+        default=[5],
+        help="solver substeps per control step; several values are timed side by side (default 5)",
+    )
+    parser.add_argument(
+        "--collide",
+        choices=COLLIDE_MODES,
+        default="substep",
+        help="Newton's collision pass every substep (the scenes' default) or once per control step",
+    )
+    parser.add_argument(
+        "--solver-option",
+        type=_solver_option,
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a keyword argument of the Newton solver's constructor, e.g. double_buffer=true (repeatable)",
     )
     parser.add_argument(
         "--kernel-times",
@@ -364,6 +416,8 @@ def main(argv=None) -> int:
         kernel_steps=args.kernel_times,
         solver=args.solver,
         solver_iterations=args.solver_iterations,
+        collide=args.collide,
+        solver_options=dict(args.solver_option),
     )
     print(format_table(rows))
     for row in rows:
