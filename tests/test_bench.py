@@ -141,6 +141,9 @@ def test_control_rate_from_rows():
     assert hz == 1500.0 and "captured" in where
     assert bench.control_rate_hz([{"envs": 1, "ms_per_step": 2.0}])[0] == pytest.approx(500.0)
     assert bench.control_rate_hz([{"envs": 8, "steps_per_s": 9.0}]) == (None, "")
+    fast = {"envs": 1, "mode": "captured", "steps_per_s": 2000.0, "substeps": 2, "collide": "step"}
+    assert bench.control_rate_hz([*rows, fast], substeps=5, collide="substep")[0] == 1500.0
+    assert bench.control_rate_hz([*rows, fast], substeps=2, collide="step")[0] == 2000.0
 
 
 def test_failing_section_is_reported_and_others_run(tmp_path, monkeypatch):

@@ -12,10 +12,14 @@ import pytest
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 
 
-@pytest.mark.parametrize("task, solver", [("sequential", "steel"), ("simultaneous", "xpbd")])
-def test_scene_script_runs_a_few_frames(task, solver, tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize(
+    "task, solver, scene_args",
+    [("sequential", "steel", ["--substeps", "2", "--collide-every", "2"]), ("simultaneous", "xpbd", [])],
+)
+def test_scene_script_runs_a_few_frames(task, solver, scene_args, tmp_path, monkeypatch, capsys):
     usd = tmp_path / f"{task}.usda"
     argv = [f"{task}.py", "--num-frames", "15", "--out", str(tmp_path), "--output-path", str(usd), "--solver", solver]
+    argv += scene_args
     monkeypatch.setattr(sys, "argv", argv)
     with pytest.raises(SystemExit) as done:
         runpy.run_path(str(SCENES / f"{task}.py"), run_name="__main__")
@@ -23,7 +27,9 @@ def test_scene_script_runs_a_few_frames(task, solver, tmp_path, monkeypatch, cap
     assert usd.is_file() and (tmp_path / f"{task}_preview.png").is_file()
     assert (tmp_path / f"{task}_dls_trajectories.png").is_file()
     assert f"| {task} | dls |" in capsys.readouterr().out
-    assert json.loads((tmp_path / f"{task}_dls_summary.json").read_text())["solver"] == solver
+    summary = json.loads((tmp_path / f"{task}_dls_summary.json").read_text())
+    assert summary["solver"] == solver
+    assert (summary["substeps"], summary["collide_every"]) == ((2, 2) if scene_args else (5, 1))
 
 
 def test_scene_script_help(monkeypatch, capsys):

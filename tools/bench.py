@@ -399,15 +399,25 @@ def run_control(ctx: Context, rows: list) -> list[str]:
     options = {k: v for k, v in options.items() if k in accepted}
     benchutil.log(f"control: envs {s['envs']}, {s['steps']} steps")
     rows.extend(bench_control.run(ctx.device, s["envs"], s["steps"], **options))
+    if "collide" in accepted:
+        benchutil.log(f"control: 1 env, {FAST_SCENE['substeps']} substeps, Newton's collision once per step")
+        fast = {"modes": ("captured",) if ctx.cuda else ("eager",), **FAST_SCENE}
+        rows.extend(bench_control.run(ctx.device, [1], s["steps"], **options, **fast))
     return ["tools/bench_control.py: " + (bench_control.__doc__ or "").strip().splitlines()[0]]
+
+
+#: The fast one-env scene setting timed beside the default (5 substeps, collision every substep): 2 substeps of
+#: 5 ms and Newton's collision once per control step (tests/test_scene.py holds the physics tests for both).
+FAST_SCENE = {"substeps": 2, "collide": "step"}
 
 
 def table_control(rows: list) -> str:
     return _load("bench_control").format_table(rows)
 
 
-def control_rate_hz(rows: list) -> tuple[float | None, str]:
-    """Best control rate [Hz] over the 1-env rows of tools/bench_control.py, and where it came from.
+def control_rate_hz(rows: list, substeps: int | None = None, collide: str | None = None) -> tuple[float | None, str]:
+    """Best control rate [Hz] over the 1-env rows of tools/bench_control.py, and where it came from; ``substeps``
+    / ``collide``: only rows of that scene setting (rows without the field count as 5 substeps, "substep").
 
     Reads ``steps_per_s`` (or a field with "hz" in its name), else 1000 / ``ms_per_step``.
     """
@@ -415,6 +425,10 @@ def control_rate_hz(rows: list) -> tuple[float | None, str]:
     for r in rows:
         envs = next((r[k] for k in ("envs", "n_envs", "num_envs") if k in r), None)
         if envs != 1:
+            continue
+        if substeps is not None and r.get("substeps", 5) != substeps:
+            continue
+        if collide is not None and r.get("collide", "substep") != collide:
             continue
         hz, key = None, ""
         if isinstance(r.get("steps_per_s"), int | float):
@@ -434,11 +448,19 @@ def control_rate_hz(rows: list) -> tuple[float | None, str]:
 
 
 def targets_control(ctx: Context, rows: list) -> list[dict]:
-    hz, where = control_rate_hz(rows)
-    note = f"best 1-env row: {where}" if where else "no 1-env step rate in the rows"
-    if not ctx.cuda:
-        note = "GPU-only target; not applicable on CPU; " + note
-    return [benchutil.target("control step (1 env) >= 1 kHz", hz, 1000.0, ">=", "Hz", ctx.cuda, note)]
+    """The 1 kHz one-env target, for the default scene and for ``FAST_SCENE``, each from its own rows."""
+    out = []
+    for label, setting in (
+        ("default scene: 5 substeps", {"substeps": 5, "collide": "substep"}),
+        (f"{FAST_SCENE['substeps']} substeps, collision once per step", FAST_SCENE),
+    ):
+        hz, where = control_rate_hz(rows, **setting)
+        note = f"best 1-env row: {where}" if where else "no 1-env step rate in the rows"
+        if not ctx.cuda:
+            note = "GPU-only target; not applicable on CPU; " + note
+        name = f"control step (1 env, {label}) >= 1 kHz"
+        out.append(benchutil.target(name, hz, 1000.0, ">=", "Hz", ctx.cuda, note))
+    return out
 
 
 class SectionSkipped(Exception):

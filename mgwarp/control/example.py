@@ -28,6 +28,8 @@ class Example:
         gain: Fraction of the learned Δq applied per control step (learned and hybrid).
         solver: The scene's Newton solver, "steel" (default) or "xpbd" (faster; objects creep under friction, so
             their final positions are less accurate: BENCHMARKS.md).
+        substeps: Solver steps per 10 ms control step (default 5).
+        collide_every: Substeps between Newton's collision passes (default 1: every substep).
     """
 
     def __init__(
@@ -40,8 +42,11 @@ class Example:
         skin=None,
         gain: float = DEFAULT_GAIN,
         solver: str = "steel",
+        substeps: int = 5,
+        collide_every: int = 1,
     ):
         self.solver = solver
+        self.scene_kwargs = {"solver": solver, "substeps": int(substeps), "collide_every": int(collide_every)}
         self.robot = Robot.default()
         self.skin = Skin.load(skin, robot=self.robot) if skin else checkpoint_skin(checkpoint, self.robot)
         self.spec = make_task(task, self.robot)
@@ -64,7 +69,7 @@ class Example:
             self.robot,
             self.skin,
             self.controller,
-            scene_kwargs={"solver": self.solver},
+            scene_kwargs=self.scene_kwargs,
             recorder=recorder,
             max_steps=num_frames,
         )
@@ -101,6 +106,16 @@ def main(task: str, argv: list[str] | None = None) -> int:
         default="steel",
         help="the scene's Newton solver (default %(default)s; xpbd is faster, but objects creep under friction)",
     )
+    parser.add_argument(
+        "--substeps", type=positive_int, default=5, help="solver steps per 10 ms control step (default %(default)s)"
+    )
+    parser.add_argument(
+        "--collide-every",
+        type=positive_int,
+        default=1,
+        metavar="N",
+        help="substeps between Newton's collision passes (default %(default)s: every substep)",
+    )
     parser.add_argument("--viewer", choices=["null", "usd"], default="null", help="usd: write --output-path")
     parser.add_argument("--output-path", help="USD stage to write (.usd, .usda or .usdc; implies --viewer usd)")
     parser.add_argument(
@@ -122,7 +137,16 @@ def main(task: str, argv: list[str] | None = None) -> int:
 def _run(task: str, args: argparse.Namespace) -> int:
     device = check_device(args.device)
     example = Example(
-        task, args.controller, args.checkpoint, device, args.output_path, args.skin, args.gain, args.solver
+        task,
+        args.controller,
+        args.checkpoint,
+        device,
+        args.output_path,
+        args.skin,
+        args.gain,
+        args.solver,
+        args.substeps,
+        args.collide_every,
     )
     example.run(args.num_frames)
     example.test_final()

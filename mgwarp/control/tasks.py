@@ -173,6 +173,8 @@ def run_task(
         "task": spec.name,
         "controller": controller.name,
         "solver": scene.solver_name,
+        "substeps": scene.substeps,
+        "collide_every": scene.collide_every,
         "steps": step + 1,
         "finished": planner.finished,
         "contact_error_median_mm": float(1e3 * np.median(err)) if err.size else None,
