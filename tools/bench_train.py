@@ -230,6 +230,8 @@ def bench_training(model, batch: Batch, warmup: int, steps: int, graphed: bool =
     """Training samples/s of optimiser steps on one resident batch (no batch production)."""
     device = model.normalizer.dq_mean.device
     step = _step_fn(model, graphed)
+    if graphed:  # the eager warm-up steps and the capture stay out of the timed steps
+        warmup = max(warmup, step.graphed.warmup + 1)
     seconds = _median_ms(lambda: step(batch), device, warmup, steps) / 1000.0
     _check_graphed(step)
     return len(batch[0]) / seconds
@@ -246,7 +248,7 @@ def bench_pipeline(model, next_batch: Callable[[], Batch], warmup: int, steps: i
     whole round's mean, see :func:`_timed_pulls`), synchronised wall clock. Returns ``(samples/s, steps timed)``."""
     device = model.normalizer.dq_mean.device
     step = _step_fn(model, graphed)
-    for _ in range(warmup):
+    for _ in range(max(warmup, step.graphed.warmup + 1) if graphed else warmup):
         step(next_batch())
     sizes = []
 
