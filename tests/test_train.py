@@ -439,10 +439,10 @@ def test_graphed_train_step_draws_new_noise_every_replay(device):
 
 
 def test_graphed_run_writes_portable_checkpoints(tmp_path, kin, pairs, robot, small_skin, device):
-    """``mgwarp train`` on ``device`` (graphed on CUDA) records float learning rates and writes checkpoints whose
-    optimiser state has a float lr and capturable off: a run cut off there resumes on the CPU."""
+    """``mgwarp train --cuda-graph`` on ``device`` (graphed on CUDA) records float learning rates and writes
+    checkpoints whose optimiser state has a float lr and capturable off: a run cut off there resumes on the CPU."""
     _, val = pairs
-    config = tiny_config(tmp_path / "run", epochs=3, device=device)
+    config = tiny_config(tmp_path / "run", epochs=3, device=device, cuda_graph=True)
     with pytest.raises(KeyboardInterrupt):
         train.train(config, TinyPairs(kin, 64, 16, seed=1, fail_at_epoch=2), val, robot, small_skin)
     newest = list_checkpoints(tmp_path / "run")[-1]

@@ -307,17 +307,18 @@ def run_train(
         row.update(train_batch=train_batch, n_points=n_points, steps=steps, data_batches=data_batches)
         row["round_traversals"] = traversals
         row["precision"] = "bf16 autocast" if dev.type == "cuda" else "fp32"
-        graphed = dev.type == "cuda"  # as mgwarp train runs on CUDA
+        graphed = dev.type == "cuda" and TrainConfig().cuda_graph  # the step mgwarp train runs by default
         row["step_kind"] = "CUDA graph" if graphed else "eager"
         row["eager_samples_per_s"] = bench_training(model, batch, warmup=warmup, steps=steps)
-        if graphed:
+        row["graph_samples_per_s"] = None
+        if dev.type == "cuda":
             del model
             _release(dev)
             model = _build(name, n_points, n_dof, dev)
-            row["resident_samples_per_s"] = bench_training(model, batch, warmup, steps, graphed=True)
-        else:
-            row["resident_samples_per_s"] = row["eager_samples_per_s"]
-        row["graph_speedup"] = row["resident_samples_per_s"] / row["eager_samples_per_s"] if graphed else None
+            row["graph_samples_per_s"] = bench_training(model, batch, warmup, steps, graphed=True)
+        row["resident_samples_per_s"] = row["graph_samples_per_s"] if graphed else row["eager_samples_per_s"]
+        g = row["graph_samples_per_s"]
+        row["graph_speedup"] = None if g is None else g / row["eager_samples_per_s"]
         row["pipeline_samples_per_s"], row["pipeline_steps"] = bench_pipeline(model, next_batch, warmup, steps, graphed)
         step_s = train_batch / row["resident_samples_per_s"]
         row["step_ms"], row["batch_ms"] = 1000.0 * step_s, 1000.0 * data_s
@@ -331,7 +332,7 @@ def run_train(
 
 def format_train_table(rows: list[dict]) -> str:
     """Markdown table of :func:`run_train` rows."""
-    head = ["preset", "params [M]", "precision", "batch", "step", "eager samples/s", "resident samples/s"]
+    head = ["preset", "params [M]", "precision", "batch", "step", "eager samples/s", "graph samples/s"]
     head += ["graph/eager", "pipeline samples/s", "step [ms]", "batch [ms]", "batch share", "pipeline share"]
     body = [
         [
@@ -341,7 +342,7 @@ def format_train_table(rows: list[dict]) -> str:
             r["train_batch"],
             r["step_kind"],
             f"{r['eager_samples_per_s']:.0f}",
-            f"{r['resident_samples_per_s']:.0f}",
+            "—" if r["graph_samples_per_s"] is None else f"{r['graph_samples_per_s']:.0f}",
             "—" if r["graph_speedup"] is None else f"{r['graph_speedup']:.2f}x",
             f"{r['pipeline_samples_per_s']:.0f}",
             f"{r['step_ms']:.2f}",
@@ -353,9 +354,9 @@ def format_train_table(rows: list[dict]) -> str:
     ]
     note = (
         f"\n{rows[0]['device']}, N = {rows[0]['n_points']} MPs, batches from {rows[0]['source']}. Step: how "
-        "resident and pipeline steps run (as mgwarp train: CUDA graph on GPU); eager samples/s: the same step "
-        "launched op by op. Resident: optimiser "
-        "steps on one pre-made batch (median, CUDA events on GPU); pipeline: each step pulls a fresh batch first "
+        "mgwarp train runs a step by default, used for step [ms], the pipeline and the shares; eager and graph "
+        "samples/s: the step launched op by op and replayed from a CUDA graph (GPU only), each on one "
+        "pre-made batch (median, CUDA events on GPU); pipeline: each step pulls a fresh batch first "
         "(synchronised wall clock; on the fly a round's mean: the pull that runs the round timed alone, spread over "
         "the batches the round feeds, plus the mean of the round's next pulls); batch share = t_batch / (t_batch + "
         f"t_step), t_batch from {rows[0]['data_batches']} pulls."

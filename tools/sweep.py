@@ -495,6 +495,7 @@ def run_config(args: argparse.Namespace, variant: Variant, model: ModelConfig, s
         keep_checkpoints=1,
         data=data,
         progress=args.progress,
+        cuda_graph=bool(getattr(args, "cuda_graph", False)),
     )
 
 
@@ -695,6 +696,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     common.add_argument(
         "--progress", action=argparse.BooleanOptionalAction, default=True, help="per-epoch lines of each run"
+    )
+    common.add_argument(
+        "--cuda-graph",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="replay each training step from a CUDA graph (mgwarp train --cuda-graph; default off)",
     )
 
     parser = argparse.ArgumentParser(
