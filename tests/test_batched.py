@@ -464,3 +464,26 @@ def test_bench_control_kernel_breakdown(device):
     else:
         assert launches == pytest.approx(row["launches_per_step"])
     assert kernels[0]["name"] in bench.format_kernels(row)
+
+
+def test_bench_control_scene_settings_side_by_side(capsys):
+    """Several substep counts, collision once per step and a solver option from the command line: one row each,
+    labelled in the table; fewer launches with fewer substeps and with one collision pass."""
+    path = Path(__file__).resolve().parents[1] / "tools" / "bench_control.py"
+    spec = importlib.util.spec_from_file_location("bench_control", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    common = ["--device", "cpu", "--envs", "1", "--steps", "2", "--warmup", "1", "--spacing", "0.05"]
+    common += ["--modes", "eager"]
+    assert bench.main([*common, "--substeps", "3", "2", "--solver-option", "warn_constraint_overflow=false"]) == 0
+    out = capsys.readouterr().out
+    assert "| steel, 3 substeps, warn_constraint_overflow=False | dls | 1 |" in out
+    assert "| steel, 2 substeps, warn_constraint_overflow=False | dls | 1 |" in out
+    every = bench.run("cpu", [1], steps=2, warmup=1, spacing=0.05, modes=("eager",), substeps=[3, 2])
+    once = bench.run("cpu", [1], steps=2, warmup=1, spacing=0.05, modes=("eager",), substeps=3, collide="step")
+    assert every[0]["launches_per_step"] > every[1]["launches_per_step"] > 0
+    assert once[0]["launches_per_step"] < every[0]["launches_per_step"] and once[0]["collide"] == "step"
+    with pytest.raises(SystemExit):
+        bench.main([*common, "--solver-option", "no_equals_sign"])
+    with pytest.raises(ValueError, match="SolverSteel has no option"):
+        bench.run("cpu", [1], steps=1, warmup=0, spacing=0.05, modes=("eager",), solver_options={"bogus": 1})
