@@ -24,7 +24,12 @@ being the real world there), timed the same way, captured in ``captured`` mode.
 ``launches/step`` counts ``wp.launch`` calls in one eager step (memsets and copies not included): on a GPU a
 replayed graph costs roughly one to a few microseconds per node, so it bounds the one-env rate.
 
+Scene settings, side by side in one run: ``--substeps 5 2`` (a row per substep count), ``--collide step``
+(Newton's collision once per control step instead of every substep), ``--solver-option KEY=VALUE`` (a keyword
+argument of the Newton solver, repeatable); the table's scene column names them.
+
     python tools/bench_control.py --device cuda:0 --envs 1 64 4096 --controller dls learned --json out.json
+    python tools/bench_control.py --device cuda:0 --envs 1 --modes captured --substeps 5 2 --collide step
 """
 
 from __future__ import annotations
