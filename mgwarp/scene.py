@@ -178,7 +178,9 @@ def init_scene_settings(
 SOLVERS = ("steel", "xpbd")
 
 
-def make_solver(model: newton.Model, solver: str, iterations: int | None, options: dict | None):
+def make_solver(
+    model: newton.Model, solver: str, iterations: int | None, options: dict | None
+) -> newton.solvers.SolverBase:
     """The Newton solver of a scene: ``"steel"`` (``SolverSteel``, 12 iterations by default) or ``"xpbd"``
     (``SolverXPBD``, 4); ``options`` are further keyword arguments of its constructor.
 
