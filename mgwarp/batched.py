@@ -241,7 +241,6 @@ class BatchedScene:
 
         self.model = self._build(float(table_friction))
         self._index_worlds()
-        self.solver_name = solver
         self.solver = make_solver(self.model, solver, solver_iterations, solver_options)
         self.pipeline = newton.CollisionPipeline(self.model)
         self.contacts = self.pipeline.contacts()

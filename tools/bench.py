@@ -399,10 +399,9 @@ def run_control(ctx: Context, rows: list) -> list[str]:
     options = {k: v for k, v in options.items() if k in accepted}
     benchutil.log(f"control: envs {s['envs']}, {s['steps']} steps")
     rows.extend(bench_control.run(ctx.device, s["envs"], s["steps"], **options))
-    if "collide" in accepted:
-        benchutil.log(f"control: 1 env, {FAST_SCENE['substeps']} substeps, Newton's collision once per step")
-        fast = {"modes": ("captured",) if ctx.cuda else ("eager",), **FAST_SCENE}
-        rows.extend(bench_control.run(ctx.device, [1], s["steps"], **options, **fast))
+    benchutil.log(f"control: 1 env, {FAST_SCENE['substeps']} substeps, Newton's collision once per step")
+    fast = {"modes": ("captured",) if ctx.cuda else ("eager",), **FAST_SCENE}
+    rows.extend(bench_control.run(ctx.device, [1], s["steps"], **options, **fast))
     return ["tools/bench_control.py: " + (bench_control.__doc__ or "").strip().splitlines()[0]]
 
 
