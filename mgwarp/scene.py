@@ -176,6 +176,8 @@ def init_scene_settings(
 
 
 SOLVERS = ("steel", "xpbd")
+#: Solver iterations per substep when a scene does not name them.
+DEFAULT_SOLVER_ITERATIONS = {"steel": 12, "xpbd": 4}
 
 
 def make_solver(
@@ -195,7 +197,7 @@ def make_solver(
     unknown = sorted(set(options) - known)
     if unknown:
         raise ValueError(f"{cls.__name__} has no option(s) {unknown}; it takes {sorted(known)}")
-    return cls(model, iterations=iterations or (12 if solver == "steel" else 4), **options)
+    return cls(model, iterations=iterations or DEFAULT_SOLVER_ITERATIONS[solver], **options)
 
 
 class Scene:
@@ -236,6 +238,7 @@ class Scene:
         state: The current ``newton.State``.
         control_dt: Simulated time per control step [s].
         sim_dt: Solver step [s].
+        solver_iterations: Solver iterations per substep.
         q: Current robot configuration ``(n_dof,)``.
         time: Simulated time since ``reset`` [s].
         object_names: Object names in order.
@@ -285,8 +288,9 @@ class Scene:
         self.kinematics = Kinematics(robot, skin, self.device)
 
         self.model, self.object_bodies, contact_shapes = self._build(float(table_friction))
-        self.solver_name = solver
         self.solver = make_solver(self.model, solver, solver_iterations, solver_options)
+        self.solver_name = solver
+        self.solver_iterations = int(solver_iterations or DEFAULT_SOLVER_ITERATIONS[solver])
         self.pipeline = newton.CollisionPipeline(self.model)
         self.contacts = self.pipeline.contacts()
         self.state, self._next = self.model.state(), self.model.state()

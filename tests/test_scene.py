@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from mgwarp.kinematics import Kinematics
-from mgwarp.scene import ObjectSpec, Scene, SceneError
+from mgwarp.scene import DEFAULT_SOLVER_ITERATIONS, ObjectSpec, Scene, SceneError
 
 G = 9.81  # [m/s^2]
 PUSH_SPEED = 0.1  # [m/s]
@@ -244,8 +244,11 @@ def test_xpbd_solver_option_pushes(robot, skin):
 
 def test_solver_options_reach_the_solver_and_unknown_ones_are_named(robot, skin):
     box = ObjectSpec("box", "box", (0.08, 0.08, 0.1), (0.45, 0.0))
-    scene = Scene(robot, skin, [box], solver_options={"enable_restitution": False})
+    scene = Scene(robot, skin, [box], solver_iterations=5, solver_options={"enable_restitution": False})
+    assert scene.solver._enable_restitution is False and scene.solver._iterations == 5  # Steel's own fields
+    assert scene.solver_iterations == 5
     scene.step(robot.neutral_q())
+    assert Scene(robot, skin, [box]).solver._iterations == DEFAULT_SOLVER_ITERATIONS["steel"]
     with pytest.raises(ValueError, match=r"SolverSteel has no option\(s\) \['restitution'\]"):
         Scene(robot, skin, [box], solver_options={"restitution": False})
     with pytest.raises(ValueError, match="collide_every must be >= 1"):

@@ -14,7 +14,10 @@ SCENES = Path(__file__).resolve().parents[1] / "scenes"
 
 @pytest.mark.parametrize(
     "task, solver, scene_args",
-    [("sequential", "steel", ["--substeps", "2", "--collide-every", "2"]), ("simultaneous", "xpbd", [])],
+    [
+        ("sequential", "steel", ["--substeps", "2", "--collide-every", "2", "--solver-iterations", "6"]),
+        ("simultaneous", "xpbd", []),
+    ],
 )
 def test_scene_script_runs_a_few_frames(task, solver, scene_args, tmp_path, monkeypatch, capsys):
     usd = tmp_path / f"{task}.usda"
@@ -29,7 +32,8 @@ def test_scene_script_runs_a_few_frames(task, solver, scene_args, tmp_path, monk
     assert f"| {task} | dls |" in capsys.readouterr().out
     summary = json.loads((tmp_path / f"{task}_dls_summary.json").read_text())
     assert summary["solver"] == solver
-    assert (summary["substeps"], summary["collide_every"]) == ((2, 2) if scene_args else (5, 1))
+    settings = (summary["substeps"], summary["collide_every"], summary["solver_iterations"])
+    assert settings == ((2, 2, 6) if scene_args else (5, 1, 4))
 
 
 def test_scene_script_help(monkeypatch, capsys):

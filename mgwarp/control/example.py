@@ -30,6 +30,7 @@ class Example:
             their final positions are less accurate: BENCHMARKS.md).
         substeps: Solver steps per 10 ms control step (default 5).
         collide_every: Substeps between Newton's collision passes (default 1: every substep).
+        solver_iterations: Solver iterations per substep (default: 12 for Steel, 4 for XPBD).
     """
 
     def __init__(
@@ -44,9 +45,15 @@ class Example:
         solver: str = "steel",
         substeps: int = 5,
         collide_every: int = 1,
+        solver_iterations: int | None = None,
     ):
         self.solver = solver
-        self.scene_kwargs = {"solver": solver, "substeps": int(substeps), "collide_every": int(collide_every)}
+        self.scene_kwargs = {
+            "solver": solver,
+            "substeps": int(substeps),
+            "collide_every": int(collide_every),
+            "solver_iterations": solver_iterations,
+        }
         self.robot = Robot.default()
         self.skin = Skin.load(skin, robot=self.robot) if skin else checkpoint_skin(checkpoint, self.robot)
         self.spec = make_task(task, self.robot)
@@ -116,6 +123,12 @@ def main(task: str, argv: list[str] | None = None) -> int:
         metavar="N",
         help="substeps between Newton's collision passes (default %(default)s: every substep)",
     )
+    parser.add_argument(
+        "--solver-iterations",
+        type=positive_int,
+        metavar="N",
+        help="solver iterations per substep (default: 12 for steel, 4 for xpbd)",
+    )
     parser.add_argument("--viewer", choices=["null", "usd"], default="null", help="usd: write --output-path")
     parser.add_argument("--output-path", help="USD stage to write (.usd, .usda or .usdc; implies --viewer usd)")
     parser.add_argument(
@@ -147,6 +160,7 @@ def _run(task: str, args: argparse.Namespace) -> int:
         args.solver,
         args.substeps,
         args.collide_every,
+        args.solver_iterations,
     )
     example.run(args.num_frames)
     example.test_final()

@@ -173,6 +173,7 @@ def run_task(
         "task": spec.name,
         "controller": controller.name,
         "solver": scene.solver_name,
+        "solver_iterations": scene.solver_iterations,
         "substeps": scene.substeps,
         "collide_every": scene.collide_every,
         "steps": step + 1,
