@@ -316,6 +316,66 @@ def launch_point_motion(
 
 
 @wp.kernel
+def begin_contact_substep(
+    point_start: wp.array[wp.vec3],  # (n,) MP positions at the start of the control step [m]
+    point_end: wp.array[wp.vec3],  # (n,) at its end [m]
+    alpha: float,  # fraction of the control step reached, (0, 1]
+    inv_control_dt: float,  # [1/s]
+    first: int,  # 1 on the control step's first substep: also zero the step's contact outputs
+    # outputs
+    point_q: wp.array[wp.vec3],  # (n,) [m]
+    point_qd: wp.array[wp.vec3],  # (n,) [m/s]
+    body_f: wp.array[wp.spatial_vector],  # (body_count,) zeroed
+    counter: wp.array[int],  # (1,) incremented
+    point_tactile: wp.array[float],  # (n,) zeroed when first
+    point_depth: wp.array[float],  # (n,) zeroed when first
+    shape_wrench: wp.array[wp.spatial_vector],  # (n_wrench,) zeroed when first
+):
+    i = wp.tid()
+    if i < point_start.shape[0]:
+        a = point_start[i]
+        b = point_end[i]
+        point_q[i] = a + (b - a) * alpha
+        point_qd[i] = (b - a) * inv_control_dt
+        if first != 0:
+            point_tactile[i] = 0.0
+            point_depth[i] = 0.0
+    if i < body_f.shape[0]:
+        body_f[i] = wp.spatial_vector()
+    if first != 0 and i < shape_wrench.shape[0]:
+        shape_wrench[i] = wp.spatial_vector()
+    if i == 0:
+        counter[0] = counter[0] + 1
+
+
+def launch_begin_contact_substep(
+    point_start: wp.array,
+    point_end: wp.array,
+    alpha: float,
+    inv_control_dt: float,
+    first: bool,
+    point_q: wp.array,
+    point_qd: wp.array,
+    body_f: wp.array,
+    counter: wp.array,
+    point_tactile: wp.array,
+    point_depth: wp.array,
+    shape_wrench: wp.array,
+) -> None:
+    """One launch that readies a substep's MP contacts: the MP motion of ``launch_point_motion``, ``body_f`` zeroed,
+    the contact step counter advanced and, on the ``first`` substep of a control step, the step's tactile, depth and
+    wrench sums zeroed. The arrays are flat (``wp.array.flatten()`` of the ``(n_worlds, ...)`` ones)."""
+    n = max(point_start.shape[0], body_f.shape[0], shape_wrench.shape[0], 1)
+    wp.launch(
+        begin_contact_substep,
+        dim=n,
+        inputs=[point_start, point_end, alpha, inv_control_dt, int(first)],
+        outputs=[point_q, point_qd, body_f, counter, point_tactile, point_depth, shape_wrench],
+        device=point_start.device,
+    )
+
+
+@wp.kernel
 def eval_point_shape_contacts_all_pairs(
     point_q: wp.array2d[wp.vec3],  # (n_worlds, n_points) MP positions [m]
     point_qd: wp.array2d[wp.vec3],  # (n_worlds, n_points) MP velocities [m/s]

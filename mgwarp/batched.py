@@ -38,7 +38,7 @@ from .control.tasks import TaskSpec
 from .ik import IKSolver
 from .kernels.contact import (
     launch_advance_step_counter,
-    launch_point_motion,
+    launch_begin_contact_substep,
     launch_point_shape_contacts,
     launch_point_shape_contacts_all_pairs,
 )
@@ -47,6 +47,7 @@ from .kinematics import Kinematics
 from .robot import Robot
 from .scene import (
     DEFAULT_DT,
+    DEFAULT_SOLVER_ITERATIONS,
     ObjectSpec,
     Scene,
     SceneError,
@@ -242,6 +243,7 @@ class BatchedScene:
         self.model = self._build(float(table_friction))
         self._index_worlds()
         self.solver = make_solver(self.model, solver, solver_iterations, solver_options)
+        self.solver_iterations = int(solver_iterations or DEFAULT_SOLVER_ITERATIONS[solver])
         self.pipeline = newton.CollisionPipeline(self.model)
         self.contacts = self.pipeline.contacts()
         self.state, self._next = self.model.state(), self.model.state()
@@ -269,6 +271,7 @@ class BatchedScene:
         self._tactile = wp.zeros((E, n), dtype=float, device=dev)
         self._depth = wp.zeros((E, n), dtype=float, device=dev)
         self._wrench = wp.zeros((E, k), dtype=wp.spatial_vector, device=dev)
+        self._flat.update(tactile=self._tactile.flatten(), depth=self._depth.flatten(), wrench=self._wrench.flatten())
         self._object_poses = wp.zeros((E, len(self.objects)), dtype=wp.transform, device=dev)
         self._contact_step = wp.zeros(1, dtype=int, device=dev)
         self._bad_command = wp.zeros(E, dtype=int, device=dev)
@@ -421,14 +424,24 @@ class BatchedScene:
         MP contacts, Newton collision and solver step. Launches only: capturable; ``step`` calls it."""
         self._points_of_command()
         launch_flag_nonfinite_rows(self.command, self._bad_command)
-        self._tactile.zero_()
-        self._depth.zero_()
-        self._wrench.zero_()
-        weight = 1.0 / self.substeps
+        weight, f = 1.0 / self.substeps, self._flat
         for s in range(self.substeps):
-            f = self._flat
-            launch_point_motion(f["start"], f["end"], (s + 1) / self.substeps, 1.0 / self.control_dt, f["q"], f["qd"])
-            self.state.clear_forces()
+            launch_begin_contact_substep(
+                f["start"],
+                f["end"],
+                (s + 1) / self.substeps,
+                1.0 / self.control_dt,
+                s == 0,
+                f["q"],
+                f["qd"],
+                self.state.body_f,
+                self._contact_step,
+                f["tactile"],
+                f["depth"],
+                f["wrench"],
+            )
+            if self.state.particle_count:
+                self.state.particle_f.zero_()
             self._contacts(weight)
             if s % self.collide_every == 0:
                 self.pipeline.collide(self.state, self.contacts)
@@ -452,7 +465,6 @@ class BatchedScene:
         law = (self.contact_stiffness, self.contact_damping, self.friction_stiffness)
         outputs = (self._anchor_step, self._anchor_local, self._tactile, self._depth, self._wrench, s.body_f)
         if self.contact == "all_pairs":
-            launch_advance_step_counter(self._contact_step)
             launch_point_shape_contacts_all_pairs(
                 self._point_q,
                 self._point_qd,

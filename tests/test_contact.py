@@ -7,7 +7,13 @@ import numpy as np
 import pytest
 import warp as wp
 
-from mgwarp.kernels.contact import GEO_BOX, GEO_CYLINDER, launch_point_motion, launch_point_shape_contacts
+from mgwarp.kernels.contact import (
+    GEO_BOX,
+    GEO_CYLINDER,
+    launch_begin_contact_substep,
+    launch_point_motion,
+    launch_point_shape_contacts,
+)
 
 RADIUS = 0.01  # [m] MP sphere radius
 KE, KD, KF = 1000.0, 3.0, 800.0  # [N/m], [N s/m], [N/m]
@@ -332,3 +338,42 @@ def test_point_motion(device):
     launch_point_motion(start, end, 0.4, 100.0, out_q, out_qd)
     np.testing.assert_allclose(out_q.numpy(), a + 0.004, atol=1e-6)
     np.testing.assert_allclose(out_qd.numpy(), np.full((50, 3), 1.0), atol=1e-4)
+
+
+@pytest.mark.parametrize("first", [True, False])
+@pytest.mark.parametrize("sizes", [(50, 7, 12), (5, 9, 30)], ids=["points_widest", "wrench_widest"])
+def test_begin_contact_substep(device, first, sizes):
+    """The fused substep start equals its parts: point motion (as ``launch_point_motion``), body forces zeroed,
+    counter + 1, and the step sums zeroed only on the first substep, whichever array is the longest."""
+    n, n_bodies, n_wrench = sizes
+    rng = np.random.default_rng(1)
+    a = rng.normal(size=(n, 3)).astype(np.float32)
+    b = (a + rng.normal(0.0, 0.01, size=(n, 3))).astype(np.float32)
+    tactile0 = rng.uniform(0.1, 1.0, n).astype(np.float32)
+    depth0 = rng.uniform(0.1, 1.0, n).astype(np.float32)
+    wrench0 = rng.uniform(0.1, 1.0, (n_wrench, 6)).astype(np.float32)
+
+    def vec3(x):
+        return wp.array(x, dtype=wp.vec3, device=device)
+
+    start, end = vec3(a), vec3(b)
+    q, qd = vec3(np.full((n, 3), np.nan, np.float32)), vec3(np.full((n, 3), np.nan, np.float32))
+    body_f = wp.array(rng.normal(size=(n_bodies, 6)).astype(np.float32), dtype=wp.spatial_vector, device=device)
+    counter = wp.array([41], dtype=int, device=device)
+    tactile, depth = wp.array(tactile0, device=device), wp.array(depth0, device=device)
+    wrench = wp.array(wrench0, dtype=wp.spatial_vector, device=device)
+    launch_begin_contact_substep(start, end, 0.4, 100.0, first, q, qd, body_f, counter, tactile, depth, wrench)
+
+    ref_q, ref_qd = vec3(np.zeros((n, 3), np.float32)), vec3(np.zeros((n, 3), np.float32))
+    launch_point_motion(start, end, 0.4, 100.0, ref_q, ref_qd)
+    np.testing.assert_allclose(q.numpy(), ref_q.numpy(), atol=1e-7)
+    np.testing.assert_allclose(qd.numpy(), ref_qd.numpy(), atol=1e-6)
+    np.testing.assert_allclose(q.numpy(), a + 0.4 * (b - a), atol=1e-6)
+    assert not body_f.numpy().any(), "body forces zeroed"
+    assert counter.numpy()[0] == 42
+    if first:
+        assert not tactile.numpy().any() and not depth.numpy().any() and not wrench.numpy().any()
+    else:
+        np.testing.assert_array_equal(tactile.numpy(), tactile0)
+        np.testing.assert_array_equal(depth.numpy(), depth0)
+        np.testing.assert_array_equal(wrench.numpy(), wrench0)
