@@ -11,6 +11,9 @@ from mgwarp.scene import DEFAULT_SOLVER_ITERATIONS, ObjectSpec, Scene, SceneErro
 G = 9.81  # [m/s^2]
 PUSH_SPEED = 0.1  # [m/s]
 PENETRATION_TOL = 0.002  # [m] max MP penetration in a steady push at the default stiffness (measured 0.5-1.2 mm)
+SLIP_TOL = (
+    1.7e-5  # [m] under a held push of 0.9 mu m g a box moves 1.3 um (default) to 13 um (2 substeps); 1.1: 22-39 um
+)
 REST_TOL = 1e-4  # [m] drift of resting objects over 2 s (measured < 1e-5 m)
 
 
@@ -104,6 +107,43 @@ def test_push_moves_object_and_friction_stops_it(robot, skin, settings):
     # from 0.1 m/s at mu g = 4.9 m/s^2 it slides ~1 mm
     assert 0.0 < (stopped[:3] - pushed[:3]) @ d < 0.003
     assert np.linalg.norm(scene.object_velocities()["box"][:3]) < 1e-3
+
+
+@pytest.mark.parametrize("settings", SETTINGS.values(), ids=SETTINGS.keys())
+@pytest.mark.parametrize("fraction", [0.9, 1.1])
+def test_static_friction_holds_below_mu_m_g_and_gives_way_above(robot, skin, settings, fraction):
+    """An MP plate pressed into a box, then held still, with ``fraction`` of mu m g at its static depth. At 0.9 the
+    box stays (moves < SLIP_TOL) and the skin reads 0.9 mu m g; at 1.1 it gives way (moves > SLIP_TOL) until the
+    force falls to the friction limit. Steel's static friction is why it is the default solver."""
+    yaw, mass = 0.5, 0.5
+    box = ObjectSpec("box", "box", (0.08, 0.08, 0.1), (0.42, 0.05), yaw=yaw, mass=mass, friction=0.6)
+    scene = Scene(robot, skin, [box], table_friction=0.4, **settings)
+    d = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    limit = (0.6 + 0.4) / 2 * mass * G  # [N] Newton's mean friction coefficient
+    plate = np.arange(9)
+    overlap = fraction * limit / (plate.size * scene.contact_stiffness)  # [m] static depth (0.12-0.15 mm)
+    points = scene.mp_positions()
+    touching = scene.object_poses()["box"][:3] - d * (0.04 + scene.mp_radius)
+    points[plate] = _plate(touching - d * 0.005, d)  # 5 mm gap
+    scene.step_points(points)
+    start = scene.object_poses()["box"]
+    for _ in range(20):  # close the gap at 2.5 cm/s
+        points[plate] += d * 0.005 / 20
+        scene.step_points(points)
+    approach = int(np.ceil(overlap / 2e-5))  # press in at 2 mm/s: the skin's damping adds < 0.1 N
+    for _ in range(approach):
+        points[plate] += d * overlap / approach
+        scene.step_points(points)
+    forces = [scene.step_points(points).tactile.sum() for _ in range(100)]  # hold the plate still for 1 s
+    moved = (scene.object_poses()["box"][:3] - start[:3]) @ d
+    force = np.mean(forces[-50:])
+    assert np.linalg.norm(scene.object_velocities()["box"][:3]) < 1e-4
+    if fraction < 1:
+        assert moved < SLIP_TOL, f"box slipped {moved * 1e3:.4f} mm under {fraction} mu m g"
+        assert force == pytest.approx(fraction * limit, rel=0.12)
+    else:
+        assert moved > SLIP_TOL, f"box held ({moved * 1e3:.4f} mm) under {fraction} mu m g"
+        assert force < 1.02 * limit
 
 
 def test_robot_hand_reaches_and_pushes_box(robot, skin):
