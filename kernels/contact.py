@@ -281,41 +281,6 @@ def launch_point_shape_contacts(
 
 
 @wp.kernel
-def eval_point_motion(
-    point_start: wp.array[wp.vec3],  # (n,) MP positions at the start of the control step [m]
-    point_end: wp.array[wp.vec3],  # (n,) at its end [m]
-    alpha: float,  # fraction of the control step reached, (0, 1]
-    inv_control_dt: float,  # [1/s]
-    # outputs
-    point_q: wp.array[wp.vec3],  # (n,) [m]
-    point_qd: wp.array[wp.vec3],  # (n,) [m/s]
-):
-    i = wp.tid()
-    a = point_start[i]
-    b = point_end[i]
-    point_q[i] = a + (b - a) * alpha
-    point_qd[i] = (b - a) * inv_control_dt
-
-
-def launch_point_motion(
-    point_start: wp.array,
-    point_end: wp.array,
-    alpha: float,
-    inv_control_dt: float,
-    point_q: wp.array,
-    point_qd: wp.array,
-) -> None:
-    """MPs moved linearly from ``point_start`` to ``point_end``: positions at ``alpha``, finite-difference velocity."""
-    wp.launch(
-        eval_point_motion,
-        dim=point_start.shape[0],
-        inputs=[point_start, point_end, alpha, inv_control_dt],
-        outputs=[point_q, point_qd],
-        device=point_start.device,
-    )
-
-
-@wp.kernel
 def begin_contact_substep(
     point_start: wp.array[wp.vec3],  # (n,) MP positions at the start of the control step [m]
     point_end: wp.array[wp.vec3],  # (n,) at its end [m]
@@ -325,8 +290,8 @@ def begin_contact_substep(
     # outputs
     point_q: wp.array[wp.vec3],  # (n,) [m]
     point_qd: wp.array[wp.vec3],  # (n,) [m/s]
-    body_f: wp.array[wp.spatial_vector],  # (body_count,) zeroed
-    counter: wp.array[int],  # (1,) incremented
+    body_f: wp.array[wp.spatial_vector],  # (body_count,) zeroed; None without bodies
+    counter: wp.array[int],  # (1,) incremented; (0,): no counter
     point_tactile: wp.array[float],  # (n,) zeroed when first
     point_depth: wp.array[float],  # (n,) zeroed when first
     shape_wrench: wp.array[wp.spatial_vector],  # (n_wrench,) zeroed when first
@@ -344,7 +309,7 @@ def begin_contact_substep(
         body_f[i] = wp.spatial_vector()
     if first != 0 and i < shape_wrench.shape[0]:
         shape_wrench[i] = wp.spatial_vector()
-    if i == 0:
+    if i == 0 and counter.shape[0] > 0:
         counter[0] = counter[0] + 1
 
 
@@ -356,16 +321,18 @@ def launch_begin_contact_substep(
     first: bool,
     point_q: wp.array,
     point_qd: wp.array,
-    body_f: wp.array,
+    body_f: wp.array | None,
     counter: wp.array,
     point_tactile: wp.array,
     point_depth: wp.array,
     shape_wrench: wp.array,
 ) -> None:
-    """One launch that readies a substep's MP contacts: the MP motion of ``launch_point_motion``, ``body_f`` zeroed,
-    the contact step counter advanced and, on the ``first`` substep of a control step, the step's tactile, depth and
-    wrench sums zeroed. The arrays are flat (``wp.array.flatten()`` of the ``(n_worlds, ...)`` ones)."""
-    n = max(point_start.shape[0], body_f.shape[0], shape_wrench.shape[0], 1)
+    """One launch that readies a substep's MP contacts: the MPs moved linearly from ``point_start`` to ``point_end``
+    (positions at ``alpha``, finite-difference velocity), ``body_f`` zeroed, the contact step ``counter`` advanced
+    (an empty array: none) and, on the ``first`` substep of a control step, the step's tactile, depth and wrench sums
+    zeroed. The arrays are flat (``wp.array.flatten()`` of the ``(n_worlds, ...)`` ones)."""
+    n_bodies = 0 if body_f is None else body_f.shape[0]  # None: a model without bodies
+    n = max(point_start.shape[0], n_bodies, shape_wrench.shape[0], 1)
     wp.launch(
         begin_contact_substep,
         dim=n,

@@ -26,7 +26,7 @@ import newton
 import numpy as np
 import warp as wp
 
-from .kernels.contact import launch_point_motion, launch_point_shape_contacts
+from .kernels.contact import launch_begin_contact_substep, launch_point_shape_contacts
 from .kinematics import Kinematics
 from .robot import Robot
 from .skin import Skin
@@ -312,7 +312,8 @@ class Scene:
         self._grid = wp.HashGrid(32, 32, 32, device=dev)
         radii = [_bounding_radius(o) for o in self.objects]
         self._cell = max(radii, default=0.05) + self.mp_radius
-        self._step_count = 0
+        self._step_count = 0  # the contact step, passed to the grid kernel by value
+        self._no_counter = wp.empty(0, dtype=int, device=dev)
         self.reset(robot.neutral_q())
 
     # construction -----------------------------------------------------------------------------------------------
@@ -403,21 +404,23 @@ class Scene:
         if points_next.shape != (n, 3) or not np.all(np.isfinite(points_next)):
             raise ValueError(f"points_next must be a finite ({n}, 3) array of MP positions, got {points_next.shape}")
         self._point_end.assign(points_next)
-        self._tactile.zero_()
-        self._depth.zero_()
-        self._wrench.zero_()
         m, weight = self.model, 1.0 / self.substeps
         for s in range(self.substeps):
-            launch_point_motion(
+            launch_begin_contact_substep(
                 self._point_start,
                 self._point_end,
                 (s + 1) / self.substeps,
                 1.0 / self.control_dt,
+                s == 0,
                 self._point_q,
                 self._point_qd,
+                self.state.body_f,
+                self._no_counter,
+                self._tactile.flatten(),
+                self._depth.flatten(),
+                self._wrench.flatten(),
             )
             self._grid.build(self._point_q, self._cell, groups=self._point_world)
-            self.state.clear_forces()
             self._step_count += 1
             launch_point_shape_contacts(
                 self._grid,

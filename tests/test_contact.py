@@ -11,7 +11,6 @@ from mgwarp.kernels.contact import (
     GEO_BOX,
     GEO_CYLINDER,
     launch_begin_contact_substep,
-    launch_point_motion,
     launch_point_shape_contacts,
 )
 
@@ -328,23 +327,11 @@ def test_contacts_match_brute_force(device, seed):
         np.testing.assert_allclose(a_local[w, k, j], ref_anchor[(w, k, j)], atol=DEPTH_TOL)
 
 
-def test_point_motion(device):
-    """Linear MP interpolation and finite-difference velocity."""
-    a = np.random.default_rng(0).normal(size=(50, 3)).astype(np.float32)
-    b = a + 0.01
-    out_q = wp.full(50, wp.vec3(np.nan), dtype=wp.vec3, device=device)
-    out_qd = wp.full(50, wp.vec3(np.nan), dtype=wp.vec3, device=device)
-    start, end = wp.array(a, dtype=wp.vec3, device=device), wp.array(b, dtype=wp.vec3, device=device)
-    launch_point_motion(start, end, 0.4, 100.0, out_q, out_qd)
-    np.testing.assert_allclose(out_q.numpy(), a + 0.004, atol=1e-6)
-    np.testing.assert_allclose(out_qd.numpy(), np.full((50, 3), 1.0), atol=1e-4)
-
-
 @pytest.mark.parametrize("first", [True, False])
 @pytest.mark.parametrize("sizes", [(50, 7, 12), (5, 9, 30)], ids=["points_widest", "wrench_widest"])
 def test_begin_contact_substep(device, first, sizes):
-    """The fused substep start equals its parts: point motion (as ``launch_point_motion``), body forces zeroed,
-    counter + 1, and the step sums zeroed only on the first substep, whichever array is the longest."""
+    """The fused substep start: linear MP motion and finite-difference velocity, body forces zeroed, counter + 1
+    (none without one), and the step sums zeroed only on the first substep, whichever array is the longest."""
     n, n_bodies, n_wrench = sizes
     rng = np.random.default_rng(1)
     a = rng.normal(size=(n, 3)).astype(np.float32)
@@ -363,12 +350,13 @@ def test_begin_contact_substep(device, first, sizes):
     tactile, depth = wp.array(tactile0, device=device), wp.array(depth0, device=device)
     wrench = wp.array(wrench0, dtype=wp.spatial_vector, device=device)
     launch_begin_contact_substep(start, end, 0.4, 100.0, first, q, qd, body_f, counter, tactile, depth, wrench)
+    no_counter = wp.empty(0, dtype=int, device=device)
+    q2 = vec3(np.zeros((n, 3), np.float32))
+    launch_begin_contact_substep(start, end, 0.4, 100.0, first, q2, qd, None, no_counter, tactile, depth, wrench)
+    np.testing.assert_array_equal(q2.numpy(), q.numpy())  # without a counter or bodies (a scene with no objects)
 
-    ref_q, ref_qd = vec3(np.zeros((n, 3), np.float32)), vec3(np.zeros((n, 3), np.float32))
-    launch_point_motion(start, end, 0.4, 100.0, ref_q, ref_qd)
-    np.testing.assert_allclose(q.numpy(), ref_q.numpy(), atol=1e-7)
-    np.testing.assert_allclose(qd.numpy(), ref_qd.numpy(), atol=1e-6)
     np.testing.assert_allclose(q.numpy(), a + 0.4 * (b - a), atol=1e-6)
+    np.testing.assert_allclose(qd.numpy(), (b - a) * 100.0, atol=1e-4)
     assert not body_f.numpy().any(), "body forces zeroed"
     assert counter.numpy()[0] == 42
     if first:
