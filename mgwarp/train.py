@@ -126,8 +126,8 @@ class TrainConfig:
         compile: Wrap the training loss in ``torch.compile``.
         cuda_graph: On CUDA, replay each optimiser step (forward, backward, clipping, AdamW) from one CUDA graph
             captured after a few eager steps (:class:`GraphedTrainStep`); ignored on CPU, with ``compile`` and in
-            distributed runs. Batches of another size run eagerly. Off by default until its CUDA tests have run
-            on a GPU (they have not yet).
+            distributed runs. Batches of another size run eagerly. On by default (8-9x the eager samples/s of
+            small_5m and medium_25m on an H100, BENCHMARKS.md).
         seed: Seed of the weights, the noise injection and dropout.
         device: Torch device, e.g. ``cpu`` or ``cuda:0``.
         out_dir: Run directory.
@@ -151,7 +151,7 @@ class TrainConfig:
     grad_clip: float = 1.0
     amp: bool = True
     compile: bool = False
-    cuda_graph: bool = False
+    cuda_graph: bool = True
     seed: int = 0
     device: str = "cpu"
     out_dir: str = "runs/train"
@@ -1669,8 +1669,8 @@ def add_train_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--cuda-graph",
         action=argparse.BooleanOptionalAction,
-        help="on CUDA, replay each optimiser step from one captured CUDA graph (default off: not yet run on a "
-        "GPU; no effect on CPU, with --compile or --distributed)",
+        help="on CUDA, replay each optimiser step from one captured CUDA graph (default on; no effect on CPU, "
+        "with --compile or --distributed)",
     )
     p.add_argument("--seed", type=int, metavar="N", help=f"seed of weights, noise and data order (default {d.seed})")
     p.add_argument("--device", metavar="DEV", help=f"torch device, e.g. cuda:0 (default {d.device})")

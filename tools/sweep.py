@@ -495,7 +495,7 @@ def run_config(args: argparse.Namespace, variant: Variant, model: ModelConfig, s
         keep_checkpoints=1,
         data=data,
         progress=args.progress,
-        cuda_graph=bool(getattr(args, "cuda_graph", False)),
+        cuda_graph=bool(getattr(args, "cuda_graph", True)),
     )
 
 
@@ -700,8 +700,8 @@ def build_parser() -> argparse.ArgumentParser:
     common.add_argument(
         "--cuda-graph",
         action=argparse.BooleanOptionalAction,
-        default=False,
-        help="replay each training step from a CUDA graph (mgwarp train --cuda-graph; default off)",
+        default=True,
+        help="replay each training step from a CUDA graph on CUDA (mgwarp train --cuda-graph; default on)",
     )
 
     parser = argparse.ArgumentParser(
