@@ -35,6 +35,11 @@ OBJECT_KINDS = ("box", "cylinder")
 
 
 DEFAULT_DT = 0.01  # control step [s]
+#: The one-env speed setting of ``Scene`` and ``BatchedScene``: 2 solver substeps of 5 ms per control step and
+#: Newton's collision pass once per control step. The physics tests hold with it (static friction a little softer:
+#: a box held at 90% of its friction limit moves 13 um instead of 1.3 um); one env's captured step runs at 2.3x the
+#: default's rate on an H100 (BENCHMARKS.md).
+FAST_SETTINGS = {"substeps": 2, "collide_every": 2}
 
 
 class SceneError(RuntimeError):

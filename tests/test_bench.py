@@ -146,6 +146,14 @@ def test_control_rate_from_rows():
     assert bench.control_rate_hz([*rows, fast], substeps=2, collide="step")[0] == 2000.0
 
 
+def test_fast_scene_row_is_the_scenes_fast_setting():
+    from mgwarp.scene import FAST_SETTINGS
+
+    fast = _load("bench").FAST_SCENE
+    assert FAST_SETTINGS["collide_every"] == FAST_SETTINGS["substeps"] == fast["substeps"]
+    assert fast["collide"] == "step"  # bench_control: collide_every = substeps
+
+
 def test_failing_section_is_reported_and_others_run(tmp_path, monkeypatch):
     bench = _load("bench")
 

@@ -13,13 +13,16 @@ SCENES = Path(__file__).resolve().parents[1] / "scenes"
 
 
 @pytest.mark.parametrize(
-    "task, solver, scene_args",
+    "task, solver, scene_args, expected",
     [
-        ("sequential", "steel", ["--substeps", "2", "--collide-every", "2", "--solver-iterations", "6"]),
-        ("simultaneous", "xpbd", []),
+        ("sequential", "steel", ["--substeps", "2", "--collide-every", "2", "--solver-iterations", "6"], (2, 2, 6)),
+        ("simultaneous", "xpbd", [], (5, 1, 4)),
+        ("sequential", "steel", ["--fast"], (2, 2, 12)),
+        ("simultaneous", "steel", ["--fast", "--collide-every", "1"], (2, 1, 12)),
     ],
 )
-def test_scene_script_runs_a_few_frames(task, solver, scene_args, tmp_path, monkeypatch, capsys):
+def test_scene_script_runs_a_few_frames(task, solver, scene_args, expected, tmp_path, monkeypatch, capsys):
+    """Scene settings (substeps, collide_every, solver_iterations) from the options, --fast with overrides."""
     usd = tmp_path / f"{task}.usda"
     argv = [f"{task}.py", "--num-frames", "15", "--out", str(tmp_path), "--output-path", str(usd), "--solver", solver]
     argv += scene_args
@@ -33,7 +36,7 @@ def test_scene_script_runs_a_few_frames(task, solver, scene_args, tmp_path, monk
     summary = json.loads((tmp_path / f"{task}_dls_summary.json").read_text())
     assert summary["solver"] == solver
     settings = (summary["substeps"], summary["collide_every"], summary["solver_iterations"])
-    assert settings == ((2, 2, 6) if scene_args else (5, 1, 4))
+    assert settings == expected
 
 
 def test_scene_script_help(monkeypatch, capsys):

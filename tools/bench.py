@@ -405,8 +405,9 @@ def run_control(ctx: Context, rows: list) -> list[str]:
     return ["tools/bench_control.py: " + (bench_control.__doc__ or "").strip().splitlines()[0]]
 
 
-#: The fast one-env scene setting timed beside the default (5 substeps, collision every substep): 2 substeps of
-#: 5 ms and Newton's collision once per control step (tests/test_scene.py holds the physics tests for both).
+#: The fast one-env scene setting timed beside the default (5 substeps, collision every substep):
+#: ``mgwarp.scene.FAST_SETTINGS`` (2 substeps of 5 ms, Newton's collision once per control step) in
+#: bench_control's terms.
 FAST_SCENE = {"substeps": 2, "collide": "step"}
 
 

@@ -9,7 +9,7 @@ import numpy as np
 
 from ..cliutil import check_device, positive_int, quiet_warp, run_command
 from ..robot import Robot
-from ..scene import DEFAULT_DT
+from ..scene import DEFAULT_DT, FAST_SETTINGS
 from ..skin import Skin
 from .controllers import CONTROLLERS, DEFAULT_GAIN, checkpoint_skin, make_controller
 from .tasks import make_task, plot_result, run_task, save_result, summary_table
@@ -114,14 +114,19 @@ def main(task: str, argv: list[str] | None = None) -> int:
         help="the scene's Newton solver (default %(default)s; xpbd is faster, but objects creep under friction)",
     )
     parser.add_argument(
-        "--substeps", type=positive_int, default=5, help="solver steps per 10 ms control step (default %(default)s)"
+        "--substeps", type=positive_int, help="solver steps per 10 ms control step (default 5; --fast: 2)"
     )
     parser.add_argument(
         "--collide-every",
         type=positive_int,
-        default=1,
         metavar="N",
-        help="substeps between Newton's collision passes (default %(default)s: every substep)",
+        help="substeps between Newton's collision passes (default 1: every substep; --fast: once per step)",
+    )
+    parser.add_argument(
+        "--fast",
+        action="store_true",
+        help="the one-env speed setting mgwarp.scene.FAST_SETTINGS: 2 substeps, collision once per control step "
+        "(--substeps and --collide-every still override it)",
     )
     parser.add_argument(
         "--solver-iterations",
@@ -142,6 +147,9 @@ def main(task: str, argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if not args.verbose:
         quiet_warp()
+    settings = {"substeps": 5, "collide_every": 1, **(FAST_SETTINGS if args.fast else {})}
+    args.substeps = settings["substeps"] if args.substeps is None else args.substeps
+    args.collide_every = settings["collide_every"] if args.collide_every is None else args.collide_every
     if args.viewer == "usd" and not args.output_path:
         args.output_path = str(Path(args.out) / f"{task}_{args.controller}.usd")
     return run_command(parser.prog, _run, task, args)
