@@ -25,6 +25,40 @@ def joint_motion_transform(joint_type: int, axis: wp.vec3, q: float) -> wp.trans
     return wp.transform_identity()
 
 
+@wp.func
+def chain_body_transforms(
+    joint_order: wp.array[int],
+    joint_type: wp.array[int],
+    joint_parent: wp.array[int],
+    joint_child: wp.array[int],
+    joint_q_start: wp.array[int],
+    joint_qd_start: wp.array[int],
+    joint_X_p: wp.array[wp.transform],
+    joint_X_c: wp.array[wp.transform],
+    joint_axis: wp.array[wp.vec3],
+    root_transform: wp.transform,
+    joint_q: wp.array2d[float],
+    q_row: int,  # row of joint_q to read
+    body_q: wp.array2d[wp.transform],
+    body_row: int,  # row of body_q to write
+):
+    """Body world transforms of one configuration, joint after joint (parents first)."""
+    for k in range(joint_order.shape[0]):
+        j = joint_order[k]
+        jt = joint_type[j]
+        q = 0.0
+        axis = wp.vec3(0.0)
+        if jt == JOINT_REVOLUTE or jt == JOINT_PRISMATIC:
+            q = joint_q[q_row, joint_q_start[j]]
+            axis = joint_axis[joint_qd_start[j]]
+        parent = joint_parent[j]
+        X_wp = root_transform
+        if parent >= 0:
+            X_wp = body_q[body_row, parent]
+        X_wj = X_wp * joint_X_p[j] * joint_motion_transform(jt, axis, q)
+        body_q[body_row, joint_child[j]] = X_wj * wp.transform_inverse(joint_X_c[j])
+
+
 @wp.kernel
 def eval_batched_body_transforms(
     joint_order: wp.array[int],  # (joint_count,) parents before children
@@ -42,20 +76,22 @@ def eval_batched_body_transforms(
     body_q: wp.array2d[wp.transform],  # (batch, body_count)
 ):
     b = wp.tid()
-    for k in range(joint_order.shape[0]):
-        j = joint_order[k]
-        jt = joint_type[j]
-        q = 0.0
-        axis = wp.vec3(0.0)
-        if jt == JOINT_REVOLUTE or jt == JOINT_PRISMATIC:
-            q = joint_q[b, joint_q_start[j]]
-            axis = joint_axis[joint_qd_start[j]]
-        parent = joint_parent[j]
-        X_wp = root_transform
-        if parent >= 0:
-            X_wp = body_q[b, parent]
-        X_wj = X_wp * joint_X_p[j] * joint_motion_transform(jt, axis, q)
-        body_q[b, joint_child[j]] = X_wj * wp.transform_inverse(joint_X_c[j])
+    chain_body_transforms(
+        joint_order,
+        joint_type,
+        joint_parent,
+        joint_child,
+        joint_q_start,
+        joint_qd_start,
+        joint_X_p,
+        joint_X_c,
+        joint_axis,
+        root_transform,
+        joint_q,
+        b,
+        body_q,
+        b,
+    )
 
 
 def launch_body_transforms(
@@ -198,3 +234,124 @@ def launch_skin_points(
             outputs=[point_world, normal_world],
             device=device,
         )
+
+
+# training pairs ---------------------------------------------------------------------------------------------------
+@wp.kernel
+def eval_pair_body_transforms(
+    joint_order: wp.array[int],
+    joint_type: wp.array[int],
+    joint_parent: wp.array[int],
+    joint_child: wp.array[int],
+    joint_q_start: wp.array[int],
+    joint_qd_start: wp.array[int],
+    joint_X_p: wp.array[wp.transform],
+    joint_X_c: wp.array[wp.transform],
+    joint_axis: wp.array[wp.vec3],
+    root_transform: wp.transform,
+    states: wp.array2d[float],  # (n_states, joint_coord_count)
+    pairs: wp.array2d[wp.int64],  # (B, 2) state indices (start, goal)
+    # outputs
+    q0: wp.array2d[float],  # (B, joint_coord_count) start configuration
+    dq: wp.array2d[float],  # (B, joint_coord_count) goal - start
+    body_q: wp.array2d[wp.transform],  # (2 B, body_count): starts, then goals
+):
+    """One thread per configuration: thread t < B the start of pair t (also writing q0 and dq), B + t its goal."""
+    t = wp.tid()
+    n_pairs = pairs.shape[0]
+    b = t
+    side = 0
+    if t >= n_pairs:
+        b = t - n_pairs
+        side = 1
+    row = int(pairs[b, side])
+    chain_body_transforms(
+        joint_order,
+        joint_type,
+        joint_parent,
+        joint_child,
+        joint_q_start,
+        joint_qd_start,
+        joint_X_p,
+        joint_X_c,
+        joint_axis,
+        root_transform,
+        states,
+        row,
+        body_q,
+        t,
+    )
+    if side == 0:
+        goal = int(pairs[b, 1])
+        for k in range(states.shape[1]):
+            q0[b, k] = states[row, k]
+            dq[b, k] = states[goal, k] - states[row, k]
+
+
+@wp.kernel
+def eval_pair_points(
+    point_body: wp.array[int],  # (n_points,)
+    point_local: wp.array[wp.vec3],  # (n_points,) [m]
+    body_q: wp.array2d[wp.transform],  # (2 B, body_count): starts, then goals
+    inv_points: float,  # 1 / n_points
+    # outputs
+    m0: wp.array2d[wp.vec3],  # (B, n_points) start morphology [m]
+    dm: wp.array2d[wp.vec3],  # (B, n_points) goal - start morphology [m]
+):
+    b, i = item_and_point(wp.tid(), point_body.shape[0], inv_points)
+    p0 = wp.transform_point(body_q[b, point_body[i]], point_local[i])
+    pg = wp.transform_point(body_q[m0.shape[0] + b, point_body[i]], point_local[i])
+    m0[b, i] = p0
+    dm[b, i] = pg - p0
+
+
+def launch_pair_batch(
+    robot,
+    point_body: wp.array,
+    point_local: wp.array,
+    states: wp.array,
+    pairs: wp.array,
+    body_q: wp.array,
+    q0: wp.array,
+    dq: wp.array,
+    m0: wp.array,
+    dm: wp.array,
+) -> None:
+    """A training batch from recorded states in two launches: ``q0``, ``dq = q_goal - q0`` ``(B, n_coord)`` and the
+    morphologies ``m0``, ``dm = M_goal - M0`` ``(B, n_points)`` [m] of ``pairs (B, 2)`` (int64 state indices, start
+    then goal) of ``states (n_states, n_coord)``. ``robot``: the ``RobotArrays`` of the device; ``body_q`` a
+    ``(2 B, body_count)`` scratch array. The same numbers as FK and skin points of both configurations, then
+    ``Mg - M0``."""
+    n_pairs, n = pairs.shape[0], point_body.shape[0]
+    if n_pairs == 0:
+        return
+    if n_pairs * n >= 2**31:
+        raise ValueError(f"batch * n_points = {n_pairs} * {n} exceeds the 2^31 threads of one launch")
+    device = states.device
+    wp.launch(
+        eval_pair_body_transforms,
+        dim=2 * n_pairs,
+        inputs=[
+            robot.joint_order,
+            robot.joint_type,
+            robot.joint_parent,
+            robot.joint_child,
+            robot.joint_q_start,
+            robot.joint_qd_start,
+            robot.joint_X_p,
+            robot.joint_X_c,
+            robot.joint_axis,
+            robot.root_transform,
+            states,
+            pairs,
+        ],
+        outputs=[q0, dq, body_q],
+        device=device,
+    )
+    wp.launch(
+        eval_pair_points,
+        dim=n_pairs * n,
+        inputs=[point_body, point_local, body_q, 1.0 / n],
+        outputs=[m0, dm],
+        device=device,
+    )

@@ -9,7 +9,7 @@ import torch
 import warp as wp
 
 from mgwarp import Robot, Skin, default_robot_path
-from mgwarp.kernels.fk import eval_skin_points_flat, launch_skin_points
+from mgwarp.kernels.fk import eval_skin_points_flat, launch_pair_batch, launch_skin_points
 from mgwarp.kinematics import Kinematics
 
 from .conftest import robot_data_file
@@ -53,6 +53,32 @@ def test_skin_points_match_numpy_urdf_chain(robot, skin, device):
         frames = chain.link_frames(_q_dict(robot, q[b]))
         R = np.stack([frames[robot.link_names[k]][:3, :3] for k in skin.link])
         np.testing.assert_allclose(nrm[b], np.einsum("nij,nj->ni", R, skin.local_normal), atol=1e-5)
+
+
+def test_pair_batch_matches_numpy_urdf_chain(robot, skin, device):
+    """The fused training-pair kernels (q0, dq, M0, dM of index pairs into recorded states) vs a float64 URDF
+    chain, with repeated and swapped indices."""
+    chain = UrdfChain(default_robot_path())
+    states = robot.sample_q(7, seed=5).astype(np.float32)
+    pairs = np.array([[0, 3], [6, 1], [2, 2], [3, 0], [5, 6]], dtype=np.int64)
+    B, n = len(pairs), skin.n_points
+    link, local, _ = skin.arrays(device)
+    q0, dq = (wp.full((B, robot.dof_count), np.nan, dtype=float, device=device) for _ in range(2))
+    m0, dm = (wp.full((B, n), wp.vec3(np.nan), dtype=wp.vec3, device=device) for _ in range(2))
+    bodies = wp.empty((2 * B, robot.body_count), dtype=wp.transform, device=device)
+    state_arr = wp.array(states, dtype=float, device=device)
+    pair_arr = wp.array(pairs, dtype=wp.int64, device=device)
+    launch_pair_batch(robot.arrays(device), link, local, state_arr, pair_arr, bodies, q0, dq, m0, dm)
+    np.testing.assert_array_equal(q0.numpy(), states[pairs[:, 0]])
+    np.testing.assert_allclose(dq.numpy(), states[pairs[:, 1]] - states[pairs[:, 0]], atol=1e-7)
+
+    def points(q):
+        return chain.points(_q_dict(robot, q), robot.link_names, skin.link, skin.local_position)
+
+    for b, (s, g) in enumerate(pairs):
+        np.testing.assert_allclose(m0.numpy()[b], points(states[s]), atol=FK_TOL)
+        np.testing.assert_allclose(dm.numpy()[b], points(states[g]) - points(states[s]), atol=2 * FK_TOL)
+    assert not dm.numpy()[2].any(), "a pair of one state has dM = 0 exactly"
 
 
 def test_skin_points_write_every_entry(robot, skin, device):

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 import warp as wp
 
+from ..kernels.fk import launch_pair_batch
 from ..kinematics import Kinematics
 from ..robot import Robot
 from ..skin import Skin
@@ -55,27 +56,59 @@ class _PairSource:
         self.device = str(wp.get_device(device))
         self.torch_device = torch.device(wp.device_to_torch(self.device))
         self.kin = Kinematics(robot, skin, device=self.device, check_finite=False)
+        self._robot_arrays = robot.arrays(self.device)
+        self._skin_link, self._skin_local, _ = skin.arrays(self.device)
+        self._states: tuple[tuple[int, tuple[int, ...]], wp.array] | None = None  # Warp view of the last states
+        self._pair_bodies: dict[int, wp.array] = {}
+        self._stream: tuple[int, wp.Stream] | None = None
 
     def _same_stream(self):
         """Run Warp launches on torch's current CUDA stream, so torch ops before and after see them in order."""
-        if self.torch_device.type == "cuda":
-            return wp.ScopedStream(wp.stream_from_torch(self.torch_device))
-        return contextlib.nullcontext()
+        if self.torch_device.type != "cuda":
+            return contextlib.nullcontext()
+        handle = torch.cuda.current_stream(self.torch_device).cuda_stream
+        if self._stream is None or self._stream[0] != handle:
+            self._stream = (handle, wp.stream_from_torch(self.torch_device))
+        return wp.ScopedStream(self._stream[1])
 
-    def make_batch(self, q: torch.Tensor, start: torch.Tensor, goal: torch.Tensor, morphology=None) -> PairBatch:
-        q0, qg = q[start], q[goal]
+    def _states_view(self, q: torch.Tensor) -> wp.array:
+        key = (q.data_ptr(), tuple(q.shape))
+        if self._states is None or self._states[0] != key:
+            self._states = (key, wp.from_torch(q, dtype=wp.float32))
+        return self._states[1]
+
+    def make_batch(self, q: torch.Tensor, pairs: torch.Tensor, morphology=None) -> PairBatch:
+        """The batch of ``pairs (B, 2)`` (int64 indices into the states ``q (n_states, n_dof)``, start then goal):
+        without stored ``morphology``, q0, Δq, M0 and ΔM come from two Warp launches (``launch_pair_batch``)."""
         if morphology is not None:
+            start, goal = pairs[:, 0], pairs[:, 1]
+            q0, qg = q[start], q[goal]
             m0 = morphology[start.cpu()].to(self.torch_device, torch.float32)  # stored M stays in host memory
             dm = morphology[goal.cpu()].to(self.torch_device, torch.float32) - m0
-        else:
-            b, n = len(start), self.skin.n_points
-            m0 = torch.empty((b, n, 3), device=self.torch_device)
-            dm = torch.empty((b, n, 3), device=self.torch_device)
-            with self._same_stream():
-                self.kin.points(q0, out=m0)
-                self.kin.points(qg, out=dm)  # Mg, turned into ΔM in place
-            dm.sub_(m0)
-        return PairBatch(q0=q0, dq=qg - q0, m0=m0, dm=dm)
+            return PairBatch(q0=q0, dq=qg - q0, m0=m0, dm=dm)
+        b, n, d = len(pairs), self.skin.n_points, q.shape[1]
+        q0 = torch.empty((b, d), device=self.torch_device)
+        dq = torch.empty((b, d), device=self.torch_device)
+        m0 = torch.empty((b, n, 3), device=self.torch_device)
+        dm = torch.empty((b, n, 3), device=self.torch_device)
+        bodies = self._pair_bodies.get(b)
+        if bodies is None:
+            shape = (2 * b, self.robot.body_count)
+            bodies = self._pair_bodies[b] = wp.empty(shape, dtype=wp.transform, device=self.device)
+        with self._same_stream():
+            launch_pair_batch(
+                self._robot_arrays,
+                self._skin_link,
+                self._skin_local,
+                self._states_view(q),
+                wp.from_torch(pairs.contiguous(), dtype=wp.int64),
+                bodies,
+                wp.from_torch(q0, dtype=wp.float32),
+                wp.from_torch(dq, dtype=wp.float32),
+                wp.from_torch(m0, dtype=wp.vec3),
+                wp.from_torch(dm, dtype=wp.vec3),
+            )
+        return PairBatch(q0=q0, dq=dq, m0=m0, dm=dm)
 
 
 class DatasetPairs(_PairSource):
@@ -143,7 +176,7 @@ class DatasetPairs(_PairSource):
         for k in range(len(self)):
             i = (k * self.world_size + self.rank) * self.batch_size  # global batch k * world_size + rank
             p = self.pairs[order[i : i + self.batch_size]]
-            yield self.make_batch(self.q, p[:, 0], p[:, 1], self.morphology)
+            yield self.make_batch(self.q, p, self.morphology)
 
 
 class OnTheFlyPairs(_PairSource):
@@ -228,4 +261,4 @@ class OnTheFlyPairs(_PairSource):
             order = torch.as_tensor(rng.permutation(len(pairs)), device=self.torch_device)
             for i in range(0, len(pairs) - self.batch_size + 1, self.batch_size):
                 p = pairs[order[i : i + self.batch_size]]
-                yield self.make_batch(q, p[:, 0], p[:, 1])
+                yield self.make_batch(q, p)
