@@ -1,7 +1,7 @@
 """Torch batches of training pairs, from disk or generated on the fly, with M built by the Warp FK kernel.
 
-Both sources yield ``PairBatch`` objects whose morphology tensors are written in place by Warp
-(``Kinematics.points(q, out=tensor)``): no host round trip on CUDA, no copy on CPU.
+Both sources yield ``PairBatch`` objects whose tensors are written in place by Warp (``launch_pair_batch``: two
+launches per batch, on torch's current stream): no host round trip on CUDA, no copy on CPU.
 """
 
 from __future__ import annotations
@@ -16,7 +16,6 @@ import torch
 import warp as wp
 
 from ..kernels.fk import launch_pair_batch
-from ..kinematics import Kinematics
 from ..robot import Robot
 from ..skin import Skin
 from .pairs import IntervalMixture, build_pairs
@@ -52,10 +51,10 @@ class _PairSource:
     def __init__(self, robot: Robot, skin: Skin, batch_size: int, device: wp.context.Devicelike):
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        skin.check_robot(robot)
         self.robot, self.skin, self.batch_size = robot, skin, batch_size
         self.device = str(wp.get_device(device))
         self.torch_device = torch.device(wp.device_to_torch(self.device))
-        self.kin = Kinematics(robot, skin, device=self.device, check_finite=False)
         self._robot_arrays = robot.arrays(self.device)
         self._skin_link, self._skin_local, _ = skin.arrays(self.device)
         self._states: tuple[tuple[int, tuple[int, ...]], wp.array] | None = None  # Warp view of the last states
