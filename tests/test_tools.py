@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import json
 from pathlib import Path
 
 import numpy as np
@@ -212,3 +213,18 @@ def test_probe_learned_law_tables_and_skin_check(tmp_path, capsys):
     other.save(tmp_path / "other.npz")
     assert tool.main(argv + ["--skin", str(tmp_path / "other.npz"), "--out", str(out)]) == 2
     assert "has another skin than" in capsys.readouterr().err
+
+
+def test_eval_batched_writes_summaries_and_plots(tmp_path, capsys):
+    """tools/eval_batched.py on the CPU: a short plan of both tasks replayed over 3 perturbed envs."""
+    eval_batched = _load("eval_batched")
+    argv = ["--device", "cpu", "--envs", "3", "--max-steps", "30", "--out", str(tmp_path)]
+    assert eval_batched.main([*argv, "--task", "sequential", "simultaneous", "--fast"]) == 0
+    out = capsys.readouterr().out
+    assert "| sequential | dls | fast | cpu | 3 | 30 |" in out and "| simultaneous | dls | fast |" in out
+    summary = json.loads((tmp_path / "sequential_dls_summary.json").read_text())
+    assert summary["n_envs"] == 3 and summary["steps"] == 30 and summary["env_steps_per_s"] > 0
+    assert set(summary["objects"]) == {"box_a", "cylinder_b"}
+    assert (tmp_path / "sequential_dls_envs.png").stat().st_size > 0
+    assert eval_batched.main(["--device", "cpu", "--controller", "learned", "--out", str(tmp_path)]) == 2
+    assert "--controller learned needs --checkpoint" in capsys.readouterr().err
