@@ -47,7 +47,6 @@ from .kinematics import Kinematics
 from .robot import Robot
 from .scene import (
     DEFAULT_DT,
-    DEFAULT_SOLVER_ITERATIONS,
     ObjectSpec,
     Scene,
     SceneError,
@@ -231,6 +230,8 @@ class BatchedScene:
             max_speed,
             max_angular_speed,
             collide_every,
+            solver,
+            solver_iterations,
         )
         skin.check_robot(robot)
         self.robot, self.skin, self.n_envs = robot, skin, int(n_envs)
@@ -242,8 +243,7 @@ class BatchedScene:
 
         self.model = self._build(float(table_friction))
         self._index_worlds()
-        self.solver = make_solver(self.model, solver, solver_iterations, solver_options)
-        self.solver_iterations = int(solver_iterations or DEFAULT_SOLVER_ITERATIONS[solver])
+        self.solver = make_solver(self.model, self.solver_name, self.solver_iterations, solver_options)
         self.pipeline = newton.CollisionPipeline(self.model)
         self.contacts = self.pipeline.contacts()
         self.state, self._next = self.model.state(), self.model.state()

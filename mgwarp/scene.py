@@ -135,14 +135,21 @@ def init_scene_settings(
     max_speed: float,
     max_angular_speed: float,
     collide_every: int = 1,
+    solver: str = "steel",
+    solver_iterations: int | None = None,
 ) -> None:
     """Validate the settings shared by ``Scene`` and ``mgwarp.batched.BatchedScene`` and store them on ``scene``
-    (``objects``, ``object_names``, ``device``, the table, MP, time-step, collision, contact and speed-limit
-    attributes).
+    (``objects``, ``object_names``, ``device``, the table, MP, time-step, collision, contact, speed-limit and
+    solver attributes; ``solver_iterations`` resolved to the solver's default when None).
 
     Raises:
-        ValueError: A setting is out of range, object names repeat, or an object spec is invalid.
+        ValueError: A setting is out of range, object names repeat, an object spec is invalid, or the solver is
+            unknown.
     """
+    if solver not in SOLVERS:
+        raise ValueError(f"unknown solver {solver!r}; expected one of {SOLVERS}")
+    if solver_iterations is not None and int(solver_iterations) < 1:
+        raise ValueError(f"solver_iterations must be >= 1, got {solver_iterations}")
     for name, value in (
         ("table_height", table_height),
         ("mp_radius", mp_radius),
@@ -178,6 +185,8 @@ def init_scene_settings(
     scene.contact_damping = float(contact_damping)
     scene.friction_stiffness = float(contact_stiffness if friction_stiffness is None else friction_stiffness)
     scene.max_speed, scene.max_angular_speed = float(max_speed), float(max_angular_speed)
+    scene.solver_name = solver
+    scene.solver_iterations = int(solver_iterations or DEFAULT_SOLVER_ITERATIONS[solver])
 
 
 SOLVERS = ("steel", "xpbd")
@@ -185,11 +194,10 @@ SOLVERS = ("steel", "xpbd")
 DEFAULT_SOLVER_ITERATIONS = {"steel": 12, "xpbd": 4}
 
 
-def make_solver(
-    model: newton.Model, solver: str, iterations: int | None, options: dict | None
-) -> newton.solvers.SolverBase:
-    """The Newton solver of a scene: ``"steel"`` (``SolverSteel``, 12 iterations by default) or ``"xpbd"``
-    (``SolverXPBD``, 4); ``options`` are further keyword arguments of its constructor.
+def make_solver(model: newton.Model, solver: str, iterations: int, options: dict | None) -> newton.solvers.SolverBase:
+    """The Newton solver of a scene: ``"steel"`` (``SolverSteel``) or ``"xpbd"`` (``SolverXPBD``) with
+    ``iterations`` per step (``DEFAULT_SOLVER_ITERATIONS``: 12 and 4); ``options`` are further keyword arguments of
+    its constructor.
 
     Raises:
         ValueError: An unknown solver, or an option its constructor does not take.
@@ -202,7 +210,7 @@ def make_solver(
     unknown = sorted(set(options) - known)
     if unknown:
         raise ValueError(f"{cls.__name__} has no option(s) {unknown}; it takes {sorted(known)}")
-    return cls(model, iterations=iterations or DEFAULT_SOLVER_ITERATIONS[solver], **options)
+    return cls(model, iterations=int(iterations), **options)
 
 
 class Scene:
@@ -288,14 +296,14 @@ class Scene:
             max_speed,
             max_angular_speed,
             collide_every,
+            solver,
+            solver_iterations,
         )
         self.robot, self.skin = robot, skin
         self.kinematics = Kinematics(robot, skin, self.device)
 
         self.model, self.object_bodies, contact_shapes = self._build(float(table_friction))
-        self.solver = make_solver(self.model, solver, solver_iterations, solver_options)
-        self.solver_name = solver
-        self.solver_iterations = int(solver_iterations or DEFAULT_SOLVER_ITERATIONS[solver])
+        self.solver = make_solver(self.model, self.solver_name, self.solver_iterations, solver_options)
         self.pipeline = newton.CollisionPipeline(self.model)
         self.contacts = self.pipeline.contacts()
         self.state, self._next = self.model.state(), self.model.state()
@@ -314,6 +322,7 @@ class Scene:
         self._tactile = wp.zeros((1, n), dtype=float, device=dev)
         self._depth = wp.zeros((1, n), dtype=float, device=dev)
         self._wrench = wp.zeros((1, k), dtype=wp.spatial_vector, device=dev)
+        self._step_sums = (self._tactile.flatten(), self._depth.flatten(), self._wrench.flatten())  # flat views
         self._grid = wp.HashGrid(32, 32, 32, device=dev)
         radii = [_bounding_radius(o) for o in self.objects]
         self._cell = max(radii, default=0.05) + self.mp_radius
@@ -421,9 +430,7 @@ class Scene:
                 self._point_qd,
                 self.state.body_f,
                 self._no_counter,
-                self._tactile.flatten(),
-                self._depth.flatten(),
-                self._wrench.flatten(),
+                *self._step_sums,
             )
             self._grid.build(self._point_q, self._cell, groups=self._point_world)
             self._step_count += 1
