@@ -57,6 +57,7 @@ import torch.distributed as dist
 from tqdm.auto import tqdm
 
 from mgwarp.cliutil import int_at_least
+from mgwarp.data.stream import InGraphBatch
 from mgwarp.fileio import atomic_write, make_temp_dir, write_text_atomic
 from mgwarp.kinematics import Kinematics
 from mgwarp.model import (
@@ -394,6 +395,11 @@ class GraphedTrainStep:
     failed (with a warning naming the reason). Inside the graph the loss does not check its inputs for NaN/Inf;
     a non-finite loss still stops training at the end of the epoch.
 
+    :meth:`step_in_graph` takes the batch from an ``InGraphBatches`` instead: its graph makes the batch too (the
+    Warp pair-batch launches), so that a replay is the whole step and the host makes no batch at all. The two
+    kinds of call keep separate graphs; with ``in_graph`` steps, calls with a batch (an epoch's last, partial
+    batch) always run eagerly.
+
     Args:
         loss_fn, optimizer, generator, amp, grad_clip, params: As :func:`train_step`.
         warmup: Eager steps before the capture.
@@ -418,6 +424,9 @@ class GraphedTrainStep:
         self._inputs: tuple[torch.Tensor, ...] = ()
         self._losses: dict[str, torch.Tensor] = {}
         self._side: torch.cuda.Stream | None = None
+        self.in_graph = None  # the InGraphBatches of step_in_graph, once called
+        self._in_graph_graph: torch.cuda.CUDAGraph | None = None
+        self._in_graph_losses: dict[str, torch.Tensor] = {}
 
     def _eager(self, m0: torch.Tensor, dm: torch.Tensor, dq: torch.Tensor) -> dict[str, torch.Tensor]:
         return train_step(
@@ -438,7 +447,7 @@ class GraphedTrainStep:
         call (read them, or copy them, before then)."""
         self.calls += 1
         batch = (m0, dm, dq)
-        if self.failure is not None or m0.device.type != "cuda":
+        if self.failure is not None or m0.device.type != "cuda" or self.in_graph is not None:
             return self._eager(*batch)
         if self.graph is not None:
             if any(x.shape != s.shape for x, s in zip(batch, self._inputs, strict=True)):
@@ -449,15 +458,79 @@ class GraphedTrainStep:
         try:
             self._capture(batch)
         except Exception as exc:  # capture is an optimisation: report it and go on eagerly
-            self.failure = f"{type(exc).__name__}: {exc}".splitlines()[0]
-            self.graph = None
-            warnings.warn(
-                f"CUDA-graph capture of the training step failed ({self.failure}); training goes on eagerly",
-                stacklevel=2,
-            )
-            torch.cuda.synchronize(m0.device)
+            self._capture_failed(exc, m0.device)
             return self._eager(*batch)
         return self._replay(batch)
+
+    def step_in_graph(self, graph_batches) -> dict[str, torch.Tensor]:
+        """One optimiser step on the next batch of ``graph_batches`` (an ``mgwarp.data.stream.InGraphBatches``,
+        loaded): warm-up and capture as for ``__call__``, with ``graph_batches.produce()`` run and captured
+        before the step. Returns the losses, valid until the next call."""
+        self.calls += 1
+        if self.in_graph is None:
+            self.in_graph = graph_batches
+        elif graph_batches is not self.in_graph:
+            raise ValueError("step_in_graph: a GraphedTrainStep serves one InGraphBatches")
+
+        def produced() -> dict[str, torch.Tensor]:
+            b = graph_batches.produce()
+            return self._eager(b.m0, b.dm, b.dq)
+
+        device = graph_batches.batch.m0.device
+        if self.failure is not None or device.type != "cuda":
+            return produced()
+        if self._in_graph_graph is not None:
+            self._in_graph_graph.replay()
+            self.replays += 1
+            return self._in_graph_losses
+        if self.calls <= self.warmup:
+            return self._on_side_stream(device, produced)
+        try:
+            graph = self._new_graph(device)
+            with torch.cuda.graph(graph, stream=self._side):
+                self._in_graph_losses = produced()
+            self._in_graph_graph = graph
+        except Exception as exc:  # as in __call__: report it and go on eagerly
+            self._capture_failed(exc, device)
+            return produced()
+        self._in_graph_graph.replay()
+        self.replays += 1
+        return self._in_graph_losses
+
+    def _capture_failed(self, exc: Exception, device: torch.device) -> None:
+        self.failure = f"{type(exc).__name__}: {exc}".splitlines()[0]
+        self.graph = self._in_graph_graph = None
+        warnings.warn(
+            f"CUDA-graph capture of the training step failed ({self.failure}); training goes on eagerly",
+            stacklevel=3,
+        )
+        torch.cuda.synchronize(device)
+
+    def _on_side_stream(self, device: torch.device, fn: Callable[[], dict[str, torch.Tensor]]):
+        """``fn()`` on the side stream the capture runs on, ordered after the current stream's work and before
+        its next work (a warm-up step)."""
+        if self._side is None:
+            self._side = torch.cuda.Stream(device=device)
+        current = torch.cuda.current_stream(device)
+        self._side.wait_stream(current)
+        with torch.cuda.stream(self._side):
+            losses = fn()
+        current.wait_stream(self._side)
+        return losses
+
+    def _new_graph(self, device: torch.device) -> torch.cuda.CUDAGraph:
+        """An empty graph, with the optimiser made capturable, the noise generator registered and the gradients
+        cleared (the graph allocates them)."""
+        for group in self.optimizer.param_groups:
+            group["capturable"] = True
+            if not torch.is_tensor(group["lr"]):
+                group["lr"] = torch.tensor(float(group["lr"]), device=device)
+        graph = torch.cuda.CUDAGraph()
+        if self.generator is not None:
+            graph.register_generator_state(self.generator)
+        self.optimizer.zero_grad(set_to_none=True)
+        torch.cuda.synchronize(device)
+        return graph
 
     def _replay(self, batch: tuple[torch.Tensor, ...]) -> dict[str, torch.Tensor]:
         for static, x in zip(self._inputs, batch, strict=True):
@@ -467,30 +540,14 @@ class GraphedTrainStep:
         return self._losses
 
     def _warm_up(self, batch: tuple[torch.Tensor, ...]) -> dict[str, torch.Tensor]:
-        device = batch[0].device
-        if self._side is None:
-            self._side = torch.cuda.Stream(device=device)
-        current = torch.cuda.current_stream(device)
-        self._side.wait_stream(current)
-        with torch.cuda.stream(self._side):
-            losses = self._eager(*batch)
+        losses = self._on_side_stream(batch[0].device, lambda: self._eager(*batch))
         for x in batch:
             x.record_stream(self._side)
-        current.wait_stream(self._side)
         return losses
 
     def _capture(self, batch: tuple[torch.Tensor, ...]) -> None:
-        device = batch[0].device
-        for group in self.optimizer.param_groups:
-            group["capturable"] = True
-            if not torch.is_tensor(group["lr"]):
-                group["lr"] = torch.tensor(float(group["lr"]), device=device)
+        graph = self._new_graph(batch[0].device)
         self._inputs = tuple(x.detach().clone() for x in batch)
-        graph = torch.cuda.CUDAGraph()
-        if self.generator is not None:
-            graph.register_generator_state(self.generator)
-        self.optimizer.zero_grad(set_to_none=True)
-        torch.cuda.synchronize(device)
         with torch.cuda.graph(graph):
             self._losses = self._eager(*self._inputs)
         self.graph = graph
@@ -731,6 +788,18 @@ def _batch_tensors(batch: Any, device: torch.device) -> tuple[torch.Tensor, ...]
             )
         out.append(torch.as_tensor(getattr(batch, name)).to(device=device, dtype=torch.float32, non_blocking=True))
     return tuple(out)
+
+
+def _in_graph_batches(source: Any):
+    """The ``InGraphBatches`` of a source that can make its batches inside the step's CUDA graph (mgwarp's own
+    sources with ``set_epoch``, ``in_graph_batches`` and ``iter_in_graph``); None for any other source, and for
+    one that cannot (a dataset with stored morphology)."""
+    if not all(hasattr(source, name) for name in ("set_epoch", "in_graph_batches", "iter_in_graph")):
+        return None
+    try:
+        return source.in_graph_batches()
+    except (NotImplementedError, ValueError):
+        return None
 
 
 def _has_len(source: Any) -> bool:
@@ -1143,12 +1212,14 @@ def _train_epoch(
     progress: bool,
     world_size: int = 1,
     step_fn: Callable[..., dict[str, torch.Tensor]] | None = None,
+    graph_batches: Any = None,
 ) -> dict[str, Any]:
     """Up to ``steps`` optimiser steps on ``batches``; returns the epoch's metrics row without validation.
 
     ``step_fn(m0, dm, dq)``: the optimiser step (a :class:`GraphedTrainStep`); None: :func:`train_step` with
-    ``loss_fn``. With several ranks, the losses and samples are summed over the ranks (the row is that of the
-    global batches).
+    ``loss_fn``. ``InGraphBatch`` markers among the batches are steps on the next batch of ``graph_batches``
+    (``step_fn.step_in_graph``). With several ranks, the losses and samples are summed over the ranks (the row
+    is that of the global batches).
     """
     model, device = state.model, _model_device(state.model)
     amp = config.amp and device.type == "cuda"
@@ -1169,13 +1240,20 @@ def _train_epoch(
         batch = next(batches, None)
         if batch is None:
             break
-        q0, dq, m0, dm = _batch_tensors(batch, device)
-        data_time += time.perf_counter() - t_data
-        lr = scheduled_lr(state.scheduler)
-        losses = step_fn(m0, dm, dq)
+        if isinstance(batch, InGraphBatch):
+            size = batch.size
+            data_time += time.perf_counter() - t_data
+            lr = scheduled_lr(state.scheduler)
+            losses = step_fn.step_in_graph(graph_batches)
+        else:
+            q0, dq, m0, dm = _batch_tensors(batch, device)
+            size = q0.shape[0]
+            data_time += time.perf_counter() - t_data
+            lr = scheduled_lr(state.scheduler)
+            losses = step_fn(m0, dm, dq)
         state.scheduler.step()
-        sums += torch.stack([losses["loss"], losses["loss_m"], losses["loss_g"]]).double() * q0.shape[0]
-        samples, done, state.step = samples + q0.shape[0], done + 1, state.step + 1
+        sums += torch.stack([losses["loss"], losses["loss_m"], losses["loss_g"]]).double() * size
+        samples, done, state.step = samples + size, done + 1, state.step + 1
         bar.update()
         if done % 20 == 0:
             bar.set_postfix(loss=f"{float(losses['loss']):.4g}")
@@ -1266,10 +1344,11 @@ def train(
         loss_fn = torch.compile(ddp) if config.compile else ddp
     else:
         loss_fn = torch.compile(state.model.loss) if config.compile else state.model.loss
-    step_fn = None
+    step_fn, graph_batches = None, None
     if config.cuda_graph and device.type == "cuda" and world_size == 1 and not config.compile:
         trainable = [p for p in state.model.parameters() if p.requires_grad]
         step_fn = GraphedTrainStep(loss_fn, state.optimizer, state.generator, config.amp, config.grad_clip, trainable)
+        graph_batches = _in_graph_batches(train_source)
     per_epoch = _has_len(train_source) or hasattr(train_source, "set_epoch")
     if resumed and not per_epoch and main:
         tqdm.write("mgwarp train: the training source has no set_epoch(); the resumed run reads a new stream")
@@ -1281,8 +1360,14 @@ def train(
     progress = config.progress and main
 
     while state.epoch < config.epochs:
-        batches = _fresh(train_source, state.epoch) if per_epoch else stream
-        row = _train_epoch(state, batches, steps_per_epoch, config, loss_fn, progress, world_size, step_fn)
+        if graph_batches is not None:
+            train_source.set_epoch(state.epoch)
+            batches = train_source.iter_in_graph(graph_batches)
+        else:
+            batches = _fresh(train_source, state.epoch) if per_epoch else stream
+        row = _train_epoch(
+            state, batches, steps_per_epoch, config, loss_fn, progress, world_size, step_fn, graph_batches
+        )
         if val_source is not None:
             val_batches = fixed_val or _take(val_source, config.val_batches, "validation")
             sums = _eval_sums(state.model, kin, val_batches[rank::world_size])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 
 import numpy as np
@@ -15,7 +16,7 @@ from mgwarp.cli import main
 from mgwarp.data.pairs import IntervalMixture, assign_splits, build_pairs
 from mgwarp.data.report import split_report
 from mgwarp.data.store import Dataset, DatasetError, generate_dataset
-from mgwarp.data.stream import DatasetPairs, OnTheFlyPairs
+from mgwarp.data.stream import DatasetPairs, InGraphBatch, OnTheFlyPairs
 from mgwarp.data.traversal import TraversalConfig, plan_traversal, plan_traversals, run_traversals, tracked_points
 from mgwarp.kinematics import Kinematics
 
@@ -226,6 +227,74 @@ def test_dataset_batches_rebuild_morphology_with_the_fk_kernel(robot, small_skin
     assert sum(len(b.q0) for b in source) == len(source.pairs) and len(source) == -(-len(source.pairs) // 64)
     source.set_epoch(1)
     assert not torch.equal(next(iter(source)).q0, batch.q0)  # a new epoch, a new order
+
+
+def _made_in_graph(source, graph_batches, items, n=None):
+    """The first ``n`` (all) batches of ``source.iter_in_graph`` items, each made as the training loop does, as
+    its marker comes: produce() for markers (copied), the PairBatch otherwise."""
+    out = []
+    for item in itertools.islice(items, n):
+        if isinstance(item, InGraphBatch):
+            b = graph_batches.produce()
+            assert item.size == len(b.q0) == source.batch_size
+            out.append(tuple(t.clone() for t in (b.q0, b.dq, b.m0, b.dm)))
+        else:
+            out.append((item.q0, item.dq, item.m0, item.dm))
+    return out
+
+
+def test_in_graph_batches_equal_the_sources_batches(robot, small_skin, tmp_path, device):
+    """iter_in_graph + produce() give exactly the batches of iteration, in the same order: a dataset epoch with
+    its partial last batch, a second epoch, and on-the-fly rounds; on CUDA also when produce() is captured in a
+    CUDA graph and replayed. Bad loads and a stored-morphology dataset are refused."""
+    _generate(tmp_path / "ds", robot, small_skin)
+    source = DatasetPairs(tmp_path / "ds", "train", batch_size=64, device=device, seed=0)
+    assert len(source.pairs) % 64 != 0  # the last batch is partial
+    graph_batches = source.in_graph_batches()
+    assert graph_batches.states.data_ptr() == source.q.data_ptr()  # the dataset's states, not a copy
+    for epoch in (0, 1):
+        source.set_epoch(epoch)
+        want = [(b.q0, b.dq, b.m0, b.dm) for b in source]
+        got = _made_in_graph(source, graph_batches, source.iter_in_graph(graph_batches))
+        assert len(got) == len(want) == len(source.pairs) // 64 + 1
+        for k, (g, w) in enumerate(zip(got, want, strict=True)):
+            for name, a, b in zip(("q0", "dq", "m0", "dm"), g, w, strict=True):
+                assert torch.equal(a, b), f"epoch {epoch} batch {k} {name}"
+
+    fly = [OnTheFlyPairs(robot, small_skin, 48, device=device, seed=4, traversals=3, traversal=SMALL) for _ in "ab"]
+    host = iter(fly[0])
+    want = [next(host) for _ in range(12)]  # into the second round (~400 pairs, 8 batches a round)
+    buffers = fly[1].in_graph_batches()
+    stream = fly[1].iter_in_graph(buffers)
+    got = _made_in_graph(fly[1], buffers, stream, len(want))
+    assert fly[1].round == fly[0].round == 2
+    for k, (g, w) in enumerate(zip(got, want, strict=True)):
+        assert all(torch.equal(a, b) for a, b in zip(g, (w.q0, w.dq, w.m0, w.dm), strict=True)), f"batch {k}"
+
+    if wp.get_device(device).is_cuda:
+        source.set_epoch(0)
+        want = [b.m0.clone() for b in source][:5]
+        graph_batches.load(source.q, source.pairs, source._order())
+        first = graph_batches.produce().m0.clone()  # eagerly (loads the modules), the others from one graph
+        side = torch.cuda.Stream()
+        side.wait_stream(torch.cuda.current_stream())
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph, stream=side):
+            graph_batches.produce()
+        replays = []
+        for _ in range(4):
+            graph.replay()
+            replays.append(graph_batches.batch.m0.clone())
+        assert torch.equal(first, want[0])
+        assert all(torch.equal(a, b) for a, b in zip(replays, want[1:], strict=True))
+
+    with pytest.raises(ValueError, match="exceed the in-graph buffers"):
+        buffers.load(torch.zeros(10**6, robot.dof_count, device=source.torch_device), source.pairs, source._order())
+    with pytest.raises(ValueError, match="states buffer"):
+        type(graph_batches)(source, source.q.double(), source.pairs)
+    _generate(tmp_path / "stored", robot, small_skin, store_morphology=True)
+    with pytest.raises(ValueError, match="stored morphology"):
+        DatasetPairs(tmp_path / "stored", "train", batch_size=64, device=device).in_graph_batches()
 
 
 def test_on_the_fly_batches_are_zero_copy_views_of_warp_memory(robot, small_skin, device):

@@ -337,7 +337,25 @@ def test_bench_train_on_the_fly_rows():
     )
     r = rows[0]
     assert 0 < r["batch_share"] < 1 and r["pipeline_samples_per_s"] > 0 and r["pipeline_steps"] == 3
-    assert "from onthefly" in bench.format_train_table(rows)
+    assert "| mlp_1_5m | onthefly |" in bench.format_train_table(rows)
+
+
+def test_bench_train_dataset_rows_and_in_graph_steps():
+    """The dataset source of the training benchmark (a generated dataset read by DatasetPairs), and its in-graph
+    steps (the CUDA path; on the CPU the same calls run eagerly), which cross an epoch's partial last batch."""
+    bench = _bench_train()
+    rows = bench.run_train(["mlp_1_5m"], "cpu", "dataset", 8, 2, spacing=0.06, data_batches=3, dataset_pairs=600)
+    r = rows[0]
+    assert r["source"] == "dataset" and 0 < r["batch_share"] < 1 and r["pipeline_samples_per_s"] > 0
+    assert r["in_graph_samples_per_s"] is None  # CUDA only
+    table = bench.format_train_table(rows)
+    assert "| mlp_1_5m | dataset |" in table and "in-graph share" in table
+    next_batch, n_points, n_dof = bench.make_source("dataset", 64, torch.device("cpu"), 0.06, dataset_pairs=600)
+    source = next_batch.pairs
+    assert len(source.pairs) % 64 and len(source) < 12  # the timed steps run into the next epoch
+    model = bench._build("mlp_1_5m", n_points, n_dof, torch.device("cpu"))
+    rate, steps = bench.bench_in_graph(model, source, warmup=1, steps=12)
+    assert rate > 0 and steps == 12 and source.epoch >= 1
 
 
 def test_cli_resume_names_a_missing_run_and_other_data_first(tmp_path, monkeypatch, pairs, robot, small_skin):
@@ -454,3 +472,69 @@ def test_graphed_run_writes_portable_checkpoints(tmp_path, kin, pairs, robot, sm
     resumed = train.train(on_cpu, TinyPairs(kin, 64, 16, seed=1), val, robot, small_skin, resume=True)
     assert [r["epoch"] for r in resumed["history"]] == [1, 2, 3]
     assert all(isinstance(r["lr"], float) and np.isfinite(r["train_loss"]) for r in resumed["history"])
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(tmp_path_factory, robot, small_skin):
+    from mgwarp.data.store import generate_dataset
+    from mgwarp.data.traversal import TraversalConfig
+
+    out = tmp_path_factory.mktemp("in_graph") / "ds"
+    generate_dataset(
+        out,
+        900,
+        robot,
+        small_skin,
+        seed=2,
+        traversal=TraversalConfig(steps=200),
+        traversals_per_shard=4,
+        progress=False,
+    )
+    return out
+
+
+def test_in_graph_batches_train_like_host_batches(dataset_dir, small_skin, device):
+    """GraphedTrainStep.step_in_graph on a dataset's InGraphBatches (its partial last batch passed in eagerly)
+    gives the losses and weights of train_step on the dataset's batches, step for step; on CUDA the steps after
+    the warm-up replay one graph that makes the batch too."""
+    from mgwarp.data.stream import DatasetPairs, InGraphBatch
+
+    dev, ((a, opt_a, _), (b, opt_b, _)) = _twin_models(device, noise_std=0.0, n_points=small_skin.n_points)
+    host, made = (DatasetPairs(dataset_dir, "train", batch_size=64, device=device, seed=1) for _ in "ab")
+    graph_batches = made.in_graph_batches()
+    graphed = train.GraphedTrainStep(b.loss, opt_b, grad_clip=1.0, warmup=2)
+    a.train(), b.train()
+    steps = 0
+    for k, (want_batch, item) in enumerate(zip(host, made.iter_in_graph(graph_batches), strict=True)):
+        want = train.train_step(a.loss, opt_a, want_batch.m0, want_batch.dm, want_batch.dq, grad_clip=1.0)
+        if isinstance(item, InGraphBatch):
+            got = graphed.step_in_graph(graph_batches)
+            steps += 1
+        else:
+            assert k == len(host) - 1 and len(item.q0) < 64
+            got = graphed(item.m0, item.dm, item.dq)
+        torch.testing.assert_close(got["loss"], want["loss"], rtol=1e-5, atol=1e-7, msg=f"step {k}")
+    assert steps == len(host) - 1 >= 4
+    for (name, pa), pb in zip(a.named_parameters(), b.parameters(), strict=True):
+        torch.testing.assert_close(pb, pa, rtol=1e-5, atol=1e-6, msg=name)
+    if dev.type == "cuda":
+        assert graphed.failure is None and graphed.graph is None  # the partial batch ran eagerly
+        assert graphed.replays == steps - 2
+    else:
+        assert graphed.replays == 0
+
+
+def test_graphed_training_on_a_dataset_matches_eager_training(tmp_path, dataset_dir, device):
+    """train() on a dataset with cuda_graph on (on CUDA: steps and their batches replayed from one graph) and off
+    gives the same losses, epoch for epoch."""
+    from mgwarp.data.stream import DatasetPairs
+
+    runs = []
+    for graph in (True, False):
+        config = tiny_config(tmp_path / f"run{graph}", epochs=2, device=device, cuda_graph=graph, amp=False)
+        source = DatasetPairs(dataset_dir, "train", batch_size=64, device=device, seed=1)
+        val = DatasetPairs(dataset_dir, "val", batch_size=64, device=device, shuffle=False)
+        runs.append(train.train(config, source, val, source.robot, source.skin)["history"])
+    for got, want in zip(*runs, strict=True):
+        for key in ("train_loss", "train_loss_m", "val_loss"):
+            assert got[key] == pytest.approx(want[key], rel=1e-4), (key, got["epoch"])

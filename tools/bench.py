@@ -12,7 +12,8 @@ Sections (``--only`` picks some, comma-separated, and runs them in the order giv
             warm-started traversal tracking (tools/bench_ik.py).
   data      dataset generation pairs/s, shards written (tools/bench_data.py); on GPU 1.3M pairs.
   train     training samples/s without (resident pre-made batch) and with the Warp batch pipeline
-            (OnTheFlyPairs), and the share of a step spent producing batches (tools/bench_train.py).
+            (DatasetPairs of a generated dataset and OnTheFlyPairs; on CUDA also with the batches made inside
+            the step's CUDA graph), and the share of a step spent producing batches (tools/bench_train.py).
   infer     inference latency at batch 64 per scale preset: eager fp32, and on CUDA bf16, CUDA graph, graph+bf16.
   control   closed-loop control step (1 env) and batched-env throughput (tools/bench_control.py when present).
 
@@ -87,6 +88,8 @@ SIZES = {
             "steps": 10,
             "data_batches": 50,
             "traversals": None,  # OnTheFlyPairs' default, as `mgwarp train --on-the-fly`
+            "sources": ["dataset", "onthefly"],  # `mgwarp train --data DIR` and `--on-the-fly`
+            "dataset_pairs": 200_000,
         },
         "infer": {"presets": None, "repeats": 50},  # None: every scale preset
         "control": {"envs": [1, 64, 1024], "steps": 200, "warmup": 10},
@@ -104,7 +107,15 @@ SIZES = {
             "traverse_steps": 5,
         },
         "data": {"pairs": 20_000, "traversals_per_shard": 64, "batch_size": 256, "batches": 5},
-        "train": {"presets": ["small_5m"], "batch": 8, "steps": 3, "data_batches": 3, "traversals": 1},
+        "train": {
+            "presets": ["small_5m"],
+            "batch": 8,
+            "steps": 3,
+            "data_batches": 3,
+            "traversals": 1,
+            "sources": ["onthefly"],
+            "dataset_pairs": 2_000,
+        },
         "infer": {"presets": ["small_5m", "medium_25m"], "repeats": 3},
         "control": {"envs": [1, 4], "steps": 5, "warmup": 2},
     },
@@ -335,35 +346,42 @@ def targets_data(ctx: Context, rows: list) -> list[dict]:
 def run_train(ctx: Context, rows: list) -> list[str]:
     bench_train = _load("bench_train")
     s = ctx.sizes("train")
-    for preset in s["presets"]:
-        rows.extend(
-            bench_train.run_train(
-                [preset],
-                ctx.device,
-                "onthefly",
-                s["batch"],
-                ctx.reps(s["steps"]),
-                data_batches=s["data_batches"],
-                traversals=s["traversals"],
+    for source in s["sources"]:
+        for preset in s["presets"]:
+            rows.extend(
+                bench_train.run_train(
+                    [preset],
+                    ctx.device,
+                    source,
+                    s["batch"],
+                    ctx.reps(s["steps"]),
+                    data_batches=s["data_batches"],
+                    traversals=s["traversals"],
+                    dataset_pairs=s["dataset_pairs"],
+                )
             )
-        )
     return []
 
 
 def targets_train(ctx: Context, rows: list) -> list[dict]:
-    presets = [r["preset"] for r in rows] or ctx.sizes("train")["presets"]
-    by = {r["preset"]: r for r in rows}
+    s = ctx.sizes("train")
+    by = {(r["source"], r["preset"]): r for r in rows}
+    keys = list(by) or [(source, p) for source in s["sources"] for p in s["presets"]]
     out = []
-    for p in presets:
-        r = by.get(p)
-        value = 100.0 * r["batch_share"] if r else None
-        note = ""
-        if r:
+    for source, p in keys:
+        r = by.get((source, p))
+        value, note = None, ""
+        if r and r.get("in_graph_share") is not None:  # what mgwarp train runs on CUDA: batches inside the graph
+            value = 100.0 * r["in_graph_share"]
+            note = f"end to end, batches made inside the step's graph: {r['in_graph_samples_per_s']:.0f} samples/s "
+            note += f"against {r['resident_samples_per_s']:.0f} on a resident batch; host-made batches: "
+            note += f"{100 * r['pipeline_share']:.0f}%"
+        elif r:
+            value = 100.0 * r["batch_share"]
             note = f"end to end: {r['pipeline_samples_per_s']:.0f} samples/s with the pipeline, "
             note += f"{r['resident_samples_per_s']:.0f} on a resident batch"
-        out.append(
-            benchutil.target(f"Warp batch pipeline <= 10% of a training step ({p})", value, 10.0, "<=", "%", True, note)
-        )
+        name = f"Warp batch pipeline <= 10% of a training step ({p}, {source})"
+        out.append(benchutil.target(name, value, 10.0, "<=", "%", True, note))
     return out
 
 

@@ -50,18 +50,49 @@ LATENCY_BATCH = 64
 Batch = tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # m0 (B, N, 3) [m], dm (B, N, 3) [m], dq (B, n_dof) [rad]
 
 
+def make_dataset_pairs(batch: int, device: torch.device, spacing: float, pairs: int, seed: int = 0):
+    """``DatasetPairs`` (train split, shuffled) of a dataset of ``pairs`` pairs generated on ``device`` into a
+    temporary folder, as ``mgwarp train --data DIR`` reads it (the folder goes when the process ends)."""
+    import atexit
+    import shutil
+    import tempfile
+
+    from mgwarp import Robot, Skin
+    from mgwarp.data.store import generate_dataset
+    from mgwarp.data.stream import DatasetPairs
+
+    robot = Robot.default()
+    skin = Skin.sample(robot, spacing=spacing)
+    folder = Path(tempfile.mkdtemp(prefix="bench_train_data_"))
+    atexit.register(shutil.rmtree, folder, ignore_errors=True)
+    generate_dataset(folder / "ds", pairs, robot, skin, seed=seed, device=str(device), progress=False)
+    return DatasetPairs(folder / "ds", "train", batch_size=batch, device=str(device), seed=seed)
+
+
 def make_source(
-    kind: str, batch: int, device: torch.device, spacing: float, seed: int = 0, traversals: int | None = None
+    kind: str,
+    batch: int,
+    device: torch.device,
+    spacing: float,
+    seed: int = 0,
+    traversals: int | None = None,
+    dataset_pairs: int = 200_000,
 ):
     """A batch producer and its sizes.
 
     Args:
+        kind: ``synthetic`` (fixed random tensors), ``fk`` (Warp FK of random pairs), ``onthefly``
+            (``OnTheFlyPairs``) or ``dataset`` (``DatasetPairs`` of a generated dataset, see
+            :func:`make_dataset_pairs`).
         traversals: ``onthefly`` only: traversals per round (default: ``OnTheFlyPairs``'s, as ``mgwarp train``).
+        dataset_pairs: ``dataset`` only: pairs of the generated dataset.
 
     Returns:
         ``(next_batch, n_points, n_dof)``; ``next_batch()`` returns (m0, dm, dq) on ``device``. For ``onthefly``,
         ``next_batch.new_round()`` makes the next pull run a new round of traversals, and
         ``next_batch.batches_per_round()`` is how many batches the last round feeds (see :func:`_timed_pulls`).
+        For ``onthefly`` and ``dataset``, ``next_batch.pairs`` is the source (its in-graph batches:
+        :func:`bench_in_graph`).
     """
     if kind == "synthetic":
         g = torch.Generator().manual_seed(seed)
@@ -97,7 +128,18 @@ def make_source(
 
         next_batch.new_round = new_round
         next_batch.batches_per_round = lambda: len(pairs.last_pairs) // batch
+        next_batch.pairs = pairs
         return next_batch, skin.n_points, robot.dof_count
+    if kind == "dataset":
+        pairs = make_dataset_pairs(batch, device, spacing, dataset_pairs, seed)
+        epochs = _epochs(pairs)
+
+        def next_batch() -> Batch:
+            b = next(epochs)
+            return b.m0, b.dm, b.dq
+
+        next_batch.pairs = pairs
+        return next_batch, pairs.skin.n_points, pairs.robot.dof_count
 
     from mgwarp.kinematics import Kinematics
 
@@ -114,6 +156,15 @@ def make_source(
         return m0, mg - m0, qg - q0
 
     return next_batch, skin.n_points, robot.dof_count
+
+
+def _epochs(source):
+    """The batches of ``source``, epoch after epoch."""
+    epoch = 0
+    while True:
+        source.set_epoch(epoch)
+        yield from source
+        epoch += 1
 
 
 def _sync(device: torch.device) -> None:
@@ -261,6 +312,51 @@ def bench_pipeline(model, next_batch: Callable[[], Batch], warmup: int, steps: i
     return sizes[-1] / seconds, n
 
 
+def bench_in_graph(model, source, warmup: int, steps: int):
+    """Training samples/s of graphed steps that make their own batch inside the graph
+    (``GraphedTrainStep.step_in_graph`` on ``source.in_graph_batches()``), as ``mgwarp train`` runs a CUDA-graph
+    step on mgwarp's sources: the mean of ``steps`` steps, on the fly a whole round's mean (see
+    :func:`_timed_pulls`); an epoch's partial last batch runs eagerly, as in training. Returns
+    ``(samples/s, steps timed)``."""
+    device = model.normalizer.dq_mean.device
+    step = _step_fn(model, graphed=True)
+    graph_step, graph_batches = step.graphed, source.in_graph_batches()
+    epoch = [0]
+
+    def items():
+        while True:
+            source.set_epoch(epoch[0])
+            yield from source.iter_in_graph(graph_batches)
+            epoch[0] += 1
+
+    stream = [items()]
+
+    def pull():
+        return next(stream[0])
+
+    if hasattr(source, "next_round"):  # on the fly: a fresh stream starts with a new round
+        pull.new_round = lambda: stream.__setitem__(0, items())
+        pull.batches_per_round = lambda: graph_batches.batches
+
+    sizes = []
+
+    def work(item) -> None:
+        if hasattr(item, "q0"):
+            sizes.append(len(item.q0))
+            graph_step(item.m0, item.dm, item.dq)
+        else:
+            sizes.append(item.size)
+            graph_step.step_in_graph(graph_batches)
+
+    for _ in range(max(warmup, graph_step.warmup + 1)):
+        work(pull())
+    seconds, n = _timed_pulls(pull, work, device, steps)
+    _check_graphed(step)
+    if device.type == "cuda" and graph_step.replays == 0:
+        raise RuntimeError("the in-graph training step never replayed its graph")
+    return max(sizes) / seconds, n
+
+
 def _build(name: str, n_points: int, n_dof: int, dev: torch.device):
     config = get_preset(name, n_points, n_dof)
     torch.manual_seed(0)
@@ -283,6 +379,7 @@ def run_train(
     spacing: float = 0.025,
     data_batches: int = 50,
     traversals: int | None = None,
+    dataset_pairs: int = 200_000,
 ) -> list[dict]:
     """Training with and without the Warp batch pipeline, one row per preset.
 
@@ -292,9 +389,14 @@ def run_train(
     ``batch_share`` = t_batch / (t_batch + t_step), t_batch the mean production time of a batch (``data_batches``
     pulls; on the fly a whole round's mean); ``pipeline_share`` = 1 - pipeline / resident rate (the end-to-end cost).
     ``traversals``: on-the-fly traversals per round (default ``OnTheFlyPairs``'s, as ``mgwarp train`` uses).
+    On CUDA with the ``onthefly`` and ``dataset`` sources, ``in_graph_samples_per_s``: graphed steps that make
+    their own batch inside the graph (:func:`bench_in_graph`, what ``mgwarp train`` runs there), and
+    ``in_graph_share`` = 1 - in-graph / resident rate.
     """
     dev = torch.device(device)
-    next_batch, n_points, n_dof = make_source(source, train_batch, dev, spacing, traversals=traversals)
+    next_batch, n_points, n_dof = make_source(
+        source, train_batch, dev, spacing, traversals=traversals, dataset_pairs=dataset_pairs
+    )
     batch = next_batch()
     benchutil.log(f"train: batch production from {source}, {data_batches} batches of {train_batch}")
     data_s = bench_data(next_batch, dev, data_batches)
@@ -320,6 +422,13 @@ def run_train(
         g = row["graph_samples_per_s"]
         row["graph_speedup"] = None if g is None else g / row["eager_samples_per_s"]
         row["pipeline_samples_per_s"], row["pipeline_steps"] = bench_pipeline(model, next_batch, warmup, steps, graphed)
+        row["in_graph_samples_per_s"] = row["in_graph_share"] = None
+        if graphed and hasattr(next_batch, "pairs"):
+            del model
+            _release(dev)
+            model = _build(name, n_points, n_dof, dev)
+            row["in_graph_samples_per_s"], _ = bench_in_graph(model, next_batch.pairs, warmup, steps)
+            row["in_graph_share"] = 1.0 - row["in_graph_samples_per_s"] / row["resident_samples_per_s"]
         step_s = train_batch / row["resident_samples_per_s"]
         row["step_ms"], row["batch_ms"] = 1000.0 * step_s, 1000.0 * data_s
         row["batch_share"] = data_s / (data_s + step_s)
@@ -332,11 +441,17 @@ def run_train(
 
 def format_train_table(rows: list[dict]) -> str:
     """Markdown table of :func:`run_train` rows."""
-    head = ["preset", "params [M]", "precision", "batch", "step", "eager samples/s", "graph samples/s"]
+    head = ["preset", "source", "params [M]", "precision", "batch", "step", "eager samples/s", "graph samples/s"]
     head += ["graph/eager", "pipeline samples/s", "step [ms]", "batch [ms]", "batch share", "pipeline share"]
+    head += ["in-graph samples/s", "in-graph share"]
+
+    def maybe(value, fmt: str) -> str:
+        return "—" if value is None else fmt.format(value)
+
     body = [
         [
             r["preset"],
+            r["source"],
             f"{r['params_m']:.1f}",
             r["precision"],
             r["train_batch"],
@@ -349,19 +464,23 @@ def format_train_table(rows: list[dict]) -> str:
             f"{r['batch_ms']:.2f}",
             f"{100 * r['batch_share']:.1f}%",
             f"{100 * r['pipeline_share']:.1f}%",
+            maybe(r.get("in_graph_samples_per_s"), "{:.0f}"),
+            maybe(None if r.get("in_graph_share") is None else 100 * r["in_graph_share"], "{:.1f}%"),
         ]
         for r in rows
     ]
     note = (
-        f"\n{rows[0]['device']}, N = {rows[0]['n_points']} MPs, batches from {rows[0]['source']}. Step: how "
+        f"\n{rows[0]['device']}, N = {rows[0]['n_points']} MPs. Step: how "
         "mgwarp train runs a step by default, used for step [ms], the pipeline and the shares; eager and graph "
         "samples/s: the step launched op by op and replayed from a CUDA graph (GPU only), each on one "
         "pre-made batch (median, CUDA events on GPU); pipeline: each step pulls a fresh batch first "
         "(synchronised wall clock; on the fly a round's mean: the pull that runs the round timed alone, spread over "
         "the batches the round feeds, plus the mean of the round's next pulls); batch share = t_batch / (t_batch + "
-        f"t_step), t_batch from {rows[0]['data_batches']} pulls."
+        f"t_step), t_batch from {rows[0]['data_batches']} pulls; pipeline share = 1 - pipeline / step rate. "
+        "In-graph (CUDA, mgwarp's sources): graphed steps that make their own batch inside the graph, as mgwarp "
+        "train runs them there, timed as the pipeline; in-graph share = 1 - in-graph / step rate."
     )
-    return benchutil.markdown_table(head, body, ["l", "r", "l", "r", "l"] + ["r"] * 8) + note
+    return benchutil.markdown_table(head, body, ["l", "l", "r", "l", "r", "l"] + ["r"] * 10) + note
 
 
 def run_infer(presets: list[str], device: str, repeats: int = 50, spacing: float = 0.025) -> list[dict]:
@@ -464,9 +583,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--presets", nargs="+", default=list(SCALE_PRESETS), help="presets (default: the six scales)")
     parser.add_argument(
         "--source",
-        choices=("synthetic", "fk", "onthefly"),
+        choices=("synthetic", "fk", "onthefly", "dataset"),
         default="synthetic",
-        help="training batches: fixed random tensors, Warp FK of random pairs, or OnTheFlyPairs",
+        help="training batches: fixed random tensors, Warp FK of random pairs, OnTheFlyPairs, or DatasetPairs of a "
+        "generated 200k-pair dataset",
     )
     parser.add_argument("--batch-size", type=int, help="training batch (default 256; 8 with --quick)")
     parser.add_argument("--steps", type=int, help="timed training steps (default 10; 1 with --quick)")

@@ -2,6 +2,10 @@
 
 Both sources yield ``PairBatch`` objects whose tensors are written in place by Warp (``launch_pair_batch``: two
 launches per batch, on torch's current stream): no host round trip on CUDA, no copy on CPU.
+
+For a training step replayed from a CUDA graph, both also make their full batches on the device from a device-side
+cursor (``iter_in_graph`` with an ``InGraphBatches``): the graph then makes each step's batch itself, and the host
+only replays it (``mgwarp.train.GraphedTrainStep.step_in_graph``).
 """
 
 from __future__ import annotations
@@ -21,6 +25,13 @@ from ..skin import Skin
 from .pairs import IntervalMixture, build_pairs
 from .store import Dataset
 from .traversal import TraversalConfig, run_traversals
+
+
+@dataclass(frozen=True)
+class InGraphBatch:
+    """Stands for a full batch that the step makes itself (``InGraphBatches.produce``, inside its CUDA graph)."""
+
+    size: int
 
 
 @dataclass
@@ -59,16 +70,20 @@ class _PairSource:
         self._skin_link, self._skin_local, _ = skin.arrays(self.device)
         self._states: tuple[tuple[int, tuple[int, ...]], wp.array] | None = None  # Warp view of the last states
         self._pair_bodies: dict[int, wp.array] = {}
-        self._stream: tuple[int, wp.Stream] | None = None
+        self._streams: dict[int, wp.Stream] = {}
 
-    def _same_stream(self):
-        """Run Warp launches on torch's current CUDA stream, so torch ops before and after see them in order."""
+    def _same_stream(self, sync: bool = True):
+        """Run Warp launches on torch's current CUDA stream, so torch ops before and after see them in order.
+
+        ``sync``: the stream first waits for Warp's own stream of the device (uploads); off inside a CUDA-graph
+        capture, where waiting on work outside the capture is an error."""
         if self.torch_device.type != "cuda":
             return contextlib.nullcontext()
         handle = torch.cuda.current_stream(self.torch_device).cuda_stream
-        if self._stream is None or self._stream[0] != handle:
-            self._stream = (handle, wp.stream_from_torch(self.torch_device))
-        return wp.ScopedStream(self._stream[1])
+        stream = self._streams.get(handle)
+        if stream is None:
+            stream = self._streams[handle] = wp.stream_from_torch(self.torch_device)
+        return wp.ScopedStream(stream, sync_enter=sync, sync_exit=False)
 
     def _states_view(self, q: torch.Tensor) -> wp.array:
         key = (q.data_ptr(), tuple(q.shape))
@@ -108,6 +123,101 @@ class _PairSource:
                 wp.from_torch(dm, dtype=wp.vec3),
             )
         return PairBatch(q0=q0, dq=dq, m0=m0, dm=dm)
+
+    def in_graph_batches(self) -> InGraphBatches:
+        """Device buffers for making this source's full batches inside a CUDA graph (see :meth:`iter_in_graph`)."""
+        raise NotImplementedError(f"{type(self).__name__} has no in-graph batches")
+
+
+class InGraphBatches:
+    """Full batches made on the device from a device-side cursor, so that a CUDA graph can make its own batch.
+
+    ``load(q, pairs, order)`` (host side, once per epoch or round) copies the states ``q (n_states, n_dof)``, the
+    pairs ``(n_pairs, 2)`` and an ``order`` of pair rows into fixed device buffers and sets the cursor to 0.
+    ``produce()`` makes batch ``cursor`` -- the pairs ``order[cursor * B : (cursor + 1) * B]``, the same numbers
+    as ``source.make_batch(q, pairs[order[...]])`` -- into fixed tensors and advances the cursor: three torch
+    index ops and the two ``launch_pair_batch`` launches, on torch's current stream, with no host work that
+    depends on the data, so a CUDA graph can capture it. Each replay then makes the next batch.
+
+    Args:
+        source: The source whose robot, skin, device and ``batch_size`` (B) the batches have.
+        states: Capacity of the states buffer (rows), or a float32 ``(n_states, n_dof)`` device tensor used as
+            the buffer itself (a dataset's states: ``load`` then copies nothing).
+        pairs: Capacity of the pairs and order buffers (rows), or an int64 ``(n_pairs, 2)`` tensor used as is.
+    """
+
+    def __init__(self, source: _PairSource, states: int | torch.Tensor, pairs: int | torch.Tensor):
+        self.source, b = source, source.batch_size
+        dev, dof, n = source.torch_device, source.robot.dof_count, source.skin.n_points
+        self.states = self._buffer(states, (dof,), torch.float32, "states")
+        self.pairs = self._buffer(pairs, (2,), torch.int64, "pairs")
+        self.n_states, self.n_pairs = self.states.shape[0], self.pairs.shape[0]
+        self.order = torch.zeros(self.n_pairs, dtype=torch.int64, device=dev)
+        self.cursor = torch.zeros(1, dtype=torch.int64, device=dev)
+        self.batches = 0  # full batches of the last load
+        self._offsets = torch.arange(b, dtype=torch.int64, device=dev)
+        self._rows = torch.empty(b, dtype=torch.int64, device=dev)
+        self._pair_rows = torch.empty(b, dtype=torch.int64, device=dev)
+        self._batch_pairs = torch.empty((b, 2), dtype=torch.int64, device=dev)
+        self.batch = PairBatch(
+            q0=torch.empty((b, dof), device=dev),
+            dq=torch.empty((b, dof), device=dev),
+            m0=torch.empty((b, n, 3), device=dev),
+            dm=torch.empty((b, n, 3), device=dev),
+        )
+        self._bodies = wp.empty((2 * b, source.robot.body_count), dtype=wp.transform, device=source.device)
+        self._warp = (  # views made once: a graph replays fixed addresses
+            wp.from_torch(self.states, dtype=wp.float32),
+            wp.from_torch(self._batch_pairs, dtype=wp.int64),
+            self._bodies,
+            wp.from_torch(self.batch.q0, dtype=wp.float32),
+            wp.from_torch(self.batch.dq, dtype=wp.float32),
+            wp.from_torch(self.batch.m0, dtype=wp.vec3),
+            wp.from_torch(self.batch.dm, dtype=wp.vec3),
+        )
+        wp.synchronize_device(source.device)  # uploads of the robot and skin arrays are done before any capture
+
+    def _buffer(self, spec: int | torch.Tensor, row: tuple[int, ...], dtype: torch.dtype, what: str) -> torch.Tensor:
+        dev = self.source.torch_device
+        if not torch.is_tensor(spec):
+            return torch.zeros((int(spec), *row), dtype=dtype, device=dev)
+        if spec.dtype != dtype or spec.device != dev or tuple(spec.shape[1:]) != row or not spec.is_contiguous():
+            raise ValueError(
+                f"{what} buffer: need a contiguous {dtype} (n, {', '.join(map(str, row))}) tensor on {dev}, got "
+                f"{spec.dtype} {tuple(spec.shape)} on {spec.device}"
+            )
+        return spec
+
+    def load(self, q: torch.Tensor, pairs: torch.Tensor, order: torch.Tensor) -> int:
+        """Copies states, pairs and an order of pair rows into the buffers; returns the full batches it holds."""
+        n_states, n_pairs = q.shape[0], pairs.shape[0]
+        if n_states > self.n_states or n_pairs > self.n_pairs or len(order) > self.n_pairs:
+            raise ValueError(
+                f"{n_states} states and {n_pairs} pairs (order of {len(order)}) exceed the in-graph buffers "
+                f"({self.n_states} states, {self.n_pairs} pairs)"
+            )
+        if q.shape[1] != self.states.shape[1]:
+            raise ValueError(f"states have {q.shape[1]} coordinates, the robot {self.states.shape[1]}")
+        if q.data_ptr() != self.states.data_ptr():
+            self.states[:n_states].copy_(q)
+        if pairs.data_ptr() != self.pairs.data_ptr():
+            self.pairs[:n_pairs].copy_(pairs)
+        self.order[: len(order)].copy_(order)
+        self.cursor.zero_()
+        self.batches = len(order) // self.source.batch_size
+        return self.batches
+
+    def produce(self) -> PairBatch:
+        """Makes the batch at the cursor into :attr:`batch` and advances the cursor; capturable in a CUDA graph."""
+        torch.add(self._offsets, self.cursor, alpha=self.source.batch_size, out=self._rows)
+        torch.index_select(self.order, 0, self._rows, out=self._pair_rows)
+        torch.index_select(self.pairs, 0, self._pair_rows, out=self._batch_pairs)
+        src = self.source
+        states, pairs, bodies, q0, dq, m0, dm = self._warp
+        with src._same_stream(sync=False):
+            launch_pair_batch(src._robot_arrays, src._skin_link, src._skin_local, states, pairs, bodies, q0, dq, m0, dm)
+        self.cursor.add_(1)
+        return self.batch
 
 
 class DatasetPairs(_PairSource):
@@ -165,17 +275,38 @@ class DatasetPairs(_PairSource):
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
 
-    def __iter__(self) -> Iterator[PairBatch]:
+    def _order(self) -> torch.Tensor:
         n = len(self.pairs)
         if self.shuffle:
             order = np.random.default_rng([self.seed, self.epoch]).permutation(n)
         else:
             order = np.arange(n)
-        order = torch.as_tensor(order, device=self.torch_device)
+        return torch.as_tensor(order, device=self.torch_device)
+
+    def __iter__(self) -> Iterator[PairBatch]:
+        order = self._order()
         for k in range(len(self)):
             i = (k * self.world_size + self.rank) * self.batch_size  # global batch k * world_size + rank
             p = self.pairs[order[i : i + self.batch_size]]
             yield self.make_batch(self.q, p, self.morphology)
+
+    def in_graph_batches(self) -> InGraphBatches:
+        """Buffers for :meth:`iter_in_graph`: the dataset's own states and pairs, and an order per epoch."""
+        if self.morphology is not None:
+            raise ValueError("a dataset with stored morphology has no in-graph batches (its M is read on the host)")
+        if self.world_size != 1:
+            raise ValueError("in-graph batches are for one process (world_size 1)")
+        return InGraphBatches(self, self.q.float().contiguous(), self.pairs.long().contiguous())
+
+    def iter_in_graph(self, graph_batches: InGraphBatches) -> Iterator[InGraphBatch | PairBatch]:
+        """The batches of :meth:`__iter__`, in the same order: the full ones as ``InGraphBatch`` markers, made by
+        ``graph_batches.produce()`` (loaded here with this epoch's order), the last, partial one as a ``PairBatch``."""
+        order = self._order()
+        full = graph_batches.load(self.q, self.pairs, order)
+        for _ in range(full):
+            yield InGraphBatch(self.batch_size)
+        if full < len(self):
+            yield self.make_batch(self.q, self.pairs[order[full * self.batch_size :]], self.morphology)
 
 
 class OnTheFlyPairs(_PairSource):
@@ -253,11 +384,28 @@ class OnTheFlyPairs(_PairSource):
         self.last_pairs = torch.as_tensor(np.concatenate(pairs), device=self.torch_device)
         return q.reshape(steps * n, -1), self.last_pairs
 
+    def _round_order(self, n_pairs: int) -> torch.Tensor:
+        rng = np.random.default_rng([self.seed, self.epoch, self.round, 2])
+        return torch.as_tensor(rng.permutation(n_pairs), device=self.torch_device)
+
     def __iter__(self) -> Iterator[PairBatch]:
         while True:
             q, pairs = self.next_round()
-            rng = np.random.default_rng([self.seed, self.epoch, self.round, 2])
-            order = torch.as_tensor(rng.permutation(len(pairs)), device=self.torch_device)
+            order = self._round_order(len(pairs))
             for i in range(0, len(pairs) - self.batch_size + 1, self.batch_size):
                 p = pairs[order[i : i + self.batch_size]]
                 yield self.make_batch(q, p)
+
+    def in_graph_batches(self) -> InGraphBatches:
+        """Buffers for :meth:`iter_in_graph`, sized for the largest round (every start state keeps all its
+        ``pairs_per_state`` intervals)."""
+        steps = self.traversal.steps
+        return InGraphBatches(self, steps * self.traversals, steps * self.traversals * self.pairs_per_state)
+
+    def iter_in_graph(self, graph_batches: InGraphBatches) -> Iterator[InGraphBatch]:
+        """The batches of :meth:`__iter__`, in the same order, as ``InGraphBatch`` markers: each round is loaded
+        into ``graph_batches`` (states, pairs, shuffled order) and its batches are made by ``produce()``."""
+        while True:
+            q, pairs = self.next_round()
+            for _ in range(graph_batches.load(q, pairs, self._round_order(len(pairs)))):
+                yield InGraphBatch(self.batch_size)
