@@ -1316,7 +1316,8 @@ def train(
     Returns:
         ``{"run_dir", "epochs", "steps", "history", "final", "best_val_loss", "checkpoint"}``; ``history`` holds one
         dict per epoch with the :data:`METRIC_COLUMNS` (losses in normalised units, errors in deg and mm; ``lr`` is
-        the rate of the epoch's last step, ``data_frac`` the share of the epoch spent waiting for batches).
+        the rate of the epoch's last step, ``data_frac`` the share of the epoch spent waiting for batches; with
+        batches made inside the step's CUDA graph, only their host part: markers and on-the-fly rounds).
 
     Raises:
         ValueError: Invalid settings or data, an existing run without ``resume``, or (CheckpointError) an unreadable
