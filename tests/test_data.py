@@ -261,7 +261,8 @@ def test_in_graph_batches_equal_the_sources_batches(robot, small_skin, tmp_path,
             for name, a, b in zip(("q0", "dq", "m0", "dm"), g, w, strict=True):
                 assert torch.equal(a, b), f"epoch {epoch} batch {k} {name}"
 
-    fly = [OnTheFlyPairs(robot, small_skin, 48, device=device, seed=4, traversals=3, traversal=SMALL) for _ in "ab"]
+    kw = {"seed": 4, "traversals": 3, "traversal": SMALL, "pairs_per_state": 1}
+    fly = [OnTheFlyPairs(robot, small_skin, 48, device=device, **kw) for _ in "ab"]
     host = iter(fly[0])
     want = [next(host) for _ in range(12)]  # into the second round (~400 pairs, 8 batches a round)
     buffers = fly[1].in_graph_batches()
