@@ -21,10 +21,12 @@ from __future__ import annotations
 import contextlib
 import copy
 import inspect
+import json
 import time
 import warnings
+import zipfile
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +37,7 @@ import warp as wp
 from .control.controllers import Controller, DLSController, moving_points
 from .control.planner import PlannerConfig, PushPlanner
 from .control.tasks import TaskSpec
+from .fileio import write_stream_atomic
 from .ik import IKSolver
 from .kernels.contact import (
     launch_advance_step_counter,
@@ -61,6 +64,7 @@ wp.set_module_options({"enable_backward": False})
 
 CONTACT_METHODS = ("all_pairs", "grid")
 BATCHED_CONTROLLERS = ("dls", "learned")
+PLAN_FORMAT = "mgwarp-plan-1"
 NO_ANCHOR = -(2**30)  # anchor step of a pair that never touched
 
 
@@ -783,6 +787,44 @@ class Plan:
             raise ValueError(f"plan q must be (T >= 1, n_dof) with q0 (n_dof,), got {self.q.shape} and {self.q0.shape}")
         if not (np.all(np.isfinite(self.q)) and np.all(np.isfinite(self.q0))):
             raise ValueError("plan q and q0 must be finite")
+
+    def save(self, path: str | Path) -> Path:
+        """Write the plan to one ``.npz`` file (arrays, and the objects, targets and reference as JSON), atomically."""
+        path = Path(path)
+        meta = {
+            "format": PLAN_FORMAT,
+            "objects": [asdict(o) for o in self.objects],
+            "object_targets": {k: list(v) for k, v in self.object_targets.items()},
+            "reference": self.reference,
+        }
+        arrays = {"q": self.q, "contact_mp": self.contact_mp, "q0": self.q0}
+        arrays["meta"] = np.frombuffer(json.dumps(meta, default=float).encode(), dtype=np.uint8)
+        write_stream_atomic(path, lambda f: np.savez(f, **arrays))
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path, n_dof: int | None = None) -> Plan:
+        """Read a plan written by :meth:`save`; ``ValueError`` naming the file for a missing, corrupt or foreign
+        file, or (with ``n_dof``) a plan made for a robot with another number of joints."""
+        path = Path(path)
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in ("q", "contact_mp", "q0", "meta")}
+            meta = json.loads(arrays.pop("meta").tobytes().decode())
+            if meta.get("format") != PLAN_FORMAT:
+                raise ValueError(f"format {meta.get('format')!r}, expected {PLAN_FORMAT!r}")
+            objects = [
+                ObjectSpec(**{**o, "size": tuple(o["size"]), "position": tuple(o["position"])}) for o in meta["objects"]
+            ]
+            targets = {k: tuple(float(x) for x in v) for k, v in meta["object_targets"].items()}
+            plan = cls(arrays["q"], arrays["contact_mp"], arrays["q0"], objects, targets, meta.get("reference", {}))
+        except FileNotFoundError:
+            raise ValueError(f"plan file {path} does not exist") from None
+        except (OSError, KeyError, TypeError, ValueError, json.JSONDecodeError, zipfile.BadZipFile) as e:
+            raise ValueError(f"plan file {path} is not a readable mgwarp plan: {e}") from None
+        if n_dof is not None and plan.q.shape[1] != n_dof:
+            raise ValueError(f"plan file {path} is for {plan.q.shape[1]} joints, the robot has {n_dof}")
+        return plan
 
 
 def record_plan(

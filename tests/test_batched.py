@@ -431,6 +431,27 @@ def test_record_plan(robot, skin):
     np.testing.assert_array_equal(plan.q0, spec.q0)
 
 
+def test_plan_files_round_trip_and_bad_files_are_named(robot, plan, tmp_path):
+    path = plan.save(tmp_path / "plan.npz")
+    back = Plan.load(path, robot.dof_count)
+    np.testing.assert_array_equal(back.q, plan.q)
+    np.testing.assert_array_equal(back.contact_mp, plan.contact_mp)
+    np.testing.assert_array_equal(back.q0, plan.q0)
+    assert back.objects == plan.objects and back.object_targets == plan.object_targets
+    n = robot.dof_count
+    with pytest.raises(ValueError, match=f"is for {n} joints, the robot has {n + 1}"):
+        Plan.load(path, n + 1)
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(path.read_bytes()[:100])
+    with pytest.raises(ValueError, match="bad.npz is not a readable mgwarp plan"):
+        Plan.load(bad)
+    np.savez(bad, q=plan.q)
+    with pytest.raises(ValueError, match="bad.npz is not a readable mgwarp plan"):
+        Plan.load(bad)
+    with pytest.raises(ValueError, match="missing.npz does not exist"):
+        Plan.load(tmp_path / "missing.npz")
+
+
 def test_bench_control_runs(device):
     path = Path(__file__).resolve().parents[1] / "tools" / "bench_control.py"
     spec = importlib.util.spec_from_file_location("bench_control", path)

@@ -226,5 +226,16 @@ def test_eval_batched_writes_summaries_and_plots(tmp_path, capsys):
     assert summary["n_envs"] == 3 and summary["steps"] == 30 and summary["env_steps_per_s"] > 0
     assert set(summary["objects"]) == {"box_a", "cylinder_b"}
     assert (tmp_path / "sequential_dls_envs.png").stat().st_size > 0
+    # the recorded plans replay to the same numbers from their files
+    replay = tmp_path / "replay"
+    plans = str(tmp_path / "{task}_plan.npz")
+    argv = ["--device", "cpu", "--envs", "3", "--out", str(replay), "--plan", plans, "--fast"]
+    assert eval_batched.main([*argv, "--task", "sequential"]) == 0
+    assert "sequential: 30 steps from" in capsys.readouterr().out
+    again = json.loads((replay / "sequential_dls_summary.json").read_text())
+    for key in ("contact_error_mm", "object_final_error_mm", "success_rate", "reference"):
+        assert again[key] == summary[key], key
+    assert eval_batched.main(["--device", "cpu", "--plan", str(tmp_path / "none.npz"), "--out", str(replay)]) == 2
+    assert "none.npz does not exist" in capsys.readouterr().err
     assert eval_batched.main(["--device", "cpu", "--controller", "learned", "--out", str(tmp_path)]) == 2
     assert "--controller learned needs --checkpoint" in capsys.readouterr().err

@@ -3,12 +3,15 @@
     python tools/eval_batched.py --device cuda:0                       # sequential, dls, 4096 envs on a GPU
     python tools/eval_batched.py --task simultaneous --envs 16 --device cpu
     python tools/eval_batched.py --controller learned --checkpoint runs/demo/train --fast
+    python tools/eval_batched.py --record-only --device cpu                 # record, then replay elsewhere with
+    python tools/eval_batched.py --device cuda:0 --plan runs/eval_batched/{task}_plan.npz
 
-One planner run (``record_plan``, on the CPU) records the task; ``mgwarp.batched.evaluate_batched`` then replays it
-in ``--envs`` environments at once (robot start ``+ N(0, --q0-std)`` [rad], objects moved by ``N(0,
---offset-std)`` [m] per axis; env 0 unperturbed), captured as one graph per control step on CUDA. Writes
-``OUT/<task>_<controller>_summary.json`` (settings, throughput, error statistics) and
-``OUT/<task>_<controller>_envs.png`` (per-env histograms), and prints a Markdown row per task.
+One planner run (``record_plan``, on the CPU) records the task, or ``--plan`` reads one recorded before (every run
+writes its plan to ``OUT/<task>_plan.npz``); ``mgwarp.batched.evaluate_batched`` then replays it in ``--envs``
+environments at once (robot start ``+ N(0, --q0-std)`` [rad], objects moved by ``N(0, --offset-std)`` [m] per axis;
+env 0 unperturbed), captured as one graph per control step on CUDA. Writes ``OUT/<task>_<controller>_summary.json``
+(settings, throughput, error statistics) and ``OUT/<task>_<controller>_envs.png`` (per-env histograms), and prints
+a Markdown row per task.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +35,7 @@ def evaluate(args: argparse.Namespace, task: str) -> dict:
     """One task: the recorded plan replayed over ``args.envs`` envs; returns the summary (also written to OUT)."""
     import warp as wp
 
-    from mgwarp.batched import evaluate_batched, record_plan
+    from mgwarp.batched import Plan, evaluate_batched, record_plan
     from mgwarp.control.controllers import checkpoint_skin
     from mgwarp.control.tasks import make_task
     from mgwarp.scene import FAST_SETTINGS
@@ -39,8 +43,31 @@ def evaluate(args: argparse.Namespace, task: str) -> dict:
     robot = Robot.default()
     skin = Skin.load(args.skin, robot=robot) if args.skin else checkpoint_skin(args.checkpoint, robot)
     scene_kwargs = dict(FAST_SETTINGS) if args.fast else {}
-    plan = record_plan(make_task(task, robot), robot, skin, scene_kwargs=scene_kwargs, max_steps=args.max_steps)
+    stem = f"{task}_{args.controller}"
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.plan:
+        plan_file = Path(args.plan.format(task=task))
+        plan = Plan.load(plan_file, robot.dof_count)
+        if args.max_steps:
+            plan = Plan(
+                plan.q[: args.max_steps],
+                plan.contact_mp[: args.max_steps],
+                plan.q0,
+                plan.objects,
+                plan.object_targets,
+                plan.reference,
+            )
+        _say(f"{task}: {len(plan.q)} steps from {plan_file}")
+    else:
+        t0 = time.perf_counter()
+        plan = record_plan(make_task(task, robot), robot, skin, scene_kwargs=scene_kwargs, max_steps=args.max_steps)
+        plan_file = plan.save(out / f"{task}_plan.npz")
+        _say(f"{task}: recorded {len(plan.q)} steps on the CPU in {time.perf_counter() - t0:.1f} s -> {plan_file}")
+    if args.record_only:
+        return {}
     envs = args.envs or (4096 if wp.get_device(args.device).is_cuda else 16)
+    _say(f"{task}: replaying over {envs} envs on {args.device} ({args.controller})")
     result = evaluate_batched(
         robot,
         skin,
@@ -55,12 +82,15 @@ def evaluate(args: argparse.Namespace, task: str) -> dict:
         scene_kwargs=scene_kwargs,
     )
     summary = {"task": task, "scene": "fast" if args.fast else "default", **result.summary}
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    stem = f"{task}_{args.controller}"
+    _say(f"{task}: {summary['steps']} steps x {envs} envs in {summary['seconds']:.1f} s")
     write_text_atomic(out / f"{stem}_summary.json", json.dumps(summary, indent=1, default=float) + "\n")
     plot_envs(out / f"{stem}_envs.png", summary, result.per_env)
     return summary
+
+
+def _say(text: str) -> None:
+    """A progress line, flushed at once (a run cut off by a time limit still shows how far it got)."""
+    print(text, flush=True)
 
 
 def plot_envs(path: Path, summary: dict, per_env: dict) -> None:
@@ -133,6 +163,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--max-steps", type=positive_int, metavar="N", help="control steps of the plan at most (default: the task)"
     )
+    p.add_argument(
+        "--plan",
+        metavar="FILE",
+        help="replay a recorded plan instead of recording one ('{task}' in FILE stands for the task name); "
+        "every run writes its recorded plan to OUT/<task>_plan.npz",
+    )
+    p.add_argument("--record-only", action="store_true", help="record the plans (OUT/<task>_plan.npz) and stop")
     p.add_argument("--seed", type=int, default=0, help="seed of the perturbations (default %(default)s)")
     p.add_argument("--fast", action="store_true", help="mgwarp.scene.FAST_SETTINGS (2 substeps, collision once)")
     p.add_argument("--out", default="runs/eval_batched", help="output folder (default %(default)s)")
@@ -151,6 +188,9 @@ def _run(args: argparse.Namespace) -> int:
         args.device = "cuda:0" if wp.get_cuda_device_count() > 0 else "cpu"
     args.device = check_device(args.device)
     summaries = [evaluate(args, task) for task in args.task]
+    if args.record_only:
+        print(f"plans in {args.out}")
+        return 0
     print(table(summaries))
     print(f"summaries and plots in {args.out}")
     return 0
