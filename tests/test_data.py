@@ -13,7 +13,7 @@ from scipy import stats
 
 from mgwarp import Skin
 from mgwarp.cli import main
-from mgwarp.data.pairs import IntervalMixture, assign_splits, build_pairs
+from mgwarp.data.pairs import IntervalMixture, assign_splits, build_pairs, build_pairs_many
 from mgwarp.data.report import split_report
 from mgwarp.data.store import Dataset, DatasetError, generate_dataset
 from mgwarp.data.stream import DatasetPairs, InGraphBatch, OnTheFlyPairs
@@ -98,6 +98,27 @@ def test_several_pairs_per_state_reuse_states_without_repeats():
     assert np.bincount(four[:, 0]).max() <= 4
     with pytest.raises(ValueError, match="per_state"):
         build_pairs(300, mixture, np.random.default_rng(3), per_state=0)
+
+
+@pytest.mark.parametrize("per_state", [1, 4])
+def test_pairs_of_many_traversals_equal_one_call_per_traversal(per_state):
+    """``build_pairs_many`` against the rule written out with ``Generator.choice``, one traversal at a time."""
+    mixture, steps = IntervalMixture(), 200
+    k, p = mixture.pmf()
+    want, owners = [], []
+    for t in range(7):
+        start = np.repeat(np.arange(steps), per_state)
+        goal = start + np.random.default_rng([5, t, 1]).choice(k, size=len(start), p=p)
+        start, goal = start[goal < steps], goal[goal < steps]
+        if per_state > 1:
+            code = np.unique(start * steps + goal)
+            start, goal = code // steps, code % steps
+        want.append(np.stack([start, goal], axis=1))
+        owners.append(np.full(len(start), t))
+    pairs, owner = build_pairs_many(steps, mixture, [np.random.default_rng([5, t, 1]) for t in range(7)], per_state)
+    np.testing.assert_array_equal(pairs, np.concatenate(want))
+    np.testing.assert_array_equal(owner, np.concatenate(owners))
+    assert pairs.dtype == np.int32 and owner.dtype == np.int64
 
 
 def test_splits_are_98_1_1_and_deterministic():

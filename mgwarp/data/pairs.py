@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -59,16 +60,38 @@ def build_pairs(steps: int, mixture: IntervalMixture, rng: np.random.Generator, 
 
     Returns ``(n_pairs, 2)`` int32 of (start step, goal step).
     """
+    return build_pairs_many(steps, mixture, [rng], per_state)[0]
+
+
+def build_pairs_many(
+    steps: int, mixture: IntervalMixture, rngs: Sequence[np.random.Generator], per_state: int = 1
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`build_pairs` of many traversals at once (traversal ``i`` draws from ``rngs[i]``): the same pairs as
+    one call per traversal, concatenated in traversal order, with the pmf and the sampling vectorised.
+
+    Returns ``(pairs, owner)``: ``(n_pairs, 2)`` int32 (start step, goal step) and ``(n_pairs,)`` int64, the
+    traversal (index into ``rngs``) of each pair.
+    """
     if int(per_state) < 1:
         raise ValueError(f"per_state must be >= 1, got {per_state}")
-    start = np.repeat(np.arange(steps), int(per_state))
-    goal = start + mixture.sample(rng, len(start))
+    per_state, n = int(per_state), steps * int(per_state)
+    k, p = mixture.pmf()
+    cdf = p.cumsum()
+    cdf /= cdf[-1]
+    # the draws of Generator.choice(k, size=n, p=p): uniforms mapped through the cdf
+    uniform = np.stack([rng.random(n) for rng in rngs]) if len(rngs) else np.zeros((0, n))
+    goal = (k[cdf.searchsorted(uniform, side="right")] + np.repeat(np.arange(steps), per_state)).astype(np.int32)
+    goal = goal.reshape(len(rngs), steps, per_state)
+    if per_state > 1:  # each start's goals sorted (as np.unique sorts them), repeats dropped
+        goal.sort(axis=2)
     keep = goal < steps
-    start, goal = start[keep], goal[keep]
     if per_state > 1:
-        code = np.unique(start.astype(np.int64) * steps + goal)
-        start, goal = code // steps, code % steps
-    return np.stack([start, goal], axis=1).astype(np.int32)
+        keep[:, :, 1:] &= goal[:, :, 1:] != goal[:, :, :-1]
+    pairs = np.empty((int(keep.sum()), 2), dtype=np.int32)
+    pairs[:, 0] = np.broadcast_to(np.arange(steps, dtype=np.int32)[None, :, None], keep.shape)[keep]
+    pairs[:, 1] = goal[keep]
+    owner = np.repeat(np.arange(len(rngs), dtype=np.int64), keep.reshape(len(rngs), -1).sum(axis=1))
+    return pairs, owner
 
 
 def expected_pairs_per_traversal(steps: int, mixture: IntervalMixture) -> float:

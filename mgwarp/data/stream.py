@@ -22,7 +22,7 @@ import warp as wp
 from ..kernels.fk import launch_pair_batch
 from ..robot import Robot
 from ..skin import Skin
-from .pairs import IntervalMixture, build_pairs
+from .pairs import IntervalMixture, build_pairs_many
 from .store import Dataset
 from .traversal import TraversalConfig, run_traversals
 
@@ -377,11 +377,12 @@ class OnTheFlyPairs(_PairSource):
         self.last_traversals = batch
         q = wp.to_torch(batch.q)  # (steps, n, dof), zero-copy
         steps, n = q.shape[0], q.shape[1]
-        pairs = []
-        for row, tid in enumerate(ids):
-            p = build_pairs(steps, self.mixture, np.random.default_rng([self.seed, int(tid), 1]), self.pairs_per_state)
-            pairs.append(p.astype(np.int64) * n + row)  # state index = step * n + row in the (steps, n) layout
-        self.last_pairs = torch.as_tensor(np.concatenate(pairs), device=self.torch_device)
+        rngs = [np.random.default_rng([self.seed, int(tid), 1]) for tid in ids]  # build_pairs' rng per traversal
+        p, row = build_pairs_many(steps, self.mixture, rngs, self.pairs_per_state)
+        pairs = p.astype(np.int64) * n + row[:, None]  # state index = step * n + row in the (steps, n) layout
+        self.last_pairs = torch.as_tensor(pairs, device=self.torch_device)
+        with self._same_stream():  # torch's stream waits for the traversals (Warp's stream) before using q
+            pass
         return q.reshape(steps * n, -1), self.last_pairs
 
     def _round_order(self, n_pairs: int) -> torch.Tensor:
