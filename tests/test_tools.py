@@ -239,3 +239,41 @@ def test_eval_batched_writes_summaries_and_plots(tmp_path, capsys):
     assert "none.npz does not exist" in capsys.readouterr().err
     assert eval_batched.main(["--device", "cpu", "--controller", "learned", "--out", str(tmp_path)]) == 2
     assert "--controller learned needs --checkpoint" in capsys.readouterr().err
+
+
+def test_precompile_cuda_writes_cubins_where_warp_looks(robot, skin, tmp_path, capsys):
+    """tools/precompile_cuda.py: CUBINs under CACHE/<warp version>/<module dir>/, named as Warp's loader names
+    them for a CUDA device of that arch (module hash at CUDA's default block size); bad arches are named."""
+    import warp as wp
+
+    from mgwarp.kernels import fk
+    from mgwarp.kinematics import Kinematics
+
+    pre = _load("precompile_cuda")
+    Kinematics(robot, skin).points(np.zeros(robot.dof_count, np.float32))  # loads the FK module on the CPU
+    module = wp.get_module(fk.__name__)
+    assert module in pre.loaded_modules()
+    cache_dir = wp.config.kernel_cache_dir
+    try:
+        (row,) = pre.compile_modules([module], [90], tmp_path, workers=1)
+    finally:
+        wp.config.kernel_cache_dir = cache_dir
+    assert "error" not in row, row
+    ident = module.get_module_identifier(block_dim=module.options["block_dim"])
+    cubin = tmp_path / wp.config.version / ident / f"{ident}.sm90.cubin"
+    assert cubin.stat().st_size > 1000 and [str(cubin)] == row["files"]
+    assert pre.main(["--arch", "9"]) == 2
+    assert "--arch takes compute capabilities" in capsys.readouterr().err
+
+
+def test_profile_round_times_rounds_and_names_the_hot_functions(capsys):
+    """tools/profile_round.py on the CPU with two small rounds: a row per round, and the profile of the last."""
+    prof = _load("profile_round")
+    assert prof.main(["--device", "cpu", "--traversals", "2", "--rounds", "2", "--top", "10"]) == 0
+    out = capsys.readouterr().out
+    rows = [line for line in out.splitlines() if line.startswith("| ") and line[2].isdigit()]
+    assert [r.split("|")[1].strip() for r in rows] == ["0", "1"]
+    assert all(int(r.split("|")[2]) == 2 for r in rows)
+    assert "profile of round 1" in out and "next_round" in out and "run_traversals" in out
+    assert prof.main(["--device", "cpu", "--rounds", "0"]) == 2
+    assert "--rounds and --traversals must be >= 1" in capsys.readouterr().err
