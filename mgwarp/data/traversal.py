@@ -114,14 +114,18 @@ def plan_traversals(
         moves = np.cumsum(np.linalg.norm(np.diff(p, axis=1), axis=3).max(axis=2), axis=1)
         reach = np.concatenate([np.zeros((len(active), 1)), moves], axis=1)
         k = np.maximum(1, np.ceil(reach[:, -1] / config.spacing).astype(np.int64))
+        take = np.minimum(k, steps - count[active])  # a segment's targets past the traversal's end are never used
         s_all = np.concatenate(
-            [np.interp(np.linspace(0.0, r[-1], n + 1)[1:], r, s) for r, n in zip(reach, k.tolist(), strict=True)]
+            [
+                np.interp(np.linspace(0.0, r[-1], n + 1)[1 : t + 1], r, s)
+                for r, n, t in zip(reach, k.tolist(), take.tolist(), strict=True)
+            ]
         )
-        row = np.repeat(np.arange(len(active)), k)
+        row = np.repeat(np.arange(len(active)), take)
         sampled = (qa[row] + s_all[:, None] * (qb[row] - qa[row])).astype(np.float32)
-        count[active] += k
+        count[active] += take
         targets = kin.points(sampled)[:, points]
-        for i, t in zip(active, np.split(targets, np.cumsum(k)[:-1]), strict=True):
+        for i, t in zip(active, np.split(targets, np.cumsum(take)[:-1]), strict=True):
             out[i].append(t)
         segment += 1
     targets = np.stack([np.concatenate(o)[:steps] for o in out], axis=1).astype(np.float32)
