@@ -38,6 +38,15 @@ def run_command(prog: str, func: Callable[..., int], *args: Any, interrupted: st
         return 2
 
 
+def run_tool(parser: argparse.ArgumentParser, func: Callable[[argparse.Namespace], int], argv=None) -> int:
+    """A tool's ``main``: parse ``argv``, keep Warp quiet unless ``--verbose`` is given, and run ``func(args)``
+    through :func:`run_command`."""
+    args = parser.parse_args(argv)
+    if not getattr(args, "verbose", False):
+        quiet_warp()
+    return run_command(parser.prog, func, args)
+
+
 def int_at_least(minimum: int) -> Callable[[str], int]:
     """argparse type: an integer >= ``minimum``."""
 

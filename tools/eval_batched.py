@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from mgwarp import Robot, Skin
-from mgwarp.cliutil import check_device, positive_int, quiet_warp, run_command
+from mgwarp.cliutil import check_device, positive_int, run_tool
 from mgwarp.fileio import write_text_atomic
 
 TASKS = ("sequential", "simultaneous")
@@ -197,11 +197,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if not args.verbose:
-        quiet_warp()
-    return run_command(parser.prog, _run, args)
+    return run_tool(build_parser(), _run, argv)
 
 
 if __name__ == "__main__":

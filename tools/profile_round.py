@@ -89,12 +89,9 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from mgwarp.cliutil import quiet_warp, run_command
+    from mgwarp.cliutil import run_tool
 
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    quiet_warp()
-    return run_command(parser.prog, _run, args)
+    return run_tool(build_parser(), _run, argv)
 
 
 if __name__ == "__main__":
