@@ -55,7 +55,7 @@ def run_workload(name: str) -> None:
 
 
 def loaded_modules() -> list:
-    """The Warp modules loaded so far (on any device)."""
+    """The Warp modules loaded so far (on any device; Warp's module registry has no public accessor)."""
     from warp._src import context
 
     return [m for m in list(context.user_modules.values()) if m.execs]

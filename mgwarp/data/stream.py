@@ -198,11 +198,12 @@ class InGraphBatches:
             )
         if q.shape[1] != self.states.shape[1]:
             raise ValueError(f"states have {q.shape[1]} coordinates, the robot {self.states.shape[1]}")
-        if q.data_ptr() != self.states.data_ptr():
-            self.states[:n_states].copy_(q)
-        if pairs.data_ptr() != self.pairs.data_ptr():
-            self.pairs[:n_pairs].copy_(pairs)
-        self.order[: len(order)].copy_(order)
+        with self.source._same_stream():  # the copies wait for Warp's stream, which may have made q (traversals)
+            if q.data_ptr() != self.states.data_ptr():
+                self.states[:n_states].copy_(q)
+            if pairs.data_ptr() != self.pairs.data_ptr():
+                self.pairs[:n_pairs].copy_(pairs)
+            self.order[: len(order)].copy_(order)
         self.cursor.zero_()
         self.batches = len(order) // self.source.batch_size
         return self.batches
@@ -381,8 +382,6 @@ class OnTheFlyPairs(_PairSource):
         p, row = build_pairs_many(steps, self.mixture, rngs, self.pairs_per_state)
         pairs = p.astype(np.int64) * n + row[:, None]  # state index = step * n + row in the (steps, n) layout
         self.last_pairs = torch.as_tensor(pairs, device=self.torch_device)
-        with self._same_stream():  # torch's stream waits for the traversals (Warp's stream) before using q
-            pass
         return q.reshape(steps * n, -1), self.last_pairs
 
     def _round_order(self, n_pairs: int) -> torch.Tensor:

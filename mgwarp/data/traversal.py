@@ -128,7 +128,7 @@ def plan_traversals(
         for i, t in zip(active, np.split(targets, np.cumsum(take)[:-1]), strict=True):
             out[i].append(t)
         segment += 1
-    targets = np.stack([np.concatenate(o)[:steps] for o in out], axis=1).astype(np.float32)
+    targets = np.stack([np.concatenate(o) for o in out], axis=1).astype(np.float32)  # (steps, n, K, 3)
     return q_start, np.ascontiguousarray(targets)
 
 
