@@ -71,22 +71,42 @@ class UrdfChain:
         return np.einsum("nij,nj->ni", T[:, :3, :3], local.astype(np.float64)) + T[:, :3, 3]
 
 
-def plan_traversal_sequential(robot, kin, points: np.ndarray, config, seed: int, traversal_id: int):
-    """One traversal's start ``(n_dof,)`` and targets ``(steps, n_tracked, 3)``, planned on its own, segment by
-    segment: the straightforward form of ``mgwarp.data.traversal.plan_traversals``, which plans many at once."""
-    from mgwarp.data.traversal import DENSE
+MASK64 = (1 << 64) - 1
 
-    rng = np.random.default_rng([seed, traversal_id])
-    lo, hi = robot.joint_limits.T
-    lo, hi = lo + config.margin, hi - config.margin
-    q_start = rng.uniform(lo, hi).astype(np.float32)
-    qs = [q_start, *rng.uniform(lo, hi, size=(8, robot.dof_count)).astype(np.float32)]
+
+def splitmix64(x: int) -> int:
+    """SplitMix64's output function on a Python int (mod 2**64), as published (Steele, Lea, Flood 2014)."""
+    z = (x + 0x9E3779B97F4A7C15) & MASK64
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & MASK64
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & MASK64
+    return z ^ (z >> 31)
+
+
+def traversal_waypoint(seed: int, traversal_id: int, waypoint: int, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Waypoint ``waypoint`` ``(n_dof,)`` float32 of a traversal, from its key and a counter, in Python ints."""
+    key = splitmix64(splitmix64(seed & MASK64) ^ ((traversal_id * 0x9E3779B97F4A7C15) & MASK64))
+    n_dof = len(lo)
+    out = np.empty(n_dof, dtype=np.float32)
+    for d in range(n_dof):
+        counter = waypoint * n_dof + d + 1
+        bits = splitmix64((key + counter * 0x9E3779B97F4A7C15) & MASK64) >> 40
+        u = np.float32(bits) * np.float32(1.0 / 16777216.0)
+        out[d] = np.float32(lo[d]) + (np.float32(hi[d]) - np.float32(lo[d])) * u
+    return out
+
+
+def plan_traversal_sequential(robot, kin, points: np.ndarray, config, waypoints: np.ndarray):
+    """One traversal's start ``(n_dof,)`` and targets ``(steps, n_tracked, 3)`` from its waypoints
+    ``(n_waypoints, n_dof)``, planned segment by segment with numpy (``kin``: a ``Kinematics`` with the skin;
+    ``points``: the tracked MPs): the straightforward form of ``mgwarp.data.traversal.plan_traversals``."""
+    from mgwarp.kernels.traversal import DENSE
+
+    q_start = waypoints[0]
     out, n, j = [kin.points(q_start[None])[:, points]], 1, 0
     s = np.linspace(0.0, 1.0, DENSE + 1)
     while n < config.steps:
-        if j + 1 >= len(qs):
-            qs.extend(rng.uniform(lo, hi, size=(8, robot.dof_count)).astype(np.float32))
-        qa, qb = qs[j], qs[j + 1]
+        assert j + 1 < len(waypoints), "pass more waypoints"
+        qa, qb = waypoints[j], waypoints[j + 1]
         p = kin.points(qa + s[:, None] * (qb - qa))[:, points].astype(np.float64)
         reach = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=2).max(axis=1))])
         count = max(1, int(np.ceil(reach[-1] / config.spacing)))

@@ -13,11 +13,18 @@ from scipy import stats
 
 from mgwarp import Skin
 from mgwarp.cli import main
-from mgwarp.data.pairs import IntervalMixture, assign_splits, build_pairs, build_pairs_many
+from mgwarp.data.pairs import IntervalMixture, assign_splits, build_pairs, build_pairs_many, round_pairs
 from mgwarp.data.report import split_report
 from mgwarp.data.store import Dataset, DatasetError, generate_dataset
 from mgwarp.data.stream import DatasetPairs, InGraphBatch, OnTheFlyPairs
-from mgwarp.data.traversal import TraversalConfig, plan_traversal, plan_traversals, run_traversals, tracked_points
+from mgwarp.data.traversal import (
+    TraversalConfig,
+    plan_traversal,
+    plan_traversals,
+    run_traversals,
+    tracked_points,
+    traversal_waypoints,
+)
 from mgwarp.kinematics import Kinematics
 
 SMALL = TraversalConfig(steps=200)
@@ -38,28 +45,48 @@ def _generate(path, robot, skin, **kw):
 def test_targets_are_2mm_apart(robot, skin):
     points = tracked_points(skin, SMALL.tracked_regions)
     assert len(points) == 4
-    _, targets = plan_traversal(robot, Kinematics(robot, skin), points, SMALL, seed=0, traversal_id=3)
+    _, targets = plan_traversal(robot, skin, points, SMALL, seed=0, traversal_id=3)
     step = np.linalg.norm(np.diff(targets, axis=0), axis=-1).max(axis=1)  # largest tracked-MP move per step
     assert targets.shape == (SMALL.steps, 4, 3)
     assert step.max() <= 0.002 * 1.01  # 2 mm, measured on a 128-sample path per segment
     assert abs(np.median(step) - 0.002) < 2e-5
 
 
-def test_batched_planning_equals_planning_each_traversal_alone(robot, skin):
+def test_waypoints_are_the_published_splitmix64_stream(robot, device):
+    from tests.reference import traversal_waypoint
+
+    lo, hi = robot.sampling_limits.T
+    lo, hi = (lo + SMALL.margin).astype(np.float32), (hi - SMALL.margin).astype(np.float32)
+    ids = [0, 7, 2**40 + 3]  # ids past 32 bits (on-the-fly rounds number them so)
+    got = traversal_waypoints(robot, SMALL, 5, ids, 4, device=device)
+    assert got.shape == (3, 4, robot.dof_count)
+    for row, t in enumerate(ids):
+        for j in range(4):
+            np.testing.assert_allclose(got[row, j], traversal_waypoint(5, t, j, lo, hi), rtol=0, atol=1e-6)
+    assert np.all(got >= lo) and np.all(got < hi)
+    other_seed = traversal_waypoints(robot, SMALL, 6, ids, 4, device=device)
+    assert np.abs(other_seed - got).min() > 0  # no coordinate repeats across seeds
+
+
+def test_planning_kernel_equals_numpy_planning_segment_by_segment(robot, skin, device):
     from tests.reference import plan_traversal_sequential
 
     points = tracked_points(skin, SMALL.tracked_regions)
     kin = Kinematics(robot, skin)
-    config = TraversalConfig(steps=300, spacing=0.05)  # 11-14 segments: every traversal draws waypoints twice
+    config = TraversalConfig(steps=300, spacing=0.05)  # 11-14 segments per traversal
     ids = [5, 0, 11, 3]
-    q_start, targets = plan_traversals(robot, kin, points, config, seed=2, traversal_ids=ids)
+    q_start, targets = plan_traversals(robot, skin, points, config, seed=2, traversal_ids=ids, device=device)
+    q_start, targets = q_start.numpy(), targets.numpy()
     assert q_start.shape == (4, robot.dof_count) and targets.shape == (300, 4, len(points), 3)
-    for col, t in enumerate(ids):
-        q_ref, targets_ref = plan_traversal_sequential(robot, kin, points, config, seed=2, traversal_id=t)
-        np.testing.assert_array_equal(q_start[col], q_ref)
-        np.testing.assert_array_equal(targets[:, col], targets_ref)
-    _, alone = plan_traversals(robot, kin, points, config, seed=2, traversal_ids=[11])
-    np.testing.assert_array_equal(alone[:, 0], targets[:, 2])  # independent of the batch it is planned in
+    waypoints = traversal_waypoints(robot, config, 2, ids, 24)
+    tol = 0 if device == "cpu" else 2e-6  # CUDA contracts float ops into FMAs: the last bits may differ
+    for col in range(len(ids)):
+        q_ref, targets_ref = plan_traversal_sequential(robot, kin, points, config, waypoints[col])
+        np.testing.assert_allclose(q_start[col], q_ref, rtol=0, atol=tol)
+        np.testing.assert_allclose(targets[:, col], targets_ref, rtol=0, atol=max(tol, 0))
+    q_alone, alone = plan_traversals(robot, skin, points, config, seed=2, traversal_ids=[11], device=device)
+    np.testing.assert_array_equal(alone.numpy()[:, 0], targets[:, 2])  # independent of the batch it is planned in
+    np.testing.assert_array_equal(q_alone.numpy()[0], q_start[2])
 
 
 def test_traversal_tracks_targets_and_records_states(robot, small_skin, device):
@@ -84,6 +111,21 @@ def test_interval_histogram_follows_the_mixture():
     pairs = build_pairs(400, mixture, np.random.default_rng(1))
     interval = pairs[:, 1] - pairs[:, 0]
     assert interval.min() >= 10 and interval.max() <= 150 and pairs[:, 1].max() < 400
+
+
+@pytest.mark.parametrize("per_state", [1, 3])
+def test_round_pairs_follow_the_pairs_rule_on_the_device(device, per_state):
+    """``round_pairs`` (torch, one round on the device) gives ``build_pairs_many``'s pairs for the same uniforms."""
+    steps, n, mixture = 160, 5, IntervalMixture()
+    rngs = [np.random.default_rng([9, t, 1]) for t in range(n)]
+    want, owner = build_pairs_many(steps, mixture, rngs, per_state)
+    rngs = [np.random.default_rng([9, t, 1]) for t in range(n)]  # the same draws again, as build_pairs_many takes them
+    uniform = np.stack([rng.random(steps * per_state) for rng in rngs]).reshape(n, steps, per_state)
+    torch_device = wp.device_to_torch(device)
+    got = round_pairs(torch.as_tensor(uniform, device=torch_device), steps, mixture)
+    assert got.device == torch.device(torch_device) and got.dtype == torch.int64
+    expected = np.stack([want[:, 0] * n + owner, want[:, 1] * n + owner], axis=1)
+    np.testing.assert_array_equal(got.cpu().numpy(), expected)
 
 
 def test_several_pairs_per_state_reuse_states_without_repeats():

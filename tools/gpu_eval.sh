@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # One GPU call: batched evaluation of both pushing tasks at 4096 envs (dls; default scene, then --fast) and where an
 # on-the-fly training round's time goes, from plans and a CUDA kernel cache made on the CPU machine beforehand:
-#   python tools/eval_batched.py --record-only --device cpu --out PREP/plans
-#   python tools/eval_batched.py --record-only --device cpu --fast --out PREP/plans_fast
+#   python tools/eval_batched.py --record-only --device cpu --task sequential simultaneous --out PREP/plans
+#   python tools/eval_batched.py --record-only --device cpu --task sequential simultaneous --fast --out PREP/plans_fast
 #   python tools/precompile_cuda.py --cache PREP/cuda_cache
 # then, on the GPU machine (PREP carried): bash tools/gpu_eval.sh PREP   (results under $OUT, or /tmp/gpu_out)
 # Time: <= 150 + 70 + 90 s. Warp's module-load lines are counted: "(cached)" came from PREP/cuda_cache.

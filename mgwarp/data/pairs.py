@@ -94,6 +94,35 @@ def build_pairs_many(
     return pairs, owner
 
 
+def round_pairs(uniform, steps: int, mixture: IntervalMixture):
+    """The pairs rule of :func:`build_pairs_many` in torch, on the uniforms' device: ``uniform`` ``(n, steps,
+    per_state)`` float64 in [0, 1) are the draws of ``n`` traversals (a round of ``n`` traversals run side by side).
+
+    Returns ``(n_pairs, 2)`` int64 state indices ``step * n + traversal`` (start, goal) into the round's
+    ``(steps, n)`` states, traversal after traversal as :func:`build_pairs_many` orders them. One device-to-host
+    sync (the number of pairs kept).
+    """
+    import torch
+
+    n, per_state = uniform.shape[0], uniform.shape[2]
+    k, p = mixture.pmf()
+    cdf = p.cumsum()
+    cdf /= cdf[-1]
+    device = uniform.device
+    cdf_t = torch.as_tensor(cdf, dtype=torch.float64, device=device)
+    k_t = torch.as_tensor(k, dtype=torch.int64, device=device)
+    start = torch.arange(steps, dtype=torch.int64, device=device)
+    goal = k_t[torch.searchsorted(cdf_t, uniform, right=True)] + start[None, :, None]
+    if per_state > 1:
+        goal = goal.sort(dim=2).values
+    keep = goal < steps
+    if per_state > 1:
+        keep[:, :, 1:] &= goal[:, :, 1:] != goal[:, :, :-1]
+    row = torch.arange(n, dtype=torch.int64, device=device)[:, None, None]
+    pairs = torch.stack([(start[None, :, None] * n + row).expand_as(goal), goal * n + row], dim=-1)
+    return pairs[keep]
+
+
 def expected_pairs_per_traversal(steps: int, mixture: IntervalMixture) -> float:
     """Mean number of pairs ``build_pairs`` gives for one traversal."""
     k, p = mixture.pmf()

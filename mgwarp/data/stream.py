@@ -22,7 +22,7 @@ import warp as wp
 from ..kernels.fk import launch_pair_batch
 from ..robot import Robot
 from ..skin import Skin
-from .pairs import IntervalMixture, build_pairs_many
+from .pairs import IntervalMixture, round_pairs
 from .store import Dataset
 from .traversal import TraversalConfig, run_traversals
 
@@ -313,10 +313,12 @@ class DatasetPairs(_PairSource):
 class OnTheFlyPairs(_PairSource):
     """An endless stream of batches from traversals generated on the device, never touching disk.
 
-    Each round runs ``traversals`` traversals in parallel (ids continue from round to round, so the stream is
-    reproducible from ``seed`` and the device's defaults), builds their pairs with the interval mixture
-    (``pairs_per_state`` intervals drawn per start state, see ``build_pairs``), and yields shuffled batches that use
-    each pair once. The recorded q stays on the device: ``wp.to_torch`` views it without a copy.
+    Each round runs ``traversals`` traversals in parallel (ids continue from round to round), builds their pairs
+    with the interval mixture (``pairs_per_state`` intervals drawn per start state, the rule of ``build_pairs``,
+    see ``round_pairs``), and yields shuffled batches that use each pair once. A round stays on the device:
+    planning and IK in Warp kernels, the pairs' draws and the shuffle by torch generators seeded from ``(seed,
+    epoch, round, rank)``, so the stream is reproducible from ``seed`` on a given device type (torch's CPU and
+    CUDA generators differ). The recorded q is viewed by ``wp.to_torch`` without a copy.
 
     Defaults by device: on CPU 512 traversals and one pair per state; on CUDA 4096 traversals and 4 pairs per
     state. Wide rounds matter twice. For the model: a batch drawn from few traversals is correlated, and the
@@ -378,15 +380,22 @@ class OnTheFlyPairs(_PairSource):
         self.last_traversals = batch
         q = wp.to_torch(batch.q)  # (steps, n, dof), zero-copy
         steps, n = q.shape[0], q.shape[1]
-        rngs = [np.random.default_rng([self.seed, int(tid), 1]) for tid in ids]  # build_pairs' rng per traversal
-        p, row = build_pairs_many(steps, self.mixture, rngs, self.pairs_per_state)
-        pairs = p.astype(np.int64) * n + row[:, None]  # state index = step * n + row in the (steps, n) layout
-        self.last_pairs = torch.as_tensor(pairs, device=self.torch_device)
+        uniform = torch.rand(
+            (n, steps, self.pairs_per_state), generator=self._generator(1), dtype=torch.float64, device=q.device
+        )
+        self.last_pairs = round_pairs(uniform, steps, self.mixture)
         return q.reshape(steps * n, -1), self.last_pairs
 
+    def _generator(self, purpose: int) -> torch.Generator:
+        """A torch generator on the device for this round (``self.round`` already counts it): seeded from
+        ``(seed, epoch, round, rank, world_size, purpose)``."""
+        key = (self.seed, self.epoch, self.round, self.rank, self.world_size, purpose)
+        g = torch.Generator(device=self.torch_device)
+        g.manual_seed(int(np.random.SeedSequence(key).generate_state(1, np.uint64)[0] >> np.uint64(1)))
+        return g
+
     def _round_order(self, n_pairs: int) -> torch.Tensor:
-        rng = np.random.default_rng([self.seed, self.epoch, self.round, 2])
-        return torch.as_tensor(rng.permutation(n_pairs), device=self.torch_device)
+        return torch.randperm(n_pairs, generator=self._generator(2), device=self.torch_device)
 
     def __iter__(self) -> Iterator[PairBatch]:
         while True:

@@ -3,9 +3,10 @@
 Each traversal follows its own random waypoints: configurations drawn within the joint limits. Between two
 waypoints the targets of the tracked MPs (by default one on each hand and each forearm) are the MPs' positions
 along the joint-space segment, resampled so that no tracked MP moves more than ``spacing`` per step: every target
-set is reachable, and the IK, warm-started, tracks it to within a fraction of a millimetre. Many traversals run in
-parallel as one IK batch; each one's randomness comes from ``(seed, traversal id)`` alone, so any traversal can
-be regenerated exactly, whatever batch it runs in.
+set is reachable, and the IK, warm-started, tracks it to within a fraction of a millimetre. The plans are made on
+the device, one thread per traversal (``kernels/traversal.py``), and many traversals run in parallel as one IK
+batch; each one's randomness comes from ``(seed, traversal id)`` alone, so any traversal can be regenerated
+exactly, whatever batch it runs in.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import numpy as np
 import warp as wp
 
 from ..ik import IKSolver
-from ..kinematics import Kinematics
+from ..kernels.traversal import launch_draw_waypoints, launch_plan_traversals
 from ..robot import Robot
 from ..skin import Skin
 
@@ -72,72 +73,85 @@ def tracked_points(skin: Skin, regions: tuple[str, ...]) -> np.ndarray:
     return np.asarray(idx, dtype=np.int64)
 
 
-DENSE = 128  # samples per waypoint segment used to measure the tracked MPs' paths
+GOLDEN = 0x9E3779B97F4A7C15
+
+
+def _splitmix64(x: np.ndarray) -> np.ndarray:
+    """SplitMix64's output function, elementwise on uint64 (as ``kernels/traversal.py`` computes it)."""
+    with np.errstate(over="ignore"):
+        z = x + np.uint64(GOLDEN)
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return z ^ (z >> np.uint64(31))
+
+
+def traversal_keys(seed: int, traversal_ids) -> np.ndarray:
+    """The 64-bit key ``(n,)`` uint64 of each traversal: a hash of ``(seed, id)``, all its randomness comes from."""
+    ids = np.asarray(traversal_ids, dtype=np.int64).reshape(-1).astype(np.uint64)
+    base = _splitmix64(np.asarray([seed], dtype=np.int64).astype(np.uint64))
+    with np.errstate(over="ignore"):
+        return _splitmix64(base ^ (ids * np.uint64(GOLDEN)))
+
+
+def _sampling_range(robot: Robot, config: TraversalConfig, device: wp.context.Devicelike) -> tuple[wp.array, wp.array]:
+    lo, hi = robot.sampling_limits.T  # continuous joints: one turn, not +/-1e10
+    lo, hi = (lo + config.margin).astype(np.float32), (hi - config.margin).astype(np.float32)
+    return wp.array(lo, dtype=float, device=device), wp.array(hi, dtype=float, device=device)
+
+
+def traversal_waypoints(
+    robot: Robot, config: TraversalConfig, seed: int, traversal_ids, count: int, device: wp.context.Devicelike = "cpu"
+) -> np.ndarray:
+    """The first ``count`` waypoints ``(n, count, n_dof)`` float32 of each traversal, as the planner draws them
+    (waypoint 0 is the start configuration)."""
+    keys = traversal_keys(seed, traversal_ids)
+    lo, hi = _sampling_range(robot, config, device)
+    out = wp.empty((len(keys), count, robot.dof_count), dtype=float, device=device)
+    launch_draw_waypoints(wp.array(keys, dtype=wp.uint64, device=device), lo, hi, out)
+    return out.numpy()
 
 
 def plan_traversals(
-    robot: Robot, kin: Kinematics, points: np.ndarray, config: TraversalConfig, seed: int, traversal_ids
-) -> tuple[np.ndarray, np.ndarray]:
-    """Start configurations ``(n, n_dof)`` and target sequences ``(steps, n, n_tracked, 3)`` of traversals.
+    robot: Robot,
+    skin: Skin,
+    points: np.ndarray,
+    config: TraversalConfig,
+    seed: int,
+    traversal_ids,
+    device: wp.context.Devicelike = "cpu",
+) -> tuple[wp.array, wp.array]:
+    """Start configurations ``(n, n_dof)`` and target sequences ``(steps, n, n_tracked)`` (vec3, [m]) of traversals,
+    as Warp arrays on ``device``: one planning thread per traversal (``kernels/traversal.py``), no host work.
 
-    Traversal ``t`` draws its start and its waypoints (8 at a time, as many as it needs) from
-    ``default_rng([seed, t])``. Each waypoint segment interpolates the joints linearly, so every target set is the
-    morphology of a feasible configuration (straight lines in space for several MPs of one chain would not be).
-    A segment is resampled so that the largest move of any tracked MP between consecutive targets is
-    ``spacing``: the MPs' paths are measured on ``DENSE`` samples and targets are spaced evenly in the cumulative
-    largest-MP-move. The FK runs for all traversals at once (one ``kin.points`` call per stage and segment
-    index), so a traversal's targets do not depend on the batch it is planned in.
+    Traversal ``t``'s waypoints are drawn from its key (``traversal_keys(seed, t)``), uniformly within
+    ``robot.sampling_limits`` shrunk by ``config.margin``. Each waypoint segment interpolates the joints linearly,
+    so every target set is the morphology of a feasible configuration (straight lines in space for several MPs of
+    one chain would not be). A segment is resampled so that the largest move of any tracked MP (``points``, skin
+    indices) between consecutive targets is ``spacing``: the MPs' paths are measured on ``DENSE`` samples and
+    targets are spaced evenly in the cumulative largest-MP move. A traversal's targets do not depend on the batch
+    it is planned in.
     """
-    ids = [int(t) for t in np.asarray(traversal_ids, dtype=np.int64).reshape(-1)]
-    if not ids:
+    ids = np.asarray(traversal_ids, dtype=np.int64).reshape(-1)
+    if ids.size == 0:
         raise ValueError("plan_traversals needs at least one traversal id")
-    n, steps, dof = len(ids), config.steps, robot.dof_count
-    lo, hi = robot.sampling_limits.T  # continuous joints: one turn, not +/-1e10
-    lo, hi = lo + config.margin, hi - config.margin
-    rngs = [np.random.default_rng([seed, t]) for t in ids]
-    q_start = np.stack([rng.uniform(lo, hi).astype(np.float32) for rng in rngs])
-    waypoints = [[q_start[i], *rng.uniform(lo, hi, size=(8, dof)).astype(np.float32)] for i, rng in enumerate(rngs)]
-    first = kin.points(q_start)[:, points]
-    out = [[first[i : i + 1]] for i in range(n)]
-    count = np.ones(n, dtype=np.int64)
-    s = np.linspace(0.0, 1.0, DENSE + 1)
-    segment = 0
-    while (active := np.flatnonzero(count < steps)).size:
-        for i in active:  # a traversal that used all its waypoints draws 8 more
-            if segment + 1 >= len(waypoints[i]):
-                waypoints[i].extend(rngs[i].uniform(lo, hi, size=(8, dof)).astype(np.float32))
-        qa = np.stack([waypoints[i][segment] for i in active])
-        qb = np.stack([waypoints[i][segment + 1] for i in active])
-        dense = qa[:, None] + s[None, :, None] * (qb - qa)[:, None]  # (m, DENSE+1, dof) float64
-        p = kin.points(dense.reshape(-1, dof))[:, points].astype(np.float64).reshape(len(active), DENSE + 1, -1, 3)
-        # cumulative largest-MP move along each segment, (m, DENSE + 1) [m], and targets per segment
-        moves = np.cumsum(np.linalg.norm(np.diff(p, axis=1), axis=3).max(axis=2), axis=1)
-        reach = np.concatenate([np.zeros((len(active), 1)), moves], axis=1)
-        k = np.maximum(1, np.ceil(reach[:, -1] / config.spacing).astype(np.int64))
-        take = np.minimum(k, steps - count[active])  # a segment's targets past the traversal's end are never used
-        s_all = np.concatenate(
-            [
-                np.interp(np.linspace(0.0, r[-1], n + 1)[1 : t + 1], r, s)
-                for r, n, t in zip(reach, k.tolist(), take.tolist(), strict=True)
-            ]
-        )
-        row = np.repeat(np.arange(len(active)), take)
-        sampled = (qa[row] + s_all[:, None] * (qb[row] - qa[row])).astype(np.float32)
-        count[active] += take
-        targets = kin.points(sampled)[:, points]
-        for i, t in zip(active, np.split(targets, np.cumsum(take)[:-1]), strict=True):
-            out[i].append(t)
-        segment += 1
-    targets = np.stack([np.concatenate(o) for o in out], axis=1).astype(np.float32)  # (steps, n, K, 3)
-    return q_start, np.ascontiguousarray(targets)
+    points = np.asarray(points, dtype=np.int64).reshape(-1)
+    dev = wp.get_device(device)
+    link, local, _ = skin.subset(points).arrays(dev)
+    lo, hi = _sampling_range(robot, config, dev)
+    q_start = wp.empty((ids.size, robot.dof_count), dtype=float, device=dev)
+    targets = wp.empty((config.steps, ids.size, points.size), dtype=wp.vec3, device=dev)
+    keys = wp.array(traversal_keys(seed, ids), dtype=wp.uint64, device=dev)
+    arrays = robot.arrays(dev)
+    launch_plan_traversals(arrays, link, local, lo, hi, keys, config.spacing, robot.body_count, q_start, targets)
+    return q_start, targets
 
 
 def plan_traversal(
-    robot: Robot, kin: Kinematics, points: np.ndarray, config: TraversalConfig, seed: int, traversal_id: int
+    robot: Robot, skin: Skin, points: np.ndarray, config: TraversalConfig, seed: int, traversal_id: int
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Start configuration ``(n_dof,)`` and target sequence ``(steps, n_tracked, 3)`` of one traversal."""
-    q_start, targets = plan_traversals(robot, kin, points, config, seed, [traversal_id])
-    return q_start[0], targets[:, 0]
+    """Start configuration ``(n_dof,)`` and target sequence ``(steps, n_tracked, 3)`` of one traversal (numpy)."""
+    q_start, targets = plan_traversals(robot, skin, points, config, seed, [traversal_id])
+    return q_start.numpy()[0], targets.numpy()[:, 0]
 
 
 @dataclass
@@ -167,12 +181,11 @@ def run_traversals(
     ids = np.asarray(traversal_ids, dtype=np.int64)
     points = tracked_points(skin, config.tracked_regions)
     dev = wp.get_device(device)
-    kin = Kinematics(robot, skin.subset(points), device=dev)  # planning needs the tracked MPs only
-    q_start, targets = plan_traversals(robot, kin, np.arange(len(points)), config, seed, ids)  # (steps, n, K, 3)
+    q_start, all_targets = plan_traversals(robot, skin, points, config, seed, ids, dev)  # (steps, n, K) on dev
     n, k, steps = len(ids), len(points), config.steps
     solver = IKSolver(robot, skin, points, n, device=dev, damping=config.damping, max_step=config.max_step)
-    solver.reset(q_start)
-    all_targets = wp.array(targets, dtype=wp.vec3, device=dev)
+    wp.copy(solver.q, q_start)  # drawn inside the joint limits: no clipping (and no host round trip) needed
+    solver.retarget()
     q_record = wp.empty((steps, n, robot.dof_count), dtype=float, device=dev)
     err_record = wp.empty((steps, n), dtype=float, device=dev)
     for t in range(steps):
