@@ -5,7 +5,8 @@
 #   python tools/eval_batched.py --record-only --device cpu --task sequential simultaneous --fast --out PREP/plans_fast
 #   python tools/precompile_cuda.py --cache PREP/cuda_cache
 # then, on the GPU machine (PREP carried): bash tools/gpu_eval.sh PREP   (results under $OUT, or /tmp/gpu_out)
-# Time: <= 150 + 70 + 90 s. Warp's module-load lines are counted: "(cached)" came from PREP/cuda_cache.
+# Time: <= 150 + 70 + 90 s (SKIP_FAST=1 leaves out the --fast scene: <= 220 s).
+# Warp's module-load lines are counted: "(cached)" came from PREP/cuda_cache.
 set -uo pipefail
 PREP=${1:?usage: bash tools/gpu_eval.sh PREP}
 OUT=${OUT:-/tmp/gpu_out}
@@ -30,5 +31,5 @@ run_eval eval_default 150 --plan "$PREP/plans/{task}_plan.npz"
 timeout 70 python tools/profile_round.py --device cuda:0 > "$OUT/round_profile.txt" 2>&1
 echo "[profile_round] rc=$? at $((SECONDS - t0)) s"
 head -45 "$OUT/round_profile.txt"
-run_eval eval_fast 90 --fast --plan "$PREP/plans_fast/{task}_plan.npz"
+[ "${SKIP_FAST:-0}" = 1 ] || run_eval eval_fast 90 --fast --plan "$PREP/plans_fast/{task}_plan.npz"
 tar czf "$OUT/cuda_cache.tgz" -C "$WARP_CACHE_PATH" . && ls -la "$OUT/cuda_cache.tgz"
