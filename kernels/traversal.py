@@ -60,41 +60,6 @@ def draw_traversal_waypoints(
     waypoints[i, j, d] = waypoint_coordinate(traversal_key[i], j, d, n_dof, sample_lo[d], sample_hi[d])
 
 
-@wp.func
-def tracked_fk(
-    joint_order: wp.array[int],
-    joint_type: wp.array[int],
-    joint_parent: wp.array[int],
-    joint_child: wp.array[int],
-    joint_q_start: wp.array[int],
-    joint_qd_start: wp.array[int],
-    joint_X_p: wp.array[wp.transform],
-    joint_X_c: wp.array[wp.transform],
-    joint_axis: wp.array[wp.vec3],
-    root_transform: wp.transform,
-    q_work: wp.array2d[float],
-    body_work: wp.array2d[wp.transform],
-    i: int,
-):
-    """Body transforms of row ``i`` of ``q_work`` into row ``i`` of ``body_work``."""
-    chain_body_transforms(
-        joint_order,
-        joint_type,
-        joint_parent,
-        joint_child,
-        joint_q_start,
-        joint_qd_start,
-        joint_X_p,
-        joint_X_c,
-        joint_axis,
-        root_transform,
-        q_work,
-        i,
-        body_work,
-        i,
-    )
-
-
 @wp.kernel
 def plan_traversal_targets(
     joint_order: wp.array[int],
@@ -133,9 +98,9 @@ def plan_traversal_targets(
         q_a[i, d] = q
         q_start[i, d] = q
         q_work[i, d] = q
-    tracked_fk(
+    chain_body_transforms(
         joint_order, joint_type, joint_parent, joint_child, joint_q_start, joint_qd_start, joint_X_p, joint_X_c,
-        joint_axis, root_transform, q_work, body_work, i,
+        joint_axis, root_transform, q_work, i, body_work, i,
     )  # fmt: skip
     for k in range(n_tracked):
         targets[0, i, k] = wp.transform_point(body_work[i, point_body[k]], point_local[k])
@@ -152,9 +117,9 @@ def plan_traversal_targets(
             for d in range(n_dof):
                 a = q_a[i, d]
                 q_work[i, d] = float(wp.float64(a) + s * wp.float64(q_b[i, d] - a))
-            tracked_fk(
+            chain_body_transforms(
                 joint_order, joint_type, joint_parent, joint_child, joint_q_start, joint_qd_start, joint_X_p,
-                joint_X_c, joint_axis, root_transform, q_work, body_work, i,
+                joint_X_c, joint_axis, root_transform, q_work, i, body_work, i,
             )  # fmt: skip
             largest = wp.float64(0.0)
             for k in range(n_tracked):
@@ -195,9 +160,9 @@ def plan_traversal_targets(
             for d in range(n_dof):
                 a = q_a[i, d]
                 q_work[i, d] = float(wp.float64(a) + s * wp.float64(q_b[i, d] - a))
-            tracked_fk(
+            chain_body_transforms(
                 joint_order, joint_type, joint_parent, joint_child, joint_q_start, joint_qd_start, joint_X_p,
-                joint_X_c, joint_axis, root_transform, q_work, body_work, i,
+                joint_X_c, joint_axis, root_transform, q_work, i, body_work, i,
             )  # fmt: skip
             for k in range(n_tracked):
                 targets[count + t - 1, i, k] = wp.transform_point(body_work[i, point_body[k]], point_local[k])
