@@ -22,9 +22,10 @@ wp.set_module_options({"enable_backward": False})
 
 DENSE = 128  # samples per waypoint segment used to measure the tracked MPs' paths (a power of 2: s = d / DENSE exact)
 
-GOLDEN = wp.constant(wp.uint64(0x9E3779B97F4A7C15))
-MIX_1 = wp.constant(wp.uint64(0xBF58476D1CE4E5B9))
-MIX_2 = wp.constant(wp.uint64(0x94D049BB133111EB))
+SPLITMIX_GOLDEN, SPLITMIX_MIX_1, SPLITMIX_MIX_2 = 0x9E3779B97F4A7C15, 0xBF58476D1CE4E5B9, 0x94D049BB133111EB
+GOLDEN = wp.constant(wp.uint64(SPLITMIX_GOLDEN))
+MIX_1 = wp.constant(wp.uint64(SPLITMIX_MIX_1))
+MIX_2 = wp.constant(wp.uint64(SPLITMIX_MIX_2))
 
 
 @wp.func

@@ -83,7 +83,7 @@ def test_planning_kernel_equals_numpy_planning_segment_by_segment(robot, skin, d
     for col in range(len(ids)):
         q_ref, targets_ref = plan_traversal_sequential(robot, kin, points, config, waypoints[col])
         np.testing.assert_allclose(q_start[col], q_ref, rtol=0, atol=tol)
-        np.testing.assert_allclose(targets[:, col], targets_ref, rtol=0, atol=max(tol, 0))
+        np.testing.assert_allclose(targets[:, col], targets_ref, rtol=0, atol=tol)
     q_alone, alone = plan_traversals(robot, skin, points, config, seed=2, traversal_ids=[11], device=device)
     np.testing.assert_array_equal(alone.numpy()[:, 0], targets[:, 2])  # independent of the batch it is planned in
     np.testing.assert_array_equal(q_alone.numpy()[0], q_start[2])

@@ -40,6 +40,13 @@ class IntervalMixture:
         )
         return k.astype(np.int64), density / density.sum()
 
+    def cdf(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(intervals, cumulative probabilities)`` over low..high, the last exactly 1 (``Generator.choice``'s
+        mapping of a uniform draw: the first interval whose cumulative probability exceeds it)."""
+        k, p = self.pmf()
+        cdf = p.cumsum()
+        return k, cdf / cdf[-1]
+
     def mean(self) -> float:
         k, p = self.pmf()
         return float(np.sum(k * p))
@@ -75,9 +82,7 @@ def build_pairs_many(
     if int(per_state) < 1:
         raise ValueError(f"per_state must be >= 1, got {per_state}")
     per_state, n = int(per_state), steps * int(per_state)
-    k, p = mixture.pmf()
-    cdf = p.cumsum()
-    cdf /= cdf[-1]
+    k, cdf = mixture.cdf()
     # the draws of Generator.choice(k, size=n, p=p): uniforms mapped through the cdf
     uniform = np.stack([rng.random(n) for rng in rngs]) if len(rngs) else np.zeros((0, n))
     goal = (k[cdf.searchsorted(uniform, side="right")] + np.repeat(np.arange(steps), per_state)).astype(np.int32)
@@ -105,9 +110,7 @@ def round_pairs(uniform, steps: int, mixture: IntervalMixture):
     import torch
 
     n, per_state = uniform.shape[0], uniform.shape[2]
-    k, p = mixture.pmf()
-    cdf = p.cumsum()
-    cdf /= cdf[-1]
+    k, cdf = mixture.cdf()
     device = uniform.device
     cdf_t = torch.as_tensor(cdf, dtype=torch.float64, device=device)
     k_t = torch.as_tensor(k, dtype=torch.int64, device=device)

@@ -17,7 +17,13 @@ import numpy as np
 import warp as wp
 
 from ..ik import IKSolver
-from ..kernels.traversal import launch_draw_waypoints, launch_plan_traversals
+from ..kernels.traversal import (
+    SPLITMIX_GOLDEN,
+    SPLITMIX_MIX_1,
+    SPLITMIX_MIX_2,
+    launch_draw_waypoints,
+    launch_plan_traversals,
+)
 from ..robot import Robot
 from ..skin import Skin
 
@@ -73,15 +79,12 @@ def tracked_points(skin: Skin, regions: tuple[str, ...]) -> np.ndarray:
     return np.asarray(idx, dtype=np.int64)
 
 
-GOLDEN = 0x9E3779B97F4A7C15
-
-
 def _splitmix64(x: np.ndarray) -> np.ndarray:
     """SplitMix64's output function, elementwise on uint64 (as ``kernels/traversal.py`` computes it)."""
     with np.errstate(over="ignore"):
-        z = x + np.uint64(GOLDEN)
-        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        z = x + np.uint64(SPLITMIX_GOLDEN)
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(SPLITMIX_MIX_1)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(SPLITMIX_MIX_2)
     return z ^ (z >> np.uint64(31))
 
 
@@ -90,7 +93,7 @@ def traversal_keys(seed: int, traversal_ids) -> np.ndarray:
     ids = np.asarray(traversal_ids, dtype=np.int64).reshape(-1).astype(np.uint64)
     base = _splitmix64(np.asarray([seed], dtype=np.int64).astype(np.uint64))
     with np.errstate(over="ignore"):
-        return _splitmix64(base ^ (ids * np.uint64(GOLDEN)))
+        return _splitmix64(base ^ (ids * np.uint64(SPLITMIX_GOLDEN)))
 
 
 def _sampling_range(robot: Robot, config: TraversalConfig, device: wp.context.Devicelike) -> tuple[wp.array, wp.array]:
