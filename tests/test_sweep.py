@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import importlib.util
+import json
 import math
 import shutil
 import sys
@@ -116,6 +117,19 @@ def test_max_minutes_stops_after_the_current_run(tiny_sweep, tmp_path, capsys):
     with open(tmp_path / "backbone" / "table.csv", newline="") as f:
         seeds = [int(r["Seeds"]) for r in csv.DictReader(f)]
     assert seeds == [1, 0, 0, 0]
+
+
+def test_data_only_prepares_the_data_the_runs_were_keyed_to(tiny_sweep, tmp_path, capsys):
+    """--data-only generates the dataset into a fresh OUT, trains nothing, and prints the hash the finished
+    runs recorded (the same data, regenerated)."""
+    out, args = tiny_sweep
+    capsys.readouterr()
+    assert sweep.main([*args[:-3], "--out", str(tmp_path), "--no-progress", "--data-only"]) == 0
+    text = capsys.readouterr().out
+    assert "data ready:" in text and ": training" not in text
+    assert (tmp_path / "data-tiny" / "manifest.json").is_file() and not (tmp_path / "backbone").exists()
+    result = json.loads(next((out / "backbone").glob(f"*/seed0/{sweep.RESULT_FILE}")).read_text())
+    assert f"({result['train']['data']})" in text
 
 
 def test_changed_settings_are_refused(tiny_sweep, capsys):

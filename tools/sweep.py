@@ -553,6 +553,9 @@ def run_study(args: argparse.Namespace) -> int:
     models = {v.name: v.model_config(skin.n_points, robot.dof_count, args.shrink, args.knn) for v in study.variants}
     sizes = {name: (count_parameters(meta_model(c)), flops_per_sample(c)) for name, c in models.items()}
     ident = data_id(train_sources[0], val)
+    if args.data_only:
+        print(f"data ready: {data} ({ident}); no runs (--data-only)", flush=True)
+        return 0
     reference = mean_predictor_loss(train_sources[0], val)
     print(
         f"sweep {study.name}: {len(study.variants)} variants x {args.seeds} seeds, {args.epochs} epochs x "
@@ -679,6 +682,11 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         metavar="M",
         help="MP spacing [m] of the generated dataset's skin (tiny 0.08, full: the default skin's 0.025)",
+    )
+    common.add_argument(
+        "--data-only",
+        action="store_true",
+        help="generate (or finish) the dataset, print its hash and stop: e.g. in the background before training",
     )
     common.add_argument("--out", default="runs/sweep", metavar="OUT", help="output folder (default %(default)s)")
     common.add_argument("--device", default="cpu", help="torch/Warp device, e.g. cuda:0 (default %(default)s)")
