@@ -73,6 +73,7 @@ from mgwarp.model import (
     load_model,
     morphoguard_loss,
     save_model,
+    save_weights,
 )
 from mgwarp.model.config import is_int, is_real, require
 from mgwarp.robot import Robot
@@ -1129,6 +1130,9 @@ class _RunState:
     history: list[dict[str, Any]] = dataclasses.field(default_factory=list)
     best_val_loss: float | None = None
     checkpoint: Path | None = None
+    #: A device copy of the weights of ``best_val_loss`` not yet in best.safetensors (written with the next
+    #: checkpoint, so the file always matches a state a resumed run has passed through).
+    best_weights: dict[str, torch.Tensor] | None = None
 
 
 def _start_run(
@@ -1379,7 +1383,7 @@ def train(
             if state.best_val_loss is None or val["loss"] < state.best_val_loss:
                 state.best_val_loss = val["loss"]
                 if main:
-                    atomic_write(run_dir / "best.safetensors", lambda tmp: save_model(state.model, tmp))
+                    state.best_weights = {k: v.detach().clone() for k, v in state.model.state_dict().items()}
         state.epoch += 1
         state.history.append(row)
         if writer is not None:
@@ -1423,6 +1427,10 @@ def _save_run(
         state.checkpoint = save_checkpoint(
             run_dir, state.model, state.optimizer, state.scheduler, state.generator, meta, keep, rank_rng
         )
+        if state.best_weights is not None:
+            best, config = state.best_weights, state.model.config
+            atomic_write(run_dir / "best.safetensors", lambda tmp: save_weights(best, config, tmp))
+            state.best_weights = None
         _write_csv(run_dir / "metrics.csv", state.history)
         _plot(run_dir / "loss.png", state.history)
     else:

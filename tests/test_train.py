@@ -127,6 +127,24 @@ def test_resume_equals_uninterrupted_run(tmp_path, kin, pairs, robot, small_skin
     assert [p.name for p in list_checkpoints(tmp_path / "b")] == ["epoch_0003", "epoch_0004"]  # keep 2
 
 
+def test_best_weights_are_the_best_epochs_with_sparse_checkpoints(tmp_path, kin, pairs, robot, small_skin):
+    """best.safetensors holds the weights of the epoch with the lowest val loss, also when checkpoints are written
+    only every few epochs (the reference: the same run checkpointing every epoch, all kept)."""
+    _, val = pairs
+    every = tiny_config(tmp_path / "every", epochs=5, lr=3e-2, keep_checkpoints=5)
+    sparse = dataclasses.replace(every, out_dir=str(tmp_path / "sparse"), checkpoint_every=4)
+    ref = train.train(every, TinyPairs(kin, 64, 16, seed=1), val, robot, small_skin)
+    run = train.train(sparse, TinyPairs(kin, 64, 16, seed=1), val, robot, small_skin)
+    losses = [r["val_loss"] for r in run["history"]]
+    assert losses == [r["val_loss"] for r in ref["history"]]
+    best_epoch = int(np.argmin(losses)) + 1
+    assert best_epoch not in (4, 5), "this check needs a best epoch between the checkpoints"
+    expected = load_file(tmp_path / "every" / "checkpoints" / f"epoch_{best_epoch:04d}" / "model.safetensors")
+    best = load_file(tmp_path / "sparse" / "best.safetensors")
+    assert best.keys() == expected.keys() and all(torch.equal(best[k], expected[k]) for k in best)
+    assert run["best_val_loss"] == min(losses)
+
+
 def test_checkpoint_round_trip_and_evaluate(tmp_path, pairs, robot, small_skin):
     summary = train.train(tiny_config(tmp_path, epochs=1), *pairs, robot, small_skin)
     ckpt = Path(summary["checkpoint"])

@@ -412,7 +412,7 @@ MODES: dict[str, dict[str, Any]] = {
         "warmup_steps": 100,
         "shrink": 1,
         "knn": None,
-        "checkpoint_every": 1,
+        "checkpoint_every": 5,
         "threads": None,
         "pairs": 1_300_000,
         "skin_spacing": None,

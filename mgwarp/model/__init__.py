@@ -1,7 +1,7 @@
 """MorphoGuard model zoo (pure torch): encoders, fusions, backbones, presets, normalisation and loss."""
 
 from mgwarp.model.backbones import BACKBONES
-from mgwarp.model.checkpoint import load_model, save_model
+from mgwarp.model.checkpoint import load_model, save_model, save_weights
 from mgwarp.model.config import ModelConfig
 from mgwarp.model.fusion import FUSIONS
 from mgwarp.model.loss import morphoguard_loss
@@ -39,5 +39,6 @@ __all__ = [
     "load_model",
     "morphoguard_loss",
     "save_model",
+    "save_weights",
     "scale_parameter_count",
 ]

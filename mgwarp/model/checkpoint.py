@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import torch
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
@@ -15,8 +16,13 @@ from mgwarp.model.morphoguard import MorphoGuard
 
 def save_model(model: MorphoGuard, path: str | Path) -> None:
     """Writes the state dict (normaliser and gnn graph included) with the config as JSON metadata."""
-    tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    save_file(tensors, str(path), metadata={"config": json.dumps(model.config.to_dict())})
+    save_weights(model.state_dict(), model.config, path)
+
+
+def save_weights(state_dict: dict[str, torch.Tensor], config: ModelConfig, path: str | Path) -> None:
+    """:func:`save_model` from a state dict (e.g. a copy kept on the device) and its model's config."""
+    tensors = {k: v.detach().cpu().contiguous() for k, v in state_dict.items()}
+    save_file(tensors, str(path), metadata={"config": json.dumps(config.to_dict())})
     apply_default_mode(path)  # safetensors creates the file 0600 whatever the umask
 
 
