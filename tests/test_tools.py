@@ -277,3 +277,51 @@ def test_profile_round_times_rounds_and_names_the_hot_functions(capsys):
     assert "profile of round 1" in out and "next_round" in out and "run_traversals" in out
     assert prof.main(["--device", "cpu", "--rounds", "0"]) == 2
     assert "--rounds and --traversals must be >= 1" in capsys.readouterr().err
+
+
+def test_split_gap_fresh_pairs_and_table(tmp_path, capsys):
+    from mgwarp import Robot, Skin
+    from mgwarp.data.pairs import IntervalMixture
+    from mgwarp.data.store import generate_dataset
+    from mgwarp.data.stream import DatasetPairs
+    from mgwarp.data.traversal import TraversalConfig
+    from mgwarp.train import TrainConfig, evaluate, train
+
+    tool = _load("split_gap")
+    robot = Robot.default()
+    skin = Skin.sample(robot, spacing=0.08)
+    data = tmp_path / "data"
+    traversal = TraversalConfig(steps=200)
+    generate_dataset(data, 3000, robot, skin, traversal=traversal, traversals_per_shard=16, progress=False)
+    config = TrainConfig(
+        preset=None,
+        model={"width": 32, "depth": 1, "encoder_hidden": 0},
+        epochs=1,
+        batch_size=128,
+        out_dir=str(tmp_path / "run"),
+        progress=False,
+    )
+    run = train(config, DatasetPairs(data, "train", batch_size=128), None, robot, skin)["run_dir"]
+
+    source = DatasetPairs(data, "train", batch_size=64, shuffle=False)
+    fresh = tool.fresh_pairs(source, IntervalMixture(), seed=5)
+    own = {tuple(p) for p in source.split_data.pairs.tolist()}
+    assert len(fresh) > 0.8 * len(source.split_data.pairs) and not own & {tuple(p) for p in fresh.tolist()}
+    interval = fresh[:, 1] - fresh[:, 0]
+    assert ((10 <= interval) & (interval <= 150)).all()
+    assert np.array_equal(fresh[:, 0] // 200, fresh[:, 1] // 200)  # within one traversal
+
+    rows = tool.split_gap(run, str(data), pairs=10**6, batch_size=64, device="cpu", seed=0)
+    assert list(rows) == ["train pairs", "fresh pairs, train traversals", "val pairs", "test pairs"]
+    reference = evaluate(run, source, robot, skin)  # every training pair, in the dataset's order
+    assert rows["train pairs"]["samples"] == len(source.split_data.pairs)
+    assert rows["train pairs"]["loss"] == pytest.approx(reference["loss"], rel=1e-6)
+    fresh_default = tool.fresh_pairs(source, IntervalMixture(), tool.FRESH_SEED)
+    assert rows["fresh pairs, train traversals"]["samples"] == len(fresh_default) > 0
+
+    assert tool.main(["--run", run, "--data", str(data), "--pairs", "100", "--out", str(tmp_path / "gap")]) == 0
+    table = (tmp_path / "gap" / "split_gap.md").read_text()
+    assert "| fresh pairs, train traversals |" in table and "| 100 / " in table
+    assert json.loads((tmp_path / "gap" / "split_gap.json").read_text())["val pairs"]["samples"] <= 100
+    assert tool.main(["--run", str(tmp_path / "missing"), "--data", str(data)]) == 2
+    assert "missing" in capsys.readouterr().err
