@@ -18,6 +18,29 @@ def _load(name: str):
     return module
 
 
+def _tiny_run(tmp_path: Path, pairs: int):
+    """(robot, skin, dataset folder, run directory): a dataset of ``pairs`` pairs of 200-step traversals on an
+    80 mm skin and a tiny model trained one epoch on it."""
+    from mgwarp import Robot, Skin
+    from mgwarp.data.store import generate_dataset
+    from mgwarp.data.stream import DatasetPairs
+    from mgwarp.data.traversal import TraversalConfig
+    from mgwarp.train import TrainConfig, train
+
+    robot = Robot.default()
+    skin = Skin.sample(robot, spacing=0.08)
+    data = tmp_path / "data"
+    generate_dataset(
+        data, pairs, robot, skin, traversal=TraversalConfig(steps=200), traversals_per_shard=16, progress=False
+    )
+    model = {"width": 32, "depth": 1, "encoder_hidden": 0}
+    config = TrainConfig(
+        preset=None, model=model, epochs=1, batch_size=128, out_dir=str(tmp_path / "run"), progress=False
+    )
+    run = train(config, DatasetPairs(data, "train", batch_size=128), None, robot, skin)["run_dir"]
+    return robot, skin, data, run
+
+
 def test_bench_fk_rows_agree(device, monkeypatch):
     bench = _load("bench_fk")
     rows = bench.run(device, [1, 3, 7], repeats=1, spacing=0.05)
@@ -152,35 +175,11 @@ def test_probe_learned_law_tables_and_skin_check(tmp_path, capsys):
 
     import torch
 
-    from mgwarp import Robot, Skin
     from mgwarp.control.controllers import LearnedController
-    from mgwarp.data.store import generate_dataset
-    from mgwarp.data.stream import DatasetPairs
-    from mgwarp.data.traversal import TraversalConfig
     from mgwarp.kinematics import Kinematics
-    from mgwarp.train import TrainConfig, train
 
     tool = _load("probe_learned")
-    robot = Robot.default()
-    skin = Skin.sample(robot, spacing=0.08)
-    generate_dataset(
-        tmp_path / "data",
-        2000,
-        robot,
-        skin,
-        traversal=TraversalConfig(steps=200),
-        traversals_per_shard=16,
-        progress=False,
-    )
-    config = TrainConfig(
-        preset=None,
-        model={"width": 32, "depth": 1, "encoder_hidden": 0},
-        epochs=1,
-        batch_size=128,
-        out_dir=str(tmp_path / "run"),
-        progress=False,
-    )
-    run = train(config, DatasetPairs(tmp_path / "data", "train", batch_size=128), None, robot, skin)["run_dir"]
+    robot, skin, _, run = _tiny_run(tmp_path, 2000)
 
     controller = LearnedController(robot, skin, run, gain=0.5)
     kin = Kinematics(robot, skin)
@@ -280,28 +279,12 @@ def test_profile_round_times_rounds_and_names_the_hot_functions(capsys):
 
 
 def test_split_gap_fresh_pairs_and_table(tmp_path, capsys):
-    from mgwarp import Robot, Skin
     from mgwarp.data.pairs import IntervalMixture
-    from mgwarp.data.store import generate_dataset
     from mgwarp.data.stream import DatasetPairs
-    from mgwarp.data.traversal import TraversalConfig
-    from mgwarp.train import TrainConfig, evaluate, train
+    from mgwarp.train import evaluate
 
     tool = _load("split_gap")
-    robot = Robot.default()
-    skin = Skin.sample(robot, spacing=0.08)
-    data = tmp_path / "data"
-    traversal = TraversalConfig(steps=200)
-    generate_dataset(data, 3000, robot, skin, traversal=traversal, traversals_per_shard=16, progress=False)
-    config = TrainConfig(
-        preset=None,
-        model={"width": 32, "depth": 1, "encoder_hidden": 0},
-        epochs=1,
-        batch_size=128,
-        out_dir=str(tmp_path / "run"),
-        progress=False,
-    )
-    run = train(config, DatasetPairs(data, "train", batch_size=128), None, robot, skin)["run_dir"]
+    robot, skin, data, run = _tiny_run(tmp_path, 3000)
 
     source = DatasetPairs(data, "train", batch_size=64, shuffle=False)
     fresh = tool.fresh_pairs(source, IntervalMixture(), seed=5)
