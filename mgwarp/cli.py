@@ -133,6 +133,7 @@ def cmd_data_generate(args: argparse.Namespace) -> int:
         resume=args.resume,
         store_morphology=args.store_morphology,
         max_shards=args.max_shards,
+        workers=args.workers,
     )
     done = sum(s["n_pairs"] for s in manifest["shards"])
     by_split = np.zeros(3, dtype=np.int64)
@@ -308,6 +309,12 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
     gen.add_argument("--store-morphology", action="store_true", default=None, help="also store M per state (large)")
     gen.add_argument("--max-shards", type=positive_int, help="stop after this many new shards (resume later)")
+    gen.add_argument(
+        "--workers",
+        type=positive_int,
+        default=1,
+        help="processes making shards at once, --device cpu only (default %(default)s; the same files)",
+    )
     gen.add_argument("--spacing", type=float, help=f"MP spacing [m] (default {DEFAULT_SPACING}{resumed} skin)")
     gen.add_argument("--seed", type=int, help=f"sampling seed (default 0{resumed})")
     gen.set_defaults(func=cmd_data_generate)

@@ -201,6 +201,21 @@ def test_resume_after_interruption_gives_the_same_dataset(robot, small_skin, tmp
         _generate(tmp_path / "part", robot, small_skin, resume=True, n_pairs=1600)
 
 
+def test_worker_processes_write_the_same_dataset(robot, small_skin, tmp_path):
+    """Shards made by two spawned worker processes, also when resuming, equal those of one process."""
+    full = _generate(tmp_path / "one", robot, small_skin, n_pairs=2500)
+    assert len(full["shards"]) >= 5
+    two = _generate(tmp_path / "two", robot, small_skin, n_pairs=2500, workers=2)
+    assert two == full
+    part = _generate(tmp_path / "part", robot, small_skin, n_pairs=2500, workers=2, max_shards=3)
+    assert [s["sha256"] for s in part["shards"]] == [s["sha256"] for s in full["shards"][:3]]
+    resumed = _generate(tmp_path / "part", robot, small_skin, n_pairs=2500, workers=2, resume=True)
+    assert resumed["shards"] == full["shards"] and resumed["complete"]
+    with pytest.raises(ValueError, match="workers must be an integer >= 1"):
+        _generate(tmp_path / "bad", robot, small_skin, workers=0)
+    assert not (tmp_path / "bad").exists()
+
+
 def test_corrupt_or_missing_dataset_files_give_clear_errors(robot, small_skin, tmp_path):
     _generate(tmp_path / "ds", robot, small_skin)
     with open(tmp_path / "ds" / "shard_00001.npz", "r+b") as f:
@@ -245,7 +260,7 @@ def test_generate_validates_everything_before_writing(robot, small_skin, tmp_pat
         generate_dataset(out, 100, robot, small_skin, device="foo", progress=False)
     assert not out.exists()
     args = ["data", "generate", "--out", str(out), "--pairs", "300", "--steps", "200", "--spacing", "0.05"]
-    for option in ("--max-shards", "--traversals-per-shard", "--pairs"):
+    for option in ("--max-shards", "--traversals-per-shard", "--pairs", "--workers"):
         with pytest.raises(SystemExit):
             main([*args, option, "0"])
         assert f"argument {option}: must be >= 1, got 0" in capsys.readouterr().err

@@ -43,6 +43,7 @@ import hashlib
 import io
 import json
 import math
+import os
 import sys
 import time
 import warnings
@@ -445,10 +446,11 @@ def prepare_data(args: argparse.Namespace) -> Path:
         robot,
         skin,
         seed=0,
-        traversals_per_shard=1024,
+        traversals_per_shard=128,
         device=args.data_device,
         resume=True,
         progress=args.progress,
+        workers=args.data_workers if args.data_device == "cpu" else 1,
     )
     return out
 
@@ -676,6 +678,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     common.add_argument(
         "--data-device", default="cpu", help="Warp device generating the data without --data (default %(default)s)"
+    )
+    common.add_argument(
+        "--data-workers",
+        type=int,
+        default=min(16, os.cpu_count() or 1),
+        metavar="N",
+        help="processes generating the data on the CPU (default: the cores, at most 16: %(default)s)",
     )
     common.add_argument(
         "--skin-spacing",

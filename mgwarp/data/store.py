@@ -15,6 +15,7 @@ from __future__ import annotations
 import hashlib
 import json
 import sys
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -65,6 +66,7 @@ def generate_dataset(
     store_morphology: bool = False,
     max_shards: int | None = None,
     progress: bool = True,
+    workers: int = 1,
 ) -> dict:
     """Generate (or, with ``resume``, finish) a dataset of ``n_pairs`` pairs in ``out``; returns the manifest.
 
@@ -81,6 +83,8 @@ def generate_dataset(
         store_morphology: Also store M per state (float32), as real-robot or noisy data would be.
         max_shards: Stop after writing this many new shards (for time-boxed runs); resume later.
         progress: Show a progress bar with pairs/s.
+        workers: Processes generating shards at once (``device`` "cpu" only, where a Warp launch runs on one
+            core); the files are the same as with one.
     """
     from tqdm import tqdm
 
@@ -89,10 +93,14 @@ def generate_dataset(
             raise ValueError(f"{name} must be an integer >= 1, got {value}")
     if max_shards is not None and (int(max_shards) != max_shards or max_shards < 1):
         raise ValueError(f"max_shards must be an integer >= 1 or None, got {max_shards}")
+    if int(workers) != workers or workers < 1:
+        raise ValueError(f"workers must be an integer >= 1, got {workers}")
     try:
         device = str(wp.get_device(device))
     except ValueError as exc:
         raise ValueError(f"unknown Warp device {device!r} ({exc}); use e.g. 'cpu' or 'cuda:0'") from None
+    if workers > 1 and device != "cpu":
+        raise ValueError(f"workers > 1 is for device 'cpu' (one {device} runs a shard's traversals in parallel)")
     robot = robot or Robot.default()
     robot.require_dof("data generation")
     skin = skin or Skin.sample(robot)
@@ -100,6 +108,7 @@ def generate_dataset(
     traversal = traversal or TraversalConfig()
     mixture = mixture or IntervalMixture()
     out = Path(out)
+    robot_spec = _robot_spec(robot)
     per_traversal = expected_pairs_per_traversal(traversal.steps, mixture)
     if per_traversal < 1:
         raise ValueError(f"traversals of {traversal.steps} steps are too short for intervals up to {mixture.high}")
@@ -107,7 +116,7 @@ def generate_dataset(
     config = {
         "n_pairs": int(n_pairs),
         "seed": int(seed),
-        "robot": _robot_spec(robot),
+        "robot": robot_spec,
         "robot_fingerprint": robot.fingerprint(),
         "n_points": skin.n_points,
         "n_dof": robot.dof_count,
@@ -124,45 +133,14 @@ def generate_dataset(
     splits = np.zeros(planned, dtype=np.int8)
     splits[:needed] = assign_splits(needed, seed)
 
-    def make_shard(index: int, done_pairs: int) -> dict:
-        """Run, write and describe shard ``index``; its content depends only on the seed, the index and the pairs
-        already in the shards before it (the last shard is trimmed)."""
-        first = index * traversals_per_shard
-        if first >= planned:
-            raise DatasetError("planned traversals exhausted before reaching n_pairs (interval mixture too long?)")
-        ids = np.arange(first, min(first + traversals_per_shard, planned))
-        batch = run_traversals(robot, skin, ids, traversal, seed, device)
-        q = np.ascontiguousarray(batch.q.numpy().transpose(1, 0, 2))
-        err = np.ascontiguousarray(batch.tracking_error.numpy().T)
-        pairs = []
-        for row, tid in enumerate(ids):
-            p = build_pairs(traversal.steps, mixture, np.random.default_rng([seed, int(tid), 1]))
-            pairs.append(np.concatenate([np.full((len(p), 1), row, dtype=np.int32), p], axis=1))
-        pairs = np.concatenate(pairs)
-        held_out = splits[ids][pairs[:, 0]] != 0
-        pairs = np.concatenate([pairs[held_out], pairs[~held_out]])[: n_pairs - done_pairs]  # trim train pairs first
-        arrays = {
-            "traversal_id": ids,
-            "split": splits[ids],
-            "q": q,
-            "tracking_error": err,
-            "pairs": pairs,
-        }
-        if store_morphology:
-            from ..kinematics import Kinematics
+    job = _ShardJob(
+        out, robot_spec, robot.fingerprint(), skin, traversal, mixture, int(seed), splits, int(traversals_per_shard),
+        device, bool(store_morphology),
+    )  # fmt: skip
 
-            kin = Kinematics(robot, skin, device=device)
-            arrays["morphology"] = kin.points(q.reshape(-1, robot.dof_count)).reshape(*q.shape[:2], skin.n_points, 3)
-        name = f"shard_{index:05d}.npz"
-        write_stream_atomic(out / name, lambda f, a=arrays: np.savez(f, **a))
-        return {
-            "file": name,
-            "sha256": _sha256(out / name),
-            "n_traversals": len(ids),
-            "n_pairs": len(pairs),
-            "n_pairs_by_split": [int(np.sum(splits[ids][pairs[:, 0]] == s)) for s in range(len(SPLITS))],
-            "first_traversal": int(first),
-        }
+    def make_shard(index: int, done_pairs: int) -> dict:
+        """Shard ``index`` with the pairs still missing after ``done_pairs`` (see :func:`_write_shard`)."""
+        return _write_shard(job, index, n_pairs - done_pairs, robot)
 
     manifest_path = out / MANIFEST
     if manifest_path.exists():
@@ -181,12 +159,16 @@ def generate_dataset(
         fresh = True  # skin and manifest are written with the first shard: a run that fails before leaves none
 
     done_pairs = sum(s["n_pairs"] for s in manifest["shards"])
-    new_shards = 0
+    # (index, pairs still missing before it) of every shard to write: a shard's pair count needs no IK
+    todo, expected = [], done_pairs
+    while expected < n_pairs and (max_shards is None or len(todo) < max_shards):
+        index = len(manifest["shards"]) + len(todo)
+        todo.append((index, n_pairs - expected))
+        expected += len(_shard_pairs(job, index))
     bar = tqdm(total=n_pairs, initial=done_pairs, unit="pair", unit_scale=True, disable=not progress, desc="pairs")
-    while done_pairs < n_pairs and (max_shards is None or new_shards < max_shards):
-        if fresh:
-            out.mkdir(parents=True, exist_ok=True)
-        shard = make_shard(len(manifest["shards"]), done_pairs)
+    if fresh and todo:
+        out.mkdir(parents=True, exist_ok=True)
+    for shard in _run_shard_jobs(job, todo, robot, workers):
         if fresh:
             skin.save(out / "skin.npz")
             fresh = False
@@ -194,10 +176,116 @@ def generate_dataset(
         done_pairs += shard["n_pairs"]
         manifest["complete"] = done_pairs >= n_pairs
         _write_manifest(out, manifest)
-        new_shards += 1
         bar.update(shard["n_pairs"])
     bar.close()
     return manifest
+
+
+@dataclass(frozen=True)
+class _ShardJob:
+    """What every shard of one dataset shares (picklable, for worker processes)."""
+
+    out: Path
+    robot_spec: str
+    robot_fingerprint: str
+    skin: Skin
+    traversal: TraversalConfig
+    mixture: IntervalMixture
+    seed: int
+    splits: np.ndarray  # (planned_traversals,) split code per traversal
+    traversals_per_shard: int
+    device: str
+    store_morphology: bool
+
+    def traversal_ids(self, index: int) -> np.ndarray:
+        first = index * self.traversals_per_shard
+        if first >= len(self.splits):
+            raise DatasetError("planned traversals exhausted before reaching n_pairs (interval mixture too long?)")
+        return np.arange(first, min(first + self.traversals_per_shard, len(self.splits)))
+
+
+def _shard_pairs(job: _ShardJob, index: int) -> np.ndarray:
+    """``(P, 3)`` int32 (traversal row, start step, goal step) of shard ``index``, held-out pairs first, before
+    the trim of the last shard; depends only on the seed, the traversal ids and the interval mixture."""
+    ids = job.traversal_ids(index)
+    pairs = []
+    for row, tid in enumerate(ids):
+        p = build_pairs(job.traversal.steps, job.mixture, np.random.default_rng([job.seed, int(tid), 1]))
+        pairs.append(np.concatenate([np.full((len(p), 1), row, dtype=np.int32), p], axis=1))
+    pairs = np.concatenate(pairs)
+    held_out = job.splits[ids][pairs[:, 0]] != 0
+    return np.concatenate([pairs[held_out], pairs[~held_out]])
+
+
+def _write_shard(job: _ShardJob, index: int, missing: int, robot: Robot) -> dict:
+    """Run, write and describe shard ``index``, keeping at most ``missing`` pairs (train pairs are trimmed
+    first); its content depends only on the seed, the index and ``missing``."""
+    ids = job.traversal_ids(index)
+    batch = run_traversals(robot, job.skin, ids, job.traversal, job.seed, job.device)
+    q = np.ascontiguousarray(batch.q.numpy().transpose(1, 0, 2))
+    err = np.ascontiguousarray(batch.tracking_error.numpy().T)
+    pairs = _shard_pairs(job, index)[:missing]
+    split = job.splits[ids]
+    arrays = {"traversal_id": ids, "split": split, "q": q, "tracking_error": err, "pairs": pairs}
+    if job.store_morphology:
+        from ..kinematics import Kinematics
+
+        kin = Kinematics(robot, job.skin, device=job.device)
+        arrays["morphology"] = kin.points(q.reshape(-1, robot.dof_count)).reshape(*q.shape[:2], job.skin.n_points, 3)
+    name = f"shard_{index:05d}.npz"
+    write_stream_atomic(job.out / name, lambda f: np.savez(f, **arrays))
+    return {
+        "file": name,
+        "sha256": _sha256(job.out / name),
+        "n_traversals": len(ids),
+        "n_pairs": len(pairs),
+        "n_pairs_by_split": [int(np.sum(split[pairs[:, 0]] == s)) for s in range(len(SPLITS))],
+        "first_traversal": int(ids[0]),
+    }
+
+
+_worker_robots: dict[str, Robot] = {}
+
+
+def _shard_in_worker(job: _ShardJob, index: int, missing: int) -> dict:
+    """:func:`_write_shard` in a worker process, with the robot loaded once per process from its spec."""
+    if job.robot_spec not in _worker_robots:
+        wp.config.quiet = True
+        robot = load_dataset_robot(job.robot_spec)
+        if robot.fingerprint() != job.robot_fingerprint:
+            raise DatasetError(f"robot {job.robot_spec} loads differently in a worker process; generate with workers=1")
+        _worker_robots[job.robot_spec] = robot
+    return _write_shard(job, index, missing, _worker_robots[job.robot_spec])
+
+
+def _run_shard_jobs(job: _ShardJob, todo: list[tuple[int, int]], robot: Robot, workers: int) -> Iterator[dict]:
+    """The shards of ``todo`` ((index, missing pairs) each), yielded in index order; with ``workers > 1`` made by
+    that many spawned processes, the next ones running while earlier ones are yielded."""
+    if workers == 1 or len(todo) <= 1:
+        for index, missing in todo:
+            yield _write_shard(job, index, missing, robot)
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+
+    # one traversal here first: the workers then load the compiled kernels from Warp's cache, none compiles them
+    run_traversals(robot, job.skin, job.traversal_ids(todo[0][0])[:1], job.traversal, job.seed, job.device)
+    context = multiprocessing.get_context("spawn")  # no forked Warp/CUDA state
+    with ProcessPoolExecutor(min(workers, len(todo)), mp_context=context) as pool:
+        futures = [pool.submit(_shard_in_worker, job, index, missing) for index, missing in todo]
+        try:
+            for future in futures:
+                try:
+                    yield future.result()
+                except BrokenProcessPool as exc:
+                    raise DatasetError(
+                        f"a data worker process died ({exc}); the shards so far are kept: resume with workers=1, "
+                        "or from a script file (spawned workers re-import the main module)"
+                    ) from exc
+        finally:
+            for future in futures:
+                future.cancel()
 
 
 def _repair_shards(out: Path, manifest: dict, make_shard) -> None:
