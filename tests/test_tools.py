@@ -308,3 +308,14 @@ def test_split_gap_fresh_pairs_and_table(tmp_path, capsys):
     assert json.loads((tmp_path / "gap" / "split_gap.json").read_text())["val pairs"]["samples"] <= 100
     assert tool.main(["--run", str(tmp_path / "missing"), "--data", str(data)]) == 2
     assert "missing" in capsys.readouterr().err
+
+
+def test_bench_data_compares_worker_processes_with_one(robot):
+    from mgwarp import Skin
+
+    bench = _load("bench_data")
+    skin = Skin.sample(robot, spacing=0.08)
+    row = bench.run("cpu", 3000, 4, batch_size=64, batches=1, robot=robot, skin=skin, workers=2)
+    assert row["workers"] == 2 and row["workers_generate_s"] > 0 and row["shards"] > 1
+    assert row["workers_speedup"] == pytest.approx(row["generate_s"] / row["workers_generate_s"])
+    assert "2: " in bench.format_table([row])

@@ -1,6 +1,7 @@
 """Benchmark dataset generation (pairs/s, IK traversals written as shards) and on-the-fly batch production.
 
 python tools/bench_data.py [--device cuda:0] [--pairs 1300000] [--traversals-per-shard 4096]
+python tools/bench_data.py --workers 16 --traversals-per-shard 128   # CPU: one process and 16 side by side
 """
 
 from __future__ import annotations
@@ -32,12 +33,14 @@ def run(
     batches: int,
     robot: Robot | None = None,
     skin: Skin | None = None,
+    workers: int = 1,
 ) -> dict:
     """Dataset generation of ``pairs`` pairs (shards written to a temporary folder) and on-the-fly batch rate.
 
     Generation is one run after a small warm-up dataset (kernels compiled), timed with the synchronised wall
     clock: it mixes host work (path planning, shard writes) and device work. On-the-fly: ``batches`` pulls after
-    one warm-up pull, synchronised at the end.
+    one warm-up pull, synchronised at the end. With ``workers > 1`` (CPU), the same dataset is generated again by
+    that many processes (``generate_dataset(workers=)``, spawn and start-up included) and compared.
     """
     robot = robot or Robot.default()
     skin = skin or Skin.sample(robot)
@@ -53,6 +56,17 @@ def run(
         benchutil.synchronize(device)
         t_gen = time.perf_counter() - t0
     n_states = sum(s["n_traversals"] for s in manifest["shards"]) * manifest["config"]["traversal"]["steps"]
+    t_workers = None
+    if workers > 1:
+        benchutil.log(f"data: the same {pairs} pairs with {workers} worker processes")
+        with tempfile.TemporaryDirectory() as out:
+            t0 = time.perf_counter()
+            again = generate_dataset(
+                out, pairs, robot, skin, traversals_per_shard=traversals_per_shard, progress=False, workers=workers
+            )
+            t_workers = time.perf_counter() - t0
+        if [s["sha256"] for s in again["shards"]] != [s["sha256"] for s in manifest["shards"]]:
+            raise RuntimeError("the worker processes wrote other shards than one process")
     benchutil.log(f"data: {batches} on-the-fly batches of {batch_size}")
     source = iter(OnTheFlyPairs(robot, skin, batch_size, device=device, traversals=256))
     next(source)
@@ -73,6 +87,9 @@ def run(
         "generate_s": t_gen,
         "pairs_per_s": pairs / t_gen,
         "projected_s_for_1.3M": TARGET_PAIRS / (pairs / t_gen),
+        "workers": workers,
+        "workers_generate_s": t_workers,
+        "workers_speedup": None if t_workers is None else t_gen / t_workers,
         "onthefly_batch_size": batch_size,
         "onthefly_batches": batches,
         "onthefly_batches_per_s": batches / t_fly,
@@ -84,7 +101,7 @@ def run(
 def format_table(rows: list[dict]) -> str:
     """Markdown table of :func:`run` rows."""
     head = ["device", "MPs", "pairs", "shards", "generate [s]", "pairs/s", "1.3M pairs [s]"]
-    head += ["on-the-fly pairs/s (batch)"]
+    head += ["on-the-fly pairs/s (batch)", "N processes: generate [s] (speed-up)"]
     body = [
         [
             r["device"],
@@ -95,6 +112,9 @@ def format_table(rows: list[dict]) -> str:
             f"{r['pairs_per_s']:.0f}",
             f"{r['projected_s_for_1.3M']:.1f}" + ("" if r["pairs"] == TARGET_PAIRS else " (projected)"),
             f"{r['onthefly_pairs_per_s']:.0f} ({r['onthefly_batch_size']})",
+            "—"
+            if r.get("workers_generate_s") is None
+            else f"{r['workers']}: {r['workers_generate_s']:.1f} ({r['workers_speedup']:.2f}x)",
         ]
         for r in rows
     ]
@@ -117,11 +137,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--batches", type=int, default=50, help="timed on-the-fly batches, after one warm-up (default %(default)s)"
     )
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="also generate with this many processes (--device cpu) and compare (default %(default)s: not run)",
+    )
     parser.add_argument("--json", metavar="FILE", help="also write the row as JSON")
     args = parser.parse_args(argv)
+    if args.workers > 1 and args.device != "cpu":
+        parser.error("--workers is for --device cpu")
     wp.config.quiet = True
     wp.config.log_level = wp.LOG_WARNING
-    row = run(args.device, args.pairs, args.traversals_per_shard, args.batch_size, args.batches)
+    row = run(args.device, args.pairs, args.traversals_per_shard, args.batch_size, args.batches, workers=args.workers)
     print(format_table([row]))
     if args.json:
         with open(args.json, "w") as f:
