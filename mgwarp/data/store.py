@@ -134,9 +134,18 @@ def generate_dataset(
     splits[:needed] = assign_splits(needed, seed)
 
     job = _ShardJob(
-        out, robot_spec, robot.fingerprint(), skin, traversal, mixture, int(seed), splits, int(traversals_per_shard),
-        device, bool(store_morphology),
-    )  # fmt: skip
+        out=out,
+        robot_spec=robot_spec,
+        robot_fingerprint=robot.fingerprint(),
+        skin=skin,
+        traversal=traversal,
+        mixture=mixture,
+        seed=int(seed),
+        splits=splits,
+        traversals_per_shard=int(traversals_per_shard),
+        device=device,
+        store_morphology=bool(store_morphology),
+    )
 
     def make_shard(index: int, done_pairs: int) -> dict:
         """Shard ``index`` with the pairs still missing after ``done_pairs`` (see :func:`_write_shard`)."""
