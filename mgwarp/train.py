@@ -1424,13 +1424,13 @@ def _save_run(
         rank_rng = [None] * world_size
         dist.all_gather_object(rank_rng, _rng_state(state.generator, _model_device(state.model)))
     if rank == 0:
-        state.checkpoint = save_checkpoint(
-            run_dir, state.model, state.optimizer, state.scheduler, state.generator, meta, keep, rank_rng
-        )
-        if state.best_weights is not None:
+        if state.best_weights is not None:  # before the checkpoint: a resumed run re-trains to these weights
             best, config = state.best_weights, state.model.config
             atomic_write(run_dir / "best.safetensors", lambda tmp: save_weights(best, config, tmp))
             state.best_weights = None
+        state.checkpoint = save_checkpoint(
+            run_dir, state.model, state.optimizer, state.scheduler, state.generator, meta, keep, rank_rng
+        )
         _write_csv(run_dir / "metrics.csv", state.history)
         _plot(run_dir / "loss.png", state.history)
     else:

@@ -552,12 +552,12 @@ def run_study(args: argparse.Namespace) -> int:
     if args.steps_per_epoch is not None and args.steps_per_epoch > len(train_sources[0]):
         print(f"sweep: the training split has {len(train_sources[0])} batches; one pass per epoch", flush=True)
         args.steps_per_epoch = None
-    models = {v.name: v.model_config(skin.n_points, robot.dof_count, args.shrink, args.knn) for v in study.variants}
-    sizes = {name: (count_parameters(meta_model(c)), flops_per_sample(c)) for name, c in models.items()}
     ident = data_id(train_sources[0], val)
     if args.data_only:
         print(f"data ready: {data} ({ident}); no runs (--data-only)", flush=True)
         return 0
+    models = {v.name: v.model_config(skin.n_points, robot.dof_count, args.shrink, args.knn) for v in study.variants}
+    sizes = {name: (count_parameters(meta_model(c)), flops_per_sample(c)) for name, c in models.items()}
     reference = mean_predictor_loss(train_sources[0], val)
     print(
         f"sweep {study.name}: {len(study.variants)} variants x {args.seeds} seeds, {args.epochs} epochs x "

@@ -25,7 +25,7 @@ import warp as wp
 from ..fileio import write_stream_atomic
 from ..robot import Robot, default_robot_path
 from ..skin import Skin
-from .pairs import SPLITS, IntervalMixture, assign_splits, build_pairs, expected_pairs_per_traversal
+from .pairs import SPLITS, IntervalMixture, assign_splits, build_pairs_many, expected_pairs_per_traversal
 from .traversal import TraversalConfig, run_traversals, tracked_points
 
 DATASET_FORMAT = "mgwarp-dataset/1"
@@ -136,7 +136,7 @@ def generate_dataset(
     job = _ShardJob(
         out=out,
         robot_spec=robot_spec,
-        robot_fingerprint=robot.fingerprint(),
+        robot_fingerprint=config["robot_fingerprint"],
         skin=skin,
         traversal=traversal,
         mixture=mixture,
@@ -149,7 +149,7 @@ def generate_dataset(
 
     def make_shard(index: int, done_pairs: int) -> dict:
         """Shard ``index`` with the pairs still missing after ``done_pairs`` (see :func:`_write_shard`)."""
-        return _write_shard(job, index, n_pairs - done_pairs, robot)
+        return _write_shard(job, index, _shard_pairs(job, index)[: n_pairs - done_pairs], robot)
 
     manifest_path = out / MANIFEST
     if manifest_path.exists():
@@ -168,12 +168,12 @@ def generate_dataset(
         fresh = True  # skin and manifest are written with the first shard: a run that fails before leaves none
 
     done_pairs = sum(s["n_pairs"] for s in manifest["shards"])
-    # (index, pairs still missing before it) of every shard to write: a shard's pair count needs no IK
+    # (index, its pairs after the trim) of every shard to write: a shard's pairs need no IK
     todo, expected = [], done_pairs
     while expected < n_pairs and (max_shards is None or len(todo) < max_shards):
         index = len(manifest["shards"]) + len(todo)
-        todo.append((index, n_pairs - expected))
-        expected += len(_shard_pairs(job, index))
+        todo.append((index, _shard_pairs(job, index)[: n_pairs - expected]))
+        expected += len(todo[-1][1])
     bar = tqdm(total=n_pairs, initial=done_pairs, unit="pair", unit_scale=True, disable=not progress, desc="pairs")
     if fresh and todo:
         out.mkdir(parents=True, exist_ok=True)
@@ -217,23 +217,20 @@ def _shard_pairs(job: _ShardJob, index: int) -> np.ndarray:
     """``(P, 3)`` int32 (traversal row, start step, goal step) of shard ``index``, held-out pairs first, before
     the trim of the last shard; depends only on the seed, the traversal ids and the interval mixture."""
     ids = job.traversal_ids(index)
-    pairs = []
-    for row, tid in enumerate(ids):
-        p = build_pairs(job.traversal.steps, job.mixture, np.random.default_rng([job.seed, int(tid), 1]))
-        pairs.append(np.concatenate([np.full((len(p), 1), row, dtype=np.int32), p], axis=1))
-    pairs = np.concatenate(pairs)
+    rngs = [np.random.default_rng([job.seed, int(tid), 1]) for tid in ids]
+    steps, owner = build_pairs_many(job.traversal.steps, job.mixture, rngs)
+    pairs = np.concatenate([owner.astype(np.int32)[:, None], steps], axis=1)
     held_out = job.splits[ids][pairs[:, 0]] != 0
     return np.concatenate([pairs[held_out], pairs[~held_out]])
 
 
-def _write_shard(job: _ShardJob, index: int, missing: int, robot: Robot) -> dict:
-    """Run, write and describe shard ``index``, keeping at most ``missing`` pairs (train pairs are trimmed
-    first); its content depends only on the seed, the index and ``missing``."""
+def _write_shard(job: _ShardJob, index: int, pairs: np.ndarray, robot: Robot) -> dict:
+    """Run, write and describe shard ``index`` with ``pairs``, those of :func:`_shard_pairs` after the trim of
+    the last shard; its content depends only on the seed, the index and that trim."""
     ids = job.traversal_ids(index)
     batch = run_traversals(robot, job.skin, ids, job.traversal, job.seed, job.device)
     q = np.ascontiguousarray(batch.q.numpy().transpose(1, 0, 2))
     err = np.ascontiguousarray(batch.tracking_error.numpy().T)
-    pairs = _shard_pairs(job, index)[:missing]
     split = job.splits[ids]
     arrays = {"traversal_id": ids, "split": split, "q": q, "tracking_error": err, "pairs": pairs}
     if job.store_morphology:
@@ -256,7 +253,7 @@ def _write_shard(job: _ShardJob, index: int, missing: int, robot: Robot) -> dict
 _worker_robots: dict[str, Robot] = {}
 
 
-def _shard_in_worker(job: _ShardJob, index: int, missing: int) -> dict:
+def _shard_in_worker(job: _ShardJob, index: int, pairs: np.ndarray) -> dict:
     """:func:`_write_shard` in a worker process, with the robot loaded once per process from its spec."""
     if job.robot_spec not in _worker_robots:
         wp.config.quiet = True
@@ -264,15 +261,15 @@ def _shard_in_worker(job: _ShardJob, index: int, missing: int) -> dict:
         if robot.fingerprint() != job.robot_fingerprint:
             raise DatasetError(f"robot {job.robot_spec} loads differently in a worker process; generate with workers=1")
         _worker_robots[job.robot_spec] = robot
-    return _write_shard(job, index, missing, _worker_robots[job.robot_spec])
+    return _write_shard(job, index, pairs, _worker_robots[job.robot_spec])
 
 
-def _run_shard_jobs(job: _ShardJob, todo: list[tuple[int, int]], robot: Robot, workers: int) -> Iterator[dict]:
-    """The shards of ``todo`` ((index, missing pairs) each), yielded in index order; with ``workers > 1`` made by
+def _run_shard_jobs(job: _ShardJob, todo: list[tuple[int, np.ndarray]], robot: Robot, workers: int) -> Iterator[dict]:
+    """The shards of ``todo`` ((index, pairs) each), yielded in index order; with ``workers > 1`` made by
     that many spawned processes, the next ones running while earlier ones are yielded."""
     if workers == 1 or len(todo) <= 1:
-        for index, missing in todo:
-            yield _write_shard(job, index, missing, robot)
+        for index, pairs in todo:
+            yield _write_shard(job, index, pairs, robot)
         return
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
@@ -282,7 +279,7 @@ def _run_shard_jobs(job: _ShardJob, todo: list[tuple[int, int]], robot: Robot, w
     run_traversals(robot, job.skin, job.traversal_ids(todo[0][0])[:1], job.traversal, job.seed, job.device)
     context = multiprocessing.get_context("spawn")  # no forked Warp/CUDA state
     with ProcessPoolExecutor(min(workers, len(todo)), mp_context=context) as pool:
-        futures = [pool.submit(_shard_in_worker, job, index, missing) for index, missing in todo]
+        futures = [pool.submit(_shard_in_worker, job, index, pairs) for index, pairs in todo]
         try:
             for future in futures:
                 try:
