@@ -887,15 +887,16 @@ class BatchedLoop:
     """One closed-loop control step for every env: Mg = the plan's morphology at the current step, the controller's
     command from (q, M0, Mg), the scene step, and the contact-point errors of the step's scored MPs.
 
-    The plan step index lives on the device, so the step has no inputs: on CUDA it is captured once and replayed.
-    With a torch controller the capture is a torch CUDA graph that also holds the Warp launches, on a dedicated
+    The plan step index lives on the device, so the step has no inputs: it is captured once and replayed (on the
+    CPU too with a Warp-only controller, by Warp's API capture; torch CPU ops cannot be replayed). With a torch
+    controller the capture is a torch CUDA graph that also holds the Warp launches, on a dedicated
     stream shared by torch and Warp (``wp.stream_from_torch``). The scene must not capture on its own.
 
     Args:
         scene: The batched scene (``capture=False``).
         controller: A batched controller with the scene's ``n_envs`` and device.
         plan: The plan to replay; its last configuration is held once the plan is over.
-        capture: ``None`` (default): on CUDA. On CPU only Warp-only controllers can be captured (tests).
+        capture: ``None`` (default): on CUDA, and on the CPU for Warp-only controllers (``dls``); False: eager.
 
     Attributes:
         contact_error: ``(T, n_envs, n_slots)`` |achieved − planned| of the scored MPs [m], NaN where none.
@@ -911,7 +912,8 @@ class BatchedLoop:
             raise ValueError(f"plan q has {plan.q.shape[1]} DoF, the robot {scene.robot.dof_count}")
         self.scene, self.controller, self.plan = scene, controller, plan
         dev = wp.get_device(scene.device)
-        self.capture = dev.is_cuda if capture is None else bool(capture)
+        default = dev.is_cuda or not controller.uses_torch
+        self.capture = default if capture is None else bool(capture)
         if self.capture and controller.uses_torch and not dev.is_cuda:
             raise ValueError("torch CPU ops cannot be replayed from a Warp CPU capture: use capture=False on CPU")
         E, n, T = scene.n_envs, scene.skin.n_points, len(plan.q)

@@ -3,7 +3,8 @@
 Many independent problems at once, each asking chosen MPs (a hand point, an elbow point, or thousands of them)
 to reach world positions. Joint limits are enforced by projection after every step; the best configuration seen
 is returned with a per-problem convergence flag and residual, so unreachable targets end cleanly (never NaN).
-On CUDA one iteration (FK, accumulation, solve) is captured as a CUDA graph and replayed.
+One iteration (FK, accumulation, solve) is captured once as a Warp graph and replayed: a CUDA graph on CUDA, an
+API-capture replay in native code on the CPU (both skip the per-launch argument packing of Python).
 """
 
 from __future__ import annotations
@@ -50,6 +51,8 @@ class IKSolver:
         tolerance: A problem converges when every target is closer than this [m].
         rest_weight: μ [m²/rad²] of a pull towards ``rest_q`` (``set_rest``; default the joint-range centre);
             0 is plain DLS. A small μ (1e-4 … 1e-3) keeps redundant arms away from limits and straight elbows.
+        capture: Replay each iteration from a graph captured on first use (default); False launches its kernels
+            one by one (for comparison, or to step through them). The results are the same.
     """
 
     def __init__(
@@ -63,6 +66,7 @@ class IKSolver:
         max_step: float = 0.2,
         tolerance: float = 1e-5,
         rest_weight: float = 0.0,
+        capture: bool = True,
     ):
         robot.require_dof("IK")
         skin.check_robot(robot)
@@ -108,6 +112,7 @@ class IKSolver:
         self.frozen = wp.zeros(batch, dtype=int, device=dev)
         centre = robot.sampling_limits.mean(axis=1).astype(np.float32)
         self.rest_q = wp.array(np.tile(centre, (batch, 1)), dtype=float, device=dev)
+        self.capture = bool(capture)
         self._graphs: dict[bool, Any] = {}
 
     # one iteration ----------------------------------------------------------------------------------------------
@@ -152,9 +157,9 @@ class IKSolver:
         )
 
     def _run(self, final: bool) -> None:
-        """One iteration (``final``: only evaluate and keep the best), as a CUDA graph where possible."""
+        """One iteration (``final``: only evaluate and keep the best), replayed from its captured graph."""
         active = self.frozen if final else self.active
-        if not self.device.is_cuda:
+        if not self.capture:
             self._iteration(active)
             return
         graph = self._graphs.get(final)

@@ -360,7 +360,8 @@ def _single_loop(robot, skin, plan: Plan, controller):
 @pytest.mark.parametrize("name", ["dls", "learned"])
 def test_evaluate_batched_replays_a_plan(robot, skin, plan, checkpoint, device, name):
     """Env 0 (nominal) reproduces the single-env closed loop (contact-point errors, final object error); perturbed
-    envs differ; per-env and summary statistics are consistent; on CPU the captured loop (dls) equals eager."""
+    envs differ; per-env and summary statistics are consistent; the loop is captured by default (dls on the CPU
+    too, learned only on CUDA) and on the CPU the captured dls loop equals eager."""
     _needs_torch_device(device)
     single = DLSController(robot, skin) if name == "dls" else LearnedController(robot, skin, checkpoint)
     errors, final = _single_loop(robot, skin, plan, single)
@@ -380,10 +381,11 @@ def test_evaluate_batched_replays_a_plan(robot, skin, plan, checkpoint, device, 
         assert stats["median"] <= stats["p95"] <= stats["max"]
     assert s["contact_error_mm"]["max"] == pytest.approx(np.nanmax(result.per_env["contact_error_max_mm"]))
     assert result.per_env["success"].shape == (3,) and 0.0 <= s["success_rate"] <= 1.0
+    assert s["captured"] == (name == "dls" or device != "cpu")
     if name == "dls" and device == "cpu":
-        captured = evaluate_batched(robot, skin, plan, name, capture=True, **kw)
-        np.testing.assert_array_equal(captured.contact_error, result.contact_error)
-        assert captured.summary["captured"] and not s["captured"]
+        eager = evaluate_batched(robot, skin, plan, name, capture=False, **kw)
+        np.testing.assert_array_equal(eager.contact_error, result.contact_error)
+        assert not eager.summary["captured"]
 
 
 def test_loop_rejects_a_capturing_scene_and_mismatched_controllers(robot, skin, plan):

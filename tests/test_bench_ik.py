@@ -60,8 +60,13 @@ def test_rows_and_easy_targets(bench, robot, skin):
 
 def test_traverse_rows(bench, robot, skin):
     rows = bench.run_traverse("cpu", batches=[4], n_targets=[4], steps=5, iterations=3, robot=robot, skin=skin)
-    (r,) = rows
-    assert r["steps"] == 5 and r["states_per_s"] > 0
-    assert 1.5 < r["step_median_mm"] <= r["step_max_mm"] < 3.0
-    assert r["within_1mm"] == 1.0
-    assert "states/s" in bench.format_tables([], rows)
+    assert [r["replay"] for r in rows] == ["graph", "launches"]
+    for r in rows:
+        assert r["steps"] == 5 and r["states_per_s"] > 0
+        assert 1.5 < r["step_median_mm"] <= r["step_max_mm"] < 3.0
+        assert r["within_1mm"] == 1.0
+    keys = ("err_median_mm", "err_p95_mm", "within_0.1mm")
+    assert [rows[0][k] for k in keys] == [rows[1][k] for k in keys]  # same iterations, same errors
+    table = bench.format_tables([], rows)
+    assert "states/s" in table and "| 4 | 4 |" in table.split("speed graph/launches")[1]
+    assert "| yes |" in table

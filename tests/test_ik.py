@@ -38,6 +38,26 @@ def test_many_mp_targets(robot, skin, device):
     assert res.error.max() < 1e-4
 
 
+def test_graph_replay_equals_launching_the_kernels_one_by_one(robot, skin, device):
+    """The captured iteration (default, also on the CPU) gives the same bits as eager launches, across retargets."""
+    points = np.array([skin.region_indices("left_hand")[0], skin.region_indices("right_forearm")[0]])
+    start, targets, _ = _targets(robot, skin, points, 6, seed=5, noise=0.3)
+    results = []
+    for capture in (True, False):
+        solver = IKSolver(robot, skin, points, 6, device=device, capture=capture)
+        solver.set_targets(targets)
+        solver.reset(start)
+        solver.iterate(3)
+        solver.set_targets(targets + np.float32(0.002))  # one 2 mm tracking step, warm-started
+        solver.retarget()
+        solver.iterate(2)
+        results.append([a.numpy().copy() for a in (solver.q, solver.best_q, solver.best_error_max, solver.converged)])
+        assert (len(solver._graphs) == 2) == capture  # one graph per kind of iteration, none when eager
+    for replayed, eager in zip(*results, strict=True):
+        np.testing.assert_array_equal(replayed, eager)
+    assert not np.array_equal(results[0][0], start)  # the solver moved
+
+
 def test_limits_hold_and_unreachable_targets_are_flagged(robot, skin, device):
     points = np.array([skin.region_indices("left_hand")[0], skin.region_indices("right_hand")[0]])
     start, targets, kin = _targets(robot, skin, points, 16, seed=3, noise=0.2)

@@ -307,7 +307,8 @@ def run_ik(ctx: Context, rows: list) -> list[str]:
         "Same targets (K MPs at random reachable configurations), same starts (goal + N(0, 0.3 rad)), same "
         "iteration budget; timed from host arrays to host result (synchronised wall clock). newton: "
         + bench_ik.NEWTON_SETTINGS
-        + ". Traversal: ours only, targets 2 mm apart, 3 iterations per warm-started step."
+        + ". Traversal: ours only, targets 2 mm apart, 3 iterations per warm-started step; each iteration "
+        "replayed from its captured graph and, for the ratio, launched kernel by kernel."
     ]
 
 

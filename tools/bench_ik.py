@@ -9,10 +9,10 @@ Both solvers get the same targets, starts and iteration budget, and are warmed u
 timing. A timed solve goes from host arrays to host result: upload start and targets, iterate, read q back.
 
 - ours: ``mgwarp.ik.IKSolver.solve``: damped least squares on JᵀJ, joint limits by projection, best q kept
-  (CUDA graphs on GPU).
+  (one iteration replayed from a captured Warp graph, on the CPU as on CUDA).
 - newton: ``newton.ik.IKSolver``, LM optimizer, analytic Jacobians, one ``IKObjectivePosition`` per MP (MPs have
   fixed link offsets) plus ``IKObjectiveJointLimit``. That limit term is a soft penalty, so Newton's q may leave
-  the limits; the largest violation is reported. On CUDA its step is replayed as a CUDA graph too.
+  the limits; the largest violation is reported. Its step is replayed from a captured graph too.
 
 Accuracy is measured the same way for both: MP forward kinematics (``Kinematics.points``) at the returned q, the
 largest target distance of each problem [mm], as median, 95th percentile and fractions within 0.1 mm and 1 mm.
@@ -96,9 +96,6 @@ class NewtonIK:
         self._graphs: dict[int, object] = {}
 
     def _step(self, iterations: int) -> None:
-        if not self.device.is_cuda:
-            self.solver.step(self.q_in, self.q_out, iterations=iterations)
-            return
         if iterations not in self._graphs:
             with wp.ScopedCapture(device=self.device) as capture:
                 self.solver.step(self.q_in, self.q_out, iterations=iterations)
@@ -212,6 +209,40 @@ def make_path(robot: Robot, kin: Kinematics, idx, batch: int, steps: int, spacin
     return path[0], np.ascontiguousarray(targets)
 
 
+def _traverse_row(solver, path, q0, step_mm, device, k, batch, steps, iterations) -> dict:
+    """Time one warm-started tracking of ``path`` ``(steps + 1, B, K, 3)`` by ``solver``; its table row."""
+    errors = wp.zeros(steps * batch, dtype=float, device=device)
+
+    def traverse():
+        solver.reset(q0)
+        for i in range(1, steps + 1):
+            solver.set_targets(path[i])
+            solver.retarget()
+            solver.iterate(iterations)
+            wp.copy(errors, solver.best_error_max, dest_offset=(i - 1) * batch, count=batch)
+
+    timing, _ = _timed(traverse, device, repeats=1)
+    t = timing.median_s
+    err_mm = 1e3 * errors.numpy()
+    return {
+        "device": device,
+        "solver": "ours",
+        "replay": "graph" if solver.capture else "launches",
+        "n_targets": k,
+        "batch": batch,
+        "steps": steps,
+        "iterations_per_step": iterations,
+        "step_median_mm": float(np.median(step_mm)),
+        "step_max_mm": float(step_mm.max()),
+        "ms_per_step": 1e3 * t / steps,
+        "states_per_s": steps * batch / t,
+        "err_median_mm": float(np.median(err_mm)),
+        "err_p95_mm": float(np.percentile(err_mm, 95)),
+        "within_0.1mm": float(np.mean(err_mm < 0.1)),
+        "within_1mm": float(np.mean(err_mm < 1.0)),
+    }
+
+
 def run_traverse(
     device: str = "cpu",
     batches=(64, 1024),
@@ -224,7 +255,8 @@ def run_traverse(
     skin: Skin | None = None,
     options: dict | None = None,
 ) -> list[dict]:
-    """Ours tracking target sequences: ``set_targets`` + ``iterate(iterations)`` per step, warm-started."""
+    """Ours tracking target sequences: ``set_targets`` + ``iterate(iterations)`` per step, warm-started; each
+    (K, batch) twice, iterations replayed from the captured graph and launched kernel by kernel."""
     import torch
 
     robot = robot or Robot.default()
@@ -239,38 +271,9 @@ def run_traverse(
             q0, path = make_path(robot, kin, idx, batch, steps, spacing, seed)
             step_mm = 1e3 * np.linalg.norm(np.diff(path, axis=0), axis=-1).max(axis=-1)
             path_t = torch.as_tensor(path, device=tdev)
-            solver = IKSolver(robot, skin, idx, batch, device=device, **(options or {}))
-            errors = wp.zeros(steps * batch, dtype=float, device=device)
-
-            def traverse(s=solver, p=path_t, q=q0, e=errors, b=batch):
-                s.reset(q)
-                for i in range(1, steps + 1):
-                    s.set_targets(p[i])
-                    s.retarget()
-                    s.iterate(iterations)
-                    wp.copy(e, s.best_error_max, dest_offset=(i - 1) * b, count=b)
-
-            timing, _ = _timed(traverse, device, repeats=1)
-            t = timing.median_s
-            err_mm = 1e3 * errors.numpy()
-            rows.append(
-                {
-                    "device": device,
-                    "solver": "ours",
-                    "n_targets": k,
-                    "batch": batch,
-                    "steps": steps,
-                    "iterations_per_step": iterations,
-                    "step_median_mm": float(np.median(step_mm)),
-                    "step_max_mm": float(step_mm.max()),
-                    "ms_per_step": 1e3 * t / steps,
-                    "states_per_s": steps * batch / t,
-                    "err_median_mm": float(np.median(err_mm)),
-                    "err_p95_mm": float(np.percentile(err_mm, 95)),
-                    "within_0.1mm": float(np.mean(err_mm < 0.1)),
-                    "within_1mm": float(np.mean(err_mm < 1.0)),
-                }
-            )
+            for capture in (True, False):
+                solver = IKSolver(robot, skin, idx, batch, device=device, capture=capture, **(options or {}))
+                rows.append(_traverse_row(solver, path_t, q0, step_mm, device, k, batch, steps, iterations))
     return rows
 
 
@@ -299,16 +302,28 @@ def format_tables(rows: list[dict], traverse: list[dict] | None = None) -> str:
     if traverse:
         out += [
             "",
-            "| device | K | batch | steps | iters/step | step median/max [mm] | ms/step | states/s | median [mm] "
-            "| p95 [mm] | ≤0.1 mm | ≤1 mm |",
-            "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+            "| device | replay | K | batch | steps | iters/step | step median/max [mm] | ms/step | states/s "
+            "| median [mm] | p95 [mm] | ≤0.1 mm | ≤1 mm |",
+            "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
         ]
         out += [
-            f"| {r['device']} | {r['n_targets']} | {r['batch']} | {r['steps']} | {r['iterations_per_step']} "
+            f"| {r['device']} | {r.get('replay', 'graph')} | {r['n_targets']} | {r['batch']} | {r['steps']} "
+            f"| {r['iterations_per_step']} "
             f"| {r['step_median_mm']:.2f}/{r['step_max_mm']:.2f} | {r['ms_per_step']:.2f} | {r['states_per_s']:,.0f} "
             f"| {r['err_median_mm']:.4f} | {r['err_p95_mm']:.3f} | {r['within_0.1mm']:.0%} | {r['within_1mm']:.0%} |"
             for r in traverse
         ]
+        by_key = {}
+        for r in traverse:
+            by_key.setdefault((r["n_targets"], r["batch"]), {})[r.get("replay", "graph")] = r
+        ratios = [(key, p) for key, p in by_key.items() if {"graph", "launches"} <= p.keys()]
+        if ratios:
+            out += ["", "| K | batch | speed graph/launches | same errors |", "|---:|---:|---:|---:|"]
+            for (k, batch), p in ratios:
+                g, e = p["graph"], p["launches"]
+                same = all(g[f] == e[f] for f in ("err_median_mm", "err_p95_mm", "within_1mm"))
+                speed = e["ms_per_step"] / g["ms_per_step"]
+                out.append(f"| {k} | {batch} | {speed:.2f}x | {'yes' if same else 'no'} |")
     return "\n".join(out)
 
 

@@ -9,9 +9,9 @@
 One planner run (``record_plan``, on the CPU) records the task, or ``--plan`` reads one recorded before (every run
 writes its plan to ``OUT/<task>_plan.npz``); ``mgwarp.batched.evaluate_batched`` then replays it in ``--envs``
 environments at once (robot start ``+ N(0, --q0-std)`` [rad], objects moved by ``N(0, --offset-std)`` [m] per axis;
-env 0 unperturbed), captured as one graph per control step on CUDA. Writes ``OUT/<task>_<controller>_summary.json``
-(settings, throughput, error statistics) and ``OUT/<task>_<controller>_envs.png`` (per-env histograms), and prints
-a Markdown row per task.
+env 0 unperturbed), captured as one graph per control step (CUDA; on the CPU for dls). Writes
+``OUT/<task>_<controller>_summary.json`` (settings, throughput, error statistics) and
+``OUT/<task>_<controller>_envs.png`` (per-env histograms), and prints a Markdown row per task.
 """
 
 from __future__ import annotations
