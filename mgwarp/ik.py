@@ -3,8 +3,9 @@
 Many independent problems at once, each asking chosen MPs (a hand point, an elbow point, or thousands of them)
 to reach world positions. Joint limits are enforced by projection after every step; the best configuration seen
 is returned with a per-problem convergence flag and residual, so unreachable targets end cleanly (never NaN).
-One iteration (FK, accumulation, solve) is captured once as a Warp graph and replayed: a CUDA graph on CUDA, an
-API-capture replay in native code on the CPU (both skip the per-launch argument packing of Python).
+``iterate(n)`` (n iterations of FK, accumulation and solve, and a final evaluation) is captured once per n as a
+Warp graph and replayed: a CUDA graph on CUDA, an API-capture replay in native code on the CPU (both skip
+Python's per-launch argument packing, and on CUDA the gaps between launches).
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ class IKSolver:
         tolerance: A problem converges when every target is closer than this [m].
         rest_weight: μ [m²/rad²] of a pull towards ``rest_q`` (``set_rest``; default the joint-range centre);
             0 is plain DLS. A small μ (1e-4 … 1e-3) keeps redundant arms away from limits and straight elbows.
-        capture: Replay each iteration from a graph captured on first use (default); False launches its kernels
+        capture: Replay ``iterate(n)`` from a graph captured on first use (default); False launches its kernels
             one by one (for comparison, or to step through them). The results are the same.
     """
 
@@ -113,7 +114,7 @@ class IKSolver:
         centre = robot.sampling_limits.mean(axis=1).astype(np.float32)
         self.rest_q = wp.array(np.tile(centre, (batch, 1)), dtype=float, device=dev)
         self.capture = bool(capture)
-        self._graphs: dict[bool, Any] = {}
+        self._graphs: dict[int, Any] = {}  # iterations -> captured graph
 
     # one iteration ----------------------------------------------------------------------------------------------
     def _iteration(self, active: wp.array) -> None:
@@ -156,18 +157,11 @@ class IKSolver:
             self.converged,
         )
 
-    def _run(self, final: bool) -> None:
-        """One iteration (``final``: only evaluate and keep the best), replayed from its captured graph."""
-        active = self.frozen if final else self.active
-        if not self.capture:
-            self._iteration(active)
-            return
-        graph = self._graphs.get(final)
-        if graph is None:
-            with wp.ScopedCapture(device=self.device) as capture:
-                self._iteration(active)
-            graph = self._graphs[final] = capture.graph
-        wp.capture_launch(graph)
+    def _iterations(self, iterations: int) -> None:
+        """Launch ``iterations`` DLS steps of the active problems, then one evaluation that keeps the best."""
+        for _ in range(iterations):
+            self._iteration(self.active)
+        self._iteration(self.frozen)
 
     # public -----------------------------------------------------------------------------------------------------
     def set_targets(self, targets, weights=None) -> None:
@@ -204,10 +198,22 @@ class IKSolver:
         self._iteration(self.active)
 
     def iterate(self, iterations: int) -> None:
-        """Run ``iterations`` DLS steps from the current state, then evaluate the last configuration."""
-        for _ in range(iterations):
-            self._run(final=False)
-        self._run(final=True)
+        """Run ``iterations`` DLS steps from the current state, then evaluate the last configuration.
+
+        With ``capture``, all of it is one graph, captured the first time this number of iterations is asked for
+        and replayed after (one graph per distinct ``iterations``)."""
+        iterations = int(iterations)
+        if iterations < 0:
+            raise ValueError(f"iterations must be >= 0, got {iterations}")
+        if not self.capture:
+            self._iterations(iterations)
+            return
+        graph = self._graphs.get(iterations)
+        if graph is None:
+            with wp.ScopedCapture(device=self.device) as capture:
+                self._iterations(iterations)
+            graph = self._graphs[iterations] = capture.graph
+        wp.capture_launch(graph)
 
     def solve(self, q0, targets, weights=None, iterations: int = 50) -> IKResult:
         """Solve from ``q0`` towards ``targets``; numpy in gives numpy out, torch in gives torch out."""

@@ -39,7 +39,7 @@ def test_many_mp_targets(robot, skin, device):
 
 
 def test_graph_replay_equals_launching_the_kernels_one_by_one(robot, skin, device):
-    """The captured iteration (default, also on the CPU) gives the same bits as eager launches, across retargets."""
+    """The captured iterations (default, also on the CPU) give the same bits as eager launches, across retargets."""
     points = np.array([skin.region_indices("left_hand")[0], skin.region_indices("right_forearm")[0]])
     start, targets, _ = _targets(robot, skin, points, 6, seed=5, noise=0.3)
     results = []
@@ -52,7 +52,7 @@ def test_graph_replay_equals_launching_the_kernels_one_by_one(robot, skin, devic
         solver.retarget()
         solver.iterate(2)
         results.append([a.numpy().copy() for a in (solver.q, solver.best_q, solver.best_error_max, solver.converged)])
-        assert (len(solver._graphs) == 2) == capture  # one graph per kind of iteration, none when eager
+        assert sorted(solver._graphs) == ([2, 3] if capture else [])  # one graph per iteration count
     for replayed, eager in zip(*results, strict=True):
         np.testing.assert_array_equal(replayed, eager)
     assert not np.array_equal(results[0][0], start)  # the solver moved
@@ -85,7 +85,7 @@ def test_one_step_matches_float64_numpy_reference(robot, skin, device, rest_weig
     solver.set_rest(rest)
     solver.set_targets(targets)
     solver.reset(start)
-    solver._run(final=False)
+    solver.iterate(1)  # one step, then an evaluation (which leaves q)
     got = solver.q.numpy()
 
     def fk(q):
