@@ -9,7 +9,7 @@ Both solvers get the same targets, starts and iteration budget, and are warmed u
 timing. A timed solve goes from host arrays to host result: upload start and targets, iterate, read q back.
 
 - ours: ``mgwarp.ik.IKSolver.solve``: damped least squares on JᵀJ, joint limits by projection, best q kept
-  (one iteration replayed from a captured Warp graph, on the CPU as on CUDA).
+  (each ``iterate(n)`` replayed from one captured Warp graph, on the CPU as on CUDA).
 - newton: ``newton.ik.IKSolver``, LM optimizer, analytic Jacobians, one ``IKObjectivePosition`` per MP (MPs have
   fixed link offsets) plus ``IKObjectiveJointLimit``. That limit term is a soft penalty, so Newton's q may leave
   the limits; the largest violation is reported. Its step is replayed from a captured graph too.
