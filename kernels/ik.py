@@ -4,13 +4,15 @@ One iteration for a batch of independent problems, each with position targets fo
 
 1. ``accumulate_target_moments`` (dim ``(batch, n_targets)``): each target's weighted moments (of its MP's
    offset from the body origin and of its residual) added onto its body, 18 numbers per (problem, body).
-2. ``assemble_normal_equations`` (dim ``(batch, n_dof (n_dof + 1) / 2)``): one entry of ``JᵀWJ``
+2. ``eval_dof_world_axes`` (dim ``(batch, n_dof)``): each dof's world axis and anchor, once per iteration.
+3. ``assemble_normal_equations`` (dim ``(batch, n_dof (n_dof + 1) / 2)``): one entry of ``JᵀWJ``
    ``(batch, n_dof, n_dof)`` per thread (and ``JᵀWr`` ``(batch, n_dof)`` on the diagonal), summed over the targeted
    bodies from their moments (exact: no dense Jacobian is stored), plus the weighted squared error and the
    largest target distance of each problem. Before, per-MP atomics into the n_dof² entries serialised on a GPU
    (0.21 ms per call for one env), then a per-body chain walk through a 1 KB per-thread struct in local memory
-   took 0.25 ms per call: BENCHMARKS.md.
-3. ``solve_damped_step`` (dim ``batch``): keeps the best configuration seen, solves
+   took 0.25 ms per call; computing both dofs' axes in every entry's thread (before step 2 existed) cost the
+   CPU over a quarter of an iteration: BENCHMARKS.md.
+4. ``solve_damped_step`` (dim ``batch``): keeps the best configuration seen, solves
    ``(JᵀWJ + (λ² + μ)I) Δq = JᵀWr + μ(q_rest − q)`` by Cholesky (μ ≥ 0 pulls towards a rest posture, away from
    joint limits and singular poses; μ = 0 is plain DLS), limits the step, and projects ``q + Δq`` onto the limits.
 """
@@ -66,16 +68,32 @@ def accumulate_target_moments(
 
 
 @wp.kernel
+def eval_dof_world_axes(
+    dof_joint: wp.array[int],  # (n_dof,)
+    joint_parent: wp.array[int],
+    joint_X_p: wp.array[wp.transform],
+    joint_axis: wp.array[wp.vec3],
+    root_transform: wp.transform,
+    body_q: wp.array2d[wp.transform],  # (batch, body_count)
+    # outputs
+    dof_axis: wp.array2d[wp.vec3],  # (batch, n_dof) world axis a
+    dof_anchor: wp.array2d[wp.vec3],  # (batch, n_dof) world anchor o [m]
+):
+    b, i = wp.tid()
+    a, o = dof_world_axis(i, b, dof_joint, joint_parent, joint_X_p, joint_axis, root_transform, body_q)
+    dof_axis[b, i] = a
+    dof_anchor[b, i] = o
+
+
+@wp.kernel
 def assemble_normal_equations(
     dof_joint: wp.array[int],  # (n_dof,)
     body_dof_mask: wp.array2d[int],  # (body_count, n_dof) 1 where the dof's joint carries the body
     dof_pair_row: wp.array[int],  # (n_pairs,) i of each upper-triangle entry (i <= j); pair 0 is (0, 0)
     dof_pair_col: wp.array[int],  # (n_pairs,) j
     joint_type: wp.array[int],
-    joint_parent: wp.array[int],
-    joint_X_p: wp.array[wp.transform],
-    joint_axis: wp.array[wp.vec3],
-    root_transform: wp.transform,
+    dof_axis: wp.array2d[wp.vec3],  # (batch, n_dof) from eval_dof_world_axes
+    dof_anchor: wp.array2d[wp.vec3],  # (batch, n_dof)
     body_q: wp.array2d[wp.transform],  # (batch, body_count)
     targeted_body: wp.array[int],  # (n_targeted_bodies,) the bodies with targets
     moments: wp.array3d[float],  # (batch, n_targeted_bodies, MOMENT_COUNT) from accumulate_target_moments
@@ -93,8 +111,8 @@ def assemble_normal_equations(
     No atomics: the outputs need no zeroing."""
     b, pair = wp.tid()
     i, j = dof_pair_row[pair], dof_pair_col[pair]
-    ai, oi = dof_world_axis(i, b, dof_joint, joint_parent, joint_X_p, joint_axis, root_transform, body_q)
-    aj, oj = dof_world_axis(j, b, dof_joint, joint_parent, joint_X_p, joint_axis, root_transform, body_q)
+    ai, oi = dof_axis[b, i], dof_anchor[b, i]
+    aj, oj = dof_axis[b, j], dof_anchor[b, j]
     si = dof_is_revolute(i, dof_joint, joint_type)
     sj = dof_is_revolute(j, dof_joint, joint_type)
     value = float(0.0)
@@ -214,17 +232,34 @@ def launch_accumulate(
     target_weight: wp.array,
     body_q: wp.array,
     moments: wp.array,
+    dof_axis: wp.array,
+    dof_anchor: wp.array,
     jtj: wp.array,
     jtr: wp.array,
     error_sq: wp.array,
     error_max: wp.array,
 ) -> None:
-    """Gather every target's moments on its body (``moments`` zeroed first), then assemble the normal equations
-    from them, one upper-triangle entry per thread. ``targeted_body`` ``(n_b,)``: the distinct bodies of the
-    targets, ``target_slot`` ``(n_targets,)``: each target's index into it (:func:`targeted_bodies`),
-    ``moments``: ``(batch, n_b, MOMENT_COUNT)`` scratch; ``arrays``: ``RobotArrays``."""
+    """Gather every target's moments on its body (``moments`` zeroed first) and every dof's world axis, then
+    assemble the normal equations from them, one upper-triangle entry per thread. ``targeted_body`` ``(n_b,)``:
+    the distinct bodies of the targets, ``target_slot`` ``(n_targets,)``: each target's index into it
+    (:func:`targeted_bodies`); scratch: ``moments`` ``(batch, n_b, MOMENT_COUNT)``, ``dof_axis`` and
+    ``dof_anchor`` ``(batch, n_dof)`` ``wp.vec3``; ``arrays``: ``RobotArrays``."""
     moments.zero_()
     device = body_q.device
+    wp.launch(
+        eval_dof_world_axes,
+        dim=dof_axis.shape,
+        inputs=[
+            arrays.dof_joint,
+            arrays.joint_parent,
+            arrays.joint_X_p,
+            arrays.joint_axis,
+            arrays.root_transform,
+            body_q,
+        ],
+        outputs=[dof_axis, dof_anchor],
+        device=device,
+    )
     wp.launch(
         accumulate_target_moments,
         dim=target_position.shape,
@@ -241,10 +276,8 @@ def launch_accumulate(
             arrays.dof_pair_row,
             arrays.dof_pair_col,
             arrays.joint_type,
-            arrays.joint_parent,
-            arrays.joint_X_p,
-            arrays.joint_axis,
-            arrays.root_transform,
+            dof_axis,
+            dof_anchor,
             body_q,
             targeted_body,
             moments,

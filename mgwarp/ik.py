@@ -100,6 +100,8 @@ class IKSolver:
         self.targeted_body = wp.array(bodies, dtype=int, device=dev)
         self.target_slot = wp.array(slots, dtype=int, device=dev)
         self.moments = wp.zeros((batch, len(bodies), MOMENT_COUNT), dtype=float, device=dev)
+        self.dof_axis = wp.zeros((batch, n), dtype=wp.vec3, device=dev)
+        self.dof_anchor = wp.zeros((batch, n), dtype=wp.vec3, device=dev)
         self.jtj = wp.zeros((batch, n, n), dtype=float, device=dev)
         self.jtr = wp.zeros((batch, n), dtype=float, device=dev)
         self.chol = wp.zeros((batch, n, n), dtype=float, device=dev)
@@ -130,6 +132,8 @@ class IKSolver:
             self.weights,
             self.body_q,
             self.moments,
+            self.dof_axis,
+            self.dof_anchor,
             self.jtj,
             self.jtr,
             self.error_sq,

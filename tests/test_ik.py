@@ -130,6 +130,8 @@ def test_normal_equations_match_float64_central_differences(robot, skin, device)
         solver.weights,
         solver.body_q,
         solver.moments,
+        solver.dof_axis,
+        solver.dof_anchor,
         solver.jtj,
         solver.jtr,
         solver.error_sq,
