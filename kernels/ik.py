@@ -247,6 +247,13 @@ def launch_accumulate(
     moments.zero_()
     device = body_q.device
     wp.launch(
+        accumulate_target_moments,
+        dim=target_position.shape,
+        inputs=[target_body, target_slot, target_local, target_position, target_weight, body_q],
+        outputs=[moments],
+        device=device,
+    )
+    wp.launch(
         eval_dof_world_axes,
         dim=dof_axis.shape,
         inputs=[
@@ -258,13 +265,6 @@ def launch_accumulate(
             body_q,
         ],
         outputs=[dof_axis, dof_anchor],
-        device=device,
-    )
-    wp.launch(
-        accumulate_target_moments,
-        dim=target_position.shape,
-        inputs=[target_body, target_slot, target_local, target_position, target_weight, body_q],
-        outputs=[moments],
         device=device,
     )
     wp.launch(

@@ -307,7 +307,7 @@ def format_tables(rows: list[dict], traverse: list[dict] | None = None) -> str:
             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
         ]
         out += [
-            f"| {r['device']} | {r.get('replay', 'graph')} | {r['n_targets']} | {r['batch']} | {r['steps']} "
+            f"| {r['device']} | {r['replay']} | {r['n_targets']} | {r['batch']} | {r['steps']} "
             f"| {r['iterations_per_step']} "
             f"| {r['step_median_mm']:.2f}/{r['step_max_mm']:.2f} | {r['ms_per_step']:.2f} | {r['states_per_s']:,.0f} "
             f"| {r['err_median_mm']:.4f} | {r['err_p95_mm']:.3f} | {r['within_0.1mm']:.0%} | {r['within_1mm']:.0%} |"
@@ -315,7 +315,7 @@ def format_tables(rows: list[dict], traverse: list[dict] | None = None) -> str:
         ]
         by_key = {}
         for r in traverse:
-            by_key.setdefault((r["n_targets"], r["batch"]), {})[r.get("replay", "graph")] = r
+            by_key.setdefault((r["n_targets"], r["batch"]), {})[r["replay"]] = r
         ratios = [(key, p) for key, p in by_key.items() if {"graph", "launches"} <= p.keys()]
         if ratios:
             out += ["", "| K | batch | speed graph/launches | same errors |", "|---:|---:|---:|---:|"]
