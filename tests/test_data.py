@@ -19,6 +19,7 @@ from mgwarp.data.store import Dataset, DatasetError, generate_dataset
 from mgwarp.data.stream import DatasetPairs, InGraphBatch, OnTheFlyPairs
 from mgwarp.data.traversal import (
     TraversalConfig,
+    TraversalRunner,
     plan_traversal,
     plan_traversals,
     run_traversals,
@@ -99,6 +100,40 @@ def test_traversal_tracks_targets_and_records_states(robot, small_skin, device):
     assert np.abs(np.diff(q, axis=0)).max() > 0  # and they do move
     again = run_traversals(robot, small_skin, np.array([2]), TraversalConfig(steps=60), seed=1, device=device)
     np.testing.assert_allclose(again.q.numpy()[:, 0], q[:, 2], atol=1e-5)  # a traversal depends on its id only
+
+
+def test_a_reused_runner_cut_into_steps_equals_fresh_traversals(robot, small_skin, device):
+    """A TraversalRunner round equals run_traversals on its ids bit for bit, however it is cut into advance()
+    calls and after an abandoned round; its slots take turns; misuse is refused."""
+    config = TraversalConfig(steps=40)
+    runner = TraversalRunner(robot, small_skin, 3, config, seed=5, device=device, slots=2)
+    with pytest.raises(RuntimeError, match="no round started"):
+        runner.advance()
+    runner.start([7, 8, 9])
+    assert runner.advance(15) == 25 and runner.steps_left == 25
+    with pytest.raises(RuntimeError, match="not finished"):
+        runner.result()
+    runner.start([3, 4, 5])  # abandons the round above half way
+    for chunk in (1, 0, 6, 13):
+        runner.advance(chunk)
+    assert runner.advance() == 0
+    first = runner.result()
+    first_q = first.q.numpy().copy()
+    want = run_traversals(robot, small_skin, np.array([3, 4, 5]), config, seed=5, device=device)
+    np.testing.assert_array_equal(first_q, want.q.numpy())
+    np.testing.assert_array_equal(first.tracking_error.numpy(), want.tracking_error.numpy())
+    runner.start([0, 1, 2])
+    runner.advance()
+    second = runner.result()
+    assert second.q.ptr != first.q.ptr  # the other slot: the first round's states are still there
+    np.testing.assert_array_equal(first.q.numpy(), first_q)
+    want = run_traversals(robot, small_skin, np.array([0, 1, 2]), config, seed=5, device=device)
+    np.testing.assert_array_equal(second.q.numpy(), want.q.numpy())
+    runner.start([6, 7, 8])  # the third round reuses the first slot
+    runner.advance()
+    assert runner.result().q.ptr == first.q.ptr
+    with pytest.raises(ValueError, match="has 3 traversals"):
+        runner.start([1, 2])
 
 
 def test_interval_histogram_follows_the_mixture():
@@ -385,6 +420,38 @@ def test_on_the_fly_batches_are_zero_copy_views_of_warp_memory(robot, small_skin
     assert batch.m0.device == torch.device(wp.device_to_torch(device))
     kin = Kinematics(robot, small_skin)
     np.testing.assert_allclose(batch.m0.cpu().numpy(), kin.points(batch.q0.cpu().numpy()), atol=1e-5)
+
+
+def test_prefetched_rounds_give_the_same_batches(robot, small_skin, device):
+    """With prefetch the next round is tracked a few steps per batch while the current round is served, and is
+    done after about PREFETCH_SHARE of its batches; the batches (host and in-graph) are those without prefetch."""
+    kw = {"seed": 3, "traversals": 3, "traversal": SMALL, "pairs_per_state": 2}
+    plain = OnTheFlyPairs(robot, small_skin, 32, device=device, prefetch=False, **kw)
+    ahead = OnTheFlyPairs(robot, small_skin, 32, device=device, prefetch=True, **kw)
+    assert OnTheFlyPairs(robot, small_skin, 32, device=device).prefetch == wp.get_device(device).is_cuda
+    want = list(itertools.islice(iter(plain), 60))  # three rounds of ~25 batches
+    items = iter(ahead)
+    got, steps_left = [], []
+    for _ in range(60):
+        got.append(next(items))
+        steps_left.append((ahead.round, ahead._runner.steps_left))
+    assert ahead.round >= 3 and plain.round >= 3
+    for k, (g, w) in enumerate(zip(got, want, strict=True)):
+        for name in ("q0", "dq", "m0", "dm"):
+            assert torch.equal(getattr(g, name), getattr(w, name)), f"batch {k} {name}"
+    # round 2 is started as round 1 is served, advanced batch by batch, and done before round 1 runs out
+    second = [left for number, left in steps_left if number == 2]
+    per_round = len(second)
+    assert SMALL.steps > second[0] > 0 and second[-1] == 0
+    assert all(a > b for a, b in itertools.pairwise(second[: second.index(0) + 1]))
+    assert abs(second.index(0) - OnTheFlyPairs.PREFETCH_SHARE * per_round) <= 1.5
+
+    ahead.set_epoch(0)
+    graph_batches = ahead.in_graph_batches()
+    made = _made_in_graph(ahead, graph_batches, ahead.iter_in_graph(graph_batches), 60)
+    for k, (g, w) in enumerate(zip(made, want, strict=True)):
+        for name, a in zip(("q0", "dq", "m0", "dm"), g, strict=True):
+            assert torch.equal(a, getattr(w, name)), f"in-graph batch {k} {name}"
 
 
 def test_on_the_fly_round_size_defaults_by_device(robot, small_skin, device):

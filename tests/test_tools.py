@@ -273,7 +273,7 @@ def test_profile_round_times_rounds_and_names_the_hot_functions(capsys):
     rows = [line for line in out.splitlines() if line.startswith("| ") and line[2].isdigit()]
     assert [r.split("|")[1].strip() for r in rows] == ["0", "1"]
     assert all(int(r.split("|")[2]) == 2 for r in rows)
-    assert "profile of round 1" in out and "next_round" in out and "run_traversals" in out
+    assert "profile of round 1" in out and "next_round" in out and "advance" in out
     assert prof.main(["--device", "cpu", "--rounds", "0"]) == 2
     assert "--rounds and --traversals must be >= 1" in capsys.readouterr().err
 

@@ -326,24 +326,36 @@ def _bench_train():
     return bench
 
 
-def test_bench_train_spreads_a_round_over_the_batches_it_feeds(monkeypatch):
-    """On a fake clock: a round costs 100 s once per 1000 batches, a pull 1 s; the mean per batch is 1.1 s after
-    timing only the round's first pull and 5 more."""
+def test_bench_train_times_a_whole_round_after_the_first(monkeypatch):
+    """On a fake clock, rounds of 1000 batches, a pull 1 s: a round made at its first pull costs 100 s there;
+    one made ahead costs 0.05 s more per pull of the round before, and only a fresh stream's first round is made
+    at its first pull. Timing the second round whole gives 1.1 s and 1.05 s per batch."""
     bench = _bench_train()
-    clock, calls = [0.0], []
+    clock = [0.0]
 
-    def next_batch():
-        clock[0] += 101.0 if state["fresh"] else 1.0
-        state["fresh"] = False
-        calls.append(1)
-        return None
+    def source(prefetch: bool):
+        state = {"in_round": 0, "served": 0, "fresh": False}
 
-    state = {"fresh": False}
-    next_batch.new_round = lambda: state.update(fresh=True)
-    next_batch.batches_per_round = lambda: 1000
+        def next_batch():
+            boundary = state["fresh"] or state["in_round"] == 1000
+            if boundary:
+                clock[0] += 100.0 if (state["fresh"] or not prefetch) else 0.0
+                state.update(in_round=0, served=state["served"] + 1, fresh=False)
+            clock[0] += 1.05 if prefetch else 1.0
+            state["in_round"] += 1
+
+        next_batch.new_round = lambda: state.update(fresh=True)
+        next_batch.batches_per_round = lambda: 1000
+        next_batch.rounds_served = lambda: state["served"]
+        return next_batch
+
     monkeypatch.setattr(bench.time, "perf_counter", lambda: clock[0])
-    seconds, pulls = bench._timed_pulls(next_batch, lambda b: None, torch.device("cpu"), 5)
-    assert pulls == len(calls) == 6 and seconds == pytest.approx(1.1)
+    assert bench._timed_pulls(source(False), lambda b: None, torch.device("cpu"), 5) == (pytest.approx(1.1), 1000)
+    assert bench._timed_pulls(source(True), lambda b: None, torch.device("cpu"), 5) == (pytest.approx(1.05), 1000)
+    short = source(False)
+    short.batches_per_round = lambda: 1001  # claims more batches than a round feeds
+    with pytest.raises(RuntimeError, match="did not start a new round"):
+        bench._timed_pulls(short, lambda b: None, torch.device("cpu"), 5)
     plain = lambda: clock.__setitem__(0, clock[0] + 2.0)  # noqa: E731
     assert bench._timed_pulls(plain, lambda b: None, torch.device("cpu"), 3) == (pytest.approx(2.0), 3)
 
@@ -354,7 +366,11 @@ def test_bench_train_on_the_fly_rows():
         ["mlp_1_5m"], "cpu", "onthefly", train_batch=4, steps=2, spacing=0.06, data_batches=3, traversals=2
     )
     r = rows[0]
-    assert 0 < r["batch_share"] < 1 and r["pipeline_samples_per_s"] > 0 and r["pipeline_steps"] == 3
+    assert 0 < r["batch_share"] < 1 and r["pipeline_samples_per_s"] > 0
+    from mgwarp.data.pairs import IntervalMixture, expected_pairs_per_traversal
+
+    per_round = 2 * expected_pairs_per_traversal(200, IntervalMixture()) / 4  # 2 traversals, 1 pair a state
+    assert abs(r["pipeline_steps"] - per_round) < 0.3 * per_round  # a whole round timed, not the steps asked
     assert "| mlp_1_5m | onthefly |" in bench.format_train_table(rows)
 
 

@@ -377,6 +377,8 @@ def targets_train(ctx: Context, rows: list) -> list[dict]:
             note = f"end to end, batches made inside the step's graph: {r['in_graph_samples_per_s']:.0f} samples/s "
             note += f"against {r['resident_samples_per_s']:.0f} on a resident batch; host-made batches: "
             note += f"{100 * r['pipeline_share']:.0f}%"
+            if r.get("in_graph_no_prefetch_share") is not None:
+                note += f"; rounds made between steps (no prefetch): {100 * r['in_graph_no_prefetch_share']:.1f}%"
         elif r:
             value = 100.0 * r["batch_share"]
             note = f"end to end: {r['pipeline_samples_per_s']:.0f} samples/s with the pipeline, "

@@ -128,6 +128,7 @@ def make_source(
 
         next_batch.new_round = new_round
         next_batch.batches_per_round = lambda: len(pairs.last_pairs) // batch
+        next_batch.rounds_served = lambda: pairs.rounds_served
         next_batch.pairs = pairs
         return next_batch, skin.n_points, robot.dof_count
     if kind == "dataset":
@@ -215,32 +216,38 @@ def bench_latency(model, m0: torch.Tensor, dm: torch.Tensor, warmup: int, repeat
 def _timed_pulls(next_batch: Callable[[], Batch], work: Callable[[Batch], None], device, pulls: int):
     """Mean seconds per pull of ``work(next_batch())``, synchronised wall clock, and the pulls timed.
 
-    Plain sources: the mean of ``pulls`` pulls. On-the-fly sources (``next_batch.new_round``) pay a round of
-    traversals once per ``R = next_batch.batches_per_round()`` pulls, and a wide round feeds far more batches
-    than a benchmark can pull. So the pull that starts a round is timed on its own (``t_first``: round + one
-    pull), then up to ``pulls`` further pulls of that round (mean ``t_pull``), and the mean over the whole round
-    is ``(t_first + (R - 1) * t_pull) / R``: the round's cost spread over the batches it feeds.
+    Plain sources: the mean of ``pulls`` pulls. On-the-fly sources (``next_batch.new_round``) pay for a round of
+    traversals once per round, either all at the round's first pull or, prefetched, spread over the previous
+    round's pulls. So a fresh stream's first round is pulled untimed, and the second round is timed whole, from
+    the pull that serves it (``next_batch.rounds_served()`` counts them) to its last: the round's cost spread
+    over the ``R = next_batch.batches_per_round()`` batches it feeds, whichever way it is paid (``pulls`` unused).
     """
     new_round = getattr(next_batch, "new_round", None)
-    t_first, first = 0.0, 0
     if new_round is not None:
         new_round()
+        served = next_batch.rounds_served
+        work(next_batch())  # the fresh stream's first round (nothing made ahead of it)
+        for _ in range(next_batch.batches_per_round() - 1):
+            work(next_batch())
+        first = served()
         _sync(device)
         t0 = time.perf_counter()
         work(next_batch())
+        if served() != first + 1:
+            raise RuntimeError("the timed pull did not start a new round")
+        pulls = next_batch.batches_per_round()
+        for _ in range(pulls - 1):
+            work(next_batch())
         _sync(device)
-        t_first, first = time.perf_counter() - t0, 1
-        pulls = max(1, min(pulls, next_batch.batches_per_round() - 1))
+        if served() != first + 1:
+            raise RuntimeError("a round ended before its batches_per_round() pulls")
+        return (time.perf_counter() - t0) / pulls, pulls
     _sync(device)
     t0 = time.perf_counter()
     for _ in range(pulls):
         work(next_batch())
     _sync(device)
-    t_pull = (time.perf_counter() - t0) / pulls
-    if new_round is None:
-        return t_pull, pulls
-    per_round = max(next_batch.batches_per_round(), 1)
-    return (t_first + (per_round - 1) * t_pull) / per_round, pulls + first
+    return (time.perf_counter() - t0) / pulls, pulls
 
 
 def bench_data(next_batch: Callable[[], Batch], device: torch.device, batches: int) -> float:
@@ -337,6 +344,7 @@ def bench_in_graph(model, source, warmup: int, steps: int):
     if hasattr(source, "next_round"):  # on the fly: a fresh stream starts with a new round
         pull.new_round = lambda: stream.__setitem__(0, items())
         pull.batches_per_round = lambda: graph_batches.batches
+        pull.rounds_served = lambda: source.rounds_served
 
     sizes = []
 
@@ -423,12 +431,24 @@ def run_train(
         row["graph_speedup"] = None if g is None else g / row["eager_samples_per_s"]
         row["pipeline_samples_per_s"], row["pipeline_steps"] = bench_pipeline(model, next_batch, warmup, steps, graphed)
         row["in_graph_samples_per_s"] = row["in_graph_share"] = None
+        row["in_graph_no_prefetch_samples_per_s"] = row["in_graph_no_prefetch_share"] = None
         if graphed and hasattr(next_batch, "pairs"):
             del model
             _release(dev)
             model = _build(name, n_points, n_dof, dev)
             row["in_graph_samples_per_s"], _ = bench_in_graph(model, next_batch.pairs, warmup, steps)
             row["in_graph_share"] = 1.0 - row["in_graph_samples_per_s"] / row["resident_samples_per_s"]
+            if getattr(next_batch.pairs, "prefetch", False):  # side by side: each round made between the steps
+                del model
+                _release(dev)
+                model = _build(name, n_points, n_dof, dev)
+                next_batch.pairs.prefetch = False
+                try:
+                    rate, _ = bench_in_graph(model, next_batch.pairs, warmup, steps)
+                finally:
+                    next_batch.pairs.prefetch = True
+                row["in_graph_no_prefetch_samples_per_s"] = rate
+                row["in_graph_no_prefetch_share"] = 1.0 - rate / row["resident_samples_per_s"]
         step_s = train_batch / row["resident_samples_per_s"]
         row["step_ms"], row["batch_ms"] = 1000.0 * step_s, 1000.0 * data_s
         row["batch_share"] = data_s / (data_s + step_s)
@@ -439,11 +459,15 @@ def run_train(
     return rows
 
 
+def _percent(share: float | None) -> float | None:
+    return None if share is None else 100.0 * share
+
+
 def format_train_table(rows: list[dict]) -> str:
     """Markdown table of :func:`run_train` rows."""
     head = ["preset", "source", "params [M]", "precision", "batch", "step", "eager samples/s", "graph samples/s"]
     head += ["graph/eager", "pipeline samples/s", "step [ms]", "batch [ms]", "batch share", "pipeline share"]
-    head += ["in-graph samples/s", "in-graph share"]
+    head += ["in-graph samples/s", "in-graph share", "in-graph, no prefetch: samples/s", "share"]
 
     def maybe(value, fmt: str) -> str:
         return "—" if value is None else fmt.format(value)
@@ -466,6 +490,8 @@ def format_train_table(rows: list[dict]) -> str:
             f"{100 * r['pipeline_share']:.1f}%",
             maybe(r.get("in_graph_samples_per_s"), "{:.0f}"),
             maybe(None if r.get("in_graph_share") is None else 100 * r["in_graph_share"], "{:.1f}%"),
+            maybe(r.get("in_graph_no_prefetch_samples_per_s"), "{:.0f}"),
+            maybe(_percent(r.get("in_graph_no_prefetch_share")), "{:.1f}%"),
         ]
         for r in rows
     ]
@@ -474,13 +500,15 @@ def format_train_table(rows: list[dict]) -> str:
         "mgwarp train runs a step by default, used for step [ms], the pipeline and the shares; eager and graph "
         "samples/s: the step launched op by op and replayed from a CUDA graph (GPU only), each on one "
         "pre-made batch (median, CUDA events on GPU); pipeline: each step pulls a fresh batch first "
-        "(synchronised wall clock; on the fly a round's mean: the pull that runs the round timed alone, spread over "
-        "the batches the round feeds, plus the mean of the round's next pulls); batch share = t_batch / (t_batch + "
-        f"t_step), t_batch from {rows[0]['data_batches']} pulls; pipeline share = 1 - pipeline / step rate. "
-        "In-graph (CUDA, mgwarp's sources): graphed steps that make their own batch inside the graph, as mgwarp "
-        "train runs them there, timed as the pipeline; in-graph share = 1 - in-graph / step rate."
+        "(synchronised wall clock; on the fly the mean over a whole round, the second of a fresh stream, so that a "
+        "round made ahead of time during the first is counted); batch share = t_batch / (t_batch + "
+        f"t_step), t_batch from {rows[0]['data_batches']} pulls (on the fly a whole round); pipeline share = "
+        "1 - pipeline / step rate. In-graph (CUDA, mgwarp's sources): graphed steps that make their own batch "
+        "inside the graph, as mgwarp train runs them there, timed as the pipeline; in-graph share = 1 - in-graph "
+        "/ step rate; on the fly with the next round made during the current one (prefetch, the CUDA default) "
+        "and, beside it, with each round made between two steps."
     )
-    return benchutil.markdown_table(head, body, ["l", "l", "r", "l", "r", "l"] + ["r"] * 10) + note
+    return benchutil.markdown_table(head, body, ["l", "l", "r", "l", "r", "l"] + ["r"] * 12) + note
 
 
 def run_infer(presets: list[str], device: str, repeats: int = 50, spacing: float = 0.025) -> list[dict]:

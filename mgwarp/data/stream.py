@@ -11,7 +11,7 @@ only replays it (``mgwarp.train.GraphedTrainStep.step_in_graph``).
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,7 +24,7 @@ from ..robot import Robot
 from ..skin import Skin
 from .pairs import IntervalMixture, round_pairs
 from .store import Dataset
-from .traversal import TraversalConfig, run_traversals
+from .traversal import TraversalConfig, TraversalRunner
 
 
 @dataclass(frozen=True)
@@ -325,17 +325,25 @@ class OnTheFlyPairs(_PairSource):
     normaliser is fitted on the first batches; the same model and step budget reached a fixed-goal error of
     10.6 mm with 512-traversal rounds and 19.9 mm with 64 (RESULTS.md). For speed: a round of 64 left an H100
     waiting on batches for 91% of a training step (a round is some 600 dependent IK launches whatever its width);
-    the CUDA defaults measured 5-6% of a step (BENCHMARKS.md, commit eeedd1e). The first batch of a round waits
-    for the whole round (planning and IK of every traversal), the others only for their FK.
+    the CUDA defaults measured 5-6% of a step (BENCHMARKS.md, commit eeedd1e).
+
+    With ``prefetch`` (the default on CUDA) the next round is made while the current one's batches train: on its
+    own CUDA stream, a few tracking steps launched with each batch served, so that it is done after about
+    ``PREFETCH_SHARE`` of the current round's batches. The GPU then runs the traversals beside the training steps
+    instead of between them. Only the first round of a stream is made up front; the batches are the same with or
+    without prefetch. Without it, each round's first batch waits for the whole round.
 
     In a distributed run each rank passes its ``rank`` and the ``world_size``: the ranks run disjoint traversal ids
     (round r of rank k runs ids ``((epoch * 1_000_003 + r) * world_size + k) * traversals + ...``), so their streams
     are distinct and each is reproducible from ``(seed, rank, world_size)``; ``world_size = 1`` is the
     single-process stream.
 
-    After each round, ``last_traversals`` is its ``TraversalBatch`` and ``last_pairs`` its ``(n_pairs, 2)`` pairs of
-    state indices (``step * traversals + row``).
+    After each round is served, ``last_traversals`` is its ``TraversalBatch``, ``last_pairs`` its ``(n_pairs, 2)``
+    pairs of state indices (``step * traversals + row``), and ``rounds_served`` counts the rounds served.
     """
+
+    #: With prefetch, the next round is scheduled to be done after this share of the current round's batches.
+    PREFETCH_SHARE = 0.75
 
     def __init__(
         self,
@@ -350,6 +358,7 @@ class OnTheFlyPairs(_PairSource):
         rank: int = 0,
         world_size: int = 1,
         pairs_per_state: int | None = None,
+        prefetch: bool | None = None,
     ):
         _check_rank(rank, world_size)
         super().__init__(robot, skin, batch_size, device)
@@ -362,48 +371,86 @@ class OnTheFlyPairs(_PairSource):
         self.rank, self.world_size = rank, world_size
         self.traversal = traversal or TraversalConfig(steps=200)
         self.mixture = mixture or IntervalMixture()
-        self.round = 0
+        self.prefetch = is_cuda if prefetch is None else bool(prefetch)
+        self.round = 0  # rounds started in this epoch
         self.epoch = 0
+        self.rounds_served = 0  # rounds whose batches have been served (all epochs)
+        self._runner: TraversalRunner | None = None
+        # rounds run on a stream of their own; torch's streams are non-blocking (they do not wait for the legacy
+        # default stream that training may run on), Warp's are not
+        self._round_stream = wp.stream_from_torch(torch.cuda.Stream(self.torch_device)) if is_cuda else None
 
     def set_epoch(self, epoch: int) -> None:
         """Restart the stream at a point fixed by ``(seed, epoch)``: a resumed run sees the same batches."""
         self.epoch = int(epoch)
         self.round = 0
 
-    def next_round(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """Run one round of traversals: states ``(n_states, n_dof)`` (a view of Warp memory) and pairs."""
+    def _on_round_stream(self):
+        return contextlib.nullcontext() if self._round_stream is None else wp.ScopedStream(self._round_stream)
+
+    def _start_round(self) -> int:
+        """Plan the next round on the round stream and reset its solver; returns the round's number (1, 2, ...)."""
         # disjoint ids per (epoch, round, rank)
         first = ((self.epoch * 1_000_003 + self.round) * self.world_size + self.rank) * self.traversals
-        ids = np.arange(first, first + self.traversals)
         self.round += 1
-        batch = run_traversals(self.robot, self.skin, ids, self.traversal, self.seed, self.device)
+        with self._on_round_stream():
+            if self._runner is None:
+                self._runner = TraversalRunner(  # two slots: a round records while the last one is read
+                    self.robot, self.skin, self.traversals, self.traversal, self.seed, self.device, slots=2
+                )
+            self._runner.start(np.arange(first, first + self.traversals))
+            if self._round_stream is not None:  # recording reuses a slot: wait until its readers are done
+                self._round_stream.wait_stream(wp.stream_from_torch(torch.cuda.current_stream(self.torch_device)))
+        return self.round
+
+    def _advance_round(self, steps: int | None = None) -> None:
+        with self._on_round_stream():
+            self._runner.advance(steps)
+
+    def _serve_round(self, number: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Finish round ``number`` (the one the runner holds) and make its states, pairs and shuffled order ready
+        on torch's current stream: ``(n_states, n_dof)`` states (a view of Warp memory), pairs, order."""
+        self._advance_round()
+        batch = self._runner.result()
+        if self._round_stream is not None:
+            torch_stream = wp.stream_from_torch(torch.cuda.current_stream(self.torch_device))
+            torch_stream.wait_event(self._round_stream.record_event())
         self.last_traversals = batch
+        self.rounds_served += 1
         q = wp.to_torch(batch.q)  # (steps, n, dof), zero-copy
         steps, n = q.shape[0], q.shape[1]
         uniform = torch.rand(
-            (n, steps, self.pairs_per_state), generator=self._generator(1), dtype=torch.float64, device=q.device
+            (n, steps, self.pairs_per_state), generator=self._generator(1, number), dtype=torch.float64, device=q.device
         )
         self.last_pairs = round_pairs(uniform, steps, self.mixture)
-        return q.reshape(steps * n, -1), self.last_pairs
+        order = torch.randperm(len(self.last_pairs), generator=self._generator(2, number), device=self.torch_device)
+        return q.reshape(steps * n, -1), self.last_pairs, order
 
-    def _generator(self, purpose: int) -> torch.Generator:
-        """A torch generator on the device for this round (``self.round`` already counts it): seeded from
-        ``(seed, epoch, round, rank, world_size, purpose)``."""
-        key = (self.seed, self.epoch, self.round, self.rank, self.world_size, purpose)
-        g = torch.Generator(device=self.torch_device)
-        g.manual_seed(int(np.random.SeedSequence(key).generate_state(1, np.uint64)[0] >> np.uint64(1)))
-        return g
+    def next_round(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Run one round of traversals: states ``(n_states, n_dof)`` (a view of Warp memory) and pairs."""
+        q, pairs, _ = self._serve_round(self._start_round())
+        return q, pairs
 
-    def _round_order(self, n_pairs: int) -> torch.Tensor:
-        return torch.randperm(n_pairs, generator=self._generator(2), device=self.torch_device)
+    def _rounds(self) -> Iterator[tuple[torch.Tensor, torch.Tensor, torch.Tensor, Callable[[], None]]]:
+        """The stream's rounds: ``(states, pairs, order, served)``; ``served()`` is called once per batch served
+        and, with prefetch, launches the next round's share of tracking steps."""
+        number = self._start_round()
+        while True:
+            q, pairs, order = self._serve_round(number)
+            if not self.prefetch:
+                yield q, pairs, order, _nothing
+                number = self._start_round()
+                continue
+            number = self._start_round()
+            served = _PrefetchSchedule(self, len(pairs) // self.batch_size)
+            yield q, pairs, order, served
 
     def __iter__(self) -> Iterator[PairBatch]:
-        while True:
-            q, pairs = self.next_round()
-            order = self._round_order(len(pairs))
+        for q, pairs, order, served in self._rounds():
             for i in range(0, len(pairs) - self.batch_size + 1, self.batch_size):
-                p = pairs[order[i : i + self.batch_size]]
-                yield self.make_batch(q, p)
+                batch = self.make_batch(q, pairs[order[i : i + self.batch_size]])
+                served()
+                yield batch
 
     def in_graph_batches(self) -> InGraphBatches:
         """Buffers for :meth:`iter_in_graph`, sized for the largest round (every start state keeps all its
@@ -414,7 +461,36 @@ class OnTheFlyPairs(_PairSource):
     def iter_in_graph(self, graph_batches: InGraphBatches) -> Iterator[InGraphBatch]:
         """The batches of :meth:`__iter__`, in the same order, as ``InGraphBatch`` markers: each round is loaded
         into ``graph_batches`` (states, pairs, shuffled order) and its batches are made by ``produce()``."""
-        while True:
-            q, pairs = self.next_round()
-            for _ in range(graph_batches.load(q, pairs, self._round_order(len(pairs)))):
+        for q, pairs, order, served in self._rounds():
+            for _ in range(graph_batches.load(q, pairs, order)):
+                served()
                 yield InGraphBatch(self.batch_size)
+
+    def _generator(self, purpose: int, number: int) -> torch.Generator:
+        """A torch generator on the device for round ``number`` (1, 2, ... in the epoch): seeded from
+        ``(seed, epoch, number, rank, world_size, purpose)``."""
+        key = (self.seed, self.epoch, number, self.rank, self.world_size, purpose)
+        g = torch.Generator(device=self.torch_device)
+        g.manual_seed(int(np.random.SeedSequence(key).generate_state(1, np.uint64)[0] >> np.uint64(1)))
+        return g
+
+
+def _nothing() -> None:
+    pass
+
+
+class _PrefetchSchedule:
+    """Called once per batch served from a round of ``batches``: launches the next round's tracking steps so
+    that it is done after ``PREFETCH_SHARE`` of them."""
+
+    def __init__(self, source: OnTheFlyPairs, batches: int):
+        self.source = source
+        self.per_batch = source.traversal.steps / max(1.0, source.PREFETCH_SHARE * batches)
+        self.due = 0.0
+
+    def __call__(self) -> None:
+        self.due += self.per_batch
+        if self.due >= 1.0 and self.source._runner.steps_left:
+            steps = int(self.due)
+            self.source._advance_round(steps)
+            self.due -= steps

@@ -172,6 +172,101 @@ class TraversalBatch:
     tracking_error: wp.array
 
 
+class TraversalRunner:
+    """Runs rounds of ``n`` traversals one after another with one IK solver, step by step if asked.
+
+    ``start(ids)`` plans a round (the planning kernel) and resets the solver; ``advance(k)`` tracks its next ``k``
+    targets; ``result()`` is the finished round. A round's numbers are those of :func:`run_traversals` on the same
+    ids, however the round is cut into ``advance`` calls and whatever ran before it (the solver is reset by
+    ``start``). The recorded states go to ``slots`` buffers in turn, so a round can be recorded while the
+    previous one's states are still being read (``slots=2``); each ``start`` reuses the oldest buffer.
+
+    Everything is launched on Warp's current stream: the caller may give a round its own stream (as
+    ``mgwarp.data.stream.OnTheFlyPairs`` does to make the next round while the current one trains).
+
+    Args:
+        robot, skin: The robot and its skin.
+        n: Traversals per round.
+        config: Traversal settings.
+        seed: Seed of the traversals' randomness (with each traversal's id).
+        device: Warp device.
+        slots: Buffers of recorded states (1 or more).
+    """
+
+    def __init__(
+        self,
+        robot: Robot,
+        skin: Skin,
+        n: int,
+        config: TraversalConfig,
+        seed: int,
+        device: wp.context.Devicelike = "cpu",
+        slots: int = 1,
+    ):
+        if n < 1 or slots < 1:
+            raise ValueError(f"need n >= 1 traversals and slots >= 1, got {n=}, {slots=}")
+        self.robot, self.skin, self.n, self.config, self.seed = robot, skin, int(n), config, seed
+        self.device = wp.get_device(device)
+        self.points = tracked_points(skin, config.tracked_regions)
+        dev, steps, dof = self.device, config.steps, robot.dof_count
+        self.solver = IKSolver(
+            robot, skin, self.points, self.n, device=dev, damping=config.damping, max_step=config.max_step
+        )
+        self._records = [  # (q, tracking error) of a round
+            (
+                wp.empty((steps, self.n, dof), dtype=float, device=dev),
+                wp.empty((steps, self.n), dtype=float, device=dev),
+            )
+            for _ in range(slots)
+        ]
+        self._starts = 0
+        self._ids: np.ndarray | None = None
+        self._targets: wp.array | None = None
+        self.step = 0  # tracked steps of the current round
+
+    @property
+    def steps_left(self) -> int:
+        """Steps of the current round still to track (0 when it is finished or none was started)."""
+        return 0 if self._ids is None else self.config.steps - self.step
+
+    def start(self, traversal_ids) -> None:
+        """Plan the round of ``traversal_ids`` (``n`` ids) and start the solver from its start configurations."""
+        ids = np.asarray(traversal_ids, dtype=np.int64).reshape(-1)
+        if ids.size != self.n:
+            raise ValueError(f"a round of this runner has {self.n} traversals, got {ids.size} ids")
+        self._targets = None  # freed here, on the stream that used it
+        q_start, self._targets = plan_traversals(
+            self.robot, self.skin, self.points, self.config, self.seed, ids, self.device
+        )
+        wp.copy(self.solver.q, q_start)  # drawn inside the joint limits: no clipping (and no host round trip)
+        self.solver.retarget()
+        self._ids, self.step = ids, 0
+        self._slot = self._records[self._starts % len(self._records)]
+        self._starts += 1
+
+    def advance(self, steps: int | None = None) -> int:
+        """Track the next ``steps`` targets of the round (default: all that are left); returns the steps left."""
+        if self._ids is None:
+            raise RuntimeError("no round started (call start first)")
+        n, k, dof, s = self.n, len(self.points), self.robot.dof_count, self.solver
+        q_record, err_record = self._slot
+        end = self.config.steps if steps is None else min(self.config.steps, self.step + max(int(steps), 0))
+        for t in range(self.step, end):
+            wp.copy(s.targets, self._targets, src_offset=t * n * k, count=n * k)
+            s.retarget()  # problems that met the last target must move again
+            s.iterate(self.config.ik_iterations)
+            wp.copy(q_record, s.q, dest_offset=t * n * dof, count=n * dof)
+            wp.copy(err_record, s.error_max, dest_offset=t * n, count=n)
+        self.step = end
+        return self.steps_left
+
+    def result(self) -> TraversalBatch:
+        """The current round, once every step is tracked (its arrays are the slot's buffers, reused later)."""
+        if self._ids is None or self.steps_left:
+            raise RuntimeError(f"the round is not finished ({self.steps_left} steps left)")
+        return TraversalBatch(self._ids, *self._slot)
+
+
 def run_traversals(
     robot: Robot,
     skin: Skin,
@@ -181,20 +276,8 @@ def run_traversals(
     device: wp.context.Devicelike = "cpu",
 ) -> TraversalBatch:
     """Run the given traversals in parallel and record every step (planned with FK on ``device`` too)."""
-    ids = np.asarray(traversal_ids, dtype=np.int64)
-    points = tracked_points(skin, config.tracked_regions)
-    dev = wp.get_device(device)
-    q_start, all_targets = plan_traversals(robot, skin, points, config, seed, ids, dev)  # (steps, n, K) on dev
-    n, k, steps = len(ids), len(points), config.steps
-    solver = IKSolver(robot, skin, points, n, device=dev, damping=config.damping, max_step=config.max_step)
-    wp.copy(solver.q, q_start)  # drawn inside the joint limits: no clipping (and no host round trip) needed
-    solver.retarget()
-    q_record = wp.empty((steps, n, robot.dof_count), dtype=float, device=dev)
-    err_record = wp.empty((steps, n), dtype=float, device=dev)
-    for t in range(steps):
-        wp.copy(solver.targets, all_targets, src_offset=t * n * k, count=n * k)
-        solver.retarget()  # problems that met the last target must move again
-        solver.iterate(config.ik_iterations)
-        wp.copy(q_record, solver.q, dest_offset=t * n * robot.dof_count, count=n * robot.dof_count)
-        wp.copy(err_record, solver.error_max, dest_offset=t * n, count=n)
-    return TraversalBatch(ids, q_record, err_record)
+    ids = np.asarray(traversal_ids, dtype=np.int64).reshape(-1)
+    runner = TraversalRunner(robot, skin, len(ids), config, seed, device)
+    runner.start(ids)
+    runner.advance()
+    return runner.result()
