@@ -1355,6 +1355,8 @@ def train(
         step_fn = GraphedTrainStep(loss_fn, state.optimizer, state.generator, config.amp, config.grad_clip, trainable)
         graph_batches = _in_graph_batches(train_source)
     per_epoch = _has_len(train_source) or hasattr(train_source, "set_epoch")
+    if hasattr(train_source, "batches_per_epoch"):  # OnTheFlyPairs: make the next epoch's first round in time
+        train_source.batches_per_epoch = steps_per_epoch
     if resumed and not per_epoch and main:
         tqdm.write("mgwarp train: the training source has no set_epoch(); the resumed run reads a new stream")
     stream = None if per_epoch else iter(train_source)
@@ -1536,7 +1538,14 @@ def _open_sources(
         val_src = None
         if not split:
             val_src = OnTheFlyPairs(
-                robot, skin, batch_size, device=device, seed=seed + 1_000_003, traversals=64, pairs_per_state=1
+                robot,
+                skin,
+                batch_size,
+                device=device,
+                seed=seed + 1_000_003,
+                traversals=64,
+                pairs_per_state=1,
+                prefetch=False,  # read once: no next round
             )
         return train_src, val_src, robot, skin
     from mgwarp.data.stream import DatasetPairs
@@ -1562,7 +1571,7 @@ _ARG_FIELDS = tuple(
     "device "
     "val_batches norm_batches checkpoint_every keep_checkpoints progress".split()
 )
-_ON_THE_FLY_STEPS = 1000
+ON_THE_FLY_STEPS_PER_EPOCH = 1000  # `mgwarp train --on-the-fly` default; a CUDA round feeds ~2,000
 _ON_THE_FLY_EVAL_BATCHES = 16
 _LAUNCH = "torchrun --nproc-per-node N -m mgwarp.cli train --distributed ..."
 
@@ -1599,7 +1608,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     if not config.data:
         raise ValueError("give the training data: --data DIR or --on-the-fly")
     if config.data == "on-the-fly" and config.steps_per_epoch is None:
-        config = dataclasses.replace(config, steps_per_epoch=_ON_THE_FLY_STEPS)
+        config = dataclasses.replace(config, steps_per_epoch=ON_THE_FLY_STEPS_PER_EPOCH)
     return config
 
 
@@ -1740,7 +1749,7 @@ def add_train_commands(subparsers: argparse._SubParsersAction) -> None:
         "--steps-per-epoch",
         type=int,
         metavar="N",
-        help=f"steps per epoch (default: one pass; {_ON_THE_FLY_STEPS} on the fly)",
+        help=f"steps per epoch (default: one pass; {ON_THE_FLY_STEPS_PER_EPOCH} on the fly)",
     )
     p.add_argument(
         "--batch-size",

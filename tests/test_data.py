@@ -424,27 +424,28 @@ def test_on_the_fly_batches_are_zero_copy_views_of_warp_memory(robot, small_skin
 
 def test_prefetched_rounds_give_the_same_batches(robot, small_skin, device):
     """With prefetch the next round is tracked a few steps per batch while the current round is served, and is
-    done after about PREFETCH_SHARE of its batches; the batches (host and in-graph) are those without prefetch."""
+    done after about PREFETCH_SHARE of its batches; the batches (host and in-graph) are those without prefetch.
+    With batches_per_epoch, the round made ahead near an epoch's end is the next epoch's first."""
     kw = {"seed": 3, "traversals": 3, "traversal": SMALL, "pairs_per_state": 2}
     plain = OnTheFlyPairs(robot, small_skin, 32, device=device, prefetch=False, **kw)
     ahead = OnTheFlyPairs(robot, small_skin, 32, device=device, prefetch=True, **kw)
     assert OnTheFlyPairs(robot, small_skin, 32, device=device).prefetch == wp.get_device(device).is_cuda
     want = list(itertools.islice(iter(plain), 60))  # three rounds of ~25 batches
     items = iter(ahead)
-    got, steps_left = [], []
+    got, held = [], []
     for _ in range(60):
         got.append(next(items))
-        steps_left.append((ahead.round, ahead._runner.steps_left))
-    assert ahead.round >= 3 and plain.round >= 3
+        held.append((ahead._held, ahead._runner.steps_left))
+    assert ahead.round == plain.round == 3 and ahead.rounds_served == 3
     for k, (g, w) in enumerate(zip(got, want, strict=True)):
         for name in ("q0", "dq", "m0", "dm"):
             assert torch.equal(getattr(g, name), getattr(w, name)), f"batch {k} {name}"
     # round 2 is started as round 1 is served, advanced batch by batch, and done before round 1 runs out
-    second = [left for number, left in steps_left if number == 2]
-    per_round = len(second)
+    second = [left for key, left in held if key == (0, 2)]
+    first_round = len(second)
     assert SMALL.steps > second[0] > 0 and second[-1] == 0
     assert all(a > b for a, b in itertools.pairwise(second[: second.index(0) + 1]))
-    assert abs(second.index(0) - OnTheFlyPairs.PREFETCH_SHARE * per_round) <= 1.5
+    assert abs(second.index(0) - OnTheFlyPairs.PREFETCH_SHARE * first_round) <= 1.5
 
     ahead.set_epoch(0)
     graph_batches = ahead.in_graph_batches()
@@ -452,6 +453,25 @@ def test_prefetched_rounds_give_the_same_batches(robot, small_skin, device):
     for k, (g, w) in enumerate(zip(made, want, strict=True)):
         for name, a in zip(("q0", "dq", "m0", "dm"), g, strict=True):
             assert torch.equal(a, getattr(w, name)), f"in-graph batch {k} {name}"
+
+    # epochs of 30 batches: the second round ends epoch 0 after 30 - first_round of its batches, so the next
+    # epoch's first round is made ahead during those, and served as the next epoch starts
+    epochs = OnTheFlyPairs(robot, small_skin, 32, device=device, prefetch=True, batches_per_epoch=30, **kw)
+    items = iter(epochs)
+    for k in range(30):
+        next(items)
+        if k == first_round:
+            assert epochs._held == (1, 1)
+    assert epochs._held == (1, 1) and epochs._runner.steps_left == 0
+    served = epochs.rounds_served
+    plain.set_epoch(1)
+    epochs.set_epoch(1)
+    want = list(itertools.islice(iter(plain), 5))
+    got = list(itertools.islice(iter(epochs), 5))
+    assert epochs.rounds_served == served + 1 and epochs._held == (1, 2)
+    for k, (g, w) in enumerate(zip(got, want, strict=True)):
+        for name in ("q0", "dq", "m0", "dm"):
+            assert torch.equal(getattr(g, name), getattr(w, name)), f"epoch 1 batch {k} {name}"
 
 
 def test_on_the_fly_round_size_defaults_by_device(robot, small_skin, device):

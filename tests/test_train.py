@@ -392,6 +392,19 @@ def test_bench_train_dataset_rows_and_in_graph_steps():
     assert rate > 0 and steps == 12 and source.epoch >= 1
 
 
+def test_bench_train_in_graph_on_the_fly_runs_epochs_as_mgwarp_train():
+    """On the fly, the in-graph rows emulate mgwarp train's epochs: two epochs of epoch_steps, the second timed
+    whole, with the next epoch's first round made ahead when prefetching."""
+    bench = _bench_train()
+    next_batch, n_points, n_dof = bench.make_source("onthefly", 16, torch.device("cpu"), 0.06, traversals=2)
+    source = next_batch.pairs
+    source.prefetch = True  # the CUDA default, exercised on the CPU (nothing runs beside the steps here)
+    model = bench._build("mlp_1_5m", n_points, n_dof, torch.device("cpu"))
+    rate, steps = bench.bench_in_graph(model, source, warmup=1, steps=3, epoch_steps=20)
+    assert rate > 0 and steps == 20 and source.epoch == 1 and source.batches_per_epoch == 20
+    assert source.round == 2 and source._held == (2, 1)  # 2 rounds of ~16 batches an epoch; the next epoch ahead
+
+
 def test_cli_resume_names_a_missing_run_and_other_data_first(tmp_path, monkeypatch, pairs, robot, small_skin):
     def open_sources(data, batch_size, device, seed, skin_path, split=None):
         skin = Skin.load(skin_path, robot=robot) if skin_path else small_skin

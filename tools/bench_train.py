@@ -35,7 +35,13 @@ from mgwarp.model import (  # noqa: E402
     count_parameters,
     get_preset,
 )
-from mgwarp.train import GraphedTrainStep, TrainConfig, build_optimizer, train_step  # noqa: E402
+from mgwarp.train import (  # noqa: E402
+    ON_THE_FLY_STEPS_PER_EPOCH,
+    GraphedTrainStep,
+    TrainConfig,
+    build_optimizer,
+    train_step,
+)
 
 #: Inference latency reported by the paper on an RTX 4090 [ms] (min, max).
 PAPER_LATENCY_MS = {
@@ -319,33 +325,17 @@ def bench_pipeline(model, next_batch: Callable[[], Batch], warmup: int, steps: i
     return sizes[-1] / seconds, n
 
 
-def bench_in_graph(model, source, warmup: int, steps: int):
+def bench_in_graph(model, source, warmup: int, steps: int, epoch_steps: int = ON_THE_FLY_STEPS_PER_EPOCH):
     """Training samples/s of graphed steps that make their own batch inside the graph
     (``GraphedTrainStep.step_in_graph`` on ``source.in_graph_batches()``), as ``mgwarp train`` runs a CUDA-graph
-    step on mgwarp's sources: the mean of ``steps`` steps, on the fly a whole round's mean (see
-    :func:`_timed_pulls`); an epoch's partial last batch runs eagerly, as in training. Returns
+    step on mgwarp's sources. From a dataset: the mean of ``steps`` steps; an epoch's partial last batch runs
+    eagerly, as in training. On the fly, in epochs of ``epoch_steps`` steps as ``mgwarp train`` reads the source
+    (``set_epoch`` and a fresh stream per epoch, ``batches_per_epoch`` set): the mean over the whole second
+    epoch, which pays for its rounds either at its start or, prefetched, during the first. Returns
     ``(samples/s, steps timed)``."""
     device = model.normalizer.dq_mean.device
     step = _step_fn(model, graphed=True)
     graph_step, graph_batches = step.graphed, source.in_graph_batches()
-    epoch = [0]
-
-    def items():
-        while True:
-            source.set_epoch(epoch[0])
-            yield from source.iter_in_graph(graph_batches)
-            epoch[0] += 1
-
-    stream = [items()]
-
-    def pull():
-        return next(stream[0])
-
-    if hasattr(source, "next_round"):  # on the fly: a fresh stream starts with a new round
-        pull.new_round = lambda: stream.__setitem__(0, items())
-        pull.batches_per_round = lambda: graph_batches.batches
-        pull.rounds_served = lambda: source.rounds_served
-
     sizes = []
 
     def work(item) -> None:
@@ -356,9 +346,31 @@ def bench_in_graph(model, source, warmup: int, steps: int):
             sizes.append(item.size)
             graph_step.step_in_graph(graph_batches)
 
-    for _ in range(max(warmup, graph_step.warmup + 1)):
-        work(pull())
-    seconds, n = _timed_pulls(pull, work, device, steps)
+    if hasattr(source, "next_round"):
+        source.batches_per_epoch = epoch_steps
+        for epoch in (0, 1):  # the first epoch holds the warm-up and the capture
+            source.set_epoch(epoch)
+            items = source.iter_in_graph(graph_batches)
+            if epoch == 1:
+                _sync(device)
+                t0 = time.perf_counter()
+            for _ in range(epoch_steps):
+                work(next(items))
+        _sync(device)
+        seconds, n = (time.perf_counter() - t0) / epoch_steps, epoch_steps
+    else:
+        epoch = [0]
+
+        def items():
+            while True:
+                source.set_epoch(epoch[0])
+                yield from source.iter_in_graph(graph_batches)
+                epoch[0] += 1
+
+        stream = items()
+        for _ in range(max(warmup, graph_step.warmup + 1)):
+            work(next(stream))
+        seconds, n = _timed_pulls(lambda: next(stream), work, device, steps)
     _check_graphed(step)
     if device.type == "cuda" and graph_step.replays == 0:
         raise RuntimeError("the in-graph training step never replayed its graph")
@@ -504,9 +516,10 @@ def format_train_table(rows: list[dict]) -> str:
         "round made ahead of time during the first is counted); batch share = t_batch / (t_batch + "
         f"t_step), t_batch from {rows[0]['data_batches']} pulls (on the fly a whole round); pipeline share = "
         "1 - pipeline / step rate. In-graph (CUDA, mgwarp's sources): graphed steps that make their own batch "
-        "inside the graph, as mgwarp train runs them there, timed as the pipeline; in-graph share = 1 - in-graph "
-        "/ step rate; on the fly with the next round made during the current one (prefetch, the CUDA default) "
-        "and, beside it, with each round made between two steps."
+        "inside the graph, as mgwarp train runs them there; from a dataset timed as the pipeline, on the fly in "
+        f"mgwarp train's epochs of {ON_THE_FLY_STEPS_PER_EPOCH} steps (a fresh stream each, the second epoch timed "
+        "whole); in-graph share = 1 - in-graph / step rate; on the fly with the next round made during the current "
+        "one (prefetch, the CUDA default) and, beside it, with each round made between two steps."
     )
     return benchutil.markdown_table(head, body, ["l", "l", "r", "l", "r", "l"] + ["r"] * 12) + note
 

@@ -330,8 +330,10 @@ class OnTheFlyPairs(_PairSource):
     With ``prefetch`` (the default on CUDA) the next round is made while the current one's batches train: on its
     own CUDA stream, a few tracking steps launched with each batch served, so that it is done after about
     ``PREFETCH_SHARE`` of the current round's batches. The GPU then runs the traversals beside the training steps
-    instead of between them. Only the first round of a stream is made up front; the batches are the same with or
-    without prefetch. Without it, each round's first batch waits for the whole round.
+    instead of between them. ``batches_per_epoch`` (``mgwarp train`` sets it to its steps per epoch) says when
+    the consumer moves on to the next epoch (``set_epoch``): if that comes first, the next epoch's first round is
+    the one made ahead. The batches are the same with or without prefetch; without it, each round's first batch
+    waits for the whole round, and so does a stream's first round with it, unless it was made ahead.
 
     In a distributed run each rank passes its ``rank`` and the ``world_size``: the ranks run disjoint traversal ids
     (round r of rank k runs ids ``((epoch * 1_000_003 + r) * world_size + k) * traversals + ...``), so their streams
@@ -359,6 +361,7 @@ class OnTheFlyPairs(_PairSource):
         world_size: int = 1,
         pairs_per_state: int | None = None,
         prefetch: bool | None = None,
+        batches_per_epoch: int | None = None,
     ):
         _check_rank(rank, world_size)
         super().__init__(robot, skin, batch_size, device)
@@ -372,10 +375,12 @@ class OnTheFlyPairs(_PairSource):
         self.traversal = traversal or TraversalConfig(steps=200)
         self.mixture = mixture or IntervalMixture()
         self.prefetch = is_cuda if prefetch is None else bool(prefetch)
-        self.round = 0  # rounds started in this epoch
+        self.batches_per_epoch = batches_per_epoch
+        self.round = 0  # rounds of this epoch served
         self.epoch = 0
-        self.rounds_served = 0  # rounds whose batches have been served (all epochs)
+        self.rounds_served = 0  # rounds served, all epochs
         self._runner: TraversalRunner | None = None
+        self._held: tuple[int, int] | None = None  # (epoch, round) the runner holds, started and not yet served
         # rounds run on a stream of their own; torch's streams are non-blocking (they do not wait for the legacy
         # default stream that training may run on), Warp's are not
         self._round_stream = wp.stream_from_torch(torch.cuda.Stream(self.torch_device)) if is_cuda else None
@@ -388,11 +393,10 @@ class OnTheFlyPairs(_PairSource):
     def _on_round_stream(self):
         return contextlib.nullcontext() if self._round_stream is None else wp.ScopedStream(self._round_stream)
 
-    def _start_round(self) -> int:
-        """Plan the next round on the round stream and reset its solver; returns the round's number (1, 2, ...)."""
+    def _start_round(self, epoch: int, number: int) -> None:
+        """Plan round ``number`` (1, 2, ...) of ``epoch`` on the round stream and reset the solver to its start."""
         # disjoint ids per (epoch, round, rank)
-        first = ((self.epoch * 1_000_003 + self.round) * self.world_size + self.rank) * self.traversals
-        self.round += 1
+        first = ((epoch * 1_000_003 + number - 1) * self.world_size + self.rank) * self.traversals
         with self._on_round_stream():
             if self._runner is None:
                 self._runner = TraversalRunner(  # two slots: a round records while the last one is read
@@ -401,49 +405,64 @@ class OnTheFlyPairs(_PairSource):
             self._runner.start(np.arange(first, first + self.traversals))
             if self._round_stream is not None:  # recording reuses a slot: wait until its readers are done
                 self._round_stream.wait_stream(wp.stream_from_torch(torch.cuda.current_stream(self.torch_device)))
-        return self.round
+        self._held = (epoch, number)
 
     def _advance_round(self, steps: int | None = None) -> None:
         with self._on_round_stream():
             self._runner.advance(steps)
 
-    def _serve_round(self, number: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Finish round ``number`` (the one the runner holds) and make its states, pairs and shuffled order ready
-        on torch's current stream: ``(n_states, n_dof)`` states (a view of Warp memory), pairs, order."""
+    def _serve_round(self, epoch: int, number: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Finish round ``number`` of ``epoch`` (started ahead if the runner holds it) and make its states, pairs
+        and shuffled order ready on torch's current stream: ``(n_states, n_dof)`` states (a view of Warp memory),
+        pairs, order."""
+        if self._held != (epoch, number):
+            self._start_round(epoch, number)
         self._advance_round()
         batch = self._runner.result()
+        self._held = None
         if self._round_stream is not None:
             torch_stream = wp.stream_from_torch(torch.cuda.current_stream(self.torch_device))
             torch_stream.wait_event(self._round_stream.record_event())
+        if epoch == self.epoch:
+            self.round = number
         self.last_traversals = batch
         self.rounds_served += 1
         q = wp.to_torch(batch.q)  # (steps, n, dof), zero-copy
         steps, n = q.shape[0], q.shape[1]
-        uniform = torch.rand(
-            (n, steps, self.pairs_per_state), generator=self._generator(1, number), dtype=torch.float64, device=q.device
-        )
+        draws = (n, steps, self.pairs_per_state)
+        uniform = torch.rand(draws, generator=self._generator(1, epoch, number), dtype=torch.float64, device=q.device)
         self.last_pairs = round_pairs(uniform, steps, self.mixture)
-        order = torch.randperm(len(self.last_pairs), generator=self._generator(2, number), device=self.torch_device)
+        order = torch.randperm(
+            len(self.last_pairs), generator=self._generator(2, epoch, number), device=self.torch_device
+        )
         return q.reshape(steps * n, -1), self.last_pairs, order
 
     def next_round(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """Run one round of traversals: states ``(n_states, n_dof)`` (a view of Warp memory) and pairs."""
-        q, pairs, _ = self._serve_round(self._start_round())
+        """Run the next round of the epoch: states ``(n_states, n_dof)`` (a view of Warp memory) and pairs."""
+        q, pairs, _ = self._serve_round(self.epoch, self.round + 1)
         return q, pairs
 
     def _rounds(self) -> Iterator[tuple[torch.Tensor, torch.Tensor, torch.Tensor, Callable[[], None]]]:
-        """The stream's rounds: ``(states, pairs, order, served)``; ``served()`` is called once per batch served
-        and, with prefetch, launches the next round's share of tracking steps."""
-        number = self._start_round()
+        """The stream's rounds from the epoch's next one: ``(states, pairs, order, served)``; ``served()`` is
+        called once per batch served and, with prefetch, launches the share of tracking steps of the round that
+        comes next: the epoch's next round or, if ``batches_per_epoch`` ends the epoch first, the next epoch's
+        first round."""
+        epoch, number, batches_served = self.epoch, self.round + 1, 0
         while True:
-            q, pairs, order = self._serve_round(number)
-            if not self.prefetch:
-                yield q, pairs, order, _nothing
-                number = self._start_round()
-                continue
-            number = self._start_round()
-            served = _PrefetchSchedule(self, len(pairs) // self.batch_size)
+            q, pairs, order = self._serve_round(epoch, number)
+            batches = len(pairs) // self.batch_size
+            served: Callable[[], None] = _nothing
+            if self.prefetch:
+                left = None if self.batches_per_epoch is None else self.batches_per_epoch - batches_served
+                if left is not None and left <= batches:  # the epoch ends within this round
+                    self._start_round(epoch + 1, 1)
+                    served = _PrefetchSchedule(self, max(left, 1))
+                else:
+                    self._start_round(epoch, number + 1)
+                    served = _PrefetchSchedule(self, batches)
             yield q, pairs, order, served
+            batches_served += batches
+            number += 1
 
     def __iter__(self) -> Iterator[PairBatch]:
         for q, pairs, order, served in self._rounds():
@@ -466,10 +485,10 @@ class OnTheFlyPairs(_PairSource):
                 served()
                 yield InGraphBatch(self.batch_size)
 
-    def _generator(self, purpose: int, number: int) -> torch.Generator:
-        """A torch generator on the device for round ``number`` (1, 2, ... in the epoch): seeded from
+    def _generator(self, purpose: int, epoch: int, number: int) -> torch.Generator:
+        """A torch generator on the device for round ``number`` (1, 2, ...) of ``epoch``: seeded from
         ``(seed, epoch, number, rank, world_size, purpose)``."""
-        key = (self.seed, self.epoch, number, self.rank, self.world_size, purpose)
+        key = (self.seed, epoch, number, self.rank, self.world_size, purpose)
         g = torch.Generator(device=self.torch_device)
         g.manual_seed(int(np.random.SeedSequence(key).generate_state(1, np.uint64)[0] >> np.uint64(1)))
         return g
