@@ -340,8 +340,9 @@ class OnTheFlyPairs(_PairSource):
     are distinct and each is reproducible from ``(seed, rank, world_size)``; ``world_size = 1`` is the
     single-process stream.
 
-    After each round is served, ``last_traversals`` is its ``TraversalBatch``, ``last_pairs`` its ``(n_pairs, 2)``
-    pairs of state indices (``step * traversals + row``), and ``rounds_served`` counts the rounds served.
+    After each round is served, ``last_traversals`` is its ``TraversalBatch`` (its arrays are reused two rounds
+    later), ``last_pairs`` its ``(n_pairs, 2)`` pairs of state indices (``step * traversals + row``), and
+    ``rounds_served`` counts the rounds served.
     """
 
     #: With prefetch, the next round is scheduled to be done after this share of the current round's batches.
@@ -438,7 +439,9 @@ class OnTheFlyPairs(_PairSource):
         return q.reshape(steps * n, -1), self.last_pairs, order
 
     def next_round(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """Run the next round of the epoch: states ``(n_states, n_dof)`` (a view of Warp memory) and pairs."""
+        """Run the next round of the epoch: states ``(n_states, n_dof)`` (a view of Warp memory) and pairs.
+
+        The states' memory is reused two rounds later (copy them to keep them longer)."""
         q, pairs, _ = self._serve_round(self.epoch, self.round + 1)
         return q, pairs
 
