@@ -501,7 +501,7 @@ def format_train_table(rows: list[dict]) -> str:
             f"{100 * r['batch_share']:.1f}%",
             f"{100 * r['pipeline_share']:.1f}%",
             maybe(r.get("in_graph_samples_per_s"), "{:.0f}"),
-            maybe(None if r.get("in_graph_share") is None else 100 * r["in_graph_share"], "{:.1f}%"),
+            maybe(_percent(r.get("in_graph_share")), "{:.1f}%"),
             maybe(r.get("in_graph_no_prefetch_samples_per_s"), "{:.0f}"),
             maybe(_percent(r.get("in_graph_no_prefetch_share")), "{:.1f}%"),
         ]

@@ -79,11 +79,15 @@ class _PairSource:
         capture, where waiting on work outside the capture is an error."""
         if self.torch_device.type != "cuda":
             return contextlib.nullcontext()
+        return wp.ScopedStream(self._torch_stream(), sync_enter=sync, sync_exit=False)
+
+    def _torch_stream(self) -> wp.Stream:
+        """Torch's current CUDA stream as a Warp stream (one wrapper per stream, kept)."""
         handle = torch.cuda.current_stream(self.torch_device).cuda_stream
         stream = self._streams.get(handle)
         if stream is None:
             stream = self._streams[handle] = wp.stream_from_torch(self.torch_device)
-        return wp.ScopedStream(stream, sync_enter=sync, sync_exit=False)
+        return stream
 
     def _states_view(self, q: torch.Tensor) -> wp.array:
         key = (q.data_ptr(), tuple(q.shape))
@@ -405,7 +409,7 @@ class OnTheFlyPairs(_PairSource):
                 )
             self._runner.start(np.arange(first, first + self.traversals))
             if self._round_stream is not None:  # recording reuses a slot: wait until its readers are done
-                self._round_stream.wait_stream(wp.stream_from_torch(torch.cuda.current_stream(self.torch_device)))
+                self._round_stream.wait_stream(self._torch_stream())
         self._held = (epoch, number)
 
     def _advance_round(self, steps: int | None = None) -> None:
@@ -422,8 +426,7 @@ class OnTheFlyPairs(_PairSource):
         batch = self._runner.result()
         self._held = None
         if self._round_stream is not None:
-            torch_stream = wp.stream_from_torch(torch.cuda.current_stream(self.torch_device))
-            torch_stream.wait_event(self._round_stream.record_event())
+            self._torch_stream().wait_event(self._round_stream.record_event())
         if epoch == self.epoch:
             self.round = number
         self.last_traversals = batch
