@@ -342,6 +342,29 @@ def test_dataset_batches_rebuild_morphology_with_the_fk_kernel(robot, small_skin
     assert not torch.equal(next(iter(source)).q0, batch.q0)  # a new epoch, a new order
 
 
+def test_batches_of_given_pairs_are_those_pairs_by_fk(robot, small_skin, tmp_path, device):
+    """DatasetPairs.batches_of: batches of any pairs of the split's states, in order, M from the FK kernel;
+    pairs of the wrong shape or outside the split's states are refused."""
+    _generate(tmp_path / "ds", robot, small_skin)
+    source = DatasetPairs(tmp_path / "ds", "train", batch_size=64, device=device, shuffle=False)
+    n = len(source.q)
+    pairs = np.stack([np.arange(0, n - 1, 7), np.arange(1, n, 7)[: len(range(0, n - 1, 7))]], axis=1)[:100]
+    pairs[::2] = pairs[::2, ::-1]  # goals before starts too: any pair of states
+    batches = source.batches_of(pairs)
+    assert len(batches) == 2 and [len(b.q0) for b in batches] == [64, 36]
+    q = source.split_data.q
+    kin = Kinematics(robot, source.skin)
+    got = {k: np.concatenate([getattr(b, k).cpu().numpy() for b in batches]) for k in ("q0", "dq", "m0", "dm")}
+    np.testing.assert_array_equal(got["q0"], q[pairs[:, 0]])
+    np.testing.assert_allclose(got["dq"], q[pairs[:, 1]] - q[pairs[:, 0]], atol=1e-6)
+    np.testing.assert_allclose(got["m0"], kin.points(q[pairs[:, 0]]), atol=1e-5)
+    np.testing.assert_allclose(got["dm"], kin.points(q[pairs[:, 1]]) - kin.points(q[pairs[:, 0]]), atol=1e-5)
+    with pytest.raises(ValueError, match=r"\(n, 2\)"):
+        source.batches_of(pairs[:, :1])
+    with pytest.raises(ValueError, match=rf"\[0, {n}\)"):
+        source.batches_of(np.array([[0, n]]))
+
+
 def _made_in_graph(source, graph_batches, items, n=None):
     """The first ``n`` (all) batches of ``source.iter_in_graph`` items, each made as the training loop does, as
     its marker comes: produce() for markers (copied), the PairBatch otherwise."""

@@ -279,7 +279,7 @@ def test_profile_round_times_rounds_and_names_the_hot_functions(capsys):
 
 
 def test_split_gap_fresh_pairs_and_table(tmp_path, capsys):
-    from mgwarp.data.pairs import IntervalMixture
+    from mgwarp.data.pairs import IntervalMixture, fresh_pairs
     from mgwarp.data.stream import DatasetPairs
     from mgwarp.train import evaluate
 
@@ -287,20 +287,24 @@ def test_split_gap_fresh_pairs_and_table(tmp_path, capsys):
     robot, skin, data, run = _tiny_run(tmp_path, 3000)
 
     source = DatasetPairs(data, "train", batch_size=64, shuffle=False)
-    fresh = tool.fresh_pairs(source, IntervalMixture(), seed=5)
+    fresh = fresh_pairs(source.split_data, IntervalMixture(), seed=5)
     own = {tuple(p) for p in source.split_data.pairs.tolist()}
     assert len(fresh) > 0.8 * len(source.split_data.pairs) and not own & {tuple(p) for p in fresh.tolist()}
     interval = fresh[:, 1] - fresh[:, 0]
     assert ((10 <= interval) & (interval <= 150)).all()
     assert np.array_equal(fresh[:, 0] // 200, fresh[:, 1] // 200)  # within one traversal
+    paired = set((source.split_data.pairs[:, 0] // 200).tolist())
+    assert len(paired) < len(source.split_data.traversal_id)  # the dataset, cut at 3000 pairs, stores unpaired ones
+    assert set((fresh[:, 0] // 200).tolist()) == paired  # fresh pairs only where the model trained
 
     rows = tool.split_gap(run, str(data), pairs=10**6, batch_size=64, device="cpu", seed=0)
     assert list(rows) == ["train pairs", "fresh pairs, train traversals", "val pairs", "test pairs"]
     reference = evaluate(run, source, robot, skin)  # every training pair, in the dataset's order
     assert rows["train pairs"]["samples"] == len(source.split_data.pairs)
     assert rows["train pairs"]["loss"] == pytest.approx(reference["loss"], rel=1e-6)
-    fresh_default = tool.fresh_pairs(source, IntervalMixture(), tool.FRESH_SEED)
+    fresh_default = fresh_pairs(source.split_data, IntervalMixture(), tool.FRESH_SEED)
     assert rows["fresh pairs, train traversals"]["samples"] == len(fresh_default) > 0
+    assert rows["train pairs"]["traversals"] == rows["fresh pairs, train traversals"]["traversals"] == len(paired)
 
     assert tool.main(["--run", run, "--data", str(data), "--pairs", "100", "--out", str(tmp_path / "gap")]) == 0
     table = (tmp_path / "gap" / "split_gap.md").read_text()

@@ -9,7 +9,8 @@ evaluates one trained model (eval mode, no noise; ``mgwarp.train.evaluate``) on:
 
 - ``train pairs``: pairs it was trained on (a random sample of the training split);
 - ``fresh pairs, train traversals``: new pairs (same interval mixture, another seed) between states of the training
-  traversals, none of them a training pair: what a validation split by pair would measure;
+  traversals that have training pairs, none of them a training pair: what a validation split by pair would
+  measure;
 - ``val pairs`` and ``test pairs``: the held-out traversals, as the training's validation loss.
 
 A small gap between the first two and a large one to the last two says the model fits the trajectories it has
@@ -25,48 +26,12 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from mgwarp.cliutil import check_device, quiet_warp, run_command
-from mgwarp.data.pairs import IntervalMixture, build_pairs_many
+from mgwarp.data.pairs import FRESH_PAIRS_SEED, IntervalMixture, fresh_pairs, paired_traversals
 from mgwarp.fileio import write_text_atomic
 
-FRESH_SEED = 104_729  # seed of the fresh pairs (the dataset's own pairs use the dataset seed)
-
-
-class PairList:
-    """Batches of given (start, goal) state pairs of a ``DatasetPairs`` split's states, in order."""
-
-    def __init__(self, source, pairs: torch.Tensor, batch_size: int):
-        self.source, self.pairs, self.batch_size = source, pairs.to(source.torch_device), batch_size
-
-    def __len__(self) -> int:
-        return (len(self.pairs) + self.batch_size - 1) // self.batch_size
-
-    def __iter__(self):
-        for k in range(len(self)):
-            chunk = self.pairs[k * self.batch_size : (k + 1) * self.batch_size]
-            yield self.source.make_batch(self.source.q, chunk)
-
-
-def fresh_pairs(source, mixture: IntervalMixture, seed: int, per_state: int = 1) -> np.ndarray:
-    """``(n, 2)`` new pairs between states of each traversal of ``source`` (a ``DatasetPairs``), drawn with the
-    dataset's interval rule and ``seed``; pairs equal to one of the source's own are dropped.
-
-    Raises:
-        ValueError: The split's traversals do not all have the same number of states.
-    """
-    data = source.split_data
-    n_states, n_traversals = len(data.q), len(data.traversal_id)
-    if n_traversals == 0 or n_states % n_traversals:
-        raise ValueError(f"{n_states} states do not split evenly into {n_traversals} traversals")
-    steps = n_states // n_traversals
-    rngs = [np.random.default_rng([seed, int(t)]) for t in data.traversal_id]
-    local, owner = build_pairs_many(steps, mixture, rngs, per_state)
-    pairs = local.astype(np.int64) + (owner * steps)[:, None]
-    key = pairs[:, 0] * n_states + pairs[:, 1]
-    own = data.pairs[:, 0].astype(np.int64) * n_states + data.pairs[:, 1]
-    return pairs[~np.isin(key, own)]
+FRESH_SEED = FRESH_PAIRS_SEED
 
 
 def split_gap(run: str, data: str, pairs: int, batch_size: int, device: str, seed: int) -> dict:
@@ -80,7 +45,7 @@ def split_gap(run: str, data: str, pairs: int, batch_size: int, device: str, see
     mixture = IntervalMixture(**{k: tuple(v) if isinstance(v, list) else v for k, v in saved.items()})
     sets = {
         "train pairs": (train, train.split_data.pairs),
-        "fresh pairs, train traversals": (train, fresh_pairs(train, mixture, FRESH_SEED)),
+        "fresh pairs, train traversals": (train, fresh_pairs(train.split_data, mixture, FRESH_SEED)),
     }
     for split in ("val", "test"):
         source = DatasetPairs(data, split, batch_size, device, shuffle=False)
@@ -88,9 +53,9 @@ def split_gap(run: str, data: str, pairs: int, batch_size: int, device: str, see
     rows = {}
     for name, (source, p) in sets.items():
         chosen = p if len(p) <= pairs else p[np.sort(rng.choice(len(p), pairs, replace=False))]
-        batches = PairList(source, torch.as_tensor(np.asarray(chosen, dtype=np.int64)), batch_size)
+        batches = source.batches_of(chosen)
         metrics = evaluate(run, batches, source.robot, source.skin, device=str(source.torch_device))
-        rows[name] = {**metrics, "available": int(len(p)), "traversals": int(len(source.split_data.traversal_id))}
+        rows[name] = {**metrics, "available": int(len(p)), "traversals": int(len(paired_traversals(source.split_data)))}
         print(f"{name}: loss {metrics['loss']:.4g} on {metrics['samples']} pairs", flush=True)
     return rows
 

@@ -9,6 +9,8 @@ import numpy as np
 
 SPLITS = ("train", "val", "test")
 SPLIT_FRACTIONS = (0.98, 0.01, 0.01)
+#: Seed of :func:`fresh_pairs` in the tools that evaluate on them (a dataset's own pairs use its own seed).
+FRESH_PAIRS_SEED = 104_729
 
 
 @dataclass(frozen=True)
@@ -97,6 +99,35 @@ def build_pairs_many(
     pairs[:, 1] = goal[keep]
     owner = np.repeat(np.arange(len(rngs), dtype=np.int64), keep.reshape(len(rngs), -1).sum(axis=1))
     return pairs, owner
+
+
+def paired_traversals(split) -> np.ndarray:
+    """Rows of the traversals of ``split`` (a ``SplitData``: ``q`` traversal after traversal, ``pairs`` into it)
+    that own at least one of its pairs. A dataset cut at its pair count stores some traversals without any."""
+    steps = len(split.q) // max(1, len(split.traversal_id))
+    return np.unique(np.asarray(split.pairs[:, 0], dtype=np.int64) // max(1, steps))
+
+
+def fresh_pairs(split, mixture: IntervalMixture, seed: int, per_state: int = 1) -> np.ndarray:
+    """``(n, 2)`` int64 new pairs of ``split``'s states (a ``SplitData``), none of them one of its own pairs:
+    drawn by the rule of :func:`build_pairs_many` from generators seeded ``(seed, traversal id)``, in the
+    traversals that own pairs (:func:`paired_traversals`). For a model trained on ``split``, these are what a
+    validation split by pair would hold: unseen pairs between states it trained on.
+
+    Raises:
+        ValueError: The split's traversals do not all have the same number of states.
+    """
+    n_states, n_traversals = len(split.q), len(split.traversal_id)
+    if n_traversals == 0 or n_states % n_traversals:
+        raise ValueError(f"{n_states} states do not split evenly into {n_traversals} traversals")
+    steps = n_states // n_traversals
+    rngs = [np.random.default_rng([seed, int(t)]) for t in split.traversal_id]
+    local, owner = build_pairs_many(steps, mixture, rngs, per_state)
+    pairs = local.astype(np.int64) + (owner * steps)[:, None]
+    pairs = pairs[np.isin(owner, paired_traversals(split))]
+    key = pairs[:, 0] * n_states + pairs[:, 1]
+    own = np.asarray(split.pairs[:, 0], dtype=np.int64) * n_states + split.pairs[:, 1]
+    return pairs[~np.isin(key, own)]
 
 
 def round_pairs(uniform, steps: int, mixture: IntervalMixture):

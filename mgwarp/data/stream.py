@@ -295,6 +295,10 @@ class DatasetPairs(_PairSource):
             p = self.pairs[order[i : i + self.batch_size]]
             yield self.make_batch(self.q, p, self.morphology)
 
+    def batches_of(self, pairs: np.ndarray | torch.Tensor) -> PairList:
+        """Batches of other ``(n, 2)`` pairs of this split's states (start, goal indices), in the given order."""
+        return PairList(self, torch.as_tensor(np.asarray(pairs, dtype=np.int64)))
+
     def in_graph_batches(self) -> InGraphBatches:
         """Buffers for :meth:`iter_in_graph`: the dataset's own states and pairs, and an order per epoch."""
         if self.morphology is not None:
@@ -312,6 +316,26 @@ class DatasetPairs(_PairSource):
             yield InGraphBatch(self.batch_size)
         if full < len(self):
             yield self.make_batch(self.q, self.pairs[order[full * self.batch_size :]], self.morphology)
+
+
+class PairList:
+    """Batches of given ``(n, 2)`` pairs of a ``DatasetPairs`` split's states, in order (see
+    ``DatasetPairs.batches_of``)."""
+
+    def __init__(self, source: DatasetPairs, pairs: torch.Tensor):
+        if pairs.ndim != 2 or pairs.shape[1] != 2:
+            raise ValueError(f"pairs must be (n, 2) state indices, got shape {tuple(pairs.shape)}")
+        if len(pairs) and (int(pairs.min()) < 0 or int(pairs.max()) >= len(source.q)):
+            raise ValueError(f"pair indices must lie in [0, {len(source.q)}), the split's states")
+        self.source, self.pairs = source, pairs.to(source.torch_device)
+
+    def __len__(self) -> int:
+        return (len(self.pairs) + self.source.batch_size - 1) // self.source.batch_size
+
+    def __iter__(self) -> Iterator[PairBatch]:
+        b = self.source.batch_size
+        for k in range(len(self)):
+            yield self.source.make_batch(self.source.q, self.pairs[k * b : (k + 1) * b], self.source.morphology)
 
 
 class OnTheFlyPairs(_PairSource):
