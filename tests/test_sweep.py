@@ -74,8 +74,14 @@ def test_tiny_sweep_writes_tables_and_curves(tiny_sweep):
         expected = 100 * (float(base["Val Loss"]) - float(r["Val Loss"])) / float(base["Val Loss"])
         assert float(r["Rel Improvement (%)"]) == pytest.approx(expected)
 
+    assert "Val Loss (pairs)" in header
+    assert all(0 < float(r["Val Loss (pairs)"]) < math.inf for r in rows)
     with open(folder / "runs.csv", newline="") as f:
-        assert len(list(csv.DictReader(f))) == 2 * len(study.variants)
+        run_rows = list(csv.DictReader(f))
+    assert len(run_rows) == 2 * len(study.variants)
+    assert all(0 < float(r["Val Loss (pairs)"]) < math.inf for r in run_rows)
+    mean = np.mean([float(r["Val Loss (pairs)"]) for r in run_rows if r["Key"] == study.variants[0].name])
+    assert float(base["Val Loss (pairs)"]) == pytest.approx(mean)
     assert (folder / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     for v in study.variants:
         for seed in (0, 1):
@@ -106,6 +112,43 @@ def test_result_files_alone_continue_on_a_fresh_machine(tiny_sweep, tmp_path, ca
     assert sweep.main([*args[:-3], "--out", str(tmp_path), "--no-progress"]) == 0
     assert capsys.readouterr().out.count("skipped (finished") == 8
     assert (tmp_path / "data-tiny" / "manifest.json").is_file()
+
+
+def test_by_pair_set_holds_unseen_pairs_of_trained_traversals(tiny_sweep):
+    from mgwarp.data.stream import DatasetPairs
+
+    data = tiny_sweep[0] / "data-tiny"
+    train, val = DatasetPairs(data, "train", 16, shuffle=False), DatasetPairs(data, "val", 16, shuffle=False)
+    pairs = sweep.by_pair_set(train, val).pairs.numpy()
+    assert len(pairs) == len(val.pairs) and len(np.unique(pairs, axis=0)) == len(pairs)
+    own = {tuple(p) for p in train.split_data.pairs.tolist()}
+    assert not own & {tuple(p) for p in pairs.tolist()}  # no training pair
+    steps = len(train.split_data.q) // len(train.split_data.traversal_id)
+    assert set((pairs[:, 0] // steps).tolist()) <= set((train.split_data.pairs[:, 0] // steps).tolist())
+    assert np.array_equal(sweep.by_pair_set(train, val).pairs.numpy(), pairs)  # fixed
+
+
+def test_runs_finished_without_the_by_pair_loss_get_it(tiny_sweep, tmp_path, capsys):
+    """A finished run whose result.json lacks val_loss_by_pair (written before it existed) gets it from its
+    checkpoint on the next invocation, the same value; without a checkpoint it stays unmeasured (NaN, file kept)."""
+    out, args = tiny_sweep
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    first, second = (sweep.run_dir(copy, "backbone", "mlp", seed) / sweep.RESULT_FILE for seed in (0, 1))
+    measured = json.loads(first.read_text())["val_loss_by_pair"]
+    for path in (first, second):
+        result = json.loads(path.read_text())
+        del result["val_loss_by_pair"]
+        path.write_text(json.dumps(result))
+    shutil.rmtree(second.parent / "checkpoints")
+    kept = second.read_text()
+    assert sweep.main([*args[:-3], "--out", str(copy), "--no-progress"]) == 0
+    assert ": training" not in capsys.readouterr().out
+    assert json.loads(first.read_text())["val_loss_by_pair"] == pytest.approx(measured, rel=1e-6)
+    assert second.read_text() == kept
+    with open(copy / "backbone" / "runs.csv", newline="") as f:
+        row = next(r for r in csv.DictReader(f) if r["Key"] == "mlp" and r["Seed"] == "1")
+    assert math.isnan(float(row["Val Loss (pairs)"]))
 
 
 def test_max_minutes_stops_after_the_current_run(tiny_sweep, tmp_path, capsys):
@@ -181,6 +224,9 @@ def test_summarize_on_fixed_runs():
     assert s["better"]["p_value"] == pytest.approx(stats.ttest_ind([0.29, 0.33], [0.20, 0.22], equal_var=False).pvalue)
     assert s["better"]["train_loss"] == pytest.approx(0.1) and s["better"]["seeds"] == 2
     assert s["missing"]["seeds"] == 0 and math.isnan(s["missing"]["val_loss"]) and s["missing"]["sig"] == ""
+    assert math.isnan(s["base"]["val_loss_pairs"])  # not measured
+    runs["base"][0]["pairs"], runs["base"][1]["pairs"] = 0.02, math.nan
+    assert sweep.summarize(runs, "base")["base"]["val_loss_pairs"] == pytest.approx(0.02)  # mean of those measured
     one_seed = sweep.summarize({"base": runs["base"][:1], "better": runs["better"][:1]}, "base")
     assert math.isnan(one_seed["better"]["p_value"]) and one_seed["better"]["sig"] == "—"  # no p-value: no "ns"
 

@@ -24,6 +24,9 @@ baseline (the paper's sign); ``p-value``: Welch's t-test (unequal variances) of 
 losses against the baseline's; ``Sig``: ** p < 0.01, * p < 0.05, ns otherwise. ``Train Loss`` is the last
 epoch's L_m on training batches (with noise injection; the total L_m + L_g is in each run's metrics.csv).
 ``Params`` and ``FLOPs`` (2 x multiply-accumulates of one inference sample) are those of the model as trained.
+``Val Loss (pairs)``: the final model's L_m on new pairs between states of the training traversals (as many as
+the validation pairs; ``mgwarp.data.pairs.fresh_pairs``), mean over seeds: what a validation split by pair would
+measure, where ``Val Loss`` holds out whole traversals (the dataset's split, 98/1/1 by traversal).
 
 ``--tiny`` shrinks sizes, never the variant list: every width (``width``, ``encoder_hidden``, ``hidden_dims``)
 divided by ``--shrink`` 16 (at least 4; a multiple of the heads for the transformer); depths, heads, kernel
@@ -227,16 +230,23 @@ def final_phase_std(series: Sequence[float]) -> float:
     return float(np.std(tail, ddof=1)) if len(tail) >= 2 else math.nan
 
 
+def _mean_of_finite(values: Sequence[float]) -> float:
+    finite = [v for v in values if not math.isnan(v)]
+    return float(np.mean(finite)) if finite else math.nan
+
+
 def summarize(runs: dict[str, list[dict[str, Any]]], baseline: str) -> dict[str, dict[str, Any]]:
     """Table statistics of every variant from its finished runs.
 
     Args:
-        runs: Variant name -> one dict per finished seed with ``val`` and ``train`` (per-epoch L_m lists).
+        runs: Variant name -> one dict per finished seed with ``val`` and ``train`` (per-epoch L_m lists) and
+            ``pairs`` (the final model's by-pair L_m, NaN if not measured).
         baseline: Name of the baseline variant.
 
     Returns:
-        Variant name -> ``{"val_loss", "val_std", "val_std_epochs", "train_loss", "rel_improvement", "p_value",
-        "sig", "seeds"}``; NaN where there are no runs (``sig`` "—" for the baseline and where there is no
+        Variant name -> ``{"val_loss", "val_std", "val_std_epochs", "train_loss", "val_loss_pairs",
+        "rel_improvement", "p_value", "sig", "seeds"}`` (``val_loss_pairs``: mean over the seeds that have it);
+        NaN where there are no runs (``sig`` "—" for the baseline and where there is no
         p-value, e.g. one seed, and "" without runs).
     """
     finals = {name: [r["val"][-1] for r in rs] for name, rs in runs.items()}
@@ -252,6 +262,7 @@ def summarize(runs: dict[str, list[dict[str, Any]]], baseline: str) -> dict[str,
             "val_std": float(np.std(values, ddof=1)) if len(values) >= 2 else math.nan,
             "val_std_epochs": float(np.mean([final_phase_std(r["val"]) for r in rs])) if rs else math.nan,
             "train_loss": float(np.mean([r["train"][-1] for r in rs])) if rs else math.nan,
+            "val_loss_pairs": _mean_of_finite([r.get("pairs", math.nan) for r in rs]),
             "rel_improvement": relative_improvement(base_mean, mean) if values else math.nan,
             "p_value": p,
             "sig": "—" if name == baseline else "" if not values else "—" if math.isnan(p) else significance(p),
@@ -270,6 +281,7 @@ TABLE_COLUMNS = (
     "Sig",
     "Val Std (epochs)",
     "Train Loss",
+    "Val Loss (pairs)",
     "Params",
     "FLOPs",
     "Seeds",
@@ -307,6 +319,7 @@ def table_rows(study: Study, summary: dict[str, dict[str, Any]], sizes: dict[str
                 s["sig"],
                 s["val_std_epochs"],
                 s["train_loss"],
+                s["val_loss_pairs"],
                 params,
                 flops,
                 s["seeds"],
@@ -320,7 +333,7 @@ def format_markdown(rows: list[list]) -> str:
     losses = [r[1] for r in rows if not math.isnan(r[1])]
     best = min(losses) if losses else None
     lines = ["| " + " | ".join(TABLE_COLUMNS) + " |", "|---|" + "---:|" * (len(TABLE_COLUMNS) - 1)]
-    for label, val, std, rel, p, sig, std_ep, train, params, flops, seeds in rows:
+    for label, val, std, rel, p, sig, std_ep, train, by_pair, params, flops, seeds in rows:
         cells = [
             label,
             _fmt(val),
@@ -330,6 +343,7 @@ def format_markdown(rows: list[list]) -> str:
             sig.replace("*", "\\*"),
             _fmt(std_ep),
             _fmt(train),
+            _fmt(by_pair),
             _si(params),
             _si(flops),
             str(seeds),
@@ -478,6 +492,32 @@ def mean_predictor_loss(train, val) -> float:
     return float((((val_dq - train_dq.mean(0)) / train_dq.std(0)) ** 2).mean())
 
 
+def by_pair_set(train, val):
+    """Batches of new pairs between states of the training split (``train``, a ``DatasetPairs``) that no run
+    trains on: as many as ``val`` has pairs, drawn with the dataset's interval mixture (``fresh_pairs``, seed
+    ``FRESH_PAIRS_SEED``), so the same on every machine."""
+    from mgwarp.data.pairs import FRESH_PAIRS_SEED, IntervalMixture, fresh_pairs
+
+    saved = train.dataset.config["mixture"]
+    mixture = IntervalMixture(**{k: tuple(v) if isinstance(v, list) else v for k, v in saved.items()})
+    pairs = fresh_pairs(train.split_data, mixture, FRESH_PAIRS_SEED)
+    n = min(len(pairs), len(val.pairs))
+    chosen = np.sort(np.random.default_rng(FRESH_PAIRS_SEED).choice(len(pairs), n, replace=False))
+    return train.batches_of(pairs[chosen])
+
+
+def by_pair_loss(run: str | Path, by_pair, robot, skin, device: str) -> float:
+    """L_m of the run's final model (its newest checkpoint) on :func:`by_pair_set`'s pairs; NaN if the run
+    directory has no model (result files carried without checkpoints)."""
+    from mgwarp.train import evaluate, resolve_model_file
+
+    try:
+        resolve_model_file(run)
+    except FileNotFoundError:
+        return math.nan
+    return float(evaluate(run, by_pair, robot, skin, device=device)["loss"])
+
+
 def run_config(args: argparse.Namespace, variant: Variant, model: ModelConfig, seed: int, data: str) -> TrainConfig:
     """The TrainConfig of one (variant, seed) run."""
     fields = {k: v for k, v in model.to_dict().items() if k not in ("n_points", "n_dof")}
@@ -524,8 +564,9 @@ def finished_result(config: TrainConfig) -> dict[str, Any] | None:
     return result
 
 
-def train_run(config: TrainConfig, train_source, val_source, robot, skin) -> dict[str, Any]:
-    """Trains (or resumes) one run and writes its ``result.json`` (settings, history, wall time of this call)."""
+def train_run(config: TrainConfig, train_source, val_source, robot, skin, by_pair=None) -> dict[str, Any]:
+    """Trains (or resumes) one run and writes its ``result.json`` (settings, history, wall time of this call and,
+    with ``by_pair`` (:func:`by_pair_set`), the final model's ``val_loss_by_pair``)."""
     from mgwarp.train import train
 
     t0 = time.perf_counter()
@@ -536,8 +577,17 @@ def train_run(config: TrainConfig, train_source, val_source, robot, skin) -> dic
         "best_val_loss": summary["best_val_loss"],
         "wall_s": time.perf_counter() - t0,
     }
-    (Path(config.out_dir) / RESULT_FILE).write_text(json.dumps(result, indent=1))
+    if by_pair is not None:
+        result["val_loss_by_pair"] = by_pair_loss(config.out_dir, by_pair, robot, skin, config.device)
+    write_result(config, result)
     return result
+
+
+def write_result(config: TrainConfig, result: dict[str, Any]) -> None:
+    """``result.json`` of a run, written atomically (its presence marks the run finished)."""
+    from mgwarp.fileio import write_text_atomic
+
+    write_text_atomic(Path(config.out_dir) / RESULT_FILE, json.dumps(result, indent=1))
 
 
 def run_study(args: argparse.Namespace) -> int:
@@ -559,6 +609,7 @@ def run_study(args: argparse.Namespace) -> int:
     models = {v.name: v.model_config(skin.n_points, robot.dof_count, args.shrink, args.knn) for v in study.variants}
     sizes = {name: (count_parameters(meta_model(c)), flops_per_sample(c)) for name, c in models.items()}
     reference = mean_predictor_loss(train_sources[0], val)
+    by_pair = by_pair_set(train_sources[0], val)
     print(
         f"sweep {study.name}: {len(study.variants)} variants x {args.seeds} seeds, {args.epochs} epochs x "
         f"{args.steps_per_epoch or 'all'} steps of {args.batch_size}, widths / {args.shrink}, data {data} "
@@ -576,23 +627,33 @@ def run_study(args: argparse.Namespace) -> int:
         result = finished_result(config)
         if result is not None:
             print(f"{tag}: skipped (finished, val loss {result['history'][-1]['val_loss']:.4g})", flush=True)
+            if "val_loss_by_pair" not in result:  # finished before the by-pair loss was measured
+                result["val_loss_by_pair"] = by_pair_loss(config.out_dir, by_pair, robot, skin, args.device)
+                if not math.isnan(result["val_loss_by_pair"]):
+                    write_result(config, result)
         elif stopped:
             continue
         else:
             print(f"{tag}: training {_si(sizes[v.name][0])} params -> {config.out_dir}", flush=True)
             if seed not in train_sources:  # one seed's source at a time
                 train_sources = {seed: DatasetPairs(data, "train", args.batch_size, args.device, seed=seed)}
-            result = train_run(config, train_sources[seed], val, robot, skin)
-            val_loss = result["history"][-1]["val_loss"]
-            print(f"{tag}: done in {result['wall_s']:.1f} s, val loss {val_loss:.4g}", flush=True)
+            result = train_run(config, train_sources[seed], val, robot, skin, by_pair)
+            val_loss, by_pair_val = result["history"][-1]["val_loss"], result["val_loss_by_pair"]
+            print(
+                f"{tag}: done in {result['wall_s']:.1f} s, val loss {val_loss:.4g} (by pair {by_pair_val:.4g})",
+                flush=True,
+            )
             if args.max_minutes is not None and time.monotonic() - start >= 60 * args.max_minutes:
                 stopped = True
                 print(f"sweep {study.name}: --max-minutes {args.max_minutes:g} reached; no further runs", flush=True)
         history = result["history"]
-        runs[v.name].append({"train": [r["train_loss_m"] for r in history], "val": [r["val_loss"] for r in history]})
+        pair_loss = float(result.get("val_loss_by_pair", math.nan))
+        runs[v.name].append(
+            {"train": [r["train_loss_m"] for r in history], "val": [r["val_loss"] for r in history], "pairs": pair_loss}
+        )
         last = history[-1]
-        run_rows.append([v.name, seed, last["train_loss_m"], last["val_loss"], result["best_val_loss"], len(history)])
-        run_rows[-1].append(round(result["wall_s"], 2))
+        run_rows.append([v.name, seed, last["train_loss_m"], last["val_loss"], result["best_val_loss"], pair_loss])
+        run_rows[-1] += [len(history), round(result["wall_s"], 2)]
 
     write_outputs(args, study, runs, sizes, run_rows, reference)
     done = sum(len(rs) for rs in runs.values())
@@ -616,7 +677,7 @@ def write_outputs(
     rows = table_rows(study, summarize(runs, study.baseline.name), sizes)
     keyed = [[v.name, *row] for v, row in zip(study.variants, rows, strict=True)]
     write_csv(out / "table.csv", ("Key", *TABLE_COLUMNS), keyed)
-    run_header = ("Key", "Seed", "Train Loss", "Val Loss", "Best Val Loss", "Epochs", "Wall (s)")
+    run_header = ("Key", "Seed", "Train Loss", "Val Loss", "Best Val Loss", "Val Loss (pairs)", "Epochs", "Wall (s)")
     write_csv(out / "runs.csv", run_header, run_rows)
     plot_curves(out / "curves.png", study, runs, reference)
     mode = f"tiny (widths / {args.shrink}, GNN k-NN {args.knn})" if args.tiny else "full"
@@ -631,8 +692,10 @@ def write_outputs(
         "Val Loss: final-epoch validation L_m (normalised dq MSE), mean over seeds; Val Std: std across seeds; "
         "Val Std (epochs): std over the last quarter (>= 3) of the epochs, mean over seeds; Rel Improvement: "
         "positive = lower loss than the baseline; p-value: Welch's t-test of the per-seed final losses against the "
-        "baseline's; Sig: \\*\\* p < 0.01, \\* p < 0.05, ns; Train Loss: final-epoch training L_m; Params and "
-        "FLOPs (2 x MACs per inference sample) of the model as trained; best Val Loss in bold."
+        "baseline's; Sig: \\*\\* p < 0.01, \\* p < 0.05, ns; Train Loss: final-epoch training L_m; Val Loss "
+        "(pairs): the final model's L_m on as many new pairs between training states (what a split by pair would "
+        "hold out), mean over seeds; Params and FLOPs (2 x MACs per inference sample) of the model as trained; "
+        "best Val Loss in bold."
     )
     text = "\n\n".join(
         [f"# {study.title}", settings, format_markdown(rows), legend, "## Paper", format_paper_table(study)]
