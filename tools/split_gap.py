@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from mgwarp.cliutil import check_device, quiet_warp, run_command
-from mgwarp.data.pairs import FRESH_PAIRS_SEED, IntervalMixture, fresh_pairs, paired_traversals
+from mgwarp.data.pairs import FRESH_PAIRS_SEED, fresh_pairs, paired_traversals
 from mgwarp.fileio import write_text_atomic
 
 FRESH_SEED = FRESH_PAIRS_SEED
@@ -41,8 +41,7 @@ def split_gap(run: str, data: str, pairs: int, batch_size: int, device: str, see
 
     rng = np.random.default_rng(seed)
     train = DatasetPairs(data, "train", batch_size, device, shuffle=False)
-    saved = train.dataset.config["mixture"]
-    mixture = IntervalMixture(**{k: tuple(v) if isinstance(v, list) else v for k, v in saved.items()})
+    mixture = train.dataset.mixture
     sets = {
         "train pairs": (train, train.split_data.pairs),
         "fresh pairs, train traversals": (train, fresh_pairs(train.split_data, mixture, FRESH_SEED)),

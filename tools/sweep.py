@@ -496,10 +496,9 @@ def by_pair_set(train, val):
     """Batches of new pairs between states of the training split (``train``, a ``DatasetPairs``) that no run
     trains on: as many as ``val`` has pairs, drawn with the dataset's interval mixture (``fresh_pairs``, seed
     ``FRESH_PAIRS_SEED``), so the same on every machine."""
-    from mgwarp.data.pairs import FRESH_PAIRS_SEED, IntervalMixture, fresh_pairs
+    from mgwarp.data.pairs import FRESH_PAIRS_SEED, fresh_pairs
 
-    saved = train.dataset.config["mixture"]
-    mixture = IntervalMixture(**{k: tuple(v) if isinstance(v, list) else v for k, v in saved.items()})
+    mixture = train.dataset.mixture
     pairs = fresh_pairs(train.split_data, mixture, FRESH_PAIRS_SEED)
     n = min(len(pairs), len(val.pairs))
     chosen = np.sort(np.random.default_rng(FRESH_PAIRS_SEED).choice(len(pairs), n, replace=False))

@@ -60,6 +60,11 @@ class IntervalMixture:
     def to_dict(self) -> dict:
         return {key: list(v) if isinstance(v, tuple) else v for key, v in asdict(self).items()}
 
+    @classmethod
+    def from_dict(cls, data: dict) -> IntervalMixture:
+        """The mixture of :meth:`to_dict` (e.g. a dataset manifest's ``mixture``)."""
+        return cls(**{key: tuple(v) if isinstance(v, list) else v for key, v in data.items()})
+
 
 def build_pairs(steps: int, mixture: IntervalMixture, rng: np.random.Generator, per_state: int = 1) -> np.ndarray:
     """Pairs of one traversal: every start step ``i`` draws an interval ``k``; kept when ``i + k < steps``.

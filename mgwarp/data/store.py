@@ -409,6 +409,11 @@ class Dataset:
     def n_pairs(self) -> int:
         return sum(s["n_pairs"] for s in self.manifest["shards"])
 
+    @property
+    def mixture(self) -> IntervalMixture:
+        """The interval mixture the dataset's pairs were drawn with."""
+        return IntervalMixture.from_dict(self.config["mixture"])
+
     def split(self, name: str) -> SplitData:
         """States and pairs of split ``name`` ("train", "val" or "test")."""
         if name not in SPLITS:
