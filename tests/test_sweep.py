@@ -54,7 +54,7 @@ def test_tiny_sweep_writes_tables_and_curves(tiny_sweep):
     study = sweep.STUDIES["backbone"]
     folder = out / "backbone"
     tables = [t for t in (folder / "table.md").read_text().split("\n\n") if t.startswith("| Variant")]
-    ours, paper = tables
+    ours, by_pair, paper = tables
     header = _table_header(ours)
     assert header[0] == "Variant" and all(c in header for c in PAPER_COLUMNS)
     assert {"Params", "FLOPs", "Seeds", "Val Std (epochs)"} <= set(header)
@@ -74,14 +74,22 @@ def test_tiny_sweep_writes_tables_and_curves(tiny_sweep):
         expected = 100 * (float(base["Val Loss"]) - float(r["Val Loss"])) / float(base["Val Loss"])
         assert float(r["Rel Improvement (%)"]) == pytest.approx(expected)
 
-    assert "Val Loss (pairs)" in header
-    assert all(0 < float(r["Val Loss (pairs)"]) < math.inf for r in rows)
+    assert _table_header(by_pair) == list(sweep.PAIR_COLUMNS) and len(by_pair.splitlines()) == 2 + len(study.variants)
     with open(folder / "runs.csv", newline="") as f:
         run_rows = list(csv.DictReader(f))
     assert len(run_rows) == 2 * len(study.variants)
     assert all(0 < float(r["Val Loss (pairs)"]) < math.inf for r in run_rows)
-    mean = np.mean([float(r["Val Loss (pairs)"]) for r in run_rows if r["Key"] == study.variants[0].name])
-    assert float(base["Val Loss (pairs)"]) == pytest.approx(mean)
+    with open(folder / "table_pairs.csv", newline="") as f:
+        pair_rows = {r["Key"]: r for r in csv.DictReader(f)}
+    for v in study.variants:  # the by-pair table's statistics of the per-run by-pair losses
+        losses = [float(r["Val Loss (pairs)"]) for r in run_rows if r["Key"] == v.name]
+        assert float(pair_rows[v.name]["Val Loss"]) == pytest.approx(np.mean(losses))
+        assert float(pair_rows[v.name]["Val Std"]) == pytest.approx(np.std(losses, ddof=1))
+        assert int(pair_rows[v.name]["Seeds"]) == 2
+    base_pairs = [float(r["Val Loss (pairs)"]) for r in run_rows if r["Key"] == study.variants[0].name]
+    other = [float(r["Val Loss (pairs)"]) for r in run_rows if r["Key"] == study.variants[1].name]
+    expected_p = stats.ttest_ind(base_pairs, other, equal_var=False).pvalue
+    assert float(pair_rows[study.variants[1].name]["p-value"]) == pytest.approx(expected_p)
     assert (folder / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     for v in study.variants:
         for seed in (0, 1):
@@ -224,9 +232,17 @@ def test_summarize_on_fixed_runs():
     assert s["better"]["p_value"] == pytest.approx(stats.ttest_ind([0.29, 0.33], [0.20, 0.22], equal_var=False).pvalue)
     assert s["better"]["train_loss"] == pytest.approx(0.1) and s["better"]["seeds"] == 2
     assert s["missing"]["seeds"] == 0 and math.isnan(s["missing"]["val_loss"]) and s["missing"]["sig"] == ""
-    assert math.isnan(s["base"]["val_loss_pairs"])  # not measured
+    assert sweep.summarize(runs, "base", "pairs")["base"]["seeds"] == 0  # not measured
     runs["base"][0]["pairs"], runs["base"][1]["pairs"] = 0.02, math.nan
-    assert sweep.summarize(runs, "base")["base"]["val_loss_pairs"] == pytest.approx(0.02)  # mean of those measured
+    runs["better"][0]["pairs"], runs["better"][1]["pairs"] = 0.01, 0.012
+    pairs = sweep.summarize(runs, "base", "pairs")
+    assert pairs["base"]["val_loss"] == pytest.approx(0.02) and pairs["base"]["seeds"] == 1  # the seeds measured
+    assert pairs["better"]["val_loss"] == pytest.approx(0.011) and pairs["better"]["rel_improvement"] == pytest.approx(
+        45
+    )
+    assert math.isnan(pairs["better"]["val_std_epochs"]) and pairs["better"]["train_loss"] == pytest.approx(0.1)
+    with pytest.raises(ValueError, match="metric"):
+        sweep.summarize(runs, "base", "test")
     one_seed = sweep.summarize({"base": runs["base"][:1], "better": runs["better"][:1]}, "base")
     assert math.isnan(one_seed["better"]["p_value"]) and one_seed["better"]["sig"] == "—"  # no p-value: no "ns"
 

@@ -10,8 +10,9 @@ again, continues the sweep. ``--max-minutes`` stops after the run in progress on
 seed by seed (every variant with seed 0 first), so a partial sweep already gives a table. Each study writes, in
 ``OUT/<study>/``:
 
-    table.md     our table in the shape of the paper's (+ extra columns), and the paper's numbers below it
-    table.csv    the same numbers, one row per variant
+    table.md     our tables in the shape of the paper's (held-out traversals, + extra columns; by pair), and
+                 the paper's numbers below them
+    table.csv    the first table's numbers, one row per variant; table_pairs.csv the second's
     runs.csv     one row per finished (variant, seed): final losses, wall time
     curves.png   train and validation loss per epoch, mean over seeds, every variant
 
@@ -24,9 +25,10 @@ baseline (the paper's sign); ``p-value``: Welch's t-test (unequal variances) of 
 losses against the baseline's; ``Sig``: ** p < 0.01, * p < 0.05, ns otherwise. ``Train Loss`` is the last
 epoch's L_m on training batches (with noise injection; the total L_m + L_g is in each run's metrics.csv).
 ``Params`` and ``FLOPs`` (2 x multiply-accumulates of one inference sample) are those of the model as trained.
-``Val Loss (pairs)``: the final model's L_m on new pairs between states of the training traversals (as many as
-the validation pairs; ``mgwarp.data.pairs.fresh_pairs``), mean over seeds: what a validation split by pair would
-measure, where ``Val Loss`` holds out whole traversals (the dataset's split, 98/1/1 by traversal).
+The by-pair table has the same statistics of each run's by-pair loss: its final model's L_m on new pairs between
+states of the training traversals (as many as the validation pairs; ``mgwarp.data.pairs.fresh_pairs``), what a
+validation split by pair would measure, where ``Val Loss`` holds out whole traversals (the dataset's split,
+98/1/1 by traversal).
 
 ``--tiny`` shrinks sizes, never the variant list: every width (``width``, ``encoder_hidden``, ``hidden_dims``)
 divided by ``--shrink`` 16 (at least 4; a multiple of the heads for the transformer); depths, heads, kernel
@@ -230,26 +232,26 @@ def final_phase_std(series: Sequence[float]) -> float:
     return float(np.std(tail, ddof=1)) if len(tail) >= 2 else math.nan
 
 
-def _mean_of_finite(values: Sequence[float]) -> float:
-    finite = [v for v in values if not math.isnan(v)]
-    return float(np.mean(finite)) if finite else math.nan
-
-
-def summarize(runs: dict[str, list[dict[str, Any]]], baseline: str) -> dict[str, dict[str, Any]]:
+def summarize(runs: dict[str, list[dict[str, Any]]], baseline: str, metric: str = "val") -> dict[str, dict[str, Any]]:
     """Table statistics of every variant from its finished runs.
 
     Args:
         runs: Variant name -> one dict per finished seed with ``val`` and ``train`` (per-epoch L_m lists) and
             ``pairs`` (the final model's by-pair L_m, NaN if not measured).
         baseline: Name of the baseline variant.
+        metric: ``"val"``: the final validation loss (held-out traversals); ``"pairs"``: the by-pair loss, over
+            the seeds that have it (``val_std_epochs`` is then NaN).
 
     Returns:
-        Variant name -> ``{"val_loss", "val_std", "val_std_epochs", "train_loss", "val_loss_pairs",
-        "rel_improvement", "p_value", "sig", "seeds"}`` (``val_loss_pairs``: mean over the seeds that have it);
-        NaN where there are no runs (``sig`` "—" for the baseline and where there is no
+        Variant name -> ``{"val_loss", "val_std", "val_std_epochs", "train_loss", "rel_improvement", "p_value",
+        "sig", "seeds"}``; NaN where there are no runs (``sig`` "—" for the baseline and where there is no
         p-value, e.g. one seed, and "" without runs).
     """
-    finals = {name: [r["val"][-1] for r in rs] for name, rs in runs.items()}
+    if metric not in ("val", "pairs"):
+        raise ValueError(f"metric must be 'val' or 'pairs', got {metric!r}")
+    if metric == "pairs":
+        runs = {name: [r for r in rs if not math.isnan(r.get("pairs", math.nan))] for name, rs in runs.items()}
+    finals = {name: [r["val"][-1] if metric == "val" else r["pairs"] for r in rs] for name, rs in runs.items()}
     base = finals.get(baseline, [])
     base_mean = float(np.mean(base)) if base else math.nan
     out = {}
@@ -260,9 +262,10 @@ def summarize(runs: dict[str, list[dict[str, Any]]], baseline: str) -> dict[str,
         out[name] = {
             "val_loss": mean,
             "val_std": float(np.std(values, ddof=1)) if len(values) >= 2 else math.nan,
-            "val_std_epochs": float(np.mean([final_phase_std(r["val"]) for r in rs])) if rs else math.nan,
+            "val_std_epochs": float(np.mean([final_phase_std(r["val"]) for r in rs]))
+            if rs and metric == "val"
+            else math.nan,
             "train_loss": float(np.mean([r["train"][-1] for r in rs])) if rs else math.nan,
-            "val_loss_pairs": _mean_of_finite([r.get("pairs", math.nan) for r in rs]),
             "rel_improvement": relative_improvement(base_mean, mean) if values else math.nan,
             "p_value": p,
             "sig": "—" if name == baseline else "" if not values else "—" if math.isnan(p) else significance(p),
@@ -281,11 +284,12 @@ TABLE_COLUMNS = (
     "Sig",
     "Val Std (epochs)",
     "Train Loss",
-    "Val Loss (pairs)",
     "Params",
     "FLOPs",
     "Seeds",
 )
+#: The by-pair table: the paper's columns (what a split by pair would give), and the seeds measured.
+PAIR_COLUMNS = ("Variant", "Val Loss", "Val Std", "Rel Improvement (%)", "p-value", "Sig", "Seeds")
 
 
 def _fmt(value: float, spec: str = ".4g") -> str:
@@ -304,51 +308,59 @@ def _fmt_p(p: float) -> str:
     return _fmt(p, ".2e" if p < 1e-4 else ".4f")
 
 
-def table_rows(study: Study, summary: dict[str, dict[str, Any]], sizes: dict[str, tuple[int, int]]) -> list[list]:
-    """Rows of :data:`TABLE_COLUMNS` (numbers, not strings), in study order."""
+#: How each column is printed in Markdown.
+CELL_FORMATS = {
+    "Variant": str,
+    "Val Loss": _fmt,
+    "Val Std": _fmt,
+    "Rel Improvement (%)": lambda v: _fmt(v, ".2f"),
+    "p-value": _fmt_p,
+    "Sig": lambda sig: sig.replace("*", "\\*"),
+    "Val Std (epochs)": _fmt,
+    "Train Loss": _fmt,
+    "Params": _si,
+    "FLOPs": _si,
+    "Seeds": str,
+}
+
+
+def table_rows(
+    study: Study,
+    summary: dict[str, dict[str, Any]],
+    sizes: dict[str, tuple[int, int]],
+    columns: Sequence[str] = TABLE_COLUMNS,
+) -> list[list]:
+    """Rows of ``columns`` (numbers, not strings), in study order."""
     rows = []
     for v in study.variants:
         s, (params, flops) = summary[v.name], sizes[v.name]
-        rows.append(
-            [
-                v.label,
-                s["val_loss"],
-                s["val_std"],
-                s["rel_improvement"],
-                s["p_value"],
-                s["sig"],
-                s["val_std_epochs"],
-                s["train_loss"],
-                s["val_loss_pairs"],
-                params,
-                flops,
-                s["seeds"],
-            ]
-        )
+        values = {
+            "Variant": v.label,
+            "Val Loss": s["val_loss"],
+            "Val Std": s["val_std"],
+            "Rel Improvement (%)": s["rel_improvement"],
+            "p-value": s["p_value"],
+            "Sig": s["sig"],
+            "Val Std (epochs)": s["val_std_epochs"],
+            "Train Loss": s["train_loss"],
+            "Params": params,
+            "FLOPs": flops,
+            "Seeds": s["seeds"],
+        }
+        rows.append([values[c] for c in columns])
     return rows
 
 
-def format_markdown(rows: list[list]) -> str:
-    """Our table as Markdown, the lowest validation loss in bold (as the paper marks its choice)."""
-    losses = [r[1] for r in rows if not math.isnan(r[1])]
+def format_markdown(rows: list[list], columns: Sequence[str] = TABLE_COLUMNS) -> str:
+    """A table of :func:`table_rows` as Markdown, the lowest validation loss in bold (as the paper marks its
+    choice)."""
+    at = columns.index("Val Loss")
+    losses = [r[at] for r in rows if not math.isnan(r[at])]
     best = min(losses) if losses else None
-    lines = ["| " + " | ".join(TABLE_COLUMNS) + " |", "|---|" + "---:|" * (len(TABLE_COLUMNS) - 1)]
-    for label, val, std, rel, p, sig, std_ep, train, by_pair, params, flops, seeds in rows:
-        cells = [
-            label,
-            _fmt(val),
-            _fmt(std),
-            _fmt(rel, ".2f"),
-            _fmt_p(p),
-            sig.replace("*", "\\*"),
-            _fmt(std_ep),
-            _fmt(train),
-            _fmt(by_pair),
-            _si(params),
-            _si(flops),
-            str(seeds),
-        ]
-        if val == best:
+    lines = ["| " + " | ".join(columns) + " |", "|---|" + "---:|" * (len(columns) - 1)]
+    for row in rows:
+        cells = [CELL_FORMATS[c](value) for c, value in zip(columns, row, strict=True)]
+        if row[at] == best:
             cells = [f"**{c}**" if c else c for c in cells]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -676,6 +688,9 @@ def write_outputs(
     rows = table_rows(study, summarize(runs, study.baseline.name), sizes)
     keyed = [[v.name, *row] for v, row in zip(study.variants, rows, strict=True)]
     write_csv(out / "table.csv", ("Key", *TABLE_COLUMNS), keyed)
+    pair_rows = table_rows(study, summarize(runs, study.baseline.name, "pairs"), sizes, PAIR_COLUMNS)
+    keyed = [[v.name, *row] for v, row in zip(study.variants, pair_rows, strict=True)]
+    write_csv(out / "table_pairs.csv", ("Key", *PAIR_COLUMNS), keyed)
     run_header = ("Key", "Seed", "Train Loss", "Val Loss", "Best Val Loss", "Val Loss (pairs)", "Epochs", "Wall (s)")
     write_csv(out / "runs.csv", run_header, run_rows)
     plot_curves(out / "curves.png", study, runs, reference)
@@ -691,13 +706,27 @@ def write_outputs(
         "Val Loss: final-epoch validation L_m (normalised dq MSE), mean over seeds; Val Std: std across seeds; "
         "Val Std (epochs): std over the last quarter (>= 3) of the epochs, mean over seeds; Rel Improvement: "
         "positive = lower loss than the baseline; p-value: Welch's t-test of the per-seed final losses against the "
-        "baseline's; Sig: \\*\\* p < 0.01, \\* p < 0.05, ns; Train Loss: final-epoch training L_m; Val Loss "
-        "(pairs): the final model's L_m on as many new pairs between training states (what a split by pair would "
-        "hold out), mean over seeds; Params and FLOPs (2 x MACs per inference sample) of the model as trained; "
-        "best Val Loss in bold."
+        "baseline's; Sig: \\*\\* p < 0.01, \\* p < 0.05, ns; Train Loss: final-epoch training L_m; Params and "
+        "FLOPs (2 x MACs per inference sample) of the model as trained; best Val Loss in bold."
+    )
+    pair_legend = (
+        "The same runs, each final model's L_m on new pairs between states of the training traversals (as many as "
+        "the validation pairs, the same for every run): what a validation split by pair would measure. Statistics "
+        "as above, over the seeds measured."
     )
     text = "\n\n".join(
-        [f"# {study.title}", settings, format_markdown(rows), legend, "## Paper", format_paper_table(study)]
+        [
+            f"# {study.title}",
+            settings,
+            "## Ours: held-out traversals",
+            format_markdown(rows),
+            legend,
+            "## Ours: by pair",
+            format_markdown(pair_rows, PAIR_COLUMNS),
+            pair_legend,
+            "## Paper",
+            format_paper_table(study),
+        ]
     )
     (out / "table.md").write_text(text + "\n", encoding="utf-8")
 
