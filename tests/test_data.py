@@ -354,6 +354,8 @@ def test_batches_of_given_pairs_are_those_pairs_by_fk(robot, small_skin, tmp_pat
     pairs = np.stack([np.arange(0, n - 1, 7), np.arange(1, n, 7)[: len(range(0, n - 1, 7))]], axis=1)[:100]
     pairs[::2] = pairs[::2, ::-1]  # goals before starts too: any pair of states
     batches = source.batches_of(pairs)
+    on_device = source.batches_of(torch.as_tensor(pairs, device=source.torch_device))  # a tensor anywhere
+    torch.testing.assert_close(next(iter(on_device)).m0, next(iter(batches)).m0, atol=0, rtol=0)
     assert len(batches) == 2 and [len(b.q0) for b in batches] == [64, 36]
     q = source.split_data.q
     kin = Kinematics(robot, source.skin)

@@ -297,7 +297,7 @@ class DatasetPairs(_PairSource):
 
     def batches_of(self, pairs: np.ndarray | torch.Tensor) -> PairList:
         """Batches of other ``(n, 2)`` pairs of this split's states (start, goal indices), in the given order."""
-        return PairList(self, torch.as_tensor(np.asarray(pairs, dtype=np.int64)))
+        return PairList(self, torch.as_tensor(pairs, dtype=torch.int64))
 
     def in_graph_batches(self) -> InGraphBatches:
         """Buffers for :meth:`iter_in_graph`: the dataset's own states and pairs, and an order per epoch."""
