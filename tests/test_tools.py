@@ -279,7 +279,7 @@ def test_profile_round_times_rounds_and_names_the_hot_functions(capsys):
 
 
 def test_split_gap_fresh_pairs_and_table(tmp_path, capsys):
-    from mgwarp.data.pairs import IntervalMixture, fresh_pairs
+    from mgwarp.data.pairs import FRESH_PAIRS_SEED, IntervalMixture, fresh_pairs
     from mgwarp.data.stream import DatasetPairs
     from mgwarp.train import evaluate
 
@@ -302,7 +302,7 @@ def test_split_gap_fresh_pairs_and_table(tmp_path, capsys):
     reference = evaluate(run, source, robot, skin)  # every training pair, in the dataset's order
     assert rows["train pairs"]["samples"] == len(source.split_data.pairs)
     assert rows["train pairs"]["loss"] == pytest.approx(reference["loss"], rel=1e-6)
-    fresh_default = fresh_pairs(source.split_data, IntervalMixture(), tool.FRESH_SEED)
+    fresh_default = fresh_pairs(source.split_data, IntervalMixture(), FRESH_PAIRS_SEED)
     assert rows["fresh pairs, train traversals"]["samples"] == len(fresh_default) > 0
     assert rows["train pairs"]["traversals"] == rows["fresh pairs, train traversals"]["traversals"] == len(paired)
 

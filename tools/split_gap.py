@@ -31,8 +31,6 @@ from mgwarp.cliutil import check_device, quiet_warp, run_command
 from mgwarp.data.pairs import FRESH_PAIRS_SEED, fresh_pairs, paired_traversals
 from mgwarp.fileio import write_text_atomic
 
-FRESH_SEED = FRESH_PAIRS_SEED
-
 
 def split_gap(run: str, data: str, pairs: int, batch_size: int, device: str, seed: int) -> dict:
     """Metrics of the model in ``run`` on the four kinds of pairs (at most ``pairs`` of each, drawn at random)."""
@@ -41,10 +39,12 @@ def split_gap(run: str, data: str, pairs: int, batch_size: int, device: str, see
 
     rng = np.random.default_rng(seed)
     train = DatasetPairs(data, "train", batch_size, device, shuffle=False)
-    mixture = train.dataset.mixture
     sets = {
         "train pairs": (train, train.split_data.pairs),
-        "fresh pairs, train traversals": (train, fresh_pairs(train.split_data, mixture, FRESH_SEED)),
+        "fresh pairs, train traversals": (
+            train,
+            fresh_pairs(train.split_data, train.dataset.mixture, FRESH_PAIRS_SEED),
+        ),
     }
     for split in ("val", "test"):
         source = DatasetPairs(data, split, batch_size, device, shuffle=False)

@@ -510,8 +510,7 @@ def by_pair_set(train, val):
     ``FRESH_PAIRS_SEED``), so the same on every machine."""
     from mgwarp.data.pairs import FRESH_PAIRS_SEED, fresh_pairs
 
-    mixture = train.dataset.mixture
-    pairs = fresh_pairs(train.split_data, mixture, FRESH_PAIRS_SEED)
+    pairs = fresh_pairs(train.split_data, train.dataset.mixture, FRESH_PAIRS_SEED)
     n = min(len(pairs), len(val.pairs))
     chosen = np.sort(np.random.default_rng(FRESH_PAIRS_SEED).choice(len(pairs), n, replace=False))
     return train.batches_of(pairs[chosen])
