@@ -684,12 +684,12 @@ def write_outputs(
     :func:`mean_predictor_loss`)."""
     out = Path(args.out) / study.name
     out.mkdir(parents=True, exist_ok=True)
-    rows = table_rows(study, summarize(runs, study.baseline.name), sizes)
-    keyed = [[v.name, *row] for v, row in zip(study.variants, rows, strict=True)]
-    write_csv(out / "table.csv", ("Key", *TABLE_COLUMNS), keyed)
-    pair_rows = table_rows(study, summarize(runs, study.baseline.name, "pairs"), sizes, PAIR_COLUMNS)
-    keyed = [[v.name, *row] for v, row in zip(study.variants, pair_rows, strict=True)]
-    write_csv(out / "table_pairs.csv", ("Key", *PAIR_COLUMNS), keyed)
+    tables = {}
+    for metric, columns, name in (("val", TABLE_COLUMNS, "table.csv"), ("pairs", PAIR_COLUMNS, "table_pairs.csv")):
+        tables[metric] = table_rows(study, summarize(runs, study.baseline.name, metric), sizes, columns)
+        keyed = [[v.name, *row] for v, row in zip(study.variants, tables[metric], strict=True)]
+        write_csv(out / name, ("Key", *columns), keyed)
+    rows, pair_rows = tables["val"], tables["pairs"]
     run_header = ("Key", "Seed", "Train Loss", "Val Loss", "Best Val Loss", "Val Loss (pairs)", "Epochs", "Wall (s)")
     write_csv(out / "runs.csv", run_header, run_rows)
     plot_curves(out / "curves.png", study, runs, reference)
