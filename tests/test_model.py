@@ -27,6 +27,7 @@ from mgwarp.model import (
     save_model,
     scale_parameter_count,
 )
+from mgwarp.model.backbones import GATLayer, knn_graph
 from mgwarp.model.profiling import meta_model
 
 N, DOF, B = 64, 5, 3
@@ -205,6 +206,44 @@ def test_missing_config_key_raises():
 def test_unknown_preset_lists_valid_names():
     with pytest.raises(ValueError, match="small_5m"):
         get_preset("huge")
+
+
+def gat_reference(layer: GATLayer, x: torch.Tensor, neighbors: torch.Tensor) -> torch.Tensor:
+    """GAT layer node by node, head by head, in the textbook order: project, score, softmax, sum, concatenate."""
+    heads, c = layer.heads, x.shape[-1]
+    out = torch.empty_like(x)
+    for b in range(x.shape[0]):
+        y = torch.nn.functional.layer_norm(x[b], (c,), layer.norm1.weight, layer.norm1.bias, layer.norm1.eps)
+        for i in range(x.shape[1]):
+            msgs = []
+            for h in range(heads):
+                w = layer.proj.weight[h * c : (h + 1) * c]
+                wy = [w @ y[j] for j in neighbors[i]]
+                e = torch.stack([layer.att_dst[h] @ (w @ y[i]) + layer.att_src[h] @ v for v in wy])
+                alpha = torch.nn.functional.leaky_relu(e, 0.2).softmax(dim=0)
+                msgs.append(sum(a * v for a, v in zip(alpha, wy, strict=True)))
+            out[b, i] = x[b, i] + layer.out(torch.cat(msgs))
+    return out + layer.ffn(layer.norm2(out))
+
+
+def test_gat_layer_matches_node_by_node_reference():
+    torch.manual_seed(3)
+    layer = GATLayer(dim=8, heads=3, dropout=0.0).double()
+    with torch.no_grad():
+        for p in layer.parameters():
+            p.add_(0.1 * torch.randn_like(p))  # LayerNorm weights and biases away from 1 and 0
+    neighbors = knn_graph(torch.rand(10, 3), k=4)
+    x = torch.randn(2, 10, 8, dtype=torch.float64)
+    torch.testing.assert_close(layer(x, neighbors), gat_reference(layer, x, neighbors), rtol=1e-12, atol=1e-12)
+
+
+def test_knn_graph_matches_brute_force():
+    points = torch.rand(30, 3)
+    neighbors = knn_graph(points, k=5)
+    for i, row in enumerate(neighbors):
+        dist = ((points - points[i]) ** 2).sum(dim=1)
+        assert row[0] == i
+        assert set(row.tolist()) == set(torch.argsort(dist)[:5].tolist())
 
 
 def test_gnn_needs_reference_points():

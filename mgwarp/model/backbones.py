@@ -180,6 +180,11 @@ class GATLayer(nn.Module):
     For node i with neighbours j in N(i) (self included), per head h:
     e_ij = LeakyReLU(a_dst . W x_i + a_src . W x_j), alpha = softmax_j(e), m_i = sum_j alpha_ij W x_j.
     Heads (``heads`` x ``dim`` each) are concatenated and projected back to ``dim``, followed by a 2x GELU MLP.
+
+    Evaluated in an equivalent order that never gathers the projected features (H C per neighbour): the scores
+    use a . W x = (W^T a) . x, the neighbours' x are summed first, sum_j alpha_ij x_j, and the head projection W
+    is folded into the output projection. A layer gathers (B, N, k, C) instead of (B, N, k, H, C) and runs one
+    (H C -> C) product per node instead of two.
     """
 
     def __init__(self, dim: int, heads: int, dropout: float) -> None:
@@ -196,13 +201,17 @@ class GATLayer(nn.Module):
     def forward(self, x: torch.Tensor, neighbors: torch.Tensor) -> torch.Tensor:
         """x (B, N, C), neighbors (N, k) -> (B, N, C)."""
         b, n, c = x.shape
-        h = self.proj(self.norm1(x)).view(b, n, self.heads, c)
-        s_dst = torch.einsum("bnhc,hc->bnh", h, self.att_dst)
-        s_src = torch.einsum("bnhc,hc->bnh", h, self.att_src)
-        score = F.leaky_relu(s_dst.unsqueeze(2) + s_src[:, neighbors], 0.2)  # (B, N, k, H)
-        alpha = self.drop(score.softmax(dim=2))
-        msg = torch.einsum("bnkh,bnkhc->bnhc", alpha, h[:, neighbors])
-        x = x + self.out(msg.reshape(b, n, self.heads * c))
+        heads, k = self.heads, neighbors.shape[1]
+        flat = neighbors.reshape(-1)
+        y = self.norm1(x)
+        w = self.proj.weight.view(heads, c, c)  # W of every head, (H, C_out, C_in)
+        att = torch.einsum("hoc,sho->shc", w, torch.stack((self.att_dst, self.att_src))).reshape(2 * heads, c)
+        s_dst, s_src = (y @ att.T).split(heads, dim=-1)  # a . W y, (B, N, H) each
+        score = F.leaky_relu(s_dst.unsqueeze(2) + s_src.index_select(1, flat).view(b, n, k, heads), 0.2)
+        alpha = self.drop(score.softmax(dim=2))  # (B, N, k, H)
+        pooled = alpha.transpose(2, 3) @ y.index_select(1, flat).view(b, n, k, c)  # sum_j alpha_ij y_j, (B, N, H, C)
+        w_out = torch.einsum("phc,hcd->phd", self.out.weight.view(c, heads, c), w).reshape(c, heads * c)
+        x = x + F.linear(pooled.reshape(b, n, heads * c), w_out, self.out.bias)
         return x + self.ffn(self.norm2(x))
 
 
