@@ -170,6 +170,24 @@ def test_max_minutes_stops_after_the_current_run(tiny_sweep, tmp_path, capsys):
     assert seeds == [1, 0, 0, 0]
 
 
+def test_variants_trains_only_those_and_tables_every_finished_run(tiny_sweep, tmp_path, capsys):
+    """--variants cnn trains only the CNN; a later --variants mlp trains only the MLP, and its tables also hold the
+    CNN runs finished before."""
+    out, args = tiny_sweep
+    base = ["backbone", *TINY, "--data", str(out / "data-tiny"), "--out", str(tmp_path), "--no-progress"]
+    for variants, trained, seeds in ((["cnn"], "cnn", [0, 2, 0, 0]), (["mlp"], "mlp", [2, 2, 0, 0])):
+        capsys.readouterr()
+        assert sweep.main([*base, "--variants", *variants]) == 0
+        text = capsys.readouterr().out
+        assert text.count(": training") == 2 and text.count(f"backbone {trained} seed") == 4  # training + done
+        assert "2/2 runs finished (complete" in text
+        with open(tmp_path / "backbone" / "table.csv", newline="") as f:
+            assert [int(r["Seeds"]) for r in csv.DictReader(f)] == seeds
+    with pytest.raises(SystemExit):
+        sweep.main([*base, "--variants", "resnet"])
+    assert "invalid choice: 'resnet'" in capsys.readouterr().err
+
+
 def test_data_only_prepares_the_data_the_runs_were_keyed_to(tiny_sweep, tmp_path, capsys):
     """--data-only generates the dataset into a fresh OUT, trains nothing, and prints the hash the finished
     runs recorded (the same data, regenerated)."""

@@ -7,8 +7,9 @@ Every (variant, seed) run trains with :func:`mgwarp.train.train` in ``OUT/<study
 checkpoints every ``--checkpoint-every`` epochs; an interrupted run resumes from its newest checkpoint, and a
 finished run (one with ``result.json``, which is all a finished run needs) is skipped, so the same command, run
 again, continues the sweep. ``--max-minutes`` stops after the run in progress once the time is spent. Runs go
-seed by seed (every variant with seed 0 first), so a partial sweep already gives a table. Each study writes, in
-``OUT/<study>/``:
+seed by seed (every variant with seed 0 first), so a partial sweep already gives a table. ``--variants`` trains
+only the variants named (e.g. the cheap ones on a CPU, the rest later on a GPU); the tables always hold every
+finished run of every variant. Each study writes, in ``OUT/<study>/``:
 
     table.md     our tables in the shape of the paper's (held-out traversals, + extra columns; by pair), and
                  the paper's numbers below them
@@ -620,8 +621,9 @@ def run_study(args: argparse.Namespace) -> int:
     sizes = {name: (count_parameters(meta_model(c)), flops_per_sample(c)) for name, c in models.items()}
     reference = mean_predictor_loss(train_sources[0], val)
     by_pair = by_pair_set(train_sources[0], val)
+    chosen = set(args.variants or [v.name for v in study.variants])
     print(
-        f"sweep {study.name}: {len(study.variants)} variants x {args.seeds} seeds, {args.epochs} epochs x "
+        f"sweep {study.name}: {len(chosen)} variants x {args.seeds} seeds, {args.epochs} epochs x "
         f"{args.steps_per_epoch or 'all'} steps of {args.batch_size}, widths / {args.shrink}, data {data} "
         f"({skin.n_points} MPs, {len(val.pairs)} val pairs; predicting the mean dq gives val loss {reference:.4g}), "
         f"device {args.device}",
@@ -629,7 +631,7 @@ def run_study(args: argparse.Namespace) -> int:
     )
     runs: dict[str, list[dict[str, list[float]]]] = {v.name: [] for v in study.variants}
     run_rows: list[list] = []
-    jobs = [(seed, v) for seed in range(args.seeds) for v in study.variants]
+    jobs = [(seed, v) for seed in range(args.seeds) for v in study.variants]  # finished runs of all variants read
     start, stopped = time.monotonic(), False
     for i, (seed, v) in enumerate(jobs, 1):
         tag = f"[{i}/{len(jobs)}] {study.name} {v.name} seed{seed}"
@@ -641,7 +643,7 @@ def run_study(args: argparse.Namespace) -> int:
                 result["val_loss_by_pair"] = by_pair_loss(config.out_dir, by_pair, robot, skin, args.device)
                 if not math.isnan(result["val_loss_by_pair"]):
                     write_result(config, result)
-        elif stopped:
+        elif stopped or v.name not in chosen:
             continue
         else:
             print(f"{tag}: training {_si(sizes[v.name][0])} params -> {config.out_dir}", flush=True)
@@ -666,9 +668,10 @@ def run_study(args: argparse.Namespace) -> int:
         run_rows[-1] += [len(history), round(result["wall_s"], 2)]
 
     write_outputs(args, study, runs, sizes, run_rows, reference)
-    done = sum(len(rs) for rs in runs.values())
-    state = "complete" if done == len(jobs) else "incomplete: run the same command again to continue"
-    print(f"sweep {study.name}: {done}/{len(jobs)} runs finished ({state}); tables in {Path(args.out) / study.name}")
+    done = sum(len(rs) for name, rs in runs.items() if name in chosen)
+    todo = sum(v.name in chosen for _, v in jobs)
+    state = "complete" if done == todo else "incomplete: run the same command again to continue"
+    print(f"sweep {study.name}: {done}/{todo} runs finished ({state}); tables in {Path(args.out) / study.name}")
     return 0
 
 
@@ -823,13 +826,21 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="study", required=True, metavar="{backbone,scale,fusion}")
     for study in STUDIES.values():
-        variants = ", ".join(v.name for v in study.variants)
-        sub.add_parser(
+        names = [v.name for v in study.variants]
+        study_parser = sub.add_parser(
             study.name,
             parents=[common],
             help=study.title,
-            description=f"{study.title}. Variants: {variants}. Runs in OUT/{study.name}/<variant>/seed<k>/; "
+            description=f"{study.title}. Variants: {', '.join(names)}. Runs in OUT/{study.name}/<variant>/seed<k>/; "
             f"table.md, table.csv, runs.csv and curves.png in OUT/{study.name}/.",
+        )
+        study_parser.add_argument(
+            "--variants",
+            nargs="+",
+            choices=names,
+            metavar="NAME",
+            help=f"train only these variants (default: all of {', '.join(names)}); the tables list every variant "
+            "and its finished runs",
         )
     return parser
 
