@@ -631,7 +631,7 @@ def run_study(args: argparse.Namespace) -> int:
     )
     runs: dict[str, list[dict[str, list[float]]]] = {v.name: [] for v in study.variants}
     run_rows: list[list] = []
-    jobs = [(seed, v) for seed in range(args.seeds) for v in study.variants]  # finished runs of all variants read
+    jobs = [(seed, v) for seed in range(args.seeds) for v in study.variants]  # unchosen ones: finished runs only
     start, stopped = time.monotonic(), False
     for i, (seed, v) in enumerate(jobs, 1):
         tag = f"[{i}/{len(jobs)}] {study.name} {v.name} seed{seed}"
@@ -668,8 +668,7 @@ def run_study(args: argparse.Namespace) -> int:
         run_rows[-1] += [len(history), round(result["wall_s"], 2)]
 
     write_outputs(args, study, runs, sizes, run_rows, reference)
-    done = sum(len(rs) for name, rs in runs.items() if name in chosen)
-    todo = sum(v.name in chosen for _, v in jobs)
+    done, todo = sum(len(runs[name]) for name in chosen), len(chosen) * args.seeds
     state = "complete" if done == todo else "incomplete: run the same command again to continue"
     print(f"sweep {study.name}: {done}/{todo} runs finished ({state}); tables in {Path(args.out) / study.name}")
     return 0
