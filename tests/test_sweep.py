@@ -170,6 +170,28 @@ def test_max_minutes_stops_after_the_current_run(tiny_sweep, tmp_path, capsys):
     assert seeds == [1, 0, 0, 0]
 
 
+def test_a_sweep_killed_mid_run_has_tables_of_the_runs_it_finished(tiny_sweep, tmp_path, monkeypatch, capsys):
+    """Killed while training its second run (as a device window ends), a sweep leaves tables holding the first."""
+    data = tiny_sweep[0] / "data-tiny"
+    args = ["backbone", *TINY, "--data", str(data), "--out", str(tmp_path), "--no-progress"]
+    train_run, calls = sweep.train_run, []
+
+    def killed_on_the_second(*a, **k):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return train_run(*a, **k)
+
+    monkeypatch.setattr(sweep, "train_run", killed_on_the_second)
+    with pytest.raises(KeyboardInterrupt):
+        sweep.main(args)
+    with open(tmp_path / "backbone" / "table.csv", newline="") as f:
+        assert [int(r["Seeds"]) for r in csv.DictReader(f)] == [1, 0, 0, 0]
+    with open(tmp_path / "backbone" / "runs.csv", newline="") as f:
+        assert [(r["Key"], r["Seed"]) for r in csv.DictReader(f)] == [("mlp", "0")]
+    assert (tmp_path / "backbone" / "curves.png").is_file()
+
+
 def test_variants_trains_only_those_and_tables_every_finished_run(tiny_sweep, tmp_path, capsys):
     """--variants cnn trains only the CNN; a later --variants mlp trains only the MLP, and its tables also hold the
     CNN runs finished before."""

@@ -7,7 +7,8 @@ Every (variant, seed) run trains with :func:`mgwarp.train.train` in ``OUT/<study
 checkpoints every ``--checkpoint-every`` epochs; an interrupted run resumes from its newest checkpoint, and a
 finished run (one with ``result.json``, which is all a finished run needs) is skipped, so the same command, run
 again, continues the sweep. ``--max-minutes`` stops after the run in progress once the time is spent. Runs go
-seed by seed (every variant with seed 0 first), so a partial sweep already gives a table. ``--variants`` trains
+seed by seed (every variant with seed 0 first), and the tables are rewritten after every run, so a partial
+sweep, even one killed mid-run, already gives a table. ``--variants`` trains
 only the variants named (e.g. the cheap ones on a CPU, the rest later on a GPU); the tables always hold every
 finished run of every variant. Each study writes, in ``OUT/<study>/``:
 
@@ -602,7 +603,7 @@ def write_result(config: TrainConfig, result: dict[str, Any]) -> None:
 
 
 def run_study(args: argparse.Namespace) -> int:
-    """Trains every (variant, seed) of ``args.study`` not yet finished, then writes the tables and curves."""
+    """Trains every (variant, seed) of ``args.study`` not yet finished, rewriting the tables and curves after each."""
     from mgwarp.data.stream import DatasetPairs
 
     study = STUDIES[args.study]
@@ -629,46 +630,43 @@ def run_study(args: argparse.Namespace) -> int:
         f"device {args.device}",
         flush=True,
     )
-    runs: dict[str, list[dict[str, list[float]]]] = {v.name: [] for v in study.variants}
-    run_rows: list[list] = []
     jobs = [(seed, v) for seed in range(args.seeds) for v in study.variants]  # unchosen ones: finished runs only
-    start, stopped = time.monotonic(), False
+    results: dict[tuple[int, str], dict] = {}
     for i, (seed, v) in enumerate(jobs, 1):
-        tag = f"[{i}/{len(jobs)}] {study.name} {v.name} seed{seed}"
         config = run_config(args, v, models[v.name], seed, ident)
         result = finished_result(config)
-        if result is not None:
-            print(f"{tag}: skipped (finished, val loss {result['history'][-1]['val_loss']:.4g})", flush=True)
-            if "val_loss_by_pair" not in result:  # finished before the by-pair loss was measured
-                result["val_loss_by_pair"] = by_pair_loss(config.out_dir, by_pair, robot, skin, args.device)
-                if not math.isnan(result["val_loss_by_pair"]):
-                    write_result(config, result)
-        elif stopped or v.name not in chosen:
+        if result is None:
             continue
-        else:
-            print(f"{tag}: training {_si(sizes[v.name][0])} params -> {config.out_dir}", flush=True)
-            if seed not in train_sources:  # one seed's source at a time
-                train_sources = {seed: DatasetPairs(data, "train", args.batch_size, args.device, seed=seed)}
-            result = train_run(config, train_sources[seed], val, robot, skin, by_pair)
-            val_loss, by_pair_val = result["history"][-1]["val_loss"], result["val_loss_by_pair"]
-            print(
-                f"{tag}: done in {result['wall_s']:.1f} s, val loss {val_loss:.4g} (by pair {by_pair_val:.4g})",
-                flush=True,
-            )
-            if args.max_minutes is not None and time.monotonic() - start >= 60 * args.max_minutes:
-                stopped = True
-                print(f"sweep {study.name}: --max-minutes {args.max_minutes:g} reached; no further runs", flush=True)
-        history = result["history"]
-        pair_loss = float(result.get("val_loss_by_pair", math.nan))
-        runs[v.name].append(
-            {"train": [r["train_loss_m"] for r in history], "val": [r["val_loss"] for r in history], "pairs": pair_loss}
+        print(
+            f"[{i}/{len(jobs)}] {study.name} {v.name} seed{seed}: skipped (finished, val loss "
+            f"{result['history'][-1]['val_loss']:.4g})",
+            flush=True,
         )
-        last = history[-1]
-        run_rows.append([v.name, seed, last["train_loss_m"], last["val_loss"], result["best_val_loss"], pair_loss])
-        run_rows[-1] += [len(history), round(result["wall_s"], 2)]
-
-    write_outputs(args, study, runs, sizes, run_rows, reference)
-    done, todo = sum(len(runs[name]) for name in chosen), len(chosen) * args.seeds
+        if "val_loss_by_pair" not in result:  # finished before the by-pair loss was measured
+            result["val_loss_by_pair"] = by_pair_loss(config.out_dir, by_pair, robot, skin, args.device)
+            if not math.isnan(result["val_loss_by_pair"]):
+                write_result(config, result)
+        results[seed, v.name] = result
+    start = time.monotonic()
+    for i, (seed, v) in enumerate(jobs, 1):
+        if (seed, v.name) in results or v.name not in chosen:
+            continue
+        tag = f"[{i}/{len(jobs)}] {study.name} {v.name} seed{seed}"
+        config = run_config(args, v, models[v.name], seed, ident)
+        print(f"{tag}: training {_si(sizes[v.name][0])} params -> {config.out_dir}", flush=True)
+        if seed not in train_sources:  # one seed's source at a time
+            train_sources = {seed: DatasetPairs(data, "train", args.batch_size, args.device, seed=seed)}
+        result = results[seed, v.name] = train_run(config, train_sources[seed], val, robot, skin, by_pair)
+        val_loss, by_pair_val = result["history"][-1]["val_loss"], result["val_loss_by_pair"]
+        print(
+            f"{tag}: done in {result['wall_s']:.1f} s, val loss {val_loss:.4g} (by pair {by_pair_val:.4g})", flush=True
+        )
+        write_outputs(args, study, jobs, results, sizes, reference)  # tables current if the sweep is killed
+        if args.max_minutes is not None and time.monotonic() - start >= 60 * args.max_minutes:
+            print(f"sweep {study.name}: --max-minutes {args.max_minutes:g} reached; no further runs", flush=True)
+            break
+    write_outputs(args, study, jobs, results, sizes, reference)
+    done, todo = sum(name in chosen for _, name in results), len(chosen) * args.seeds
     state = "complete" if done == todo else "incomplete: run the same command again to continue"
     print(f"sweep {study.name}: {done}/{todo} runs finished ({state}); tables in {Path(args.out) / study.name}")
     return 0
@@ -677,13 +675,27 @@ def run_study(args: argparse.Namespace) -> int:
 def write_outputs(
     args: argparse.Namespace,
     study: Study,
-    runs: dict[str, list[dict[str, list[float]]]],
+    jobs: list[tuple[int, Variant]],
+    results: dict[tuple[int, str], dict],
     sizes: dict[str, tuple[int, int]],
-    run_rows: list[list],
     reference: float,
 ) -> None:
-    """table.md, table.csv, runs.csv and curves.png of a study in ``OUT/<study>/`` (``reference``: see
-    :func:`mean_predictor_loss`)."""
+    """table.md, table.csv, runs.csv and curves.png of a study in ``OUT/<study>/`` from the finished runs'
+    ``results`` keyed by (seed, variant name), in ``jobs`` order (``reference``: see :func:`mean_predictor_loss`)."""
+    runs: dict[str, list[dict[str, list[float]]]] = {v.name: [] for v in study.variants}
+    run_rows: list[list] = []
+    for seed, v in jobs:
+        result = results.get((seed, v.name))
+        if result is None:
+            continue
+        history = result["history"]
+        pair_loss = float(result.get("val_loss_by_pair", math.nan))
+        runs[v.name].append(
+            {"train": [r["train_loss_m"] for r in history], "val": [r["val_loss"] for r in history], "pairs": pair_loss}
+        )
+        last = history[-1]
+        run_rows.append([v.name, seed, last["train_loss_m"], last["val_loss"], result["best_val_loss"], pair_loss])
+        run_rows[-1] += [len(history), round(result["wall_s"], 2)]
     out = Path(args.out) / study.name
     out.mkdir(parents=True, exist_ok=True)
     tables = {}
