@@ -8,9 +8,9 @@ checkpoints every ``--checkpoint-every`` epochs; an interrupted run resumes from
 finished run (one with ``result.json``, which is all a finished run needs) is skipped, so the same command, run
 again, continues the sweep. ``--max-minutes`` stops after the run in progress once the time is spent. Runs go
 seed by seed (every variant with seed 0 first), and the tables are rewritten after every run, so a partial
-sweep, even one killed mid-run, already gives a table. ``--variants`` trains
-only the variants named (e.g. the cheap ones on a CPU, the rest later on a GPU); the tables always hold every
-finished run of every variant. Each study writes, in ``OUT/<study>/``:
+sweep, even one killed mid-run, already gives a table. ``--variants`` trains only the variants named (e.g. the
+cheap ones on a CPU, the rest later on a GPU); the tables always hold every finished run of every variant.
+Each study writes, in ``OUT/<study>/``:
 
     table.md     our tables in the shape of the paper's (held-out traversals, + extra columns; by pair), and
                  the paper's numbers below them
@@ -603,7 +603,8 @@ def write_result(config: TrainConfig, result: dict[str, Any]) -> None:
 
 
 def run_study(args: argparse.Namespace) -> int:
-    """Trains every (variant, seed) of ``args.study`` not yet finished, rewriting the tables and curves after each."""
+    """Trains every (variant, seed) of ``args.study`` not yet finished; writes the tables and curves of the
+    finished runs first and again after each run."""
     from mgwarp.data.stream import DatasetPairs
 
     study = STUDIES[args.study]
@@ -647,6 +648,7 @@ def run_study(args: argparse.Namespace) -> int:
             if not math.isnan(result["val_loss_by_pair"]):
                 write_result(config, result)
         results[seed, v.name] = result
+    write_outputs(args, study, jobs, results, sizes, reference)  # then after every run: current if killed
     start = time.monotonic()
     for i, (seed, v) in enumerate(jobs, 1):
         if (seed, v.name) in results or v.name not in chosen:
@@ -661,11 +663,10 @@ def run_study(args: argparse.Namespace) -> int:
         print(
             f"{tag}: done in {result['wall_s']:.1f} s, val loss {val_loss:.4g} (by pair {by_pair_val:.4g})", flush=True
         )
-        write_outputs(args, study, jobs, results, sizes, reference)  # tables current if the sweep is killed
+        write_outputs(args, study, jobs, results, sizes, reference)
         if args.max_minutes is not None and time.monotonic() - start >= 60 * args.max_minutes:
             print(f"sweep {study.name}: --max-minutes {args.max_minutes:g} reached; no further runs", flush=True)
             break
-    write_outputs(args, study, jobs, results, sizes, reference)
     done, todo = sum(name in chosen for _, name in results), len(chosen) * args.seeds
     state = "complete" if done == todo else "incomplete: run the same command again to continue"
     print(f"sweep {study.name}: {done}/{todo} runs finished ({state}); tables in {Path(args.out) / study.name}")
