@@ -633,10 +633,13 @@ def run_study(args: argparse.Namespace) -> int:
     )
     jobs = [(seed, v) for seed in range(args.seeds) for v in study.variants]  # unchosen ones: finished runs only
     results: dict[tuple[int, str], dict] = {}
+    pending = []  # (job number, seed, variant, config) of the chosen runs to train
     for i, (seed, v) in enumerate(jobs, 1):
         config = run_config(args, v, models[v.name], seed, ident)
         result = finished_result(config)
         if result is None:
+            if v.name in chosen:
+                pending.append((i, seed, v, config))
             continue
         print(
             f"[{i}/{len(jobs)}] {study.name} {v.name} seed{seed}: skipped (finished, val loss "
@@ -650,11 +653,8 @@ def run_study(args: argparse.Namespace) -> int:
         results[seed, v.name] = result
     write_outputs(args, study, jobs, results, sizes, reference)  # then after every run: current if killed
     start = time.monotonic()
-    for i, (seed, v) in enumerate(jobs, 1):
-        if (seed, v.name) in results or v.name not in chosen:
-            continue
+    for i, seed, v, config in pending:
         tag = f"[{i}/{len(jobs)}] {study.name} {v.name} seed{seed}"
-        config = run_config(args, v, models[v.name], seed, ident)
         print(f"{tag}: training {_si(sizes[v.name][0])} params -> {config.out_dir}", flush=True)
         if seed not in train_sources:  # one seed's source at a time
             train_sources = {seed: DatasetPairs(data, "train", args.batch_size, args.device, seed=seed)}
