@@ -81,8 +81,9 @@ from mgwarp.skin import Skin, SkinError
 
 RUN_FORMAT = "mgwarp-train/1"
 CHECKPOINT_FORMAT = "mgwarp-checkpoint/1"
-#: TrainConfig fields that may differ when a run is resumed; all others must match the saved run.
-RESUMABLE_FIELDS = ("device", "out_dir", "progress", "compile", "cuda_graph")
+#: TrainConfig fields that may differ when a run is resumed (none changes the losses or weights); all others must
+#: match the saved run.
+RESUMABLE_FIELDS = ("device", "out_dir", "progress", "compile", "cuda_graph", "checkpoint_every", "keep_checkpoints")
 #: Columns of metrics.csv, in order.
 METRIC_COLUMNS = tuple(
     "epoch step lr train_loss train_loss_m train_loss_g val_loss val_joint_err_deg val_morph_err_mm "

@@ -116,6 +116,7 @@ def test_resume_equals_uninterrupted_run(tmp_path, kin, pairs, robot, small_skin
     assert [p.name for p in list_checkpoints(tmp_path / "b")] == ["epoch_0001", "epoch_0002"]
     with pytest.raises(ValueError, match="already holds a run"):
         train.train(config_b, TinyPairs(kin, 64, 16, seed=1), val, robot, small_skin)
+    config_b = dataclasses.replace(config_b, checkpoint_every=2)  # the cadence may change on resume
     resumed = train.train(config_b, TinyPairs(kin, 64, 16, seed=1), val, robot, small_skin, resume=True)
 
     keys = ("step", "lr", "train_loss", "train_loss_g", "val_loss", "val_joint_err_deg", "val_morph_err_mm")
@@ -124,7 +125,7 @@ def test_resume_equals_uninterrupted_run(tmp_path, kin, pairs, robot, small_skin
     weights_b = load_file(Path(resumed["checkpoint"]) / "model.safetensors")
     assert weights_a.keys() == weights_b.keys()
     assert all(torch.equal(weights_a[k], weights_b[k]) for k in weights_a)
-    assert [p.name for p in list_checkpoints(tmp_path / "b")] == ["epoch_0003", "epoch_0004"]  # keep 2
+    assert [p.name for p in list_checkpoints(tmp_path / "b")] == ["epoch_0002", "epoch_0004"]  # keep 2
 
 
 def test_best_weights_are_the_best_epochs_with_sparse_checkpoints(tmp_path, kin, pairs, robot, small_skin):
