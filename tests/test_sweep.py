@@ -210,6 +210,26 @@ def test_variants_trains_only_those_and_tables_every_finished_run(tiny_sweep, tm
     assert "invalid choice: 'resnet'" in capsys.readouterr().err
 
 
+def test_only_seeds_trains_only_those_seeds(tiny_sweep, tmp_path, capsys):
+    """--only-seeds 1 trains seed 1 alone, and the seed-0 run trained later with --only-seeds 0 joins it in the
+    tables; a seed outside --seeds is refused before anything runs."""
+    out, _ = tiny_sweep
+    base = ["backbone", *TINY, "--data", str(out / "data-tiny"), "--out", str(tmp_path), "--no-progress"]
+    base += ["--variants", "cnn"]
+    for seed, expected in ((1, [("cnn", "1")]), (0, [("cnn", "0"), ("cnn", "1")])):
+        capsys.readouterr()
+        assert sweep.main([*base, "--only-seeds", str(seed)]) == 0
+        text = capsys.readouterr().out
+        assert text.count(": training") == 1 and f"backbone cnn seed{seed}: training" in text
+        assert "1/1 runs finished (complete" in text
+        with open(tmp_path / "backbone" / "runs.csv", newline="") as f:
+            assert [(r["Key"], r["Seed"]) for r in csv.DictReader(f)] == expected
+    assert sorted(p.name for p in (tmp_path / "backbone" / "cnn").iterdir()) == ["seed0", "seed1"]
+    with pytest.raises(SystemExit):
+        sweep.main([*base, "--only-seeds", "0", "2", "5"])
+    assert "--only-seeds 2 5: outside the seeds 0..1 of --seeds" in capsys.readouterr().err
+
+
 def test_data_only_prepares_the_data_the_runs_were_keyed_to(tiny_sweep, tmp_path, capsys):
     """--data-only generates the dataset into a fresh OUT, trains nothing, and prints the hash the finished
     runs recorded (the same data, regenerated)."""

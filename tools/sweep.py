@@ -9,7 +9,9 @@ finished run (one with ``result.json``, which is all a finished run needs) is sk
 again, continues the sweep. ``--max-minutes`` stops after the run in progress once the time is spent. Runs go
 seed by seed (every variant with seed 0 first), and the tables are rewritten after every run, so a partial
 sweep, even one killed mid-run, already gives a table. ``--variants`` trains only the variants named (e.g. the
-cheap ones on a CPU, the rest later on a GPU); the tables always hold every finished run of every variant.
+cheap ones on a CPU, the rest later on a GPU) and ``--only-seeds`` only the seeds named (one study shared
+between machines: copy the run folders into one ``OUT``); the tables always hold every finished run of every
+variant.
 Each study writes, in ``OUT/<study>/``:
 
     table.md     our tables in the shape of the paper's (held-out traversals, + extra columns; by pair), and
@@ -624,8 +626,9 @@ def run_study(args: argparse.Namespace) -> int:
     reference = mean_predictor_loss(train_sources[0], val)
     by_pair = by_pair_set(train_sources[0], val)
     chosen = set(args.variants or [v.name for v in study.variants])
+    chosen_seeds = set(range(args.seeds) if args.only_seeds is None else args.only_seeds)
     print(
-        f"sweep {study.name}: {len(chosen)} variants x {args.seeds} seeds, {args.epochs} epochs x "
+        f"sweep {study.name}: {len(chosen)} variants x {len(chosen_seeds)} seeds, {args.epochs} epochs x "
         f"{args.steps_per_epoch or 'all'} steps of {args.batch_size}, widths / {args.shrink}, data {data} "
         f"({skin.n_points} MPs, {len(val.pairs)} val pairs; predicting the mean dq gives val loss {reference:.4g}), "
         f"device {args.device}",
@@ -638,7 +641,7 @@ def run_study(args: argparse.Namespace) -> int:
         config = run_config(args, v, models[v.name], seed, ident)
         result = finished_result(config)
         if result is None:
-            if v.name in chosen:
+            if v.name in chosen and seed in chosen_seeds:
                 pending.append((i, seed, v, config))
             continue
         print(
@@ -667,7 +670,8 @@ def run_study(args: argparse.Namespace) -> int:
         if args.max_minutes is not None and time.monotonic() - start >= 60 * args.max_minutes:
             print(f"sweep {study.name}: --max-minutes {args.max_minutes:g} reached; no further runs", flush=True)
             break
-    done, todo = sum(name in chosen for _, name in results), len(chosen) * args.seeds
+    done = sum(name in chosen and seed in chosen_seeds for seed, name in results)
+    todo = len(chosen) * len(chosen_seeds)
     state = "complete" if done == todo else "incomplete: run the same command again to continue"
     print(f"sweep {study.name}: {done}/{todo} runs finished ({state}); tables in {Path(args.out) / study.name}")
     return 0
@@ -760,6 +764,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="CPU sweep in minutes: tiny generated data, widths / 16, GNN k-NN 4, short runs",
     )
     common.add_argument("--seeds", type=int, metavar="N", help=f"seeds 0..N-1 per variant ({both('seeds')})")
+    common.add_argument(
+        "--only-seeds",
+        type=int,
+        nargs="+",
+        metavar="S",
+        help="train only these of the seeds 0..N-1 (default: all), e.g. to share a study between machines and "
+        "merge the run folders; the tables list every finished run",
+    )
     common.add_argument("--epochs", type=int, metavar="E", help=f"epochs per run ({both('epochs')})")
     common.add_argument(
         "--steps-per-epoch",
@@ -859,12 +871,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     """Parsed options with the mode's defaults filled in."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     for key, value in MODES["tiny" if args.tiny else "full"].items():
         if getattr(args, key) is None:
             setattr(args, key, value)
     if args.steps_per_epoch == 0:
         args.steps_per_epoch = None
+    outside = sorted({s for s in args.only_seeds or () if not 0 <= s < args.seeds})
+    if outside:
+        parser.error(f"--only-seeds {' '.join(map(str, outside))}: outside the seeds 0..{args.seeds - 1} of --seeds")
     return args
 
 
