@@ -12,12 +12,7 @@ PREP=${1:?usage: bash tools/gpu_eval.sh PREP}
 OUT=${OUT:-/tmp/gpu_out}
 mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1
-# A bare GPU machine has the wheels but not this package, and `python tools/x.py` does not see the checkout:
-# map mgwarp.kernels to kernels/ as pyproject does, and put the checkout on the path.
-(cd tools && python -c "import mgwarp.kernels" 2>/dev/null) || {
-  [ -e mgwarp/kernels ] || ln -s ../kernels mgwarp/kernels
-  export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
-}
+source tools/gpu_env.sh
 export WARP_CACHE_PATH="$PWD/$PREP/cuda_cache"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
 git log --oneline -1 2>/dev/null | cat

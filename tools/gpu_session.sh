@@ -12,12 +12,7 @@ set -uo pipefail
 OUT=${OUT:-/tmp/gpu_out}
 mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1
-# A bare GPU machine has the wheels but not this package, and `python tools/x.py` does not see the checkout:
-# map mgwarp.kernels to kernels/ as pyproject does, and put the checkout on the path.
-(cd tools && python -c "import mgwarp.kernels" 2>/dev/null) || {
-  [ -e mgwarp/kernels ] || ln -s ../kernels mgwarp/kernels
-  export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
-}
+source tools/gpu_env.sh
 t0=$SECONDS
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=csv > "$OUT/gpu.txt" 2>&1
 timeout 240 python tools/bench.py --device cuda:0 --only fk,jacobian,data,train,infer,control,ik --budget 180 \
