@@ -1397,6 +1397,9 @@ def train(
             _save_run(run_dir, state, steps_per_epoch, config.keep_checkpoints, rank, world_size)
     if writer is not None:
         writer.close()
+    if main and state.history and not (run_dir / "metrics.csv").is_file():  # a finished run resumed without them
+        _write_csv(run_dir / "metrics.csv", state.history)
+        _plot(run_dir / "loss.png", state.history)
     state.model.eval()
     return {
         "run_dir": str(run_dir),

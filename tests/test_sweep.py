@@ -122,6 +122,30 @@ def test_result_files_alone_continue_on_a_fresh_machine(tiny_sweep, tmp_path, ca
     assert (tmp_path / "data-tiny" / "manifest.json").is_file()
 
 
+def test_a_finished_run_that_lost_its_result_files_keeps_its_history_and_training_time(tiny_sweep, tmp_path, capsys):
+    """result.json, metrics.csv and loss.png gone, the checkpoints kept (a machine that keeps only git-ignored
+    files between calls): the run is finished again from its final checkpoint with no further step, metrics.csv
+    comes back, and runs.csv's Train (s) is still the epochs' training time, not the resuming call's."""
+    out, args = tiny_sweep
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    run = sweep.run_dir(copy, "backbone", "mlp", 1)
+    saved = json.loads((run / sweep.RESULT_FILE).read_text())
+    metrics = (run / "metrics.csv").read_text()
+    for name in (sweep.RESULT_FILE, "metrics.csv", "loss.png"):
+        (run / name).unlink()
+    capsys.readouterr()
+    assert sweep.main([*args[:-3], "--out", str(copy), "--no-progress"]) == 0
+    assert capsys.readouterr().out.count("skipped (finished") == 7
+    again = json.loads((run / sweep.RESULT_FILE).read_text())
+    assert again["history"] == saved["history"] and again["best_val_loss"] == saved["best_val_loss"]
+    assert (run / "metrics.csv").read_text() == metrics and (run / "loss.png").is_file()
+    with open(copy / "backbone" / "runs.csv") as f:
+        row = next(r for r in csv.DictReader(f) if r["Key"] == "mlp" and r["Seed"] == "1")
+    expected = sum(r["epoch_time_s"] for r in saved["history"])
+    assert expected > 0 and float(row["Train (s)"]) == pytest.approx(expected, abs=0.01)
+
+
 def test_by_pair_set_holds_unseen_pairs_of_trained_traversals(tiny_sweep):
     from mgwarp.data.stream import DatasetPairs
 

@@ -17,7 +17,7 @@ Each study writes, in ``OUT/<study>/``:
     table.md     our tables in the shape of the paper's (held-out traversals, + extra columns; by pair), and
                  the paper's numbers below them
     table.csv    the first table's numbers, one row per variant; table_pairs.csv the second's
-    runs.csv     one row per finished (variant, seed): final losses, wall time
+    runs.csv     one row per finished (variant, seed): final losses, wall time of its last call, training time
     curves.png   train and validation loss per epoch, mean over seeds, every variant
 
 Statistics (:func:`summarize`): ``Val Loss`` is the validation loss (the motion loss L_m on normalised dq) of the
@@ -597,6 +597,12 @@ def train_run(config: TrainConfig, train_source, val_source, robot, skin, by_pai
     return result
 
 
+def train_seconds(history: list[dict[str, Any]]) -> float:
+    """Seconds spent in the run's training steps, summed over its epochs (``epoch_time_s`` of each history row;
+    validation and checkpoints not included). Unlike ``wall_s`` (the last call's time), it survives resumes."""
+    return float(sum(row.get("epoch_time_s") or 0.0 for row in history))
+
+
 def write_result(config: TrainConfig, result: dict[str, Any]) -> None:
     """``result.json`` of a run, written atomically (its presence marks the run finished)."""
     from mgwarp.fileio import write_text_atomic
@@ -700,7 +706,7 @@ def write_outputs(
         )
         last = history[-1]
         run_rows.append([v.name, seed, last["train_loss_m"], last["val_loss"], result["best_val_loss"], pair_loss])
-        run_rows[-1] += [len(history), round(result["wall_s"], 2)]
+        run_rows[-1] += [len(history), round(result["wall_s"], 2), round(train_seconds(history), 2)]
     out = Path(args.out) / study.name
     out.mkdir(parents=True, exist_ok=True)
     tables = {}
@@ -709,7 +715,17 @@ def write_outputs(
         keyed = [[v.name, *row] for v, row in zip(study.variants, tables[metric], strict=True)]
         write_csv(out / name, ("Key", *columns), keyed)
     rows, pair_rows = tables["val"], tables["pairs"]
-    run_header = ("Key", "Seed", "Train Loss", "Val Loss", "Best Val Loss", "Val Loss (pairs)", "Epochs", "Wall (s)")
+    run_header = (
+        "Key",
+        "Seed",
+        "Train Loss",
+        "Val Loss",
+        "Best Val Loss",
+        "Val Loss (pairs)",
+        "Epochs",
+        "Wall (s)",
+        "Train (s)",
+    )
     write_csv(out / "runs.csv", run_header, run_rows)
     plot_curves(out / "curves.png", study, runs, reference)
     mode = f"tiny (widths / {args.shrink}, GNN k-NN {args.knn})" if args.tiny else "full"
