@@ -358,3 +358,41 @@ def test_mean_predictor_reference():
     dq = q[pairs[:, 1]] - q[pairs[:, 0]]
     expected = np.mean(((-dq - dq.mean(0)) / dq.std(0, ddof=1)) ** 2)
     assert sweep.mean_predictor_loss(train, shifted) == pytest.approx(expected)
+
+
+def test_gpu_sweep_script_resumes_outside_the_checkout_and_packs_the_results(tmp_path):
+    """tools/gpu_sweep.sh (here on the CPU): runs under SWEEP_ROOT, seeded from the tracked results; a second
+    call skips the finished run; the archive holds result files but no checkpoints, weights or data."""
+    import os
+    import subprocess
+    import tarfile
+
+    repo = Path(__file__).resolve().parents[1]
+    tracked, root, out = tmp_path / "tracked", tmp_path / "root", tmp_path / "out"
+    env = {
+        **os.environ,
+        "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
+        "DEVICE": "cpu",
+        "SWEEP_RESULTS": str(tracked),
+        "SWEEP_ROOT": str(root),
+        "OUT": str(out),
+    }
+    tiny = [*TINY[:2], "1", *TINY[3:], "--pairs", "5000", "--variants", "mlp"]
+
+    def call() -> str:
+        done = subprocess.run(
+            ["bash", "tools/gpu_sweep.sh", "backbone", "0", *tiny], cwd=repo, env=env, capture_output=True, text=True
+        )
+        assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+        return done.stdout
+
+    assert ": training" in call()
+    with tarfile.open(out / "backbone.tgz") as archive:
+        names = archive.getnames()
+    assert "backbone/mlp/seed0/result.json" in names and "backbone/table.md" in names
+    assert not [n for n in names if "checkpoint" in n or n.endswith(".safetensors") or "/tb/" in n]
+    (tracked / "backbone").mkdir(parents=True)
+    with tarfile.open(out / "backbone.tgz") as archive:
+        archive.extractall(tracked, filter="data")
+    shutil.rmtree(root / "backbone")  # a fresh machine: only the tracked results (and the data) are there
+    assert "backbone mlp seed0: skipped (finished" in call()
