@@ -386,6 +386,8 @@ def test_gpu_sweep_script_resumes_outside_the_checkout_and_packs_the_results(tmp
         assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
         return done.stdout
 
+    shown = subprocess.run(["bash", "tools/gpu_sweep.sh", "--help"], cwd=repo, capture_output=True, text=True)
+    assert shown.returncode == 0 and "Usage" in shown.stdout and "SWEEP_ROOT" in shown.stdout
     assert ": training" in call()
     with tarfile.open(out / "backbone.tgz") as archive:
         names = archive.getnames()

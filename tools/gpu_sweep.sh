@@ -13,6 +13,10 @@
 # From the environment: DEVICE (default cuda:0), SWEEP_RESULTS (the tracked results, default results/sweep),
 # WARP_CACHE_PATH (a carried kernel cache).
 set -uo pipefail
+case "${1:-}" in -h | --help | "")
+  sed -n '2,/^set /p' "$0" | sed '$d; s/^# \{0,1\}//'
+  [ -n "${1:-}" ]; exit $? ;;
+esac
 STUDY=${1:?usage: bash tools/gpu_sweep.sh STUDY [MINUTES] [sweep arguments]}
 MINUTES=${2:-7}
 shift $(($# < 2 ? $# : 2))
