@@ -261,6 +261,16 @@ def test_precompile_cuda_writes_cubins_where_warp_looks(robot, skin, tmp_path, c
     ident = module.get_module_identifier(block_dim=module.options["block_dim"])
     cubin = tmp_path / wp.config.version / ident / f"{ident}.sm90.cubin"
     assert cubin.stat().st_size > 1000 and [str(cubin)] == row["files"]
+    try:  # a second block size (as newton.ik's tiled LM launch uses): a second binary, named for that size
+        (row,) = pre.compile_modules([module], [90], tmp_path, workers=1, block_dims=lambda m: [256, 32])
+    finally:
+        wp.config.kernel_cache_dir = cache_dir
+    ident32 = module.get_module_identifier(block_dim=32)
+    assert ident32 != ident and row["files"][1] == str(tmp_path / wp.config.version / ident32 / f"{ident32}.sm90.cubin")
+    assert module.options["block_dim"] == 256
+    assert pre.launch_block_dims(module) == [256]
+    lm = type("M", (), {"name": "_lm_solve_tiled_14_17_ce43e674", "options": {"block_dim": 256}})()
+    assert pre.launch_block_dims(lm) == [32]
     assert pre.main(["--arch", "9"]) == 2
     assert "--arch takes compute capabilities" in capsys.readouterr().err
 

@@ -8,8 +8,10 @@ A fresh GPU machine compiles every Warp module it loads (Newton's Steel solver a
 FK, IK and contact kernels): minutes of NVRTC work before the first step. Warp's wheel carries NVRTC, so the same
 compilation runs on a CPU-only machine. This tool runs a small CPU workload that loads the modules a GPU run
 loads (``scene``: the batched pushing tasks, Steel and the MP contacts; ``data``: traversal IK and training
-batches), then compiles each loaded module for the given CUDA architectures (``warp.compile_aot_module``, CUBIN)
-into ``CACHE/<warp version>/``, where Warp looks first when ``WARP_CACHE_PATH=CACHE``.
+batches; ``ik``: ``tools/bench.py``'s IK section, mgwarp's solver and newton.ik's LM), then compiles each
+loaded module for the given CUDA architectures (``warp.compile_aot_module``, CUBIN) and the block sizes its
+launches use (:data:`LAUNCH_BLOCK_DIMS`) into ``CACHE/<warp version>/``, where Warp looks first when
+``WARP_CACHE_PATH=CACHE``.
 
 A module is found there only if its content hash on the GPU equals the one computed here (same Warp, Newton and
 mgwarp code, same kernel overloads); anything else is compiled on the GPU as usual. Warp's ``--verbose`` load
@@ -20,13 +22,20 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import sys
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 
-WORKLOADS = ("scene", "data")
+WORKLOADS = ("scene", "data", "ik")
+
+
+def wp_version() -> str:
+    import warp as wp
+
+    return wp.config.version
 
 
 def run_workload(name: str) -> None:
@@ -44,6 +53,15 @@ def run_workload(name: str) -> None:
             for settings in ({}, dict(FAST_SETTINGS)):
                 plan = record_plan(make_task(task, robot), robot, skin, scene_kwargs=settings, max_steps=2)
                 evaluate_batched(robot, skin, plan, "dls", n_envs=2, device="cpu", scene_kwargs=settings)
+    elif name == "ik":  # tools/bench.py's ik section: mgwarp's IK and newton.ik's LM at its target counts
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        import bench
+        import bench_ik
+
+        sizes = bench.SIZES["gpu"]["ik"]
+        common = {"device": "cpu", "robot": robot, "skin": skin}
+        bench_ik.run(batches=[2], n_targets=sizes["targets"], iterations=1, repeats=1, **common)
+        bench_ik.run_traverse(batches=[2], n_targets=sizes["traverse_targets"], steps=2, **common)
     elif name == "data":
         from mgwarp.data.stream import OnTheFlyPairs
         from mgwarp.data.traversal import TraversalConfig
@@ -61,11 +79,33 @@ def loaded_modules() -> list:
     return [m for m in list(context.user_modules.values()) if m.execs]
 
 
+#: Block sizes that CUDA launches use instead of a module's own ``block_dim``, by module-name prefix. Warp keys a
+#: module's CUDA binary by the launch's block size, and a CPU run cannot tell which one a GPU launch will pick:
+#: newton.ik's LM solver launches its tiled normal-equation kernel (``_lm_solve_tiled_<dofs>_<residuals>``, one
+#: module per problem size) with ``block_dim=32`` (``TILE_THREADS`` in ``newton/_src/sim/ik/ik_lm_optimizer.py``).
+#: Its binaries carry the tile Cholesky's linked device code (~12 MB each for sm_90), so only that size is built.
+LAUNCH_BLOCK_DIMS = {"_lm_solve_tiled_": (32,)}
+
+
+def launch_block_dims(module) -> list[int]:
+    """The block sizes to compile ``module`` for: those of :data:`LAUNCH_BLOCK_DIMS` where its name matches, else
+    its ``block_dim`` option."""
+    for prefix, dims in LAUNCH_BLOCK_DIMS.items():
+        if module.name.startswith(prefix):
+            return list(dims)
+    return [int(module.options["block_dim"])]
+
+
 def compile_modules(
-    modules: list, archs: list[int], cache: Path, workers: int, progress: Callable[[], None] | None = None
+    modules: list,
+    archs: list[int],
+    cache: Path,
+    workers: int,
+    progress: Callable[[], None] | None = None,
+    block_dims: Callable[[object], list[int]] = launch_block_dims,
 ) -> list[dict]:
-    """CUBINs of ``modules`` for every arch in ``archs`` under ``cache/<warp version>/``; one row per module, in
-    the order they finish (``progress()`` is called after each)."""
+    """CUBINs of ``modules`` for every arch in ``archs`` and every block size of ``block_dims(module)`` under
+    ``cache/<warp version>/``; one row per module, in the order they finish (``progress()`` is called after each)."""
     import warp as wp
 
     root = cache / wp.config.version
@@ -74,10 +114,16 @@ def compile_modules(
 
     def one(module) -> dict:
         t0 = time.perf_counter()
+        own = module.options["block_dim"]
+        paths = []
         try:
-            paths = wp.compile_aot_module(module, arch=archs, use_ptx=False)
+            for dim in block_dims(module):  # each module is compiled by one thread: its options are ours here
+                module.options["block_dim"] = dim
+                paths += wp.compile_aot_module(module, arch=archs, use_ptx=False)
         except Exception as e:  # a module that cannot build for CUDA here is compiled on the GPU as usual
             return {"module": module.name, "seconds": time.perf_counter() - t0, "error": str(e).splitlines()[0]}
+        finally:
+            module.options["block_dim"] = own
         return {"module": module.name, "seconds": time.perf_counter() - t0, "files": [str(p) for p in paths]}
 
     rows = []
@@ -118,6 +164,11 @@ def _run(args: argparse.Namespace) -> int:
 
     with tqdm(total=len(modules), unit="module", file=sys.stderr) as bar:
         rows = compile_modules(modules, args.arch, Path(args.cache), args.workers, bar.update)
+    lto = Path(args.cache) / wp_version() / "lto"
+    if lto.is_dir():  # tile kernels' link-time inputs: only compiling reads them, loading a CUBIN does not
+        freed = sum(f.stat().st_size for f in lto.rglob("*") if f.is_file()) / 2**20
+        shutil.rmtree(lto)
+        print(f"removed {lto} ({freed:.0f} MiB of link-time inputs that only compiling reads)")
     failed = [r for r in rows if "error" in r]
     for r in failed:
         print(f"  not compiled: {r['module']}: {r['error']}")
