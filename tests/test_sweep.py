@@ -379,11 +379,15 @@ def test_gpu_sweep_script_resumes_outside_the_checkout_and_packs_the_results(tmp
     }
     tiny = [*TINY[:2], "1", *TINY[3:], "--pairs", "5000", "--variants", "mlp"]
 
-    def call() -> str:
+    def call(rc: int = 0, **extra: str) -> str:
         done = subprocess.run(
-            ["bash", "tools/gpu_sweep.sh", "backbone", "0", *tiny], cwd=repo, env=env, capture_output=True, text=True
+            ["bash", "tools/gpu_sweep.sh", "backbone", "0", *tiny],
+            cwd=repo,
+            env={**env, **extra},
+            capture_output=True,
+            text=True,
         )
-        assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+        assert done.returncode == rc, done.stdout[-2000:] + done.stderr[-2000:]
         return done.stdout
 
     shown = subprocess.run(["bash", "tools/gpu_sweep.sh", "--help"], cwd=repo, capture_output=True, text=True)
@@ -398,3 +402,7 @@ def test_gpu_sweep_script_resumes_outside_the_checkout_and_packs_the_results(tmp
         archive.extractall(tracked, filter="data")
     shutil.rmtree(root / "backbone")  # a fresh machine: only the tracked results (and the data) are there
     assert "backbone mlp seed0: skipped (finished" in call()
+    (out / "backbone.tgz").unlink()
+    call(rc=124, LIMIT="1")  # the sweep stopped by the time limit: the archive is still written
+    with tarfile.open(out / "backbone.tgz") as archive:
+        assert "backbone/mlp/seed0/result.json" in archive.getnames()

@@ -10,8 +10,10 @@
 # so a run cut by the call's limit resumes in the next call. --max-minutes MINUTES (default 7) stops after the
 # run in progress. The call ends with $OUT/STUDY.tgz: the study's folder without data, checkpoints, weights or
 # TensorBoard logs; on the development machine `tar xzf STUDY.tgz -C results/sweep` and commit.
+# The sweep is stopped after LIMIT seconds (default 560, under the lent machine's 600 s per command), so the
+# archive is always written; a run cut off there resumes from its last epoch in the next call.
 # From the environment: DEVICE (default cuda:0), SWEEP_RESULTS (the tracked results, default results/sweep),
-# WARP_CACHE_PATH (a carried kernel cache).
+# WARP_CACHE_PATH (a carried kernel cache), LIMIT.
 set -uo pipefail
 case "${1:-}" in -h | --help | "")
   sed -n '2,/^set /p' "$0" | sed '$d; s/^# \{0,1\}//'
@@ -27,7 +29,7 @@ source tools/gpu_env.sh
 mkdir -p "$OUT" "$ROOT"
 TRACKED=${SWEEP_RESULTS:-results/sweep}
 [ -d "$TRACKED/$STUDY" ] && cp -rn "$TRACKED/$STUDY" "$ROOT/"
-python tools/sweep.py "$STUDY" --device "${DEVICE:-cuda:0}" --out "$ROOT" --max-minutes "$MINUTES" \
+timeout "${LIMIT:-560}" python tools/sweep.py "$STUDY" --device "${DEVICE:-cuda:0}" --out "$ROOT" --max-minutes "$MINUTES" \
   --checkpoint-every 1 --no-progress "$@"
 rc=$?
 [ -d "$ROOT/$STUDY" ] && tar czf "$OUT/$STUDY.tgz" -C "$ROOT" --exclude=checkpoints --exclude='*.safetensors' \
