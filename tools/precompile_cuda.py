@@ -32,12 +32,6 @@ from pathlib import Path
 WORKLOADS = ("scene", "data", "ik")
 
 
-def wp_version() -> str:
-    import warp as wp
-
-    return wp.config.version
-
-
 def run_workload(name: str) -> None:
     """Load, on the CPU, the Warp modules of one kind of GPU run (a few steps of it)."""
     from mgwarp import Robot, Skin
@@ -164,7 +158,9 @@ def _run(args: argparse.Namespace) -> int:
 
     with tqdm(total=len(modules), unit="module", file=sys.stderr) as bar:
         rows = compile_modules(modules, args.arch, Path(args.cache), args.workers, bar.update)
-    lto = Path(args.cache) / wp_version() / "lto"
+    import warp as wp
+
+    lto = Path(args.cache) / wp.config.version / "lto"
     if lto.is_dir():  # tile kernels' link-time inputs: only compiling reads them, loading a CUBIN does not
         freed = sum(f.stat().st_size for f in lto.rglob("*") if f.is_file()) / 2**20
         shutil.rmtree(lto)
