@@ -608,12 +608,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--profile", metavar="DIR", help="FK kernel under profiler-friendly settings (see above)")
     parser.add_argument("--json", metavar="PATH", help="write the full report as JSON")
     parser.add_argument("--markdown", metavar="PATH", help="write the Markdown report")
+    parser.add_argument(
+        "--verbose", action="store_true", help="keep Warp's module-load lines (compiled or cached, and how long)"
+    )
     args = parser.parse_args(argv)
 
     import warp as wp
 
-    wp.config.quiet = True
-    wp.config.log_level = wp.LOG_WARNING
+    wp.config.quiet = not args.verbose
+    wp.config.log_level = wp.LOG_INFO if args.verbose else wp.LOG_WARNING
     if args.profile:
         wp.config.lineinfo = True
     wp.init()
