@@ -15,6 +15,9 @@ One iteration for a batch of independent problems, each with position targets fo
 4. ``solve_damped_step`` (dim ``batch``): keeps the best configuration seen, solves
    ``(JᵀWJ + (λ² + μ)I) Δq = JᵀWr + μ(q_rest − q)`` by Cholesky (μ ≥ 0 pulls towards a rest posture, away from
    joint limits and singular poses; μ = 0 is plain DLS), limits the step, and projects ``q + Δq`` onto the limits.
+   With ``hold_pinned``, a dof already at a limit whose Δq points out of range is held there and Δq solved again
+   for the other dofs (one active-set pass): otherwise its clamped-away Δq can dominate the step limit and stall
+   the problem (tools/bench_ik.py, BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -151,6 +154,48 @@ def assemble_normal_equations(
         error_max[b] = err_max
 
 
+@wp.func
+def damped_solve_free(
+    b: int,
+    lam2: float,
+    rest_weight: float,
+    jtj: wp.array3d[float],
+    jtr: wp.array2d[float],
+    rest_q: wp.array2d[float],
+    q: wp.array2d[float],
+    free: wp.array2d[float],
+    chol: wp.array3d[float],
+    step: wp.array2d[float],
+):
+    """``step[b]`` = Δq of ``(JᵀWJ + (λ² + μ)I) Δq = JᵀWr + μ(q_rest − q)`` over the dofs with ``free`` 1; a dof
+    with ``free`` 0 is held (its row and column replaced by the identity's, its Δq 0). Cholesky into ``chol``."""
+    n = q.shape[1]
+    for j in range(n):
+        fj = free[b, j]
+        s = (jtj[b, j, j] + lam2) * fj + (1.0 - fj)
+        for k in range(j):
+            s -= chol[b, j, k] * chol[b, j, k]
+        d = wp.sqrt(wp.max(s, 1.0e-12))
+        chol[b, j, j] = d
+        for i in range(j + 1, n):
+            t = jtj[b, i, j] * free[b, i] * fj
+            for k in range(j):
+                t -= chol[b, i, k] * chol[b, j, k]
+            chol[b, i, j] = t / d
+    # forward then backward substitution: L y = JᵀWr, Lᵀ x = y
+    for i in range(n):
+        t = (jtr[b, i] + rest_weight * (rest_q[b, i] - q[b, i])) * free[b, i]
+        for k in range(i):
+            t -= chol[b, i, k] * step[b, k]
+        step[b, i] = t / chol[b, i, i]
+    for ii in range(n):
+        i = n - 1 - ii
+        t = step[b, i]
+        for k in range(i + 1, n):
+            t -= chol[b, k, i] * step[b, k]
+        step[b, i] = t / chol[b, i, i]
+
+
 @wp.kernel
 def solve_damped_step(
     joint_lower: wp.array[float],  # (n_dof,) [rad or m]
@@ -159,6 +204,7 @@ def solve_damped_step(
     rest_weight: float,  # μ [m²/rad²]: pull towards rest_q (0: none)
     max_step: float,  # largest |Δq_i| per iteration [rad or m]
     tolerance: float,  # converged when every target is closer than this [m]
+    hold_pinned: int,  # 1: a dof at a limit whose Δq points out of range is held and the others re-solved
     jtj: wp.array3d[float],
     jtr: wp.array2d[float],
     error_sq: wp.array[float],
@@ -172,6 +218,7 @@ def solve_damped_step(
     best_error_max: wp.array[float],  # (batch,)
     chol: wp.array3d[float],  # (batch, n_dof, n_dof) scratch
     step: wp.array2d[float],  # (batch, n_dof) scratch
+    free: wp.array2d[float],  # (batch, n_dof) scratch: 1 free, 0 held at its limit
     converged: wp.array[int],  # (batch,)
 ):
     b = wp.tid()
@@ -186,31 +233,20 @@ def solve_damped_step(
     if active[b] == 0 or converged[b] == 1:
         return
 
-    # Cholesky of A = JᵀWJ + λ²I (lower triangle into chol)
     lam2 = damping * damping + rest_weight
-    for j in range(n):
-        s = jtj[b, j, j] + lam2
-        for k in range(j):
-            s -= chol[b, j, k] * chol[b, j, k]
-        d = wp.sqrt(wp.max(s, 1.0e-12))
-        chol[b, j, j] = d
-        for i in range(j + 1, n):
-            t = jtj[b, i, j]
-            for k in range(j):
-                t -= chol[b, i, k] * chol[b, j, k]
-            chol[b, i, j] = t / d
-    # forward then backward substitution: L y = JᵀWr, Lᵀ x = y
     for i in range(n):
-        t = jtr[b, i] + rest_weight * (rest_q[b, i] - q[b, i])
-        for k in range(i):
-            t -= chol[b, i, k] * step[b, k]
-        step[b, i] = t / chol[b, i, i]
-    for ii in range(n):
-        i = n - 1 - ii
-        t = step[b, i]
-        for k in range(i + 1, n):
-            t -= chol[b, k, i] * step[b, k]
-        step[b, i] = t / chol[b, i, i]
+        free[b, i] = 1.0
+    damped_solve_free(b, lam2, rest_weight, jtj, jtr, rest_q, q, free, chol, step)
+    if hold_pinned != 0:
+        # a dof pinned at a limit and pushed further out would only be clamped back, and with the step limit it
+        # can shrink every other dof's step to nothing: hold it and solve for the others
+        held = int(0)
+        for i in range(n):
+            if (q[b, i] <= joint_lower[i] and step[b, i] < 0.0) or (q[b, i] >= joint_upper[i] and step[b, i] > 0.0):
+                free[b, i] = 0.0
+                held += 1
+        if held > 0:
+            damped_solve_free(b, lam2, rest_weight, jtj, jtr, rest_q, q, free, chol, step)
     # limit the step, then project onto the joint limits
     largest = float(0.0)
     for i in range(n):
@@ -318,8 +354,11 @@ def launch_solve(
     chol: wp.array,
     step: wp.array,
     converged: wp.array,
+    free: wp.array,
+    hold_pinned: bool = False,
 ) -> None:
-    """One damped step per problem (in place on ``q``), tracking the best configuration."""
+    """One damped step per problem (in place on ``q``), tracking the best configuration; ``hold_pinned``: a dof
+    at a limit whose step points out of range is held there and the step re-solved for the others."""
     wp.launch(
         solve_damped_step,
         dim=q.shape[0],
@@ -330,6 +369,7 @@ def launch_solve(
             rest_weight,
             max_step,
             tolerance,
+            int(hold_pinned),
             jtj,
             jtr,
             error_sq,
@@ -337,6 +377,6 @@ def launch_solve(
             active,
             rest_q,
         ],
-        outputs=[q, best_q, best_error_sq, best_error_max, chol, step, converged],
+        outputs=[q, best_q, best_error_sq, best_error_max, chol, step, free, converged],
         device=q.device,
     )

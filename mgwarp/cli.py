@@ -68,6 +68,7 @@ _GENERATE_DEFAULTS = {
     "pairs": 20000,
     "steps": 400,
     "ik_iterations": 3,
+    "hold_pinned": False,
     "traversals_per_shard": 256,
     "store_morphology": False,
     "seed": 0,
@@ -89,6 +90,7 @@ def _generate_settings(args: argparse.Namespace) -> argparse.Namespace:
             "pairs": config["n_pairs"],
             "steps": config["traversal"]["steps"],
             "ik_iterations": config["traversal"]["ik_iterations"],
+            "hold_pinned": config["traversal"].get("hold_pinned", False),
             "traversals_per_shard": config["traversals_per_shard"],
             "store_morphology": config["store_morphology"],
             "seed": config["seed"],
@@ -116,7 +118,7 @@ def cmd_data_generate(args: argparse.Namespace) -> int:
         wp.get_device(args.device)
     except ValueError as exc:
         raise ValueError(f"unknown Warp device {args.device!r} ({exc}); use e.g. 'cpu' or 'cuda:0'") from None
-    traversal = TraversalConfig(steps=args.steps, ik_iterations=args.ik_iterations)
+    traversal = TraversalConfig(steps=args.steps, ik_iterations=args.ik_iterations, hold_pinned=args.hold_pinned)
     robot = _load_robot(args.robot)
     robot.require_dof("data generation")
     skin = _load_or_sample_skin(robot, args.skin, args.spacing, args.seed)
@@ -300,6 +302,13 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--skin", help=f"skin file (default: sample one with --spacing/--seed{resumed})")
     gen.add_argument("--steps", type=positive_int, help=f"states per traversal (default 400{resumed})")
     gen.add_argument("--ik-iterations", type=positive_int, help=f"DLS iterations per step (default 3{resumed})")
+    gen.add_argument(
+        "--hold-pinned",
+        action="store_true",
+        default=None,
+        help="IK holds a dof pinned at a joint limit and re-solves the others: far fewer states off their targets "
+        f"near the limits (default off, as the recorded datasets{resumed})",
+    )
     gen.add_argument(
         "--traversals-per-shard",
         type=positive_int,

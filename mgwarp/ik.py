@@ -54,6 +54,11 @@ class IKSolver:
             0 is plain DLS. A small μ (1e-4 … 1e-3) keeps redundant arms away from limits and straight elbows.
         capture: Replay ``iterate(n)`` from a graph captured on first use (default); False launches its kernels
             one by one (for comparison, or to step through them). The results are the same.
+        hold_pinned: A dof at a joint limit whose step points further out is held there and the step solved
+            again for the other dofs (one active-set pass per iteration; default). False: the step is only
+            projected onto the limits, so such a dof's clamped-away step still takes its share of ``max_step``
+            and can stall the problem (``tools/bench_ik.py``, 4 targets from 0.3 rad: 85 % of the problems
+            within 1 mm against 95 % held). Dataset traversals use False, so datasets stay as recorded.
     """
 
     def __init__(
@@ -68,6 +73,7 @@ class IKSolver:
         tolerance: float = 1e-5,
         rest_weight: float = 0.0,
         capture: bool = True,
+        hold_pinned: bool = True,
     ):
         robot.require_dof("IK")
         skin.check_robot(robot)
@@ -106,6 +112,7 @@ class IKSolver:
         self.jtr = wp.zeros((batch, n), dtype=float, device=dev)
         self.chol = wp.zeros((batch, n, n), dtype=float, device=dev)
         self.step = wp.zeros((batch, n), dtype=float, device=dev)
+        self.free = wp.ones((batch, n), dtype=float, device=dev)
         self.error_sq = wp.zeros(batch, dtype=float, device=dev)
         self.error_max = wp.zeros(batch, dtype=float, device=dev)
         self.best_error_sq = wp.zeros(batch, dtype=float, device=dev)
@@ -116,6 +123,7 @@ class IKSolver:
         centre = robot.sampling_limits.mean(axis=1).astype(np.float32)
         self.rest_q = wp.array(np.tile(centre, (batch, 1)), dtype=float, device=dev)
         self.capture = bool(capture)
+        self.hold_pinned = bool(hold_pinned)
         self._graphs: dict[int, Any] = {}  # iterations -> captured graph
 
     # one iteration ----------------------------------------------------------------------------------------------
@@ -159,6 +167,8 @@ class IKSolver:
             self.chol,
             self.step,
             self.converged,
+            self.free,
+            hold_pinned=self.hold_pinned,
         )
 
     def _iterations(self, iterations: int) -> None:

@@ -102,6 +102,25 @@ def test_traversal_tracks_targets_and_records_states(robot, small_skin, device):
     np.testing.assert_allclose(again.q.numpy()[:, 0], q[:, 2], atol=1e-5)  # a traversal depends on its id only
 
 
+def test_holding_pinned_dofs_keeps_traversals_on_their_targets_near_the_limits(robot, small_skin, device):
+    """Near the joint limits the projected IK step loses the 2 mm targets by tens of mm; holding the pinned dofs
+    keeps the worst states within a few mm (measured on 32 traversals: max 55 -> 6.6 mm, p99 35 -> 3.9 mm) and
+    the typical state where it was. Datasets keep the projected step unless asked (manifests as before)."""
+    ids = np.arange(32)
+    err = {
+        hold: run_traversals(
+            robot, small_skin, ids, TraversalConfig(hold_pinned=hold), seed=0, device=device
+        ).tracking_error.numpy()
+        for hold in (False, True)
+    }
+    assert err[False].max() > 0.02  # the stall exists in these traversals
+    assert err[True].max() < 0.25 * err[False].max()
+    assert np.percentile(err[True], 99) < 0.25 * np.percentile(err[False], 99)
+    assert np.median(err[True]) < 1.1 * np.median(err[False])
+    assert "hold_pinned" not in TraversalConfig().to_dict()
+    assert TraversalConfig(hold_pinned=True).to_dict()["hold_pinned"] is True
+
+
 def test_a_reused_runner_cut_into_steps_equals_fresh_traversals(robot, small_skin, device):
     """A TraversalRunner round equals run_traversals on its ids bit for bit, however it is cut into advance()
     calls and after an abandoned round; its slots take turns; misuse is refused."""
@@ -325,6 +344,17 @@ def test_cli_resume_takes_the_saved_settings(tmp_path, capsys):
     assert manifest["config"]["seed"] == 3 and manifest["config"]["traversals_per_shard"] == 4
     assert main(["data", "report", str(out)]) == 0
     assert "incomplete" not in capsys.readouterr().err
+
+
+def test_cli_hold_pinned_is_recorded_and_resumed(tmp_path, capsys):
+    out = tmp_path / "ds"
+    args = ["data", "generate", "--out", str(out), "--pairs", "600", "--steps", "200", "--spacing", "0.05"]
+    assert main([*args, "--hold-pinned", "--traversals-per-shard", "4", "--max-shards", "1"]) == 0
+    assert json.loads((out / "manifest.json").read_text())["config"]["traversal"]["hold_pinned"] is True
+    capsys.readouterr()
+    assert main(["data", "generate", "--out", str(out), "--resume"]) == 0  # takes the saved setting
+    assert "600 pairs in 2 shards, complete" in capsys.readouterr().out
+    assert json.loads((out / "manifest.json").read_text())["config"]["traversal"]["hold_pinned"] is True
 
 
 def test_dataset_batches_rebuild_morphology_with_the_fk_kernel(robot, small_skin, tmp_path, device):

@@ -173,3 +173,70 @@ def test_bad_inputs(robot, skin):
         IKSolver(robot, skin, [skin.n_points], 2)
     with pytest.raises(ValueError, match="damping"):
         IKSolver(robot, skin, points, 2, damping=-1.0)
+
+
+def test_held_dofs_step_matches_float64_numpy_reference(robot, skin, device):
+    """With ``hold_pinned``, a dof at a limit whose step points out of range is held: one step equals the float64
+    solve over the other dofs (J from central differences); without it, the full step projected onto the limits."""
+    chain = UrdfChain(default_robot_path())
+    points = np.array([skin.region_indices("left_hand")[0], skin.region_indices("left_forearm")[0]])
+    batch, damping = 4, 0.01
+    lo, hi = robot.joint_limits.T
+    rng = np.random.default_rng(11)
+    start = robot.sample_q(batch, seed=12, margin=0.3)
+    goal = start + rng.normal(0.0, 0.05, start.shape).astype(np.float32)
+    arm = [i for i, name in enumerate(robot.joint_names) if name.startswith("left_")]
+    pinned = {0: [arm[1]], 1: [arm[3]], 2: [arm[1], arm[5]], 3: []}  # problem -> dofs started at their lower limit
+    for b, dofs in pinned.items():
+        for i in dofs:
+            start[b, i] = lo[i]
+            goal[b, i] = lo[i] - 0.2  # the targets lie beyond the limit: the free step pushes the dof out
+    targets = Kinematics(robot, skin).points(goal)[:, points]
+
+    def fk(q):
+        d = dict(zip(robot.joint_names, q, strict=True))
+        return chain.points(d, robot.link_names, skin.link[points], skin.local_position[points]).reshape(-1)
+
+    for hold in (True, False):
+        solver = IKSolver(robot, skin, points, batch, device=device, damping=damping, max_step=10.0, hold_pinned=hold)
+        solver.set_targets(targets)
+        solver.reset(start)
+        solver.iterate(1)
+        got = solver.q.numpy()
+        for b in range(batch):
+            q = start[b].astype(np.float64)
+            J = np.stack([(fk(q + e) - fk(q - e)) / 2e-6 for e in np.eye(len(q)) * 1e-6], axis=1)
+            A = J.T @ J + damping**2 * np.eye(len(q))
+            rhs = J.T @ (targets[b].reshape(-1) - fk(q))
+            step = np.linalg.solve(A, rhs)
+            out = ((q <= lo) & (step < 0)) | ((q >= hi) & (step > 0))
+            # the construction pushes some of the pinned dofs out, and no others
+            assert set(np.flatnonzero(out)) <= set(pinned[b]) and out.any() == bool(pinned[b])
+            projected = np.clip(q + step, lo, hi)
+            if hold and out.any():
+                free = ~out
+                step = np.zeros_like(q)
+                step[free] = np.linalg.solve(A[np.ix_(free, free)], rhs[free])
+                assert np.abs(np.clip(q + step, lo, hi) - projected).max() > 1e-3  # holding changes the step
+            np.testing.assert_allclose(got[b], np.clip(q + step, lo, hi), atol=2e-4)
+
+
+def test_holding_pinned_dofs_converges_problems_the_projection_stalls(robot, skin, device):
+    """Four targets from a 0.3 rad perturbation: the projected step leaves problems stuck at a joint limit far
+    from their targets; holding the pinned dofs solves more of them (measured: 83 % -> 89 % within 1 mm) and
+    brings the 90th-percentile error from 23 mm to 1.2 mm."""
+    points = np.array([skin.region_indices(r)[0] for r in ("left_hand", "right_hand", "left_forearm", "right_forearm")])
+    batch = 64
+    goal = robot.sample_q(batch, seed=0, margin=0.1)
+    lo, hi = robot.joint_limits.T
+    start = np.clip(goal + np.random.default_rng(1).normal(0.0, 0.3, goal.shape), lo, hi).astype(np.float32)
+    targets = Kinematics(robot, skin).points(goal)[:, points]
+    errors = {}
+    for hold in (False, True):
+        res = IKSolver(robot, skin, points, batch, device=device, hold_pinned=hold).solve(start, targets, iterations=30)
+        errors[hold] = res.error
+        assert np.all(res.q >= lo - 1e-6) and np.all(res.q <= hi + 1e-6)
+    projected, held = (float((errors[h] < 1e-3).mean()) for h in (False, True))
+    assert projected < 0.9  # the stall this guards against exists with these problems
+    assert held >= projected + 0.04
+    assert np.percentile(errors[True], 90) < 0.25 * np.percentile(errors[False], 90)

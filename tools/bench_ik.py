@@ -339,6 +339,11 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--damping", type=float, help="ours: damping λ [m] (default: IKSolver's)")
     parser.add_argument("--max-step", type=float, help="ours: largest joint change per iteration [rad]")
+    parser.add_argument(
+        "--hold-pinned",
+        choices=("on", "off"),
+        help="ours: hold dofs pinned at a limit and re-solve the step (default: IKSolver's)",
+    )
     parser.add_argument("--traverse-steps", type=int, default=50, help="0 skips the traversal")
     parser.add_argument("--traverse-iterations", type=int, default=3)
     parser.add_argument("--spacing", type=float, default=0.002, help="traversal target step [m]")
@@ -351,6 +356,8 @@ def main() -> None:
     robot = Robot.default()
     skin = Skin.sample(robot)
     options = {k: v for k, v in (("damping", args.damping), ("max_step", args.max_step)) if v is not None}
+    if args.hold_pinned is not None:
+        options["hold_pinned"] = args.hold_pinned == "on"
     common = {"device": args.device, "batches": batches, "n_targets": args.targets, "seed": args.seed}
     common.update(robot=robot, skin=skin, options=options)
     rows = run(iterations=args.iterations, noise=args.noise, repeats=args.repeats, **common)

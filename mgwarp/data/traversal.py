@@ -42,6 +42,10 @@ class TraversalConfig:
         margin: Waypoints are drawn this far inside the joint limits [rad or m].
         damping: DLS damping λ [m].
         max_step: Largest joint change per IK iteration [rad or m].
+        hold_pinned: IK holds a dof pinned at a joint limit whose step points further out and re-solves the
+            others (``IKSolver(hold_pinned=...)``). Off by default, so that datasets are those recorded in
+            RESULTS.md; on, the tracking error's 99th percentile falls from 57 mm to 1.8 mm (256 default
+            traversals, seed 0, development CPU), the median staying at 0.005 mm.
     """
 
     steps: int = 400
@@ -51,6 +55,7 @@ class TraversalConfig:
     margin: float = 0.05
     damping: float = 1e-3
     max_step: float = 0.1
+    hold_pinned: bool = False
 
     def __post_init__(self) -> None:
         if self.steps < 2 or self.ik_iterations < 1:
@@ -59,8 +64,11 @@ class TraversalConfig:
             raise ValueError(f"spacing must be a positive length [m], got {self.spacing}")
 
     def to_dict(self) -> dict:
+        """The settings as a manifest records them (``hold_pinned`` only when on, as manifests before it)."""
         d = asdict(self)
         d["tracked_regions"] = list(self.tracked_regions)
+        if not self.hold_pinned:
+            del d["hold_pinned"]
         return d
 
 
@@ -210,7 +218,14 @@ class TraversalRunner:
         self.points = tracked_points(skin, config.tracked_regions)
         dev, steps, dof = self.device, config.steps, robot.dof_count
         self.solver = IKSolver(
-            robot, skin, self.points, self.n, device=dev, damping=config.damping, max_step=config.max_step
+            robot,
+            skin,
+            self.points,
+            self.n,
+            device=dev,
+            damping=config.damping,
+            max_step=config.max_step,
+            hold_pinned=config.hold_pinned,
         )
         self._records = [  # (q, tracking error) of a round
             (
