@@ -333,3 +333,24 @@ def test_bench_data_compares_worker_processes_with_one(robot):
     assert row["workers"] == 2 and row["workers_generate_s"] > 0 and row["shards"] > 1
     assert row["workers_speedup"] == pytest.approx(row["generate_s"] / row["workers_generate_s"])
     assert "2: " in bench.format_table([row])
+
+
+def test_gpu_model_join_checks_the_parts(tmp_path):
+    """`tools/gpu_model.sh --join` rebuilds the model file the GPU call split into 15 MiB parts, or refuses."""
+    import subprocess
+
+    script = Path(__file__).resolve().parents[1] / "tools" / "gpu_model.sh"
+    data = np.random.default_rng(0).bytes(33 * 2**20)  # three parts: 15 + 15 + 3 MiB
+    (tmp_path / "best.safetensors").write_bytes(data)
+    digest = subprocess.run(["sha256sum", "best.safetensors"], cwd=tmp_path, check=True, capture_output=True)
+    (tmp_path / "best.sha256").write_bytes(digest.stdout)
+    subprocess.run(["split", "-b", "15M", "-d", "best.safetensors", "best.safetensors.part."], cwd=tmp_path, check=True)
+    (tmp_path / "best.safetensors").unlink()
+    assert len(list(tmp_path.glob("best.safetensors.part.*"))) == 3
+    assert subprocess.run(["bash", str(script), "--join", str(tmp_path)], capture_output=True).returncode == 0
+    assert (tmp_path / "best.safetensors").read_bytes() == data
+    (tmp_path / "best.safetensors.part.02").unlink()  # a part missing
+    done = subprocess.run(["bash", str(script), "--join", str(tmp_path)], capture_output=True, text=True)
+    assert done.returncode == 1 and "do not make the file" in done.stderr
+    usage = subprocess.run(["bash", str(script), "--help"], capture_output=True, text=True)
+    assert usage.returncode == 0 and "--join DIR" in usage.stdout

@@ -1,0 +1,53 @@
+#!/usr/bin/env bash
+# One GPU call: train one full-size model of a study, run it in the batched closed loop there, and send it back.
+# Usage (on the GPU machine, from the repository root, after the wheels are installed):
+#   bash tools/gpu_model.sh [STUDY VARIANT SEED [more tools/sweep.py arguments]]
+# Default: fusion additive 0, the paper's choice (medium_25m, additive fusion; 1.3M pairs, 20 x 1000 steps).
+# The run trains under $MODEL_ROOT (default /tmp/mgwarp_model), not seeded from the tracked results, so it trains
+# even where the study has finished; the data is generated there (about 90 s) unless already there. Then
+# tools/eval_batched.py runs the learned controller on both pushing tasks with $ENVS envs (default 1024; plans
+# from $PLANS/{task}_plan.npz when PLANS is set, recorded with `python tools/eval_batched.py --record-only
+# --device cpu --task sequential simultaneous --out PLANS` on the development machine, else recorded there).
+# The run's best.safetensors comes back in parts of 15 MiB (the lent machine returns files of at most 16 MiB):
+# on the development machine, `bash tools/gpu_model.sh --join DIR` checks and joins them into DIR/best.safetensors.
+# From the environment: DEVICE (default cuda:0), ENVS, PLANS, EVAL_LIMIT (default 240 s), WARP_CACHE_PATH.
+set -uo pipefail
+case "${1:-}" in -h | --help)
+  sed -n '2,/^set /p' "$0" | sed '$d; s/^# \{0,1\}//'
+  exit 0 ;;
+--join)
+  DIR=${2:?usage: bash tools/gpu_model.sh --join DIR}
+  cat "$DIR"/best.safetensors.part.* > "$DIR/best.safetensors" && (cd "$DIR" && sha256sum -c best.sha256) || {
+    echo "gpu_model.sh: the parts in $DIR do not make the file best.sha256 names" >&2
+    exit 1
+  }
+  exit 0 ;;
+esac
+STUDY=${1:-fusion}
+VARIANT=${2:-additive}
+SEED=${3:-0}
+shift $(($# < 3 ? $# : 3))
+OUT=${OUT:-/tmp/gpu_out}
+ROOT=${MODEL_ROOT:-/tmp/mgwarp_model}
+DEVICE=${DEVICE:-cuda:0}
+export PYTHONUNBUFFERED=1
+source tools/gpu_env.sh
+mkdir -p "$OUT" "$ROOT"
+t0=$SECONDS
+python tools/sweep.py "$STUDY" --device "$DEVICE" --out "$ROOT" --variants "$VARIANT" --only-seeds "$SEED" \
+  --no-progress "$@" > "$OUT/train.log" 2>&1
+rc=$?
+echo "[train] rc=$rc at $((SECONDS - t0)) s"
+tail -n 4 "$OUT/train.log"
+RUN=$ROOT/$STUDY/$VARIANT/seed$SEED
+[ -f "$RUN/best.safetensors" ] || { echo "gpu_model.sh: no $RUN/best.safetensors" >&2; exit 1; }
+cp "$RUN/config.json" "$RUN/metrics.csv" "$OUT/" 2>/dev/null
+cp "$RUN/result.json" "$OUT/train_result.json" 2>/dev/null
+(cd "$RUN" && sha256sum best.safetensors > "$OUT/best.sha256" && split -b 15M -d best.safetensors \
+  "$OUT/best.safetensors.part.")
+PLAN=()
+[ -n "${PLANS:-}" ] && PLAN=(--plan "$PLANS/{task}_plan.npz")
+timeout "${EVAL_LIMIT:-240}" python tools/eval_batched.py --device "$DEVICE" --controller learned --checkpoint "$RUN" \
+  --envs "${ENVS:-1024}" --task sequential simultaneous --out "$OUT/eval_learned" "${PLAN[@]}" > "$OUT/eval.log" 2>&1
+echo "[eval learned] rc=$? at $((SECONDS - t0)) s"
+grep -v "^Module \|^   \|^Warp" "$OUT/eval.log" | tail -n 12
