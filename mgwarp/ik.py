@@ -1,8 +1,10 @@
 """Batched damped-least-squares IK on skin material points, built on ``kernels/ik.py``.
 
 Many independent problems at once, each asking chosen MPs (a hand point, an elbow point, or thousands of them)
-to reach world positions. Joint limits are enforced by projection after every step; the best configuration seen
-is returned with a per-problem convergence flag and residual, so unreachable targets end cleanly (never NaN).
+to reach world positions. Joint limits are enforced by projection after every step, and a joint pinned at a limit
+that the step would push further out is held there while the others are solved for (``hold_pinned``, default).
+The best configuration seen is returned with a per-problem convergence flag and residual, so unreachable targets
+end cleanly (never NaN).
 ``iterate(n)`` (n iterations of FK, accumulation and solve, and a final evaluation) is captured once per n as a
 Warp graph and replayed: a CUDA graph on CUDA, an API-capture replay in native code on the CPU (both skip
 Python's per-launch argument packing, and on CUDA the gaps between launches).
