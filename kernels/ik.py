@@ -13,8 +13,10 @@ One iteration for a batch of independent problems, each with position targets fo
    took 0.25 ms per call; computing both dofs' axes in every entry's thread (before step 2 existed) cost the
    CPU over a quarter of an iteration: BENCHMARKS.md.
 4. ``solve_damped_step`` (dim ``batch``): keeps the best configuration seen, solves
-   ``(JᵀWJ + (λ² + μ)I) Δq = JᵀWr + μ(q_rest − q)`` by Cholesky (μ ≥ 0 pulls towards a rest posture, away from
-   joint limits and singular poses; μ = 0 is plain DLS), limits the step, and projects ``q + Δq`` onto the limits.
+   ``(JᵀWJ + (λ² + cE + μ)I) Δq = JᵀWr + μ(q_rest − q)`` by Cholesky, limits the step, and projects ``q + Δq``
+   onto the limits. E = Σw|r|²: with c > 0 the damping is large far from the targets and fades near them, as in
+   Sugihara's Levenberg-Marquardt IK; μ ≥ 0 pulls towards a rest posture, away from joint limits and singular
+   poses (c = μ = 0 is plain DLS).
    With ``hold_pinned``, a dof already at a limit whose Δq points out of range is held there and Δq solved again
    for the other dofs (one active-set pass): otherwise its clamped-away Δq can dominate the step limit and stall
    the problem (tools/bench_ik.py, BENCHMARKS.md).
@@ -201,6 +203,7 @@ def solve_damped_step(
     joint_lower: wp.array[float],  # (n_dof,) [rad or m]
     joint_upper: wp.array[float],
     damping: float,  # λ [m]: adds λ² to the diagonal
+    error_damping: float,  # c: adds c Σw|r|² to the diagonal as well (damping that fades as the error does)
     rest_weight: float,  # μ [m²/rad²]: pull towards rest_q (0: none)
     max_step: float,  # largest |Δq_i| per iteration [rad or m]
     tolerance: float,  # converged when every target is closer than this [m]
@@ -234,6 +237,8 @@ def solve_damped_step(
         return
 
     lam2 = damping * damping + rest_weight
+    if error_damping > 0.0:
+        lam2 += error_damping * error_sq[b]
     for i in range(n):
         free[b, i] = 1.0
     damped_solve_free(b, lam2, rest_weight, jtj, jtr, rest_q, q, free, chol, step)
@@ -356,6 +361,7 @@ def launch_solve(
     converged: wp.array,
     free: wp.array,
     hold_pinned: bool = False,
+    error_damping: float = 0.0,
 ) -> None:
     """One damped step per problem (in place on ``q``), tracking the best configuration; ``hold_pinned``: a dof
     at a limit whose step points out of range is held there and the step re-solved for the others."""
@@ -366,6 +372,7 @@ def launch_solve(
             joint_lower,
             joint_upper,
             damping,
+            error_damping,
             rest_weight,
             max_step,
             tolerance,

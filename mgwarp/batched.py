@@ -674,8 +674,15 @@ class BatchedDLS(BatchedController):
         super().__init__(robot, skin, n_envs, device, **kw)
         self.points = moving_points(robot, skin)
         self.iterations = int(iterations)
-        self.solver = IKSolver(
-            robot, skin, self.points, self.n_envs, device=self.device, damping=damping, max_step=self.max_step
+        self.solver = IKSolver(  # a tracker, as DLSController: the constant damping alone
+            robot,
+            skin,
+            self.points,
+            self.n_envs,
+            device=self.device,
+            damping=damping,
+            max_step=self.max_step,
+            error_damping=0.0,
         )
         self._points = wp.array(self.points.astype(np.int32), dtype=int, device=self.device)
 

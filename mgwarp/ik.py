@@ -40,6 +40,10 @@ class IKResult:
     iterations: int
 
 
+#: Default ``IKSolver(error_damping=...)``: the damping grows with the squared target error (see there).
+ERROR_DAMPING = 0.1
+
+
 class IKSolver:
     """DLS IK for ``batch`` problems sharing one list of targeted MPs.
 
@@ -59,8 +63,14 @@ class IKSolver:
         hold_pinned: A dof at a joint limit whose step points further out is held there and the step solved
             again for the other dofs (one active-set pass per iteration; default). False: the step is only
             projected onto the limits, so such a dof's clamped-away step still takes its share of ``max_step``
-            and can stall the problem (``tools/bench_ik.py``, 4 targets from 0.3 rad: 85 % of the problems
-            within 1 mm against 95 % held). Dataset traversals use False, so datasets stay as recorded.
+            and can stall the problem (``tools/bench_ik.py``, 4 targets from 0.3 rad, ``error_damping=0``: 85 %
+            of the problems within 1 mm against 95 % held). Dataset traversals use False, so datasets stay as
+            recorded.
+        error_damping: c; ``c Σw|r|²`` (the current weighted squared error [m²]) is added to the diagonal as
+            well, so the damping is large far from the targets and fades near them (Sugihara's
+            Levenberg-Marquardt IK). 0: the constant λ² alone. With the defaults (c = 0.1, pinned dofs held)
+            99.8 % of those problems end within 1 mm. The trackers (dataset traversals, the ``dls``
+            controllers, the planner), whose steps start millimetres from their targets, use 0.
     """
 
     def __init__(
@@ -76,6 +86,7 @@ class IKSolver:
         rest_weight: float = 0.0,
         capture: bool = True,
         hold_pinned: bool = True,
+        error_damping: float = ERROR_DAMPING,
     ):
         robot.require_dof("IK")
         skin.check_robot(robot)
@@ -92,6 +103,9 @@ class IKSolver:
         if not np.isfinite(rest_weight) or rest_weight < 0:
             raise ValueError(f"rest_weight must be >= 0, got {rest_weight}")
         self.damping, self.max_step, self.tolerance = float(damping), float(max_step), float(tolerance)
+        if not np.isfinite(error_damping) or error_damping < 0:
+            raise ValueError(f"error_damping must be >= 0, got {error_damping}")
+        self.error_damping = float(error_damping)
         self.rest_weight = float(rest_weight)
         dev, n, k = self.device, robot.dof_count, len(idx)
         self.arrays = robot.arrays(dev)
@@ -171,6 +185,7 @@ class IKSolver:
             self.converged,
             self.free,
             hold_pinned=self.hold_pinned,
+            error_damping=self.error_damping,
         )
 
     def _iterations(self, iterations: int) -> None:

@@ -73,14 +73,24 @@ def test_limits_hold_and_unreachable_targets_are_flagged(robot, skin, device):
     np.testing.assert_allclose(err, res.error.cpu().numpy(), rtol=1e-4, atol=1e-6)
 
 
-@pytest.mark.parametrize("rest_weight", [0.0, 1e-3])
-def test_one_step_matches_float64_numpy_reference(robot, skin, device, rest_weight):
-    """One step equals (JᵀJ + (λ² + μ)I)⁻¹(Jᵀr + μ(q_rest − q)) with J from float64 central differences."""
+@pytest.mark.parametrize(("rest_weight", "error_damping"), [(0.0, 0.0), (1e-3, 0.0), (0.0, 0.1), (1e-3, 0.1)])
+def test_one_step_matches_float64_numpy_reference(robot, skin, device, rest_weight, error_damping):
+    """One step equals (JᵀJ + (λ² + c|r|² + μ)I)⁻¹(Jᵀr + μ(q_rest − q)) with J from float64 central differences."""
     chain = UrdfChain(default_robot_path())
     points = np.array([skin.region_indices("left_hand")[0], skin.region_indices("left_forearm")[0]])
     start, targets, _ = _targets(robot, skin, points, 4, seed=4, noise=0.05)
     damping = 0.01
-    solver = IKSolver(robot, skin, points, 4, device=device, damping=damping, max_step=10.0, rest_weight=rest_weight)
+    solver = IKSolver(
+        robot,
+        skin,
+        points,
+        4,
+        device=device,
+        damping=damping,
+        max_step=10.0,
+        rest_weight=rest_weight,
+        error_damping=error_damping,
+    )
     rest = robot.sample_q(4, seed=8)
     solver.set_rest(rest)
     solver.set_targets(targets)
@@ -96,7 +106,7 @@ def test_one_step_matches_float64_numpy_reference(robot, skin, device, rest_weig
         q = start[b].astype(np.float64)
         J = np.stack([(fk(q + e) - fk(q - e)) / 2e-6 for e in np.eye(len(q)) * 1e-6], axis=1)
         r = targets[b].reshape(-1) - fk(q)
-        A = J.T @ J + (damping**2 + rest_weight) * np.eye(len(q))
+        A = J.T @ J + (damping**2 + error_damping * (r @ r) + rest_weight) * np.eye(len(q))
         step = np.linalg.solve(A, J.T @ r + rest_weight * (rest[b] - q))
         expected = np.clip(q + step, *robot.joint_limits.T)
         np.testing.assert_allclose(got[b], expected, atol=2e-4)
@@ -198,7 +208,17 @@ def test_held_dofs_step_matches_float64_numpy_reference(robot, skin, device):
         return chain.points(d, robot.link_names, skin.link[points], skin.local_position[points]).reshape(-1)
 
     for hold in (True, False):
-        solver = IKSolver(robot, skin, points, batch, device=device, damping=damping, max_step=10.0, hold_pinned=hold)
+        solver = IKSolver(
+            robot,
+            skin,
+            points,
+            batch,
+            device=device,
+            damping=damping,
+            max_step=10.0,
+            hold_pinned=hold,
+            error_damping=0.0,
+        )
         solver.set_targets(targets)
         solver.reset(start)
         solver.iterate(1)
@@ -233,10 +253,30 @@ def test_holding_pinned_dofs_converges_problems_the_projection_stalls(robot, ski
     targets = Kinematics(robot, skin).points(goal)[:, points]
     errors = {}
     for hold in (False, True):
-        res = IKSolver(robot, skin, points, batch, device=device, hold_pinned=hold).solve(start, targets, iterations=30)
+        solver = IKSolver(robot, skin, points, batch, device=device, hold_pinned=hold, error_damping=0.0)
+        res = solver.solve(start, targets, iterations=30)
         errors[hold] = res.error
         assert np.all(res.q >= lo - 1e-6) and np.all(res.q <= hi + 1e-6)
     projected, held = (float((errors[h] < 1e-3).mean()) for h in (False, True))
     assert projected < 0.9  # the stall this guards against exists with these problems
     assert held >= projected + 0.04
     assert np.percentile(errors[True], 90) < 0.25 * np.percentile(errors[False], 90)
+
+
+def test_error_damping_converges_the_far_starts(robot, skin, device):
+    """The same four-target problems: damping that grows with the squared error (c = 0.1, the default) takes the
+    large early steps that run joints into their limits out, and with the pinned dofs held nearly every problem
+    ends within 1 mm (measured: 100 %, against 89 % with the constant damping alone; 98 % and 83 % without
+    holding)."""
+    points = np.array([skin.region_indices(r)[0] for r in ("left_hand", "right_hand", "left_forearm", "right_forearm")])
+    batch = 64
+    goal = robot.sample_q(batch, seed=0, margin=0.1)
+    lo, hi = robot.joint_limits.T
+    start = np.clip(goal + np.random.default_rng(1).normal(0.0, 0.3, goal.shape), lo, hi).astype(np.float32)
+    targets = Kinematics(robot, skin).points(goal)[:, points]
+    within = {}
+    for c in (0.0, 0.1):
+        res = IKSolver(robot, skin, points, batch, device=device, error_damping=c).solve(start, targets, iterations=30)
+        within[c] = float((res.error < 1e-3).mean())
+    assert IKSolver(robot, skin, points, 1).error_damping == 0.1
+    assert within[0.1] >= 0.97 and within[0.1] >= within[0.0] + 0.05

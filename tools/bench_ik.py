@@ -176,7 +176,10 @@ def run(
             ours = IKSolver(robot, skin, idx, batch, device=device, **(options or {}))
             t, res = _timed(lambda o=ours, q=q0, x=targets: o.solve(q, x, iterations=iterations), device, repeats)
             err = target_errors(kin, idx, res.q, targets)
-            settings = f"DLS, damping {ours.damping:g} m, max step {ours.max_step:g} rad"
+            settings = (
+                f"DLS, damping {ours.damping:g} m + {ours.error_damping:g} x squared error, max step "
+                f"{ours.max_step:g} rad, pinned dofs {'held' if ours.hold_pinned else 'projected'}"
+            )
             rows.append(_row("ours", settings, device, k, batch, iterations, t, err, res.q, limits, start_err))
             theirs = NewtonIK(robot, skin, idx, batch, device)
             t, q = _timed(lambda n=theirs, q=q0, x=targets: n.solve(q, x, iterations), device, repeats)
@@ -344,6 +347,9 @@ def main() -> None:
         choices=("on", "off"),
         help="ours: hold dofs pinned at a limit and re-solve the step (default: IKSolver's)",
     )
+    parser.add_argument(
+        "--error-damping", type=float, help="ours: c of the c*sum(w|r|^2) damping term (default: IKSolver's)"
+    )
     parser.add_argument("--traverse-steps", type=int, default=50, help="0 skips the traversal")
     parser.add_argument("--traverse-iterations", type=int, default=3)
     parser.add_argument("--spacing", type=float, default=0.002, help="traversal target step [m]")
@@ -358,6 +364,8 @@ def main() -> None:
     options = {k: v for k, v in (("damping", args.damping), ("max_step", args.max_step)) if v is not None}
     if args.hold_pinned is not None:
         options["hold_pinned"] = args.hold_pinned == "on"
+    if args.error_damping is not None:
+        options["error_damping"] = args.error_damping
     common = {"device": args.device, "batches": batches, "n_targets": args.targets, "seed": args.seed}
     common.update(robot=robot, skin=skin, options=options)
     rows = run(iterations=args.iterations, noise=args.noise, repeats=args.repeats, **common)

@@ -50,7 +50,8 @@ class DLSController(Controller):
         super().__init__(robot, skin, **kw)
         self.points = moving_points(robot, skin)
         self.iterations = iterations
-        self.solver = IKSolver(robot, skin, self.points, 1, damping=damping, max_step=self.max_step)
+        # a tracker: each step starts within millimetres of its targets, so the constant damping alone
+        self.solver = IKSolver(robot, skin, self.points, 1, damping=damping, max_step=self.max_step, error_damping=0.0)
 
     def refine(self, q: np.ndarray, mg: np.ndarray, iterations: int) -> np.ndarray:
         self.solver.set_targets(mg[self.points][None].astype(np.float32))

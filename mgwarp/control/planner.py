@@ -511,6 +511,7 @@ class PushPlanner:
                 damping=self.cfg.damping,
                 max_step=self.cfg.joint_step,
                 rest_weight=self.cfg.rest_weight,
+                error_damping=0.0,  # steps along a planned path: the constant damping the plans were tuned with
             )
             solver.set_rest(self.q_rest[None])
             self._solvers[key] = solver

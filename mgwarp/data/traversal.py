@@ -226,6 +226,7 @@ class TraversalRunner:
             damping=config.damping,
             max_step=config.max_step,
             hold_pinned=config.hold_pinned,
+            error_damping=0.0,  # the constant damping of every recorded dataset; 2 mm steps start near the target
         )
         self._records = [  # (q, tracking error) of a round
             (
