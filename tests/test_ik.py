@@ -241,22 +241,26 @@ def test_held_dofs_step_matches_float64_numpy_reference(robot, skin, device):
             np.testing.assert_allclose(got[b], np.clip(q + step, lo, hi), atol=2e-4)
 
 
+def _four_target_problems(robot, skin, batch: int):
+    """Both hands and forearms (one MP each) to the points of random goals, from the goals + N(0, 0.3 rad)."""
+    points = np.array([skin.region_indices(r)[0] for r in ("left_hand", "right_hand", "left_forearm", "right_forearm")])
+    goal = robot.sample_q(batch, seed=0, margin=0.1)
+    lo, hi = robot.joint_limits.T
+    start = np.clip(goal + np.random.default_rng(1).normal(0.0, 0.3, goal.shape), lo, hi).astype(np.float32)
+    return points, start, Kinematics(robot, skin).points(goal)[:, points]
+
+
 def test_holding_pinned_dofs_converges_problems_the_projection_stalls(robot, skin, device):
     """Four targets from a 0.3 rad perturbation: the projected step leaves problems stuck at a joint limit far
     from their targets; holding the pinned dofs solves more of them (measured: 83 % -> 89 % within 1 mm) and
     brings the 90th-percentile error from 23 mm to 1.2 mm."""
-    points = np.array([skin.region_indices(r)[0] for r in ("left_hand", "right_hand", "left_forearm", "right_forearm")])
-    batch = 64
-    goal = robot.sample_q(batch, seed=0, margin=0.1)
-    lo, hi = robot.joint_limits.T
-    start = np.clip(goal + np.random.default_rng(1).normal(0.0, 0.3, goal.shape), lo, hi).astype(np.float32)
-    targets = Kinematics(robot, skin).points(goal)[:, points]
+    points, start, targets = _four_target_problems(robot, skin, batch=64)
     errors = {}
     for hold in (False, True):
-        solver = IKSolver(robot, skin, points, batch, device=device, hold_pinned=hold, error_damping=0.0)
+        solver = IKSolver(robot, skin, points, 64, device=device, hold_pinned=hold, error_damping=0.0)
         res = solver.solve(start, targets, iterations=30)
         errors[hold] = res.error
-        assert np.all(res.q >= lo - 1e-6) and np.all(res.q <= hi + 1e-6)
+        assert np.all(res.q >= robot.joint_limits[:, 0] - 1e-6) and np.all(res.q <= robot.joint_limits[:, 1] + 1e-6)
     projected, held = (float((errors[h] < 1e-3).mean()) for h in (False, True))
     assert projected < 0.9  # the stall this guards against exists with these problems
     assert held >= projected + 0.04
@@ -268,15 +272,10 @@ def test_error_damping_converges_the_far_starts(robot, skin, device):
     large early steps that run joints into their limits out, and with the pinned dofs held nearly every problem
     ends within 1 mm (measured: 100 %, against 89 % with the constant damping alone; 98 % and 83 % without
     holding)."""
-    points = np.array([skin.region_indices(r)[0] for r in ("left_hand", "right_hand", "left_forearm", "right_forearm")])
-    batch = 64
-    goal = robot.sample_q(batch, seed=0, margin=0.1)
-    lo, hi = robot.joint_limits.T
-    start = np.clip(goal + np.random.default_rng(1).normal(0.0, 0.3, goal.shape), lo, hi).astype(np.float32)
-    targets = Kinematics(robot, skin).points(goal)[:, points]
+    points, start, targets = _four_target_problems(robot, skin, batch=64)
     within = {}
     for c in (0.0, 0.1):
-        res = IKSolver(robot, skin, points, batch, device=device, error_damping=c).solve(start, targets, iterations=30)
+        res = IKSolver(robot, skin, points, 64, device=device, error_damping=c).solve(start, targets, iterations=30)
         within[c] = float((res.error < 1e-3).mean())
     assert IKSolver(robot, skin, points, 1).error_damping == 0.1
     assert within[0.1] >= 0.97 and within[0.1] >= within[0.0] + 0.05
