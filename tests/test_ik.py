@@ -183,6 +183,8 @@ def test_bad_inputs(robot, skin):
         IKSolver(robot, skin, [skin.n_points], 2)
     with pytest.raises(ValueError, match="damping"):
         IKSolver(robot, skin, points, 2, damping=-1.0)
+    with pytest.raises(ValueError, match="error_damping"):
+        IKSolver(robot, skin, points, 2, error_damping=float("nan"))
 
 
 def test_held_dofs_step_matches_float64_numpy_reference(robot, skin, device):
