@@ -184,15 +184,20 @@ def launch_plan_traversals(
     body_count: int,
     q_start: wp.array,
     targets: wp.array,
+    temporaries: list | None = None,
 ) -> None:
     """Plan ``n = traversal_key.shape[0]`` traversals: ``q_start (n, n_dof)`` and ``targets (steps, n, n_tracked)``
-    (``robot_arrays``: a ``mgwarp.robot.RobotArrays``; scratch is allocated here)."""
+    (``robot_arrays``: a ``mgwarp.robot.RobotArrays``; scratch is allocated here and, with ``temporaries``, appended
+    to it, for a caller that must keep it alive until its stream has run the kernel)."""
     n, n_dof = q_start.shape
     device = q_start.device
     R = robot_arrays
 
     def scratch(shape, dtype=float):
-        return wp.empty(shape, dtype=dtype, device=device)
+        a = wp.empty(shape, dtype=dtype, device=device)
+        if temporaries is not None:
+            temporaries.append(a)
+        return a
 
     wp.launch(
         plan_traversal_targets,

@@ -85,9 +85,12 @@ def test_planning_kernel_equals_numpy_planning_segment_by_segment(robot, skin, d
         q_ref, targets_ref = plan_traversal_sequential(robot, kin, points, config, waypoints[col])
         np.testing.assert_allclose(q_start[col], q_ref, rtol=0, atol=tol)
         np.testing.assert_allclose(targets[:, col], targets_ref, rtol=0, atol=tol)
-    q_alone, alone = plan_traversals(robot, skin, points, config, seed=2, traversal_ids=[11], device=device)
+    held: list = []
+    q_alone, alone = plan_traversals(robot, skin, points, config, 2, [11], device, temporaries=held)
     np.testing.assert_array_equal(alone.numpy()[:, 0], targets[:, 2])  # independent of the batch it is planned in
     np.testing.assert_array_equal(q_alone.numpy()[0], q_start[2])
+    # every array the planning kernel reads besides the robot's: 6 scratch arrays, the MP subset, range and keys
+    assert len(held) == 11 and all(isinstance(a, wp.array) and a.device == wp.get_device(device) for a in held)
 
 
 def test_traversal_tracks_targets_and_records_states(robot, small_skin, device):
@@ -478,6 +481,25 @@ def test_on_the_fly_batches_are_zero_copy_views_of_warp_memory(robot, small_skin
     assert batch.m0.device == torch.device(wp.device_to_torch(device))
     kin = Kinematics(robot, small_skin)
     np.testing.assert_allclose(batch.m0.cpu().numpy(), kin.points(batch.q0.cpu().numpy()), atol=1e-5)
+
+
+def test_on_the_fly_batches_are_exact_over_a_pool_of_stale_memory(robot, small_skin, device):
+    """Batches are the FK of their configurations even where the allocator hands out blocks that held inf: a
+    prefetched round's planning arrays are kept until its stream has run the kernel (on CUDA a freed array goes
+    back to the pool in the legacy stream's order, which the round stream does not follow)."""
+    size = 50_000_000 if wp.get_device(device).is_cuda else 1_000_000
+    for _ in range(4):
+        stale = wp.full(size, float("inf"), dtype=float, device=device)
+        del stale
+    wp.synchronize_device(device)
+    source = OnTheFlyPairs(robot, small_skin, batch_size=32, device=device, traversals=4, traversal=SMALL)
+    kin = Kinematics(robot, small_skin)
+    for k, batch in enumerate(itertools.islice(iter(source), 40)):
+        q0, dq = batch.q0.cpu().numpy(), batch.dq.cpu().numpy()
+        m0, dm = batch.m0.cpu().numpy(), batch.dm.cpu().numpy()
+        assert np.isfinite(m0).all() and np.isfinite(dm).all(), f"batch {k}: non-finite morphology"
+        np.testing.assert_allclose(m0, kin.points(q0), atol=1e-5, err_msg=f"batch {k} m0")
+        np.testing.assert_allclose(m0 + dm, kin.points(q0 + dq), atol=1e-5, err_msg=f"batch {k} m0 + dm")
 
 
 def test_prefetched_rounds_give_the_same_batches(robot, small_skin, device):

@@ -130,6 +130,7 @@ def plan_traversals(
     seed: int,
     traversal_ids,
     device: wp.context.Devicelike = "cpu",
+    temporaries: list | None = None,
 ) -> tuple[wp.array, wp.array]:
     """Start configurations ``(n, n_dof)`` and target sequences ``(steps, n, n_tracked)`` (vec3, [m]) of traversals,
     as Warp arrays on ``device``: one planning thread per traversal (``kernels/traversal.py``), no host work.
@@ -141,6 +142,10 @@ def plan_traversals(
     indices) between consecutive targets is ``spacing``: the MPs' paths are measured on ``DENSE`` samples and
     targets are spaced evenly in the cumulative largest-MP move. A traversal's targets do not depend on the batch
     it is planned in.
+
+    ``temporaries``: a list that receives the device arrays the planning kernel reads, for a caller whose stream
+    does not wait for the legacy default stream (a freed Warp array goes back to the pool in that stream's order,
+    so the pool could hand it out while the planning kernel, queued on the caller's stream, has yet to read it).
     """
     ids = np.asarray(traversal_ids, dtype=np.int64).reshape(-1)
     if ids.size == 0:
@@ -153,7 +158,11 @@ def plan_traversals(
     targets = wp.empty((config.steps, ids.size, points.size), dtype=wp.vec3, device=dev)
     keys = wp.array(traversal_keys(seed, ids), dtype=wp.uint64, device=dev)
     arrays = robot.arrays(dev)
-    launch_plan_traversals(arrays, link, local, lo, hi, keys, config.spacing, robot.body_count, q_start, targets)
+    launch_plan_traversals(
+        arrays, link, local, lo, hi, keys, config.spacing, robot.body_count, q_start, targets, temporaries
+    )
+    if temporaries is not None:
+        temporaries.extend((link, local, lo, hi, keys))
     return q_start, targets
 
 
@@ -238,6 +247,7 @@ class TraversalRunner:
         self._starts = 0
         self._ids: np.ndarray | None = None
         self._targets: wp.array | None = None
+        self._retired: tuple[wp.Event, list[wp.array]] | None = None
         self.step = 0  # tracked steps of the current round
 
     @property
@@ -250,15 +260,31 @@ class TraversalRunner:
         ids = np.asarray(traversal_ids, dtype=np.int64).reshape(-1)
         if ids.size != self.n:
             raise ValueError(f"a round of this runner has {self.n} traversals, got {ids.size} ids")
-        self._targets = None  # freed here, on the stream that used it
+        self._release_retired()
+        retired = [self._targets] if self._targets is not None else []  # last read by the previous round
         q_start, self._targets = plan_traversals(
-            self.robot, self.skin, self.points, self.config, self.seed, ids, self.device
+            self.robot, self.skin, self.points, self.config, self.seed, ids, self.device, temporaries=retired
         )
         wp.copy(self.solver.q, q_start)  # drawn inside the joint limits: no clipping (and no host round trip)
         self.solver.retarget()
+        retired.append(q_start)
+        if self.device.is_cuda:  # kept until the stream has passed them (see _release_retired)
+            self._retired = (wp.get_stream(self.device).record_event(), retired)
         self._ids, self.step = ids, 0
         self._slot = self._records[self._starts % len(self._records)]
         self._starts += 1
+
+    def _release_retired(self) -> None:
+        """Free the arrays the last ``start`` retired, once the stream has passed the event recorded after them.
+
+        Warp frees an array on the legacy default stream, which a non-blocking stream (a round stream made by
+        torch) does not wait for: dropped while the round's kernels were still queued, the memory could go to a
+        new allocation (a batch's scratch) and be written under them. Those kernels are the previous round's
+        planning and, for its targets, the round before's tracking: long done when the next round starts, so the
+        wait is short."""
+        if self._retired is not None:
+            wp.synchronize_event(self._retired[0])
+            self._retired = None
 
     def advance(self, steps: int | None = None) -> int:
         """Track the next ``steps`` targets of the round (default: all that are left); returns the steps left."""
