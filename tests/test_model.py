@@ -27,7 +27,7 @@ from mgwarp.model import (
     save_model,
     scale_parameter_count,
 )
-from mgwarp.model.backbones import GATLayer, knn_graph
+from mgwarp.model.backbones import CNNBackbone, GATLayer, knn_graph, linear_upsampling
 from mgwarp.model.profiling import meta_model
 
 N, DOF, B = 64, 5, 3
@@ -235,6 +235,46 @@ def test_gat_layer_matches_node_by_node_reference():
     neighbors = knn_graph(torch.rand(10, 3), k=4)
     x = torch.randn(2, 10, 8, dtype=torch.float64)
     torch.testing.assert_close(layer(x, neighbors), gat_reference(layer, x, neighbors), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize(("length_in", "length_out"), [(33, 1038), (5, 17), (4, 4), (7, 3)])
+def test_linear_upsampling_matches_the_half_pixel_formula(length_in, length_out):
+    """Row n of the matrix: source x = (n + 0.5) L_in / L_out - 0.5, clamped at 0, split between floor(x) and the
+    next sample (the last sample alone at the end), as F.interpolate(mode="linear", align_corners=False)."""
+    want = np.zeros((length_out, length_in))
+    for n in range(length_out):
+        x = max((n + 0.5) * length_in / length_out - 0.5, 0.0)
+        i = int(x)
+        j = min(i + 1, length_in - 1)
+        want[n, i] += 1.0 - (x - i)
+        want[n, j] += x - i
+    got = linear_upsampling(length_in, length_out).numpy()
+    assert got.shape == (length_out, length_in)
+    np.testing.assert_allclose(got, want, atol=1e-6)
+    np.testing.assert_allclose(got.sum(axis=1), 1.0, atol=1e-6)
+
+
+def test_cnn_token_features_by_matmul_equal_f_interpolate_with_their_gradients():
+    """The CNN's t from the interpolation matrix equals F.interpolate's, values and gradients (float64)."""
+    config = tiny_config(backbone="cnn")
+    torch.manual_seed(0)
+    backbone = CNNBackbone(config).double().eval()
+    z = torch.randn(3, config.n_points, config.width, dtype=torch.float64)
+    outputs = {}
+    for mode in ("matmul", "interpolate"):
+        backbone.upsample = mode
+        x = z.clone().requires_grad_(True)
+        g, t = backbone(x)
+        weights = torch.linspace(-1, 1, t.numel(), dtype=torch.float64).view_as(t)
+        ((t * weights).sum() + g.sum()).backward()
+        outputs[mode] = (g.detach(), t.detach(), x.grad)
+    for name, a, b in zip(("g", "t", "dL/dz"), outputs["matmul"], outputs["interpolate"], strict=True):
+        assert a.shape == b.shape, name
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12, msg=name)
+    assert outputs["matmul"][1].shape == (3, config.n_points, backbone.token_dim)
+    backbone.upsample = "nearest"
+    with pytest.raises(ValueError, match="upsample must be"):
+        backbone(z)
 
 
 def test_knn_graph_matches_brute_force():

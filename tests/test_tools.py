@@ -354,3 +354,22 @@ def test_gpu_model_join_checks_the_parts(tmp_path):
     assert done.returncode == 1 and "do not make the file" in done.stderr
     usage = subprocess.run(["bash", str(script), "--help"], capture_output=True, text=True)
     assert usage.returncode == 0 and "--join DIR" in usage.stdout
+
+
+def test_bench_backbones_times_the_cnn_both_ways_and_projects_a_full_run(tmp_path, capsys):
+    bench = _load("bench_backbones")
+    out = tmp_path / "bb.json"
+    assert bench.main(["--quick", "--device", "cpu", "--backbones", "cnn", "--points", "64", "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [(r["preset"], r["upsample"], r["cudnn_benchmark"]) for r in rows] == [
+        ("cnn_resnet18", "interpolate", False),
+        ("cnn_resnet18", "matmul", False),
+    ]
+    assert rows[0]["speedup"] == 1.0
+    for r in rows:
+        assert r["step_ms"] > 0 and r["n_points"] == 64 and r["batch_size"] == 4
+        assert r["speedup"] == pytest.approx(rows[0]["step_ms"] / r["step_ms"])
+        assert r["run_s"] == pytest.approx(bench.RUN_STEPS * r["step_ms"] / 1000)
+        assert r["study_s"] == pytest.approx(bench.SEEDS * r["run_s"])
+    table = capsys.readouterr().out
+    assert "| cnn_resnet18 | 11.24M |" in table and "interpolate" in table and "matmul" in table

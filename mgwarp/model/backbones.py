@@ -81,6 +81,22 @@ class BasicBlock1d(nn.Module):
         return F.relu(y + self.shortcut(x))
 
 
+def linear_upsampling(
+    length_in: int,
+    length_out: int,
+    device: torch.device | str | None = None,
+    dtype: torch.dtype = torch.float32,
+) -> torch.Tensor:
+    """The matrix of linear interpolation from ``length_in`` to ``length_out`` samples, (length_out, length_in).
+
+    ``A @ x`` for x (..., length_in, C) equals ``F.interpolate`` (mode ``linear``, ``align_corners=False``) of
+    x along that axis: each row holds the two weights (summing to 1) of the output sample's neighbours. The
+    weights are computed in float64 and returned as ``dtype``.
+    """
+    eye = torch.eye(length_in, device=device, dtype=torch.float64).unsqueeze(0)  # (1, L_in channels, L_in)
+    return F.interpolate(eye, size=length_out, mode="linear", align_corners=False)[0].T.to(dtype)
+
+
 class CNNBackbone(nn.Module):
     """ResNet-18-style 1-D CNN over the material-point sequence (channels = features, length = N).
 
@@ -88,9 +104,17 @@ class CNNBackbone(nn.Module):
     w, 2w, 4w, 8w channels (stride 2 at the start of stages 2-4); global average pooling. With w = 64,
     depth = 2 and k = 9 taps (as many as ResNet-18's 3x3 kernels) this has ~11.2M parameters. t is the final
     feature map linearly interpolated back to length N.
+
+    The interpolation is a product with its (N, L') matrix (:func:`linear_upsampling`), L' ~ N/32: on CUDA,
+    ``F.interpolate``'s linear 1-D kernels run one thread per output sample that loops over batch x channels,
+    and the backward adds with atomics, which made them most of a training step at N = 1038, batch 256 and 512
+    channels. ``upsample = "interpolate"`` (an attribute, not a setting: the results are the same) runs
+    ``F.interpolate`` for comparison.
     """
 
     per_point: ClassVar[bool] = True
+    #: How t is brought back to length N: ``"matmul"`` or ``"interpolate"`` (the same values).
+    upsample: str = "matmul"
 
     def __init__(self, config: ModelConfig, reference_points: torch.Tensor | None = None) -> None:
         super().__init__()
@@ -109,8 +133,15 @@ class CNNBackbone(nn.Module):
 
     def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, N, C) -> g (B, 8w), t (B, N, 8w)."""
-        f = self.blocks(self.stem(z.transpose(1, 2)))  # (B, 8w, ~N/32)
-        t = F.interpolate(f, size=z.shape[1], mode="linear", align_corners=False).transpose(1, 2)
+        f = self.blocks(self.stem(z.transpose(1, 2)))  # (B, 8w, L' ~ N/32)
+        n = z.shape[1]
+        if self.upsample == "interpolate":
+            t = F.interpolate(f, size=n, mode="linear", align_corners=False).transpose(1, 2)
+        elif self.upsample == "matmul":
+            upsampling = linear_upsampling(f.shape[-1], n, f.device, f.dtype)  # (N, L')
+            t = torch.matmul(upsampling, f.transpose(1, 2))  # (B, N, 8w)
+        else:
+            raise ValueError(f"CNNBackbone.upsample must be 'matmul' or 'interpolate', got {self.upsample!r}")
         return self.drop(f.mean(dim=-1)), t
 
 

@@ -1,0 +1,182 @@
+"""Training step time of the backbone study's models at full size, and what a full run of each would take.
+
+Each backbone preset of ``tools/sweep.py backbone`` (``mlp_1_5m``, ``cnn_resnet18``, ``transformer_6x512``,
+``gnn_gat4x128``) runs optimiser steps on one resident random batch as the sweep trains them (bf16 autocast and
+CUDA-graph steps on CUDA, eager float32 on the CPU): median step time, samples/s, and the time of the sweep's
+20,000 steps per run and of its 3 seeds (training steps only: validation and checkpoints are not included).
+Side by side, in the same process:
+
+- the CNN's token features brought back to length N by a matrix product (the default) and by ``F.interpolate``
+  (``CNNBackbone.upsample = "interpolate"``, what the CNN ran before); the speed column is against the latter;
+- on CUDA, every backbone with ``torch.backends.cudnn.benchmark`` on (cuDNN times its convolution algorithms
+  for the step's shapes) against off (PyTorch's default, what the sweep runs).
+
+    python tools/bench_backbones.py [--device cuda:0] [--backbones cnn transformer] [--steps 20]
+    python tools/bench_backbones.py --quick --device cpu        # a CPU smoke run: batch 4, 256 MPs
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import gc
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import benchutil  # noqa: E402
+from bench_train import bench_training  # noqa: E402
+
+from mgwarp.model import build_model, count_parameters, flops_per_sample, get_preset  # noqa: E402
+
+#: Backbone -> the sweep's preset for it.
+PRESETS = {"mlp": "mlp_1_5m", "cnn": "cnn_resnet18", "transformer": "transformer_6x512", "gnn": "gnn_gat4x128"}
+#: The sweep's full-mode run: steps per run (20 epochs x 1000) and seeds.
+RUN_STEPS, SEEDS = 20_000, 3
+#: The default skin's material points and the shipped robot's joints.
+N_POINTS, N_DOF = 1038, 14
+
+
+def _variants(backbone: str, cuda: bool) -> list[dict]:
+    """(upsample, cudnn benchmark) settings to time; the first is the reference of the speed column."""
+    upsample = ["interpolate", "matmul"] if backbone == "cnn" else [None]
+    out = [{"upsample": u, "cudnn_benchmark": False} for u in upsample]
+    return out + ([{"upsample": upsample[-1], "cudnn_benchmark": True}] if cuda else [])
+
+
+@contextlib.contextmanager
+def _cudnn_benchmark(on: bool):
+    before = torch.backends.cudnn.benchmark
+    torch.backends.cudnn.benchmark = on
+    try:
+        yield
+    finally:
+        torch.backends.cudnn.benchmark = before
+
+
+def _build(preset: str, n_points: int, n_dof: int, device: torch.device, upsample: str | None):
+    config = get_preset(preset, n_points, n_dof)
+    torch.manual_seed(0)
+    reference = torch.rand(n_points, 3) if config.backbone == "gnn" else None
+    model = build_model(config, reference).to(device)
+    if upsample is not None:
+        model.backbone.upsample = upsample
+    return model, config
+
+
+def run(
+    backbones: list[str],
+    device: str,
+    batch_size: int = 256,
+    n_points: int = N_POINTS,
+    n_dof: int = N_DOF,
+    steps: int = 20,
+) -> list[dict]:
+    """One row per (backbone, variant): ``step_ms``, ``samples_per_s``, ``speedup`` against the backbone's first
+    variant, ``run_s`` / ``study_s``: ``RUN_STEPS`` steps, and ``SEEDS`` runs of them, at that step time."""
+    dev = torch.device(device)
+    cuda = dev.type == "cuda"
+    g = torch.Generator().manual_seed(1)
+    batch = tuple(
+        t.to(dev)
+        for t in (
+            torch.rand(batch_size, n_points, 3, generator=g),
+            0.05 * torch.randn(batch_size, n_points, 3, generator=g),
+            torch.randn(batch_size, n_dof, generator=g),
+        )
+    )
+    rows = []
+    for backbone in backbones:
+        preset = PRESETS[backbone]
+        reference_ms = None
+        for variant in _variants(backbone, cuda):
+            benchutil.log(f"backbones: {preset} {variant}")
+            model, config = _build(preset, n_points, n_dof, dev, variant["upsample"])
+            with _cudnn_benchmark(variant["cudnn_benchmark"]):
+                rate = bench_training(model, batch, warmup=max(2, steps // 4), steps=steps, graphed=cuda)
+            step_ms = 1000.0 * batch_size / rate
+            reference_ms = reference_ms or step_ms
+            rows.append(
+                {
+                    "backbone": backbone,
+                    "preset": preset,
+                    **variant,
+                    "params_m": count_parameters(model) / 1e6,
+                    "gflops_per_sample": flops_per_sample(config) / 1e9,
+                    "device": str(dev),
+                    "batch_size": batch_size,
+                    "n_points": n_points,
+                    "step": "CUDA graph, bf16 autocast" if cuda else "eager, fp32",
+                    "step_ms": step_ms,
+                    "samples_per_s": rate,
+                    "speedup": reference_ms / step_ms,
+                    "run_s": RUN_STEPS * step_ms / 1000.0,
+                    "study_s": SEEDS * RUN_STEPS * step_ms / 1000.0,
+                }
+            )
+            del model
+            gc.collect()
+            if cuda:
+                torch.cuda.empty_cache()
+    return rows
+
+
+def format_table(rows: list[dict]) -> str:
+    header = ["preset", "params", "GFLOPs/sample", "upsample", "cudnn benchmark", "ms/step", "samples/s", "speed"]
+    header += [f"run of {RUN_STEPS:,} steps", f"{SEEDS} seeds"]
+    body = [
+        [
+            r["preset"],
+            f"{r['params_m']:.2f}M",
+            f"{r['gflops_per_sample']:.3g}",
+            r["upsample"] or "—",
+            "on" if r["cudnn_benchmark"] else "off",
+            f"{r['step_ms']:.2f}",
+            f"{r['samples_per_s']:,.0f}",
+            f"{r['speedup']:.2f}x",
+            f"{r['run_s']:,.0f} s",
+            f"{r['study_s'] / 60:,.1f} min",
+        ]
+        for r in rows
+    ]
+    return benchutil.markdown_table(header, body, ["l", "r", "r", "l", "l", "r", "r", "r", "r", "r"])
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="tools/bench_backbones.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--device", default="cuda:0" if torch.cuda.is_available() else "cpu", help="torch device")
+    parser.add_argument("--backbones", nargs="+", choices=list(PRESETS), default=list(PRESETS), help="default all")
+    parser.add_argument("--batch-size", type=int, help="training batch (default 256, the sweep's; 4 with --quick)")
+    parser.add_argument("--points", type=int, help=f"material points N (default {N_POINTS}; 256 with --quick)")
+    parser.add_argument("--steps", type=int, help="timed steps per variant (default 20; 2 with --quick)")
+    parser.add_argument("--quick", action="store_true", help="small settings for a CPU smoke run")
+    parser.add_argument("--json", metavar="FILE", help="also write the rows and the run's metadata as JSON")
+    parser.add_argument("--markdown", metavar="FILE", help="also write the table as Markdown")
+    args = parser.parse_args(argv)
+    batch = args.batch_size or (4 if args.quick else 256)
+    points = args.points or (256 if args.quick else N_POINTS)
+    steps = args.steps or (2 if args.quick else 20)
+    for name, value in (("--batch-size", batch), ("--points", points), ("--steps", steps)):
+        if value < 1:
+            parser.error(f"{name} must be >= 1, got {value}")
+    rows = run(args.backbones, args.device, batch, points, N_DOF, steps)
+    meta = benchutil.metadata(args.device)
+    table = format_table(rows)
+    text = (
+        f"{meta['device_name']} (`{args.device}`), {meta['date']}, commit {meta['git']['label']}; "
+        f"batch {batch}, N = {points}, {steps} timed steps per row; training steps only.\n\n{table}\n"
+    )
+    print(text)
+    if args.json:
+        benchutil.write_json(args.json, {"meta": meta, "rows": rows})
+    if args.markdown:
+        benchutil.write_text(args.markdown, text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
