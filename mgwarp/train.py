@@ -83,7 +83,16 @@ RUN_FORMAT = "mgwarp-train/1"
 CHECKPOINT_FORMAT = "mgwarp-checkpoint/1"
 #: TrainConfig fields that may differ when a run is resumed (none changes the losses or weights); all others must
 #: match the saved run.
-RESUMABLE_FIELDS = ("device", "out_dir", "progress", "compile", "cuda_graph", "checkpoint_every", "keep_checkpoints")
+RESUMABLE_FIELDS = (
+    "device",
+    "out_dir",
+    "progress",
+    "compile",
+    "cuda_graph",
+    "checkpoint_every",
+    "keep_checkpoints",
+    "stop_by",
+)
 #: Columns of metrics.csv, in order.
 METRIC_COLUMNS = tuple(
     "epoch step lr train_loss train_loss_m train_loss_g val_loss val_joint_err_deg val_morph_err_mm "
@@ -140,6 +149,10 @@ class TrainConfig:
         keep_checkpoints: Newest checkpoints kept in ``checkpoints/``.
         data: Description of the training data (a dataset path or ``on-the-fly``); the CLI uses it on resume.
         progress: Show a progress bar and one line per epoch.
+        stop_by: Wall-clock time (``time.time()``) [s] by which this call should end, or None. After each epoch,
+            when one more epoch as long as the last (validation and checkpoint included) would end later, the run
+            writes a checkpoint and returns with ``stopped`` set; resuming goes on from there, as from any
+            checkpoint. Not compared on resume.
     """
 
     preset: str | None = DEFAULT_PRESET
@@ -164,6 +177,7 @@ class TrainConfig:
     keep_checkpoints: int = 2
     data: str = ""
     progress: bool = True
+    stop_by: float | None = None
 
     def __post_init__(self) -> None:
         for name, low in _INT_MINIMA.items():
@@ -181,6 +195,8 @@ class TrainConfig:
             require("TrainConfig", name, value, is_real(value) and check(value), f"a number {expected}")
         for name in ("amp", "compile", "cuda_graph", "progress"):
             require("TrainConfig", name, getattr(self, name), isinstance(getattr(self, name), bool), "a bool")
+        stop = self.stop_by
+        require("TrainConfig", "stop_by", stop, stop is None or (is_real(stop) and stop > 0), "None or a time > 0")
         if self.preset is not None and self.preset not in PRESETS:
             raise ValueError(f"TrainConfig.preset: unknown preset {self.preset!r}; valid presets: {', '.join(PRESETS)}")
         require("TrainConfig", "model", self.model, isinstance(self.model, dict), "a dict of ModelConfig overrides")
@@ -1319,7 +1335,8 @@ def train(
         resume: Continue from the newest checkpoint of ``config.out_dir``; a fresh run when there is none.
 
     Returns:
-        ``{"run_dir", "epochs", "steps", "history", "final", "best_val_loss", "checkpoint"}``; ``history`` holds one
+        ``{"run_dir", "epochs", "steps", "history", "final", "best_val_loss", "checkpoint", "stopped"}``
+        (``stopped``: ended early by ``config.stop_by``, resumable); ``history`` holds one
         dict per epoch with the :data:`METRIC_COLUMNS` (losses in normalised units, errors in deg and mm; ``lr`` is
         the rate of the epoch's last step, ``data_frac`` the share of the epoch spent waiting for batches; with
         batches made inside the step's CUDA graph, only their host part: markers and on-the-fly rounds).
@@ -1367,7 +1384,9 @@ def train(
     writer = _summary_writer(run_dir, purge_step=state.step if resumed else None) if main else None
     progress = config.progress and main
 
+    stopped = False
     while state.epoch < config.epochs:
+        epoch_start = time.time()
         if graph_batches is not None:
             train_source.set_epoch(state.epoch)
             batches = train_source.iter_in_graph(graph_batches)
@@ -1393,8 +1412,25 @@ def train(
             _log_scalars(writer, row)
         if progress:
             tqdm.write(_epoch_line(row, config.epochs))
-        if state.epoch % config.checkpoint_every == 0 or state.epoch == config.epochs:
+        saved = state.epoch % config.checkpoint_every == 0 or state.epoch == config.epochs
+        if saved:
             _save_run(run_dir, state, steps_per_epoch, config.keep_checkpoints, rank, world_size)
+        if config.stop_by is not None and state.epoch < config.epochs:
+            now = time.time()
+            flag = [now + (now - epoch_start) > config.stop_by]
+            if world_size > 1:  # rank 0's clock decides for every rank
+                dist.broadcast_object_list(flag, src=0)
+            if flag[0]:
+                if not saved:
+                    _save_run(run_dir, state, steps_per_epoch, config.keep_checkpoints, rank, world_size)
+                if main:
+                    tqdm.write(
+                        f"mgwarp train: stopped after epoch {state.epoch}/{config.epochs}: another epoch would end "
+                        "past the time limit (stop_by); resume to continue",
+                        file=sys.stderr,
+                    )
+                stopped = True
+                break
     if writer is not None:
         writer.close()
     if main and state.history and not (run_dir / "metrics.csv").is_file():  # a finished run resumed without them
@@ -1409,6 +1445,7 @@ def train(
         "final": state.history[-1] if state.history else None,
         "best_val_loss": state.best_val_loss,
         "checkpoint": str(state.checkpoint) if state.checkpoint else None,
+        "stopped": stopped,
     }
 
 
@@ -1589,6 +1626,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         data = "on-the-fly" if args.on_the_fly else str(Path(args.data).resolve())
     if args.resume and saved.is_file():
         base = TrainConfig.from_dict(_read_json(saved, "run config")["train"])
+        base = dataclasses.replace(base, stop_by=None)  # an earlier call's time limit is not this call's
         if data is not None and base.data and data != base.data:
             raise CheckpointError(
                 f"{saved}: the data differ from the saved run: saved {base.data!r}, now {data!r}; resume without "
@@ -1600,6 +1638,10 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         base = TrainConfig()
     changes: dict[str, Any] = {k: getattr(args, k) for k in _ARG_FIELDS if getattr(args, k) is not None}
     changes["out_dir"] = args.out
+    if args.time_limit is not None:
+        if not args.time_limit > 0:
+            raise ValueError(f"--time-limit must be > 0 seconds, got {args.time_limit:g}")
+        changes["stop_by"] = time.time() + args.time_limit
     if data is not None:
         changes["data"] = data
     if args.config:
@@ -1748,6 +1790,13 @@ def add_train_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--config", metavar="FILE.json", help="model config overrides as JSON (may name a base 'preset')")
     p.add_argument("--out", default=d.out_dir, metavar="DIR", help="run directory (default %(default)s)")
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint of --out")
+    p.add_argument(
+        "--time-limit",
+        type=float,
+        metavar="S",
+        help="end within S seconds: stop after the last epoch that fits, checkpointed; --resume continues "
+        "(default: no limit)",
+    )
     p.add_argument("--epochs", type=int, metavar="N", help=f"epochs (default {d.epochs})")
     p.add_argument(
         "--steps-per-epoch",

@@ -194,6 +194,27 @@ def test_max_minutes_stops_after_the_current_run(tiny_sweep, tmp_path, capsys):
     assert seeds == [1, 0, 0, 0]
 
 
+def test_time_limit_stops_a_run_after_an_epoch_and_the_next_call_finishes_it(tiny_sweep, tmp_path, capsys):
+    """--time-limit already spent: the first run stops after epoch 1 of 2 with a checkpoint and no result, no
+    further run starts; the same command without the limit resumes it to the metrics of an unlimited sweep."""
+    data = tiny_sweep[0] / "data-tiny"
+    args = ["backbone", *TINY, "--epochs", "2", "--seeds", "1", "--variants", "mlp", "--data", str(data)]
+    args += ["--no-progress"]
+    assert sweep.main([*args, "--out", str(tmp_path / "whole")]) == 0
+    assert sweep.main([*args, "--out", str(tmp_path / "cut"), "--time-limit", "0.001"]) == 0
+    out = capsys.readouterr().out
+    assert "mlp seed0: stopped after its last epoch that fitted the --time-limit" in out
+    assert "0/1 runs finished (incomplete" in out
+    run = tmp_path / "cut" / "backbone" / "mlp" / "seed0"
+    assert not (run / "result.json").exists() and (run / "checkpoints" / "epoch_0001").is_dir()
+    assert sweep.main([*args, "--out", str(tmp_path / "cut")]) == 0
+    got = json.loads((run / "result.json").read_text())
+    want = json.loads((tmp_path / "whole" / "backbone" / "mlp" / "seed0" / "result.json").read_text())
+    assert [r["val_loss"] for r in got["history"]] == [r["val_loss"] for r in want["history"]]
+    assert got["val_loss_by_pair"] == want["val_loss_by_pair"]
+    assert sweep.main([*args, "--out", str(tmp_path / "x"), "--time-limit", "0"]) == 1
+
+
 def test_a_sweep_killed_mid_run_has_tables_of_the_runs_it_finished(tiny_sweep, tmp_path, monkeypatch, capsys):
     """Killed while training its second run (as a device window ends), a sweep leaves tables holding the first."""
     data = tiny_sweep[0] / "data-tiny"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -126,6 +127,29 @@ def test_resume_equals_uninterrupted_run(tmp_path, kin, pairs, robot, small_skin
     assert weights_a.keys() == weights_b.keys()
     assert all(torch.equal(weights_a[k], weights_b[k]) for k in weights_a)
     assert [p.name for p in list_checkpoints(tmp_path / "b")] == ["epoch_0002", "epoch_0004"]  # keep 2
+
+
+def test_a_run_past_its_stop_time_checkpoints_and_resumes_like_an_uninterrupted_run(
+    tmp_path, kin, pairs, robot, small_skin, capsys
+):
+    """stop_by in the past: the run stops after its first epoch with a checkpoint (checkpoint_every is 5), and a
+    resumed call without it repeats the uninterrupted run exactly."""
+    _, val = pairs
+    config = tiny_config(tmp_path / "a", epochs=3, checkpoint_every=5)
+    full = train.train(config, TinyPairs(kin, 64, 16, seed=1), val, robot, small_skin)
+    assert full["stopped"] is False
+    config_b = dataclasses.replace(config, out_dir=str(tmp_path / "b"), stop_by=time.time())
+    cut = train.train(config_b, TinyPairs(kin, 64, 16, seed=1), val, robot, small_skin)
+    assert cut["stopped"] is True and cut["epochs"] == 1
+    assert [p.name for p in list_checkpoints(tmp_path / "b")] == ["epoch_0001"]
+    assert "stopped after epoch 1/3" in capsys.readouterr().err
+    later = dataclasses.replace(config_b, stop_by=time.time() + 3600)  # the limit is not compared on resume
+    resumed = train.train(later, TinyPairs(kin, 64, 16, seed=1), val, robot, small_skin, resume=True)
+    assert resumed["stopped"] is False and resumed["epochs"] == 3
+    keys = ("step", "lr", "train_loss", "val_loss", "val_morph_err_mm")
+    assert [[r[k] for k in keys] for r in resumed["history"]] == [[r[k] for k in keys] for r in full["history"]]
+    with pytest.raises(ValueError, match="stop_by"):
+        dataclasses.replace(config, stop_by=-1.0)
 
 
 def test_best_weights_are_the_best_epochs_with_sparse_checkpoints(tmp_path, kin, pairs, robot, small_skin):
@@ -264,6 +288,25 @@ def test_cli_train_resume_and_eval(tmp_path, monkeypatch, capsys, pairs, robot, 
     assert "| somewhere / val | value |" in table and "joint error [deg]" in table
     with pytest.raises(ValueError, match="--data DIR or --on-the-fly"):
         _cli(["train", "--out", str(tmp_path / "new")])
+
+
+def test_cli_time_limit_stops_and_resume_ignores_the_saved_limit(
+    tmp_path, monkeypatch, capsys, pairs, robot, small_skin
+):
+    monkeypatch.setattr(train, "_open_sources", lambda *a, **k: (pairs[0], pairs[1], robot, small_skin))
+    config = tmp_path / "model.json"
+    config.write_text(json.dumps(TINY_MODEL))
+    out = tmp_path / "run"
+    base = ["train", "--on-the-fly", "--config", str(config), "--out", str(out), "--no-progress", "--epochs", "3"]
+    base += ["--steps-per-epoch", "2", "--batch-size", "16", "--warmup-steps", "1"]
+    assert _cli([*base, "--time-limit", "0.001"]) == 0
+    assert "stopped after epoch 1/3" in capsys.readouterr().err
+    assert [p.name for p in list_checkpoints(out)] == ["epoch_0001"]
+    assert json.loads((out / "config.json").read_text())["train"]["stop_by"] is not None
+    assert _cli(["train", "--out", str(out), "--resume", "--no-progress"]) == 0  # the saved limit is long past
+    assert [p.name for p in list_checkpoints(out)][-1] == "epoch_0003"
+    with pytest.raises(ValueError, match="--time-limit must be > 0"):
+        _cli([*base, "--out", str(tmp_path / "other"), "--time-limit", "-5"])
 
 
 def test_cli_on_real_sources(tmp_path, capsys, robot, small_skin):

@@ -10,8 +10,9 @@
 # so a run cut by the call's limit resumes in the next call. --max-minutes MINUTES (default 7) stops after the
 # run in progress. The call ends with $OUT/STUDY.tgz: the study's folder without data, checkpoints, weights or
 # TensorBoard logs; on the development machine `tar xzf STUDY.tgz -C results/sweep` and commit.
-# The sweep is stopped after LIMIT seconds (default 560, under the lent machine's 600 s per command), so the
-# archive is always written; a run cut off there resumes from its last epoch in the next call.
+# The sweep ends within LIMIT seconds (default 560, under the lent machine's 600 s per command), so the archive
+# is always written: a run stops after the last epoch that fits 15 s before the limit (sweep.py --time-limit;
+# the timeout at LIMIT itself is for an epoch that outlasts its estimate), and resumes in the next call.
 # Across sessions (the machine goes back after a lease, and its checkpoints with it), an unfinished run travels in
 # parts of 15 MiB (tools/run_transfer.py):
 #   bash tools/gpu_sweep.sh --send STUDY K     # there, the session's last calls, K = 0, 1, ... until "all sent":
@@ -57,8 +58,9 @@ if [ -d "$PARTS_IN" ]; then
     exit 1
   }
 fi
-timeout "${LIMIT:-560}" python tools/sweep.py "$STUDY" --device "${DEVICE:-cuda:0}" --out "$ROOT" --max-minutes "$MINUTES" \
-  --checkpoint-every 1 --no-progress "$@"
+LIMIT=${LIMIT:-560}
+timeout "$LIMIT" python tools/sweep.py "$STUDY" --device "${DEVICE:-cuda:0}" --out "$ROOT" --max-minutes "$MINUTES" \
+  --time-limit "$(( LIMIT > 40 ? LIMIT - 15 : LIMIT ))" --checkpoint-every 1 --no-progress "$@"
 rc=$?
 [ -d "$ROOT/$STUDY" ] && tar czf "$OUT/$STUDY.tgz" -C "$ROOT" --exclude=checkpoints --exclude='*.safetensors' \
   --exclude=tb "$STUDY"

@@ -578,13 +578,19 @@ def finished_result(config: TrainConfig) -> dict[str, Any] | None:
     return result
 
 
-def train_run(config: TrainConfig, train_source, val_source, robot, skin, by_pair=None) -> dict[str, Any]:
+def train_run(
+    config: TrainConfig, train_source, val_source, robot, skin, by_pair=None, stop_by: float | None = None
+) -> dict[str, Any] | None:
     """Trains (or resumes) one run and writes its ``result.json`` (settings, history, wall time of this call and,
-    with ``by_pair`` (:func:`by_pair_set`), the final model's ``val_loss_by_pair``)."""
+    with ``by_pair`` (:func:`by_pair_set`), the final model's ``val_loss_by_pair``). ``stop_by``: see
+    ``TrainConfig.stop_by``; a run stopped by it is checkpointed, writes no result and returns None."""
     from mgwarp.train import train
 
     t0 = time.perf_counter()
-    summary = train(config, train_source, val_source, robot, skin, resume=True)
+    timed = config if stop_by is None else dataclasses.replace(config, stop_by=stop_by)
+    summary = train(timed, train_source, val_source, robot, skin, resume=True)
+    if summary.get("stopped"):
+        return None
     result = {
         "train": config.to_dict(),
         "history": summary["history"],
@@ -616,6 +622,9 @@ def run_study(args: argparse.Namespace) -> int:
     from mgwarp.data.stream import DatasetPairs
 
     study = STUDIES[args.study]
+    if args.time_limit is not None and not args.time_limit > 0:
+        raise ValueError(f"--time-limit must be > 0 seconds, got {args.time_limit:g}")
+    stop_by = None if args.time_limit is None else time.time() + args.time_limit  # counted from the call's start
     data = prepare_data(args)
     val = DatasetPairs(data, "val", batch_size=args.batch_size, device=args.device, shuffle=False)
     robot, skin = val.robot, val.skin
@@ -667,7 +676,14 @@ def run_study(args: argparse.Namespace) -> int:
         print(f"{tag}: training {_si(sizes[v.name][0])} params -> {config.out_dir}", flush=True)
         if seed not in train_sources:  # one seed's source at a time
             train_sources = {seed: DatasetPairs(data, "train", args.batch_size, args.device, seed=seed)}
-        result = results[seed, v.name] = train_run(config, train_sources[seed], val, robot, skin, by_pair)
+        result = train_run(config, train_sources[seed], val, robot, skin, by_pair, stop_by)
+        if result is None:
+            print(
+                f"{tag}: stopped after its last epoch that fitted the --time-limit; the next call resumes it",
+                flush=True,
+            )
+            break
+        results[seed, v.name] = result
         val_loss, by_pair_val = result["history"][-1]["val_loss"], result["val_loss_by_pair"]
         print(
             f"{tag}: done in {result['wall_s']:.1f} s, val loss {val_loss:.4g} (by pair {by_pair_val:.4g})", flush=True
@@ -843,6 +859,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         metavar="M",
         help="stop after the run in progress once M minutes have passed (re-run to continue)",
+    )
+    common.add_argument(
+        "--time-limit",
+        type=float,
+        metavar="S",
+        help="end within S seconds of the start: a run stops after the last epoch that fits, checkpointed, and "
+        "the next call resumes it (default: no limit)",
     )
     common.add_argument(
         "--progress", action=argparse.BooleanOptionalAction, default=True, help="per-epoch lines of each run"
