@@ -145,6 +145,14 @@ def test_distributed_resume_equals_the_uninterrupted_run(tmp_path, dataset):
     assert [[r[k] for k in keys] for r in _history(cut)] == [[r[k] for k in keys] for r in _history(full)]
     assert [p.name for p in list_checkpoints(cut)] == ["epoch_0001", "epoch_0002", "epoch_0003"]
 
+    stopped = tmp_path / "stopped"  # a time limit already spent: rank 0's clock stops every rank after epoch 1
+    torchrun([*args, "--out", str(stopped), "--time-limit", "0.001"], tmp_path)
+    assert [p.name for p in list_checkpoints(stopped)] == ["epoch_0001"]
+    torchrun(["--out", str(stopped), "--resume", "--no-progress"], tmp_path)
+    assert [[r[k] for k in keys] for r in _history(stopped)] == [[r[k] for k in keys] for r in _history(full)]
+    c = _weights(stopped)
+    assert all(torch.equal(a[name], c[name]) for name in a)
+
 
 def test_dataset_shards_are_disjoint_and_make_up_the_global_batch(dataset):
     from mgwarp.data.stream import DatasetPairs
