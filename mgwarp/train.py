@@ -92,6 +92,7 @@ RESUMABLE_FIELDS = (
     "checkpoint_every",
     "keep_checkpoints",
     "stop_by",
+    "cudnn_benchmark",
 )
 #: Columns of metrics.csv, in order.
 METRIC_COLUMNS = tuple(
@@ -153,6 +154,9 @@ class TrainConfig:
             when one more epoch as long as the last (validation and checkpoint included) would end later, the run
             writes a checkpoint and returns with ``stopped`` set; resuming goes on from there, as from any
             checkpoint. Not compared on resume.
+        cudnn_benchmark: On CUDA, let cuDNN time its convolution algorithms for the step's shapes
+            (``torch.backends.cudnn.benchmark``) during the run; the CNN backbone's convolutions may run faster.
+            Off by default, as in PyTorch; not compared on resume.
     """
 
     preset: str | None = DEFAULT_PRESET
@@ -178,6 +182,7 @@ class TrainConfig:
     data: str = ""
     progress: bool = True
     stop_by: float | None = None
+    cudnn_benchmark: bool = False
 
     def __post_init__(self) -> None:
         for name, low in _INT_MINIMA.items():
@@ -193,7 +198,7 @@ class TrainConfig:
         ):
             value = getattr(self, name)
             require("TrainConfig", name, value, is_real(value) and check(value), f"a number {expected}")
-        for name in ("amp", "compile", "cuda_graph", "progress"):
+        for name in ("amp", "compile", "cuda_graph", "progress", "cudnn_benchmark"):
             require("TrainConfig", name, getattr(self, name), isinstance(getattr(self, name), bool), "a bool")
         stop = self.stop_by
         require("TrainConfig", "stop_by", stop, stop is None or (is_real(stop) and stop > 0), "None or a time > 0")
@@ -1345,6 +1350,23 @@ def train(
         ValueError: Invalid settings or data, an existing run without ``resume``, or (CheckpointError) an unreadable
             or mismatching checkpoint.
     """
+    before = torch.backends.cudnn.benchmark
+    torch.backends.cudnn.benchmark = before or (config.cudnn_benchmark and torch.device(config.device).type == "cuda")
+    try:
+        return _train(config, train_source, val_source, robot, skin, resume)
+    finally:
+        torch.backends.cudnn.benchmark = before
+
+
+def _train(
+    config: TrainConfig,
+    train_source: Iterable,
+    val_source: Iterable | None,
+    robot: Robot,
+    skin: Skin,
+    resume: bool,
+) -> dict[str, Any]:
+    """The body of :func:`train`, which sets cuDNN's benchmark mode around it."""
     device, run_dir = torch.device(config.device), Path(config.out_dir)
     rank, world_size = _world()
     main = rank == 0
@@ -1610,7 +1632,7 @@ def _open_sources(
 _ARG_FIELDS = tuple(
     "epochs steps_per_epoch batch_size lr weight_decay warmup_steps min_lr_ratio grad_clip amp compile cuda_graph seed "
     "device "
-    "val_batches norm_batches checkpoint_every keep_checkpoints progress".split()
+    "val_batches norm_batches checkpoint_every keep_checkpoints progress cudnn_benchmark".split()
 )
 ON_THE_FLY_STEPS_PER_EPOCH = 1000  # `mgwarp train --on-the-fly` default; a CUDA round feeds ~2,000
 _ON_THE_FLY_EVAL_BATCHES = 16
@@ -1821,6 +1843,11 @@ def add_train_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--min-lr-ratio", type=float, metavar="X", help=f"final lr / peak lr (default {d.min_lr_ratio})")
     p.add_argument("--grad-clip", type=float, metavar="X", help=f"max gradient norm, 0 = off (default {d.grad_clip})")
     p.add_argument("--amp", action=argparse.BooleanOptionalAction, help="bf16 autocast on CUDA (default on)")
+    p.add_argument(
+        "--cudnn-benchmark",
+        action=argparse.BooleanOptionalAction,
+        help="let cuDNN time its convolution algorithms on CUDA (default off)",
+    )
     p.add_argument("--compile", action=argparse.BooleanOptionalAction, help="torch.compile the loss (default off)")
     p.add_argument(
         "--cuda-graph",

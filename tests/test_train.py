@@ -629,3 +629,14 @@ def test_graphed_training_on_a_dataset_matches_eager_training(tmp_path, dataset_
     for got, want in zip(*runs, strict=True):
         for key in ("train_loss", "train_loss_m", "val_loss"):
             assert got[key] == pytest.approx(want[key], rel=1e-4), (key, got["epoch"])
+
+
+def test_cudnn_benchmark_is_set_for_cuda_runs_only_and_restored(monkeypatch, tmp_path):
+    seen = []
+    monkeypatch.setattr(train, "_train", lambda config, *rest: seen.append(torch.backends.cudnn.benchmark) or {})
+    before = torch.backends.cudnn.benchmark
+    for device, on in (("cuda:0", True), ("cuda:0", False), ("cpu", True)):
+        train.train(tiny_config(tmp_path, device=device, cudnn_benchmark=on), [], None, None, None)
+    assert seen == [True, before, before] and torch.backends.cudnn.benchmark == before
+    with pytest.raises(ValueError, match="cudnn_benchmark"):
+        TrainConfig(cudnn_benchmark=1)

@@ -9,7 +9,8 @@ Side by side, in the same process:
 - the CNN's token features brought back to length N by a matrix product (the default) and by ``F.interpolate``
   (``CNNBackbone.upsample = "interpolate"``, what the CNN ran before); the speed column is against the latter;
 - on CUDA, every backbone with ``torch.backends.cudnn.benchmark`` on (cuDNN times its convolution algorithms
-  for the step's shapes) against off (PyTorch's default, what the sweep runs).
+  for the step's shapes) against off (PyTorch's default; ``tools/sweep.py --cudnn-benchmark`` and
+  ``mgwarp train --cudnn-benchmark`` turn it on).
 
     python tools/bench_backbones.py [--device cuda:0] [--backbones cnn transformer] [--steps 20]
     python tools/bench_backbones.py --quick --device cpu        # a CPU smoke run: batch 4, 256 MPs

@@ -552,6 +552,7 @@ def run_config(args: argparse.Namespace, variant: Variant, model: ModelConfig, s
         data=data,
         progress=args.progress,
         cuda_graph=bool(getattr(args, "cuda_graph", True)),
+        cudnn_benchmark=bool(getattr(args, "cudnn_benchmark", False)),
     )
 
 
@@ -859,6 +860,11 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         metavar="M",
         help="stop after the run in progress once M minutes have passed (re-run to continue)",
+    )
+    common.add_argument(
+        "--cudnn-benchmark",
+        action="store_true",
+        help="let cuDNN time its convolution algorithms on CUDA (the CNN's step; not compared with finished runs)",
     )
     common.add_argument(
         "--time-limit",
