@@ -1,5 +1,5 @@
 """Atomic file writes: a temporary file in the target's folder, then ``os.replace`` (readers see the old file or
-the new one, never a part).
+the new one, never a part); file digests.
 
 ``tempfile.mkstemp``/``mkdtemp`` create their files 0600 and folders 0700 whatever the umask; the helpers here give
 them the permissions of an ordinary ``open``/``mkdir`` (``0666``/``0777`` less the umask) before they are renamed.
@@ -7,11 +7,21 @@ them the permissions of an ordinary ``open``/``mkdir`` (``0666``/``0777`` less t
 
 from __future__ import annotations
 
+import hashlib
 import os
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import BinaryIO
+
+
+def sha256_file(path: str | Path) -> str:
+    """Hex SHA-256 of a file's bytes, read in 4 MiB blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 22), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def current_umask() -> int:

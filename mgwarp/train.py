@@ -37,7 +37,6 @@ import argparse
 import contextlib
 import csv
 import dataclasses
-import hashlib
 import inspect
 import io
 import json
@@ -58,7 +57,7 @@ from tqdm.auto import tqdm
 
 from mgwarp.cliutil import int_at_least
 from mgwarp.data.stream import InGraphBatch
-from mgwarp.fileio import atomic_write, make_temp_dir, write_text_atomic
+from mgwarp.fileio import atomic_write, make_temp_dir, sha256_file, write_text_atomic
 from mgwarp.kinematics import Kinematics
 from mgwarp.model import (
     DEFAULT_PRESET,
@@ -894,11 +893,7 @@ def fit_normalizer(model: MorphoGuard, batches: list) -> None:
 
 # run directory: files and checkpoints -----------------------------------------------------------------------------
 def _file_digest(path: Path) -> dict[str, Any]:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 22), b""):
-            h.update(chunk)
-    return {"bytes": path.stat().st_size, "sha256": h.hexdigest()}
+    return {"bytes": path.stat().st_size, "sha256": sha256_file(path)}
 
 
 def list_checkpoints(run_dir: str | Path) -> list[Path]:

@@ -14,8 +14,7 @@ run in place atomically, unless the destination already holds that epoch or a la
     python tools/run_transfer.py stage PARTS... --out .gpujob/up          # here: verify, group for carrying
     python tools/run_transfer.py unpack PARTS... --root ROOT             # there: put the runs back
 
-``tools/gpu_sweep.sh --send`` and ``--receive`` run these on the lent machine. Standard library only, so it runs
-before anything is installed.
+``tools/gpu_sweep.sh --send`` and ``--receive`` run these on the lent machine.
 """
 
 from __future__ import annotations
@@ -30,6 +29,8 @@ import sys
 import tarfile
 import tempfile
 from pathlib import Path
+
+from mgwarp.fileio import sha256_file
 
 FORMAT = "mgwarp-run-parts/1"
 MIB = 1 << 20
@@ -47,14 +48,6 @@ _MANIFEST_SUFFIX = ".manifest.json"
 
 class TransferError(RuntimeError):
     """A part set is incomplete, corrupt, or does not fit where it is asked to go."""
-
-
-def _digest(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 22), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def newest_checkpoint(run_dir: Path) -> Path | None:
@@ -207,7 +200,7 @@ def verify(manifest: dict, found: dict[str, Path]) -> None:
         )
     for part in manifest["parts"]:
         path = found[part["name"]]
-        if path.stat().st_size != part["bytes"] or _digest(path) != part["sha256"]:
+        if path.stat().st_size != part["bytes"] or sha256_file(path) != part["sha256"]:
             raise TransferError(
                 f"{path}: corrupt part of run {manifest['run']} ({path.stat().st_size} bytes, expected "
                 f"{part['bytes']} with SHA-256 {part['sha256'][:12]}...)"

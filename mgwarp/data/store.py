@@ -12,7 +12,6 @@ and manifest are written with the first shard, so a run that fails before it lea
 
 from __future__ import annotations
 
-import hashlib
 import json
 import sys
 from collections.abc import Iterator
@@ -22,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
-from ..fileio import write_stream_atomic
+from ..fileio import sha256_file, write_stream_atomic
 from ..robot import Robot, default_robot_path
 from ..skin import Skin
 from .pairs import SPLITS, IntervalMixture, assign_splits, build_pairs_many, expected_pairs_per_traversal
@@ -34,14 +33,6 @@ MANIFEST = "manifest.json"
 
 class DatasetError(ValueError):
     """A dataset folder that is missing, corrupt, or inconsistent with the requested settings."""
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _robot_spec(robot: Robot) -> str:
@@ -242,7 +233,7 @@ def _write_shard(job: _ShardJob, index: int, pairs: np.ndarray, robot: Robot) ->
     write_stream_atomic(job.out / name, lambda f: np.savez(f, **arrays))
     return {
         "file": name,
-        "sha256": _sha256(job.out / name),
+        "sha256": sha256_file(job.out / name),
         "n_traversals": len(ids),
         "n_pairs": len(pairs),
         "n_pairs_by_split": [int(np.sum(split[pairs[:, 0]] == s)) for s in range(len(SPLITS))],
@@ -338,7 +329,7 @@ def _shard_problem(root: Path, shard: dict) -> str | None:
     path = root / shard["file"]
     if not path.is_file():
         return "missing"
-    if _sha256(path) != shard["sha256"]:
+    if sha256_file(path) != shard["sha256"]:
         return "corrupt (checksum mismatch)"
     return None
 
