@@ -373,3 +373,26 @@ def test_bench_backbones_times_the_cnn_both_ways_and_projects_a_full_run(tmp_pat
         assert r["study_s"] == pytest.approx(bench.SEEDS * r["run_s"])
     table = capsys.readouterr().out
     assert "| cnn_resnet18 | 11.24M |" in table and "interpolate" in table and "matmul" in table
+
+
+def test_bench_backbones_reports_a_failing_variant_and_runs_the_others(tmp_path, monkeypatch, capsys):
+    bench = _load("bench_backbones")
+    real = bench.bench_training
+
+    def fails_for_interpolate(model, *args, **kwargs):
+        if getattr(model.backbone, "upsample", None) == "interpolate":
+            raise RuntimeError("out of memory")
+        return real(model, *args, **kwargs)
+
+    monkeypatch.setattr(bench, "bench_training", fails_for_interpolate)
+    rows = bench.run(["cnn", "mlp"], "cpu", batch_size=2, n_points=32, steps=1)
+    assert [(r["preset"], r["error"]) for r in rows] == [
+        ("cnn_resnet18", "RuntimeError: out of memory"),
+        ("cnn_resnet18", None),
+        ("mlp_1_5m", None),
+    ]
+    assert rows[1]["step_ms"] > 0 and rows[1]["speedup"] is None and rows[2]["speedup"] == 1.0
+    table = bench.format_table(rows)
+    assert "failed: RuntimeError: out of memory" in table
+    matmul = next(line for line in table.splitlines() if "| matmul |" in line)
+    assert matmul.split("|")[8].strip() == "—"  # no speed against a reference that failed

@@ -31,6 +31,7 @@ import benchutil  # noqa: E402
 from bench_train import bench_training  # noqa: E402
 
 from mgwarp.model import build_model, count_parameters, flops_per_sample, get_preset  # noqa: E402
+from mgwarp.model.profiling import meta_model  # noqa: E402
 
 #: Backbone -> the sweep's preset for it.
 PRESETS = {"mlp": "mlp_1_5m", "cnn": "cnn_resnet18", "transformer": "transformer_6x512", "gnn": "gnn_gat4x128"}
@@ -64,7 +65,7 @@ def _build(preset: str, n_points: int, n_dof: int, device: torch.device, upsampl
     model = build_model(config, reference).to(device)
     if upsample is not None:
         model.backbone.upsample = upsample
-    return model, config
+    return model
 
 
 def run(
@@ -92,31 +93,28 @@ def run(
     for backbone in backbones:
         preset = PRESETS[backbone]
         reference_ms = None
-        for variant in _variants(backbone, cuda):
+        for index, variant in enumerate(_variants(backbone, cuda)):
             benchutil.log(f"backbones: {preset} {variant}")
-            model, config = _build(preset, n_points, n_dof, dev, variant["upsample"])
-            with _cudnn_benchmark(variant["cudnn_benchmark"]):
-                rate = bench_training(model, batch, warmup=max(2, steps // 4), steps=steps, graphed=cuda)
-            step_ms = 1000.0 * batch_size / rate
-            reference_ms = reference_ms or step_ms
-            rows.append(
-                {
-                    "backbone": backbone,
-                    "preset": preset,
-                    **variant,
-                    "params_m": count_parameters(model) / 1e6,
-                    "gflops_per_sample": flops_per_sample(config) / 1e9,
-                    "device": str(dev),
-                    "batch_size": batch_size,
-                    "n_points": n_points,
-                    "step": "CUDA graph, bf16 autocast" if cuda else "eager, fp32",
-                    "step_ms": step_ms,
-                    "samples_per_s": rate,
-                    "speedup": reference_ms / step_ms,
-                    "run_s": RUN_STEPS * step_ms / 1000.0,
-                    "study_s": SEEDS * RUN_STEPS * step_ms / 1000.0,
-                }
-            )
+            config = get_preset(preset, n_points, n_dof)
+            row = {"backbone": backbone, "preset": preset, **variant, "device": str(dev), "batch_size": batch_size}
+            row.update(n_points=n_points, step="CUDA graph, bf16 autocast" if cuda else "eager, fp32", error=None)
+            row["params_m"] = count_parameters(meta_model(config)) / 1e6
+            row["gflops_per_sample"] = flops_per_sample(config) / 1e9
+            model = None
+            try:  # a failing variant is reported in its row and the others still run
+                model = _build(preset, n_points, n_dof, dev, variant["upsample"])
+                with _cudnn_benchmark(variant["cudnn_benchmark"]):
+                    rate = bench_training(model, batch, warmup=max(2, steps // 4), steps=steps, graphed=cuda)
+            except Exception as exc:
+                row["error"] = f"{type(exc).__name__}: {exc}"
+                benchutil.log(f"backbones: {preset} {variant} FAILED: {row['error']}")
+                row.update(step_ms=None, samples_per_s=None, speedup=None, run_s=None, study_s=None)
+            else:
+                step_ms = 1000.0 * batch_size / rate
+                reference_ms = step_ms if index == 0 else reference_ms
+                row.update(step_ms=step_ms, samples_per_s=rate, speedup=reference_ms and reference_ms / step_ms)
+                row.update(run_s=RUN_STEPS * step_ms / 1000.0, study_s=SEEDS * RUN_STEPS * step_ms / 1000.0)
+            rows.append(row)
             del model
             gc.collect()
             if cuda:
@@ -127,21 +125,16 @@ def run(
 def format_table(rows: list[dict]) -> str:
     header = ["preset", "params", "GFLOPs/sample", "upsample", "cudnn benchmark", "ms/step", "samples/s", "speed"]
     header += [f"run of {RUN_STEPS:,} steps", f"{SEEDS} seeds"]
-    body = [
-        [
-            r["preset"],
-            f"{r['params_m']:.2f}M",
-            f"{r['gflops_per_sample']:.3g}",
-            r["upsample"] or "—",
-            "on" if r["cudnn_benchmark"] else "off",
-            f"{r['step_ms']:.2f}",
-            f"{r['samples_per_s']:,.0f}",
-            f"{r['speedup']:.2f}x",
-            f"{r['run_s']:,.0f} s",
-            f"{r['study_s'] / 60:,.1f} min",
-        ]
-        for r in rows
-    ]
+    body = []
+    for r in rows:
+        head = [r["preset"], f"{r['params_m']:.2f}M", f"{r['gflops_per_sample']:.3g}", r["upsample"] or "—"]
+        head.append("on" if r["cudnn_benchmark"] else "off")
+        if r["error"]:
+            body.append([*head, f"failed: {r['error'][:80]}", "", "", "", ""])
+            continue
+        speed = "—" if r["speedup"] is None else f"{r['speedup']:.2f}x"  # the reference variant failed
+        timed = [f"{r['step_ms']:.2f}", f"{r['samples_per_s']:,.0f}", speed, f"{r['run_s']:,.0f} s"]
+        body.append([*head, *timed, f"{r['study_s'] / 60:,.1f} min"])
     return benchutil.markdown_table(header, body, ["l", "r", "r", "l", "l", "r", "r", "r", "r", "r"])
 
 
