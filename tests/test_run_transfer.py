@@ -191,3 +191,27 @@ def test_a_run_cut_off_on_one_machine_finishes_on_another_as_if_never_stopped(tm
     result = json.loads((machine_b / "backbone" / "mlp" / "seed0" / "result.json").read_text())
     want = json.loads((reference / "backbone" / "mlp" / "seed0" / "result.json").read_text())
     assert result["val_loss_by_pair"] == want["val_loss_by_pair"] and result["best_val_loss"] == want["best_val_loss"]
+
+
+def test_a_failed_swap_puts_the_older_run_back(tmp_path, monkeypatch):
+    study = tmp_path / "a" / "backbone"
+    _fake_run(study / "cnn" / "seed0")
+    parts = tmp_path / "parts"
+    transfer.pack_study(study, parts)
+    root = tmp_path / "b"
+    _fake_run(root / "backbone" / "cnn" / "seed0", epochs=(1,))
+    old = {p: p.read_bytes() for p in (root / "backbone").rglob("*") if p.is_file()}
+    replace, calls = os.replace, []
+
+    def second_fails(src, dst):
+        calls.append(dst)
+        if len(calls) == 2:  # the staged run onto the destination
+            raise OSError("disk full")
+        replace(src, dst)
+
+    monkeypatch.setattr(transfer.os, "replace", second_fails)
+    with pytest.raises(OSError, match="disk full"):
+        transfer.unpack([parts], root)
+    monkeypatch.setattr(transfer.os, "replace", replace)
+    assert {p: p.read_bytes() for p in (root / "backbone").rglob("*") if p.is_file()} == old
+    assert not list((root / "backbone" / "cnn").glob(".*incoming*"))

@@ -255,10 +255,15 @@ def unpack(sources: list[Path], root: Path) -> list[str]:
             checkpoint = staged / "checkpoints" / f"epoch_{epoch:04d}"
             if not (checkpoint / "meta.json").is_file() or not (staged / "config.json").is_file():
                 raise TransferError(f"run {relative}: the parts hold no checkpoint of epoch {epoch}")
-            aside = incoming / "previous"
-            if dest.exists():
+            aside, had = incoming / "previous", dest.exists()
+            if had:
                 os.replace(dest, aside)
-            os.replace(staged, dest)
+            try:
+                os.replace(staged, dest)
+            except BaseException:
+                if had:  # put the old run back before the staging folder goes
+                    os.replace(aside, dest)
+                raise
         finally:
             shutil.rmtree(incoming, ignore_errors=True)
         lines.append(f"{relative}: resumable from epoch {epoch} ({manifest['bytes'] / MIB:.1f} MiB)")
