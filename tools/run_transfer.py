@@ -78,6 +78,70 @@ def _key(relative: str) -> str:
     return key
 
 
+class _PartWriter:
+    """A write-only stream cut into ``out/<key>.part.NNN`` files of ``part_bytes``, digesting each and the whole."""
+
+    def __init__(self, out: Path, key: str, part_bytes: int) -> None:
+        self.out, self.key, self.part_bytes = out, key, part_bytes
+        self.parts: list[dict] = []
+        self.whole, self.bytes = hashlib.sha256(), 0
+        self._file, self._digest, self._size = None, None, 0
+
+    def write(self, data: bytes) -> int:
+        view = memoryview(data)
+        while view:
+            if self._file is None:
+                name = f"{self.key}.part.{len(self.parts):03d}"
+                self._file, self._digest, self._size = open(self.out / name, "wb"), hashlib.sha256(), 0
+                self.parts.append({"name": name})
+            chunk = view[: self.part_bytes - self._size]
+            self._file.write(chunk)
+            self._digest.update(chunk)
+            self.whole.update(chunk)
+            self._size += len(chunk)
+            self.bytes += len(chunk)
+            view = view[len(chunk) :]
+            if self._size == self.part_bytes:
+                self._close_part()
+        return len(data)
+
+    def _close_part(self) -> None:
+        self._file.close()
+        self.parts[-1].update(bytes=self._size, sha256=self._digest.hexdigest())
+        self._file = None
+
+    def __enter__(self) -> _PartWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._file is not None:
+            self._close_part()
+
+
+class _PartReader:
+    """A read-only stream of the parts' bytes in order, digesting the whole as it goes."""
+
+    def __init__(self, paths: list[Path]) -> None:
+        self._paths, self._file = list(paths), None
+        self.whole = hashlib.sha256()
+
+    def read(self, size: int = -1) -> bytes:
+        out = bytearray()
+        while size < 0 or len(out) < size:
+            if self._file is None:
+                if not self._paths:
+                    break
+                self._file = open(self._paths.pop(0), "rb")
+            chunk = self._file.read(-1 if size < 0 else size - len(out))
+            if not chunk:
+                self._file.close()
+                self._file = None
+                continue
+            out += chunk
+        self.whole.update(out)
+        return bytes(out)
+
+
 def pack_run(run_dir: Path, relative: str, out: Path, part_mib: float = PART_MIB) -> Path:
     """Packs one run's resumable files into ``out/<key>.part.NNN`` and ``out/<key>.manifest.json``.
 
@@ -113,37 +177,23 @@ def pack_run(run_dir: Path, relative: str, out: Path, part_mib: float = PART_MIB
             return manifest_path
     members = [run_dir / name for name in RUN_FILES if (run_dir / name).is_file()]
     members += sorted(p for p in checkpoint.iterdir() if p.is_file())
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{key}.", suffix=".tar", dir=out)
-    os.close(fd)
-    tar_path = Path(tmp_name)
-    try:
-        with tarfile.open(tar_path, "w") as tar:
-            for path in members:
-                tar.add(path, arcname=path.relative_to(run_dir).as_posix(), recursive=False)
-        for stale in out.glob(f"{key}.part.*"):
-            stale.unlink()
-        part_bytes = max(1, int(part_mib * MIB))
-        parts, whole = [], hashlib.sha256()
-        with open(tar_path, "rb") as src:
-            while chunk := src.read(part_bytes):
-                index = len(parts)
-                whole.update(chunk)
-                name = f"{key}.part.{index:03d}"
-                (out / name).write_bytes(chunk)
-                parts.append({"name": name, "bytes": len(chunk), "sha256": hashlib.sha256(chunk).hexdigest()})
-        manifest = {
-            "format": FORMAT,
-            "run": relative.strip("/"),
-            "epoch": _epoch(checkpoint),
-            "bytes": tar_path.stat().st_size,
-            "sha256": whole.hexdigest(),
-            "parts": parts,
-        }
-        tmp_manifest = manifest_path.with_suffix(".tmp")
-        tmp_manifest.write_text(json.dumps(manifest, indent=1))
-        os.replace(tmp_manifest, manifest_path)
-    finally:
-        tar_path.unlink(missing_ok=True)
+    for stale in out.glob(f"{key}.part.*"):
+        stale.unlink()
+    parts = _PartWriter(out, key, max(1, int(part_mib * MIB)))
+    with parts, tarfile.open(fileobj=parts, mode="w|") as tar:  # streamed into the parts: no whole-tar copy
+        for path in members:
+            tar.add(path, arcname=path.relative_to(run_dir).as_posix(), recursive=False)
+    manifest = {
+        "format": FORMAT,
+        "run": relative.strip("/"),
+        "epoch": _epoch(checkpoint),
+        "bytes": parts.bytes,
+        "sha256": parts.whole.hexdigest(),
+        "parts": parts.parts,
+    }
+    tmp_manifest = manifest_path.with_suffix(".tmp")
+    tmp_manifest.write_text(json.dumps(manifest, indent=1))
+    os.replace(tmp_manifest, manifest_path)
     return manifest_path
 
 
@@ -240,18 +290,14 @@ def unpack(sources: list[Path], root: Path) -> list[str]:
         dest.parent.mkdir(parents=True, exist_ok=True)
         incoming = Path(tempfile.mkdtemp(prefix=f".{dest.name}.incoming.", dir=dest.parent))
         try:
-            tar_path = incoming / "run.tar"
-            whole = hashlib.sha256()
-            with open(tar_path, "wb") as out:
-                for part in manifest["parts"]:
-                    data = found[part["name"]].read_bytes()
-                    whole.update(data)
-                    out.write(data)
-            if whole.hexdigest() != manifest["sha256"]:
-                raise TransferError(f"run {relative}: the joined parts do not match the manifest's SHA-256")
             staged = incoming / "run"
-            with tarfile.open(tar_path) as tar:
+            joined = _PartReader([found[part["name"]] for part in manifest["parts"]])
+            with tarfile.open(fileobj=joined, mode="r|") as tar:  # streamed from the parts: no joined copy
                 tar.extractall(staged, filter="data")
+            while joined.read(1 << 22):  # the tar's end blocks, for the whole digest
+                pass
+            if joined.whole.hexdigest() != manifest["sha256"]:
+                raise TransferError(f"run {relative}: the joined parts do not match the manifest's SHA-256")
             checkpoint = staged / "checkpoints" / f"epoch_{epoch:04d}"
             if not (checkpoint / "meta.json").is_file() or not (staged / "config.json").is_file():
                 raise TransferError(f"run {relative}: the parts hold no checkpoint of epoch {epoch}")
