@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import importlib.util
 import json
@@ -427,3 +428,65 @@ def test_gpu_sweep_script_resumes_outside_the_checkout_and_packs_the_results(tmp
     call(rc=124, LIMIT="1")  # the sweep stopped by the time limit: the archive is still written
     with tarfile.open(out / "backbone.tgz") as archive:
         assert "backbone/mlp/seed0/result.json" in archive.getnames()
+
+
+def test_gpu_sweep_detached_sweep_outlives_its_call_and_is_followed_by_wait(tmp_path):
+    """`gpu_sweep.sh --start` (here on the CPU) leaves a sweep running in its own session: killing the call's
+    process group, as the lent machine does when a command returns, does not stop it; `--wait` follows it (status
+    75 while it runs), then writes the archive and the log; a second sweep, --send and a foreground call are
+    refused while it runs."""
+    import os
+    import signal
+    import subprocess
+    import tarfile
+
+    repo = Path(__file__).resolve().parents[1]
+    root, out = tmp_path / "root", tmp_path / "out"
+    env = {
+        **os.environ,
+        "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
+        "DEVICE": "cpu",
+        "SWEEP_RESULTS": str(tmp_path / "tracked"),
+        "SWEEP_ROOT": str(root),
+        "OUT": str(out),
+    }
+    tiny = [*TINY[:2], "1", *TINY[3:], "--pairs", "5000", "--variants", "mlp"]
+
+    def call(*args: str, rc: int = 0) -> str:
+        done = subprocess.run(["bash", "tools/gpu_sweep.sh", *args], cwd=repo, env=env, capture_output=True, text=True)
+        assert done.returncode == rc, done.stdout[-2000:] + done.stderr[-2000:]
+        return done.stdout + done.stderr
+
+    assert "SECONDS must be a whole number >= 60" in call("--start", "backbone", "10", rc=1)
+    assert "no detached sweep was started" in call("--wait", "backbone", "1", rc=1)
+    start = subprocess.Popen(
+        ["bash", "tools/gpu_sweep.sh", "--start", "backbone", "300", *tiny],
+        cwd=repo,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
+    said, _ = start.communicate(timeout=120)
+    assert start.returncode == 0 and "started detached" in said, said
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(start.pid, signal.SIGKILL)  # what the lent machine does to a command's leftovers
+    pid = int((root / ".job" / "pid").read_text())
+    try:
+        os.kill(pid, 0)  # still running after its call ended
+        assert "still runs" in call("--wait", "backbone", "0", rc=75)
+        assert (root / ".job" / "src" / "mgwarp" / "kernels").is_dir()  # the code it runs is a copy
+        assert "is running: --wait for it first" in call("--start", "backbone", "300", *tiny, rc=1)
+        assert "is running" in call("--send", "backbone", "0", rc=1)
+        assert "is running" in call("backbone", "0", *tiny, rc=1)
+        assert "of backbone, not scale" in call("--wait", "scale", "1", rc=1)
+        followed = call("--wait", "backbone", "240")
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(pid, signal.SIGKILL)
+    assert "backbone mlp seed0: done" in followed and "ended with status 0" in followed
+    assert "1/1 runs finished (complete)" in (out / "backbone.log").read_text()
+    with tarfile.open(out / "backbone.tgz") as archive:
+        assert "backbone/mlp/seed0/result.json" in archive.getnames()
+    assert "ended with status 0" in call("--wait", "backbone", "1")  # a finished sweep: its status again
