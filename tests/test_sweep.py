@@ -431,10 +431,10 @@ def test_gpu_sweep_script_resumes_outside_the_checkout_and_packs_the_results(tmp
 
 
 def test_gpu_sweep_detached_sweep_outlives_its_call_and_is_followed_by_wait(tmp_path):
-    """`gpu_sweep.sh --start` (here on the CPU) leaves a sweep running in its own session: killing the call's
-    process group, as the lent machine does when a command returns, does not stop it; `--wait` follows it (status
-    75 while it runs), then writes the archive and the log; a second sweep, --send and a foreground call are
-    refused while it runs."""
+    """`gpu_study_session.sh` (here on the CPU, no benchmark) makes the data and calls `gpu_sweep.sh --start`,
+    which leaves a sweep running in its own session: killing the call's process group, as the lent machine does
+    when a command returns, does not stop it; `--wait` follows it (status 75 while it runs), then writes the
+    archive and the log; a second sweep, --send and a foreground call are refused while it runs."""
     import os
     import signal
     import subprocess
@@ -459,17 +459,18 @@ def test_gpu_sweep_detached_sweep_outlives_its_call_and_is_followed_by_wait(tmp_
 
     assert "SECONDS must be a whole number >= 60" in call("--start", "backbone", "10", rc=1)
     assert "no detached sweep was started" in call("--wait", "backbone", "1", rc=1)
-    start = subprocess.Popen(
-        ["bash", "tools/gpu_sweep.sh", "--start", "backbone", "300", *tiny],
+    start = subprocess.Popen(  # the session's first call: the data, then `gpu_sweep.sh --start`
+        ["bash", "tools/gpu_study_session.sh", "backbone", "300", *tiny],
         cwd=repo,
-        env=env,
+        env={**env, "BENCH": "0"},
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
         start_new_session=True,
     )
     said, _ = start.communicate(timeout=120)
-    assert start.returncode == 0 and "started detached" in said, said
+    assert start.returncode == 0 and "data: status 0" in said and "started detached" in said, said
+    assert "pairs-sha256:" in (out / "data.log").read_text()
     with contextlib.suppress(ProcessLookupError):
         os.killpg(start.pid, signal.SIGKILL)  # what the lent machine does to a command's leftovers
     pid = int((root / ".job" / "pid").read_text())

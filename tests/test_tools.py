@@ -396,3 +396,29 @@ def test_bench_backbones_reports_a_failing_variant_and_runs_the_others(tmp_path,
     assert "failed: RuntimeError: out of memory" in table
     matmul = next(line for line in table.splitlines() if "| matmul |" in line)
     assert matmul.split("|")[8].strip() == "—"  # no speed against a reference that failed
+
+
+def test_bench_backbones_profile_lists_where_a_step_spends_its_time(tmp_path):
+    bench = _load("bench_backbones")
+    out, report = tmp_path / "bb.json", tmp_path / "profile.md"
+    args = ["--quick", "--device", "cpu", "--backbones", "mlp", "--points", "32", "--steps", "1"]
+    assert bench.main([*args, "--json", str(out), "--profile", str(report)]) == 0
+    profiled = json.loads(out.read_text())["profiles"]["mlp_1_5m"]
+    assert profiled["step_ms"] > 0 and profiled["busy_ms"] is None and profiled["kind"] == "operator (CPU self time)"
+    rows = profiled["rows"]
+    assert 1 <= len(rows) <= 12 and all(r["ms_per_step"] > 0 and 0 < r["share"] <= 1 for r in rows)
+    assert [r["ms_per_step"] for r in rows] == sorted((r["ms_per_step"] for r in rows), reverse=True)
+    assert sum(r["share"] for r in rows) <= 1 + 1e-9
+    assert any(r["name"] in ("aten::addmm", "aten::mm") for r in rows)  # an MLP's time is in its products
+    text = report.read_text()
+    assert "### mlp_1_5m" in text and "| operator (CPU self time) | ms/step | share | calls/step |" in text
+
+
+def test_bench_backbones_profile_reports_a_failure_by_preset(monkeypatch):
+    bench = _load("bench_backbones")
+
+    def fails(*args, **kwargs):
+        raise RuntimeError("out of memory")
+
+    monkeypatch.setattr(bench, "profile_step", fails)
+    assert bench.profile(["mlp"], "cpu", 2, 16, 14) == {"mlp_1_5m": {"error": "RuntimeError: out of memory"}}

@@ -12,7 +12,12 @@ Side by side, in the same process:
   for the step's shapes) against off (PyTorch's default; ``tools/sweep.py --cudnn-benchmark`` and
   ``mgwarp train --cudnn-benchmark`` turn it on).
 
+With ``--profile FILE``, each backbone as the sweep trains it (matrix upsampling, cuDNN benchmark off) also runs
+a few eager steps under ``torch.profiler``: the kernels (on the CPU: operators) that take the most time per step,
+and how much of the step's wall time the device was busy, in Markdown.
+
     python tools/bench_backbones.py [--device cuda:0] [--backbones cnn transformer] [--steps 20]
+    python tools/bench_backbones.py --profile profile.md        # and where each step's time goes
     python tools/bench_backbones.py --quick --device cpu        # a CPU smoke run: batch 4, 256 MPs
 """
 
@@ -22,13 +27,14 @@ import argparse
 import contextlib
 import gc
 import sys
+import time
 from pathlib import Path
 
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import benchutil  # noqa: E402
-from bench_train import bench_training  # noqa: E402
+from bench_train import _step_fn, bench_training  # noqa: E402
 
 from mgwarp.model import build_model, count_parameters, flops_per_sample, get_preset  # noqa: E402
 from mgwarp.model.profiling import meta_model  # noqa: E402
@@ -68,6 +74,14 @@ def _build(preset: str, n_points: int, n_dof: int, device: torch.device, upsampl
     return model
 
 
+def _random_batch(batch_size: int, n_points: int, n_dof: int, device: torch.device) -> tuple[torch.Tensor, ...]:
+    """(m0 (B, N, 3), dm (B, N, 3), dq (B, n_dof)) of a fixed seed, on ``device``."""
+    g = torch.Generator().manual_seed(1)
+    m0 = torch.rand(batch_size, n_points, 3, generator=g)
+    dm = 0.05 * torch.randn(batch_size, n_points, 3, generator=g)
+    return tuple(t.to(device) for t in (m0, dm, torch.randn(batch_size, n_dof, generator=g)))
+
+
 def run(
     backbones: list[str],
     device: str,
@@ -80,15 +94,7 @@ def run(
     variant, ``run_s`` / ``study_s``: ``RUN_STEPS`` steps, and ``SEEDS`` runs of them, at that step time."""
     dev = torch.device(device)
     cuda = dev.type == "cuda"
-    g = torch.Generator().manual_seed(1)
-    batch = tuple(
-        t.to(dev)
-        for t in (
-            torch.rand(batch_size, n_points, 3, generator=g),
-            0.05 * torch.randn(batch_size, n_points, 3, generator=g),
-            torch.randn(batch_size, n_dof, generator=g),
-        )
-    )
+    batch = _random_batch(batch_size, n_points, n_dof, dev)
     rows = []
     for backbone in backbones:
         preset = PRESETS[backbone]
@@ -122,6 +128,105 @@ def run(
     return rows
 
 
+def _self_time_us(event, cuda: bool) -> float:
+    """An aggregated profiler event's self time on the device [us] (CPU time for CPU runs)."""
+    if not cuda:
+        return float(event.self_cpu_time_total)
+    return float(getattr(event, "self_device_time_total", None) or getattr(event, "self_cuda_time_total", 0.0))
+
+
+def profile_step(model, batch: tuple[torch.Tensor, ...], steps: int = 3, top: int = 12) -> dict:
+    """Where an eager training step's time goes: ``steps`` steps (after 2 warm-up steps) under ``torch.profiler``.
+
+    Returns ``{"step_ms", "busy_ms", "kind", "rows"}``: the wall time of one step, the device's busy time per step
+    (sum of the kernels' self times; None on the CPU), what the rows are (``kind``), and the ``top`` entries by
+    self time, each ``{"name", "ms_per_step", "share", "calls_per_step"}`` (share of all entries' time).
+    """
+    from torch.profiler import ProfilerActivity, profile
+
+    device = batch[0].device
+    cuda = device.type == "cuda"
+    step = _step_fn(model, graphed=False)
+    for _ in range(2):
+        step(batch)
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
+    sync = torch.cuda.synchronize if cuda else (lambda: None)
+    sync()
+    with profile(activities=activities) as prof:
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            step(batch)
+        sync()
+        wall = time.perf_counter() - t0
+    events = prof.key_averages()
+    timed = [e for e in events if _self_time_us(e, cuda) > 0]
+    kind = "operator (CPU self time)"
+    if cuda:  # kernels, copies and memsets: the events that run on the device
+        kernels = [e for e in timed if getattr(e, "device_type", None) == torch.autograd.DeviceType.CUDA]
+        # a profiler that lists no device events: the operators' own device time
+        timed, kind = (kernels, "kernel") if kernels else (timed, "operator (device self time)")
+    timed.sort(key=lambda e: _self_time_us(e, cuda), reverse=True)
+    total_us = sum(_self_time_us(e, cuda) for e in timed)
+    rows = [
+        {
+            "name": e.key,
+            "ms_per_step": _self_time_us(e, cuda) / 1000.0 / steps,
+            "share": _self_time_us(e, cuda) / total_us if total_us else 0.0,
+            "calls_per_step": e.count / steps,
+        }
+        for e in timed[:top]
+    ]
+    busy_ms = total_us / 1000.0 / steps if cuda else None
+    return {"step_ms": 1000.0 * wall / steps, "busy_ms": busy_ms, "kind": kind, "rows": rows}
+
+
+def format_profile(preset: str, profiled: dict, device: str) -> str:
+    """One backbone's profile as a Markdown section."""
+    busy = profiled["busy_ms"]
+    lines = [
+        f"### {preset}",
+        "",
+        f"Eager step (profiled): {profiled['step_ms']:.2f} ms wall"
+        + (f", device busy {busy:.2f} ms ({100 * busy / profiled['step_ms']:.0f}%)" if busy is not None else "")
+        + f" on `{device}`.",
+        "",
+    ]
+    body = [
+        [
+            r["name"][:90].replace("|", "/"),
+            f"{r['ms_per_step']:.3f}",
+            f"{100 * r['share']:.1f}%",
+            f"{r['calls_per_step']:g}",
+        ]
+        for r in profiled["rows"]
+    ]
+    table = benchutil.markdown_table([profiled["kind"], "ms/step", "share", "calls/step"], body, ["l", "r", "r", "r"])
+    return "\n".join(lines) + "\n" + table + "\n"
+
+
+def profile(backbones: list[str], device: str, batch_size: int, n_points: int, n_dof: int, steps: int = 3) -> dict:
+    """:func:`profile_step` of each backbone's sweep model (matrix upsampling, cuDNN benchmark off), or the error
+    that stopped it, by preset."""
+    dev = torch.device(device)
+    batch = _random_batch(batch_size, n_points, n_dof, dev)
+    out = {}
+    for backbone in backbones:
+        preset = PRESETS[backbone]
+        benchutil.log(f"backbones: profiling {preset}")
+        model = None
+        try:
+            model = _build(preset, n_points, n_dof, dev, "matmul" if backbone == "cnn" else None)
+            with _cudnn_benchmark(False):
+                out[preset] = profile_step(model, batch, steps)
+        except Exception as exc:
+            out[preset] = {"error": f"{type(exc).__name__}: {exc}"}
+        del model
+        gc.collect()
+        if dev.type == "cuda":
+            torch.cuda.empty_cache()
+    return out
+
+
 def format_table(rows: list[dict]) -> str:
     header = ["preset", "params", "GFLOPs/sample", "upsample", "cudnn benchmark", "ms/step", "samples/s", "speed"]
     header += [f"run of {RUN_STEPS:,} steps", f"{SEEDS} seeds"]
@@ -150,6 +255,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="small settings for a CPU smoke run")
     parser.add_argument("--json", metavar="FILE", help="also write the rows and the run's metadata as JSON")
     parser.add_argument("--markdown", metavar="FILE", help="also write the table as Markdown")
+    parser.add_argument(
+        "--profile", metavar="FILE", help="also profile each backbone's eager step and write where its time goes"
+    )
     args = parser.parse_args(argv)
     batch = args.batch_size or (4 if args.quick else 256)
     points = args.points or (256 if args.quick else N_POINTS)
@@ -169,6 +277,17 @@ def main(argv: list[str] | None = None) -> int:
         benchutil.write_json(args.json, {"meta": meta, "rows": rows})
     if args.markdown:
         benchutil.write_text(args.markdown, text)
+    if args.profile:
+        profiles = profile(args.backbones, args.device, batch, points, N_DOF)
+        sections = [
+            f"## {preset}: failed: {p['error']}\n" if "error" in p else format_profile(preset, p, args.device)
+            for preset, p in profiles.items()
+        ]
+        head = f"{meta['device_name']} (`{args.device}`), {meta['date']}, commit {meta['git']['label']}; batch {batch}"
+        benchutil.write_text(args.profile, f"{head}, N = {points}; eager training steps.\n\n" + "\n".join(sections))
+        if args.json:
+            benchutil.write_json(args.json, {"meta": meta, "rows": rows, "profiles": profiles})
+        print("\n".join(sections))
     return 0
 
 
