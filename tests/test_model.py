@@ -28,6 +28,7 @@ from mgwarp.model import (
     scale_parameter_count,
 )
 from mgwarp.model.backbones import CNNBackbone, GATLayer, knn_graph, linear_upsampling
+from mgwarp.model.loss import morphoguard_loss
 from mgwarp.model.profiling import meta_model
 
 N, DOF, B = 64, 5, 3
@@ -255,7 +256,7 @@ def test_linear_upsampling_matches_the_half_pixel_formula(length_in, length_out)
 
 
 def test_cnn_token_features_by_matmul_equal_f_interpolate_with_their_gradients():
-    """The CNN's t from the interpolation matrix equals F.interpolate's, values and gradients (float64)."""
+    """The CNN's expanded t from the interpolation matrix equals F.interpolate's, values and gradients (float64)."""
     config = tiny_config(backbone="cnn")
     torch.manual_seed(0)
     backbone = CNNBackbone(config).double().eval()
@@ -265,6 +266,7 @@ def test_cnn_token_features_by_matmul_equal_f_interpolate_with_their_gradients()
         backbone.upsample = mode
         x = z.clone().requires_grad_(True)
         g, t = backbone(x)
+        t = backbone.expand(t)
         weights = torch.linspace(-1, 1, t.numel(), dtype=torch.float64).view_as(t)
         ((t * weights).sum() + g.sum()).backward()
         outputs[mode] = (g.detach(), t.detach(), x.grad)
@@ -274,7 +276,43 @@ def test_cnn_token_features_by_matmul_equal_f_interpolate_with_their_gradients()
     assert outputs["matmul"][1].shape == (3, config.n_points, backbone.token_dim)
     backbone.upsample = "nearest"
     with pytest.raises(ValueError, match="upsample must be"):
-        backbone(z)
+        backbone.expand(backbone(z)[1])
+
+
+@pytest.mark.parametrize(
+    ("backbone", "upsample"), [("cnn", "matmul"), ("cnn", "interpolate"), ("transformer", None), ("gnn", None)]
+)
+def test_noise_head_on_tokens_equals_the_head_on_the_expanded_tokens(backbone, upsample):
+    """The loss runs the noise head on the backbone's T tokens and expands its output to the N points: the same
+    loss and parameter gradients (float64) as the head on every point of the expanded token features."""
+    config = tiny_config(backbone=backbone, patch_size=3, noise_std=0.5, dropout=0.0)
+    assert N % 3 != 0  # the Transformer's last token is padded
+    model = tiny_model(config).double().train()
+    if upsample is not None:
+        model.backbone.upsample = upsample
+    m0, dm, dq = (x.double() for x in batch())
+
+    def expanded_first() -> dict[str, torch.Tensor]:  # the head on every point of the expanded t
+        norm, cfg = model.normalizer, model.config
+        z = model.features(norm.normalize_m0(m0), norm.normalize_dm(dm))
+        noise = cfg.noise_std * torch.randn(z.shape, generator=torch.Generator().manual_seed(7), dtype=z.dtype)
+        g, t = model.backbone(z + noise)
+        noise_pred = model.noise_head(model.backbone.expand(t))
+        return morphoguard_loss(model.head(g), norm.normalize_dq(dq), noise_pred, noise, cfg.lambda_m, cfg.lambda_g)
+
+    results = []
+    for loss_fn in (lambda: model.loss(m0, dm, dq, generator=torch.Generator().manual_seed(7)), expanded_first):
+        model.zero_grad()
+        losses = loss_fn()
+        losses["loss"].backward()
+        results.append((losses, {k: p.grad.clone() for k, p in model.named_parameters() if p.grad is not None}))
+    (tokens, grads_tokens), (points, grads_points) = results
+    assert float(tokens["loss_g"].detach()) > 0
+    for key in ("loss", "loss_m", "loss_g"):
+        torch.testing.assert_close(tokens[key], points[key], rtol=1e-12, atol=1e-14)
+    assert grads_tokens.keys() == grads_points.keys() and "noise_head.weight" in grads_tokens
+    for name, grad in grads_tokens.items():
+        torch.testing.assert_close(grad, grads_points[name], rtol=1e-9, atol=1e-12, msg=name)
 
 
 def test_knn_graph_matches_brute_force():

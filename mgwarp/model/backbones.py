@@ -6,9 +6,12 @@ Every backbone is built as ``cls(config, reference_points)`` and exposes:
 - ``per_point``: whether it consumes per-point features (B, N, C) (``True``) or one vector (B, C) (``False``),
   C = ``config.width``;
 - ``out_dim``: size of the pooled feature g (B, out_dim) read by the dq head;
-- ``token_dim``: size of the token features t read by the noise head; t has the layout of the input,
-  (B, N, token_dim) or (B, token_dim), so that the noise head can predict the noise injected on every input
-  feature.
+- ``token_dim``: size of the token features t read by the noise head: (B, token_dim) for the MLP, (B, T, token_dim)
+  for the per-point backbones, T <= N tokens;
+- ``expand(y)``: a per-token quantity (B, T, c) brought to the N points, (B, N, c) (the identity where the tokens
+  are the points). The noise head, a Linear layer, runs on the T tokens and its output is expanded to predict the
+  noise injected on every input feature: the same values as expanding t first, since every expansion here
+  reproduces or linearly interpolates tokens with weights summing to 1, at T/N of the head's cost.
 """
 
 from __future__ import annotations
@@ -61,6 +64,10 @@ class MLPBackbone(nn.Module):
         g = self.net(z)
         return g, g
 
+    def expand(self, y: torch.Tensor) -> torch.Tensor:
+        """The identity: t is the feature vector itself."""
+        return y
+
 
 class BasicBlock1d(nn.Module):
     """ResNet basic block with 1-D convolutions: two k-tap conv + BatchNorm, projection shortcut when needed."""
@@ -103,9 +110,9 @@ class CNNBackbone(nn.Module):
     Stem Conv1d(C, w, 7, stride 2) + BN + ReLU + MaxPool(3, 2); four stages of ``depth`` basic blocks with
     w, 2w, 4w, 8w channels (stride 2 at the start of stages 2-4); global average pooling. With w = 64,
     depth = 2 and k = 9 taps (as many as ResNet-18's 3x3 kernels) this has ~11.2M parameters. t is the final
-    feature map linearly interpolated back to length N.
+    feature map, (B, L', 8w) with L' ~ N/32; :meth:`expand` interpolates it linearly back to length N.
 
-    The interpolation is a product with its (N, L') matrix (:func:`linear_upsampling`), L' ~ N/32: on CUDA,
+    The interpolation is a product with its (N, L') matrix (:func:`linear_upsampling`): on CUDA,
     ``F.interpolate``'s linear 1-D kernels run one thread per output sample that loops over batch x channels,
     and the backward adds with atomics, which made them most of a training step at N = 1038, batch 256 and 512
     channels. ``upsample = "interpolate"`` (an attribute, not a setting: the results are the same) runs
@@ -130,19 +137,21 @@ class CNNBackbone(nn.Module):
         self.blocks = nn.Sequential(*blocks)
         self.drop = nn.Dropout(config.dropout)
         self.out_dim = self.token_dim = 8 * w
+        self.n_points = config.n_points
 
     def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, N, C) -> g (B, 8w), t (B, N, 8w)."""
+        """(B, N, C) -> g (B, 8w), t (B, L', 8w)."""
         f = self.blocks(self.stem(z.transpose(1, 2)))  # (B, 8w, L' ~ N/32)
-        n = z.shape[1]
+        return self.drop(f.mean(dim=-1)), f.transpose(1, 2)
+
+    def expand(self, y: torch.Tensor) -> torch.Tensor:
+        """(B, L', c) -> (B, N, c): linear interpolation along the sequence (``F.interpolate``, half-pixel)."""
+        n = self.n_points
         if self.upsample == "interpolate":
-            t = F.interpolate(f, size=n, mode="linear", align_corners=False).transpose(1, 2)
-        elif self.upsample == "matmul":
-            upsampling = linear_upsampling(f.shape[-1], n, f.device, f.dtype)  # (N, L')
-            t = torch.matmul(upsampling, f.transpose(1, 2))  # (B, N, 8w)
-        else:
-            raise ValueError(f"CNNBackbone.upsample must be 'matmul' or 'interpolate', got {self.upsample!r}")
-        return self.drop(f.mean(dim=-1)), t
+            return F.interpolate(y.transpose(1, 2), size=n, mode="linear", align_corners=False).transpose(1, 2)
+        if self.upsample == "matmul":
+            return torch.matmul(linear_upsampling(y.shape[1], n, y.device, y.dtype), y)  # (N, L') @ (B, L', c)
+        raise ValueError(f"CNNBackbone.upsample must be 'matmul' or 'interpolate', got {self.upsample!r}")
 
 
 class TransformerBlock(nn.Module):
@@ -169,7 +178,7 @@ class TransformerBackbone(nn.Module):
     Per-point features (B, N, C) are zero-padded to a multiple of P = ``patch_size``, grouped into T = ceil(N/P)
     tokens, embedded by Linear(P*C, D) plus a learned position embedding (the MP order is fixed, so a token's
     index identifies its body region), passed through ``depth`` :class:`TransformerBlock` and a LayerNorm, and
-    mean-pooled into g. t repeats every token for its P points.
+    mean-pooled into g. t holds the T tokens; :meth:`expand` repeats every token for its P points.
     """
 
     per_point: ClassVar[bool] = True
@@ -183,13 +192,18 @@ class TransformerBackbone(nn.Module):
         self.blocks = nn.Sequential(*blocks)
         self.norm = nn.LayerNorm(config.width)
         self.out_dim = self.token_dim = config.width
+        self.n_points = config.n_points
 
     def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, N, C) -> g (B, D), t (B, N, D)."""
+        """(B, N, C) -> g (B, D), t (B, T, D)."""
         b, n, c = z.shape
         x = F.pad(z, (0, 0, 0, -n % self.patch)).reshape(b, -1, self.patch * c)
         x = self.norm(self.blocks(self.embed(x) + self.pos))
-        return x.mean(dim=1), x.repeat_interleave(self.patch, dim=1)[:, :n]
+        return x.mean(dim=1), x
+
+    def expand(self, y: torch.Tensor) -> torch.Tensor:
+        """(B, T, c) -> (B, N, c): every token repeated for its P points (the padding's dropped)."""
+        return y.repeat_interleave(self.patch, dim=1)[:, : self.n_points]
 
 
 def knn_graph(points: torch.Tensor, k: int) -> torch.Tensor:
@@ -278,6 +292,10 @@ class GNNBackbone(nn.Module):
             x = layer(x, self.neighbors)
         x = self.norm(x)
         return x.mean(dim=1), x
+
+    def expand(self, y: torch.Tensor) -> torch.Tensor:
+        """The identity: the tokens are the points."""
+        return y
 
 
 #: Backbone name -> class; every class is built as ``cls(config, reference_points)``.

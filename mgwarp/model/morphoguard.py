@@ -25,7 +25,7 @@ class MorphoGuard(nn.Module):
         M0, dM (B, N, 3) [m] --normalizer--> fusion (encoders e0, ed + fusion) --LayerNorm--> z
         z (+ eps ~ N(0, sigma^2) in training) --backbone--> g, t
         g --head (Linear)--> dq (normalised) --normalizer--> dq [rad]
-        t --noise head (Linear)--> eps_hat                      (training only)
+        t --noise head (Linear)--> per token --backbone.expand--> eps_hat   (training only)
 
     z is (B, C) for the mlp backbone and (B, N, C) for the set/sequence backbones, C = ``config.width``. z is
     layer-normalised (no affine) so that sigma is relative to the feature RMS and cannot be drowned by growing
@@ -113,7 +113,7 @@ class MorphoGuard(nn.Module):
             noise = sigma * torch.randn(z.shape, generator=generator, device=z.device, dtype=z.dtype)
             z = z + noise
         g, t = self.backbone(z)
-        noise_pred = None if noise is None else self.noise_head(t)
+        noise_pred = None if noise is None else self.backbone.expand(self.noise_head(t))
         cfg = self.config
         return morphoguard_loss(self.head(g), norm.normalize_dq(dq), noise_pred, noise, cfg.lambda_m, cfg.lambda_g)
 
