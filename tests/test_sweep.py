@@ -491,3 +491,108 @@ def test_gpu_sweep_detached_sweep_outlives_its_call_and_is_followed_by_wait(tmp_
     with tarfile.open(out / "backbone.tgz") as archive:
         assert "backbone/mlp/seed0/result.json" in archive.getnames()
     assert "ended with status 0" in call("--wait", "backbone", "1")  # a finished sweep: its status again
+
+
+def test_a_run_locked_by_another_process_is_skipped_then_trained_once_released(tiny_sweep, tmp_path, capsys):
+    """A run whose lock another process holds is skipped (no result), and trained by the next call once the
+    lock is released; the lock file lives in OUT/<study>/.locks, not in the run folders."""
+    import multiprocessing
+
+    out, _ = tiny_sweep
+    base = ["backbone", *TINY[:2], "1", *TINY[3:], "--data", str(out / "data-tiny"), "--out", str(tmp_path)]
+    base += ["--no-progress", "--variants", "mlp"]
+    run = sweep.run_dir(tmp_path, "backbone", "mlp", 0)
+    ctx = multiprocessing.get_context("spawn")
+    locked, release = ctx.Event(), ctx.Event()
+    holder = ctx.Process(target=_hold_run_lock, args=(str(run), locked, release))
+    holder.start()
+    try:
+        assert locked.wait(60)
+        capsys.readouterr()
+        assert sweep.main(base) == 0
+        text = capsys.readouterr().out
+        assert "mlp seed0: skipped (another process of this OUT is training it)" in text and ": training" not in text
+        assert not (run / sweep.RESULT_FILE).exists()
+    finally:
+        release.set()
+        holder.join(60)
+    assert sweep.main(base) == 0
+    assert "mlp seed0: training" in capsys.readouterr().out and (run / sweep.RESULT_FILE).is_file()
+    assert (tmp_path / "backbone" / ".locks" / "mlp-seed0.lock").is_file()
+    assert sorted(p.name for p in (tmp_path / "backbone" / "mlp").iterdir()) == ["seed0"]
+
+
+def _hold_run_lock(run: str, locked, release) -> None:
+    with sweep.run_lock(run) as mine:
+        assert mine
+        locked.set()
+        release.wait(120)
+
+
+def test_run_lock_is_exclusive_within_a_process_too(tmp_path):
+    run = sweep.run_dir(tmp_path, "scale", "small_5m", 2)
+    with sweep.run_lock(run) as first, sweep.run_lock(run) as second:
+        assert first and not second  # flock locks belong to the open file: a second open is refused
+    with sweep.run_lock(run) as again:
+        assert again
+
+
+def test_worker_argv_replaces_device_data_and_time_limit():
+    argv = ["fusion", "--devices", "cuda:0", "cuda:1", "--seeds", "2", "--time-limit", "500", "--device=cpu"]
+    argv += ["--variants", "additive", "concat", "--data", "/d/old", "--cudnn-benchmark"]
+    got = sweep.worker_argv(argv, "cuda:0", "/d/new", 480.5)
+    assert got == [
+        "fusion",
+        "--seeds",
+        "2",
+        "--variants",
+        "additive",
+        "concat",
+        "--cudnn-benchmark",
+        "--device",
+        "cuda:0",
+        "--data",
+        "/d/new",
+        "--time-limit",
+        "480.500",
+    ]
+    assert sweep.worker_argv(["scale", "--devices=all"], "cpu", "d", None) == [
+        "scale",
+        "--device",
+        "cpu",
+        "--data",
+        "d",
+    ]
+
+
+def test_devices_all_is_every_cuda_device_or_a_clear_error(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    assert sweep.expand_devices(["all"]) == ["cuda:0", "cuda:1"]
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 0)
+    with pytest.raises(ValueError, match="--devices all: torch sees no CUDA device"):
+        sweep.expand_devices(["all"])
+    assert sweep.expand_devices(["cpu", "cpu"]) == ["cpu", "cpu"]
+
+
+def test_devices_pool_trains_every_run_once_across_workers(tiny_sweep, tmp_path, capfd):
+    """--devices cpu cpu: two worker processes share the runs through their locks; every run is trained exactly
+    once, each worker's lines carry its device, and the tables written at the end hold every run."""
+    out, _ = tiny_sweep
+    args = ["backbone", *TINY[:2], "2", *TINY[3:], "--data", str(out / "data-tiny"), "--out", str(tmp_path)]
+    args += ["--no-progress", "--variants", "mlp", "gnn", "--devices", "cpu", "cpu"]
+    assert sweep.main(args) == 0
+    text = capfd.readouterr().out
+    for name in ("mlp", "gnn"):
+        for seed in (0, 1):
+            assert text.count(f"backbone {name} seed{seed}: training") == 1, text
+            assert (sweep.run_dir(tmp_path, "backbone", name, seed) / sweep.RESULT_FILE).is_file()
+    assert "[cpu #0] " in text and "[cpu #1] " in text
+    assert "4/4 runs finished (complete)" in text.splitlines()[-1]
+    assert "devices cpu cpu." in (tmp_path / "backbone" / "table.md").read_text()
+    with open(tmp_path / "backbone" / "runs.csv", newline="") as f:
+        assert sorted((r["Key"], r["Seed"]) for r in csv.DictReader(f)) == [
+            ("gnn", "0"),
+            ("gnn", "1"),
+            ("mlp", "0"),
+            ("mlp", "1"),
+        ]

@@ -27,6 +27,8 @@
 #   python tools/run_transfer.py stage FETCHED... --out .gpujob/up   # here: check the parts, group them
 #   bash tools/gpu_sweep.sh --receive DIR      # there, next session, one call per group, carrying DIR
 # The next sweep call (or --start) puts the received runs under the sweep folder and resumes them.
+# On a machine of several GPUs the sweep trains on all of them (sweep.py --devices all: one worker per GPU, the
+# runs shared out by their locks) unless DEVICE names one.
 # From the environment: DEVICE (default cuda:0), SWEEP_RESULTS (the tracked results, default results/sweep),
 # WARP_CACHE_PATH (a carried kernel cache), LIMIT, PARTS_IN (received parts, default /tmp/mgwarp_parts_in),
 # PARTS_OUT (packed parts, default /tmp/mgwarp_parts).
@@ -39,6 +41,11 @@ JOB=$ROOT/.job
 LIMIT=${LIMIT:-560}
 
 die() { echo "gpu_sweep.sh: $*" >&2; exit 1; }
+if [ -z "${DEVICE:-}" ] && [ "$(nvidia-smi -L 2>/dev/null | grep -c '^GPU')" -gt 1 ]; then
+  DEVICE_ARGS=(--devices all)
+else
+  DEVICE_ARGS=(--device "${DEVICE:-cuda:0}")
+fi
 # Whether the detached sweep of this machine still runs.
 running() { [ -f "$JOB/pid" ] && kill -0 "$(cat "$JOB/pid")" 2>/dev/null; }
 refuse_if_running() {
@@ -60,7 +67,7 @@ prepare() {
 }
 archive() {
   [ -d "$ROOT/$1" ] && tar czf "$OUT/$1.tgz" -C "$ROOT" --exclude=checkpoints --exclude='*.safetensors' \
-    --exclude=tb "$1"
+    --exclude=tb --exclude=.locks "$1"
 }
 
 case "${1:-}" in -h | --help | "")
@@ -96,7 +103,7 @@ case "${1:-}" in -h | --help | "")
   export PYTHONPATH="$JOB/src${PYTHONPATH:+:$PYTHONPATH}"
   echo "$STUDY" > "$JOB/study"
   setsid bash -c 'echo $$ > "$0/pid"; timeout "$1" python "$0/src/tools/sweep.py" "${@:2}"; echo $? > "$0/rc"' \
-    "$JOB" "$FOR" "$STUDY" --device "${DEVICE:-cuda:0}" --out "$ROOT" --time-limit "$((FOR - 15))" \
+    "$JOB" "$FOR" "$STUDY" "${DEVICE_ARGS[@]}" --out "$ROOT" --time-limit "$((FOR - 15))" \
     --checkpoint-every 1 --no-progress "$@" > "$JOB/log" 2>&1 < /dev/null &
   for _ in $(seq 50); do [ -s "$JOB/pid" ] && break; sleep 0.1; done
   [ -s "$JOB/pid" ] || die "the detached sweep did not start (log: $JOB/log)"
@@ -132,7 +139,7 @@ MINUTES=${2:-7}
 shift $(($# < 2 ? $# : 2))
 refuse_if_running
 prepare
-timeout "$LIMIT" python tools/sweep.py "$STUDY" --device "${DEVICE:-cuda:0}" --out "$ROOT" --max-minutes "$MINUTES" \
+timeout "$LIMIT" python tools/sweep.py "$STUDY" "${DEVICE_ARGS[@]}" --out "$ROOT" --max-minutes "$MINUTES" \
   --time-limit "$(( LIMIT > 40 ? LIMIT - 15 : LIMIT ))" --checkpoint-every 1 --no-progress "$@"
 rc=$?
 archive "$STUDY"

@@ -11,7 +11,9 @@ seed by seed (every variant with seed 0 first), and the tables are rewritten aft
 sweep, even one killed mid-run, already gives a table. ``--variants`` trains only the variants named (e.g. the
 cheap ones on a CPU, the rest later on a GPU) and ``--only-seeds`` only the seeds named (one study shared
 between machines: copy the run folders into one ``OUT``); the tables always hold every finished run of every
-variant.
+variant. ``--devices cuda:0 cuda:1 ...`` (or ``all``) trains on several devices at once: one worker process per
+device, each run taken by one worker through its lock (:func:`run_lock`; sweeps started by hand on one machine
+with the same ``OUT`` share the runs the same way).
 Each study writes, in ``OUT/<study>/``:
 
     table.md     our tables in the shape of the paper's (held-out traversals, + extra columns; by pair), and
@@ -46,8 +48,10 @@ dataset of the default skin generated into ``OUT/data``).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
+import fcntl
 import hashlib
 import io
 import json
@@ -63,6 +67,7 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
+from mgwarp.fileio import atomic_write, write_text_atomic
 from mgwarp.model import DEFAULT_PRESET, SCALE_PRESETS, ModelConfig, count_parameters, flops_per_sample, get_preset
 from mgwarp.model.profiling import meta_model
 from mgwarp.train import RESUMABLE_FIELDS, TrainConfig
@@ -384,7 +389,7 @@ def write_csv(path: Path, header: Sequence[str], rows: list[list]) -> None:
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(header)
     writer.writerows(rows)
-    path.write_text(buf.getvalue(), encoding="utf-8")
+    write_text_atomic(path, buf.getvalue())
 
 
 def plot_curves(path: Path, study: Study, runs: dict[str, list[dict[str, Any]]], reference: float) -> None:
@@ -414,7 +419,7 @@ def plot_curves(path: Path, study: Study, runs: dict[str, list[dict[str, Any]]],
         ax.grid(alpha=0.3)
     axes[1].legend(fontsize=8)
     fig.suptitle(f"{study.title}: mean over seeds")
-    fig.savefig(path, format="png", dpi=100)
+    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=100))
 
 
 # runs ---------------------------------------------------------------------------------------------------------------
@@ -561,6 +566,27 @@ def run_dir(out: str | Path, study: str, variant: str, seed: int) -> Path:
     return Path(out) / study / variant / f"seed{seed}"
 
 
+@contextlib.contextmanager
+def run_lock(run: str | Path):
+    """Yields whether this process holds the lock of run ``OUT/<study>/<variant>/seed<k>``, the file
+    ``OUT/<study>/.locks/<variant>-seed<k>.lock`` (``fcntl.flock``, held until the block ends; the system drops
+    it when the process ends, so a killed sweep leaves no stale lock). Sweeps that share an ``OUT``
+    (``--devices``, or several commands on one machine) train each run once."""
+    run = Path(run)
+    path = run.parent.parent / ".locks" / f"{run.parent.name}-{run.name}.lock"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            yield False
+            return
+        try:
+            yield True
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
 def finished_result(config: TrainConfig) -> dict[str, Any] | None:
     """The saved result of a finished run with these settings; None when the run has not finished.
 
@@ -612,8 +638,6 @@ def train_seconds(history: list[dict[str, Any]]) -> float:
 
 def write_result(config: TrainConfig, result: dict[str, Any]) -> None:
     """``result.json`` of a run, written atomically (its presence marks the run finished)."""
-    from mgwarp.fileio import write_text_atomic
-
     write_text_atomic(Path(config.out_dir) / RESULT_FILE, json.dumps(result, indent=1))
 
 
@@ -647,14 +671,15 @@ def run_study(args: argparse.Namespace) -> int:
         f"sweep {study.name}: {len(chosen)} variants x {len(chosen_seeds)} seeds, {args.epochs} epochs x "
         f"{args.steps_per_epoch or 'all'} steps of {args.batch_size}, widths / {args.shrink}, data {data} "
         f"({skin.n_points} MPs, {len(val.pairs)} val pairs; predicting the mean dq gives val loss {reference:.4g}), "
-        f"device {args.device}",
+        f"{_where(args)}",
         flush=True,
     )
     jobs = [(seed, v) for seed in range(args.seeds) for v in study.variants]  # unchosen ones: finished runs only
+    configs = {(seed, v.name): run_config(args, v, models[v.name], seed, ident) for seed, v in jobs}
     results: dict[tuple[int, str], dict] = {}
     pending = []  # (job number, seed, variant, config) of the chosen runs to train
     for i, (seed, v) in enumerate(jobs, 1):
-        config = run_config(args, v, models[v.name], seed, ident)
+        config = configs[seed, v.name]
         result = finished_result(config)
         if result is None:
             if v.name in chosen and seed in chosen_seeds:
@@ -670,14 +695,29 @@ def run_study(args: argparse.Namespace) -> int:
             if not math.isnan(result["val_loss_by_pair"]):
                 write_result(config, result)
         results[seed, v.name] = result
-    write_outputs(args, study, jobs, results, sizes, reference)  # then after every run: current if killed
+
+    def write_tables() -> None:  # with the runs other processes of a shared OUT have finished since
+        for key, config in configs.items():
+            if key not in results and (found := finished_result(config)) is not None:
+                results[key] = found
+        write_outputs(args, study, jobs, results, sizes, reference)
+
+    write_tables()  # then after every run: current if killed
     start = time.monotonic()
-    for i, seed, v, config in pending:
+    for i, seed, v, config in pending if args.train_runs else ():
         tag = f"[{i}/{len(jobs)}] {study.name} {v.name} seed{seed}"
-        print(f"{tag}: training {_si(sizes[v.name][0])} params -> {config.out_dir}", flush=True)
-        if seed not in train_sources:  # one seed's source at a time
-            train_sources = {seed: DatasetPairs(data, "train", args.batch_size, args.device, seed=seed)}
-        result = train_run(config, train_sources[seed], val, robot, skin, by_pair, stop_by)
+        with run_lock(config.out_dir) as mine:
+            if not mine:
+                print(f"{tag}: skipped (another process of this OUT is training it)", flush=True)
+                continue
+            if (found := finished_result(config)) is not None:  # finished by another process meanwhile
+                results[seed, v.name] = found
+                print(f"{tag}: skipped (finished by another process)", flush=True)
+                continue
+            print(f"{tag}: training {_si(sizes[v.name][0])} params -> {config.out_dir}", flush=True)
+            if seed not in train_sources:  # one seed's source at a time
+                train_sources = {seed: DatasetPairs(data, "train", args.batch_size, args.device, seed=seed)}
+            result = train_run(config, train_sources[seed], val, robot, skin, by_pair, stop_by)
         if result is None:
             print(
                 f"{tag}: stopped after its last epoch that fitted the --time-limit; the next call resumes it",
@@ -689,7 +729,7 @@ def run_study(args: argparse.Namespace) -> int:
         print(
             f"{tag}: done in {result['wall_s']:.1f} s, val loss {val_loss:.4g} (by pair {by_pair_val:.4g})", flush=True
         )
-        write_outputs(args, study, jobs, results, sizes, reference)
+        write_tables()
         if args.max_minutes is not None and time.monotonic() - start >= 60 * args.max_minutes:
             print(f"sweep {study.name}: --max-minutes {args.max_minutes:g} reached; no further runs", flush=True)
             break
@@ -750,7 +790,7 @@ def write_outputs(
         mode = f"full, widths / {args.shrink}, GNN k-NN {args.knn or 'preset'}"
     settings = (
         f"Mode {mode}; {args.seeds} seeds, {args.epochs} epochs x {args.steps_per_epoch or 'all'} steps of "
-        f"{args.batch_size} pairs, lr {args.lr:g}, device {args.device}. Zero-skill reference: predicting the "
+        f"{args.batch_size} pairs, lr {args.lr:g}, {_where(args)}. Zero-skill reference: predicting the "
         f"training mean dq gives val loss {reference:.4g}."
     )
     legend = (
@@ -779,7 +819,7 @@ def write_outputs(
             format_paper_table(study),
         ]
     )
-    (out / "table.md").write_text(text + "\n", encoding="utf-8")
+    write_text_atomic(out / "table.md", text + "\n")
 
 
 # command line -------------------------------------------------------------------------------------------------------
@@ -849,6 +889,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     common.add_argument("--out", default="runs/sweep", metavar="OUT", help="output folder (default %(default)s)")
     common.add_argument("--device", default="cpu", help="torch/Warp device, e.g. cuda:0 (default %(default)s)")
+    common.add_argument(
+        "--devices",
+        nargs="+",
+        metavar="D",
+        help="train on several devices at once, one worker process each, sharing the runs (e.g. cuda:0 cuda:1, "
+        "or 'all': every CUDA device); the data is made first, the tables at the end",
+    )
     common.add_argument(
         "--threads",
         type=int,
@@ -923,10 +970,95 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
             setattr(args, key, value)
     if args.steps_per_epoch == 0:
         args.steps_per_epoch = None
+    args.train_runs = True  # False: only the tables (a --devices sweep once its workers have ended)
     outside = sorted({s for s in args.only_seeds or () if not 0 <= s < args.seeds})
     if outside:
         parser.error(f"--only-seeds {' '.join(map(str, outside))}: outside the seeds 0..{args.seeds - 1} of --seeds")
     return args
+
+
+def worker_argv(argv: Sequence[str], device: str, data: str | Path, time_limit: float | None) -> list[str]:
+    """A ``--devices`` worker's command line: ``argv`` without ``--devices`` (and its values), ``--device`` and
+    ``--time-limit``, plus ``--device DEVICE --data DATA`` and what is left of the time limit."""
+    out, skipping = [], False
+    for token in argv:
+        if skipping and not token.startswith("-"):
+            continue
+        skipping = False
+        if token in ("--devices", "--device", "--time-limit", "--data"):
+            skipping = True
+        elif not token.startswith(("--devices=", "--device=", "--time-limit=", "--data=")):
+            out.append(token)
+    out += ["--device", device, "--data", str(data)]
+    return out + ([] if time_limit is None else ["--time-limit", f"{time_limit:.3f}"])
+
+
+def expand_devices(devices: Sequence[str]) -> list[str]:
+    """``--devices`` as a list of torch devices (``all``: every CUDA device)."""
+    if list(devices) != ["all"]:
+        return list(devices)
+    import torch
+
+    n = torch.cuda.device_count()
+    if n == 0:
+        raise ValueError("--devices all: torch sees no CUDA device")
+    return [f"cuda:{i}" for i in range(n)]
+
+
+def _where(args: argparse.Namespace) -> str:
+    return f"devices {' '.join(args.devices)}" if args.devices and not args.train_runs else f"device {args.device}"
+
+
+def run_pool(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    """``--devices``: the data made here, then one worker process per device (``CUDA_VISIBLE_DEVICES`` set to
+    its GPU) running this sweep; the runs' locks share them out. Each worker's lines are printed with its device
+    in front. The tables are written once every worker has ended. Returns the highest worker exit code."""
+    import subprocess
+    import threading
+
+    devices = expand_devices(args.devices)
+    stop_by = None if args.time_limit is None else time.time() + args.time_limit
+    data = prepare_data(args)
+    if args.data_only:
+        return run_study(args)
+    procs, readers = [], []
+
+    def relay(tag: str, stream) -> None:
+        for line in stream:
+            print(f"[{tag}] {line}", end="", flush=True)
+
+    try:
+        for k, device in enumerate(devices):
+            env = dict(os.environ)
+            local = device
+            if device.startswith("cuda"):  # one GPU per worker: its cuda:0
+                env["CUDA_VISIBLE_DEVICES"] = device.partition(":")[2] or "0"
+                local = "cuda:0"
+            left = None if stop_by is None else max(1.0, stop_by - time.time())
+            cmd = [sys.executable, str(Path(__file__).resolve()), *worker_argv(argv, local, data, left)]
+            proc = subprocess.Popen(
+                cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1
+            )
+            procs.append(proc)
+            reader = threading.Thread(target=relay, args=(f"{device} #{k}", proc.stdout), daemon=True)
+            reader.start()
+            readers.append(reader)
+        codes = [proc.wait() for proc in procs]
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.terminate()
+        for proc in procs:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                proc.wait(timeout=30)
+        for reader in readers:
+            reader.join(timeout=5)
+    failed = [f"{d} (status {c})" for d, c in zip(devices, codes, strict=True) if c]
+    if failed:
+        print(f"sweep {args.study}: workers failed: {', '.join(failed)}", file=sys.stderr, flush=True)
+    args.data, args.train_runs, args.devices, args.device = str(data), False, devices, devices[0]
+    code = run_study(args)
+    return max([code, *codes])
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -934,13 +1066,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     import torch
     import warp as wp
 
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = parse_args(argv)
     wp.config.quiet = True
     wp.config.log_level = wp.LOG_WARNING
     threads = torch.get_num_threads()
     torch.set_num_threads(args.threads or threads)
     try:
-        return run_study(args)
+        return run_pool(args, argv) if args.devices else run_study(args)
     except (ValueError, FileNotFoundError) as exc:
         print(f"sweep.py: error: {exc}", file=sys.stderr)
         return 1
