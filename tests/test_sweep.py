@@ -7,6 +7,7 @@ import csv
 import importlib.util
 import json
 import math
+import re
 import shutil
 import sys
 from pathlib import Path
@@ -471,6 +472,7 @@ def test_gpu_sweep_detached_sweep_outlives_its_call_and_is_followed_by_wait(tmp_
     said, _ = start.communicate(timeout=120)
     assert start.returncode == 0 and "data: status 0" in said and "started detached" in said, said
     assert "pairs-sha256:" in (out / "data.log").read_text()
+    assert re.search(r"\| MLP \| [01]/1 \|", (out / "estimate.md").read_text())  # as far as the sweep got
     with contextlib.suppress(ProcessLookupError):
         os.killpg(start.pid, signal.SIGKILL)  # what the lent machine does to a command's leftovers
     pid = int((root / ".job" / "pid").read_text())
@@ -596,3 +598,32 @@ def test_devices_pool_trains_every_run_once_across_workers(tiny_sweep, tmp_path,
             ("mlp", "0"),
             ("mlp", "1"),
         ]
+
+
+def test_estimate_counts_what_is_left_from_the_run_folders_and_a_bench_file(tmp_path, capsys):
+    """--estimate: finished runs (result.json), runs in progress (metrics.csv rows) and runs not started, at the
+    mean epoch time the variant's runs measured, or the bench file's step time for a variant not yet run."""
+    mlp = tmp_path / "backbone" / "mlp"
+    (mlp / "seed0").mkdir(parents=True)
+    history = [{"epoch": 1, "epoch_time_s": 1.0}, {"epoch": 2, "epoch_time_s": 3.0}]
+    (mlp / "seed0" / sweep.RESULT_FILE).write_text(json.dumps({"history": history}))
+    (mlp / "seed1").mkdir()
+    (mlp / "seed1" / "metrics.csv").write_text("epoch,step,val_loss,epoch_time_s\n1,100,0.5,2.0\n")
+    rows = [
+        {"preset": "cnn_resnet18", "upsample": "interpolate", "cudnn_benchmark": False, "step_ms": 99.0},
+        {"preset": "cnn_resnet18", "upsample": "matmul", "cudnn_benchmark": False, "step_ms": 10.0},
+        {"preset": "cnn_resnet18", "upsample": "matmul", "cudnn_benchmark": True, "step_ms": 5.0},
+        {"preset": "gnn_gat4x128", "upsample": None, "cudnn_benchmark": False, "step_ms": None},  # failed row
+    ]
+    bench = tmp_path / "bench.json"
+    bench.write_text(json.dumps({"meta": {}, "rows": rows}))
+    args = ["backbone", "--out", str(tmp_path), "--seeds", "3", "--epochs", "4", "--steps-per-epoch", "100"]
+    assert sweep.main([*args, "--estimate", "--bench", str(bench)]) == 0
+    text = capsys.readouterr().out
+    assert "| MLP | 1/3 | 1/4 | 1 | 2 (runs) | 14 |" in text  # (1 + 3 + 2) / 3 s per epoch x (3 + 4) epochs
+    assert "| CNN | 0/3 | — | 3 | 1 (bench) | 12 |" in text  # 10 ms x 100 steps x 12 epochs
+    assert "| GNN | 0/3 | — | 3 | — | — |" in text
+    assert "26 s (0.01 h) of training steps left, plus transformer, gnn (no epoch measured yet)" in text
+    assert sweep.main([*args, "--estimate", "--bench", str(bench), "--cudnn-benchmark"]) == 0
+    assert "| CNN | 0/3 | — | 3 | 0.5 (bench) | 6 |" in capsys.readouterr().out
+    assert not (tmp_path / "backbone" / "table.md").exists()  # nothing written, nothing trained

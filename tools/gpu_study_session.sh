@@ -8,8 +8,9 @@
 # left minus what must come after the sweep (the --send calls of an unfinished run, about a minute each). The
 # sweep runs on after this call returns; follow it with `bash tools/gpu_sweep.sh --wait STUDY`, one call after
 # another, until it ends (status 0, or 124 if it was cut by SECONDS), then send what is unfinished
-# (`bash tools/gpu_sweep.sh --send STUDY K`). BENCH=0 skips the benchmark. Writes under $OUT: data.log and, for the
-# backbone study, bench_backbones.{md,json} and profile_backbones.md (tools/bench_backbones.py --profile).
+# (`bash tools/gpu_sweep.sh --send STUDY K`). BENCH=0 skips the benchmark. Writes under $OUT: data.log, estimate.md
+# (what is left of the study and its training time: sweep.py --estimate) and, for the backbone study,
+# bench_backbones.{md,json} and profile_backbones.md (tools/bench_backbones.py --profile).
 # From the environment as tools/gpu_sweep.sh: DEVICE, SWEEP_ROOT, WARP_CACHE_PATH, ...
 set -uo pipefail
 case "${1:-}" in -h | --help | "")
@@ -37,4 +38,7 @@ wait "$data"
 rc=$?
 echo "data: status $rc after $((SECONDS - t0)) s"; tail -n 3 "$OUT/data.log"
 ((rc == 0)) || exit "$rc"
-bash tools/gpu_sweep.sh --start "$STUDY" "$((FOR - (SECONDS - t0)))" "$@"
+bash tools/gpu_sweep.sh --start "$STUDY" "$((FOR - (SECONDS - t0)))" "$@" || exit
+bench=()
+[ -s "$OUT/bench_backbones.json" ] && bench=(--bench "$OUT/bench_backbones.json")
+python tools/sweep.py "$STUDY" --estimate --out "$ROOT" "${bench[@]}" "$@" | tee "$OUT/estimate.md"

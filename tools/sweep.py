@@ -641,6 +641,77 @@ def write_result(config: TrainConfig, result: dict[str, Any]) -> None:
     write_text_atomic(Path(config.out_dir) / RESULT_FILE, json.dumps(result, indent=1))
 
 
+def estimate(args: argparse.Namespace) -> str:
+    """What is left of a study in ``OUT`` and how long it would take, from the folders alone (no data needed).
+
+    Per variant: runs finished, in progress (epochs done, from each run's metrics.csv) and not started, the mean
+    training-step time of an epoch measured in its runs (``epoch_time_s``: validation and checkpoints not
+    included) and the seconds its remaining epochs would take at that rate. A variant with no epoch measured
+    takes its step time from ``args.bench`` (a ``tools/bench_backbones.py --json`` file: the row of its preset
+    with the sweep's CNN upsampling and ``--cudnn-benchmark`` setting) times the steps per epoch, marked
+    "bench". Returns a Markdown table and a total.
+    """
+    study = STUDIES[args.study]
+    bench = {}
+    if args.bench:
+        for row in json.loads(Path(args.bench).read_text())["rows"]:
+            if (
+                row.get("step_ms")
+                and row.get("upsample") in (None, "matmul")
+                and (bool(row.get("cudnn_benchmark")) == bool(args.cudnn_benchmark))
+            ):
+                bench[row["preset"]] = row["step_ms"] / 1000.0
+    chosen = [v for v in study.variants if not args.variants or v.name in args.variants]
+    seeds = sorted(range(args.seeds) if args.only_seeds is None else args.only_seeds)
+    rows, total, unknown = [], 0.0, []
+    for v in chosen:
+        finished, partial, fresh, times, left_epochs = 0, [], 0, [], 0
+        for seed in seeds:
+            folder = run_dir(args.out, study.name, v.name, seed)
+            if (folder / RESULT_FILE).is_file():
+                finished += 1
+                history = json.loads((folder / RESULT_FILE).read_text())["history"]
+            elif (folder / "metrics.csv").is_file():
+                with open(folder / "metrics.csv", newline="") as f:
+                    history = [{k: float(x) for k, x in r.items() if x} for r in csv.DictReader(f)]
+                partial.append(len(history))
+                left_epochs += max(0, args.epochs - len(history))
+            else:
+                history = []
+                fresh += 1
+                left_epochs += args.epochs
+            times += [r["epoch_time_s"] for r in history if r.get("epoch_time_s")]
+        per_epoch = float(np.mean(times)) if times else None
+        source = "" if per_epoch is None else " (runs)"
+        if per_epoch is None and v.preset in bench and args.steps_per_epoch:
+            per_epoch, source = bench[v.preset] * args.steps_per_epoch, " (bench)"
+        left = None if per_epoch is None else per_epoch * left_epochs
+        if left is None and left_epochs:
+            unknown.append(v.name)
+        total += left or 0.0
+        rows.append(
+            [
+                v.label,
+                f"{finished}/{len(seeds)}",
+                ", ".join(f"{e}/{args.epochs}" for e in partial) or "—",
+                fresh,
+                "—" if per_epoch is None else f"{per_epoch:.3g}{source}",
+                "—" if left is None else f"{left:,.0f}",
+            ]
+        )
+    header = ["Variant", "Finished", "In progress (epochs)", "Not started", "s / epoch", "Left (s)"]
+    text = _markdown(header, rows)
+    summary = f"{study.name} in {args.out}: {total:,.0f} s ({total / 3600:.2f} h) of training steps left"
+    if unknown:
+        summary += f", plus {', '.join(unknown)} (no epoch measured yet)"
+    return f"{text}\n\n{summary}."
+
+
+def _markdown(header: Sequence[str], rows: list[list]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|---|" + "---:|" * (len(header) - 1)]
+    return "\n".join(lines + ["| " + " | ".join(str(c) for c in row) + " |" for row in rows])
+
+
 def run_study(args: argparse.Namespace) -> int:
     """Trains every (variant, seed) of ``args.study`` not yet finished; writes the tables and curves of the
     finished runs first and again after each run."""
@@ -887,6 +958,17 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="generate (or finish) the dataset, print its hash and stop: e.g. in the background before training",
     )
+    common.add_argument(
+        "--estimate",
+        action="store_true",
+        help="print what is left of the study in OUT and the training time it would take at the rates its runs "
+        "measured, from the run folders alone (no data, no training)",
+    )
+    common.add_argument(
+        "--bench",
+        metavar="FILE",
+        help="with --estimate: step times of variants not yet measured, from tools/bench_backbones.py --json FILE",
+    )
     common.add_argument("--out", default="runs/sweep", metavar="OUT", help="output folder (default %(default)s)")
     common.add_argument("--device", default="cpu", help="torch/Warp device, e.g. cuda:0 (default %(default)s)")
     common.add_argument(
@@ -1072,6 +1154,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     wp.config.log_level = wp.LOG_WARNING
     threads = torch.get_num_threads()
     torch.set_num_threads(args.threads or threads)
+    if args.estimate:
+        print(estimate(args))
+        return 0
     try:
         return run_pool(args, argv) if args.devices else run_study(args)
     except (ValueError, FileNotFoundError) as exc:
