@@ -27,7 +27,7 @@ from mgwarp.model import (
     save_model,
     scale_parameter_count,
 )
-from mgwarp.model.backbones import CNNBackbone, GATLayer, knn_graph, linear_upsampling
+from mgwarp.model.backbones import CNNBackbone, GATLayer, gather_rows, knn_graph, linear_upsampling
 from mgwarp.model.loss import morphoguard_loss
 from mgwarp.model.profiling import meta_model
 
@@ -422,3 +422,39 @@ def test_model_table_lists_every_preset():
 def test_meta_model_is_not_materialised():
     assert all(p.is_meta for p in meta_model(get_preset("xlarge_200m")).parameters())
     assert dataclasses.replace(get_preset("small_5m"), n_points=3).n_points == 3
+
+
+def test_gather_rows_in_another_dtype_equals_gather_then_cast_with_gradients():
+    torch.manual_seed(0)
+    x = torch.randn(2, 7, 5, dtype=torch.float64, requires_grad=True)
+    index = torch.tensor([3, 0, 3, 6, 1, 3, 2])  # repeats: the backward must add them
+    weights = torch.randn(2, 7, 5)
+    got = gather_rows(x, index, torch.float32)
+    assert got.dtype == torch.float32 and got.shape == (2, 7, 5)
+    (got * weights).sum().backward()
+    grad, x.grad = x.grad, None
+    want = x.index_select(1, index).to(torch.float32)
+    (want * weights).sum().backward()
+    assert torch.equal(got, want) and torch.equal(grad, x.grad) and grad.dtype == torch.float64
+    assert gather_rows(x, index) is not None and gather_rows(x, index).dtype == torch.float64
+
+
+def test_gat_layer_under_autocast_gathers_in_bf16_with_the_float32_results():
+    """Under bf16 autocast (CPU) the layer gathers its neighbours in bf16: the output and every gradient equal
+    those of gathering in float32 and letting the product cast (gather_in_compute_dtype = False)."""
+    torch.manual_seed(1)
+    layer = GATLayer(dim=16, heads=2, dropout=0.0)
+    neighbors = knn_graph(torch.rand(12, 3), k=4)
+    z = torch.randn(3, 12, 16)
+    results = {}
+    for in_compute_dtype in (True, False):
+        layer.gather_in_compute_dtype = in_compute_dtype
+        layer.zero_grad()
+        x = z.clone().requires_grad_(True)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            y = layer(x, neighbors)
+        (y.float() * torch.linspace(-1, 1, y.numel()).view_as(y)).sum().backward()
+        results[in_compute_dtype] = [y.detach(), x.grad] + [p.grad for p in layer.parameters()]
+    assert GATLayer.gather_in_compute_dtype  # the default; the loop set the instance's attribute only
+    for a, b in zip(results[True], results[False], strict=True):
+        assert torch.equal(a, b)

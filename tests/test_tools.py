@@ -372,7 +372,20 @@ def test_bench_backbones_times_the_cnn_both_ways_and_projects_a_full_run(tmp_pat
         assert r["run_s"] == pytest.approx(bench.RUN_STEPS * r["step_ms"] / 1000)
         assert r["study_s"] == pytest.approx(bench.SEEDS * r["run_s"])
     table = capsys.readouterr().out
-    assert "| cnn_resnet18 | 11.24M |" in table and "interpolate" in table and "matmul" in table
+    assert "| cnn_resnet18 | 11.24M |" in table and "| upsample interpolate |" in table and "matmul" in table
+
+
+def test_bench_backbones_times_the_gnn_gather_both_ways(tmp_path):
+    bench = _load("bench_backbones")
+    rows = bench.run(["gnn"], "cpu", batch_size=2, n_points=32, steps=1)
+    assert [(r["gather"], r["upsample"], r["cudnn_benchmark"], r["error"]) for r in rows] == [
+        ("float32", None, False, None),
+        ("compute dtype", None, False, None),
+    ]
+    assert rows[0]["speedup"] == 1.0 and rows[1]["step_ms"] > 0
+    assert "| gather compute dtype |" in bench.format_table(rows)
+    model = bench._build("gnn_gat4x128", 32, 14, "cpu", None, "float32")
+    assert [layer.gather_in_compute_dtype for layer in model.backbone.layers] == [False] * 4
 
 
 def test_bench_backbones_reports_a_failing_variant_and_runs_the_others(tmp_path, monkeypatch, capsys):
@@ -394,7 +407,7 @@ def test_bench_backbones_reports_a_failing_variant_and_runs_the_others(tmp_path,
     assert rows[1]["step_ms"] > 0 and rows[1]["speedup"] is None and rows[2]["speedup"] == 1.0
     table = bench.format_table(rows)
     assert "failed: RuntimeError: out of memory" in table
-    matmul = next(line for line in table.splitlines() if "| matmul |" in line)
+    matmul = next(line for line in table.splitlines() if "| upsample matmul |" in line)
     assert matmul.split("|")[8].strip() == "—"  # no speed against a reference that failed
 
 

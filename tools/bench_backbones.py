@@ -8,6 +8,8 @@ Side by side, in the same process:
 
 - the CNN's token features brought back to length N by a matrix product (the default) and by ``F.interpolate``
   (``CNNBackbone.upsample = "interpolate"``, what the CNN ran before); the speed column is against the latter;
+- the GNN's neighbour features gathered in the autocast dtype (the default) and in float32
+  (``GATLayer.gather_in_compute_dtype = False``, what the GNN ran before); the same values and gradients;
 - on CUDA, every backbone with ``torch.backends.cudnn.benchmark`` on (cuDNN times its convolution algorithms
   for the step's shapes) against off (PyTorch's default; ``tools/sweep.py --cudnn-benchmark`` and
   ``mgwarp train --cudnn-benchmark`` turn it on).
@@ -48,10 +50,24 @@ N_POINTS, N_DOF = 1038, 14
 
 
 def _variants(backbone: str, cuda: bool) -> list[dict]:
-    """(upsample, cudnn benchmark) settings to time; the first is the reference of the speed column."""
-    upsample = ["interpolate", "matmul"] if backbone == "cnn" else [None]
-    out = [{"upsample": u, "cudnn_benchmark": False} for u in upsample]
-    return out + ([{"upsample": upsample[-1], "cudnn_benchmark": True}] if cuda else [])
+    """(upsample, gather, cudnn benchmark) settings to time; the first is the reference of the speed column and
+    the last but one (the last without cuDNN benchmark) what the sweep trains."""
+    if backbone == "cnn":
+        out = [{"upsample": u, "gather": None} for u in ("interpolate", "matmul")]
+    elif backbone == "gnn":
+        out = [{"upsample": None, "gather": g} for g in ("float32", "compute dtype")]
+    else:
+        out = [{"upsample": None, "gather": None}]
+    out = [{**v, "cudnn_benchmark": False} for v in out]
+    return out + ([{**out[-1], "cudnn_benchmark": True}] if cuda else [])
+
+
+def _variant_label(row: dict) -> str:
+    if row.get("upsample"):
+        return f"upsample {row['upsample']}"
+    if row.get("gather"):
+        return f"gather {row['gather']}"
+    return "—"
 
 
 @contextlib.contextmanager
@@ -64,13 +80,18 @@ def _cudnn_benchmark(on: bool):
         torch.backends.cudnn.benchmark = before
 
 
-def _build(preset: str, n_points: int, n_dof: int, device: torch.device, upsample: str | None):
+def _build(
+    preset: str, n_points: int, n_dof: int, device: torch.device, upsample: str | None, gather: str | None = None
+):
     config = get_preset(preset, n_points, n_dof)
     torch.manual_seed(0)
     reference = torch.rand(n_points, 3) if config.backbone == "gnn" else None
     model = build_model(config, reference).to(device)
     if upsample is not None:
         model.backbone.upsample = upsample
+    if gather is not None:
+        for layer in model.backbone.layers:
+            layer.gather_in_compute_dtype = gather == "compute dtype"
     return model
 
 
@@ -108,7 +129,7 @@ def run(
             row["gflops_per_sample"] = flops_per_sample(config) / 1e9
             model = None
             try:  # a failing variant is reported in its row and the others still run
-                model = _build(preset, n_points, n_dof, dev, variant["upsample"])
+                model = _build(preset, n_points, n_dof, dev, variant["upsample"], variant["gather"])
                 with _cudnn_benchmark(variant["cudnn_benchmark"]):
                     rate = bench_training(model, batch, warmup=max(2, steps // 4), steps=steps, graphed=cuda)
             except Exception as exc:
@@ -228,11 +249,11 @@ def profile(backbones: list[str], device: str, batch_size: int, n_points: int, n
 
 
 def format_table(rows: list[dict]) -> str:
-    header = ["preset", "params", "GFLOPs/sample", "upsample", "cudnn benchmark", "ms/step", "samples/s", "speed"]
+    header = ["preset", "params", "GFLOPs/sample", "variant", "cudnn benchmark", "ms/step", "samples/s", "speed"]
     header += [f"run of {RUN_STEPS:,} steps", f"{SEEDS} seeds"]
     body = []
     for r in rows:
-        head = [r["preset"], f"{r['params_m']:.2f}M", f"{r['gflops_per_sample']:.3g}", r["upsample"] or "—"]
+        head = [r["preset"], f"{r['params_m']:.2f}M", f"{r['gflops_per_sample']:.3g}", _variant_label(r)]
         head.append("on" if r["cudnn_benchmark"] else "off")
         if r["error"]:
             body.append([*head, f"failed: {r['error'][:80]}", "", "", "", ""])

@@ -219,6 +219,35 @@ def knn_graph(points: torch.Tensor, k: int) -> torch.Tensor:
     return torch.cdist(points, points).topk(k, dim=1, largest=False).indices
 
 
+class _GatherRows(torch.autograd.Function):
+    """``x.to(dtype).index_select(1, index)``, whose backward adds the gradient into a zero tensor of x's dtype.
+
+    The same values and gradients as ``x.index_select(1, index).to(dtype)`` (a cast commutes with a gather; the
+    backward of either casts the incoming gradient to x's dtype and index-adds it), without making the gathered
+    tensor in x's dtype first: under bf16 autocast, a float32 gather k times the size of x that a matrix product
+    would then cast.
+    """
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, index: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+        ctx.save_for_backward(index)
+        ctx.shape, ctx.in_dtype = x.shape, x.dtype
+        return x.to(dtype).index_select(1, index)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        (index,) = ctx.saved_tensors
+        out = torch.zeros(ctx.shape, dtype=ctx.in_dtype, device=grad.device)
+        return out.index_add_(1, index, grad.to(ctx.in_dtype)), None, None
+
+
+def gather_rows(x: torch.Tensor, index: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
+    """Rows ``index`` of x (B, N, C) along dim 1, as ``dtype`` (default x's): (B, len(index), C)."""
+    if dtype is None or dtype == x.dtype:
+        return x.index_select(1, index)
+    return _GatherRows.apply(x, index, dtype)
+
+
 class GATLayer(nn.Module):
     """Graph-attention layer (Velickovic et al.) on a fixed k-NN graph, in a pre-norm residual block.
 
@@ -229,8 +258,14 @@ class GATLayer(nn.Module):
     Evaluated in an equivalent order that never gathers the projected features (H C per neighbour): the scores
     use a . W x = (W^T a) . x, the neighbours' x are summed first, sum_j alpha_ij x_j, and the head projection W
     is folded into the output projection. A layer gathers (B, N, k, C) instead of (B, N, k, H, C) and runs one
-    (H C -> C) product per node instead of two.
+    (H C -> C) product per node instead of two. Under autocast the neighbours' features are gathered in the
+    autocast dtype (:func:`gather_rows`; the same values and gradients as gathering in float32 and casting,
+    at a third of the memory traffic); ``gather_in_compute_dtype = False`` (an attribute, for comparison)
+    gathers in float32.
     """
+
+    #: Gather the neighbours' features in the autocast dtype (True) or in the features' own dtype (False).
+    gather_in_compute_dtype: bool = True
 
     def __init__(self, dim: int, heads: int, dropout: float) -> None:
         super().__init__()
@@ -254,7 +289,11 @@ class GATLayer(nn.Module):
         s_dst, s_src = (y @ att.T).split(heads, dim=-1)  # a . W y, (B, N, H) each
         score = F.leaky_relu(s_dst.unsqueeze(2) + s_src.index_select(1, flat).view(b, n, k, heads), 0.2)
         alpha = self.drop(score.softmax(dim=2))  # (B, N, k, H)
-        pooled = alpha.transpose(2, 3) @ y.index_select(1, flat).view(b, n, k, c)  # sum_j alpha_ij y_j, (B, N, H, C)
+        kind = y.device.type
+        autocast = kind in ("cuda", "cpu") and torch.is_autocast_enabled(kind)  # (no autocast on "meta")
+        dtype = torch.get_autocast_dtype(kind) if autocast else None
+        neighbours = gather_rows(y, flat, dtype if self.gather_in_compute_dtype else None).view(b, n, k, c)
+        pooled = alpha.transpose(2, 3) @ neighbours  # sum_j alpha_ij y_j, (B, N, H, C)
         w_out = torch.einsum("phc,hcd->phd", self.out.weight.view(c, heads, c), w).reshape(c, heads * c)
         x = x + F.linear(pooled.reshape(b, n, heads * c), w_out, self.out.bias)
         return x + self.ffn(self.norm2(x))
