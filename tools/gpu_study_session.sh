@@ -27,7 +27,9 @@ export PYTHONUNBUFFERED=1
 source tools/gpu_env.sh
 mkdir -p "$OUT" "$ROOT"
 t0=$SECONDS
-python tools/sweep.py "$STUDY" --data-only --out "$ROOT" "$@" > "$OUT/data.log" 2>&1 &
+# two cores left to the benchmark's host side (the data does not depend on the number of workers)
+python tools/sweep.py "$STUDY" --data-only --out "$ROOT" --data-workers "$(($(nproc) > 3 ? $(nproc) - 2 : 1))" "$@" \
+  > "$OUT/data.log" 2>&1 &
 data=$!
 if [ "$STUDY" = backbone ] && [ "${BENCH:-1}" != 0 ]; then
   timeout 240 python tools/bench_backbones.py --device "${DEVICE:-cuda:0}" --json "$OUT/bench_backbones.json" \
