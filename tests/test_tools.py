@@ -377,7 +377,9 @@ def test_bench_backbones_times_the_cnn_both_ways_and_projects_a_full_run(tmp_pat
 
 def test_bench_backbones_times_the_gnn_gather_both_ways(tmp_path):
     bench = _load("bench_backbones")
-    rows = bench.run(["gnn"], "cpu", batch_size=2, n_points=32, steps=1)
+    seen = []  # the report is rewritten after every row
+    rows = bench.run(["gnn"], "cpu", batch_size=2, n_points=32, steps=1, on_row=lambda r: seen.append(len(r)))
+    assert seen == [1, 2]
     assert [(r["gather"], r["upsample"], r["cudnn_benchmark"], r["error"]) for r in rows] == [
         ("float32", None, False, None),
         ("compute dtype", None, False, None),

@@ -30,6 +30,7 @@ import contextlib
 import gc
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -110,9 +111,11 @@ def run(
     n_points: int = N_POINTS,
     n_dof: int = N_DOF,
     steps: int = 20,
+    on_row: Callable[[list[dict]], None] | None = None,
 ) -> list[dict]:
     """One row per (backbone, variant): ``step_ms``, ``samples_per_s``, ``speedup`` against the backbone's first
-    variant, ``run_s`` / ``study_s``: ``RUN_STEPS`` steps, and ``SEEDS`` runs of them, at that step time."""
+    variant, ``run_s`` / ``study_s``: ``RUN_STEPS`` steps, and ``SEEDS`` runs of them, at that step time.
+    ``on_row(rows)`` is called with the rows so far after each one (e.g. to rewrite the report files)."""
     dev = torch.device(device)
     cuda = dev.type == "cuda"
     batch = _random_batch(batch_size, n_points, n_dof, dev)
@@ -142,6 +145,8 @@ def run(
                 row.update(step_ms=step_ms, samples_per_s=rate, speedup=reference_ms and reference_ms / step_ms)
                 row.update(run_s=RUN_STEPS * step_ms / 1000.0, study_s=SEEDS * RUN_STEPS * step_ms / 1000.0)
             rows.append(row)
+            if on_row is not None:
+                on_row(rows)
             del model
             gc.collect()
             if cuda:
@@ -286,18 +291,22 @@ def main(argv: list[str] | None = None) -> int:
     for name, value in (("--batch-size", batch), ("--points", points), ("--steps", steps)):
         if value < 1:
             parser.error(f"{name} must be >= 1, got {value}")
-    rows = run(args.backbones, args.device, batch, points, N_DOF, steps)
     meta = benchutil.metadata(args.device)
-    table = format_table(rows)
-    text = (
-        f"{meta['device_name']} (`{args.device}`), {meta['date']}, commit {meta['git']['label']}; "
-        f"batch {batch}, N = {points}, {steps} timed steps per row; training steps only.\n\n{table}\n"
-    )
-    print(text)
-    if args.json:
-        benchutil.write_json(args.json, {"meta": meta, "rows": rows})
-    if args.markdown:
-        benchutil.write_text(args.markdown, text)
+
+    def report(rows: list[dict]) -> str:  # rewritten after every row: a timeout keeps the rows that finished
+        text = (
+            f"{meta['device_name']} (`{args.device}`), {meta['date']}, commit {meta['git']['label']}; "
+            f"batch {batch}, N = {points}, {steps} timed steps per row; training steps only.\n\n"
+            f"{format_table(rows)}\n"
+        )
+        if args.json:
+            benchutil.write_json(args.json, {"meta": meta, "rows": rows})
+        if args.markdown:
+            benchutil.write_text(args.markdown, text)
+        return text
+
+    rows = run(args.backbones, args.device, batch, points, N_DOF, steps, on_row=report)
+    print(report(rows))
     if args.profile:
         profiles = profile(args.backbones, args.device, batch, points, N_DOF)
         sections = [
