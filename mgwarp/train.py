@@ -148,7 +148,7 @@ class TrainConfig:
         checkpoint_every: Write a checkpoint (and metrics.csv, loss.png) every this many epochs, and after the last.
         keep_checkpoints: Newest checkpoints kept in ``checkpoints/``.
         data: Description of the training data (a dataset path or ``on-the-fly``); the CLI uses it on resume.
-        progress: Show a progress bar and one line per epoch.
+        progress: Show a progress bar of the steps (on a terminal) and one line per epoch.
         stop_by: Wall-clock time (``time.time()``) [s] by which this call should end, or None. After each epoch,
             when one more epoch as long as the last (validation and checkpoint included) would end later, the run
             writes a checkpoint and returns with ``stopped`` set; resuming goes on from there, as from any
@@ -1254,7 +1254,8 @@ def _train_epoch(
     sums = torch.zeros(3, dtype=torch.float64, device=device)
     samples, done, data_time, lr = 0, 0, 0.0, scheduled_lr(state.scheduler)
     desc = f"epoch {state.epoch + 1}/{config.epochs}"
-    bar = tqdm(total=steps, desc=desc, disable=not progress, leave=False, dynamic_ncols=True)
+    # the step bar only on a terminal: in a log file its redraws would pile up; the epoch lines are written anyway
+    bar = tqdm(total=steps, desc=desc, disable=not (progress and sys.stderr.isatty()), leave=False, dynamic_ncols=True)
     t_epoch = time.perf_counter()
     for _ in range(steps):
         t_data = time.perf_counter()

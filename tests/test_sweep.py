@@ -489,6 +489,7 @@ def test_gpu_sweep_detached_sweep_outlives_its_call_and_is_followed_by_wait(tmp_
         with contextlib.suppress(ProcessLookupError):
             os.killpg(pid, signal.SIGKILL)
     assert "backbone mlp seed0: done" in followed and "ended with status 0" in followed
+    assert "epoch 1/1  train " in followed  # a line per epoch, no step bar in the log
     assert "1/1 runs finished (complete)" in (out / "backbone.log").read_text()
     with tarfile.open(out / "backbone.tgz") as archive:
         assert "backbone/mlp/seed0/result.json" in archive.getnames()

@@ -19,7 +19,8 @@
 #                                                      # LIMIT - 15), then writes $OUT/STUDY.tgz and STUDY.log;
 #                                                      # status 75 while it still runs, else the sweep's status
 # The detached sweep trains through the gaps between calls and stops after the last epoch that ends 15 s before
-# SECONDS, checkpointed; it runs the code as it was at --start (a copy under $SWEEP_ROOT/.job).
+# SECONDS, checkpointed; it runs the code as it was at --start (a copy under $SWEEP_ROOT/.job), and its log has a
+# line per epoch of each run.
 # Across sessions (the machine goes back after a lease, and its checkpoints with it), an unfinished run travels in
 # parts of 15 MiB (tools/run_transfer.py):
 #   bash tools/gpu_sweep.sh --send STUDY K     # there, the session's last calls, K = 0, 1, ... until "all sent":
@@ -104,7 +105,7 @@ case "${1:-}" in -h | --help | "")
   echo "$STUDY" > "$JOB/study"
   setsid bash -c 'echo $$ > "$0/pid"; timeout "$1" python "$0/src/tools/sweep.py" "${@:2}"; echo $? > "$0/rc"' \
     "$JOB" "$FOR" "$STUDY" "${DEVICE_ARGS[@]}" --out "$ROOT" --time-limit "$((FOR - 15))" \
-    --checkpoint-every 1 --no-progress "$@" > "$JOB/log" 2>&1 < /dev/null &
+    --checkpoint-every 1 "$@" > "$JOB/log" 2>&1 < /dev/null &
   for _ in $(seq 50); do [ -s "$JOB/pid" ] && break; sleep 0.1; done
   [ -s "$JOB/pid" ] || die "the detached sweep did not start (log: $JOB/log)"
   echo "gpu_sweep.sh: $STUDY sweep started detached (pid $(cat "$JOB/pid")) for at most $FOR s; log $JOB/log"
