@@ -431,7 +431,7 @@ def test_gpu_sweep_script_resumes_outside_the_checkout_and_packs_the_results(tmp
         assert "backbone/mlp/seed0/result.json" in archive.getnames()
 
 
-def test_gpu_sweep_detached_sweep_outlives_its_call_and_is_followed_by_wait(tmp_path):
+def test_gpu_sweep_detached_sweep_outlives_its_call_and_is_followed_by_wait(tiny_sweep, tmp_path):
     """`gpu_study_session.sh` (here on the CPU, no benchmark) makes the data and calls `gpu_sweep.sh --start`,
     which leaves a sweep running in its own session: killing the call's process group, as the lent machine does
     when a command returns, does not stop it; `--wait` follows it (status 75 while it runs), then writes the
@@ -451,7 +451,7 @@ def test_gpu_sweep_detached_sweep_outlives_its_call_and_is_followed_by_wait(tmp_
         "SWEEP_ROOT": str(root),
         "OUT": str(out),
     }
-    tiny = [*TINY[:2], "1", *TINY[3:], "--pairs", "5000", "--variants", "mlp"]
+    tiny = [*TINY[:2], "1", *TINY[3:], "--data", str(tiny_sweep[0] / "data-tiny"), "--variants", "mlp"]
 
     def call(*args: str, rc: int = 0) -> str:
         done = subprocess.run(["bash", "tools/gpu_sweep.sh", *args], cwd=repo, env=env, capture_output=True, text=True)
