@@ -458,3 +458,32 @@ def test_gat_layer_under_autocast_gathers_in_bf16_with_the_float32_results():
     assert GATLayer.gather_in_compute_dtype  # the default; the loop set the instance's attribute only
     for a, b in zip(results[True], results[False], strict=True):
         assert torch.equal(a, b)
+
+
+def test_cnn_channels_last_layout_equals_conv1d_with_gradients_and_running_statistics():
+    """CNNBackbone.layout = "channels_last" (2-D convolutions of height 1 on channels-last tensors) gives the
+    Conv1d network's features, gradients and BatchNorm running statistics (float64, training mode), and its
+    eval-mode features."""
+    config = tiny_config(backbone="cnn", dropout=0.0)
+    z = torch.randn(3, config.n_points, config.width, dtype=torch.float64)
+    results = {}
+    for layout in ("ncl", "channels_last"):
+        torch.manual_seed(0)
+        backbone = CNNBackbone(config).double().train()
+        backbone.layout = layout
+        x = z.clone().requires_grad_(True)
+        g, t = backbone(x)
+        assert t.shape[0] == 3 and t.shape[2] == backbone.token_dim and 1 <= t.shape[1] < config.n_points
+        weights = torch.linspace(-1, 1, t.numel(), dtype=torch.float64).view_as(t)
+        ((t * weights).sum() + g.square().sum()).backward()
+        buffers = [b.clone() for b in backbone.buffers()]
+        backbone.eval()
+        evaluated = backbone(z)
+        results[layout] = [g.detach(), t.detach(), x.grad, *(p.grad for p in backbone.parameters()), *buffers]
+        results[layout] += list(evaluated)
+    assert len(results["ncl"]) == len(results["channels_last"])
+    for a, b in zip(results["ncl"], results["channels_last"], strict=True):  # float64 rounding of other sum orders
+        torch.testing.assert_close(a, b, rtol=1e-8, atol=1e-10)
+    backbone.layout = "nchw"
+    with pytest.raises(ValueError, match="layout must be"):
+        backbone(z)

@@ -361,9 +361,10 @@ def test_bench_backbones_times_the_cnn_both_ways_and_projects_a_full_run(tmp_pat
     out = tmp_path / "bb.json"
     assert bench.main(["--quick", "--device", "cpu", "--backbones", "cnn", "--points", "64", "--json", str(out)]) == 0
     rows = json.loads(out.read_text())["rows"]
-    assert [(r["preset"], r["upsample"], r["cudnn_benchmark"]) for r in rows] == [
-        ("cnn_resnet18", "interpolate", False),
-        ("cnn_resnet18", "matmul", False),
+    assert [(r["preset"], r["upsample"], r["layout"], r["cudnn_benchmark"]) for r in rows] == [
+        ("cnn_resnet18", "interpolate", "ncl", False),
+        ("cnn_resnet18", "matmul", "ncl", False),
+        ("cnn_resnet18", "matmul", "channels_last", False),
     ]
     assert rows[0]["speedup"] == 1.0
     for r in rows:
@@ -373,6 +374,9 @@ def test_bench_backbones_times_the_cnn_both_ways_and_projects_a_full_run(tmp_pat
         assert r["study_s"] == pytest.approx(bench.SEEDS * r["run_s"])
     table = capsys.readouterr().out
     assert "| cnn_resnet18 | 11.24M |" in table and "| upsample interpolate |" in table and "matmul" in table
+    assert "| upsample matmul, channels last |" in table
+    model = bench._build("cnn_resnet18", 64, 14, "cpu", "matmul", layout="channels_last")
+    assert (model.backbone.upsample, model.backbone.layout) == ("matmul", "channels_last")
 
 
 def test_bench_backbones_times_the_gnn_gather_both_ways(tmp_path):
@@ -404,9 +408,10 @@ def test_bench_backbones_reports_a_failing_variant_and_runs_the_others(tmp_path,
     assert [(r["preset"], r["error"]) for r in rows] == [
         ("cnn_resnet18", "RuntimeError: out of memory"),
         ("cnn_resnet18", None),
+        ("cnn_resnet18", None),
         ("mlp_1_5m", None),
     ]
-    assert rows[1]["step_ms"] > 0 and rows[1]["speedup"] is None and rows[2]["speedup"] == 1.0
+    assert rows[1]["step_ms"] > 0 and rows[1]["speedup"] is None and rows[3]["speedup"] == 1.0
     table = bench.format_table(rows)
     assert "failed: RuntimeError: out of memory" in table
     matmul = next(line for line in table.splitlines() if "| upsample matmul |" in line)

@@ -8,9 +8,11 @@ Side by side, in the same process:
 
 - the CNN's token features brought back to length N by a matrix product (the default) and by ``F.interpolate``
   (``CNNBackbone.upsample = "interpolate"``, what the CNN ran before); the speed column is against the latter;
+- the CNN's convolutions also on channels-last tensors (``CNNBackbone.layout = "channels_last"``, 2-D
+  convolutions of height 1; the same results);
 - the GNN's neighbour features gathered in the autocast dtype (the default) and in float32
   (``GATLayer.gather_in_compute_dtype = False``, what the GNN ran before); the same values and gradients;
-- on CUDA, every backbone with ``torch.backends.cudnn.benchmark`` on (cuDNN times its convolution algorithms
+- on CUDA, the CNN with ``torch.backends.cudnn.benchmark`` on (cuDNN times its convolution algorithms
   for the step's shapes) against off (PyTorch's default; ``tools/sweep.py --cudnn-benchmark`` and
   ``mgwarp train --cudnn-benchmark`` turn it on).
 
@@ -51,21 +53,28 @@ N_POINTS, N_DOF = 1038, 14
 
 
 def _variants(backbone: str, cuda: bool) -> list[dict]:
-    """(upsample, gather, cudnn benchmark) settings to time; the first is the reference of the speed column and
-    the last but one (the last without cuDNN benchmark) what the sweep trains."""
+    """(upsample, layout, gather, cudnn benchmark) settings to time; the first is the reference of the speed
+    column. On CUDA, the CNN's settings after the first run with cuDNN's benchmark off and on (the other
+    backbones have no convolutions for it to choose)."""
+    none = {"upsample": None, "layout": None, "gather": None}
     if backbone == "cnn":
-        out = [{"upsample": u, "gather": None} for u in ("interpolate", "matmul")]
+        settings = [{**none, "upsample": u, "layout": lay} for u, lay in (("interpolate", "ncl"), ("matmul", "ncl"))]
+        settings.append({**none, "upsample": "matmul", "layout": "channels_last"})
     elif backbone == "gnn":
-        out = [{"upsample": None, "gather": g} for g in ("float32", "compute dtype")]
+        settings = [{**none, "gather": g} for g in ("float32", "compute dtype")]
     else:
-        out = [{"upsample": None, "gather": None}]
-    out = [{**v, "cudnn_benchmark": False} for v in out]
-    return out + ([{**out[-1], "cudnn_benchmark": True}] if cuda else [])
+        settings = [none]
+    out = []
+    for i, setting in enumerate(settings):
+        out.append({**setting, "cudnn_benchmark": False})
+        if cuda and backbone == "cnn" and i > 0:
+            out.append({**setting, "cudnn_benchmark": True})
+    return out
 
 
 def _variant_label(row: dict) -> str:
     if row.get("upsample"):
-        return f"upsample {row['upsample']}"
+        return f"upsample {row['upsample']}" + (", channels last" if row.get("layout") == "channels_last" else "")
     if row.get("gather"):
         return f"gather {row['gather']}"
     return "—"
@@ -82,7 +91,13 @@ def _cudnn_benchmark(on: bool):
 
 
 def _build(
-    preset: str, n_points: int, n_dof: int, device: torch.device, upsample: str | None, gather: str | None = None
+    preset: str,
+    n_points: int,
+    n_dof: int,
+    device: torch.device,
+    upsample: str | None,
+    gather: str | None = None,
+    layout: str | None = None,
 ):
     config = get_preset(preset, n_points, n_dof)
     torch.manual_seed(0)
@@ -90,6 +105,8 @@ def _build(
     model = build_model(config, reference).to(device)
     if upsample is not None:
         model.backbone.upsample = upsample
+    if layout is not None:
+        model.backbone.layout = layout
     if gather is not None:
         for layer in model.backbone.layers:
             layer.gather_in_compute_dtype = gather == "compute dtype"
@@ -132,7 +149,7 @@ def run(
             row["gflops_per_sample"] = flops_per_sample(config) / 1e9
             model = None
             try:  # a failing variant is reported in its row and the others still run
-                model = _build(preset, n_points, n_dof, dev, variant["upsample"], variant["gather"])
+                model = _build(preset, n_points, n_dof, dev, variant["upsample"], variant["gather"], variant["layout"])
                 with _cudnn_benchmark(variant["cudnn_benchmark"]):
                     rate = bench_training(model, batch, warmup=max(2, steps // 4), steps=steps, graphed=cuda)
             except Exception as exc:

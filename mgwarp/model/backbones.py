@@ -104,6 +104,21 @@ def linear_upsampling(
     return F.interpolate(eye, size=length_out, mode="linear", align_corners=False)[0].T.to(dtype)
 
 
+def _conv_2d(x: torch.Tensor, conv: nn.Conv1d) -> torch.Tensor:
+    """``conv`` on (B, C, 1, L) as a 2-D convolution of height 1 (the weight viewed as (C_out, C_in, 1, k))."""
+    weight = conv.weight.unsqueeze(2).contiguous(memory_format=torch.channels_last)
+    return F.conv2d(x, weight, conv.bias, (1, conv.stride[0]), (0, conv.padding[0]), (1, conv.dilation[0]))
+
+
+def _batch_norm_2d(x: torch.Tensor, bn: nn.BatchNorm1d) -> torch.Tensor:
+    """``bn`` on (B, C, 1, L) (BatchNorm1d refuses 4-D input): the same statistics, running averages and counter."""
+    if bn.momentum is None or not bn.track_running_stats:
+        raise ValueError("_batch_norm_2d runs BatchNorm1d layers with a momentum and running statistics")
+    if bn.training:
+        bn.num_batches_tracked.add_(1)
+    return F.batch_norm(x, bn.running_mean, bn.running_var, bn.weight, bn.bias, bn.training, bn.momentum, bn.eps)
+
+
 class CNNBackbone(nn.Module):
     """ResNet-18-style 1-D CNN over the material-point sequence (channels = features, length = N).
 
@@ -117,11 +132,17 @@ class CNNBackbone(nn.Module):
     and the backward adds with atomics, which made them most of a training step at N = 1038, batch 256 and 512
     channels. ``upsample = "interpolate"`` (an attribute, not a setting: the results are the same) runs
     ``F.interpolate`` for comparison.
+
+    ``layout = "channels_last"`` (an attribute, for comparison; the same parameters and results) runs the
+    network as 2-D convolutions of height 1 on channels-last tensors, (B, C, 1, L) stored as (B, L, C): the
+    layout of the input z and of t, and the one cuDNN's tensor-core kernels read without transposing.
     """
 
     per_point: ClassVar[bool] = True
     #: How t is brought back to length N: ``"matmul"`` or ``"interpolate"`` (the same values).
     upsample: str = "matmul"
+    #: Memory layout of the convolutions: ``"ncl"`` (Conv1d) or ``"channels_last"`` (the same values).
+    layout: str = "ncl"
 
     def __init__(self, config: ModelConfig, reference_points: torch.Tensor | None = None) -> None:
         super().__init__()
@@ -141,8 +162,29 @@ class CNNBackbone(nn.Module):
 
     def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, N, C) -> g (B, 8w), t (B, L', 8w)."""
-        f = self.blocks(self.stem(z.transpose(1, 2)))  # (B, 8w, L' ~ N/32)
+        if self.layout == "channels_last":
+            f = self._channels_last(z.transpose(1, 2).unsqueeze(2))  # (B, C, 1, N), stored (B, N, C)
+            f = f.squeeze(2)
+        elif self.layout == "ncl":
+            f = self.blocks(self.stem(z.transpose(1, 2)))  # (B, 8w, L' ~ N/32)
+        else:
+            raise ValueError(f"CNNBackbone.layout must be 'ncl' or 'channels_last', got {self.layout!r}")
         return self.drop(f.mean(dim=-1)), f.transpose(1, 2)
+
+    def _channels_last(self, x: torch.Tensor) -> torch.Tensor:
+        """The stem and blocks on (B, C, 1, L) channels-last tensors, with the Conv1d and BatchNorm1d parameters."""
+        x = x.contiguous(memory_format=torch.channels_last)
+        conv, bn, _, pool = self.stem
+        x = F.relu(_batch_norm_2d(_conv_2d(x, conv), bn))
+        x = F.max_pool2d(x, (1, pool.kernel_size), (1, pool.stride), (0, pool.padding))
+        for block in self.blocks:
+            y = F.relu(_batch_norm_2d(_conv_2d(x, block.conv1), block.bn1))
+            y = _batch_norm_2d(_conv_2d(y, block.conv2), block.bn2)
+            shortcut = x
+            if not isinstance(block.shortcut, nn.Identity):
+                shortcut = _batch_norm_2d(_conv_2d(x, block.shortcut[0]), block.shortcut[1])
+            x = F.relu(y + shortcut)
+        return x
 
     def expand(self, y: torch.Tensor) -> torch.Tensor:
         """(B, L', c) -> (B, N, c): linear interpolation along the sequence (``F.interpolate``, half-pixel)."""
