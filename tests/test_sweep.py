@@ -383,7 +383,7 @@ def test_mean_predictor_reference():
     assert sweep.mean_predictor_loss(train, shifted) == pytest.approx(expected)
 
 
-def test_gpu_sweep_script_resumes_outside_the_checkout_and_packs_the_results(tmp_path):
+def test_gpu_sweep_script_resumes_outside_the_checkout_and_packs_the_results(tiny_sweep, tmp_path):
     """tools/gpu_sweep.sh (here on the CPU): runs under SWEEP_ROOT, seeded from the tracked results; a second
     call skips the finished run; the archive holds result files but no checkpoints, weights or data."""
     import os
@@ -400,7 +400,7 @@ def test_gpu_sweep_script_resumes_outside_the_checkout_and_packs_the_results(tmp
         "SWEEP_ROOT": str(root),
         "OUT": str(out),
     }
-    tiny = [*TINY[:2], "1", *TINY[3:], "--pairs", "5000", "--variants", "mlp"]
+    tiny = [*TINY[:2], "1", *TINY[3:], "--data", str(tiny_sweep[0] / "data-tiny"), "--variants", "mlp"]
 
     def call(rc: int = 0, **extra: str) -> str:
         done = subprocess.run(
