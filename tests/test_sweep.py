@@ -81,6 +81,8 @@ def test_tiny_sweep_writes_tables_and_curves(tiny_sweep):
         run_rows = list(csv.DictReader(f))
     assert len(run_rows) == 2 * len(study.variants)
     assert all(0 < float(r["Val Loss (pairs)"]) < math.inf for r in run_rows)
+    assert {(r["Device"], r["Precision"]) for r in run_rows} == {("cpu", "float32")}
+    assert f"trained on cpu (float32) {len(run_rows)} runs." in (folder / "table.md").read_text()
     with open(folder / "table_pairs.csv", newline="") as f:
         pair_rows = {r["Key"]: r for r in csv.DictReader(f)}
     for v in study.variants:  # the by-pair table's statistics of the per-run by-pair losses
@@ -288,6 +290,17 @@ def test_data_only_prepares_the_data_the_runs_were_keyed_to(tiny_sweep, tmp_path
     assert (tmp_path / "data-tiny" / "manifest.json").is_file() and not (tmp_path / "backbone").exists()
     result = json.loads(next((out / "backbone").glob(f"*/seed0/{sweep.RESULT_FILE}")).read_text())
     assert f"({result['train']['data']})" in text
+
+
+def test_runs_where_tells_merged_runs_apart():
+    """Runs merged from several machines: each run's device and number format, counted in jobs order."""
+    gpu = {"train": {"device": "cuda:0", "amp": True}}
+    gpu_fp32 = {"train": {"device": "cuda:0", "amp": False}}
+    cpu = {"train": {"device": "cpu", "amp": True}}  # amp is ignored on the CPU
+    assert [sweep.run_precision(r["train"]) for r in (gpu, gpu_fp32, cpu)] == ["bf16", "float32", "float32"]
+    assert sweep.runs_where([gpu, cpu, cpu]) == "cuda:0 (bf16) 1 run, cpu (float32) 2 runs"
+    assert sweep.runs_where([cpu, gpu_fp32]) == "cpu (float32) 1 run, cuda:0 (float32) 1 run"
+    assert sweep.runs_where([]) == "no finished run"
 
 
 def test_changed_settings_are_refused(tiny_sweep, capsys):
@@ -591,7 +604,7 @@ def test_devices_pool_trains_every_run_once_across_workers(tiny_sweep, tmp_path,
             assert (sweep.run_dir(tmp_path, "backbone", name, seed) / sweep.RESULT_FILE).is_file()
     assert "[cpu #0] " in text and "[cpu #1] " in text
     assert "4/4 runs finished (complete)" in text.splitlines()[-1]
-    assert "devices cpu cpu." in (tmp_path / "backbone" / "table.md").read_text()
+    assert "trained on cpu (float32) 4 runs." in (tmp_path / "backbone" / "table.md").read_text()
     with open(tmp_path / "backbone" / "runs.csv", newline="") as f:
         assert sorted((r["Key"], r["Seed"]) for r in csv.DictReader(f)) == [
             ("gnn", "0"),

@@ -60,7 +60,8 @@ import os
 import sys
 import time
 import warnings
-from collections.abc import Sequence
+from collections import Counter
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -835,6 +836,7 @@ def write_outputs(
         last = history[-1]
         run_rows.append([v.name, seed, last["train_loss_m"], last["val_loss"], result["best_val_loss"], pair_loss])
         run_rows[-1] += [len(history), round(result["wall_s"], 2), round(train_seconds(history), 2)]
+        run_rows[-1] += [result["train"]["device"], run_precision(result["train"])]
     out = Path(args.out) / study.name
     out.mkdir(parents=True, exist_ok=True)
     tables = {}
@@ -853,15 +855,19 @@ def write_outputs(
         "Epochs",
         "Wall (s)",
         "Train (s)",
+        "Device",
+        "Precision",
     )
     write_csv(out / "runs.csv", run_header, run_rows)
     plot_curves(out / "curves.png", study, runs, reference)
+    finished = [results[seed, v.name] for seed, v in jobs if (seed, v.name) in results]
     mode = f"tiny (widths / {args.shrink}, GNN k-NN {args.knn})" if args.tiny else "full"
     if not args.tiny and (args.shrink != 1 or args.knn is not None):
         mode = f"full, widths / {args.shrink}, GNN k-NN {args.knn or 'preset'}"
     settings = (
         f"Mode {mode}; {args.seeds} seeds, {args.epochs} epochs x {args.steps_per_epoch or 'all'} steps of "
-        f"{args.batch_size} pairs, lr {args.lr:g}, {_where(args)}. Zero-skill reference: predicting the "
+        f"{args.batch_size} pairs, lr {args.lr:g}; trained on {runs_where(finished)}. Zero-skill "
+        "reference: predicting the "
         f"training mean dq gives val loss {reference:.4g}."
     )
     legend = (
@@ -1089,6 +1095,19 @@ def expand_devices(devices: Sequence[str]) -> list[str]:
 
 def _where(args: argparse.Namespace) -> str:
     return f"devices {' '.join(args.devices)}" if args.devices and not args.train_runs else f"device {args.device}"
+
+
+def run_precision(train: dict[str, Any]) -> str:
+    """The number format a run trained in, from its saved ``TrainConfig``: bf16 autocast on CUDA with ``amp``
+    (``mgwarp.train`` ignores ``amp`` on the CPU), float32 otherwise."""
+    return "bf16" if str(train.get("device", "")).startswith("cuda") and train.get("amp", True) else "float32"
+
+
+def runs_where(results: Iterable[dict[str, Any]]) -> str:
+    """Where the finished runs trained, e.g. ``cuda:0 (bf16) 1 run, cpu (float32) 2 runs``: runs merged from
+    several machines or sessions are told apart in the table (each run's own device is in runs.csv)."""
+    counts = Counter(f"{r['train']['device']} ({run_precision(r['train'])})" for r in results)
+    return ", ".join(f"{where} {n} run{'s' if n != 1 else ''}" for where, n in counts.items()) or "no finished run"
 
 
 def run_pool(args: argparse.Namespace, argv: Sequence[str]) -> int:
