@@ -616,7 +616,8 @@ def test_devices_pool_trains_every_run_once_across_workers(tiny_sweep, tmp_path,
 
 def test_estimate_counts_what_is_left_from_the_run_folders_and_a_bench_file(tmp_path, capsys):
     """--estimate: finished runs (result.json), runs in progress (metrics.csv rows) and runs not started, at the
-    mean epoch time the variant's runs measured, or the bench file's step time for a variant not yet run."""
+    mean epoch time the variant's runs on the --device's kind measured, or the bench file's step time of the
+    sweep's own setting for a variant not yet run there."""
     mlp = tmp_path / "backbone" / "mlp"
     (mlp / "seed0").mkdir(parents=True)
     history = [{"epoch": 1, "epoch_time_s": 1.0}, {"epoch": 2, "epoch_time_s": 3.0}]
@@ -627,17 +628,34 @@ def test_estimate_counts_what_is_left_from_the_run_folders_and_a_bench_file(tmp_
         {"preset": "cnn_resnet18", "upsample": "interpolate", "cudnn_benchmark": False, "step_ms": 99.0},
         {"preset": "cnn_resnet18", "upsample": "matmul", "cudnn_benchmark": False, "step_ms": 10.0},
         {"preset": "cnn_resnet18", "upsample": "matmul", "cudnn_benchmark": True, "step_ms": 5.0},
+        {"preset": "cnn_resnet18", "upsample": "matmul", "layout": "channels_last", "step_ms": 1.0},  # not the sweep's
         {"preset": "gnn_gat4x128", "upsample": None, "cudnn_benchmark": False, "step_ms": None},  # failed row
+        {"preset": "transformer_6x512", "step_ms": 30.0},
     ]
+    transformer = tmp_path / "backbone" / "transformer" / "seed0"  # a finished run on the other kind of device
+    transformer.mkdir(parents=True)
+    done_on_cpu = {"train": {"device": "cpu"}, "history": [{"epoch": e, "epoch_time_s": 500.0} for e in (1, 2)]}
+    (transformer / sweep.RESULT_FILE).write_text(json.dumps(done_on_cpu))
     bench = tmp_path / "bench.json"
     bench.write_text(json.dumps({"meta": {}, "rows": rows}))
     args = ["backbone", "--out", str(tmp_path), "--seeds", "3", "--epochs", "4", "--steps-per-epoch", "100"]
     assert sweep.main([*args, "--estimate", "--bench", str(bench)]) == 0
     text = capsys.readouterr().out
-    assert "| MLP | 1/3 | 1/4 | 1 | 2 (runs) | 14 |" in text  # (1 + 3 + 2) / 3 s per epoch x (3 + 4) epochs
+    assert "| MLP | 1/3 | 1/4 | 1 | 2 (cpu runs) | 14 |" in text  # (1 + 3 + 2) / 3 s per epoch x (3 + 4) epochs
     assert "| CNN | 0/3 | — | 3 | 1 (bench) | 12 |" in text  # 10 ms x 100 steps x 12 epochs
+    assert "| Transformer | 1/3 | — | 2 | 500 (cpu runs) | 4,000 |" in text
     assert "| GNN | 0/3 | — | 3 | — | — |" in text
-    assert "26 s (0.01 h) of training steps left, plus transformer, gnn (no epoch measured yet)" in text
+    assert "4,026 s (1.12 h) of training steps left, plus gnn (no epoch measured yet)" in text
+    cuda = [*args, "--estimate", "--bench", str(bench), "--device", "cuda:0"]
+    assert sweep.main(cuda) == 0  # the CPU run's epochs say nothing of a GPU: the bench's step time instead
+    assert "| Transformer | 1/3 | — | 2 | 3 (bench) | 24 |" in capsys.readouterr().out
+    on_cpu = tmp_path / "bench_cpu.json"
+    on_cpu.write_text(json.dumps({"meta": {"device": "cpu"}, "rows": rows}))
+    assert sweep.main([*cuda[:-3], str(on_cpu), "--device", "cuda:0"]) == 1
+    assert "timed on cpu, but the estimate is for --device cuda:0" in capsys.readouterr().err
+    (tmp_path / "other.json").write_text("[1, 2]")
+    assert sweep.main([*args, "--estimate", "--bench", str(tmp_path / "other.json")]) == 1
+    assert "not a tools/bench_backbones.py --json file" in capsys.readouterr().err
     assert sweep.main([*args, "--estimate", "--bench", str(bench), "--cudnn-benchmark"]) == 0
     assert "| CNN | 0/3 | — | 3 | 0.5 (bench) | 6 |" in capsys.readouterr().out
     assert not (tmp_path / "backbone" / "table.md").exists()  # nothing written, nothing trained

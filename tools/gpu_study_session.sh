@@ -43,4 +43,5 @@ echo "data: status $rc after $((SECONDS - t0)) s"; tail -n 3 "$OUT/data.log"
 bash tools/gpu_sweep.sh --start "$STUDY" "$((FOR - (SECONDS - t0)))" "$@" || exit
 bench=()
 [ -s "$OUT/bench_backbones.json" ] && bench=(--bench "$OUT/bench_backbones.json")
-python tools/sweep.py "$STUDY" --estimate --out "$ROOT" "${bench[@]}" "$@" | tee "$OUT/estimate.md"
+python tools/sweep.py "$STUDY" --estimate --device "${DEVICE:-cuda:0}" --out "$ROOT" "${bench[@]}" "$@" \
+  | tee "$OUT/estimate.md"

@@ -647,18 +647,33 @@ def estimate(args: argparse.Namespace) -> str:
 
     Per variant: runs finished, in progress (epochs done, from each run's metrics.csv) and not started, the mean
     training-step time of an epoch measured in its runs (``epoch_time_s``: validation and checkpoints not
-    included) and the seconds its remaining epochs would take at that rate. A variant with no epoch measured
-    takes its step time from ``args.bench`` (a ``tools/bench_backbones.py --json`` file: the row of its preset
-    with the sweep's CNN upsampling and ``--cudnn-benchmark`` setting) times the steps per epoch, marked
-    "bench". Returns a Markdown table and a total.
+    included) and the seconds its remaining epochs would take at that rate. Only runs on the kind of device
+    of ``--device`` (CUDA or CPU, from each run's saved settings) set the rate, so a study merged from a GPU and
+    the CPU is estimated for the device it will train on. A variant with no such epoch takes its step time from
+    ``args.bench`` (a ``tools/bench_backbones.py --json`` file: the row of its preset as the sweep trains it:
+    matrix upsampling and Conv1d layout for the CNN, the gather in the compute dtype for the GNN, and the
+    ``--cudnn-benchmark`` setting) times the steps per epoch, marked "bench". Returns a Markdown table and a
+    total.
     """
     study = STUDIES[args.study]
     bench = {}
+    kind = _device_kind(args.device)
     if args.bench:
-        for row in json.loads(Path(args.bench).read_text())["rows"]:
+        timed = json.loads(Path(args.bench).read_text())
+        if not isinstance(timed, dict) or not isinstance(timed.get("rows"), list):
+            raise SweepError(f"--bench {args.bench}: not a tools/bench_backbones.py --json file (no 'rows' list)")
+        timed_on = timed.get("meta", {}).get("device")
+        if timed_on and _device_kind(timed_on) != kind:
+            raise SweepError(
+                f"--bench {args.bench}: timed on {timed_on}, but the estimate is for --device {args.device}; "
+                f"pass a benchmark of a {kind} device or --device {timed_on}"
+            )
+        for row in timed["rows"]:
             if (
                 row.get("step_ms")
                 and row.get("upsample") in (None, "matmul")
+                and row.get("layout") in (None, "ncl")
+                and row.get("gather") in (None, "compute dtype")
                 and (bool(row.get("cudnn_benchmark")) == bool(args.cudnn_benchmark))
             ):
                 bench[row["preset"]] = row["step_ms"] / 1000.0
@@ -669,6 +684,7 @@ def estimate(args: argparse.Namespace) -> str:
         finished, partial, fresh, times, left_epochs = 0, [], 0, [], 0
         for seed in seeds:
             folder = run_dir(args.out, study.name, v.name, seed)
+            device = _saved_device(folder)
             if (folder / RESULT_FILE).is_file():
                 finished += 1
                 history = json.loads((folder / RESULT_FILE).read_text())["history"]
@@ -681,9 +697,10 @@ def estimate(args: argparse.Namespace) -> str:
                 history = []
                 fresh += 1
                 left_epochs += args.epochs
-            times += [r["epoch_time_s"] for r in history if r.get("epoch_time_s")]
+            if device is None or _device_kind(device) == kind:
+                times += [r["epoch_time_s"] for r in history if r.get("epoch_time_s")]
         per_epoch = float(np.mean(times)) if times else None
-        source = "" if per_epoch is None else " (runs)"
+        source = "" if per_epoch is None else f" ({kind} runs)"
         if per_epoch is None and v.preset in bench and args.steps_per_epoch:
             per_epoch, source = bench[v.preset] * args.steps_per_epoch, " (bench)"
         left = None if per_epoch is None else per_epoch * left_epochs
@@ -706,6 +723,22 @@ def estimate(args: argparse.Namespace) -> str:
     if unknown:
         summary += f", plus {', '.join(unknown)} (no epoch measured yet)"
     return f"{text}\n\n{summary}."
+
+
+def _device_kind(device: str) -> str:
+    """``cuda`` or ``cpu`` (the part of a torch device name before its index)."""
+    return str(device).partition(":")[0]
+
+
+def _saved_device(run: Path) -> str | None:
+    """The device a run folder trained on, from its ``result.json`` or ``config.json``; None if neither says."""
+    for name, key in ((RESULT_FILE, "train"), ("config.json", None)):
+        if (run / name).is_file():
+            saved = json.loads((run / name).read_text())
+            saved = saved.get(key, {}) if key else saved
+            if isinstance(saved, dict) and saved.get("device"):
+                return str(saved["device"])
+    return None
 
 
 def _markdown(header: Sequence[str], rows: list[list]) -> str:
@@ -1173,10 +1206,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     wp.config.log_level = wp.LOG_WARNING
     threads = torch.get_num_threads()
     torch.set_num_threads(args.threads or threads)
-    if args.estimate:
-        print(estimate(args))
-        return 0
     try:
+        if args.estimate:
+            print(estimate(args))
+            return 0
         return run_pool(args, argv) if args.devices else run_study(args)
     except (ValueError, FileNotFoundError) as exc:
         print(f"sweep.py: error: {exc}", file=sys.stderr)
