@@ -604,6 +604,7 @@ def test_devices_pool_trains_every_run_once_across_workers(tiny_sweep, tmp_path,
             assert (sweep.run_dir(tmp_path, "backbone", name, seed) / sweep.RESULT_FILE).is_file()
     assert "[cpu #0] " in text and "[cpu #1] " in text
     assert "4/4 runs finished (complete)" in text.splitlines()[-1]
+    assert "run the same command again" not in text  # a worker that ends first names the runs still in training
     assert "trained on cpu (float32) 4 runs." in (tmp_path / "backbone" / "table.md").read_text()
     with open(tmp_path / "backbone" / "runs.csv", newline="") as f:
         assert sorted((r["Key"], r["Seed"]) for r in csv.DictReader(f)) == [

@@ -809,11 +809,13 @@ def run_study(args: argparse.Namespace) -> int:
 
     write_tables()  # then after every run: current if killed
     start = time.monotonic()
+    elsewhere = {}  # runs another process of this OUT held the lock of: (seed, name) -> config
     for i, seed, v, config in pending if args.train_runs else ():
         tag = f"[{i}/{len(jobs)}] {study.name} {v.name} seed{seed}"
         with run_lock(config.out_dir) as mine:
             if not mine:
                 print(f"{tag}: skipped (another process of this OUT is training it)", flush=True)
+                elsewhere[seed, v.name] = config
                 continue
             if (found := finished_result(config)) is not None:  # finished by another process meanwhile
                 results[seed, v.name] = found
@@ -838,9 +840,18 @@ def run_study(args: argparse.Namespace) -> int:
         if args.max_minutes is not None and time.monotonic() - start >= 60 * args.max_minutes:
             print(f"sweep {study.name}: --max-minutes {args.max_minutes:g} reached; no further runs", flush=True)
             break
+    for key, config in elsewhere.items():  # finished by the other process since?
+        if (found := finished_result(config)) is not None:
+            results[key] = found
     done = sum(name in chosen and seed in chosen_seeds for seed, name in results)
     todo = len(chosen) * len(chosen_seeds)
-    state = "complete" if done == todo else "incomplete: run the same command again to continue"
+    busy = sum(key not in results for key in elsewhere)
+    if done == todo:
+        state = "complete"
+    elif done + busy == todo:  # e.g. a --devices worker whose last runs the other workers are finishing
+        state = f"the other {busy} in training by another process of this OUT"
+    else:
+        state = "incomplete: run the same command again to continue"
     print(f"sweep {study.name}: {done}/{todo} runs finished ({state}); tables in {Path(args.out) / study.name}")
     return 0
 
