@@ -655,15 +655,20 @@ def estimate(args: argparse.Namespace) -> str:
     ``--cudnn-benchmark`` setting) times the steps per epoch, marked "bench". Returns a Markdown table and a
     total.
     """
+    import torch
+
+    def kind_of(device: str) -> str:  # cuda or cpu
+        return torch.device(device).type
+
     study = STUDIES[args.study]
     bench = {}
-    kind = _device_kind(args.device)
+    kind = kind_of(args.device)
     if args.bench:
         timed = json.loads(Path(args.bench).read_text())
         if not isinstance(timed, dict) or not isinstance(timed.get("rows"), list):
             raise SweepError(f"--bench {args.bench}: not a tools/bench_backbones.py --json file (no 'rows' list)")
         timed_on = timed.get("meta", {}).get("device")
-        if timed_on and _device_kind(timed_on) != kind:
+        if timed_on and kind_of(timed_on) != kind:
             raise SweepError(
                 f"--bench {args.bench}: timed on {timed_on}, but the estimate is for --device {args.device}; "
                 f"pass a benchmark of a {kind} device or --device {timed_on}"
@@ -684,11 +689,14 @@ def estimate(args: argparse.Namespace) -> str:
         finished, partial, fresh, times, left_epochs = 0, [], 0, [], 0
         for seed in seeds:
             folder = run_dir(args.out, study.name, v.name, seed)
-            device = _saved_device(folder)
+            device = None  # where the run trained, from its saved settings
             if (folder / RESULT_FILE).is_file():
                 finished += 1
-                history = json.loads((folder / RESULT_FILE).read_text())["history"]
+                result = json.loads((folder / RESULT_FILE).read_text())
+                history, device = result["history"], result.get("train", {}).get("device")
             elif (folder / "metrics.csv").is_file():
+                if (folder / "config.json").is_file():
+                    device = json.loads((folder / "config.json").read_text()).get("device")
                 with open(folder / "metrics.csv", newline="") as f:
                     history = [{k: float(x) for k, x in r.items() if x} for r in csv.DictReader(f)]
                 partial.append(len(history))
@@ -697,7 +705,7 @@ def estimate(args: argparse.Namespace) -> str:
                 history = []
                 fresh += 1
                 left_epochs += args.epochs
-            if device is None or _device_kind(device) == kind:
+            if device is None or kind_of(device) == kind:
                 times += [r["epoch_time_s"] for r in history if r.get("epoch_time_s")]
         per_epoch = float(np.mean(times)) if times else None
         source = "" if per_epoch is None else f" ({kind} runs)"
@@ -723,22 +731,6 @@ def estimate(args: argparse.Namespace) -> str:
     if unknown:
         summary += f", plus {', '.join(unknown)} (no epoch measured yet)"
     return f"{text}\n\n{summary}."
-
-
-def _device_kind(device: str) -> str:
-    """``cuda`` or ``cpu`` (the part of a torch device name before its index)."""
-    return str(device).partition(":")[0]
-
-
-def _saved_device(run: Path) -> str | None:
-    """The device a run folder trained on, from its ``result.json`` or ``config.json``; None if neither says."""
-    for name, key in ((RESULT_FILE, "train"), ("config.json", None)):
-        if (run / name).is_file():
-            saved = json.loads((run / name).read_text())
-            saved = saved.get(key, {}) if key else saved
-            if isinstance(saved, dict) and saved.get("device"):
-                return str(saved["device"])
-    return None
 
 
 def _markdown(header: Sequence[str], rows: list[list]) -> str:
@@ -910,9 +902,8 @@ def write_outputs(
         mode = f"full, widths / {args.shrink}, GNN k-NN {args.knn or 'preset'}"
     settings = (
         f"Mode {mode}; {args.seeds} seeds, {args.epochs} epochs x {args.steps_per_epoch or 'all'} steps of "
-        f"{args.batch_size} pairs, lr {args.lr:g}; trained on {runs_where(finished)}. Zero-skill "
-        "reference: predicting the "
-        f"training mean dq gives val loss {reference:.4g}."
+        f"{args.batch_size} pairs, lr {args.lr:g}; trained on {runs_where(finished)}. Zero-skill reference: "
+        f"predicting the training mean dq gives val loss {reference:.4g}."
     )
     legend = (
         "Val Loss: final-epoch validation L_m (normalised dq MSE), mean over seeds; Val Std: std across seeds; "
@@ -1144,7 +1135,9 @@ def _where(args: argparse.Namespace) -> str:
 def run_precision(train: dict[str, Any]) -> str:
     """The number format a run trained in, from its saved ``TrainConfig``: bf16 autocast on CUDA with ``amp``
     (``mgwarp.train`` ignores ``amp`` on the CPU), float32 otherwise."""
-    return "bf16" if str(train.get("device", "")).startswith("cuda") and train.get("amp", True) else "float32"
+    import torch
+
+    return "bf16" if torch.device(train["device"]).type == "cuda" and train.get("amp", True) else "float32"
 
 
 def runs_where(results: Iterable[dict[str, Any]]) -> str:
