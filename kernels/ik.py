@@ -1,17 +1,15 @@
 """Batched damped-least-squares (DLS) inverse kinematics on skin material points.
 
-One iteration for a batch of independent problems, each with position targets for a shared list of MPs:
+One iteration for a batch of independent problems, each with position targets for a list of points on the
+robot's bodies (skin MPs or any point in a body frame), shared by every problem or one list per problem:
 
-1. ``accumulate_target_moments`` (dim ``(batch, n_targets)``): each target's weighted moments (of its MP's
+1. ``accumulate_target_moments`` (dim ``(batch, n_targets)``): each target's weighted moments (of its point's
    offset from the body origin and of its residual) added onto its body, 18 numbers per (problem, body).
 2. ``eval_dof_world_axes`` (dim ``(batch, n_dof)``): each dof's world axis and anchor, once per iteration.
 3. ``assemble_normal_equations`` (dim ``(batch, n_dof (n_dof + 1) / 2)``): one entry of ``JᵀWJ``
    ``(batch, n_dof, n_dof)`` per thread (and ``JᵀWr`` ``(batch, n_dof)`` on the diagonal), summed over the targeted
    bodies from their moments (exact: no dense Jacobian is stored), plus the weighted squared error and the
-   largest target distance of each problem. Before, per-MP atomics into the n_dof² entries serialised on a GPU
-   (0.21 ms per call for one env), then a per-body chain walk through a 1 KB per-thread struct in local memory
-   took 0.25 ms per call; computing both dofs' axes in every entry's thread (before step 2 existed) cost the
-   CPU over a quarter of an iteration: BENCHMARKS.md.
+   largest target distance of each problem.
 4. ``solve_damped_step`` (dim ``batch``): keeps the best configuration seen, solves
    ``(JᵀWJ + (λ² + cE + μ)I) Δq = JᵀWr + μ(q_rest − q)`` by Cholesky, limits the step, and projects ``q + Δq``
    onto the limits. E = Σw|r|²: with c > 0 the damping is large far from the targets and fades near them, as in
@@ -19,7 +17,7 @@ One iteration for a batch of independent problems, each with position targets fo
    poses (c = μ = 0 is plain DLS).
    With ``hold_pinned``, a dof already at a limit whose Δq points out of range is held there and Δq solved again
    for the other dofs (one active-set pass): otherwise its clamped-away Δq can dominate the step limit and stall
-   the problem (tools/bench_ik.py, BENCHMARKS.md).
+   the problem.
 """
 
 from __future__ import annotations
@@ -39,9 +37,9 @@ MOMENT_COUNT = 18
 
 @wp.kernel
 def accumulate_target_moments(
-    target_body: wp.array[int],  # (n_targets,) body of each targeted MP
-    target_slot: wp.array[int],  # (n_targets,) index of that body in the targeted bodies
-    target_local: wp.array[wp.vec3],  # (n_targets,) its offset in the body frame [m]
+    target_body: wp.array2d[int],  # (1 or batch, n_targets) body of each targeted point (one row: shared)
+    target_slot: wp.array2d[int],  # (1 or batch, n_targets) index of that body in the targeted bodies
+    target_local: wp.array2d[wp.vec3],  # (1 or batch, n_targets) its offset in the body frame [m]
     target_position: wp.array2d[wp.vec3],  # (batch, n_targets) wanted world positions [m]
     target_weight: wp.array2d[float],  # (batch, n_targets) weights (0 disables a target)
     body_q: wp.array2d[wp.transform],  # (batch, body_count) at the current q
@@ -52,9 +50,10 @@ def accumulate_target_moments(
     w = target_weight[b, k]
     if w <= 0.0:
         return
-    body, slot = target_body[k], target_slot[k]
+    row = wp.min(b, target_body.shape[0] - 1)
+    body, slot = target_body[row, k], target_slot[row, k]
     X = body_q[b, body]
-    d = wp.transform_vector(X, target_local[k])  # p - c [m]
+    d = wp.transform_vector(X, target_local[row, k])  # p - c [m]
     r = target_position[b, k] - (wp.transform_get_translation(X) + d)
     dr = wp.cross(d, r)
     wp.atomic_add(moments, b, slot, 0, w)
@@ -282,9 +281,11 @@ def launch_accumulate(
 ) -> None:
     """Gather every target's moments on its body (``moments`` zeroed first) and every dof's world axis, then
     assemble the normal equations from them, one upper-triangle entry per thread. ``targeted_body`` ``(n_b,)``:
-    the distinct bodies of the targets, ``target_slot`` ``(n_targets,)``: each target's index into it
-    (:func:`targeted_bodies`); scratch: ``moments`` ``(batch, n_b, MOMENT_COUNT)``, ``dof_axis`` and
-    ``dof_anchor`` ``(batch, n_dof)`` ``wp.vec3``; ``arrays``: ``RobotArrays``."""
+    the distinct bodies of the targets, ``target_body``, ``target_slot`` and ``target_local`` ``(1, n_targets)``
+    (shared by every problem) or ``(batch, n_targets)`` (a point per problem): each target's body, its index
+    into ``targeted_body`` (:func:`targeted_bodies`) and its offset in the body frame [m]; scratch: ``moments``
+    ``(batch, n_b, MOMENT_COUNT)``, ``dof_axis`` and ``dof_anchor`` ``(batch, n_dof)`` ``wp.vec3``; ``arrays``:
+    ``RobotArrays``."""
     moments.zero_()
     device = body_q.device
     wp.launch(

@@ -71,6 +71,9 @@ class IKSolver:
             Levenberg-Marquardt IK). 0: the constant λ² alone. With the defaults (c = 0.1, pinned dofs held)
             99.8 % of those problems end within 1 mm. The trackers (dataset traversals, the ``dls``
             controllers, the planner), whose steps start millimetres from their targets, use 0.
+        points_per_problem: Every problem has its own targeted points: ``target_body`` and ``target_local`` are
+            ``(batch, n_targets)`` (set them with ``set_point_frames``; they start as ``points``' MPs) and every
+            body of the robot may be targeted. False (default): one shared row of ``points``' MPs.
     """
 
     def __init__(
@@ -87,6 +90,7 @@ class IKSolver:
         capture: bool = True,
         hold_pinned: bool = True,
         error_damping: float = ERROR_DAMPING,
+        points_per_problem: bool = False,
     ):
         robot.require_dof("IK")
         skin.check_robot(robot)
@@ -109,8 +113,10 @@ class IKSolver:
         self.rest_weight = float(rest_weight)
         dev, n, k = self.device, robot.dof_count, len(idx)
         self.arrays = robot.arrays(dev)
-        self.target_body = wp.array(skin.link[idx], dtype=int, device=dev)
-        self.target_local = wp.array(skin.local_position[idx], dtype=wp.vec3, device=dev)
+        rows = batch if points_per_problem else 1
+        self.points_per_problem = bool(points_per_problem)
+        self.target_body = wp.array(np.tile(skin.link[idx], (rows, 1)), dtype=int, device=dev)
+        self.target_local = wp.array(np.tile(skin.local_position[idx], (rows, 1, 1)), dtype=wp.vec3, device=dev)
         self.lower = wp.array(robot.joint_limits[:, 0].astype(np.float32), dtype=float, device=dev)
         self.upper = wp.array(robot.joint_limits[:, 1].astype(np.float32), dtype=float, device=dev)
         self.targets = wp.zeros((batch, k), dtype=wp.vec3, device=dev)
@@ -118,9 +124,13 @@ class IKSolver:
         self.q = wp.zeros((batch, n), dtype=float, device=dev)
         self.best_q = wp.zeros((batch, n), dtype=float, device=dev)
         self.body_q = wp.zeros((batch, robot.body_count), dtype=wp.transform, device=dev)
-        bodies, slots = targeted_bodies(skin.link[idx])
+        if points_per_problem:  # any body may be targeted: a body's slot is its index
+            bodies = np.arange(robot.body_count, dtype=np.int32)
+            self.target_slot = self.target_body
+        else:
+            bodies, slots = targeted_bodies(skin.link[idx])
+            self.target_slot = wp.array(slots[None], dtype=int, device=dev)
         self.targeted_body = wp.array(bodies, dtype=int, device=dev)
-        self.target_slot = wp.array(slots, dtype=int, device=dev)
         self.moments = wp.zeros((batch, len(bodies), MOMENT_COUNT), dtype=float, device=dev)
         self.dof_axis = wp.zeros((batch, n), dtype=wp.vec3, device=dev)
         self.dof_anchor = wp.zeros((batch, n), dtype=wp.vec3, device=dev)
@@ -205,6 +215,29 @@ class IKSolver:
             if float(np.min(w.numpy())) < 0:
                 raise ValueError("weights must be >= 0")
             wp.copy(self.weights, w)
+
+    def set_point_frames(self, body, local) -> None:
+        """Per-problem targeted points (``points_per_problem`` solvers): ``body`` ``(batch, n_targets)`` int,
+        ``local`` ``(batch, n_targets, 3)`` offsets in the body frames [m]; Warp arrays or torch tensors on the
+        device are copied on the device (no host synchronisation, no checks); numpy is checked and uploaded."""
+        if not self.points_per_problem:
+            raise ValueError("set_point_frames needs an IKSolver(points_per_problem=True)")
+        shape = (self.batch, len(self.points))
+        if type(body).__module__.startswith("torch"):
+            wp.to_torch(self.target_body).copy_(body)
+            wp.to_torch(self.target_local).copy_(local)
+            return
+        if isinstance(body, wp.array):
+            wp.copy(self.target_body, body)
+            wp.copy(self.target_local, local)
+            return
+        b, loc = np.asarray(body), np.asarray(local, dtype=np.float32)
+        if b.shape != shape or loc.shape != (*shape, 3) or not np.isfinite(loc).all():
+            raise ValueError(f"body must be {shape} and local a finite {(*shape, 3)} array")
+        if b.min() < 0 or b.max() >= self.robot.body_count:
+            raise ValueError(f"body indices must lie in [0, {self.robot.body_count})")
+        self.target_body.assign(b.astype(np.int32))
+        self.target_local.assign(loc)
 
     def reset(self, q0) -> None:
         """Start every problem from ``q0`` ``(batch, n_dof)`` (clipped to the limits)."""

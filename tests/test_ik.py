@@ -281,3 +281,41 @@ def test_error_damping_converges_the_far_starts(robot, skin, device):
         within[c] = float((res.error < 1e-3).mean())
     assert IKSolver(robot, skin, points, 1).error_damping == 0.1
     assert within[0.1] >= 0.97 and within[0.1] >= within[0.0] + 0.05
+
+
+def test_points_per_problem_equal_one_solver_per_point_set(robot, skin, device):
+    """A ``points_per_problem`` solver whose rows target different MPs gives each row the result of a shared-points
+    solver for that row's MPs alone (same steps, to float32 rounding); the default rows equal the shared solver."""
+    sets = [
+        [skin.region_indices("left_hand")[0], skin.region_indices("right_forearm")[0]],
+        [skin.region_indices("right_hand")[3], skin.region_indices("left_forearm")[2]],
+        [skin.region_indices("torso")[0], skin.region_indices("left_hand")[5]],
+    ]
+    kin = Kinematics(robot, skin)
+    goal = robot.sample_q(3, seed=7, margin=0.2)
+    start = goal + np.random.default_rng(7).normal(0, 0.1, goal.shape).astype(np.float32)
+    m_goal = kin.points(goal)
+    targets = np.stack([m_goal[i, s] for i, s in enumerate(sets)])
+    solver = IKSolver(robot, skin, sets[0], 3, device=device, points_per_problem=True)
+    solver.set_targets(targets)
+    solver.reset(start)
+    solver.iterate(4)  # the default rows: sets[0] for every problem
+    shared = IKSolver(robot, skin, sets[0], 3, device=device)
+    shared.set_targets(targets)
+    shared.reset(start)
+    shared.iterate(4)
+    np.testing.assert_allclose(solver.q.numpy(), shared.q.numpy(), atol=1e-5)
+    solver.set_point_frames(np.stack([skin.link[s] for s in sets]), np.stack([skin.local_position[s] for s in sets]))
+    solver.reset(start)
+    solver.iterate(4)
+    for i, s in enumerate(sets):
+        alone = IKSolver(robot, skin, s, 1, device=device)
+        alone.set_targets(targets[i : i + 1])
+        alone.reset(start[i : i + 1])
+        alone.iterate(4)
+        np.testing.assert_allclose(solver.q.numpy()[i], alone.q.numpy()[0], atol=1e-5)
+    assert not np.allclose(solver.q.numpy(), shared.q.numpy(), atol=1e-3)  # the point sets made a difference
+    with pytest.raises(ValueError, match="body indices"):
+        solver.set_point_frames(np.full((3, 2), robot.body_count), np.zeros((3, 2, 3)))
+    with pytest.raises(ValueError, match="points_per_problem"):
+        shared.set_point_frames(np.zeros((3, 2), int), np.zeros((3, 2, 3)))
