@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 
 from mgwarp.kinematics import Kinematics
-from mgwarp.scene import DEFAULT_SOLVER_ITERATIONS, ObjectSpec, Scene, SceneError
+from mgwarp.sim import ObjectSpec, SceneConfig, SceneError
+from mgwarp.sim import Scene as _Scene
+from mgwarp.sim.config import DEFAULT_SOLVER_ITERATIONS
 
 G = 9.81  # [m/s^2]
 PUSH_SPEED = 0.1  # [m/s]
@@ -38,6 +40,52 @@ def _right_arm(robot, shoulder_pitch: float, elbow: float, wrist_pitch: float) -
     ):
         q[robot.joint_names.index(name)] = value
     return q
+
+
+class Scene:
+    """World 0 of an ``mgwarp.sim.Scene`` with host-side steps: ``step``/``step_points`` return its ``StepInfo``
+    after ``check`` (the physics tests read every step); ``settings`` are ``SceneConfig`` fields."""
+
+    def __init__(self, robot, skin, objects, **settings):
+        self.scene = _Scene(robot, skin, objects, config=SceneConfig(**settings))
+        self.config = self.scene.config
+
+    def __getattr__(self, name):
+        return getattr(self.scene, name)
+
+    @property
+    def table_height(self):
+        return self.config.table_height
+
+    @property
+    def contact_stiffness(self):
+        return self.config.contact_stiffness
+
+    def step(self, q):
+        q = np.asarray(q, dtype=np.float32)
+        if q.shape != (self.robot.dof_count,):
+            raise ValueError(f"q must have shape ({self.robot.dof_count},), got {q.shape}")
+        self.scene.step(q[None])
+        self.scene.check()
+        return self.scene.info(0)
+
+    def step_points(self, points):
+        self.scene.step_points(points)
+        return self.scene.info(0)
+
+    def object_poses(self):
+        return self.scene.info(0).object_poses
+
+    def mp_positions(self):
+        return self.scene.mp_positions().numpy()[0].copy()
+
+    @property
+    def q(self):
+        return self.scene.q.numpy()[0]
+
+    @property
+    def tactile(self):
+        return self.scene.tactile.numpy()[0]
 
 
 #: Scene settings the physics tests hold for: the defaults, Newton's collision pass once per control step, and
@@ -215,7 +263,7 @@ def test_guard_names_non_finite_object(robot, skin):
         ObjectSpec("cup", "cylinder", (0.03, 0.1), (0.45, -0.2)),
     ]
     scene = Scene(robot, skin, objects)
-    cup = scene.object_bodies[1]
+    cup = scene.object_bodies[0, 1]
     joint = list(scene.model.joint_child.numpy()).index(cup)  # the cup's free joint
     joint_q, body_q = scene.state.joint_q.numpy(), scene.state.body_q.numpy()
     joint_q[scene.model.joint_q_start.numpy()[joint]] = np.nan  # what Steel integrates
@@ -286,7 +334,7 @@ def test_solver_options_reach_the_solver_and_unknown_ones_are_named(robot, skin)
     box = ObjectSpec("box", "box", (0.08, 0.08, 0.1), (0.45, 0.0))
     scene = Scene(robot, skin, [box], solver_iterations=5, solver_options={"enable_restitution": False})
     assert scene.solver._enable_restitution is False and scene.solver._iterations == 5  # Steel's own fields
-    assert scene.solver_iterations == 5
+    assert scene.config.iterations == 5
     scene.step(robot.neutral_q())
     assert Scene(robot, skin, [box]).solver._iterations == DEFAULT_SOLVER_ITERATIONS["steel"]
     with pytest.raises(ValueError, match=r"SolverSteel has no option\(s\) \['restitution'\]"):
