@@ -8,6 +8,7 @@
     mgwarp train --data DIR | --on-the-fly   train MorphoGuard (checkpoints, --resume)
     mgwarp eval CKPT --data DIR         metrics on a split (loss, joint error, morphology error)
     mgwarp export robot [PATH] --out F  USD stage of a robot with its skin (+ preview PNG)
+    mgwarp tasks --worlds N             the pushing tasks closed-loop in N perturbed worlds
     mgwarp demo                         the main job on the embedded defaults (CPU)
 
 Run ``mgwarp COMMAND --help`` for the options of each command.
@@ -244,29 +245,65 @@ def _check_demo_skin(robot, skin) -> None:
 
 
 def _demo_tasks(robot, skin, checkpoint, out: Path, args: argparse.Namespace) -> str:
-    from .control.controllers import make_controller
-    from .control.tasks import TASKS, make_task, plot_result, run_task, save_result, summary_table
-    from .scene import DEFAULT_DT
-    from .usd import UsdRecorder
+    from .control.evaluate import run_tasks
+    from .control.tasks import TASKS
 
-    results = []
-    for task in TASKS:
-        for name in ("dls", "learned", "hybrid"):
-            spec = make_task(task, robot)
-            controller = make_controller(name, robot, skin, checkpoint=checkpoint, device=args.device)
-            recorder = (
-                UsdRecorder(out / f"{task}_{name}.usd", robot, skin, fps=1.0 / DEFAULT_DT) if name == "hybrid" else None
-            )
-            result = run_task(spec, robot, skin, controller, recorder=recorder, max_steps=args.max_steps)
-            if recorder is not None:
-                recorder.close()
-            plot_result(result, spec, out / "plots")
-            save_result(result, out)
-            results.append(result)
-    table = summary_table(results)
-    (out / "summary.md").write_text(table)
-    print(table)
-    return f"summary {out / 'summary.md'}, plots {out / 'plots'}, USD {out}/*_hybrid.usd"
+    run_tasks(
+        list(TASKS),
+        ["dls", "learned", "hybrid"],
+        robot,
+        skin,
+        out,
+        device=args.device,
+        checkpoint=checkpoint,
+        max_steps=args.max_steps,
+        log=lambda line: print(f"      {line}", flush=True),
+    )
+    print((out / "summary.md").read_text())
+    return f"summary {out / 'summary.md'}, plots {out / 'plots'}, USD {out}/*.usd (every run)"
+
+
+def cmd_tasks(args: argparse.Namespace) -> int:
+    """The pushing tasks closed-loop, each controller in ``--worlds`` perturbed worlds."""
+    from .cliutil import check_device
+    from .control.controllers import checkpoint_skin
+    from .control.evaluate import run_tasks
+    from .control.runner import Perturbation
+    from .sim import SceneConfig
+
+    device = check_device(args.device)
+    robot = _load_robot(None)
+    default = _load_or_sample_skin(robot, args.skin, args.spacing, args.seed)
+    skin = checkpoint_skin(args.checkpoint, robot, default)
+    perturbation = Perturbation(
+        q0_std=args.q0_std,
+        object_xy_std=args.xy_std,
+        object_yaw_std=float(np.radians(args.yaw_std_deg)),
+        seed=args.seed,
+        nominal_world=not args.no_nominal,
+    )
+    config = SceneConfig().fast() if args.fast else SceneConfig()
+    out = Path(args.out)
+    print(f"{len(args.task)} task(s) x {len(args.controller)} controller(s), {args.worlds} world(s) each on {device}")
+    run_tasks(
+        args.task,
+        args.controller,
+        robot,
+        skin,
+        out,
+        n_worlds=args.worlds,
+        device=device,
+        perturbation=perturbation,
+        scene_config=config,
+        checkpoint=args.checkpoint,
+        max_steps=args.max_steps,
+        usd=not args.no_usd,
+        log=lambda line: print(line, flush=True),
+        capture=False if args.eager else None,
+    )
+    print((out / "summary.md").read_text())
+    print(f"summaries, per-world CSV and plots under {out}")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -357,6 +394,36 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--max-steps", type=int, default=1000, help="control steps per task (default %(default)s)")
     skin_options(demo)
     demo.set_defaults(func=cmd_demo)
+
+    from .control.controllers import CONTROLLERS
+    from .control.tasks import TASKS
+
+    tasks = sub.add_parser(
+        "tasks",
+        help="the pushing tasks closed-loop in N perturbed worlds (robustness)",
+        description="Each task with each controller in --worlds worlds at once (one Newton model); every world "
+        "re-plans from its own object poses. World 0 starts nominal (unless --no-nominal), the others from the "
+        "start configuration + N(0, --q0-std) and the objects moved by N(0, --xy-std) and turned by "
+        "N(0, --yaw-std-deg). Writes TASK_CONTROLLER_summary.json, a per-world CSV, plots and summary.md; with one "
+        "world also a USD stage per run.",
+    )
+    tasks.add_argument("--task", nargs="+", choices=TASKS, default=list(TASKS), help="tasks (default: both)")
+    tasks.add_argument("--controller", nargs="+", choices=CONTROLLERS, default=["dls"], help="default: dls")
+    tasks.add_argument("--checkpoint", help="model file or training run folder (learned, hybrid)")
+    tasks.add_argument("--worlds", type=positive_int, default=1, help="worlds per run (default %(default)s)")
+    tasks.add_argument("--q0-std", type=float, default=0.0, help="start configuration noise [rad] (default 0)")
+    tasks.add_argument("--xy-std", type=float, default=0.0, help="object start offset per axis [m] (default 0)")
+    tasks.add_argument("--yaw-std-deg", type=float, default=0.0, help="object start yaw noise [deg] (default 0)")
+    tasks.add_argument("--no-nominal", action="store_true", help="perturb world 0 too")
+    tasks.add_argument("--max-steps", type=positive_int, help="control steps per run (default: the task's 1500)")
+    tasks.add_argument("--fast", action="store_true", help="SceneConfig.fast(): 2 substeps, one collision pass")
+    tasks.add_argument("--no-usd", action="store_true", help="no USD stage for one-world runs")
+    tasks.add_argument("--eager", action="store_true", help="no CUDA-graph capture of the step (CUDA)")
+    tasks.add_argument("--device", default="cpu", help="cpu or cuda:N (default %(default)s)")
+    tasks.add_argument("--out", default="runs/tasks", help="output folder (default %(default)s)")
+    tasks.add_argument("--skin", help="skin file (default: the checkpoint's, else the default skin)")
+    skin_options(tasks)
+    tasks.set_defaults(func=cmd_tasks)
     return parser
 
 

@@ -258,7 +258,7 @@ class IKSolver:
 
     def launch_iteration(self) -> None:
         """Launch one DLS iteration of the active problems directly (no graph, no host work): for callers that
-        capture a larger CUDA graph around it, such as ``mgwarp.batched.BatchedDLS``."""
+        capture a larger CUDA graph around it, such as ``mgwarp.control.controllers.DLSController``."""
         self._iteration(self.active)
 
     def iterate(self, iterations: int) -> None:

@@ -147,10 +147,10 @@ def test_control_rate_from_rows():
 
 
 def test_fast_scene_row_is_the_scenes_fast_setting():
-    from mgwarp.scene import FAST_SETTINGS
+    from mgwarp.sim import SceneConfig
 
-    fast = _load("bench").FAST_SCENE
-    assert FAST_SETTINGS["collide_every"] == FAST_SETTINGS["substeps"] == fast["substeps"]
+    fast, config = _load("bench").FAST_SCENE, SceneConfig().fast()
+    assert config.collide_every == config.substeps == fast["substeps"]
     assert fast["collide"] == "step"  # bench_control: collide_every = substeps
 
 

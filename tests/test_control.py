@@ -6,15 +6,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from mgwarp import Skin
 from mgwarp.control.controllers import make_controller
 from mgwarp.control.planner import LimbAxis, Push, PushPlanner
-from mgwarp.control.tasks import TASKS, make_task, plot_result, run_task, summary_table, table_depth
+from mgwarp.control.runner import table_depth
+from mgwarp.control.tasks import TASKS, make_task, plot_result, run_task, summary_table
 from mgwarp.data.store import generate_dataset
 from mgwarp.data.stream import DatasetPairs
 from mgwarp.data.traversal import TraversalConfig
 from mgwarp.kinematics import Kinematics
+from mgwarp.sim import SceneConfig
 from mgwarp.train import TrainConfig, train
 
 
@@ -62,7 +65,7 @@ def test_controllers_reduce_the_morphology_error(robot, small_skin, checkpoint, 
         mg = kin.points(qg)
         before.append(np.linalg.norm(kin.points(q) - mg, axis=1).mean())
         for _ in range(20):
-            q = controller.command(q, kin.points(q), mg)
+            q = controller.command_numpy(q, kin.points(q), mg)
         after.append(np.linalg.norm(kin.points(q) - mg, axis=1).mean())
     # the small CPU-trained model only points the right way; DLS-based controllers converge
     bound = 0.9 if name == "learned" else 0.1
@@ -164,35 +167,36 @@ def test_pushing_arms_are_held_above_the_table_except_their_pushing_mps(robot, s
     arm not at all; the objects are far away, so no object clearance interferes."""
     spec = make_task("simultaneous", robot)
     shapes = {o.name: (o.kind, tuple(o.size)) for o in spec.objects}
-    planner = PushPlanner(robot, skin, shapes, spec.stages, spec.q0, 0.01, table_top=0.75)
-    line, face = spec.stages[0]
-    face.contact_mps = skin.region_indices("right_hand")[:5].tolist()
-    poses = {n: np.array([5.0, 5.0, 0.8, 0.0, 0.0, 0.0, 1.0]) for n in shapes}
-    idx = list(range(len(skin.ids)))
-    points = Kinematics(robot, skin).points(spec.q0)
-    points[:, 2] = 0.70  # every MP below the table top
-    names = np.array(skin.region_names)[skin.region]
+    planner = PushPlanner(robot, skin, shapes, spec.stages, spec.q0, 1, 0.01, table_top=0.75)
+    line, face = planner.pushes
+    assert (line.mode, face.mode) == ("line", "face")
+    poses = torch.tensor([[[5.0, 5.0, 0.8, 0.0, 0.0, 0.0, 1.0]] * len(shapes)], dtype=torch.float64)
+    planner.mg[:, :, 2] = 0.70  # every MP below the table top
+    active = torch.ones((1, 2), dtype=torch.bool)
+    face_mps = planner._contact_mps(face)[0]
+    face_mps = set(face_mps[face_mps >= 0].tolist())
+    avoid = planner._avoid
+    names = np.array(skin.region_names)[skin.region[avoid]]
     arm = np.array([n.split("_", 1)[0] for n in names])
     cfg = planner.cfg
-    targets, weights = planner._clearance_targets(points, idx, [line, face], poses)
+    targets, weights = (t[0].numpy() for t in planner._clearance(poses, active))
     lifted_left = (arm == "left") & (names != "left_forearm")
-    lifted_right = (arm == "right") & ~np.isin(np.arange(len(idx)), face.contact_mps)
+    lifted_right = (arm == "right") & ~np.isin(avoid, list(face_mps))
     assert np.allclose(targets[lifted_left, 2], 0.75 + 0.01 + cfg.table_clearance) and weights[lifted_left].all()
     assert np.allclose(targets[lifted_right, 2], 0.75 + 0.01 + cfg.face_table_clearance) and weights[lifted_right].all()
     free = ~(lifted_left | lifted_right)
-    assert free.any() and not weights[free].any() and np.allclose(targets[free], points[free])
-    face.mode = "point"  # a point pusher's arm is left free
-    _, weights = planner._clearance_targets(points, idx, [line, face], poses)
+    assert free.any() and not weights[free].any()
+    np.testing.assert_allclose(targets[free], planner.mg[0, avoid[free]].numpy(), atol=1e-6)
+    active[0, 1] = False  # an idle arm is left free
+    _, weights = (t[0].numpy() for t in planner._clearance(poses, active))
     assert not weights[arm == "right"].any() and weights[lifted_left].all()
 
 
 def test_table_depth_counts_mp_spheres_below_the_table_top():
-    class _Scene:  # the table geometry run_task reads from a Scene
-        table_center, table_size, table_height, mp_radius = (0.45, 0.0), (0.5, 1.0, 0.05), 0.75, 0.01
-
-    points = np.array([[0.45, 0.0, 0.80], [0.30, 0.2, 0.756], [0.10, 0.0, 0.70], [0.45, 0.6, 0.70]])
-    assert table_depth(_Scene, points) == pytest.approx(0.004, abs=1e-9)  # only the second dips (4 mm)
-    assert table_depth(_Scene, points[[0, 2, 3]]) == 0.0  # off the footprint or above the top: no depth
+    config = SceneConfig()  # table top at 0.75 m over x 0.2-0.7, y -0.5-0.5; MP radius 1 cm
+    points = torch.tensor([[[0.45, 0.0, 0.80], [0.30, 0.2, 0.756], [0.10, 0.0, 0.70], [0.45, 0.6, 0.70]]])
+    assert float(table_depth(points, config)[0]) == pytest.approx(0.004, abs=1e-6)  # only the second dips (4 mm)
+    assert float(table_depth(points[:, [0, 2, 3]], config)[0]) == 0.0  # off the footprint or above the top
 
 
 def test_line_and_face_pushes_need_a_fitting_region(robot, skin):
@@ -206,4 +210,4 @@ def test_line_and_face_pushes_need_a_fitting_region(robot, skin):
     with pytest.raises(ValueError, match="unknown mode"):
         PushPlanner(robot, skin, objects, [[Push("box", (0.3, 0.0), "left_hand", mode="edge")]], q0)
     with pytest.raises(ValueError, match="not elongated"):
-        PushPlanner(robot, skin, objects, [[Push("box", (0.3, 0.0), "left_hand", mode="line")]], q0, 0.01)
+        PushPlanner(robot, skin, objects, [[Push("box", (0.3, 0.0), "left_hand", mode="line")]], q0, 1, 0.01)

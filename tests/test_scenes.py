@@ -76,7 +76,7 @@ def test_scene_script_rejects_frame_counts_below_one(frames, monkeypatch, capsys
 def test_scene_script_help_says_what_runs_where(monkeypatch, capsys):
     assert _scene(["--help"], monkeypatch) == 0
     text = " ".join(capsys.readouterr().out.split())
-    assert "the scene, planner and DLS IK run on the CPU" in text and "default: the task's length" in text
+    assert "device of the whole loop (scene, planner, controller)" in text and "default: the task's length" in text
 
 
 def test_scene_script_hides_warp_module_loads(tmp_path):

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import warp as wp
 
 
 def _load(name: str):
@@ -83,53 +84,6 @@ def test_dual_arm_asset_is_generated_by_its_tool():
     tool = _load("make_dual_arm")
     shipped = Path(__file__).resolve().parents[1] / "mgwarp" / "assets" / "dual_arm.urdf"
     assert tool.make_urdf() == shipped.read_text()
-
-
-def test_robustness_perturbs_within_bounds_and_resumes(tmp_path, capsys):
-    from mgwarp import Robot
-
-    tool = _load("robustness")
-    robot = Robot.default()
-    spec0, off0, yaw0 = tool.perturbed_spec("sequential", robot, 0, 0, 0.005, 0.05)
-    assert not off0.any() and not yaw0.any()
-    spec1, off1, yaw1 = tool.perturbed_spec("sequential", robot, 0, 1, 0.005, 0.05)
-    again = tool.perturbed_spec("sequential", robot, 0, 1, 0.005, 0.05)[1]
-    assert (off1 == again).all() and 0 < abs(off1).max() <= 0.005 and 0 < abs(yaw1).max() <= 0.05
-    for o0, o1, d, y in zip(spec0.objects, spec1.objects, off1, yaw1, strict=True):
-        assert abs(o1.position[0] - o0.position[0] - d[0]) < 1e-12 and abs(o1.yaw - o0.yaw - y) < 1e-12
-
-    argv = ["--task", "sequential", "--skin-seeds", "1", "--trials", "2", "--max-steps", "3"]
-    argv += ["--out", str(tmp_path), "--no-progress"]
-    assert tool.main(argv) == 0
-    rows = tool.read_rows(tmp_path / "runs.csv")
-    assert [(r["skin_seed"], r["trial"]) for r in rows] == [("0", "0"), ("0", "1")]
-    assert all(r["steps"] == "3" and r["success"] == "False" for r in rows)  # 3 steps cannot finish a push
-    first = (tmp_path / "runs.csv").read_text()
-    capsys.readouterr()
-    assert tool.main(argv) == 0  # everything done: nothing re-run, the rows unchanged
-    assert "0 of 2 runs to go" in capsys.readouterr().out
-    assert (tmp_path / "runs.csv").read_text() == first
-    assert "| sequential | dls | 2 | 0 |" in (tmp_path / "table.md").read_text()
-
-
-def test_robustness_summary_counts_successes():
-    tool = _load("robustness")
-    row = dict.fromkeys(tool.FIELDS, "0")
-    rows = [
-        {**row, "task": "t", "controller": "dls", "success": ok, "object_errors_mm": errs, "table_depth_max_mm": d}
-        for ok, errs, d in [("True", "3.0;5.0", "0.5"), ("False", "40.0;nan", "2.0"), ("True", "1.0;2.0", "0.0")]
-    ]
-    assert "| t | dls | 3 | 2 | 3.0 / 40.0 | 0.00 | 2.0 | 0 |" in tool.summarize(rows)
-    no_contact = [{**r, "contact_error_max_mm": ""} for r in rows]  # no scored contact in any run: n/a, not nan
-    assert "| t | dls | 3 | 2 | 3.0 / 40.0 | n/a | 2.0 | 0 |" in tool.summarize(no_contact)
-
-
-def test_robustness_rejects_step_counts_below_one(capsys):
-
-    tool = _load("robustness")
-    with pytest.raises(SystemExit) as done:
-        tool.main(["--max-steps", "0"])
-    assert done.value.code == 2 and "--max-steps: must be >= 1" in capsys.readouterr().err
 
 
 def test_bench_ddp_regenerates_until_the_train_split_is_big_enough(tmp_path, monkeypatch):
@@ -212,32 +166,6 @@ def test_probe_learned_law_tables_and_skin_check(tmp_path, capsys):
     other.save(tmp_path / "other.npz")
     assert tool.main(argv + ["--skin", str(tmp_path / "other.npz"), "--out", str(out)]) == 2
     assert "has another skin than" in capsys.readouterr().err
-
-
-def test_eval_batched_writes_summaries_and_plots(tmp_path, capsys):
-    """tools/eval_batched.py on the CPU: a short plan of both tasks replayed over 3 perturbed envs."""
-    eval_batched = _load("eval_batched")
-    argv = ["--device", "cpu", "--envs", "3", "--max-steps", "30", "--out", str(tmp_path)]
-    assert eval_batched.main([*argv, "--task", "sequential", "simultaneous", "--fast"]) == 0
-    out = capsys.readouterr().out
-    assert "| sequential | dls | fast | cpu | 3 | 30 |" in out and "| simultaneous | dls | fast |" in out
-    summary = json.loads((tmp_path / "sequential_dls_summary.json").read_text())
-    assert summary["n_envs"] == 3 and summary["steps"] == 30 and summary["env_steps_per_s"] > 0
-    assert set(summary["objects"]) == {"box_a", "cylinder_b"}
-    assert (tmp_path / "sequential_dls_envs.png").stat().st_size > 0
-    # the recorded plans replay to the same numbers from their files
-    replay = tmp_path / "replay"
-    plans = str(tmp_path / "{task}_plan.npz")
-    argv = ["--device", "cpu", "--envs", "3", "--out", str(replay), "--plan", plans, "--fast"]
-    assert eval_batched.main([*argv, "--task", "sequential"]) == 0
-    assert "sequential: 30 steps from" in capsys.readouterr().out
-    again = json.loads((replay / "sequential_dls_summary.json").read_text())
-    for key in ("contact_error_mm", "object_final_error_mm", "success_rate", "reference"):
-        assert again[key] == summary[key], key
-    assert eval_batched.main(["--device", "cpu", "--plan", str(tmp_path / "none.npz"), "--out", str(replay)]) == 2
-    assert "none.npz does not exist" in capsys.readouterr().err
-    assert eval_batched.main(["--device", "cpu", "--controller", "learned", "--out", str(tmp_path)]) == 2
-    assert "--controller learned needs --checkpoint" in capsys.readouterr().err
 
 
 def test_precompile_cuda_writes_cubins_where_warp_looks(robot, skin, tmp_path, capsys):
@@ -442,3 +370,50 @@ def test_bench_backbones_profile_reports_a_failure_by_preset(monkeypatch):
 
     monkeypatch.setattr(bench, "profile_step", fails)
     assert bench.profile(["mlp"], "cpu", 2, 16, 14) == {"mlp_1_5m": {"error": "RuntimeError: out of memory"}}
+
+
+def _bench_control():
+    path = Path(__file__).resolve().parents[1] / "tools" / "bench_control.py"
+    spec = importlib.util.spec_from_file_location("bench_control", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    return bench
+
+
+def test_bench_control_runs(device):
+    """Rows per (worlds, mode): eager everywhere, captured on CUDA; the controller is part of a step."""
+    bench = _bench_control()
+    rows = bench.run(device, [1, 2], steps=2, warmup=1, spacing=0.05)
+    modes = ["eager", "captured"] if wp.get_device(device).is_cuda else ["eager"]
+    assert [(r["envs"], r["mode"]) for r in rows] == [(e, m) for e in (1, 2) for m in modes]
+    assert all(
+        r["steps_per_s"] > 0 and r["env_steps_per_s"] == pytest.approx(r["envs"] * r["steps_per_s"]) for r in rows
+    )
+    assert rows[0]["launches_per_step"] > 10
+    table = bench.format_table(rows)
+    assert "| dls | 2 |" in table and "captured steps/s" in table and "controller alone" in table
+
+
+def test_bench_control_kernel_breakdown_and_scene_settings(capsys):
+    """Kernel shares sum to one, the IK kernels are among them; several substep counts and a solver option from
+    the command line give one labelled row each, fewer launches with fewer substeps and one collision pass."""
+    bench = _bench_control()
+    (row,) = bench.run("cpu", [1], steps=2, warmup=1, spacing=0.05, modes=("eager",), kernel_steps=2)
+    kernels = row["kernels"]
+    names = [k["name"] for k in kernels]
+    assert any("solve_damped_step" in n for n in names) and any("assemble_normal_equations" in n for n in names)
+    assert sum(k["share"] for k in kernels) == pytest.approx(1.0)
+    assert [k["ms_per_step"] for k in kernels] == sorted((k["ms_per_step"] for k in kernels), reverse=True)
+    assert kernels[0]["name"] in bench.format_kernels(row)
+    common = ["--device", "cpu", "--envs", "1", "--steps", "2", "--warmup", "1", "--spacing", "0.05"]
+    assert bench.main([*common, "--substeps", "3", "2", "--solver-option", "warn_constraint_overflow=false"]) == 0
+    out = capsys.readouterr().out
+    assert "| steel, 3 substeps, warn_constraint_overflow=False | dls | 1 |" in out
+    every = bench.run("cpu", [1], steps=2, warmup=1, spacing=0.05, modes=("eager",), substeps=[3, 2])
+    once = bench.run("cpu", [1], steps=2, warmup=1, spacing=0.05, modes=("eager",), substeps=3, collide="step")
+    assert every[0]["launches_per_step"] > every[1]["launches_per_step"] > 0
+    assert once[0]["launches_per_step"] < every[0]["launches_per_step"] and once[0]["collide"] == "step"
+    with pytest.raises(SystemExit):
+        bench.main([*common, "--solver-option", "no_equals_sign"])
+    with pytest.raises(ValueError, match="SolverSteel has no option"):
+        bench.run("cpu", [1], steps=1, warmup=0, spacing=0.05, modes=("eager",), solver_options={"bogus": 1})

@@ -427,7 +427,7 @@ def run_control(ctx: Context, rows: list) -> list[str]:
 
 
 #: The fast one-env scene setting timed beside the default (5 substeps, collision every substep):
-#: ``mgwarp.scene.FAST_SETTINGS`` (2 substeps of 5 ms, Newton's collision once per control step) in
+#: ``SceneConfig.fast()`` (2 substeps of 5 ms, Newton's collision once per control step) in
 #: bench_control's terms.
 FAST_SCENE = {"substeps": 2, "collide": "step"}
 

@@ -1,28 +1,23 @@
-"""Benchmark the closed-loop control step: one env (target: >= 1000 steps/s on an H100) and many batched envs.
+"""Benchmark the closed-loop control step: one world (target: >= 1000 steps/s on an H100) and many worlds.
 
-A control step is ``mgwarp.batched.BatchedLoop.step``: the target morphology of the current plan step, the
-controller (``dls``: 3 DLS iterations on every moving MP, as ``DLSController``; ``learned``: one MorphoGuard
-forward for all envs, as ``LearnedController``), FK of the MPs, MP contact (``all_pairs`` kernel), then Newton
-collision + ``SolverSteel`` for every substep (5 by default) - everything on the device, no host synchronisation.
-
-Scene: the default table, a box in the right hand's path and a cylinder; the plan moves the right hand forward
-through the box (a push) over the run. Each env starts perturbed (q0 + N(0, 0.01 rad), objects + N(0, 5 mm)).
+A control step is ``mgwarp.control.runner.ClosedLoop.step`` on the sequential task: the planner re-plans every
+world from its own object poses (one batched IK solve), the controller (``dls``: 3 DLS iterations on every moving
+MP; ``learned``: one MorphoGuard forward for all worlds; ``hybrid``: both), FK of the MPs, MP contact
+(``all_pairs`` kernel), Newton collision + ``SolverSteel`` for every substep (5 by default), and the step's
+metrics - everything on the device, no host synchronisation. Each world starts perturbed (q0 + N(0, 0.01 rad),
+objects + N(0, 5 mm) and N(0, 3 deg)); world 0 is nominal.
 
 Modes, side by side:
 
-- ``eager``: the step's Warp / Newton / torch launches issued from Python every step.
-- ``captured``: one graph replay per step, captured once at construction (a CUDA graph; with ``learned`` a torch
-  CUDA graph holding the Warp launches, on one stream). On CPU, ``dls`` is also captured, by Warp's API capture
-  (torch CPU ops cannot be replayed, so ``learned`` is eager only there).
+- ``eager``: the step's torch ops and Warp / Newton launches issued from Python every step.
+- ``captured``: one torch CUDA graph replay per step (holding the Warp launches, on one stream), CUDA only (torch
+  CPU ops cannot be replayed).
 
 Timing: ``--warmup`` steps first (kernel loads; capture happens before them), then ``wp.synchronize_device``
 (which waits for every stream of the device, torch's included), ``time.perf_counter``, ``--steps`` steps,
 synchronize, ``time.perf_counter``. The NaN guard (``check``) runs once after the timed region.
-``controller alone``: the controller's share of the step (``BatchedLoop.command``: the plan row's target
-morphology and the controller's command from (q, M0, Mg); what a robot computes per control cycle, the physics
-being the real world there), timed the same way, captured in ``captured`` mode.
-``launches/step`` counts ``wp.launch`` calls in one eager step (memsets and copies not included): on a GPU a
-replayed graph costs roughly one to a few microseconds per node, so it bounds the one-env rate.
+``controller alone``: the robot's share of a step (the planner's Mg and the controller's command, no simulation),
+timed the same way (eager). ``launches/step`` counts ``wp.launch`` calls in one eager step.
 
 Scene settings, side by side in one run: ``--substeps 5 2`` (a row per substep count), ``--collide step``
 (Newton's collision once per control step instead of every substep), ``--solver-option KEY=VALUE`` (a keyword
@@ -46,36 +41,15 @@ import numpy as np
 import warp as wp
 
 from mgwarp import Robot, Skin
-from mgwarp.batched import BatchedLoop, BatchedScene, Plan, make_batched_controller
-from mgwarp.kinematics import Kinematics
-from mgwarp.scene import ObjectSpec
+from mgwarp.control.controllers import make_controller
+from mgwarp.control.runner import ClosedLoop, Perturbation
+from mgwarp.control.tasks import make_task
+from mgwarp.sim import SceneConfig
 
 TARGET_STEPS_PER_S = 1000.0  # one env, captured, on an H100
 COLLIDE_MODES = ("substep", "step")
-Q0_STD = 0.01  # [rad]
-OFFSET_STD = 0.005  # [m]
-
-
-def bench_objects() -> list[ObjectSpec]:
-    return [
-        ObjectSpec("box", "box", (0.08, 0.08, 0.1), (0.46, -0.23)),
-        ObjectSpec("cup", "cylinder", (0.035, 0.08), (0.40, 0.20)),
-    ]
-
-
-def bench_plan(robot: Robot, skin: Skin, steps: int) -> Plan:
-    """The right arm moving its hand forward through the box over ``steps`` control steps (``test_scene``'s reach)."""
-    q_from, q_to = robot.neutral_q(), robot.neutral_q()
-    for name, a, b in (
-        ("right_shoulder_pitch", 0.15, -0.45),
-        ("right_elbow", -1.75, -1.05),
-        ("right_wrist_pitch", 0.03, -0.07),
-    ):
-        q_from[robot.joint_names.index(name)], q_to[robot.joint_names.index(name)] = a, b
-    q = (q_from + np.linspace(0.0, 1.0, steps + 1)[:, None] * (q_to - q_from)).astype(np.float32)
-    hand = skin.region_indices("right_hand")
-    mp = hand[np.argmax(Kinematics(robot, skin).points(q[-1])[hand, 0])]
-    return Plan(q[1:], np.full((steps, 1), mp), q[0], bench_objects(), {"box": (0.52, -0.23)})
+PERTURBATION = Perturbation(q0_std=0.01, object_xy_std=0.005, object_yaw_std=float(np.radians(3.0)))
+TASK = "sequential"
 
 
 def untrained_checkpoint(skin: Skin, robot: Robot, preset: str, folder: Path) -> Path:
@@ -107,7 +81,7 @@ def _launch_log():
         wp.launch = launch
 
 
-def kernel_breakdown(loop: BatchedLoop, device: str, steps: int) -> list[dict]:
+def kernel_breakdown(loop: ClosedLoop, device: str, steps: int) -> list[dict]:
     """Where an eager control step's time goes, per kernel: ``calls_per_step``, ``ms_per_step`` and ``share``.
 
     On CUDA, Warp's activity timing (CUDA events around every kernel, memcpy and memset: device time, torch kernels
@@ -185,7 +159,7 @@ def run(
     ``substeps``: one value or several (timed one after the other, side by side in the table). ``collide``:
     Newton's collision pass every ``"substep"`` (the scenes' default) or once per control ``"step"``
     (``collide_every = substeps``). ``solver`` / ``solver_iterations`` / ``solver_options``: the scene's Newton
-    solver (``BatchedScene``; default Steel, 12 iterations, its own defaults).
+    solver (``SceneConfig``; default Steel, 12 iterations, its own defaults).
 
     ``kernel_steps > 0`` adds ``kernels`` to the eager rows: :func:`kernel_breakdown` over that many more steps.
     """
@@ -193,50 +167,58 @@ def run(
     is_cuda = wp.get_device(device).is_cuda
     robot = Robot.default()
     skin = Skin.sample(robot) if spacing is None else Skin.sample(robot, spacing=spacing)
-    plan = bench_plan(robot, skin, warmup + steps + 2)
+    spec = make_task(TASK, robot)
     if collide not in COLLIDE_MODES:
         raise ValueError(f"collide must be one of {COLLIDE_MODES}, got {collide!r}")
     substeps_list = [int(substeps)] if np.isscalar(substeps) else [int(v) for v in substeps]
+    perturbation = Perturbation(**{**PERTURBATION.__dict__, "seed": seed})
+    length = warmup + 3 * steps + 2 + kernel_steps
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for name in controllers:
             ckpt = checkpoint
-            if name == "learned" and ckpt is None:
+            if name != "dls" and ckpt is None:
                 ckpt = untrained_checkpoint(skin, robot, preset, Path(tmp))
             for n_sub, n_envs in itertools.product(substeps_list, envs):
-                rng = np.random.default_rng(seed)
-                lo, hi = robot.joint_limits.T
-                q0 = np.clip(plan.q0 + rng.normal(0.0, Q0_STD, (n_envs, robot.dof_count)), lo, hi)
-                offsets = rng.normal(0.0, OFFSET_STD, (n_envs, len(plan.objects), 2))
+                config = SceneConfig(
+                    substeps=n_sub,
+                    collide_every=n_sub if collide == "step" else 1,
+                    solver=solver,
+                    solver_iterations=solver_iterations,
+                    solver_options=dict(solver_options or {}),
+                )
                 for mode in modes:
                     captured = mode == "captured"
-                    if captured and name == "learned" and not is_cuda:
-                        continue  # torch CPU ops cannot be replayed from a Warp CPU capture
-                    scene = BatchedScene(
+                    if captured and not is_cuda:
+                        continue  # torch CPU ops cannot be replayed
+                    controller = make_controller(name, robot, skin, n_envs, device, checkpoint=ckpt)
+                    loop = ClosedLoop(
+                        spec,
                         robot,
                         skin,
-                        plan.objects,
+                        controller,
                         n_envs,
                         device,
-                        object_offsets=offsets,
-                        substeps=n_sub,
-                        capture=False,
-                        solver=solver,
-                        solver_iterations=solver_iterations,
-                        solver_options=solver_options,
-                        collide_every=n_sub if collide == "step" else 1,
+                        config,
+                        perturbation=perturbation,
+                        max_steps=length,
+                        capture=captured,
                     )
-                    controller = make_batched_controller(name, robot, skin, n_envs, device, checkpoint=ckpt)
-                    loop = BatchedLoop(scene, controller, plan, capture=captured)
-                    loop.reset(q0.astype(np.float32))
+                    loop.reset()
                     launches = None
                     if not captured:
                         with _launch_log() as log:
                             loop.step()
                         launches = len(log)
                     seconds = _time_calls(loop.step, device, warmup, steps)
-                    command = loop.capture_launches(loop.command) if captured else loop.command
-                    command_seconds = _time_calls(command, device, warmup, steps)
+                    p = loop.planner
+
+                    def command(loop=loop, p=p, controller=controller):
+                        with loop._streams():
+                            p.plan(loop._poses)
+                            controller.command(loop._q, loop._m, p.mg)
+
+                    command_seconds = _time_calls(command, device, 0, steps)
                     kernels = kernel_breakdown(loop, device, kernel_steps) if kernel_steps and not captured else None
                     loop.check()
                     rows.append(
@@ -247,6 +229,7 @@ def run(
                             "envs": n_envs,
                             "mode": mode,
                             "steps": steps,
+                            "task": TASK,
                             "substeps": n_sub,
                             "collide": collide,
                             "solver": solver,
@@ -298,7 +281,7 @@ def format_table(rows: list[dict]) -> str:
         f"\nOne env, {r['controller']}, {scene_label(r)}, captured on {r['device_name']}: "
         f"{r['steps_per_s']:,.0f} steps/s "
         f"({'meets' if r['steps_per_s'] >= TARGET_STEPS_PER_S else 'misses'} the {TARGET_STEPS_PER_S:,.0f} steps/s "
-        f"target); the controller alone (plan row + controller, no simulation) {r['controller_steps_per_s']:,.0f} "
+        f"target); the controller alone (planner + controller, no simulation) {r['controller_steps_per_s']:,.0f} "
         "steps/s."
         for r in one_env
     )
@@ -347,16 +330,16 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--controller",
         nargs="+",
-        choices=["dls", "learned"],
+        choices=["dls", "learned", "hybrid"],
         default=["dls"],
-        help="controllers to time, one or both (default dls)",
+        help="controllers to time (default dls)",
     )
     parser.add_argument(
         "--modes",
         nargs="+",
         choices=["eager", "captured"],
         default=["eager", "captured"],
-        help="eager: launches from Python every step; captured: one graph replay per step (default: both)",
+        help="eager: launches from Python every step; captured: one CUDA graph replay per step (default: both)",
     )
     parser.add_argument("--checkpoint", help="learned: run folder or model file (default: an untrained --preset)")
     parser.add_argument(

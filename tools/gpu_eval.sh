@@ -1,36 +1,45 @@
 #!/usr/bin/env bash
-# One GPU call: batched evaluation of both pushing tasks at 4096 envs (dls; default scene, then --fast) and where an
-# on-the-fly training round's time goes, from plans and a CUDA kernel cache made on the CPU machine beforehand:
-#   python tools/eval_batched.py --record-only --device cpu --task sequential simultaneous --out PREP/plans
-#   python tools/eval_batched.py --record-only --device cpu --task sequential simultaneous --fast --out PREP/plans_fast
-#   python tools/precompile_cuda.py --cache PREP/cuda_cache
-# then, on the GPU machine (PREP carried): bash tools/gpu_eval.sh PREP   (results under $OUT, or /tmp/gpu_out)
-# Time: <= 150 + 70 + 90 s (SKIP_FAST=1 leaves out the --fast scene: <= 220 s).
-# Warp's module-load lines are counted: "(cached)" came from PREP/cuda_cache.
+# One GPU call (after the wheels are installed): the closed loop of both pushing tasks on the device.
+#   1. `mgwarp tasks` with dls in WORLDS (default 1024) perturbed worlds (q0 + N(0, 0.02 rad), objects moved by
+#      N(0, 5 mm) and turned by N(0, 3 deg); world 0 nominal), every world re-planning from its own poses;
+#   2. the same in one nominal world (the one-world loop on the GPU);
+#   3. tools/bench_control.py: one world and many, eager vs captured, and the fast scene for one world.
+#   CHECKPOINT=RUN adds the learned and hybrid controllers to 1 and 2.
+# Usage on the GPU machine: bash tools/gpu_eval.sh   (results under $OUT, or /tmp/gpu_out)
+# A captured run that fails is retried eagerly (--eager), so one call always brings numbers back.
 set -uo pipefail
-PREP=${1:?usage: bash tools/gpu_eval.sh PREP}
 OUT=${OUT:-/tmp/gpu_out}
+WORLDS=${WORLDS:-1024}
 mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1
 source tools/gpu_env.sh
-export WARP_CACHE_PATH="$PWD/$PREP/cuda_cache"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
 git log --oneline -1 2>/dev/null | cat
-echo "carried cache modules: $(ls "$WARP_CACHE_PATH"/*/ 2>/dev/null | wc -l)"
 t0=$SECONDS
-run_eval() {  # TAG LIMIT_S ARGS...: one eval_batched call, its log under $OUT, a summary here
+controllers=(dls)
+[ -n "${CHECKPOINT:-}" ] && controllers+=(learned hybrid)
+tasks() {  # TAG LIMIT_S ARGS...: one `mgwarp tasks` call (retried eagerly if the captured one fails)
   local tag=$1 limit=$2
   shift 2
-  timeout "$limit" python tools/eval_batched.py --device cuda:0 --task sequential simultaneous --out "$OUT/$tag" \
-    --verbose "$@" > "$OUT/$tag.log" 2>&1
-  echo "[$tag] rc=$? at $((SECONDS - t0)) s; modules compiled: $(grep -c '(compiled)' "$OUT/$tag.log"), cached:" \
-    "$(grep -c '(cached)' "$OUT/$tag.log")"
-  grep "(compiled)" "$OUT/$tag.log" | sed 's/^Module /  compiled: /' | head -30
-  grep -v "^Module \|^   \|^Warp" "$OUT/$tag.log" | tail -12
+  timeout "$limit" python -m mgwarp.cli tasks --device cuda:0 --no-usd --out "$OUT/$tag" "$@" > "$OUT/$tag.log" 2>&1
+  local rc=$?
+  if [ $rc -ne 0 ] && [ $rc -ne 124 ]; then
+    echo "[$tag] rc=$rc; retrying eagerly"
+    tail -5 "$OUT/$tag.log"
+    timeout "$limit" python -m mgwarp.cli tasks --device cuda:0 --no-usd --eager --out "$OUT/$tag" "$@" \
+      > "$OUT/$tag.eager.log" 2>&1
+    rc=$?
+  fi
+  echo "[$tag] rc=$rc at $((SECONDS - t0)) s"
+  [ -f "$OUT/$tag/summary.md" ] && cat "$OUT/$tag/summary.md"
 }
-run_eval eval_default 150 --plan "$PREP/plans/{task}_plan.npz"
-timeout 70 python tools/profile_round.py --device cuda:0 > "$OUT/round_profile.txt" 2>&1
-echo "[profile_round] rc=$? at $((SECONDS - t0)) s"
-head -45 "$OUT/round_profile.txt"
-[ "${SKIP_FAST:-0}" = 1 ] || run_eval eval_fast 90 --fast --plan "$PREP/plans_fast/{task}_plan.npz"
-tar czf "$OUT/cuda_cache.tgz" -C "$WARP_CACHE_PATH" . && ls -la "$OUT/cuda_cache.tgz"
+tasks worlds "${LIMIT_WORLDS:-240}" --worlds "$WORLDS" --q0-std 0.02 --xy-std 0.005 --yaw-std-deg 3 \
+  --controller "${controllers[@]}" ${CHECKPOINT:+--checkpoint "$CHECKPOINT"}
+tasks one "${LIMIT_ONE:-120}" --controller "${controllers[@]}" ${CHECKPOINT:+--checkpoint "$CHECKPOINT"}
+timeout "${LIMIT_BENCH:-150}" python tools/bench_control.py --device cuda:0 --envs 1 1024 4096 --steps 100 \
+  --json "$OUT/bench_control.json" > "$OUT/bench_control.log" 2>&1
+echo "[bench_control] rc=$? at $((SECONDS - t0)) s"
+timeout "${LIMIT_FAST:-60}" python tools/bench_control.py --device cuda:0 --envs 1 --steps 200 --modes captured \
+  --substeps 2 --collide step --json "$OUT/bench_control_fast.json" >> "$OUT/bench_control.log" 2>&1
+echo "[bench_control fast] rc=$? at $((SECONDS - t0)) s"
+grep "^|\|One env" "$OUT/bench_control.log"

@@ -5,12 +5,11 @@
 # Default: fusion additive 0, the paper's choice (medium_25m, additive fusion; 1.3M pairs, 20 x 1000 steps).
 # The run trains under $MODEL_ROOT (default /tmp/mgwarp_model), not seeded from the tracked results, so it trains
 # even where the study has finished; the data is generated there (about 90 s) unless already there. Then
-# tools/eval_batched.py runs the learned controller on both pushing tasks with $ENVS envs (default 1024; plans
-# from $PLANS/{task}_plan.npz when PLANS is set, recorded with `python tools/eval_batched.py --record-only
-# --device cpu --task sequential simultaneous --out PLANS` on the development machine, else recorded there).
+# `mgwarp tasks` runs the learned and hybrid controllers on both pushing tasks in $ENVS perturbed worlds (default
+# 1024; every world re-plans from its own object poses).
 # The run's best.safetensors comes back in parts of 15 MiB (the lent machine returns files of at most 16 MiB):
 # on the development machine, `bash tools/gpu_model.sh --join DIR` checks and joins them into DIR/best.safetensors.
-# From the environment: DEVICE (default cuda:0), ENVS, PLANS, EVAL_LIMIT (default 240 s), WARP_CACHE_PATH.
+# From the environment: DEVICE (default cuda:0), ENVS, EVAL_LIMIT (default 240 s), WARP_CACHE_PATH.
 set -uo pipefail
 case "${1:-}" in -h | --help)
   sed -n '2,/^set /p' "$0" | sed '$d; s/^# \{0,1\}//'
@@ -45,9 +44,8 @@ cp "$RUN/config.json" "$RUN/metrics.csv" "$OUT/" 2>/dev/null
 cp "$RUN/result.json" "$OUT/train_result.json" 2>/dev/null
 (cd "$RUN" && sha256sum best.safetensors > "$OUT/best.sha256" && split -b 15M -d best.safetensors \
   "$OUT/best.safetensors.part.")
-PLAN=()
-[ -n "${PLANS:-}" ] && PLAN=(--plan "$PLANS/{task}_plan.npz")
-timeout "${EVAL_LIMIT:-240}" python tools/eval_batched.py --device "$DEVICE" --controller learned --checkpoint "$RUN" \
-  --envs "${ENVS:-1024}" --task sequential simultaneous --out "$OUT/eval_learned" "${PLAN[@]}" > "$OUT/eval.log" 2>&1
+timeout "${EVAL_LIMIT:-240}" python -m mgwarp.cli tasks --device "$DEVICE" --controller learned hybrid \
+  --checkpoint "$RUN" --worlds "${ENVS:-1024}" --q0-std 0.02 --xy-std 0.005 --yaw-std-deg 3 --no-usd \
+  --out "$OUT/eval_learned" > "$OUT/eval.log" 2>&1
 echo "[eval learned] rc=$? at $((SECONDS - t0)) s"
 grep -v "^Module \|^   \|^Warp" "$OUT/eval.log" | tail -n 12

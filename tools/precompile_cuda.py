@@ -2,7 +2,7 @@
 
     python tools/precompile_cuda.py                                   # sm_90 (H100, H200) into runs/cuda_cache
     python tools/precompile_cuda.py --arch 89 90 --cache /tmp/cache --workload scene
-    WARP_CACHE_PATH=runs/cuda_cache python tools/eval_batched.py --device cuda:0 --verbose   # on the GPU machine
+    WARP_CACHE_PATH=runs/cuda_cache mgwarp tasks --device cuda:0 --worlds 1024   # on the GPU machine
 
 A fresh GPU machine compiles every Warp module it loads (Newton's Steel solver and collision pipeline, mgwarp's
 FK, IK and contact kernels): minutes of NVRTC work before the first step. Warp's wheel carries NVRTC, so the same
@@ -39,14 +39,14 @@ def run_workload(name: str) -> None:
     robot = Robot.default()
     skin = Skin.sample(robot)
     if name == "scene":
-        from mgwarp.batched import evaluate_batched, record_plan
+        from mgwarp.control.runner import ClosedLoop
         from mgwarp.control.tasks import make_task
-        from mgwarp.scene import FAST_SETTINGS
+        from mgwarp.sim import SceneConfig
 
         for task in ("sequential", "simultaneous"):
-            for settings in ({}, dict(FAST_SETTINGS)):
-                plan = record_plan(make_task(task, robot), robot, skin, scene_kwargs=settings, max_steps=2)
-                evaluate_batched(robot, skin, plan, "dls", n_envs=2, device="cpu", scene_kwargs=settings)
+            for config in (SceneConfig(), SceneConfig().fast()):
+                loop = ClosedLoop(make_task(task, robot), robot, skin, "dls", 2, "cpu", config, max_steps=2)
+                loop.run(progress=False)
     elif name == "ik":  # tools/bench.py's ik section: mgwarp's IK and newton.ik's LM at its target counts
         sys.path.insert(0, str(Path(__file__).resolve().parent))
         import bench

@@ -79,7 +79,7 @@ def probe(
         m = kin.points(q)
         errors = [np.linalg.norm(m - mg, axis=2)[:, moving].mean(axis=1)]
         for _ in tqdm(range(steps), desc=f"gain {gain:g}", leave=False, disable=not sys.stderr.isatty()):
-            q = controller.command_batch(q, m, mg)
+            q = controller.command_numpy(q, m, mg)
             m = kin.points(q)
             errors.append(np.linalg.norm(m - mg, axis=2)[:, moving].mean(axis=1))
         out[gain] = {"error": np.array(errors), "q_final": q}

@@ -1,103 +1,178 @@
-"""Controllers behind one interface: the next joint command from the current and the target morphology.
+"""One controller family, batched over worlds: the next joint command from the current and the target morphology.
 
-- ``learned``: MorphoGuard predicts Δq from (M0, ΔM = Mg − M0).
 - ``dls``: the Warp DLS IK, moving every MP towards Mg (the model-based baseline).
+- ``learned``: MorphoGuard predicts Δq from (M0, ΔM = Mg − M0); no Jacobian, no IK.
 - ``hybrid``: the learned step, refined by a few DLS iterations towards Mg.
+
+Every controller works on torch tensors on its device, world-first: ``command(q (E, n_dof), m0 (E, N, 3),
+mg (E, N, 3)) -> q_next (E, n_dof)``; a single environment is a batch of one. A command is device work only (torch
+ops and Warp launches, no host synchronisation, no allocation of Warp arrays), so a runner can capture it in a
+CUDA graph; on CUDA, run it on a stream that torch and Warp share (``mgwarp.control.runner`` does).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
+import warp as wp
 
 from ..ik import IKSolver
 from ..robot import Robot
 from ..skin import Skin
 
 CONTROLLERS = ("learned", "dls", "hybrid")
-DEFAULT_GAIN = 0.2  # fraction of the learned Δq applied per control step (``tools/probe_learned.py`` compares gains)
+DEFAULT_GAIN = 0.2  # fraction of the learned Δq applied per control step
+DEFAULT_MAX_STEP = 0.02  # largest joint change per control step [rad or m]: 2 rad/s at 10 ms
 
 
 class Controller:
-    """``command(q, m0, mg) -> q_next``: q ``(n_dof,)`` [rad or m], morphologies ``(N, 3)`` [m].
+    """Base: ``command(q, m0, mg) -> q_next``, all ``(n_worlds, ...)`` torch tensors on ``torch_device`` [rad, m].
 
-    ``max_step`` bounds each joint's change per control step (default 0.02 rad per 10 ms: 2 rad/s).
+    ``max_step`` bounds each joint's change per control step; the result is clipped to the joint limits.
+
+    Attributes:
+        uses_torch: The command runs torch kernels (a CPU capture of Warp launches cannot replay it).
     """
 
     name = "base"
+    uses_torch = True
 
-    def __init__(self, robot: Robot, skin: Skin, max_step: float = 0.02):
-        self.robot, self.skin, self.max_step = robot, skin, max_step
-        self.lower, self.upper = robot.joint_limits[:, 0], robot.joint_limits[:, 1]
+    def __init__(
+        self, robot: Robot, skin: Skin, n_worlds: int = 1, device: Any = "cpu", max_step: float = DEFAULT_MAX_STEP
+    ):
+        from ..sim.scene import warp_device
 
-    def _limit(self, q: np.ndarray, q_next: np.ndarray) -> np.ndarray:
-        """Clip the step to ``max_step`` per joint and the result to the joint limits."""
-        step = np.clip(q_next - q, -self.max_step, self.max_step)
-        return np.clip(q + step, self.lower, self.upper).astype(np.float32)
+        if int(n_worlds) < 1:
+            raise ValueError(f"n_worlds must be >= 1, got {n_worlds}")
+        if not (np.isfinite(max_step) and max_step > 0):
+            raise ValueError(f"max_step must be a positive number [rad per step], got {max_step}")
+        skin.check_robot(robot)
+        self.robot, self.skin, self.n_worlds, self.max_step = robot, skin, int(n_worlds), float(max_step)
+        self.device = warp_device(device)
+        self.torch_device = wp.device_to_torch(self.device)
+        self.lower = torch.as_tensor(robot.joint_limits[:, 0], dtype=torch.float32, device=self.torch_device)
+        self.upper = torch.as_tensor(robot.joint_limits[:, 1], dtype=torch.float32, device=self.torch_device)
 
-    def command(self, q: np.ndarray, m0: np.ndarray, mg: np.ndarray) -> np.ndarray:
+    def limit(self, q: torch.Tensor, q_want: torch.Tensor) -> torch.Tensor:
+        """``clip(q + clip(q_want - q, ±max_step), joint limits)``."""
+        step = torch.clamp(q_want - q, -self.max_step, self.max_step)
+        return torch.minimum(torch.maximum(q + step, self.lower), self.upper)
+
+    def command(self, q: torch.Tensor, m0: torch.Tensor, mg: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
+
+    def command_numpy(self, q: np.ndarray, m0: np.ndarray, mg: np.ndarray) -> np.ndarray:
+        """``command`` for host arrays: ``(n_dof,)`` / ``(N, 3)`` for one world, or batched; numpy out."""
+        one = np.ndim(q) == 1
+        t = [torch.as_tensor(np.asarray(a, dtype=np.float32), device=self.torch_device) for a in (q, m0, mg)]
+        if one:
+            t = [a[None] for a in t]
+        with torch.no_grad():
+            out = self.command(*t)
+        out = out.cpu().numpy()
+        return out[0] if one else out
 
 
 class DLSController(Controller):
-    """DLS IK on all moving MPs towards the target morphology (``iterations`` per control step)."""
+    """``iterations`` DLS steps of one ``IKSolver(batch=n_worlds)`` on all moving MPs towards Mg, warm-started from
+    ``q`` every control step, then the per-step joint limit."""
 
     name = "dls"
+    uses_torch = True
 
-    def __init__(self, robot: Robot, skin: Skin, iterations: int = 3, damping: float = 5e-3, **kw):
-        super().__init__(robot, skin, **kw)
+    def __init__(
+        self,
+        robot: Robot,
+        skin: Skin,
+        n_worlds: int = 1,
+        device: Any = "cpu",
+        iterations: int = 3,
+        damping: float = 5e-3,
+        max_step: float = DEFAULT_MAX_STEP,
+    ):
+        super().__init__(robot, skin, n_worlds, device, max_step)
+        if int(iterations) < 1:
+            raise ValueError(f"iterations must be >= 1, got {iterations}")
         self.points = moving_points(robot, skin)
-        self.iterations = iterations
-        # a tracker: each step starts within millimetres of its targets, so the constant damping alone
-        self.solver = IKSolver(robot, skin, self.points, 1, damping=damping, max_step=self.max_step, error_damping=0.0)
+        self.iterations = int(iterations)
+        # a tracker: each step starts within millimetres of its targets, so the constant damping alone; launched
+        # one iteration at a time (no graph of its own: the runner may capture the whole step)
+        self.solver = IKSolver(
+            robot,
+            skin,
+            self.points,
+            self.n_worlds,
+            device=self.device,
+            damping=damping,
+            max_step=self.max_step,
+            error_damping=0.0,
+            capture=False,
+        )
+        self._points_t = torch.as_tensor(self.points, dtype=torch.int64, device=self.torch_device)
+        self._targets = wp.to_torch(self.solver.targets)
+        self._q = wp.to_torch(self.solver.q)
 
-    def refine(self, q: np.ndarray, mg: np.ndarray, iterations: int) -> np.ndarray:
-        self.solver.set_targets(mg[self.points][None].astype(np.float32))
-        self.solver.reset(q[None])
-        self.solver.iterate(iterations)
-        return self.solver.q.numpy()[0]
+    def refine(self, q: torch.Tensor, mg: torch.Tensor, iterations: int) -> torch.Tensor:
+        """``iterations`` DLS steps from ``q`` towards ``mg``; returns the solver's ``q`` (a view: copy to keep)."""
+        self._targets.copy_(mg[:, self._points_t])
+        self._q.copy_(torch.minimum(torch.maximum(q, self.lower), self.upper))
+        self.solver.converged.zero_()  # IKSolver.retarget (the last iterate is the command, not the best-so-far)
+        for _ in range(int(iterations)):
+            self.solver.launch_iteration()
+        return self._q
 
-    def command(self, q: np.ndarray, m0: np.ndarray, mg: np.ndarray) -> np.ndarray:
-        return self._limit(q, self.refine(q, mg, self.iterations))
+    def command(self, q, m0, mg):
+        return self.limit(q, self.refine(q, mg, self.iterations))
 
 
 class LearnedController(Controller):
-    """MorphoGuard: Δq = f(M0, Mg − M0) from a trained checkpoint (run folder or model file)."""
+    """MorphoGuard: ``q_next = limit(q + gain * f(M0, Mg − M0))`` from a trained checkpoint (run folder or model
+    file); one forward of the model for all worlds. Its input checks are skipped on this path (a host sync):
+    the runner's ``check`` catches non-finite states."""
 
     name = "learned"
 
     def __init__(
-        self, robot: Robot, skin: Skin, checkpoint: str | Path, device: str = "cpu", gain: float = DEFAULT_GAIN, **kw
+        self,
+        robot: Robot,
+        skin: Skin,
+        checkpoint: str | Path,
+        n_worlds: int = 1,
+        device: Any = "cpu",
+        gain: float = DEFAULT_GAIN,
+        max_step: float = DEFAULT_MAX_STEP,
     ):
-        super().__init__(robot, skin, **kw)
+        super().__init__(robot, skin, n_worlds, device, max_step)
         if not (np.isfinite(gain) and gain >= 0):
             raise ValueError(f"gain must be a finite fraction >= 0, got {gain}")
-        self.gain = gain  # fraction of the predicted Δq applied per control step (closed-loop P gain)
         from ..train import check_run_skin, load_trained_model
 
-        self.model = load_trained_model(checkpoint, device=device)
-        n_points = self.model.config.n_points
-        if n_points != skin.n_points:
-            raise ValueError(f"checkpoint {checkpoint} expects {n_points} MPs, the skin has {skin.n_points}")
+        self.gain = float(gain)
+        self.model = load_trained_model(checkpoint, device=self.torch_device)
+        if self.model.config.n_points != skin.n_points:
+            raise ValueError(
+                f"checkpoint {checkpoint} expects {self.model.config.n_points} MPs, the skin has {skin.n_points}"
+            )
         check_run_skin(checkpoint, skin)
-        self.device = device
+        self._dtype = self.model.normalizer.dq_mean.dtype
 
-    def command(self, q: np.ndarray, m0: np.ndarray, mg: np.ndarray) -> np.ndarray:
-        return self.command_batch(q[None], m0[None], mg[None])[0]
+    def delta(self, m0: torch.Tensor, mg: torch.Tensor) -> torch.Tensor:
+        """The model's Δq ``(E, n_dof)`` float32 for the move ``m0 -> mg``."""
+        norm = self.model.normalizer
+        with torch.no_grad():
+            m0_n = norm.normalize_m0(m0.to(self._dtype))
+            dm_n = norm.normalize_dm((mg - m0).to(self._dtype))
+            return norm.denormalize_dq(self.model.predict_normalized(m0_n, dm_n)).to(torch.float32)
 
-    @torch.no_grad()
-    def command_batch(self, q: np.ndarray, m0: np.ndarray, mg: np.ndarray) -> np.ndarray:
-        """``command`` for B envs at once: q ``(B, n_dof)``, morphologies ``(B, N, 3)`` -> ``(B, n_dof)``."""
-        m0_t = torch.as_tensor(m0, dtype=torch.float32, device=self.device)
-        dm_t = torch.as_tensor(mg - m0, dtype=torch.float32, device=self.device)
-        dq = self.model(m0_t, dm_t).cpu().numpy()
-        return self._limit(q, q + self.gain * dq)
+    def command(self, q, m0, mg):
+        return self.limit(q, q + self.gain * self.delta(m0, mg))
 
 
 class HybridController(Controller):
-    """The learned step, then ``iterations`` DLS iterations from it towards Mg."""
+    """The learned step, then ``iterations`` DLS iterations from it towards Mg, then the per-step joint limit."""
 
     name = "hybrid"
 
@@ -106,19 +181,20 @@ class HybridController(Controller):
         robot: Robot,
         skin: Skin,
         checkpoint: str | Path,
+        n_worlds: int = 1,
+        device: Any = "cpu",
         iterations: int = 2,
-        device: str = "cpu",
         gain: float = DEFAULT_GAIN,
-        **kw,
+        max_step: float = DEFAULT_MAX_STEP,
     ):
-        super().__init__(robot, skin, **kw)
-        self.learned = LearnedController(robot, skin, checkpoint, device=device, gain=gain, **kw)
-        self.dls = DLSController(robot, skin, iterations=iterations, **kw)
-        self.iterations = iterations
+        super().__init__(robot, skin, n_worlds, device, max_step)
+        self.learned = LearnedController(robot, skin, checkpoint, n_worlds, device, gain=gain, max_step=max_step)
+        self.dls = DLSController(robot, skin, n_worlds, device, iterations=iterations, max_step=max_step)
+        self.iterations = int(iterations)
 
-    def command(self, q: np.ndarray, m0: np.ndarray, mg: np.ndarray) -> np.ndarray:
+    def command(self, q, m0, mg):
         q_learned = self.learned.command(q, m0, mg)
-        return self._limit(q, self.dls.refine(q_learned, mg, self.iterations))
+        return self.limit(q, self.dls.refine(q_learned, mg, self.iterations))
 
 
 def moving_points(robot: Robot, skin: Skin) -> np.ndarray:
@@ -141,17 +217,19 @@ def make_controller(
     name: str,
     robot: Robot,
     skin: Skin,
+    n_worlds: int = 1,
+    device: Any = "cpu",
     checkpoint: str | Path | None = None,
-    device: str = "cpu",
     gain: float = DEFAULT_GAIN,
+    max_step: float = DEFAULT_MAX_STEP,
 ) -> Controller:
-    """Controller by name (``learned`` and ``hybrid`` need a checkpoint; ``gain`` is their learned-step gain)."""
+    """Controller by name for ``n_worlds`` worlds (``learned`` and ``hybrid`` need a checkpoint; ``gain`` is their
+    learned-step gain)."""
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
     if name == "dls":
-        return DLSController(robot, skin)
+        return DLSController(robot, skin, n_worlds, device, max_step=max_step)
     if checkpoint is None:
         raise ValueError(f"controller {name!r} needs --checkpoint (a training run folder or model file)")
-    if name == "learned":
-        return LearnedController(robot, skin, checkpoint, device=device, gain=gain)
-    return HybridController(robot, skin, checkpoint, device=device, gain=gain)
+    cls = LearnedController if name == "learned" else HybridController
+    return cls(robot, skin, checkpoint, n_worlds, device, gain=gain, max_step=max_step)

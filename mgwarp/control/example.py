@@ -9,7 +9,7 @@ import numpy as np
 
 from ..cliutil import check_device, positive_int, quiet_warp, run_command
 from ..robot import Robot
-from ..scene import DEFAULT_DT, FAST_SETTINGS
+from ..sim.config import SceneConfig
 from ..skin import Skin
 from .controllers import CONTROLLERS, DEFAULT_GAIN, checkpoint_skin, make_controller
 from .tasks import make_task, plot_result, run_task, save_result, summary_table
@@ -22,7 +22,7 @@ class Example:
         task: "sequential" or "simultaneous".
         controller: "learned", "dls" or "hybrid".
         checkpoint: Training run folder or model file (learned and hybrid).
-        device: Torch device of the learned model; the scene, planner and DLS IK run on the CPU.
+        device: Device of the whole loop: scene, planner, controller (``cpu`` or ``cuda:N``).
         output_path: USD file to write (optional); a preview PNG lands beside it.
         skin: Skin file matching the checkpoint (default: the checkpoint's, else the default skin).
         gain: Fraction of the learned Δq applied per control step (learned and hybrid).
@@ -48,17 +48,15 @@ class Example:
         solver_iterations: int | None = None,
     ):
         self.solver = solver
-        self.scene_kwargs = {
-            "solver": solver,
-            "substeps": int(substeps),
-            "collide_every": int(collide_every),
-            "solver_iterations": solver_iterations,
-        }
+        self.scene_config = SceneConfig(
+            solver=solver, substeps=int(substeps), collide_every=int(collide_every), solver_iterations=solver_iterations
+        )
+        self.device = device
         self.robot = Robot.default()
         self.skin = Skin.load(skin, robot=self.robot) if skin else checkpoint_skin(checkpoint, self.robot)
         self.spec = make_task(task, self.robot)
         self.controller = make_controller(
-            controller, self.robot, self.skin, checkpoint=checkpoint, device=device, gain=gain
+            controller, self.robot, self.skin, 1, device, checkpoint=checkpoint, gain=gain
         )
         self.output_path = Path(output_path) if output_path else None
 
@@ -70,15 +68,16 @@ class Example:
         if self.output_path is not None:
             from ..usd import UsdRecorder
 
-            recorder = UsdRecorder(self.output_path, self.robot, self.skin, fps=1.0 / DEFAULT_DT)
+            recorder = UsdRecorder(self.output_path, self.robot, self.skin, fps=1.0 / self.scene_config.control_dt)
         self.result = run_task(
             self.spec,
             self.robot,
             self.skin,
             self.controller,
-            scene_kwargs=self.scene_kwargs,
+            scene_config=self.scene_config,
             recorder=recorder,
             max_steps=num_frames,
+            device=self.device,
         )
         if recorder is not None:
             recorder.close()
@@ -98,8 +97,7 @@ def main(task: str, argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--device",
         default="cpu",
-        help="torch device of the learned model (learned, hybrid), e.g. cuda:0; the scene, planner and DLS IK "
-        "run on the CPU (default %(default)s)",
+        help="device of the whole loop (scene, planner, controller), e.g. cuda:0 (default %(default)s)",
     )
     parser.add_argument("--controller", choices=CONTROLLERS, default="dls", help="(default %(default)s)")
     parser.add_argument("--checkpoint", help="training run folder or model file (learned, hybrid)")
@@ -125,7 +123,7 @@ def main(task: str, argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--fast",
         action="store_true",
-        help="the one-env speed setting mgwarp.scene.FAST_SETTINGS: 2 substeps, collision once per control step "
+        help="the one-world speed setting SceneConfig.fast(): 2 substeps, collision once per control step "
         "(--substeps and --collide-every still override it)",
     )
     parser.add_argument(
@@ -147,9 +145,9 @@ def main(task: str, argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if not args.verbose:
         quiet_warp()
-    settings = {"substeps": 5, "collide_every": 1, **(FAST_SETTINGS if args.fast else {})}
-    args.substeps = settings["substeps"] if args.substeps is None else args.substeps
-    args.collide_every = settings["collide_every"] if args.collide_every is None else args.collide_every
+    settings = SceneConfig().fast() if args.fast else SceneConfig()
+    args.substeps = settings.substeps if args.substeps is None else args.substeps
+    args.collide_every = settings.collide_every if args.collide_every is None else args.collide_every
     if args.viewer == "usd" and not args.output_path:
         args.output_path = str(Path(args.out) / f"{task}_{args.controller}.usd")
     return run_command(parser.prog, _run, task, args)

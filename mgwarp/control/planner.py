@@ -1,4 +1,4 @@
-"""Push planner: target morphologies that move objects on the table with chosen body regions.
+"""Push planner, batched over worlds: target morphologies that move objects on the table with chosen body regions.
 
 For every active push the planner picks a contact MP in the pushing region (the one whose outward normal best
 faces the push direction), moves it over the objects to a point behind the object, and then pushes along the
@@ -18,46 +18,55 @@ virtual point 5 cm inside the link behind the contact MP keeps the contact norma
   reach decides them), never so low that the link touches the table, and the arm's other MPs (wrist, hand) keep
   clear of the table top.
 
-Face and line pushes steer at most ``flat_steer_angle`` off their push line. When both arms push, each arm's
-configuration comes from its own IK solve (the solver scales every joint's step by the largest one, so in one
+Face and line pushes steer at most ``flat_steer_angle`` off their push line. When two arms push, each arm's
+configuration comes from its own IK problem (the solver scales every joint's step by the largest one, so in one
 joint solve a slow arm would slow the other). Arms that are not pushing hold their hand and forearm still. The
 planned configuration comes from the DLS IK solver; the target morphology is its FK, so ``Mg`` is always the
 morphology of a feasible configuration.
+
+Batched: every world plans from its own object poses. Each push's state (phase, contact MP, desired contact
+point, approach path, waiting count) is a tensor with a leading world axis; a step is a fixed sequence of torch
+operations and Warp launches on the planner's device, with no host synchronisation (so it can be captured in a
+CUDA graph), and the IK problems of all worlds are one batched solve. A world's IK problem holds a slot for every
+point the task could target (each push's contact, face, normal and axis points, the held points, the arm MPs
+that keep clear of objects); the slots a world does not use this step have weight 0.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
+import torch
+import warp as wp
 
 from ..ik import IKSolver
-from ..kinematics import Kinematics
+from ..kernels.fk import launch_skin_points
 from ..robot import Robot
 from ..skin import Skin
 
-APPROACH, PUSH, RETREAT, DONE = "approach", "push", "retreat", "done"
+APPROACH, PUSH, RETREAT, DONE = 0, 1, 2, 3
+PHASES = ("approach", "push", "retreat", "done")
 MODES = ("point", "face", "line")
 
 
 @dataclass
 class Push:
-    """Move object ``obj`` to ``target`` (x, y) [m] by pushing it with body region ``region``."""
+    """Move object ``obj`` to ``target`` (x, y) [m] by pushing it with body region ``region``.
+
+    Attributes:
+        obj: Object name.
+        target: Where the object should end, (x, y) [m].
+        region: Skin region that pushes (its name's prefix before ``_`` names the arm, e.g. ``left_hand``).
+        steer: This push's steering gain (None: ``PlannerConfig.steer``).
+        mode: ``"point"``, ``"face"`` or ``"line"`` (see the module docstring).
+    """
 
     obj: str
     target: tuple[float, float]
     region: str
-    steer: float | None = None  # this push's steering gain (None: PlannerConfig.steer)
-    mode: str = "point"  # "point", "face" or "line" (see the module docstring)
-    phase: str = APPROACH
-    contact_mp: int = -1  # the contact MP (line push: the side MP nearest the axis midpoint)
-    contact_mps: list[int] = field(default_factory=list)  # the scored MPs: contact MP, face MPs or side MPs
-    path: list[np.ndarray] = field(default_factory=list)  # remaining approach/retreat waypoints [m]
-    desired: np.ndarray | None = None  # planned contact-MP (line push: axis-midpoint) position this step [m]
-    direction: np.ndarray | None = None  # push direction fixed at the start (unit xy)
-    aim: np.ndarray | None = None  # steered push direction of the latest push step (unit xy)
-    waiting: int = 0  # control steps the planned configuration has lagged behind the desired point
-    failed: bool = False  # given up: the desired contact point could not be reached
+    steer: float | None = None
+    mode: str = "point"
 
 
 @dataclass
@@ -92,20 +101,18 @@ class PlannerConfig:
     face_normal: float = 0.95  # face push: MPs whose link-frame normal is within acos(0.95) of the contact MP's
 
 
-def object_extent(kind: str, size: tuple, yaw: float, direction: np.ndarray) -> float:
-    """Half-extent [m] of a box (full extents ``size``) or cylinder (radius, height) along a unit xy direction."""
+def object_extent(kind: str, size: tuple, yaw, direction):
+    """Half-extent [m] of a box (full extents ``size``) or cylinder (radius, height) along a unit xy direction.
+
+    ``yaw`` ``(...)`` and ``direction`` ``(..., 2)``: numpy arrays or torch tensors (the result is of the same kind).
+    """
     if kind == "cylinder":
-        return float(size[0])
-    c, s = np.cos(yaw), np.sin(yaw)
-    ax, ay = np.array([c, s]), np.array([-s, c])
-    return float(abs(direction @ ax) * size[0] / 2 + abs(direction @ ay) * size[1] / 2)
-
-
-def _rotate(quat: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate ``v`` ``(..., 3)`` by the unit quaternion ``quat`` (x, y, z, w)."""
-    u, w = np.asarray(quat[:3], dtype=np.float64), float(quat[3])
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
+        return float(size[0]) + 0.0 * direction[..., 0]
+    lib = torch if isinstance(direction, torch.Tensor) else np
+    c, s = lib.cos(yaw), lib.sin(yaw)
+    along_x = direction[..., 0] * c + direction[..., 1] * s
+    along_y = -direction[..., 0] * s + direction[..., 1] * c
+    return lib.abs(along_x) * size[0] / 2 + lib.abs(along_y) * size[1] / 2
 
 
 @dataclass
@@ -154,22 +161,93 @@ class LimbAxis:
         return cls(int(links[0]), centre, u, float(radius), float(np.ptp(along) / 2))
 
 
-def _yaw(quat: np.ndarray) -> float:
-    x, y, z, w = quat
-    return float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+# torch geometry on (..., k) tensors ------------------------------------------------------------------------------
+def _rotate(quat: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Rotate ``v`` ``(..., 3)`` by unit quaternions ``quat`` ``(..., 4)`` (x, y, z, w)."""
+    u, w = quat[..., :3], quat[..., 3:]
+    t = 2.0 * torch.cross(u, v, dim=-1)
+    return v + w * t + torch.cross(u, t, dim=-1)
+
+
+def _yaw(quat: torch.Tensor) -> torch.Tensor:
+    x, y, z, w = quat.unbind(-1)
+    return torch.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def _unit(v: torch.Tensor) -> torch.Tensor:
+    return v / torch.linalg.vector_norm(v, dim=-1, keepdim=True).clamp_min(1e-9)
+
+
+def _xy0(d: torch.Tensor) -> torch.Tensor:
+    """``(..., 2)`` -> ``(..., 3)`` with z = 0."""
+    return torch.cat([d, torch.zeros_like(d[..., :1])], dim=-1)
+
+
+def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return (a * b).sum(-1)
+
+
+def _where(mask: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``torch.where`` with a mask of fewer dimensions, broadcast from the left."""
+    while mask.ndim < a.ndim:
+        mask = mask.unsqueeze(-1)
+    return torch.where(mask, a, b)
+
+
+class _PushInfo:
+    """What the planner knows of one push before it starts: its object, arm, region members and slots."""
+
+    def __init__(self, index: int, push: Push, stage: int, planner: PushPlanner):
+        skin = planner.skin
+        self.index, self.push, self.stage = index, push, stage
+        self.mode = push.mode
+        self.obj = planner.object_names.index(push.obj)
+        self.kind, self.size = planner.object_kinds[self.obj], planner.object_sizes[self.obj]
+        self.target = torch.tensor(push.target, dtype=torch.float64, device=planner.torch_device)
+        self.steer = planner.cfg.steer if push.steer is None else float(push.steer)
+        self.arm = push.region.split("_", 1)[0]
+        self.members = skin.region_indices(push.region)
+        self.members_t = torch.as_tensor(self.members, device=planner.torch_device)
+        self.axis = LimbAxis.fit(skin, push.region) if self.mode == "line" else None
+        self.face_table = None
+        if self.mode == "face":  # the face MPs of each candidate contact MP, in member order (-1: padding)
+            normals = skin.local_normal[self.members]
+            rows = []
+            for m in self.members:
+                same = self.members[normals @ skin.local_normal[m] > planner.cfg.face_normal]
+                rows.append([int(j) for j in same if j != m])
+            width = max(1, max(len(r) for r in rows))
+            table = np.full((len(rows), width), -1, dtype=np.int64)
+            for i, r in enumerate(rows):
+                table[i, : len(r)] = r
+            self.face_table = torch.as_tensor(table, device=planner.torch_device)
+        self.n_extra = 0 if self.face_table is None else self.face_table.shape[1]
+        # slots, set by the planner's layout
+        self.contact_slot = self.extra_slot = self.normal_slot = self.line_slot = -1
 
 
 class PushPlanner:
-    """Stages of concurrent pushes; returns the planned configuration and target morphology each step.
+    """Stages of concurrent pushes for ``n_worlds`` worlds at once: the planned configuration of every world, each
+    step, from that world's object poses.
 
     Args:
         robot, skin: The robot and its skin.
-        objects: ``{name: (kind, size)}`` of every object on the table.
-        stages: List of stages; each stage is a list of ``Push`` run at the same time.
-        q0: Starting configuration ``(n_dof,)``.
+        objects: ``{name: (kind, size)}`` of every object, in the order of the poses ``plan`` gets.
+        stages: List of stages; each stage is a list of ``Push`` run at the same time (the same in every world).
+        q0: Starting configuration ``(n_dof,)`` or ``(n_worlds, n_dof)``; it is also each world's rest posture.
+        n_worlds: Number of worlds.
         mp_radius: Radius of the MP contact spheres [m].
         config: Planner settings.
         table_top: Height of the table top [m] (default: the lowest object base at the first ``plan``).
+        device: Warp/torch device of the planner's tensors and IK.
+
+    Attributes:
+        q_plan: ``(n_worlds, n_dof)`` float32 planned configuration (torch).
+        mg: ``(n_worlds, n_points, 3)`` float32 target morphology, the FK of ``q_plan`` (torch).
+        finished: ``(n_worlds,)`` bool, every stage done (torch).
+        scored: ``(n_worlds, n_scored)`` int64, the MPs whose tracking the contact-point error measures this step
+            (pushes in their push phase: the contact MP and the face MPs of a face push, the side MPs of a line
+            push), -1 where none.
     """
 
     def __init__(
@@ -178,444 +256,664 @@ class PushPlanner:
         skin: Skin,
         objects: dict[str, tuple[str, tuple]],
         stages: list[list[Push]],
-        q0: np.ndarray,
+        q0,
+        n_worlds: int = 1,
         mp_radius: float = 0.01,
         config: PlannerConfig | None = None,
         table_top: float | None = None,
+        device: wp.context.Devicelike = "cpu",
     ):
-        self.robot, self.skin, self.objects, self.stages = robot, skin, objects, stages
+        if int(n_worlds) < 1:
+            raise ValueError(f"n_worlds must be >= 1, got {n_worlds}")
+        skin.check_robot(robot)
+        self.robot, self.skin, self.stages = robot, skin, stages
+        self.n_worlds = E = int(n_worlds)
         self.cfg = config or PlannerConfig()
-        self.mp_radius = mp_radius
-        self.table_top = table_top
-        self.kin = Kinematics(robot, skin)
-        self.q_plan = np.asarray(q0, dtype=np.float32).copy()
-        self.q_rest = self.q_plan.copy()
-        self.stage = 0
-        self._solvers: dict[tuple, IKSolver] = {}
-        self._axes: dict[str, LimbAxis] = {}
-        self._joints: dict[tuple, dict[str, np.ndarray]] = {}
-        for stage in stages:
+        self.mp_radius = float(mp_radius)
+        self.device = str(wp.get_device(device))
+        self.torch_device = wp.device_to_torch(self.device)
+        self.object_names = list(objects)
+        self.object_kinds = [objects[n][0] for n in self.object_names]
+        self.object_sizes = [tuple(float(v) for v in objects[n][1]) for n in self.object_names]
+        self._table_top = None if table_top is None else float(table_top)
+        tdev, f64 = self.torch_device, torch.float64
+        self._consts: dict = {}
+        self._half_height = [
+            s[2] / 2 if k == "box" else s[1] / 2 for k, s in zip(self.object_kinds, self.object_sizes, strict=True)
+        ]
+        self._half_heights = torch.tensor(
+            self._half_height,
+            dtype=f64,
+            device=tdev,
+        )
+        pushes = []
+        for s, stage in enumerate(stages):
             for push in stage:
                 skin.region_indices(push.region)  # raises on unknown regions
                 if push.obj not in objects:
                     raise KeyError(f"unknown object {push.obj!r}; objects are: {', '.join(objects)}")
                 if push.mode not in MODES:
                     raise ValueError(f"push of {push.obj!r}: unknown mode {push.mode!r}; modes are {', '.join(MODES)}")
-                if push.mode == "line" and push.region not in self._axes:
-                    self._axes[push.region] = LimbAxis.fit(skin, push.region)
+                pushes.append(_PushInfo(len(pushes), push, s, self))
+        self.pushes = pushes
+        self.n_stages = len(stages)
+        self._push_stage = torch.tensor([p.stage for p in pushes], dtype=torch.int64, device=tdev)
+        self._skin_local = torch.as_tensor(skin.local_position, dtype=torch.float32, device=tdev)
+        self._skin_normal = torch.as_tensor(skin.local_normal, dtype=torch.float32, device=tdev)
+        self._skin_link = torch.as_tensor(skin.link, dtype=torch.int64, device=tdev)
+        self._arms_and_joints()
+        self._layout()
+        # device buffers of the FK
+        self._robot = robot.arrays(self.device)
+        self._point_link, self._point_local, self._point_normal = skin.arrays(self.device)
+        self._q_wp = wp.zeros((E, robot.dof_count), dtype=float, device=self.device)
+        self._body_q = wp.zeros((E, robot.body_count), dtype=wp.transform, device=self.device)
+        self._points_wp = wp.zeros((E, skin.n_points), dtype=wp.vec3, device=self.device)
+        self._normals_wp = wp.zeros((E, skin.n_points), dtype=wp.vec3, device=self.device)
+        self._q_t = wp.to_torch(self._q_wp)
+        self._body_t = wp.to_torch(self._body_q)
+        self.mg = wp.to_torch(self._points_wp)
+        self._normals_t = wp.to_torch(self._normals_wp)
+        self.reset(q0)
 
-    # geometry ---------------------------------------------------------------------------------------------------
-    def _face_point(self, push: Push, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Push direction (unit xy) and the point on the object's back face at its centre height.
-
-        Once a push has started, the direction steers the object back onto the line from its start to the
-        target: it aims at the target and tilts against the object's sideways offset from that line (at most
-        45 degrees; a face or line push at most ``flat_steer_angle``: the object turns with its flat pusher).
-        """
-        kind, size = self.objects[push.obj]
-        target = np.asarray(push.target, dtype=np.float64)
-        delta = target - pose[:2]
-        if push.direction is not None:
-            n = np.array([-push.direction[1], push.direction[0]])
-            along = max(delta @ push.direction, 0.02)
-            steer = self.cfg.steer if push.steer is None else push.steer
-            limit = along * (1.0 if push.mode == "point" else np.tan(self.cfg.flat_steer_angle))  # at most 45 deg
-            side = np.clip((delta @ n) * (1.0 + steer), -limit, limit)
-            delta = along * push.direction + side * n
-        d = delta / max(np.linalg.norm(delta), 1e-9)
-        half = object_extent(kind, size, _yaw(pose[3:]), d)
-        return d, np.array([*(pose[:2] - d * half), pose[2]])
-
-    def _push_frame(self, push: Push, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Pusher normal (unit xy), the point it aims at (at the object's centre height) and the normal (unit xy)
-        of the object's surface there.
-
-        A point push, or any push of a cylinder: the steered direction and the face point of ``_face_point``. A
-        face or line push of a box aims at the centre of the box face that faces the steered direction; a face
-        pusher's normal is that face's, turned towards the steered direction by at most ``face_turn`` (a flat pusher
-        turns the box with it), a line pusher's is the steered direction (its rounded side would only slew with
-        the box).
-        """
-        d, face = self._face_point(push, pose)
-        kind, size = self.objects[push.obj]
-        if push.mode == "point" or kind != "box":
-            return d, face, d
-        yaw = _yaw(pose[3:])
-        k = int(np.argmax([np.cos(yaw + j * np.pi / 2 - np.arctan2(d[1], d[0])) for j in range(4)]))
-        heading = yaw + k * np.pi / 2
-        nf = np.array([np.cos(heading), np.sin(heading)])
-        limit = self.cfg.face_turn if push.mode == "face" else np.pi  # a line pusher holds the steered heading
-        turn = np.clip(np.arctan2(nf[0] * d[1] - nf[1] * d[0], nf @ d), -limit, limit)
-        n = np.array([np.cos(heading + turn), np.sin(heading + turn)])
-        return n, np.array([*(pose[:2] - nf * size[k % 2] / 2), pose[2]]), nf
-
-    def _half_height(self, name: str) -> float:
-        kind, size = self.objects[name]
-        return float(size[2] if kind == "box" else size[1]) / 2
-
-    def _arm(self, region: str) -> str:
-        return region.split("_", 1)[0]
-
-    def _hold_points(self, busy_arms: set[str]) -> list[int]:
-        """Hand and forearm MPs of the arms that are not pushing (held where they are)."""
-        idx = []
+    # static structure -------------------------------------------------------------------------------------------
+    def _arms_and_joints(self) -> None:
+        """The arms that push (region-name prefixes), the MPs of each, their held points and the joints that move
+        them; whether the arms' IK problems can be solved apart (no joint moves two pushing arms)."""
+        skin = self.skin
+        self.arms = sorted({p.arm for p in self.pushes})
+        prefix = np.array([name.split("_", 1)[0] for name in skin.region_names])
+        self._arm_of_mp = prefix[skin.region]  # (n_points,) arm name of every MP
+        hold = []  # (mp, arm): the hand's and forearm's farthest MP of every arm, as they stand
         for arm in ("left", "right"):
-            if arm in busy_arms:
-                continue
             for region in (f"{arm}_hand", f"{arm}_forearm"):
-                if region in self.skin.region_names:
-                    members = self.skin.region_indices(region)
-                    idx.append(int(members[np.argmax(np.linalg.norm(self.skin.local_position[members], axis=1))]))
-        return idx
+                if region in skin.region_names:
+                    members = skin.region_indices(region)
+                    hold.append((int(members[np.argmax(np.linalg.norm(skin.local_position[members], axis=1))]), arm))
+        self._hold = hold
+        self._avoid = np.flatnonzero(np.isin(self._arm_of_mp, self.arms))  # MPs that keep clear of objects
+        joints, used = {}, np.zeros(self.robot.dof_count, dtype=np.int64)
+        mask = self.robot.body_dof_mask  # (body_count, n_dof): dofs that move each body
+        for arm in self.arms:
+            bodies = np.unique(skin.link[self._arm_of_mp == arm])
+            joints[arm] = np.flatnonzero(mask[bodies].any(axis=0))
+            used[joints[arm]] += 1
+        self._split = len(self.arms) > 1 and used.max(initial=0) <= 1
+        self.n_copies = len(self.arms) if self._split else 1
+        tdev = self.torch_device
+        self._arm_joint_mask = torch.zeros((len(self.arms), self.robot.dof_count), dtype=torch.bool, device=tdev)
+        for a, arm in enumerate(self.arms):
+            self._arm_joint_mask[a, joints[arm]] = True
 
-    def _choose_contact(self, push: Push, d: np.ndarray) -> int:
-        members = self.skin.region_indices(push.region)
-        _, normals = self.kin.points(self.q_plan, normals=True)
-        d3 = np.array([d[0], d[1], 0.0])
-        return int(members[np.argmax(normals[members] @ d3)])
+    def _layout(self) -> None:
+        """Slots of the batched IK problem: contacts, face MPs, held MPs, clearance MPs, normal points, axis points
+        (the order of the targets the single-world planner gave its solver)."""
+        pts = [p for p in self.pushes if p.mode != "line"]
+        lines = [p for p in self.pushes if p.mode == "line"]
+        k = 0
+        for p in pts:
+            p.contact_slot, k = k, k + 1
+        for p in pts:
+            p.extra_slot, k = k, k + p.n_extra
+        self._hold_slot, k = k, k + len(self._hold)
+        self._avoid_slot, k = k, k + len(self._avoid)
+        for p in pts:
+            p.normal_slot, k = k, k + 1
+        for p in lines:
+            p.line_slot, k = k, k + 2
+        self.n_slots = k
+        self._point_pushes, self._line_pushes = pts, lines
+        skin, tdev = self.skin, self.torch_device
+        # slot bodies and offsets of the points that do not change per world; the rest are set every step
+        body = np.zeros(k, dtype=np.int32)
+        local = np.zeros((k, 3), dtype=np.float32)
+        for p in pts:
+            m0 = p.members[0]
+            body[[p.contact_slot, p.normal_slot]] = skin.link[m0]
+            body[p.extra_slot : p.extra_slot + p.n_extra] = skin.link[m0]
+        hold = np.array([h for h, _ in self._hold], dtype=np.int64)
+        body[self._hold_slot : self._hold_slot + len(hold)] = skin.link[hold]
+        local[self._hold_slot : self._hold_slot + len(hold)] = skin.local_position[hold]
+        body[self._avoid_slot : self._avoid_slot + len(self._avoid)] = skin.link[self._avoid]
+        local[self._avoid_slot : self._avoid_slot + len(self._avoid)] = skin.local_position[self._avoid]
+        for p in lines:
+            a = p.axis
+            body[p.line_slot : p.line_slot + 2] = a.link
+            local[p.line_slot] = a.centre
+            local[p.line_slot + 1] = a.centre + 0.6 * a.half_length * a.direction
+        self._slot_body = torch.as_tensor(body, dtype=torch.int64, device=tdev)
+        self._slot_local = torch.as_tensor(local, dtype=torch.float32, device=tdev)
+        self._hold_mp = torch.as_tensor(hold, device=tdev)
+        self._hold_arm = torch.tensor(
+            [self.arms.index(a) if a in self.arms else -1 for _, a in self._hold], device=tdev
+        )
+        self._avoid_mp = torch.as_tensor(self._avoid, device=tdev)
+        self._avoid_arm = torch.as_tensor(
+            [self.arms.index(a) for a in self._arm_of_mp[self._avoid]], dtype=torch.int64, device=tdev
+        )
+        self._avoid_region = torch.as_tensor(skin.region[self._avoid], dtype=torch.int64, device=tdev)
+        # scored MPs: a point push scores its contact MP, a face push also its face MPs, a line push its side MPs
+        widths = [len(p.members) if p.mode == "line" else 1 + p.n_extra for p in self.pushes]
+        self._score_start = np.concatenate([[0], np.cumsum(widths)]).astype(int)
+        self.n_scored = int(self._score_start[-1])
+        # one IK problem per (world, copy): a copy per pushing arm when the arms are solved apart
+        solver_skin = Skin(
+            link=body,
+            local_position=local,
+            local_normal=np.zeros((k, 3), dtype=np.float32),
+            region=np.zeros(k, dtype=np.int32),
+            region_names=["control"],
+            ids=np.arange(k),
+            link_names=skin.link_names,
+            robot_fingerprint=skin.robot_fingerprint,
+            spacing=skin.spacing,
+            seed=skin.seed,
+        )
+        cfg = self.cfg
+        self.solver = IKSolver(
+            self.robot,
+            solver_skin,
+            np.arange(k),
+            self.n_worlds * self.n_copies,
+            device=self.device,
+            damping=cfg.damping,
+            max_step=cfg.joint_step,
+            rest_weight=cfg.rest_weight,
+            error_damping=0.0,  # steps along a planned path: the constant damping the plans were tuned with
+            points_per_problem=True,
+            capture=not wp.get_device(self.device).is_cuda,  # on CUDA a caller may capture the whole step
+        )
+        s = self.solver
+        self._ik_targets = wp.to_torch(s.targets).view(self.n_worlds, self.n_copies, k, 3)
+        self._ik_weights = wp.to_torch(s.weights).view(self.n_worlds, self.n_copies, k)
+        self._ik_q = wp.to_torch(s.q).view(self.n_worlds, self.n_copies, -1)
+        self._ik_best = wp.to_torch(s.best_q).view(self.n_worlds, self.n_copies, -1)
+        self._ik_rest = wp.to_torch(s.rest_q).view(self.n_worlds, self.n_copies, -1)
+        self._ik_body = wp.to_torch(s.target_body).view(self.n_worlds, self.n_copies, k)
+        self._ik_local = wp.to_torch(s.target_local).view(self.n_worlds, self.n_copies, k, 3)
+        self._ik_body.copy_(self._slot_body.to(torch.int32))
+        self._ik_local.copy_(self._slot_local)
+        self._lower = torch.as_tensor(self.robot.joint_limits[:, 0], dtype=torch.float32, device=tdev)
+        self._upper = torch.as_tensor(self.robot.joint_limits[:, 1], dtype=torch.float32, device=tdev)
 
-    def _arm_points(self, arms: set[str]) -> list[int]:
-        """MPs of every region of the given arms (candidates for obstacle clearance)."""
-        regions = [i for i, name in enumerate(self.skin.region_names) if name.split("_", 1)[0] in arms]
-        return np.flatnonzero(np.isin(self.skin.region, regions)).tolist()
-
-    def _axis_points(self, q: np.ndarray, push: Push) -> tuple[np.ndarray, np.ndarray]:
-        """World midpoint and unit direction of a line push's limb axis at configuration ``q``."""
-        axis = self._axes[push.region]
-        pose = self.kin.body_transforms(q)[axis.link].astype(np.float64)
-        return pose[:3] + _rotate(pose[3:], axis.centre), _rotate(pose[3:], axis.direction)
-
-    def _line_band(self, push: Push, pose: np.ndarray) -> tuple[float, float]:
-        """Allowed height range [m] of a line push's axis: on the object's face, the link clear of the table."""
-        axis, half_h = self._axes[push.region], self._half_height(push.obj)
-        lift = axis.radius + self.mp_radius + (self.cfg.table_clearance or 0.0)
-        low = pose[2] - half_h + lift
-        return low, max(low, pose[2] + half_h - axis.radius / 2)
-
-    def _line_targets(self, push: Push, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """IK targets of a line push's two axis points: the midpoint at ``desired``, and a point along the axis
-        kept horizontal-ish and parallel to the face (its height follows the plan, so the arm may tilt it)."""
-        axis = self._axes[push.region]
-        centre, u = self._axis_points(q, push)
-        d = push.direction if push.aim is None else push.aim
-        t = np.array([-d[1], d[0], 0.0])
-        t = t if u @ t >= 0 else -t
-        reach = 0.6 * axis.half_length
-        end = push.desired + reach * t
-        end[2] = centre[2] + reach * u[2]
-        return push.desired.astype(np.float64), end
-
-    def _side_mps(self, push: Push, d: np.ndarray) -> list[int]:
-        """MPs of a line push's link whose normal faces ``d`` (the ones that touch the face), nearest first."""
-        members = self.skin.region_indices(push.region)
-        points, normals = self.kin.points(self.q_plan, normals=True)
-        d3 = np.array([d[0], d[1], 0.0])
-        side = members[normals[members] @ d3 > self.cfg.line_side]
-        if side.size == 0:
-            side = members[[int(np.argmax(normals[members] @ d3))]]
-        centre, _ = self._axis_points(self.q_plan, push)
-        return side[np.argsort(np.linalg.norm(points[side] - centre, axis=1))].tolist()
-
-    def _clearance_targets(
-        self, points: np.ndarray, idx: list[int], active: list[Push], poses: dict[str, np.ndarray]
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Push-out targets and weights for arm MPs inside the clearance zone of an object that arm is not pushing,
-        and for the MPs of arms doing a line push (face push) lower than ``table_clearance``
-        (``face_table_clearance``) above the table top, except the pushing link of a line push and the scored face
-        MPs of a face push: the wrist and hand beyond a pushing forearm stay off the table, a flat pushing hand
-        keeps its MP centres above the top (the defaults; holding it higher makes face pushes fail on some skins),
-        and an arm doing a point push is left free (its hand may press into the table).
-
-        Returns targets ``(len(idx), 3)`` and weights ``(len(idx),)`` (0: the MP is free).
-        """
-        targets, weights = points[idx].astype(np.float64), np.zeros(len(idx), dtype=np.float32)
-        arm_of_point = np.array([self.skin.region_names[r].split("_", 1)[0] for r in self.skin.region[idx]])
-        pushed_by = {p.obj: self._arm(p.region) for p in active}
-        margin = self.cfg.clearance + self.mp_radius
-        for name, (kind, size) in self.objects.items():
-            pose = poses[name]
-            yaw = _yaw(pose[3:])
-            c, s_ = np.cos(yaw), np.sin(yaw)
-            R = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
-            local = (targets - pose[:3]) @ R
-            exempt = arm_of_point == pushed_by.get(name, "")  # an arm may touch the object it pushes
-            if kind == "box":
-                half = np.asarray(size, dtype=np.float64) / 2 + margin
-                inside = np.all(np.abs(local) < half, axis=1) & ~exempt
-                gap = half - np.abs(local)
-                axis = np.argmin(gap, axis=1)
-                out = local.copy()
-                rows = np.flatnonzero(inside)
-                out[rows, axis[rows]] = np.sign(local[rows, axis[rows]] + 1e-12) * half[axis[rows]]
+    # state ------------------------------------------------------------------------------------------------------
+    def reset(self, q0) -> None:
+        """Every world back to the first stage at ``q0`` ``(n_dof,)`` or ``(n_worlds, n_dof)`` (its rest posture)."""
+        E, P, n = self.n_worlds, len(self.pushes), self.robot.dof_count
+        tdev, f64 = self.torch_device, torch.float64
+        q0 = torch.as_tensor(q0, dtype=torch.float32).to(tdev)
+        if q0.shape == (n,):
+            q0 = q0.expand(E, n)
+        if tuple(q0.shape) != (E, n) or not bool(torch.isfinite(q0).all()):
+            raise ValueError(f"q0 must be a finite ({n},) or ({E}, {n}) configuration, got {tuple(q0.shape)}")
+        fresh = {
+            "q_rest": q0.clone(),
+            "stage": torch.zeros(E, dtype=torch.int64, device=tdev),
+            "phase": torch.full((E, P), APPROACH, dtype=torch.int64, device=tdev),
+            "started": torch.zeros((E, P), dtype=torch.bool, device=tdev),
+            "failed": torch.zeros((E, P), dtype=torch.bool, device=tdev),
+            "waiting": torch.zeros((E, P), dtype=torch.int64, device=tdev),
+            "contact": torch.zeros((E, P), dtype=torch.int64, device=tdev),  # member index of the contact MP
+            "desired": torch.zeros((E, P, 3), dtype=f64, device=tdev),
+            "direction": torch.zeros((E, P, 2), dtype=f64, device=tdev),
+            "aim": torch.zeros((E, P, 2), dtype=f64, device=tdev),
+            "has_aim": torch.zeros((E, P), dtype=torch.bool, device=tdev),
+            "path": torch.zeros((E, P, 3, 3), dtype=f64, device=tdev),  # waypoints path[path_at:path_end]
+            "path_at": torch.zeros((E, P), dtype=torch.int64, device=tdev),
+            "path_end": torch.zeros((E, P), dtype=torch.int64, device=tdev),
+            # line pushes: which members touch the face
+            "side": torch.zeros(
+                (E, P, max((len(p.members) for p in self.pushes), default=1)), dtype=torch.bool, device=tdev
+            ),
+            "scored": torch.full((E, self.n_scored), -1, dtype=torch.int64, device=tdev),
+            "finished": torch.zeros(E, dtype=torch.bool, device=tdev),
+        }
+        # the state lives in the same tensors from the first reset on (a captured step reads and writes them)
+        for name, value in fresh.items():
+            if hasattr(self, name):
+                getattr(self, name).copy_(value)
             else:
-                radius, half_h = size[0] + margin, size[1] / 2 + margin
-                rho = np.linalg.norm(local[:, :2], axis=1)
-                inside = (rho < radius) & (np.abs(local[:, 2]) < half_h) & ~exempt
-                out = local.copy()
-                side = (radius - rho) < (half_h - np.abs(local[:, 2]))
-                scale = radius / np.maximum(rho, 1e-9)
-                out[inside & side, :2] *= scale[inside & side, None]
-                top = inside & ~side
-                out[top, 2] = np.sign(local[top, 2] + 1e-12) * half_h
-            rows = np.flatnonzero(inside)
-            targets[rows] = out[rows] @ R.T + pose[:3]
-            weights[rows] = 1.0
-        clearance = {"line": self.cfg.table_clearance, "face": self.cfg.face_table_clearance}
-        floors = {}  # arm -> lowest MP centre height [m]; a line push's clearance wins over a face push's
-        for p in sorted(active, key=lambda p: p.mode == "line"):
-            if clearance.get(p.mode) is not None and self.table_top is not None:
-                floors[self._arm(p.region)] = self.table_top + self.mp_radius + clearance[p.mode]
-        if floors:
-            # a line pusher's link and a face pusher's scored face MPs may touch the table; a point pusher's arm too
-            lines = [self.skin.region_names.index(p.region) for p in active if p.mode == "line"]
-            faces = [mp for p in active if p.mode == "face" for mp in p.contact_mps]
-            floor = np.array([floors.get(a, -np.inf) for a in arm_of_point])
-            low = (targets[:, 2] < floor) & ~np.isin(self.skin.region[idx], lines) & ~np.isin(idx, faces)
-            targets[low, 2] = floor[low]
-            weights[low] = 1.0
-        return targets.astype(np.float32), weights
+                setattr(self, name, value)
+        self.q_plan = self._q_t  # the planned configuration lives in the FK's input buffer
+        self.q_plan.copy_(q0)
+        self._fk()
 
-    # planning ---------------------------------------------------------------------------------------------------
-    def active(self) -> list[Push]:
-        return [] if self.stage >= len(self.stages) else [p for p in self.stages[self.stage] if p.phase != DONE]
+    def _const(self, key, make) -> torch.Tensor:
+        """A constant tensor on the planner's device, made (and uploaded) once: a step uploads nothing from the host
+        (a host-to-device copy cannot be captured in a CUDA graph)."""
+        t = self._consts.get(key)
+        if t is None:
+            t = self._consts[key] = make().to(self.torch_device)
+        return t
+
+    def _fk(self) -> None:
+        """Body transforms, MP positions (``mg``) and normals of ``q_plan``."""
+        self._robot.body_transforms(self._q_wp, self._body_q)
+        launch_skin_points(
+            self._point_link, self._point_local, self._body_q, self._points_wp, self._point_normal, self._normals_wp
+        )
 
     @property
-    def finished(self) -> bool:
-        return self.stage >= len(self.stages)
+    def table_top(self) -> float | None:
+        return self._table_top
 
-    def _start(self, push: Push, poses: dict[str, np.ndarray], mp_pos: np.ndarray) -> None:
-        pose = poses[push.obj]
-        d, face, _ = self._push_frame(push, pose)
-        push.direction = d
-        top = max(poses[o][2] + self._half_height(o) for o in self.objects)
-        z_lift = top + self.cfg.lift
-        if push.mode == "line":
-            axis = self._axes[push.region]
-            start, _ = self._axis_points(self.q_plan, push)
-            push.contact_mps = self._side_mps(push, d)
-            push.contact_mp = push.contact_mps[0]
-            behind = self.cfg.line_standoff + axis.radius + self.mp_radius
-            pre = face - np.array([*d, 0.0]) * behind
-            pre[2] = self._line_band(push, pose)[1]
+    def active(self) -> torch.Tensor:
+        """``(n_worlds, n_pushes)`` bool: pushes of the world's current stage that are not done."""
+        return (self._push_stage[None] == self.stage[:, None]) & (self.phase != DONE)
+
+    # geometry ---------------------------------------------------------------------------------------------------
+    def _face_point(self, p: _PushInfo, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Push direction (unit xy) and the point on the object's back face at its centre height, ``(E, 2)`` and
+        ``(E, 3)``. Once a push has started, the direction steers the object back onto the line from its start to
+        the target: it aims at the target and tilts against the object's sideways offset from that line (at most
+        45 degrees; a face or line push at most ``flat_steer_angle``: the object turns with its flat pusher)."""
+        i = p.index
+        delta = p.target - pose[:, :2]
+        dirn = self.direction[:, i]
+        n = torch.stack([-dirn[:, 1], dirn[:, 0]], dim=-1)
+        along = _dot(delta, dirn).clamp_min(0.02)
+        limit = along * (1.0 if p.mode == "point" else float(np.tan(self.cfg.flat_steer_angle)))
+        side = torch.clamp(_dot(delta, n) * (1.0 + p.steer), -limit, limit)
+        steered = along[:, None] * dirn + side[:, None] * n
+        delta = _where(self.started[:, i], steered, delta)
+        d = delta / torch.linalg.vector_norm(delta, dim=-1, keepdim=True).clamp_min(1e-9)
+        half = object_extent(p.kind, p.size, _yaw(pose[:, 3:]), d)
+        return d, torch.cat([pose[:, :2] - d * half[:, None], pose[:, 2:3]], dim=-1)
+
+    def _push_frame(self, p: _PushInfo, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Pusher normal (unit xy), the point it aims at (at the object's centre height) and the normal (unit xy)
+        of the object's surface there. A point push, or any push of a cylinder: the steered direction and the face
+        point of ``_face_point``. A face or line push of a box aims at the centre of the box face that faces the
+        steered direction; a face pusher's normal is that face's, turned towards the steered direction by at most
+        ``face_turn``, a line pusher's is the steered direction."""
+        d, face = self._face_point(p, pose)
+        if p.mode == "point" or p.kind != "box":
+            return d, face, d
+        yaw = _yaw(pose[:, 3:])
+        quarter = torch.arange(4, dtype=torch.float64, device=d.device) * (np.pi / 2)
+        k = torch.argmax(torch.cos(yaw[:, None] + quarter[None] - torch.atan2(d[:, 1], d[:, 0])[:, None]), dim=1)
+        heading = yaw + k.to(torch.float64) * (np.pi / 2)
+        nf = torch.stack([torch.cos(heading), torch.sin(heading)], dim=-1)
+        limit = self.cfg.face_turn if p.mode == "face" else np.pi
+        turn = torch.atan2(nf[:, 0] * d[:, 1] - nf[:, 1] * d[:, 0], _dot(nf, d)).clamp(-limit, limit)
+        n = torch.stack([torch.cos(heading + turn), torch.sin(heading + turn)], dim=-1)
+        extent = self._const(("extent", p.index), lambda: torch.tensor(p.size[:2], dtype=torch.float64))[k % 2]
+        return n, torch.cat([pose[:, :2] - nf * extent[:, None] / 2, pose[:, 2:3]], dim=-1), nf
+
+    def _axis_points(self, p: _PushInfo) -> tuple[torch.Tensor, torch.Tensor]:
+        """World midpoint and unit direction of a line push's limb axis at ``q_plan``, ``(E, 3)`` each."""
+        pose = self._body_t[:, p.axis.link].to(torch.float64)
+        centre = self._const(("axis_centre", p.index), lambda: torch.as_tensor(p.axis.centre)).expand(len(pose), 3)
+        u = self._const(("axis_direction", p.index), lambda: torch.as_tensor(p.axis.direction)).expand(len(pose), 3)
+        return pose[:, :3] + _rotate(pose[:, 3:], centre), _rotate(pose[:, 3:], u)
+
+    def _line_band(self, p: _PushInfo, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Allowed height range [m] of a line push's axis: on the object's face, the link clear of the table."""
+        half_h = self._half_height[p.obj]
+        lift = p.axis.radius + self.mp_radius + (self.cfg.table_clearance or 0.0)
+        low = pose[:, 2] - half_h + lift
+        return low, torch.maximum(low, pose[:, 2] + half_h - p.axis.radius / 2)
+
+    def _members_facing(self, p: _PushInfo, d: torch.Tensor) -> torch.Tensor:
+        """``(E, n_members)`` normal of each region MP (at ``q_plan``) dotted with the xy direction ``d``."""
+        normals = self._normals_t[:, p.members_t].to(torch.float64)
+        return _dot(normals, _xy0(d)[:, None, :])
+
+    def _side(self, p: _PushInfo, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """A line push's link MPs whose normal faces ``d`` (the ones that touch the face; at least the one facing
+        it best) as a member mask ``(E, n_members)``, and the member nearest the axis midpoint among them."""
+        facing = self._members_facing(p, d)
+        side = facing > self.cfg.line_side
+        best = torch.nn.functional.one_hot(torch.argmax(facing, dim=1), len(p.members)).bool()
+        side = torch.where(side.any(dim=1, keepdim=True), side, best)
+        centre, _ = self._axis_points(p)
+        dist = torch.linalg.vector_norm(self.mg[:, p.members_t].to(torch.float64) - centre[:, None], dim=-1)
+        nearest = torch.argmin(torch.where(side, dist, torch.inf), dim=1)
+        return side, nearest
+
+    def _contact_mps(self, p: _PushInfo) -> torch.Tensor:
+        """``(E, 1 + n_extra)`` the contact MP and its face MPs (-1: none) of a point or face push."""
+        contact = p.members_t[self.contact[:, p.index]]
+        if p.face_table is None:
+            return contact[:, None]
+        return torch.cat([contact[:, None], p.face_table[self.contact[:, p.index]]], dim=1)
+
+    # planning ---------------------------------------------------------------------------------------------------
+    def _start(self, p: _PushInfo, poses: torch.Tensor, start_now: torch.Tensor) -> None:
+        """Start push ``p`` in the worlds of ``start_now``: direction, contact MP(s) and the approach path."""
+        cfg, i = self.cfg, p.index
+        pose = poses[:, p.obj]
+        d, face, _ = self._push_frame(p, pose)  # not started yet: aimed straight at the target
+        top = (poses[:, :, 2] + self._half_heights[None]).max(dim=1).values
+        z_lift = top + cfg.lift
+        if p.mode == "line":
+            start, _ = self._axis_points(p)
+            side, nearest = self._side(p, d)
+            self.side[:, i, : len(p.members)] = _where(start_now, side, self.side[:, i, : len(p.members)])
+            contact = nearest
+            behind = cfg.line_standoff + p.axis.radius + self.mp_radius
+            pre = face - _xy0(d) * behind
+            pre = torch.cat([pre[:, :2], self._line_band(p, pose)[1][:, None]], dim=-1)
         else:
-            push.contact_mp = self._choose_contact(push, d)
-            push.contact_mps = [push.contact_mp]
-            if push.mode == "face":
-                members = self.skin.region_indices(push.region)
-                normals = self.skin.local_normal
-                same = members[normals[members] @ normals[push.contact_mp] > self.cfg.face_normal]
-                push.contact_mps += [int(i) for i in same if i != push.contact_mp]
-            start = mp_pos[push.contact_mp].astype(np.float64)
-            pre = face - np.array([*d, 0.0]) * (self.cfg.standoff + self.mp_radius)
-        push.path = [np.array([*start[:2], z_lift]), np.array([*pre[:2], z_lift]), pre]
-        push.desired = start
+            contact = torch.argmax(self._members_facing(p, d), dim=1)
+            start = self.mg[torch.arange(self.n_worlds, device=d.device), p.members_t[contact]].to(torch.float64)
+            pre = face - _xy0(d) * (cfg.standoff + self.mp_radius)
+        path = torch.stack(
+            [torch.cat([start[:, :2], z_lift[:, None]], -1), torch.cat([pre[:, :2], z_lift[:, None]], -1), pre], dim=1
+        )
+        self.direction[:, i] = _where(start_now, d, self.direction[:, i])
+        self.contact[:, i] = torch.where(start_now, contact, self.contact[:, i])
+        self.path[:, i] = _where(start_now, path, self.path[:, i])
+        self.path_at[:, i] = torch.where(start_now, 0, self.path_at[:, i])
+        self.path_end[:, i] = torch.where(start_now, 3, self.path_end[:, i])
+        self.desired[:, i] = _where(start_now, start, self.desired[:, i])
+        self.started[:, i] |= start_now
 
-    def _face_targets(self, push: Push, mp_pos: np.ndarray) -> list[np.ndarray]:
-        """Targets of a face push's other face MPs: where they are relative to the contact MP, flattened onto the
-        plane through ``desired`` perpendicular to the push direction."""
-        d = push.direction if push.aim is None else push.aim
-        d3 = np.array([d[0], d[1], 0.0])
-        offsets = mp_pos[push.contact_mps[1:]] - mp_pos[push.contact_mp]
-        return [push.desired + o - (o @ d3) * d3 for o in offsets.astype(np.float64)]
+    def _advance(self, p: _PushInfo, poses: torch.Tensor, planned: torch.Tensor, act: torch.Tensor) -> None:
+        """Move push ``p``'s desired point one control step on in the worlds of ``act``; ``planned`` ``(E, 3)`` is
+        where the plan has the pushing point now."""
+        cfg, i, E = self.cfg, p.index, self.n_worlds
+        phase, desired, waiting = self.phase[:, i], self.desired[:, i], self.waiting[:, i]
+        lag = torch.linalg.vector_norm(planned - desired, dim=-1)
+        moving = act & ((phase == APPROACH) | (phase == RETREAT))
+        pushing = act & (phase == PUSH)
 
-    def _advance(self, push: Push, poses: dict[str, np.ndarray], planned: np.ndarray) -> None:
-        """Move ``push.desired`` one control step on; ``planned`` is where the plan has the pushing point now."""
-        cfg = self.cfg
-        if push.phase in (APPROACH, RETREAT):
-            if np.linalg.norm(planned - push.desired) > cfg.track_tolerance:
-                push.waiting += 1  # the IK has not caught up with the path: wait, or give up
-                if push.waiting > cfg.max_wait:
-                    push.phase, push.failed = DONE, push.phase == APPROACH
-                return
-            push.waiting = 0
-            step = cfg.approach_step
-            while push.path and step > 0:
-                to = push.path[0] - push.desired
-                dist = np.linalg.norm(to)
-                if dist <= step:
-                    push.desired = push.path.pop(0)
-                    step -= dist
-                else:
-                    push.desired = push.desired + to / dist * step
-                    step = 0
-            if not push.path:
-                push.phase = PUSH if push.phase == APPROACH else DONE
-            return
-        if np.linalg.norm(planned - push.desired) > 2 * cfg.track_tolerance:
-            push.waiting += 1  # the arm cannot follow the push (limits, reach): give up after max_wait steps
-            if push.waiting > cfg.max_wait:
-                push.phase, push.failed = DONE, True
-                return
-        else:
-            push.waiting = 0
-        pose = poses[push.obj]
-        d, face, nf = self._push_frame(push, pose)
-        push.aim = d
-        to_target = np.asarray(push.target) - pose[:2]
-        remaining = to_target @ push.direction
-        aim = to_target @ push.direction / max(np.linalg.norm(to_target), 1e-9)
-        if remaining < cfg.tolerance or aim < 0.3:  # there, or passed it along the push line
-            if push.mode != "point":
-                push.desired = np.asarray(planned, dtype=np.float64).copy()  # retreat from where the plan is
-            back = push.desired - np.array([*push.direction, 0.0]) * cfg.standoff
-            push.path = [back, back + np.array([0.0, 0.0, cfg.lift])]
-            push.phase = RETREAT
-            return
-        d3 = np.array([*d, 0.0])
-        offset = self.mp_radius - cfg.push_depth  # MP centre touching the face, slightly in
-        if push.mode == "line":
-            offset += self._axes[push.region].radius  # the axis is one link radius further back
-        contact = face - np.array([*nf, 0.0]) * offset  # on the object's normal through the face point
-        along = (push.desired - contact) @ d3
-        lateral = (push.desired - contact) - along * d3
-        along = min(along + cfg.push_step, cfg.max_lead)
-        recentre = {"point": 0.5, "face": cfg.face_recentre, "line": cfg.line_recentre}[push.mode]
-        push.desired = contact + along * d3 + recentre * lateral  # re-aim at the face centre
-        if push.mode == "line":  # the axis height is free on the face (the arm's reach decides it)
-            push.desired[2] = np.clip(planned[2], *self._line_band(push, pose))
-            push.contact_mps = self._side_mps(push, d)
-            push.contact_mp = push.contact_mps[0]
+        # approach / retreat: follow the path, or wait while the IK catches up (and give up after max_wait)
+        wait = moving & (lag > cfg.track_tolerance)
+        give_up = wait & (waiting + 1 > cfg.max_wait)
+        go = moving & ~wait
+        step = torch.full((E,), cfg.approach_step, dtype=torch.float64, device=desired.device)
+        d_new, at = desired.clone(), self.path_at[:, i].clone()
+        rows = torch.arange(E, device=desired.device)
+        for _ in range(3):  # a path has at most 3 waypoints
+            todo = go & (at < self.path_end[:, i]) & (step > 0)
+            way = self.path[rows, i, at.clamp(max=2)]
+            to = way - d_new
+            dist = torch.linalg.vector_norm(to, dim=-1)
+            reach = todo & (dist <= step)
+            part = todo & ~reach
+            d_new = _where(reach, way, _where(part, d_new + to / dist.clamp_min(1e-12)[:, None] * step[:, None], d_new))
+            step = torch.where(reach, step - dist, torch.where(part, torch.zeros_like(step), step))
+            at = at + reach.long()
+        path_done = go & (at >= self.path_end[:, i])
+        new_phase = torch.where(give_up, DONE, phase)
+        new_phase = torch.where(path_done, torch.where(phase == APPROACH, PUSH, DONE), new_phase)
+        self.failed[:, i] |= give_up & (phase == APPROACH)
+        new_wait = torch.where(wait, waiting + 1, torch.where(go, 0, waiting))
+        new_desired = _where(go, d_new, desired)
+        new_at = torch.where(go, at, self.path_at[:, i])
 
-    def _solver(
-        self, contacts: list[int], extras: list[int], hold: list[int], avoid: list[int], lines: list[str]
-    ) -> IKSolver:
-        """IK on: contact MPs, other face MPs, held MPs, clearance MPs, a virtual point behind each contact MP (its
-        normal), and two virtual axis points per line push (midpoint, a point along the axis)."""
-        key = (tuple(contacts), tuple(extras), tuple(hold), tuple(avoid), tuple(lines))
-        if key not in self._solvers:
-            s = self.skin
-            idx = np.array(contacts + extras + hold + avoid, dtype=np.int64)
-            axes = [self._axes[r] for r in lines]
-            link = [s.link[idx], s.link[contacts]] + [np.array([a.link, a.link]) for a in axes]
-            local = [s.local_position[idx], s.local_position[contacts] - 0.05 * s.local_normal[contacts]]
-            local += [np.array([a.centre, a.centre + 0.6 * a.half_length * a.direction]) for a in axes]
-            normal = [s.local_normal[idx], s.local_normal[contacts]] + [np.zeros((2, 3)) for _ in axes]
-            n = len(idx) + len(contacts) + 2 * len(axes)
-            control_skin = Skin(
-                link=np.concatenate(link).astype(np.int32),
-                local_position=np.concatenate(local).astype(np.float32),
-                local_normal=np.concatenate(normal).astype(np.float32),
-                region=np.zeros(n, dtype=np.int32),
-                region_names=["control"],
-                ids=np.arange(n),
-                link_names=s.link_names,
-                robot_fingerprint=s.robot_fingerprint,
-                spacing=s.spacing,
-                seed=s.seed,
+        # push: re-aim at the object face, or retreat once the object is there (give up after max_wait lagging)
+        lagging = pushing & (lag > 2 * cfg.track_tolerance)
+        stop = lagging & (waiting + 1 > cfg.max_wait)
+        new_wait = torch.where(lagging, waiting + 1, torch.where(pushing, 0, new_wait))
+        new_phase = torch.where(stop, DONE, new_phase)
+        self.failed[:, i] |= stop
+        live = pushing & ~stop
+        pose = poses[:, p.obj]
+        d, face, nf = self._push_frame(p, pose)
+        self.aim[:, i] = _where(live, d, self.aim[:, i])
+        self.has_aim[:, i] |= live
+        dirn = self.direction[:, i]
+        to_target = p.target - pose[:, :2]
+        remaining = _dot(to_target, dirn)
+        aimed = remaining / torch.linalg.vector_norm(to_target, dim=-1).clamp_min(1e-9)
+        there = live & ((remaining < cfg.tolerance) | (aimed < 0.3))  # there, or passed it along the push line
+        base = planned if p.mode != "point" else desired  # a flat pusher retreats from where the plan is
+        back = base - _xy0(dirn) * cfg.standoff
+        lift = self._const("lift", lambda: torch.tensor([0.0, 0.0, cfg.lift], dtype=torch.float64))
+        retreat_path = torch.stack([back, back + lift, back + lift], dim=1)
+        new_desired = _where(there, base, new_desired)
+        self.path[:, i] = _where(there, retreat_path, self.path[:, i])
+        new_at = torch.where(there, 0, new_at)
+        self.path_end[:, i] = torch.where(there, 2, self.path_end[:, i])
+        new_phase = torch.where(there, RETREAT, new_phase)
+        on = live & ~there
+        d3 = _xy0(d)
+        offset = self.mp_radius - cfg.push_depth + (p.axis.radius if p.mode == "line" else 0.0)
+        contact = face - _xy0(nf) * offset  # on the object's normal through the face point
+        rel = desired - contact
+        along = _dot(rel, d3)
+        lateral = rel - along[:, None] * d3
+        along = torch.clamp(along + cfg.push_step, max=cfg.max_lead)
+        recentre = {"point": 0.5, "face": cfg.face_recentre, "line": cfg.line_recentre}[p.mode]
+        pushed = contact + along[:, None] * d3 + recentre * lateral  # re-aim at the face centre
+        if p.mode == "line":  # the axis height is free on the face (the arm's reach decides it)
+            low, high = self._line_band(p, pose)
+            pushed = torch.cat([pushed[:, :2], torch.maximum(torch.minimum(planned[:, 2], high), low)[:, None]], -1)
+            side, nearest = self._side(p, d)
+            self.side[:, i, : len(p.members)] = _where(on, side, self.side[:, i, : len(p.members)])
+            self.contact[:, i] = torch.where(on, nearest, self.contact[:, i])
+        new_desired = _where(on, pushed, new_desired)
+
+        self.phase[:, i] = torch.where(act, new_phase, phase)
+        self.waiting[:, i] = torch.where(act, new_wait, waiting)
+        self.desired[:, i] = _where(act, new_desired, desired)
+        self.path_at[:, i] = torch.where(act, new_at, self.path_at[:, i])
+
+    def _clearance(self, poses: torch.Tensor, active: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Push-out targets ``(E, n_avoid, 3)`` and weights ``(E, n_avoid)`` (0: free) for the arm MPs inside the
+        clearance zone of an object their arm is not pushing, and for the MPs of arms doing a line push (face push)
+        lower than ``table_clearance`` (``face_table_clearance``) above the table top, except the pushing link of a
+        line push and the scored face MPs of a face push: the wrist and hand beyond a pushing forearm stay off the
+        table, a flat pushing hand keeps its MP centres above the top, and an arm doing a point push is left free
+        (its hand may press into the table)."""
+        cfg, E, tdev = self.cfg, self.n_worlds, self.torch_device
+        targets = self.mg[:, self._avoid_mp].to(torch.float64)
+        weights = torch.zeros(targets.shape[:2], dtype=torch.float32, device=tdev)
+        margin = cfg.clearance + self.mp_radius
+        for o, (kind, size) in enumerate(zip(self.object_kinds, self.object_sizes, strict=True)):
+            # the arm that pushes this object in each world (-1: none): it may touch it
+            pusher = torch.full((E,), -1, dtype=torch.int64, device=tdev)
+            for p in self.pushes:
+                if p.obj == o:
+                    pusher = torch.where(active[:, p.index], self.arms.index(p.arm), pusher)
+            exempt = self._avoid_arm[None] == pusher[:, None]
+            pose = poses[:, o]
+            yaw = _yaw(pose[:, 3:])
+            c, s = torch.cos(yaw)[:, None], torch.sin(yaw)[:, None]
+            d = targets - pose[:, None, :3]  # to the object's frame: rotate by -yaw about z (no tiny matmuls:
+            local = torch.stack(  # a float64 (E, n, 3) @ (E, 3, 3) takes milliseconds on the CPU)
+                [c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1], d[..., 2]], dim=-1
             )
-            solver = IKSolver(
-                self.robot,
-                control_skin,
-                np.arange(n),
-                1,
-                damping=self.cfg.damping,
-                max_step=self.cfg.joint_step,
-                rest_weight=self.cfg.rest_weight,
-                error_damping=0.0,  # steps along a planned path: the constant damping the plans were tuned with
-            )
-            solver.set_rest(self.q_rest[None])
-            self._solvers[key] = solver
-        return self._solvers[key]
+            if kind == "box":
+                half = self._const(("half", o), lambda size=size: torch.tensor(size, dtype=torch.float64)) / 2 + margin
+                inside = (local.abs() < half).all(dim=-1) & ~exempt
+                axis = torch.argmin(half - local.abs(), dim=-1, keepdim=True)
+                pushed_out = torch.sign(local.gather(-1, axis) + 1e-12) * half[axis]
+                out = local.scatter(-1, axis, pushed_out)
+            else:
+                radius, half_h = size[0] + margin, size[1] / 2 + margin
+                rho = torch.linalg.vector_norm(local[..., :2], dim=-1)
+                inside = (rho < radius) & (local[..., 2].abs() < half_h) & ~exempt
+                side = (radius - rho) < (half_h - local[..., 2].abs())
+                scale = radius / rho.clamp_min(1e-9)
+                xy = _where(inside & side, local[..., :2] * scale[..., None], local[..., :2])
+                z = torch.where(inside & ~side, torch.sign(local[..., 2] + 1e-12) * half_h, local[..., 2])
+                out = torch.cat([xy, z[..., None]], dim=-1)
+            world = torch.stack([c * out[..., 0] - s * out[..., 1], s * out[..., 0] + c * out[..., 1], out[..., 2]], -1)
+            targets = _where(inside, world + pose[:, None, :3], targets)
+            weights = torch.where(inside, 1.0, weights)
+        clearance = {"line": cfg.table_clearance, "face": cfg.face_table_clearance}
+        if self._table_top is None:
+            return targets, weights
+        floor = torch.full((E, len(self.arms)), -torch.inf, dtype=torch.float64, device=tdev)
+        for p in sorted(self.pushes, key=lambda p: p.mode == "line"):  # a line push's clearance wins
+            if clearance.get(p.mode) is not None:
+                level = self._table_top + self.mp_radius + clearance[p.mode]
+                a = self.arms.index(p.arm)
+                floor[:, a] = torch.where(active[:, p.index], level, floor[:, a])
+        # a line pusher's link and a face pusher's scored face MPs may touch the table; a point pusher's arm too
+        free = torch.zeros(targets.shape[:2], dtype=torch.bool, device=tdev)
+        region_of = {name: r for r, name in enumerate(self.skin.region_names)}
+        for p in self.pushes:
+            if p.mode == "line":
+                free |= active[:, p.index : p.index + 1] & (self._avoid_region == region_of[p.push.region])[None]
+            elif p.mode == "face":
+                mps = self._contact_mps(p)  # (E, 1 + n_extra)
+                hit = (self._avoid_mp[None, :, None] == mps[:, None, :]).any(dim=-1)
+                free |= active[:, p.index : p.index + 1] & hit
+        level = floor.gather(1, self._avoid_arm[None].expand(E, -1))
+        low = (targets[..., 2] < level) & ~free
+        targets = torch.cat([targets[..., :2], torch.where(low, level, targets[..., 2])[..., None]], dim=-1)
+        return targets, torch.where(low, 1.0, weights)
 
-    def _arm_joints(self, arms: set[str]) -> dict[str, np.ndarray]:
-        """Joints (indices into ``q``) that move each arm's MPs; empty when two arms share a joint."""
-        key = tuple(sorted(arms))
-        if key not in self._joints:
-            moving = {}
-            for arm in key:
-                jac = np.abs(np.asarray(self.kin.jacobians(self.q_rest, self._arm_points({arm}))[1]))
-                moving[arm] = np.flatnonzero(jac.reshape(-1, self.robot.dof_count).sum(axis=0) > 0)
-            counts = np.bincount(np.concatenate(list(moving.values())), minlength=self.robot.dof_count)
-            self._joints[key] = {} if counts.max(initial=0) > 1 else moving
-        return self._joints[key]
+    def _face_targets(self, p: _PushInfo) -> torch.Tensor:
+        """``(E, n_extra, 3)`` targets of a face push's other face MPs: where they are relative to the contact MP,
+        flattened onto the plane through ``desired`` perpendicular to the push direction."""
+        i, rows = p.index, torch.arange(self.n_worlds, device=self.torch_device)
+        d = torch.where(self.has_aim[:, i, None], self.aim[:, i], self.direction[:, i])
+        d3 = _xy0(d)[:, None]
+        mps = self._contact_mps(p)
+        pos = self.mg[rows[:, None], mps.clamp_min(0)]  # (E, 1 + n_extra, 3) float32
+        offsets = (pos[:, 1:] - pos[:, :1]).to(torch.float64)
+        return self.desired[:, i, None] + offsets - _dot(offsets, d3)[..., None] * d3
 
-    def _solve(
-        self,
-        group: list[Push],
-        hold: list[int],
-        poses: dict[str, np.ndarray],
-        mp_pos: np.ndarray,
-        still: np.ndarray | None = None,
-    ) -> tuple[np.ndarray, dict[int, np.ndarray]]:
-        """Plan the next configuration for one group of pushes (and the held MPs); returns it and the scored
-        contact points of its point and face pushes in their push phase. Joints ``still`` have their rest at the
-        current plan (no pull: the solver scales its whole step by the largest joint change)."""
-        points = [p for p in group if p.mode != "line"]
-        lines = [p for p in group if p.mode == "line"]
-        contacts = [p.contact_mp for p in points]
-        extras = [mp for p in points for mp in p.contact_mps[1:]]
-        avoid = self._arm_points({self._arm(p.region) for p in group})
-        solver = self._solver(contacts, extras, hold, avoid, [p.region for p in lines])
-        clear_targets, clear_weights = self._clearance_targets(mp_pos, avoid, group, poses)
-        face = [x for p in points for x in self._face_targets(p, mp_pos)]
-        want = [p.desired for p in points] + face + [mp_pos[h] for h in hold]
-        normal_dir = [p.desired - 0.05 * np.array([*self._push_frame(p, poses[p.obj])[0], 0.0]) for p in points]
-        line_targets = [x for p in lines for x in self._line_targets(p, self.q_plan)]
-        targets = np.concatenate(
-            [np.array(want).reshape(-1, 3), clear_targets, np.array(normal_dir).reshape(-1, 3)]
-            + [np.array(line_targets).reshape(-1, 3)]
-        ).astype(np.float32)[None]
-        weights = np.ones(targets.shape[:2], dtype=np.float32)
-        n_want, n_avoid = len(want), len(avoid)
-        face_w = [self.cfg.face_weight if p.phase == PUSH else self.cfg.orientation_weight for p in points]
-        face_w = np.repeat(face_w, [len(p.contact_mps) - 1 for p in points])  # firm only while pushing
-        weights[0, len(points) : len(points) + len(face)] = face_w
-        weights[0, n_want : n_want + n_avoid] = clear_weights
-        weights[0, n_want + n_avoid : n_want + n_avoid + len(points)] = self.cfg.orientation_weight  # a hint
-        for i, p in enumerate(lines):  # a retreating limb may turn as it likes
-            if p.phase == RETREAT:
-                weights[0, targets.shape[1] - 2 * len(lines) + 2 * i + 1] = 0.0
-        rest = self.q_rest.copy()
-        if still is not None:
-            rest[still] = self.q_plan[still]
-        solver.set_rest(rest[None])
-        res = solver.solve(self.q_plan[None], targets, weights=weights, iterations=self.cfg.ik_iterations)
-        scored = dict(zip(contacts + extras, [p.desired for p in points] + face, strict=True))
-        planned = {mp: scored[mp].astype(np.float32) for p in points if p.phase == PUSH for mp in p.contact_mps}
-        return res.q[0], planned
-
-    def plan(self, poses: dict[str, np.ndarray]) -> tuple[np.ndarray, dict[int, np.ndarray]]:
-        """Advance every active push by one control step.
+    def plan(self, poses) -> torch.Tensor:
+        """Advance every world's active pushes by one control step.
 
         Args:
-            poses: Current object poses ``{name: (7,)}`` (px, py, pz, qx, qy, qz, qw).
+            poses: Object poses ``(n_worlds, n_objects, 7)`` (px, py, pz, qx, qy, qz, qw) [m], torch (any float
+                dtype, on the planner's device) or numpy; a dict ``{name: (7,)}`` for one world.
 
         Returns:
-            The planned configuration ``(n_dof,)`` and the planned contact points ``{MP index: (3,)}`` of pushes in
-            their push phase (the points whose tracking the contact-point error measures: the contact MP, every
-            face MP of a face push, every side MP of a line push).
+            ``q_plan`` ``(n_worlds, n_dof)``; ``mg``, ``scored`` and ``finished`` are updated too.
         """
-        if self.table_top is None and poses:
-            self.table_top = min(float(poses[o][2]) - self._half_height(o) for o in self.objects)
-        while not self.finished and not self.active():
-            self.stage += 1
-        if self.finished:
-            return self.q_plan.copy(), {}
-        mp_pos = self.kin.points(self.q_plan)
-        for push in self.active():
-            if push.contact_mp < 0:
-                self._start(push, poses, mp_pos)
-            at = self._axis_points(self.q_plan, push)[0] if push.mode == "line" else mp_pos[push.contact_mp]
-            self._advance(push, poses, at)
-        active = [p for p in self.active() if p.desired is not None]
-        busy = {self._arm(p.region) for p in active}
-        planned: dict[int, np.ndarray] = {}
-        groups = [[p for p in active if self._arm(p.region) == arm] for arm in sorted(busy)]
-        if len(groups) > 1 and not self._arm_joints(busy):
-            groups = [active]  # the arms share joints: one solve
-        q_next = self.q_plan.copy()
-        hold = self._hold_points(busy)  # none when every arm pushes
-        for group in groups:
-            if len(groups) == 1:
-                q_next, scored = self._solve(group, hold, poses, mp_pos)
-            else:  # each busy arm moves only its own joints
-                joints = self._arm_joints(busy)[self._arm(group[0].region)]
-                q_group, scored = self._solve(group, hold, poses, mp_pos, np.setdiff1d(np.arange(len(q_next)), joints))
-                q_next[joints] = q_group[joints]
-            planned.update(scored)
-        self.q_plan = q_next
-        lines = [p for p in active if p.mode == "line" and p.phase == PUSH]
-        if lines:
-            mg = self.kin.points(self.q_plan)
-            planned.update({mp: mg[mp] for p in lines for mp in p.contact_mps})
-        return self.q_plan.copy(), planned
+        poses = self._poses(poses)
+        E, tdev = self.n_worlds, self.torch_device
+        if self._table_top is None and self.object_names:
+            self._table_top = float((poses[:, :, 2] - self._half_heights[None]).min())
+        for _ in range(self.n_stages):  # skip the stages whose pushes are all done
+            stage_done = ~(self.active().any(dim=1))
+            self.stage += (stage_done & (self.stage < self.n_stages)).long()
+        self.finished.copy_(self.stage >= self.n_stages)
+        rows = torch.arange(E, device=tdev)
+        for p in self.pushes:
+            act = self.active()[:, p.index]
+            self._start(p, poses, act & ~self.started[:, p.index])
+            if p.mode == "line":
+                planned = self._axis_points(p)[0]
+            else:
+                planned = self.mg[rows, p.members_t[self.contact[:, p.index]]].to(torch.float64)
+            self._advance(p, poses, planned, act)
+        active = self.active() & self.started
+        self._solve(poses, active)
+        self._score(active)
+        return self.q_plan
+
+    def _poses(self, poses) -> torch.Tensor:
+        if isinstance(poses, dict):
+            poses = np.stack([np.asarray(poses[n], dtype=np.float64) for n in self.object_names])[None]
+        poses = torch.as_tensor(poses).to(device=self.torch_device, dtype=torch.float64)
+        shape = (self.n_worlds, len(self.object_names), 7)
+        if tuple(poses.shape) != shape:
+            raise ValueError(f"poses must be {shape} (worlds, objects, px py pz qx qy qz qw), got {tuple(poses.shape)}")
+        return poses
+
+    def _solve(self, poses: torch.Tensor, active: torch.Tensor) -> None:
+        """One batched IK solve: every world's next planned configuration from its active pushes."""
+        cfg, E, G, tdev = self.cfg, self.n_worlds, self.n_copies, self.torch_device
+        A = len(self.arms)
+        push_arm = self._const("push_arm", lambda: torch.tensor([self.arms.index(p.arm) for p in self.pushes]))
+        busy = torch.zeros((E, A), dtype=torch.bool, device=tdev)
+        for a in range(A):
+            busy[:, a] = (active & (push_arm[None] == a)).any(dim=1)
+        n_busy = busy.sum(dim=1)
+        # copy of each arm's problem in each world: its rank among the busy arms (solved apart), or 0 (together)
+        if self._split:
+            copy_of_arm = torch.cumsum(busy.long(), dim=1) - 1  # (E, A)
+        else:
+            copy_of_arm = torch.zeros((E, A), dtype=torch.int64, device=tdev)
+        g = torch.arange(G, device=tdev)
+        in_copy = busy[:, None, :] & (copy_of_arm[:, None, :] == g[None, :, None])  # (E, G, A) arm solved in copy
+        n_groups = n_busy if self._split else (n_busy > 0).long()
+        live = g[None] < n_groups[:, None]  # (E, G) copies with a problem
+        rows = torch.arange(E, device=tdev)
+
+        targets = torch.zeros((E, self.n_slots, 3), dtype=torch.float64, device=tdev)
+        weights = torch.zeros((E, G, self.n_slots), dtype=torch.float32, device=tdev)
+        body = self._ik_body[:, 0].clone()
+        local = self._ik_local[:, 0].clone()
+        for p in self._point_pushes:
+            i, a = p.index, self.arms.index(p.arm)
+            mine = in_copy[:, :, a] & active[:, i, None]  # (E, G)
+            mps = self._contact_mps(p)
+            contact = mps[:, 0]
+            targets[:, p.contact_slot] = self.desired[:, i]
+            weights[:, :, p.contact_slot] = mine.float()
+            body[:, p.contact_slot] = self._skin_link[contact]
+            local[:, p.contact_slot] = self._skin_local[contact]
+            body[:, p.normal_slot] = self._skin_link[contact]
+            local[:, p.normal_slot] = self._skin_local[contact] - 0.05 * self._skin_normal[contact]
+            pusher_normal = self._push_frame(p, poses[:, p.obj])[0]
+            targets[:, p.normal_slot] = self.desired[:, i] - 0.05 * _xy0(pusher_normal)
+            weights[:, :, p.normal_slot] = mine.float() * cfg.orientation_weight
+            if p.n_extra:
+                sl = slice(p.extra_slot, p.extra_slot + p.n_extra)
+                extra = mps[:, 1:]
+                valid = extra >= 0
+                targets[:, sl] = self._face_targets(p)
+                body[:, sl] = self._skin_link[extra.clamp_min(0)]
+                local[:, sl] = self._skin_local[extra.clamp_min(0)]
+                w = torch.where(self.phase[:, i] == PUSH, cfg.face_weight, cfg.orientation_weight)
+                weights[:, :, sl] = (mine[..., None] & valid[:, None]).float() * w[:, None, None].float()
+        if self._hold:
+            hs = slice(self._hold_slot, self._hold_slot + len(self._hold))
+            targets[:, hs] = self.mg[:, self._hold_mp].to(torch.float64)
+            arm_busy = torch.where(self._hold_arm >= 0, busy[:, self._hold_arm.clamp_min(0)], False)  # (E, H)
+            weights[:, :, hs] = (live[..., None] & ~arm_busy[:, None]).float()
+        avs = slice(self._avoid_slot, self._avoid_slot + len(self._avoid))
+        clear_t, clear_w = self._clearance(poses, active)
+        targets[:, avs] = clear_t
+        avoid_in_copy = in_copy.gather(2, self._avoid_arm[None, None].expand(E, G, -1))  # (E, G, n_avoid)
+        weights[:, :, avs] = avoid_in_copy.float() * clear_w[:, None]
+        for p in self._line_pushes:
+            i, a = p.index, self.arms.index(p.arm)
+            mine = (in_copy[:, :, a] & active[:, i, None]).float()
+            centre, u = self._axis_points(p)
+            d = torch.where(self.has_aim[:, i, None], self.aim[:, i], self.direction[:, i])
+            t = torch.stack([-d[:, 1], d[:, 0], torch.zeros_like(d[:, 0])], dim=-1)
+            t = torch.where((_dot(u, t) >= 0)[:, None], t, -t)
+            reach = 0.6 * p.axis.half_length
+            end = self.desired[:, i] + reach * t
+            end = torch.cat([end[:, :2], (centre[:, 2] + reach * u[:, 2])[:, None]], dim=-1)
+            targets[:, p.line_slot] = self.desired[:, i]
+            targets[:, p.line_slot + 1] = end
+            weights[:, :, p.line_slot] = mine
+            weights[:, :, p.line_slot + 1] = mine * (self.phase[:, i, None] != RETREAT).float()
+        # rest: the start posture; joints of other arms rest where they are planned (no pull) when solved apart
+        rest = self.q_rest[:, None].expand(E, G, -1)
+        if self._split:
+            own = (in_copy[..., None] & self._arm_joint_mask[None, None]).any(dim=2)  # (E, G, n_dof)
+            apart = (n_groups > 1)[:, None, None]
+            rest = torch.where(apart & ~own, self.q_plan[:, None], rest)
+        s = self.solver
+        self._ik_targets.copy_(targets[:, None].expand(E, G, -1, -1))
+        self._ik_weights.copy_(weights)
+        self._ik_body.copy_(body[:, None].expand(E, G, -1))
+        self._ik_local.copy_(local[:, None].expand(E, G, -1, -1))
+        self._ik_rest.copy_(rest)
+        self._ik_q.copy_(torch.minimum(torch.maximum(self.q_plan, self._lower), self._upper)[:, None].expand(E, G, -1))
+        s.retarget()
+        s.iterate(cfg.ik_iterations)
+        best = self._ik_best
+        # one problem: its configuration; arms apart: each busy arm's joints from its own problem
+        q_next = torch.where((n_groups == 1)[:, None], best[:, 0], self.q_plan)
+        if self._split:
+            for a in range(A):
+                take = (busy[:, a] & (n_groups > 1))[:, None] & self._arm_joint_mask[a][None]
+                q_next = torch.where(take, best[rows, copy_of_arm[:, a].clamp_min(0)], q_next)
+        self.q_plan.copy_(q_next)
+        self._fk()
+
+    def _score(self, active: torch.Tensor) -> None:
+        """The MPs scored this step: those of pushes in their push phase."""
+        pushing = active & (self.phase == PUSH)
+        self.scored.fill_(-1)
+        for p in self.pushes:
+            sl = slice(int(self._score_start[p.index]), int(self._score_start[p.index + 1]))
+            if p.mode == "line":
+                mps = torch.where(self.side[:, p.index, : len(p.members)], p.members_t[None], -1)
+            else:
+                mps = self._contact_mps(p)
+            self.scored[:, sl] = torch.where(pushing[:, p.index, None], mps, -1)

@@ -14,18 +14,16 @@ error is the distance between the planned position of each pushing MP (in Mg) an
 from __future__ import annotations
 
 import json
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from ..kinematics import Kinematics
 from ..robot import Robot
-from ..scene import ObjectSpec, Scene
+from ..sim.config import ObjectSpec, SceneConfig
 from ..skin import Skin
 from .controllers import Controller
-from .planner import PlannerConfig, Push, PushPlanner
+from .planner import PlannerConfig, Push
 
 TASKS = ("sequential", "simultaneous")
 
@@ -98,113 +96,60 @@ class TaskResult:
     summary: dict
     log: dict = field(repr=False)
 
+    @classmethod
+    def from_run(cls, result) -> TaskResult:
+        """World 0 of a ``runner.RunResult``, with per-step logs of the steps before it finished: ``t`` [s],
+        ``contact_error`` ``{mp: error [m]}`` per step, ``object_xy``, ``table_depth`` [m], ``stray_contact``,
+        ``step_ms``."""
+        summary = result.worlds[0]
+        n = summary["steps"] - 1 if summary["finished"] else summary["steps"]  # the finishing step moves nothing
+        err, scored = result.log["contact_error"][:n, 0], result.log["scored"][:n, 0]
+        dt = result.summary["scene"]["control_dt"]
+        log = {
+            "t": [k * dt for k in range(n)],
+            "contact_error": [
+                {int(mp): float(e) for mp, e in zip(s_row, e_row, strict=True) if mp >= 0}
+                for s_row, e_row in zip(scored, err, strict=True)
+            ],
+            "object_xy": result.log["object_xy"][:n, 0].tolist(),
+            "table_depth": result.log["table_depth"][:n, 0].tolist(),
+            "stray_contact": result.log["stray"][:n, 0].tolist(),
+            "step_ms": result.log["step_ms"][:n].tolist(),
+        }
+        return cls(summary["task"], summary["controller"], summary["steps"], summary, log)
+
 
 def run_task(
     spec: TaskSpec,
     robot: Robot,
     skin: Skin,
-    controller: Controller,
-    scene_kwargs: dict | None = None,
+    controller: Controller | str,
+    scene_config: SceneConfig | None = None,
     planner_config: PlannerConfig | None = None,
     recorder=None,
     max_steps: int | None = None,
+    device: str = "cpu",
+    checkpoint=None,
+    progress: bool | None = None,
 ) -> TaskResult:
-    """Run a task closed-loop; ``recorder`` (an ``mgwarp.usd.UsdRecorder`` at ``fps = 1 / control_dt``) gets every
-    control step."""
-    scene = Scene(robot, skin, spec.objects, **(scene_kwargs or {}))
-    kin = Kinematics(robot, skin)
-    names = [o.name for o in spec.objects]
-    shapes = {o.name: (o.kind, tuple(o.size)) for o in spec.objects}
-    planner = PushPlanner(
-        robot, skin, shapes, spec.stages, spec.q0, scene.mp_radius, planner_config, table_top=scene.table_height
+    """Run a task closed-loop in one world (``ClosedLoop`` with ``n_worlds=1``); ``recorder`` (an
+    ``mgwarp.usd.UsdRecorder`` at ``fps = 1 / control_dt``) gets every control step."""
+    from .runner import ClosedLoop
+
+    loop = ClosedLoop(
+        spec,
+        robot,
+        skin,
+        controller,
+        1,
+        device,
+        scene_config,
+        planner_config,
+        max_steps=max_steps,
+        capture=False if recorder is not None else None,
+        checkpoint=checkpoint,
     )
-    scene.reset(spec.q0)
-    if recorder is not None:
-        for o in spec.objects:
-            recorder.add_object(o.name, o.kind, o.size)
-    q = spec.q0.copy()
-    log: dict[str, list] = {
-        "t": [],
-        "contact_error": [],
-        "object_xy": [],
-        "step_ms": [],
-        "stray_contact": [],
-        "table_depth": [],
-    }
-    limit = max_steps or spec.max_steps
-    step = 0
-    for step in range(limit):
-        poses = scene.object_poses()
-        t0 = time.perf_counter()
-        q_plan, planned = planner.plan(poses)
-        if planner.finished:
-            break
-        m0, mg = kin.points(q), kin.points(q_plan)
-        q_next = controller.command(q, m0, mg)
-        log["step_ms"].append(1e3 * (time.perf_counter() - t0))
-        info = scene.step(q_next)
-        achieved = kin.points(q_next)
-        active = sorted(planned)  # the scored contact MPs of pushes in their push phase
-        errors = {int(mp): float(np.linalg.norm(achieved[mp] - mg[mp])) for mp in active}
-        log["table_depth"].append(table_depth(scene, achieved))
-        log["t"].append(step * scene.control_dt)
-        log["contact_error"].append(errors)
-        log["object_xy"].append([poses[n][:2].tolist() for n in names])
-        pushing = {p.obj for p in planner.active()}
-        stray = [n for i, n in enumerate(names) if n not in pushing and info.object_force[i] > 1e-3]
-        log["stray_contact"].append(stray)
-        if recorder is not None:
-            planned_points = mg[active] if active else None
-            recorder.record(
-                step * scene.control_dt,
-                q_next,
-                mp_values=info.tactile,
-                object_poses=scene.object_poses(),
-                targets=np.array([[*p.target, poses[p.obj][2]] for s in spec.stages for p in s], dtype=np.float32),
-                planned_contacts=planned_points,
-                achieved_contacts=achieved[active] if active else None,
-            )
-        q = q_next
-    final = scene.object_poses()
-    targets = {p.obj: np.asarray(p.target) for stage in spec.stages for p in stage}
-    final_err = {n: float(np.linalg.norm(final[n][:2] - targets[n])) if n in targets else None for n in names}
-    err = np.array([e for row in log["contact_error"] for e in row.values()])
-    summary = {
-        "task": spec.name,
-        "controller": controller.name,
-        "solver": scene.solver_name,
-        "solver_iterations": scene.solver_iterations,
-        "substeps": scene.substeps,
-        "collide_every": scene.collide_every,
-        "steps": step + 1,
-        "finished": planner.finished,
-        "contact_error_median_mm": float(1e3 * np.median(err)) if err.size else None,
-        "contact_error_p95_mm": float(1e3 * np.percentile(err, 95)) if err.size else None,
-        "contact_error_max_mm": float(1e3 * err.max()) if err.size else None,
-        "object_final_error_mm": {n: None if e is None else 1e3 * e for n, e in final_err.items()},
-        "success": bool(
-            planner.finished
-            and not any(p.failed for stage in spec.stages for p in stage)
-            and all(e is not None and e < 0.02 for e in final_err.values())
-        ),
-        "failed_pushes": [p.obj for stage in spec.stages for p in stage if p.failed],
-        "stray_contact_steps": int(sum(bool(s) for s in log["stray_contact"])),
-        "table_depth_max_mm": float(1e3 * max(log["table_depth"], default=0.0)),
-        "table_press_steps": int(sum(d > 1e-3 for d in log["table_depth"])),
-        "control_step_ms_median": float(np.median(log["step_ms"])) if log["step_ms"] else None,
-    }
-    return TaskResult(spec.name, controller.name, step + 1, summary, log)
-
-
-def table_depth(scene: Scene, points: np.ndarray) -> float:
-    """Deepest reach [m] of an MP sphere below the table top, over the MPs above the table's footprint (0: none).
-
-    ``points``: MP centres ``(N, 3)`` [m]; each MP is a sphere of ``scene.mp_radius``.
-    """
-    (cx, cy), (sx, sy, _) = scene.table_center, scene.table_size
-    over = (np.abs(points[:, 0] - cx) <= sx / 2) & (np.abs(points[:, 1] - cy) <= sy / 2)
-    depth = scene.table_height - (points[over, 2] - scene.mp_radius)
-    return float(max(depth.max(initial=0.0), 0.0))
+    return TaskResult.from_run(loop.run(progress=progress, recorder=recorder))
 
 
 def summary_table(results: list[TaskResult]) -> str:

@@ -11,7 +11,6 @@ world's latest step.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -592,8 +591,3 @@ def _capture_graph(fn, device: str):
     with wp.ScopedCapture(device=device) as capture:
         fn()
     return capture.graph
-
-
-def yaw_quaternion(yaw: float) -> tuple[float, float, float, float]:
-    """``(qx, qy, qz, qw)`` of a rotation by ``yaw`` [rad] about +z."""
-    return (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
