@@ -444,24 +444,62 @@ def test_gpu_sweep_script_resumes_outside_the_checkout_and_packs_the_results(tin
         assert "backbone/mlp/seed0/result.json" in archive.getnames()
 
 
+def _kill_session(sid: int) -> None:
+    """SIGKILL every process of session ``sid`` (``timeout`` puts its command in a process group of its own, so
+    killing the session leader's group would leave the sweep running)."""
+    import os
+    import signal
+
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            with contextlib.suppress(OSError):
+                if os.getsid(int(entry.name)) == sid:
+                    os.kill(int(entry.name), signal.SIGKILL)
+
+
+def _gated_python(folder: Path, gate: Path) -> None:
+    """A ``python`` in ``folder`` that, for the detached sweep only (its copy under ``.job/src``), waits until
+    ``gate`` exists before it runs: the test decides when the sweep may start training, so the checks made while
+    it runs do not race it."""
+    import shlex
+
+    folder.mkdir()
+    script = folder / "python"
+    script.write_text(
+        "#!/usr/bin/env bash\n"
+        'case "${1:-}" in */.job/src/tools/sweep.py)\n'
+        f"  for _ in $(seq 12000); do [ -e {shlex.quote(str(gate))} ] && break; sleep 0.05; done\n"
+        f"  [ -e {shlex.quote(str(gate))} ] || {{ echo 'gated python: no go-ahead in 600 s' >&2; exit 1; }} ;;\n"
+        "esac\n"
+        f'exec {shlex.quote(sys.executable)} "$@"\n'
+    )
+    script.chmod(0o755)
+
+
 def test_gpu_sweep_detached_sweep_outlives_its_call_and_is_followed_by_wait(tiny_sweep, tmp_path):
     """`gpu_study_session.sh` (here on the CPU, no benchmark) makes the data and calls `gpu_sweep.sh --start`,
     which leaves a sweep running in its own session: killing the call's process group, as the lent machine does
     when a command returns, does not stop it; `--wait` follows it (status 75 while it runs), then writes the
-    archive and the log; a second sweep, --send and a foreground call are refused while it runs."""
+    archive and the log; a second sweep, --send and a foreground call are refused while it runs.
+
+    The detached sweep is held before it trains until the checks of a running sweep are done (a gate file), so
+    that under any load it neither ends nor prints its epoch lines before them; then `--wait` follows it to its
+    end, which the script reads from the status file the sweep's shell writes after the sweep has exited."""
     import os
-    import signal
     import subprocess
     import tarfile
 
     repo = Path(__file__).resolve().parents[1]
-    root, out = tmp_path / "root", tmp_path / "out"
+    root, out, gate = tmp_path / "root", tmp_path / "out", tmp_path / "go"
+    _gated_python(tmp_path / "bin", gate)
     env = {
         **os.environ,
-        "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
+        "PATH": f"{tmp_path / 'bin'}{os.pathsep}{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
         "DEVICE": "cpu",
         "SWEEP_RESULTS": str(tmp_path / "tracked"),
         "SWEEP_ROOT": str(root),
+        "PARTS_IN": str(tmp_path / "parts_in"),
+        "PARTS_OUT": str(tmp_path / "parts_out"),
         "OUT": str(out),
     }
     tiny = [*TINY[:2], "1", *TINY[3:], "--data", str(tiny_sweep[0] / "data-tiny"), "--variants", "mlp"]
@@ -483,13 +521,12 @@ def test_gpu_sweep_detached_sweep_outlives_its_call_and_is_followed_by_wait(tiny
         start_new_session=True,
     )
     said, _ = start.communicate(timeout=120)
-    assert start.returncode == 0 and "data: status 0" in said and "started detached" in said, said
-    assert "pairs-sha256:" in (out / "data.log").read_text()
-    assert re.search(r"\| MLP \| [01]/1 \|", (out / "estimate.md").read_text())  # as far as the sweep got
-    with contextlib.suppress(ProcessLookupError):
-        os.killpg(start.pid, signal.SIGKILL)  # what the lent machine does to a command's leftovers
+    _kill_session(start.pid)  # what the lent machine does to a command's leftovers
     pid = int((root / ".job" / "pid").read_text())
     try:
+        assert start.returncode == 0 and "data: status 0" in said and "started detached" in said, said
+        assert "pairs-sha256:" in (out / "data.log").read_text()
+        assert re.search(r"\| MLP \| 0/1 \|", (out / "estimate.md").read_text())  # held: nothing trained yet
         os.kill(pid, 0)  # still running after its call ended
         assert "still runs" in call("--wait", "backbone", "0", rc=75)
         assert (root / ".job" / "src" / "mgwarp" / "kernels").is_dir()  # the code it runs is a copy
@@ -497,10 +534,10 @@ def test_gpu_sweep_detached_sweep_outlives_its_call_and_is_followed_by_wait(tiny
         assert "is running" in call("--send", "backbone", "0", rc=1)
         assert "is running" in call("backbone", "0", *tiny, rc=1)
         assert "of backbone, not scale" in call("--wait", "scale", "1", rc=1)
+        gate.touch()  # the sweep may train now
         followed = call("--wait", "backbone", "240")
     finally:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(pid, signal.SIGKILL)
+        _kill_session(pid)
     assert "backbone mlp seed0: done" in followed and "ended with status 0" in followed
     assert "epoch 1/1  train " in followed  # a line per epoch, no step bar in the log
     assert "1/1 runs finished (complete)" in (out / "backbone.log").read_text()

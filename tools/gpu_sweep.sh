@@ -47,8 +47,9 @@ if [ -z "${DEVICE:-}" ] && [ "$(nvidia-smi -L 2>/dev/null | grep -c '^GPU')" -gt
 else
   DEVICE_ARGS=(--device "${DEVICE:-cuda:0}")
 fi
-# Whether the detached sweep of this machine still runs.
-running() { [ -f "$JOB/pid" ] && kill -0 "$(cat "$JOB/pid")" 2>/dev/null; }
+# Whether the detached sweep of this machine still runs: its shell writes rc (atomically) once the sweep has
+# exited, so every line of the log is written when rc appears; kill -0 covers a shell killed before it could.
+running() { [ -f "$JOB/pid" ] && [ ! -f "$JOB/rc" ] && kill -0 "$(cat "$JOB/pid")" 2>/dev/null; }
 refuse_if_running() {
   running && die "a detached sweep (pid $(cat "$JOB/pid"), $(cat "$JOB/study")) is running: --wait for it first"
   return 0
@@ -103,7 +104,7 @@ case "${1:-}" in -h | --help | "")
   fi
   export PYTHONPATH="$JOB/src${PYTHONPATH:+:$PYTHONPATH}"
   echo "$STUDY" > "$JOB/study"
-  setsid bash -c 'echo $$ > "$0/pid"; timeout "$1" python "$0/src/tools/sweep.py" "${@:2}"; echo $? > "$0/rc"' \
+  setsid bash -c 'echo $$ > "$0/pid"; timeout "$1" python "$0/src/tools/sweep.py" "${@:2}"; echo $? > "$0/rc.tmp"; mv "$0/rc.tmp" "$0/rc"' \
     "$JOB" "$FOR" "$STUDY" "${DEVICE_ARGS[@]}" --out "$ROOT" --time-limit "$((FOR - 15))" \
     --checkpoint-every 1 "$@" > "$JOB/log" 2>&1 < /dev/null &
   for _ in $(seq 50); do [ -s "$JOB/pid" ] && break; sleep 0.1; done
