@@ -209,6 +209,37 @@ def test_unknown_preset_lists_valid_names():
         get_preset("huge")
 
 
+def test_registry_names_every_backbone_and_fusion_class_once():
+    """The registry is the one list of names: each names a class of its module, and every backbone / fusion
+    class of those modules has a name."""
+    import inspect
+
+    from mgwarp.model import backbones, fusion
+
+    for registry, module, suffix in ((BACKBONES, backbones, "Backbone"), (FUSIONS, fusion, "Fusion")):
+        classes = [registry[name] for name in registry]
+        assert all(c.__module__ == module.__name__ and issubclass(c, torch.nn.Module) for c in classes)
+        defined = {c for _, c in inspect.getmembers(module, inspect.isclass) if c.__module__ == module.__name__}
+        assert set(classes) == {c for c in defined if c.__name__.endswith(suffix)}
+        assert len(set(classes)) == len(registry)
+    assert "mlp" in BACKBONES and "nope" not in BACKBONES and "film" in FUSIONS
+    with pytest.raises(KeyError):
+        BACKBONES["nope"]
+
+
+def test_model_config_and_presets_load_without_torch():
+    """No import circle config <-> backbones/fusion: the settings, presets and registry import no torch."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; from mgwarp.model import ModelConfig, get_preset, BACKBONES\n"
+        "c = get_preset('small_5m', 1000, 14); ModelConfig.from_dict(c.to_dict()); list(BACKBONES)\n"
+        "assert 'torch' not in sys.modules, 'torch imported'"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
 def gat_reference(layer: GATLayer, x: torch.Tensor, neighbors: torch.Tensor) -> torch.Tensor:
     """GAT layer node by node, head by head, in the textbook order: project, score, softmax, sum, concatenate."""
     heads, c = layer.heads, x.shape[-1]

@@ -1,44 +1,49 @@
-"""MorphoGuard model zoo (pure torch): encoders, fusions, backbones, presets, normalisation and loss."""
+"""MorphoGuard model zoo (pure torch): encoders, fusions, backbones, presets, normalisation and loss.
 
-from mgwarp.model.backbones import BACKBONES
-from mgwarp.model.checkpoint import load_model, save_model, save_weights
-from mgwarp.model.config import ModelConfig
-from mgwarp.model.fusion import FUSIONS
-from mgwarp.model.loss import morphoguard_loss
-from mgwarp.model.morphoguard import MorphoGuard, build_model
-from mgwarp.model.normalization import Normalizer
-from mgwarp.model.presets import (
-    DEFAULT_PRESET,
-    PAPER_N_DOF,
-    PAPER_N_POINTS,
-    PRESETS,
-    SCALE_PRESETS,
-    get_preset,
-    list_presets,
-    scale_parameter_count,
-)
-from mgwarp.model.profiling import count_parameters, flops_per_sample, format_model_table
+The names below are imported from their submodules on first use, so that ``mgwarp.model.config``,
+``mgwarp.model.presets`` and ``mgwarp.model.registry`` (model settings, presets, the names of the building blocks)
+load without torch.
+"""
 
-__all__ = [
-    "BACKBONES",
-    "DEFAULT_PRESET",
-    "FUSIONS",
-    "PAPER_N_DOF",
-    "PAPER_N_POINTS",
-    "PRESETS",
-    "SCALE_PRESETS",
-    "ModelConfig",
-    "MorphoGuard",
-    "Normalizer",
-    "build_model",
-    "count_parameters",
-    "flops_per_sample",
-    "format_model_table",
-    "get_preset",
-    "list_presets",
-    "load_model",
-    "morphoguard_loss",
-    "save_model",
-    "save_weights",
-    "scale_parameter_count",
-]
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+#: Public name -> the submodule that defines it.
+_SUBMODULE = {
+    "BACKBONES": "registry",
+    "FUSIONS": "registry",
+    "load_model": "checkpoint",
+    "save_model": "checkpoint",
+    "save_weights": "checkpoint",
+    "ModelConfig": "config",
+    "morphoguard_loss": "loss",
+    "MorphoGuard": "morphoguard",
+    "build_model": "morphoguard",
+    "Normalizer": "normalization",
+    "DEFAULT_PRESET": "presets",
+    "PAPER_N_DOF": "presets",
+    "PAPER_N_POINTS": "presets",
+    "PRESETS": "presets",
+    "SCALE_PRESETS": "presets",
+    "get_preset": "presets",
+    "list_presets": "presets",
+    "scale_parameter_count": "presets",
+    "count_parameters": "profiling",
+    "flops_per_sample": "profiling",
+    "format_model_table": "profiling",
+}
+__all__ = sorted(_SUBMODULE)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _SUBMODULE:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{_SUBMODULE[name]}"), name)
+    globals()[name] = value  # later look-ups skip __getattr__
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *__all__})

@@ -377,12 +377,3 @@ class GNNBackbone(nn.Module):
     def expand(self, y: torch.Tensor) -> torch.Tensor:
         """The identity: the tokens are the points."""
         return y
-
-
-#: Backbone name -> class; every class is built as ``cls(config, reference_points)``.
-BACKBONES: dict[str, type[nn.Module]] = {
-    "mlp": MLPBackbone,
-    "cnn": CNNBackbone,
-    "transformer": TransformerBackbone,
-    "gnn": GNNBackbone,
-}

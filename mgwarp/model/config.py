@@ -6,8 +6,7 @@ import dataclasses
 import math
 from typing import Any
 
-from mgwarp.model.backbones import BACKBONES
-from mgwarp.model.fusion import FUSIONS
+from mgwarp.model.registry import BACKBONES, FUSIONS
 
 _INT_FIELDS = ("n_points", "n_dof", "width", "depth", "heads", "patch_size", "knn", "kernel_size", "cross_rank")
 _FLOAT_FIELDS = ("noise_std", "lambda_m", "lambda_g", "dropout")
@@ -31,8 +30,8 @@ class ModelConfig:
     Attributes:
         n_points: Number of material points N.
         n_dof: Number of joints predicted.
-        backbone: Key of :data:`~mgwarp.model.backbones.BACKBONES`.
-        fusion: Key of :data:`~mgwarp.model.fusion.FUSIONS`.
+        backbone: Key of :data:`~mgwarp.model.registry.BACKBONES`.
+        fusion: Key of :data:`~mgwarp.model.registry.FUSIONS`.
         width: Feature width (see above); also the per-point (set backbones) or global (mlp) fused feature size.
         depth: Number of blocks/layers (see above).
         encoder_hidden: Hidden width of each morphology encoder (0: a single linear projection).

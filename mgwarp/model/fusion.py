@@ -97,14 +97,3 @@ class AdaptiveNormFusion(nn.Module):
     def forward(self, m0: torch.Tensor, dm: torch.Tensor) -> torch.Tensor:
         gamma, beta = self.modulation(self.enc_dm(dm)).chunk(2, dim=-1)
         return self.norm(self.enc_m0(m0)) * (1 + gamma) + beta
-
-
-#: Fusion name -> class; every class is built as ``cls(make_encoder, config)``.
-FUSIONS: dict[str, type[nn.Module]] = {
-    "additive": AdditiveFusion,
-    "concat": ConcatFusion,
-    "input_concat": InputConcatFusion,
-    "cross": CrossFusion,
-    "film": FiLMFusion,
-    "adaptive_norm": AdaptiveNormFusion,
-}

@@ -9,12 +9,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from mgwarp.model.backbones import BACKBONES
 from mgwarp.model.config import ModelConfig
 from mgwarp.model.encoders import FlatEncoder, PointEncoder
-from mgwarp.model.fusion import FUSIONS
 from mgwarp.model.loss import morphoguard_loss
 from mgwarp.model.normalization import Normalizer
+from mgwarp.model.registry import BACKBONES, FUSIONS
 
 
 class MorphoGuard(nn.Module):
