@@ -16,13 +16,16 @@ Run ``mgwarp COMMAND --help`` for the options of each command.
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
-import numpy as np
-
-from .cliutil import positive_int, quiet_warp, run_command
+from .cliutil import int_at_least, positive_int, quiet_warp, run_command
+from .defaults import COLOR_BY, DEFAULT_SPACING
+from .model.presets import PAPER_N_DOF, PAPER_N_POINTS
+from .train_config import DISTRIBUTED_BACKENDS, ON_THE_FLY_EVAL_BATCHES, ON_THE_FLY_STEPS_PER_EPOCH, TrainConfig
 
 #: What Ctrl-C leaves behind: every file is written atomically, every finished shard/checkpoint is kept.
 INTERRUPTED = "what was written is complete — rerun with --resume to continue (mgwarp demo: rerun the same command)"
@@ -80,7 +83,6 @@ def _generate_settings(args: argparse.Namespace) -> argparse.Namespace:
     (the saved robot and skin too), else from the defaults. Options given explicitly are kept, so that a
     difference from the saved settings is reported by ``generate_dataset``."""
     from .data.store import MANIFEST, read_manifest
-    from .skin import DEFAULT_SPACING
 
     args = argparse.Namespace(**vars(args))
     saved = {}
@@ -108,6 +110,7 @@ def _generate_settings(args: argparse.Namespace) -> argparse.Namespace:
 
 
 def cmd_data_generate(args: argparse.Namespace) -> int:
+    import numpy as np
     import warp as wp
 
     from .data.store import generate_dataset
@@ -169,6 +172,8 @@ def cmd_data_report(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """The whole pipeline on the embedded defaults: data -> model -> closed-loop tasks -> tables, plots, USD."""
+    import numpy as np
+
     from .data.pairs import SPLITS
     from .data.report import split_report
     from .data.store import DatasetError, generate_dataset, read_manifest
@@ -269,9 +274,19 @@ def _demo_tasks(robot, skin, checkpoint, out: Path, args: argparse.Namespace) ->
     return f"summary {out / 'summary.md'}, plots {out / 'plots'}, USD {out}/*_hybrid.usd"
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from .skin import DEFAULT_SPACING
+def _command(module: str, name: str) -> Callable[[argparse.Namespace], int]:
+    """The command ``module.name``, imported when it runs rather than when the parser is built: ``--help`` loads
+    neither Newton, Warp nor torch."""
 
+    def run(args: argparse.Namespace) -> int:
+        return getattr(importlib.import_module(module), name)(args)
+
+    run.__name__ = run.__qualname__ = name
+    return run
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``mgwarp`` parser; building it (and ``--help``) imports no heavy module."""
     parser = argparse.ArgumentParser(prog="mgwarp", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -332,9 +347,6 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--out", help="output folder (default: the dataset folder)")
     rep.set_defaults(func=cmd_data_report)
 
-    from .train import add_train_commands
-    from .usd import add_export_commands
-
     add_train_commands(sub)
     add_export_commands(sub)
 
@@ -358,6 +370,155 @@ def build_parser() -> argparse.ArgumentParser:
     skin_options(demo)
     demo.set_defaults(func=cmd_demo)
     return parser
+
+
+def add_train_commands(subparsers: argparse._SubParsersAction) -> None:
+    """Registers ``train``, ``eval`` and ``model list`` on the ``mgwarp`` command's subparsers.
+
+    Each sets ``func`` (``args.func(args) -> exit code``); errors are raised as ValueError / FileNotFoundError.
+    """
+    d = TrainConfig()
+    raw = argparse.RawDescriptionHelpFormatter
+    p = subparsers.add_parser(
+        "train",
+        help="train a MorphoGuard model",
+        formatter_class=raw,
+        description="Train a MorphoGuard model on dataset shards or on pairs generated on the fly, writing a run\n"
+        "directory (config.json, metrics.csv, loss.png, checkpoints/).",
+        epilog="examples:\n"
+        "  mgwarp train --preset small_5m --data data/pairs --epochs 20 --out runs/small\n"
+        "  mgwarp train --on-the-fly --steps-per-epoch 500 --device cuda:0 --out runs/otf\n"
+        "  mgwarp train --out runs/small --resume      # continue with the saved settings\n"
+        "  torchrun --nproc-per-node 4 -m mgwarp.cli train --distributed --data data/pairs --device cuda \\\n"
+        "      --batch-size 1024 --out runs/ddp         # 4 GPUs, 256 samples per GPU and step",
+    )
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--data", metavar="DIR", help="dataset folder (shards + manifest; train and val splits)")
+    src.add_argument("--on-the-fly", action="store_true", help="generate pairs with Warp IK (shipped robot)")
+    p.add_argument(
+        "--skin", metavar="FILE", help="skin .npz for --on-the-fly (default: the run's on resume, else sampled)"
+    )
+    p.add_argument(
+        "--preset", metavar="NAME", help=f"model preset (default {d.preset}; `mgwarp model list` shows them)"
+    )
+    p.add_argument("--config", metavar="FILE.json", help="model config overrides as JSON (may name a base 'preset')")
+    p.add_argument("--out", default=d.out_dir, metavar="DIR", help="run directory (default %(default)s)")
+    p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint of --out")
+    p.add_argument(
+        "--time-limit",
+        type=float,
+        metavar="S",
+        help="end within S seconds: stop after the last epoch that fits, checkpointed; --resume continues "
+        "(default: no limit)",
+    )
+    p.add_argument("--epochs", type=int, metavar="N", help=f"epochs (default {d.epochs})")
+    p.add_argument(
+        "--steps-per-epoch",
+        type=int,
+        metavar="N",
+        help=f"steps per epoch (default: one pass; {ON_THE_FLY_STEPS_PER_EPOCH} on the fly)",
+    )
+    p.add_argument(
+        "--batch-size",
+        type=int,
+        metavar="N",
+        help=f"samples per step, the global batch with --distributed (split evenly; default {d.batch_size})",
+    )
+    p.add_argument("--lr", type=float, metavar="X", help=f"peak AdamW learning rate (default {d.lr})")
+    p.add_argument("--weight-decay", type=float, metavar="X", help=f"AdamW weight decay (default {d.weight_decay})")
+    p.add_argument(
+        "--warmup-steps",
+        type=int,
+        metavar="N",
+        help=f"linear warm-up steps before the cosine decay (default {d.warmup_steps})",
+    )
+    p.add_argument("--min-lr-ratio", type=float, metavar="X", help=f"final lr / peak lr (default {d.min_lr_ratio})")
+    p.add_argument("--grad-clip", type=float, metavar="X", help=f"max gradient norm, 0 = off (default {d.grad_clip})")
+    p.add_argument("--amp", action=argparse.BooleanOptionalAction, help="bf16 autocast on CUDA (default on)")
+    p.add_argument(
+        "--cudnn-benchmark",
+        action=argparse.BooleanOptionalAction,
+        help="let cuDNN time its convolution algorithms on CUDA (default off)",
+    )
+    p.add_argument("--compile", action=argparse.BooleanOptionalAction, help="torch.compile the loss (default off)")
+    p.add_argument(
+        "--cuda-graph",
+        action=argparse.BooleanOptionalAction,
+        help="on CUDA, replay each optimiser step from one captured CUDA graph (default on; no effect on CPU, "
+        "with --compile or --distributed)",
+    )
+    p.add_argument("--seed", type=int, metavar="N", help=f"seed of weights, noise and data order (default {d.seed})")
+    p.add_argument("--device", metavar="DEV", help=f"torch device, e.g. cuda:0 (default {d.device})")
+    p.add_argument(
+        "--val-batches", type=int, metavar="N", help=f"validation batches per epoch, 0 = all (default {d.val_batches})"
+    )
+    p.add_argument(
+        "--norm-batches", type=int, metavar="N", help=f"batches to fit the normaliser on (default {d.norm_batches})"
+    )
+    p.add_argument(
+        "--checkpoint-every", type=int, metavar="N", help=f"epochs between checkpoints (default {d.checkpoint_every})"
+    )
+    p.add_argument("--keep-checkpoints", type=int, metavar="N", help=f"checkpoints kept (default {d.keep_checkpoints})")
+    p.add_argument(
+        "--progress", action=argparse.BooleanOptionalAction, help="progress bar and epoch lines (default on)"
+    )
+    p.add_argument(
+        "--distributed",
+        action="store_true",
+        help="one process of a torchrun job: DistributedDataParallel on cuda:LOCAL_RANK (or the CPU), data "
+        "sharded by rank, rank 0 writes the run",
+    )
+    p.add_argument(
+        "--backend",
+        choices=DISTRIBUTED_BACKENDS,
+        help="torch.distributed backend (default: nccl on CUDA, gloo on the CPU)",
+    )
+    p.set_defaults(func=_command("mgwarp.train", "cmd_train"))
+
+    e = subparsers.add_parser(
+        "eval",
+        help="evaluate a trained model",
+        description="Loss, joint error [deg] and morphology error [mm] of a model, as a Markdown table.",
+    )
+    e.add_argument("checkpoint", metavar="CKPT", help="model .safetensors, checkpoint folder or run directory")
+    src = e.add_mutually_exclusive_group()
+    src.add_argument("--data", metavar="DIR", help="dataset folder")
+    src.add_argument("--on-the-fly", action="store_true", help="generate pairs with Warp IK (shipped robot)")
+    e.add_argument("--split", default="test", help="dataset split (default %(default)s)")
+    e.add_argument("--skin", metavar="FILE", help="skin .npz for --on-the-fly (default: the run's skin.npz)")
+    e.add_argument(
+        "--batches",
+        type=int_at_least(0),
+        default=0,
+        help=f"batches to evaluate, 0 = all ({ON_THE_FLY_EVAL_BATCHES} on the fly)",
+    )
+    e.add_argument("--batch-size", type=int, default=d.batch_size, help="samples per batch (default %(default)s)")
+    e.add_argument("--device", default="cpu", help="torch device (default %(default)s)")
+    e.add_argument("--seed", type=int, default=12345, help="seed of the on-the-fly pairs (default %(default)s)")
+    e.add_argument("--json", metavar="FILE", help="also write the metrics as JSON")
+    e.set_defaults(func=_command("mgwarp.train", "cmd_eval"))
+
+    model = subparsers.add_parser("model", help="the MorphoGuard model zoo")
+    model_sub = model.add_subparsers(dest="model_command", required=True)
+    ls = model_sub.add_parser("list", help="presets with parameters and FLOPs next to the paper's")
+    ls.add_argument("--n-points", type=int, default=PAPER_N_POINTS, help="material points N (default %(default)s)")
+    ls.add_argument("--n-dof", type=int, default=PAPER_N_DOF, help="joints (default %(default)s)")
+    ls.set_defaults(func=_command("mgwarp.train", "cmd_model_list"))
+
+
+def add_export_commands(subparsers: argparse._SubParsersAction) -> None:
+    """Register ``export robot [PATH] --skin FILE --out robot.usda [--q ...]`` on the top-level subparsers."""
+    export = subparsers.add_parser("export", help="write USD stages for offline viewing")
+    commands = export.add_subparsers(dest="export_command", required=True)
+    robot = commands.add_parser("robot", help="a static USD stage of a robot and its skin, with a PNG preview")
+    robot.add_argument("path", nargs="?", help="URDF/MJCF/USD file (default: the shipped dual-arm robot)")
+    robot.add_argument("--skin", help="skin file (default: sample one with --spacing/--seed)")
+    robot.add_argument("--out", default="robot.usda", help="output .usda/.usd/.usdc file (default %(default)s)")
+    robot.add_argument("--q", type=float, nargs="+", metavar="Q", help="joint coordinates [rad|m] (default: neutral)")
+    robot.add_argument("--color-by", choices=COLOR_BY, default="region", help="MP colours (default %(default)s)")
+    robot.add_argument("--spacing", type=float, default=DEFAULT_SPACING, help="MP spacing [m] (default %(default)s)")
+    robot.add_argument("--seed", type=int, default=0, help="skin sampling seed (default %(default)s)")
+    robot.set_defaults(func=_command("mgwarp.usd", "cmd_export_robot"))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -16,10 +16,10 @@ import trimesh
 import warp as wp
 from scipy.spatial import cKDTree
 
+from .defaults import DEFAULT_SPACING
 from .fileio import write_stream_atomic
 from .robot import Robot
 
-DEFAULT_SPACING = 0.025  # [m]; about 1,000 MPs on the shipped dual-arm robot
 OVERSAMPLE = 12.0  # uniform candidates per spacing^2 of area before Poisson thinning
 SKIN_FORMAT = "mgwarp-skin/1"
 

@@ -55,28 +55,27 @@ import torch
 import torch.distributed as dist
 from tqdm.auto import tqdm
 
-from mgwarp.cliutil import int_at_least
 from mgwarp.data.stream import InGraphBatch
 from mgwarp.fileio import atomic_write, make_temp_dir, sha256_file, write_text_atomic
 from mgwarp.kinematics import Kinematics
 from mgwarp.model import (
-    DEFAULT_PRESET,
-    PAPER_N_DOF,
-    PAPER_N_POINTS,
-    PRESETS,
     ModelConfig,
     MorphoGuard,
     build_model,
     format_model_table,
-    get_preset,
     load_model,
     morphoguard_loss,
     save_model,
     save_weights,
 )
-from mgwarp.model.config import is_int, is_real, require
 from mgwarp.robot import Robot
 from mgwarp.skin import Skin, SkinError
+from mgwarp.train_config import (
+    DISTRIBUTED_BACKENDS,
+    ON_THE_FLY_EVAL_BATCHES,
+    ON_THE_FLY_STEPS_PER_EPOCH,
+    TrainConfig,
+)
 
 RUN_FORMAT = "mgwarp-train/1"
 CHECKPOINT_FORMAT = "mgwarp-checkpoint/1"
@@ -99,140 +98,10 @@ METRIC_COLUMNS = tuple(
     "epoch_time_s samples_per_s data_frac".split()
 )
 _CHECKPOINT_NAME = re.compile(r"epoch_(\d{4,})")
-_INT_MINIMA = {
-    "epochs": 1,
-    "batch_size": 1,
-    "checkpoint_every": 1,
-    "keep_checkpoints": 1,
-    "norm_batches": 1,
-    "warmup_steps": 0,
-    "val_batches": 0,
-    "seed": 0,
-}
 
 
 class CheckpointError(ValueError):
     """A checkpoint or run directory is unreadable, incomplete or does not match the requested run."""
-
-
-@dataclasses.dataclass
-class TrainConfig:
-    """Settings of a training run (JSON-serialisable; saved in the run's ``config.json``).
-
-    Attributes:
-        preset: Base model preset (:func:`~mgwarp.model.get_preset`); None: :class:`ModelConfig` defaults.
-        model: ModelConfig field overrides applied on top of the preset (``n_points``/``n_dof`` come from the skin
-            and robot; given here they must agree).
-        epochs: Number of epochs.
-        steps_per_epoch: Optimiser steps per epoch; required for infinite sources, at most ``len(source)`` for
-            finite ones (None: one pass over the source).
-        batch_size: Samples per step of the sources the CLI builds (in-process sources bring their own); in a
-            distributed run the global batch, split evenly over the processes (it must be divisible by their number).
-        lr: Peak learning rate of AdamW.
-        weight_decay: AdamW weight decay, applied to weight matrices only (not biases or norms).
-        warmup_steps: Steps of linear warm-up from lr / warmup_steps to lr; then cosine decay to
-            ``lr * min_lr_ratio`` at the last step.
-        min_lr_ratio: Final learning rate as a fraction of ``lr``.
-        grad_clip: Maximum global gradient norm (0: no clipping).
-        amp: bf16 autocast for the training forward pass on CUDA (ignored on CPU).
-        compile: Wrap the training loss in ``torch.compile``.
-        cuda_graph: On CUDA, replay each optimiser step (forward, backward, clipping, AdamW) from one CUDA graph
-            captured after a few eager steps (:class:`GraphedTrainStep`); ignored on CPU, with ``compile`` and in
-            distributed runs. Batches of another size run eagerly. On by default (8-9x the eager samples/s of
-            small_5m and medium_25m on an H100, BENCHMARKS.md).
-        seed: Seed of the weights, the noise injection and dropout.
-        device: Torch device, e.g. ``cpu`` or ``cuda:0``.
-        out_dir: Run directory.
-        val_batches: Validation batches per epoch (0: all batches of a finite validation source).
-        norm_batches: Training batches used to fit the input/output normaliser before training.
-        checkpoint_every: Write a checkpoint (and metrics.csv, loss.png) every this many epochs, and after the last.
-        keep_checkpoints: Newest checkpoints kept in ``checkpoints/``.
-        data: Description of the training data (a dataset path or ``on-the-fly``); the CLI uses it on resume.
-        progress: Show a progress bar of the steps (on a terminal) and one line per epoch.
-        stop_by: Wall-clock time (``time.time()``) [s] by which this call should end, or None. After each epoch,
-            when one more epoch as long as the last (validation and checkpoint included) would end later, the run
-            writes a checkpoint and returns with ``stopped`` set; resuming goes on from there, as from any
-            checkpoint. Not compared on resume.
-        cudnn_benchmark: On CUDA, let cuDNN time its convolution algorithms for the step's shapes
-            (``torch.backends.cudnn.benchmark``) during the run; the CNN backbone's convolutions may run faster.
-            Off by default, as in PyTorch; not compared on resume.
-    """
-
-    preset: str | None = DEFAULT_PRESET
-    model: dict[str, Any] = dataclasses.field(default_factory=dict)
-    epochs: int = 10
-    steps_per_epoch: int | None = None
-    batch_size: int = 256
-    lr: float = 1e-3
-    weight_decay: float = 0.01
-    warmup_steps: int = 100
-    min_lr_ratio: float = 0.01
-    grad_clip: float = 1.0
-    amp: bool = True
-    compile: bool = False
-    cuda_graph: bool = True
-    seed: int = 0
-    device: str = "cpu"
-    out_dir: str = "runs/train"
-    val_batches: int = 8
-    norm_batches: int = 8
-    checkpoint_every: int = 1
-    keep_checkpoints: int = 2
-    data: str = ""
-    progress: bool = True
-    stop_by: float | None = None
-    cudnn_benchmark: bool = False
-
-    def __post_init__(self) -> None:
-        for name, low in _INT_MINIMA.items():
-            value = getattr(self, name)
-            require("TrainConfig", name, value, is_int(value) and value >= low, f"an int >= {low}")
-        spe = self.steps_per_epoch
-        require("TrainConfig", "steps_per_epoch", spe, spe is None or (is_int(spe) and spe >= 1), "None or an int >= 1")
-        for name, check, expected in (
-            ("lr", lambda v: v > 0, "> 0"),
-            ("weight_decay", lambda v: v >= 0, ">= 0"),
-            ("grad_clip", lambda v: v >= 0, ">= 0"),
-            ("min_lr_ratio", lambda v: 0 <= v <= 1, "in [0, 1]"),
-        ):
-            value = getattr(self, name)
-            require("TrainConfig", name, value, is_real(value) and check(value), f"a number {expected}")
-        for name in ("amp", "compile", "cuda_graph", "progress", "cudnn_benchmark"):
-            require("TrainConfig", name, getattr(self, name), isinstance(getattr(self, name), bool), "a bool")
-        stop = self.stop_by
-        require("TrainConfig", "stop_by", stop, stop is None or (is_real(stop) and stop > 0), "None or a time > 0")
-        if self.preset is not None and self.preset not in PRESETS:
-            raise ValueError(f"TrainConfig.preset: unknown preset {self.preset!r}; valid presets: {', '.join(PRESETS)}")
-        require("TrainConfig", "model", self.model, isinstance(self.model, dict), "a dict of ModelConfig overrides")
-        fields = {f.name for f in dataclasses.fields(ModelConfig)}
-        unknown = sorted(set(self.model) - fields)
-        if unknown:
-            raise ValueError(f"TrainConfig.model: unknown ModelConfig key(s) {unknown}; valid keys: {sorted(fields)}")
-
-    def to_dict(self) -> dict[str, Any]:
-        """A JSON-serialisable dict of every field (tuples become lists)."""
-        return json.loads(json.dumps(dataclasses.asdict(self)))
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
-        """Builds a config from a (possibly partial) dict; unknown keys raise ``ValueError`` naming them."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise ValueError(f"unknown TrainConfig key(s) {unknown}; valid keys: {sorted(names)}")
-        return cls(**data)
-
-    def model_config(self, n_points: int, n_dof: int) -> ModelConfig:
-        """The resolved model config for a skin of ``n_points`` MPs and a robot of ``n_dof`` joints.
-
-        Raises:
-            ValueError: Unknown preset or override, invalid value, or sizes that disagree with the overrides.
-        """
-        for name, size in (("n_points", n_points), ("n_dof", n_dof)):
-            if name in self.model and self.model[name] != size:
-                raise ValueError(f"TrainConfig.model.{name}={self.model[name]} but the data has {name}={size}")
-        base = get_preset(self.preset, n_points, n_dof) if self.preset else ModelConfig(n_points, n_dof)
-        return dataclasses.replace(base, **self.model)
 
 
 # metrics ----------------------------------------------------------------------------------------------------------
@@ -604,7 +473,6 @@ def _host_floats(state: dict[str, Any]) -> dict[str, Any]:
 #: Seed offset between ranks: rank r seeds its noise RNG (and, from rank 1 on, its torch RNG) with seed + r * this.
 RANK_SEED_STRIDE = 1_000_003
 _TORCHRUN_VARS = ("RANK", "LOCAL_RANK", "WORLD_SIZE")
-_BACKENDS = ("nccl", "gloo")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -703,8 +571,8 @@ def init_distributed(device: str = "cpu", backend: str | None = None) -> Iterato
     else:
         raise ValueError(f"distributed training runs on cpu or cuda devices, got {device!r}")
     backend = backend or ("nccl" if kind == "cuda" else "gloo")
-    if backend not in _BACKENDS:
-        raise ValueError(f"unknown backend {backend!r}; valid backends: {', '.join(_BACKENDS)}")
+    if backend not in DISTRIBUTED_BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; valid backends: {', '.join(DISTRIBUTED_BACKENDS)}")
     if backend == "nccl" and kind != "cuda":
         raise ValueError("the nccl backend needs CUDA devices; use --backend gloo (the default) on the CPU")
     owned = not dist.is_initialized()
@@ -1630,8 +1498,6 @@ _ARG_FIELDS = tuple(
     "device "
     "val_batches norm_batches checkpoint_every keep_checkpoints progress cudnn_benchmark".split()
 )
-ON_THE_FLY_STEPS_PER_EPOCH = 1000  # `mgwarp train --on-the-fly` default; a CUDA round feeds ~2,000
-_ON_THE_FLY_EVAL_BATCHES = 16
 _LAUNCH = "torchrun --nproc-per-node N -m mgwarp.cli train --distributed ..."
 
 
@@ -1761,7 +1627,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     data = "on-the-fly" if args.on_the_fly else args.data
     skin_path = args.skin or (_run_skin(args.checkpoint) if args.on_the_fly else None)
     source, _, robot, skin = _open_sources(data, args.batch_size, args.device, args.seed, skin_path, split=args.split)
-    max_batches = args.batches or (_ON_THE_FLY_EVAL_BATCHES if args.on_the_fly else None)
+    max_batches = args.batches or (ON_THE_FLY_EVAL_BATCHES if args.on_the_fly else None)
     metrics = evaluate(args.checkpoint, source, robot, skin, args.device, max_batches, progress=True)
     title = "on-the-fly" if args.on_the_fly else f"{Path(args.data).name} / {args.split}"
     print(format_metrics_table(metrics, title))
@@ -1774,135 +1640,3 @@ def cmd_model_list(args: argparse.Namespace) -> int:
     """``mgwarp model list``."""
     print(format_model_table(args.n_points, args.n_dof))
     return 0
-
-
-def add_train_commands(subparsers: argparse._SubParsersAction) -> None:
-    """Registers ``train``, ``eval`` and ``model list`` on the ``mgwarp`` command's subparsers.
-
-    Each sets ``func`` (``args.func(args) -> exit code``); errors are raised as ValueError / FileNotFoundError.
-    """
-    d = TrainConfig()
-    raw = argparse.RawDescriptionHelpFormatter
-    p = subparsers.add_parser(
-        "train",
-        help="train a MorphoGuard model",
-        formatter_class=raw,
-        description="Train a MorphoGuard model on dataset shards or on pairs generated on the fly, writing a run\n"
-        "directory (config.json, metrics.csv, loss.png, checkpoints/).",
-        epilog="examples:\n"
-        "  mgwarp train --preset small_5m --data data/pairs --epochs 20 --out runs/small\n"
-        "  mgwarp train --on-the-fly --steps-per-epoch 500 --device cuda:0 --out runs/otf\n"
-        "  mgwarp train --out runs/small --resume      # continue with the saved settings\n"
-        "  torchrun --nproc-per-node 4 -m mgwarp.cli train --distributed --data data/pairs --device cuda \\\n"
-        "      --batch-size 1024 --out runs/ddp         # 4 GPUs, 256 samples per GPU and step",
-    )
-    src = p.add_mutually_exclusive_group()
-    src.add_argument("--data", metavar="DIR", help="dataset folder (shards + manifest; train and val splits)")
-    src.add_argument("--on-the-fly", action="store_true", help="generate pairs with Warp IK (shipped robot)")
-    p.add_argument(
-        "--skin", metavar="FILE", help="skin .npz for --on-the-fly (default: the run's on resume, else sampled)"
-    )
-    p.add_argument(
-        "--preset", metavar="NAME", help=f"model preset (default {d.preset}; `mgwarp model list` shows them)"
-    )
-    p.add_argument("--config", metavar="FILE.json", help="model config overrides as JSON (may name a base 'preset')")
-    p.add_argument("--out", default=d.out_dir, metavar="DIR", help="run directory (default %(default)s)")
-    p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint of --out")
-    p.add_argument(
-        "--time-limit",
-        type=float,
-        metavar="S",
-        help="end within S seconds: stop after the last epoch that fits, checkpointed; --resume continues "
-        "(default: no limit)",
-    )
-    p.add_argument("--epochs", type=int, metavar="N", help=f"epochs (default {d.epochs})")
-    p.add_argument(
-        "--steps-per-epoch",
-        type=int,
-        metavar="N",
-        help=f"steps per epoch (default: one pass; {ON_THE_FLY_STEPS_PER_EPOCH} on the fly)",
-    )
-    p.add_argument(
-        "--batch-size",
-        type=int,
-        metavar="N",
-        help=f"samples per step, the global batch with --distributed (split evenly; default {d.batch_size})",
-    )
-    p.add_argument("--lr", type=float, metavar="X", help=f"peak AdamW learning rate (default {d.lr})")
-    p.add_argument("--weight-decay", type=float, metavar="X", help=f"AdamW weight decay (default {d.weight_decay})")
-    p.add_argument(
-        "--warmup-steps",
-        type=int,
-        metavar="N",
-        help=f"linear warm-up steps before the cosine decay (default {d.warmup_steps})",
-    )
-    p.add_argument("--min-lr-ratio", type=float, metavar="X", help=f"final lr / peak lr (default {d.min_lr_ratio})")
-    p.add_argument("--grad-clip", type=float, metavar="X", help=f"max gradient norm, 0 = off (default {d.grad_clip})")
-    p.add_argument("--amp", action=argparse.BooleanOptionalAction, help="bf16 autocast on CUDA (default on)")
-    p.add_argument(
-        "--cudnn-benchmark",
-        action=argparse.BooleanOptionalAction,
-        help="let cuDNN time its convolution algorithms on CUDA (default off)",
-    )
-    p.add_argument("--compile", action=argparse.BooleanOptionalAction, help="torch.compile the loss (default off)")
-    p.add_argument(
-        "--cuda-graph",
-        action=argparse.BooleanOptionalAction,
-        help="on CUDA, replay each optimiser step from one captured CUDA graph (default on; no effect on CPU, "
-        "with --compile or --distributed)",
-    )
-    p.add_argument("--seed", type=int, metavar="N", help=f"seed of weights, noise and data order (default {d.seed})")
-    p.add_argument("--device", metavar="DEV", help=f"torch device, e.g. cuda:0 (default {d.device})")
-    p.add_argument(
-        "--val-batches", type=int, metavar="N", help=f"validation batches per epoch, 0 = all (default {d.val_batches})"
-    )
-    p.add_argument(
-        "--norm-batches", type=int, metavar="N", help=f"batches to fit the normaliser on (default {d.norm_batches})"
-    )
-    p.add_argument(
-        "--checkpoint-every", type=int, metavar="N", help=f"epochs between checkpoints (default {d.checkpoint_every})"
-    )
-    p.add_argument("--keep-checkpoints", type=int, metavar="N", help=f"checkpoints kept (default {d.keep_checkpoints})")
-    p.add_argument(
-        "--progress", action=argparse.BooleanOptionalAction, help="progress bar and epoch lines (default on)"
-    )
-    p.add_argument(
-        "--distributed",
-        action="store_true",
-        help="one process of a torchrun job: DistributedDataParallel on cuda:LOCAL_RANK (or the CPU), data "
-        "sharded by rank, rank 0 writes the run",
-    )
-    p.add_argument(
-        "--backend", choices=_BACKENDS, help="torch.distributed backend (default: nccl on CUDA, gloo on the CPU)"
-    )
-    p.set_defaults(func=cmd_train)
-
-    e = subparsers.add_parser(
-        "eval",
-        help="evaluate a trained model",
-        description="Loss, joint error [deg] and morphology error [mm] of a model, as a Markdown table.",
-    )
-    e.add_argument("checkpoint", metavar="CKPT", help="model .safetensors, checkpoint folder or run directory")
-    src = e.add_mutually_exclusive_group()
-    src.add_argument("--data", metavar="DIR", help="dataset folder")
-    src.add_argument("--on-the-fly", action="store_true", help="generate pairs with Warp IK (shipped robot)")
-    e.add_argument("--split", default="test", help="dataset split (default %(default)s)")
-    e.add_argument("--skin", metavar="FILE", help="skin .npz for --on-the-fly (default: the run's skin.npz)")
-    e.add_argument(
-        "--batches",
-        type=int_at_least(0),
-        default=0,
-        help=f"batches to evaluate, 0 = all ({_ON_THE_FLY_EVAL_BATCHES} on the fly)",
-    )
-    e.add_argument("--batch-size", type=int, default=d.batch_size, help="samples per batch (default %(default)s)")
-    e.add_argument("--device", default="cpu", help="torch device (default %(default)s)")
-    e.add_argument("--seed", type=int, default=12345, help="seed of the on-the-fly pairs (default %(default)s)")
-    e.add_argument("--json", metavar="FILE", help="also write the metrics as JSON")
-    e.set_defaults(func=cmd_eval)
-
-    model = subparsers.add_parser("model", help="the MorphoGuard model zoo")
-    model_sub = model.add_subparsers(dest="model_command", required=True)
-    ls = model_sub.add_parser("list", help="presets with parameters and FLOPs next to the paper's")
-    ls.add_argument("--n-points", type=int, default=PAPER_N_POINTS, help="material points N (default %(default)s)")
-    ls.add_argument("--n-dof", type=int, default=PAPER_N_DOF, help="joints (default %(default)s)")
-    ls.set_defaults(func=cmd_model_list)

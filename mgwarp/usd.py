@@ -35,12 +35,12 @@ import numpy as np
 import trimesh
 from pxr import Gf, Sdf, Tf, Usd, UsdGeom, Vt
 
+from .defaults import COLOR_BY
 from .kinematics import Kinematics
 from .robot import Robot
-from .skin import DEFAULT_SPACING, Skin, collision_shapes
+from .skin import Skin, collision_shapes
 
 USD_SUFFIXES = (".usd", ".usda", ".usdc")
-COLOR_BY = ("region", "link")
 OBJECT_KINDS = ("box", "cylinder", "sphere")
 MP_RADIUS = 0.005  # [m]; Skin widths are 2 * radius
 ROBOT_COLOR = (0.62, 0.64, 0.68)
@@ -593,18 +593,3 @@ def cmd_export_robot(args: argparse.Namespace) -> int:
     path = export_robot(robot, skin, args.out, q=None if args.q is None else np.asarray(args.q), color_by=args.color_by)
     print(f"wrote {path} ({robot.body_count} links, {skin.n_points} MPs) and {path.stem}_preview.png beside it")
     return 0
-
-
-def add_export_commands(subparsers: argparse._SubParsersAction) -> None:
-    """Register ``export robot [PATH] --skin FILE --out robot.usda [--q ...]`` on the top-level subparsers."""
-    export = subparsers.add_parser("export", help="write USD stages for offline viewing")
-    commands = export.add_subparsers(dest="export_command", required=True)
-    robot = commands.add_parser("robot", help="a static USD stage of a robot and its skin, with a PNG preview")
-    robot.add_argument("path", nargs="?", help="URDF/MJCF/USD file (default: the shipped dual-arm robot)")
-    robot.add_argument("--skin", help="skin file (default: sample one with --spacing/--seed)")
-    robot.add_argument("--out", default="robot.usda", help="output .usda/.usd/.usdc file (default %(default)s)")
-    robot.add_argument("--q", type=float, nargs="+", metavar="Q", help="joint coordinates [rad|m] (default: neutral)")
-    robot.add_argument("--color-by", choices=COLOR_BY, default="region", help="MP colours (default %(default)s)")
-    robot.add_argument("--spacing", type=float, default=DEFAULT_SPACING, help="MP spacing [m] (default %(default)s)")
-    robot.add_argument("--seed", type=int, default=0, help="skin sampling seed (default %(default)s)")
-    robot.set_defaults(func=cmd_export_robot)

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import argparse
 import ast
+import json
+import subprocess
+import sys
 
 import numpy as np
 
 from mgwarp import Skin
-from mgwarp.cli import main
+from mgwarp.cli import build_parser, main
 
 
 def test_robot_info(capsys):
@@ -88,3 +92,38 @@ def test_demo_help_says_it_resumes_and_a_settings_mismatch_suggests_a_new_out(tm
     assert main(["demo", "--out", str(tmp_path), "--pairs", "3000", "--spacing", "0.045"]) == 2
     err = capsys.readouterr().err
     assert "cannot resume" in err and "--out NEW_DIR" in err
+
+
+def _verb_paths(parser: argparse.ArgumentParser, path: tuple[str, ...] = ()) -> list[tuple[str, ...]]:
+    """Every command path of ``parser`` (``()``, ``("data",)``, ``("data", "generate")``, ...)."""
+    paths = [path]
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                paths += _verb_paths(sub, (*path, name))
+    return paths
+
+
+def test_help_of_every_verb_imports_neither_newton_warp_nor_torch():
+    """``mgwarp --help``, each ``mgwarp VERB --help`` and ``import mgwarp`` load no heavy module (they answer in
+    about 0.15 s instead of 10-16 s on the 2-core development machine, BENCHMARKS.md)."""
+    paths = _verb_paths(build_parser())
+    assert ("train",) in paths and ("data", "generate") in paths and ("export", "robot") in paths
+    code = (
+        "import contextlib, io, json, sys\n"
+        "import mgwarp\n"
+        "from mgwarp.cli import main\n"
+        "heavy = lambda: sorted(m for m in ('newton', 'warp', 'torch') if m in sys.modules)\n"
+        "found = {'import mgwarp': heavy()}\n"
+        f"for path in {paths!r}:\n"
+        "    with contextlib.redirect_stdout(io.StringIO()) as out, contextlib.suppress(SystemExit):\n"
+        "        main([*path, '--help'])\n"
+        "    assert 'usage: mgwarp' in out.getvalue(), path\n"
+        "    found[' '.join(path) or '(none)'] = heavy()\n"
+        "print(json.dumps(found))\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    found = json.loads(done.stdout)
+    assert len(found) == len(paths) + 1
+    assert all(not heavy for heavy in found.values()), found

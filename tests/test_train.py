@@ -14,9 +14,10 @@ import torch
 from safetensors.torch import load_file
 
 from mgwarp import Skin, train
+from mgwarp.cli import add_train_commands
 from mgwarp.kinematics import Kinematics
 from mgwarp.model import PRESETS
-from mgwarp.train import CheckpointError, TrainConfig, add_train_commands, evaluate, list_checkpoints
+from mgwarp.train import CheckpointError, TrainConfig, evaluate, list_checkpoints
 
 try:
     from mgwarp.data.stream import PairBatch

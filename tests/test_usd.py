@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 from pxr import Gf, Usd, UsdGeom
 
+from mgwarp.cli import add_export_commands
 from mgwarp.kinematics import Kinematics
 from mgwarp.skin import collision_shapes
-from mgwarp.usd import UsdRecorder, add_export_commands, export_robot
+from mgwarp.usd import UsdRecorder, export_robot
 
 FPS = 20.0
 FIRST = 2  # first time code of the recording: times are (FIRST + k) / FPS

@@ -1,0 +1,7 @@
+"""Defaults and choices that the command line shows, in a module that imports nothing heavy (no Newton, Warp or
+torch), so that ``mgwarp VERB --help`` answers at once; the library modules take them from here."""
+
+#: MP spacing of a sampled skin [m]; about 1,000 MPs on the shipped dual-arm robot.
+DEFAULT_SPACING = 0.025
+#: What the MP colours of an exported USD stage show.
+COLOR_BY = ("region", "link")
