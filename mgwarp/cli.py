@@ -178,7 +178,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from .data.report import split_report
     from .data.store import DatasetError, generate_dataset, read_manifest
     from .data.stream import DatasetPairs
-    from .train import CheckpointError, TrainConfig, evaluate, format_metrics_table, train
+    from .model import CheckpointError
+    from .train import evaluate, format_metrics_table, train
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

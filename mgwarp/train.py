@@ -42,7 +42,6 @@ import io
 import json
 import math
 import os
-import re
 import shutil
 import sys
 import time
@@ -59,12 +58,18 @@ from mgwarp.data.stream import InGraphBatch
 from mgwarp.fileio import atomic_write, make_temp_dir, sha256_file, write_text_atomic
 from mgwarp.kinematics import Kinematics
 from mgwarp.model import (
+    CheckpointError,
     ModelConfig,
     MorphoGuard,
     build_model,
+    check_run_skin,
     format_model_table,
-    load_model,
+    list_checkpoints,
+    load_model_file,
+    load_trained_model,
     morphoguard_loss,
+    resolve_model_file,
+    run_skin_path,
     save_model,
     save_weights,
 )
@@ -97,11 +102,6 @@ METRIC_COLUMNS = tuple(
     "epoch step lr train_loss train_loss_m train_loss_g val_loss val_joint_err_deg val_morph_err_mm "
     "epoch_time_s samples_per_s data_frac".split()
 )
-_CHECKPOINT_NAME = re.compile(r"epoch_(\d{4,})")
-
-
-class CheckpointError(ValueError):
-    """A checkpoint or run directory is unreadable, incomplete or does not match the requested run."""
 
 
 # metrics ----------------------------------------------------------------------------------------------------------
@@ -764,13 +764,6 @@ def _file_digest(path: Path) -> dict[str, Any]:
     return {"bytes": path.stat().st_size, "sha256": sha256_file(path)}
 
 
-def list_checkpoints(run_dir: str | Path) -> list[Path]:
-    """Complete checkpoint folders of a run, oldest first."""
-    root = Path(run_dir) / "checkpoints"
-    found = [p for p in root.glob("epoch_*") if p.is_dir() and _CHECKPOINT_NAME.fullmatch(p.name)]
-    return sorted(found, key=lambda p: int(p.name.split("_")[1]))
-
-
 def _rng_state(generator: torch.Generator, device: torch.device | None = None) -> dict[str, Any]:
     """Torch RNG states: CPU, every CUDA device (only ``device``'s, when given: one process of a distributed run),
     and the noise generator (sources carry their own seeds)."""
@@ -853,15 +846,6 @@ def _read_json(path: Path, what: str) -> dict[str, Any]:
     return data
 
 
-def _load_model_file(path: Path, device: str | torch.device) -> MorphoGuard:
-    if not path.is_file():
-        raise FileNotFoundError(f"model file not found: {path}")
-    try:
-        return load_model(path, device=str(device))
-    except Exception as exc:
-        raise CheckpointError(f"{path}: not a readable MorphoGuard model ({type(exc).__name__}: {exc})") from exc
-
-
 def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tuple[MorphoGuard, dict, dict]:
     """Reads a checkpoint folder written by :func:`save_checkpoint`.
 
@@ -885,40 +869,12 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tup
                 f"{file}: truncated or corrupt ({file.stat().st_size} bytes, expected {expected['bytes']} with "
                 f"SHA-256 {expected['sha256'][:12]}...); delete {path} to resume from an older checkpoint"
             )
-    model = _load_model_file(path / "model.safetensors", device)
+    model = load_model_file(path / "model.safetensors", device)
     try:
         state = torch.load(path / "state.pt", map_location="cpu", weights_only=True)
     except Exception as exc:
         raise CheckpointError(f"{path / 'state.pt'}: unreadable training state ({type(exc).__name__}: {exc})") from exc
     return model, state, meta
-
-
-def resolve_model_file(path: str | Path) -> Path:
-    """The model file behind ``path``: a ``.safetensors`` file, a checkpoint folder, or a run directory (its
-    newest checkpoint).
-
-    Raises:
-        FileNotFoundError: Nothing loadable at ``path``.
-    """
-    path = Path(path)
-    if path.is_file():
-        return path
-    if (path / "model.safetensors").is_file():
-        return path / "model.safetensors"
-    checkpoints = list_checkpoints(path)
-    if checkpoints:
-        return checkpoints[-1] / "model.safetensors"
-    raise FileNotFoundError(f"no model at {path}: expected a .safetensors file, a checkpoint folder or a run directory")
-
-
-def load_trained_model(path: str | Path, device: str | torch.device = "cpu") -> MorphoGuard:
-    """The model behind ``path`` (see :func:`resolve_model_file`), in eval mode on ``device``.
-
-    Raises:
-        FileNotFoundError: Nothing loadable at ``path``.
-        CheckpointError: The model file is truncated or corrupt (the message names it).
-    """
-    return _load_model_file(resolve_model_file(path), device)
 
 
 def _run_record(config: TrainConfig, model_config: ModelConfig, robot: Robot, skin: Skin) -> dict[str, Any]:
@@ -1416,8 +1372,8 @@ def evaluate(
         model = checkpoint.to(device)
         where = "model"
     else:
+        model = load_trained_model(checkpoint, device)
         where = resolve_model_file(checkpoint)
-        model = _load_model_file(where, device)
         check_run_skin(where, skin)
     cfg = model.config
     if (cfg.n_points, cfg.n_dof) != (skin.n_points, robot.dof_count):
@@ -1542,30 +1498,6 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     return config
 
 
-def _run_skin(path: str | Path) -> str | None:
-    """The skin.npz of the run directory holding ``path`` (a run, checkpoint or model file), if any."""
-    for folder in (Path(path), *Path(path).parents)[:4]:
-        if (folder / "skin.npz").is_file() and (folder / "config.json").is_file():
-            return str(folder / "skin.npz")
-    return None
-
-
-def check_run_skin(checkpoint: str | Path, skin: Skin) -> None:
-    """Raises SkinError if the training run holding ``checkpoint`` (a run, checkpoint or model file) saved a
-    skin.npz whose MPs differ from ``skin``'s (count, ids, links or local positions): the model reads its i-th
-    input as the i-th MP of its own skin. A model file outside a run directory is not checked."""
-    saved = _run_skin(checkpoint)
-    if saved is None or (skin.source and Path(skin.source).resolve() == Path(saved).resolve()):
-        return
-    difference = Skin.load(saved).point_difference(skin)
-    if difference is not None:
-        given = skin.source or "the given skin"
-        raise SkinError(
-            f"{given} is not the skin {checkpoint} was trained for ({saved}): {difference}; use {saved} (or a "
-            "dataset made with it), or a model trained for this skin"
-        )
-
-
 def cmd_train(args: argparse.Namespace) -> int:
     """``mgwarp train``; with ``--distributed``, one process of a torchrun job."""
     env = torchrun_env()
@@ -1589,7 +1521,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 def _train_from_args(args: argparse.Namespace, config: TrainConfig, ctx: DistributedContext | None = None) -> int:
     skin_path = args.skin
     if config.data == "on-the-fly" and skin_path is None and args.resume:
-        skin_path = _run_skin(args.out)
+        skin_path = run_skin_path(args.out)
     common = (config.data, config.batch_size, config.device, config.seed, skin_path)
     if config.data != "on-the-fly" and (ctx is None or ctx.rank == 0):
         from mgwarp.data.store import incomplete_warning, read_manifest
@@ -1625,7 +1557,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if bool(args.data) == bool(args.on_the_fly):
         raise ValueError("give the evaluation data: --data DIR or --on-the-fly")
     data = "on-the-fly" if args.on_the_fly else args.data
-    skin_path = args.skin or (_run_skin(args.checkpoint) if args.on_the_fly else None)
+    skin_path = args.skin or (run_skin_path(args.checkpoint) if args.on_the_fly else None)
     source, _, robot, skin = _open_sources(data, args.batch_size, args.device, args.seed, skin_path, split=args.split)
     max_batches = args.batches or (ON_THE_FLY_EVAL_BATCHES if args.on_the_fly else None)
     metrics = evaluate(args.checkpoint, source, robot, skin, args.device, max_batches, progress=True)

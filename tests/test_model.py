@@ -14,6 +14,7 @@ from mgwarp.model import (
     PAPER_N_POINTS,
     PRESETS,
     SCALE_PRESETS,
+    CheckpointError,
     ModelConfig,
     Normalizer,
     build_model,
@@ -21,9 +22,12 @@ from mgwarp.model import (
     flops_per_sample,
     format_model_table,
     get_preset,
+    list_checkpoints,
     list_presets,
     load_model,
+    load_trained_model,
     normalization,
+    resolve_model_file,
     save_model,
     scale_parameter_count,
 )
@@ -433,6 +437,37 @@ def test_checkpoint_round_trip(tmp_path):
     loaded = load_model(path)
     assert loaded.config == model.config
     torch.testing.assert_close(loaded(m0, dm), model(m0, dm), rtol=0, atol=0)
+
+
+def test_a_trained_model_loads_from_its_run_without_training_code(tmp_path):
+    """``load_trained_model`` finds a run directory's newest checkpoint (or takes a checkpoint folder or model
+    file), in a process that never imports ``mgwarp.train``; corrupt and missing files are named."""
+    import subprocess
+    import sys
+
+    model = tiny_model(tiny_config())
+    m0, dm, _ = batch()
+    for epoch in (1, 3):
+        folder = tmp_path / "run" / "checkpoints" / f"epoch_{epoch:04d}"
+        folder.mkdir(parents=True)
+        save_model(model.eval(), folder / "model.safetensors")
+    (tmp_path / "run" / "checkpoints" / "epoch_0009.tmp").mkdir()  # an unfinished one: not a checkpoint
+    assert [p.name for p in list_checkpoints(tmp_path / "run")] == ["epoch_0001", "epoch_0003"]
+    newest = tmp_path / "run" / "checkpoints" / "epoch_0003" / "model.safetensors"
+    for where in ("run", "run/checkpoints/epoch_0003", "run/checkpoints/epoch_0003/model.safetensors"):
+        assert resolve_model_file(tmp_path / where) == newest
+    torch.testing.assert_close(load_trained_model(tmp_path / "run")(m0, dm), model(m0, dm), rtol=0, atol=0)
+    code = (
+        "import sys; from mgwarp.model import load_trained_model\n"
+        f"load_trained_model({str(tmp_path / 'run')!r})\n"
+        "assert 'mgwarp.train' not in sys.modules, 'mgwarp.train imported'"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+    newest.write_bytes(b"not a model")
+    with pytest.raises(CheckpointError, match=r"epoch_0003/model\.safetensors: not a readable MorphoGuard model"):
+        load_trained_model(tmp_path / "run")
+    with pytest.raises(FileNotFoundError, match="no model at"):
+        load_trained_model(tmp_path / "nothing")
 
 
 def test_flops_match_analytic_mac_count():

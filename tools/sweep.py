@@ -529,7 +529,8 @@ def by_pair_set(train, val):
 def by_pair_loss(run: str | Path, by_pair, robot, skin, device: str) -> float:
     """L_m of the run's final model (its newest checkpoint) on :func:`by_pair_set`'s pairs; NaN if the run
     directory has no model (result files carried without checkpoints)."""
-    from mgwarp.train import evaluate, resolve_model_file
+    from mgwarp.model import resolve_model_file
+    from mgwarp.train import evaluate
 
     try:
         resolve_model_file(run)

@@ -1,9 +1,18 @@
-"""Saving and loading a MorphoGuard (weights, normaliser and config) as one safetensors file."""
+"""Saving and loading a MorphoGuard (weights, normaliser and config) as one safetensors file, and loading a
+trained one for inference from what a training run wrote (``mgwarp.train``'s run directory)::
+
+    RUN/config.json, RUN/skin.npz               the run's settings and the skin the model was trained for
+    RUN/checkpoints/epoch_0003/model.safetensors   a checkpoint's model file
+
+Nothing here imports training code.
+"""
 
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 from safetensors import safe_open
@@ -12,6 +21,15 @@ from safetensors.torch import load_file, save_file
 from mgwarp.fileio import apply_default_mode
 from mgwarp.model.config import ModelConfig
 from mgwarp.model.morphoguard import MorphoGuard
+
+if TYPE_CHECKING:
+    from mgwarp.skin import Skin
+
+_CHECKPOINT_NAME = re.compile(r"epoch_(\d{4,})")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint or run directory is unreadable, incomplete or does not match the requested run."""
 
 
 def save_model(model: MorphoGuard, path: str | Path) -> None:
@@ -41,3 +59,76 @@ def load_model(path: str | Path, device: str = "cpu") -> MorphoGuard:
     model = MorphoGuard(config, tensors.get("backbone.reference_points"))
     model.load_state_dict(tensors)
     return model.to(device).eval()
+
+
+def list_checkpoints(run_dir: str | Path) -> list[Path]:
+    """Complete checkpoint folders of a run, oldest first."""
+    root = Path(run_dir) / "checkpoints"
+    found = [p for p in root.glob("epoch_*") if p.is_dir() and _CHECKPOINT_NAME.fullmatch(p.name)]
+    return sorted(found, key=lambda p: int(p.name.split("_")[1]))
+
+
+def resolve_model_file(path: str | Path) -> Path:
+    """The model file behind ``path``: a ``.safetensors`` file, a checkpoint folder, or a run directory (its
+    newest checkpoint).
+
+    Raises:
+        FileNotFoundError: Nothing loadable at ``path``.
+    """
+    path = Path(path)
+    if path.is_file():
+        return path
+    if (path / "model.safetensors").is_file():
+        return path / "model.safetensors"
+    checkpoints = list_checkpoints(path)
+    if checkpoints:
+        return checkpoints[-1] / "model.safetensors"
+    raise FileNotFoundError(f"no model at {path}: expected a .safetensors file, a checkpoint folder or a run directory")
+
+
+def load_model_file(path: str | Path, device: str = "cpu") -> MorphoGuard:
+    """:func:`load_model` of the file ``path``, with a missing file as FileNotFoundError and an unreadable one as
+    :class:`CheckpointError` naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"model file not found: {path}")
+    try:
+        return load_model(path, device=str(device))
+    except Exception as exc:
+        raise CheckpointError(f"{path}: not a readable MorphoGuard model ({type(exc).__name__}: {exc})") from exc
+
+
+def load_trained_model(path: str | Path, device: str = "cpu") -> MorphoGuard:
+    """The model behind ``path`` (see :func:`resolve_model_file`), in eval mode on ``device``.
+
+    Raises:
+        FileNotFoundError: Nothing loadable at ``path``.
+        CheckpointError: The model file is truncated or corrupt (the message names it).
+    """
+    return load_model_file(resolve_model_file(path), device)
+
+
+def run_skin_path(path: str | Path) -> str | None:
+    """The skin.npz of the run directory holding ``path`` (a run, checkpoint or model file), if any."""
+    for folder in (Path(path), *Path(path).parents)[:4]:
+        if (folder / "skin.npz").is_file() and (folder / "config.json").is_file():
+            return str(folder / "skin.npz")
+    return None
+
+
+def check_run_skin(checkpoint: str | Path, skin: Skin) -> None:
+    """Raises SkinError if the training run holding ``checkpoint`` (a run, checkpoint or model file) saved a
+    skin.npz whose MPs differ from ``skin``'s (count, ids, links or local positions): the model reads its i-th
+    input as the i-th MP of its own skin. A model file outside a run directory is not checked."""
+    saved = run_skin_path(checkpoint)
+    if saved is None or (skin.source and Path(skin.source).resolve() == Path(saved).resolve()):
+        return
+    difference = type(skin).load(saved).point_difference(skin)
+    if difference is not None:
+        from mgwarp.skin import SkinError  # loaded already: skin is a Skin
+
+        given = skin.source or "the given skin"
+        raise SkinError(
+            f"{given} is not the skin {checkpoint} was trained for ({saved}): {difference}; use {saved} (or a "
+            "dataset made with it), or a model trained for this skin"
+        )
