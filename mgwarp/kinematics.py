@@ -23,6 +23,26 @@ def _is_torch(x: Any) -> bool:
     return type(x).__module__.startswith("torch")
 
 
+def transform_matrices(t: Array) -> Array:
+    """Homogeneous matrices ``(..., 4, 4)`` of transforms ``(..., 7)`` = (px, py, pz, qx, qy, qz, qw), unit
+    quaternions; numpy in gives numpy out, torch in gives torch out on the same device."""
+    if _is_torch(t):
+        import torch
+
+        stack = torch.stack
+    else:
+        t, stack = np.asarray(t), np.stack
+    x, y, z, w = t[..., 3], t[..., 4], t[..., 5], t[..., 6]
+    zero = x * 0
+    rows = (
+        (1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w), t[..., 0]),
+        (2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w), t[..., 1]),
+        (2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y), t[..., 2]),
+        (zero, zero, zero, zero + 1),
+    )
+    return stack([stack(row, -1) for row in rows], -2)
+
+
 class Kinematics:
     """Batched FK of bodies and skin MPs, and MP position Jacobians.
 
@@ -116,6 +136,23 @@ class Kinematics:
         if torch_in:
             return self._out(wp.to_torch(body_q).clone(), squeeze)
         return self._out(body_q.numpy().copy(), squeeze)
+
+    def link_transforms(self, q: Array) -> Array:
+        """World transforms of every link as homogeneous matrices ``(B, body_count, 4, 4)`` in
+        ``robot.link_names`` order (``(body_count, 4, 4)`` for ``q`` of shape ``(dof,)``): ``T[..., :3, :3]`` is
+        the link's orientation, ``T[..., :3, 3]`` its origin [m], and ``T @ (p, 1)`` takes a point ``p`` [m] of the
+        link frame to world. numpy or torch, as ``q``."""
+        return transform_matrices(self.body_transforms(q))
+
+    def frame(self, q: Array, name: str) -> Array:
+        """World transform ``(B, 4, 4)`` (``(4, 4)`` for ``q`` of shape ``(dof,)``) of the link ``name``, as in
+        :meth:`link_transforms`.
+
+        Raises:
+            KeyError: No link of that name (the message lists the links).
+        """
+        index = self.robot.link_index(name)
+        return transform_matrices(self.body_transforms(q)[..., index, :])
 
     def points(self, q: Array, normals: bool = False, out: Array | None = None) -> Array | tuple[Array, Array]:
         """World positions ``(B, n_points, 3)`` [m] of every MP (and world normals if ``normals``).

@@ -212,6 +212,49 @@ def test_real_robot_fk_matches_urdf_chain(relative):
         np.testing.assert_allclose(got[b, :, :3], ref, atol=FK_TOL)
 
 
+@pytest.mark.parametrize("relative", [None, "panda_description/urdf/panda_collision.urdf"])
+def test_link_transforms_and_frames_match_the_urdf_chain(relative, robot, device):
+    """Link frames (4x4) by index and by name vs the float64 URDF chain (shipped robot and the Panda), and vs
+    Newton's eval_fk with scipy's quaternion -> matrix; numpy and torch in and out, one q or a batch."""
+    from scipy.spatial.transform import Rotation
+
+    path = default_robot_path() if relative is None else robot_data_file(relative)
+    robot = robot if relative is None else Robot.from_file(path)
+    chain, batch = UrdfChain(path), 4
+    q = robot.sample_q(batch, seed=7)
+    kin = Kinematics(robot, device=device)
+    frames = kin.link_transforms(q)
+    assert isinstance(frames, np.ndarray) and frames.shape == (batch, robot.body_count, 4, 4)
+    for b in range(batch):
+        ref = chain.link_frames(_q_dict(robot, q[b]))
+        np.testing.assert_allclose(frames[b], np.stack([ref[name] for name in robot.link_names]), atol=FK_TOL)
+    for k, name in enumerate(robot.link_names):
+        np.testing.assert_array_equal(kin.frame(q, name), frames[:, k])
+        np.testing.assert_array_equal(kin.frame(q[2], name), frames[2, k])
+    assert kin.link_transforms(q[1]).shape == (robot.body_count, 4, 4)
+
+    builder = newton.ModelBuilder()
+    builder.replicate(robot.builder, batch)
+    model = builder.finalize(device=device)
+    state = model.state()
+    newton.eval_fk(model, wp.array(q.reshape(-1), dtype=float, device=device), model.joint_qd, state)
+    body_q = state.body_q.numpy().reshape(-1, 7).astype(np.float64)
+    expected = np.tile(np.eye(4), (len(body_q), 1, 1))
+    expected[:, :3, :3] = Rotation.from_quat(body_q[:, 3:]).as_matrix()  # scalar-last (x, y, z, w), as Warp
+    expected[:, :3, 3] = body_q[:, :3]
+    np.testing.assert_allclose(frames.reshape(-1, 4, 4), expected, atol=FK_TOL)
+
+    dev = "cuda" if device.startswith("cuda") else "cpu"
+    q_t = torch.from_numpy(q).to(dev)
+    frames_t = kin.link_transforms(q_t)
+    assert isinstance(frames_t, torch.Tensor) and frames_t.device == q_t.device and frames_t.dtype == torch.float32
+    np.testing.assert_allclose(frames_t.cpu().numpy(), frames, atol=1e-6)
+    last = robot.link_names[-1]
+    np.testing.assert_allclose(kin.frame(q_t[0], last).cpu().numpy(), frames[0, -1], atol=1e-6)
+    with pytest.raises(KeyError, match="unknown link 'nope'; links are: "):
+        kin.frame(q, "nope")
+
+
 def test_real_robot_skin_and_jacobians():
     """The Panda gets a skin on every link that has collision geometry, and its Jacobians match differences."""
     robot = Robot.from_file(robot_data_file("panda_description/urdf/panda_collision.urdf"))
