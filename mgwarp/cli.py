@@ -186,9 +186,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     robot = _load_robot(None)
     skin = _load_or_sample_skin(robot, None, args.spacing, args.seed)
-    print(f"[1/4] robot {robot.name}: {robot.dof_count} DoF, skin {skin.n_points} MPs")
+    print(f"[1/4] robot {robot.name}: {robot.dof_count} DoF, skin {skin.n_points} MPs", flush=True)
     _check_demo_skin(robot, skin)
     data_dir = out / "data"
+    print(f"[2/4] dataset {data_dir}: {args.pairs} pairs", flush=True)  # headers before the work they head
     try:
         generate_dataset(
             data_dir, args.pairs, robot=robot, skin=skin, seed=args.seed, device=args.device, resume=data_dir.exists()
@@ -198,7 +199,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     split_report(data_dir)  # split_report.json + split_distributions.png beside the shards
     shards = read_manifest(data_dir)["shards"]
     by_split = dict(zip(SPLITS, np.sum([s["n_pairs_by_split"] for s in shards], axis=0).tolist(), strict=True))
-    print(f"[2/4] dataset {data_dir}: {args.pairs} pairs, by split {by_split}")
+    print(f"  by split {by_split}", flush=True)
     config = TrainConfig(
         preset=None,
         model={"width": args.width, "depth": args.depth, "encoder_hidden": 0},
@@ -214,15 +215,18 @@ def cmd_demo(args: argparse.Namespace) -> int:
     source = DatasetPairs(data_dir, "train", batch_size=config.batch_size, device=args.device, seed=args.seed)
     val = DatasetPairs(data_dir, "val", batch_size=512, device=args.device, shuffle=False)
     resume = (out / "model" / "checkpoints").is_dir()
+    epochs = f"{args.epochs} epoch{'' if args.epochs == 1 else 's'}"
+    print(f"[3/4] model: MLP {args.depth} x {args.width}, {epochs} on {args.device}", flush=True)
     try:
         summary = train(config, source, val, robot, skin, resume=resume)
     except CheckpointError as exc:
         raise CheckpointError(f"{exc}{_demo_hint(out)}") from exc
     test = DatasetPairs(data_dir, "test", batch_size=512, device=args.device, shuffle=False)
     metrics = evaluate(summary["run_dir"], test, robot, skin, device=args.device)
-    print("[3/4] model trained; test split:")
+    print("  test split:")
     print(format_metrics_table(metrics, title="test"))
-    print(f"[4/4] closed-loop tasks: {_demo_tasks(robot, skin, summary['run_dir'], out, args)}")
+    print("[4/4] closed-loop tasks: each task with the dls, learned and hybrid controllers", flush=True)
+    print(f"  {_demo_tasks(robot, skin, summary['run_dir'], out, args)}")
     print(f"done in {time.perf_counter() - t0:.0f} s; outputs under {out}")
     return 0
 
@@ -263,7 +267,9 @@ def _demo_tasks(robot, skin, checkpoint, out: Path, args: argparse.Namespace) ->
             recorder = (
                 UsdRecorder(out / f"{task}_{name}.usd", robot, skin, fps=1.0 / DEFAULT_DT) if name == "hybrid" else None
             )
+            t_run = time.perf_counter()
             result = run_task(spec, robot, skin, controller, recorder=recorder, max_steps=args.max_steps)
+            print(f"  {task} / {name}: {time.perf_counter() - t_run:.0f} s", flush=True)
             if recorder is not None:
                 recorder.close()
             plot_result(result, spec, out / "plots")

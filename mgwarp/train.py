@@ -73,6 +73,7 @@ from mgwarp.model import (
     save_model,
     save_weights,
 )
+from mgwarp.progress import Progress
 from mgwarp.robot import Robot
 from mgwarp.skin import Skin, SkinError
 from mgwarp.train_config import (
@@ -1078,8 +1079,8 @@ def _train_epoch(
     sums = torch.zeros(3, dtype=torch.float64, device=device)
     samples, done, data_time, lr = 0, 0, 0.0, scheduled_lr(state.scheduler)
     desc = f"epoch {state.epoch + 1}/{config.epochs}"
-    # the step bar only on a terminal: in a log file its redraws would pile up; the epoch lines are written anyway
-    bar = tqdm(total=steps, desc=desc, disable=not (progress and sys.stderr.isatty()), leave=False, dynamic_ncols=True)
+    # a step bar on a terminal, else a line with the ETA at least every ~10 s; the epoch lines are written anyway
+    bar = Progress(steps, desc, unit="step", enabled=progress, leave=False)
     t_epoch = time.perf_counter()
     for _ in range(steps):
         t_data = time.perf_counter()

@@ -22,6 +22,7 @@ import numpy as np
 import warp as wp
 
 from ..fileio import sha256_file, write_stream_atomic
+from ..progress import Progress
 from ..robot import Robot, default_robot_path
 from ..skin import Skin
 from .pairs import SPLITS, IntervalMixture, assign_splits, build_pairs_many, expected_pairs_per_traversal
@@ -73,12 +74,11 @@ def generate_dataset(
             regenerated (with a notice on stderr), since each depends only on the seed and its index.
         store_morphology: Also store M per state (float32), as real-robot or noisy data would be.
         max_shards: Stop after writing this many new shards (for time-boxed runs); resume later.
-        progress: Show a progress bar with pairs/s.
+        progress: Show the pairs done: a bar on a terminal, else a line with an ETA at least every ~10 s
+            (:class:`~mgwarp.progress.Progress`).
         workers: Processes generating shards at once (``device`` "cpu" only, where a Warp launch runs on one
             core); the files are the same as with one.
     """
-    from tqdm import tqdm
-
     for name, value in (("n_pairs", n_pairs), ("traversals_per_shard", traversals_per_shard)):
         if int(value) != value or value < 1:
             raise ValueError(f"{name} must be an integer >= 1, got {value}")
@@ -165,19 +165,18 @@ def generate_dataset(
         index = len(manifest["shards"]) + len(todo)
         todo.append((index, _shard_pairs(job, index)[: n_pairs - expected]))
         expected += len(todo[-1][1])
-    bar = tqdm(total=n_pairs, initial=done_pairs, unit="pair", unit_scale=True, disable=not progress, desc="pairs")
     if fresh and todo:
         out.mkdir(parents=True, exist_ok=True)
-    for shard in _run_shard_jobs(job, todo, robot, workers):
-        if fresh:
-            skin.save(out / "skin.npz")
-            fresh = False
-        manifest["shards"].append(shard)
-        done_pairs += shard["n_pairs"]
-        manifest["complete"] = done_pairs >= n_pairs
-        _write_manifest(out, manifest)
-        bar.update(shard["n_pairs"])
-    bar.close()
+    with Progress(n_pairs, "data", unit="pair", initial=done_pairs, enabled=progress) as bar:
+        for shard in _run_shard_jobs(job, todo, robot, workers):
+            if fresh:
+                skin.save(out / "skin.npz")
+                fresh = False
+            manifest["shards"].append(shard)
+            done_pairs += shard["n_pairs"]
+            manifest["complete"] = done_pairs >= n_pairs
+            _write_manifest(out, manifest)
+            bar.update(shard["n_pairs"])
     return manifest
 
 
