@@ -1,7 +1,6 @@
 """The settings of a training run, and the command-line defaults of ``mgwarp train`` / ``mgwarp eval``.
 
-Apart from :mod:`mgwarp.train`, which trains, so that the command line can show the defaults (``--help``)
-without importing torch.
+Kept apart from :mod:`mgwarp.train` (which imports torch), so that ``--help`` can show the defaults without it.
 """
 
 from __future__ import annotations
@@ -19,6 +18,7 @@ ON_THE_FLY_STEPS_PER_EPOCH = 1000
 ON_THE_FLY_EVAL_BATCHES = 16
 #: ``torch.distributed`` backends of ``mgwarp train --distributed``.
 DISTRIBUTED_BACKENDS = ("nccl", "gloo")
+#: Smallest value of each integer TrainConfig field.
 _INT_MINIMA = {
     "epochs": 1,
     "batch_size": 1,
