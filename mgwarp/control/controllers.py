@@ -19,11 +19,11 @@ import numpy as np
 import torch
 import warp as wp
 
+from ..defaults import CONTROLLERS
 from ..ik import IKSolver
 from ..robot import Robot
 from ..skin import Skin
 
-CONTROLLERS = ("learned", "dls", "hybrid")
 DEFAULT_GAIN = 0.2  # fraction of the learned Δq applied per control step
 DEFAULT_MAX_STEP = 0.02  # largest joint change per control step [rad or m]: 2 rad/s at 10 ms
 

@@ -324,7 +324,7 @@ class ClosedLoop:
             progress: A progress bar (a line every ~10 s off a TTY); None: when more than 200 steps.
             recorder: An ``mgwarp.usd.UsdRecorder`` that gets ``record_world``'s every step (eager, host copies).
         """
-        from ..progress import progress_bar
+        from ..progress import Progress
 
         if recorder is not None and self._replay is not None:
             raise ValueError("recording copies every step to the host: build the ClosedLoop with capture=False")
@@ -336,7 +336,9 @@ class ClosedLoop:
         wp.synchronize_device(dev)
         step_ms = []
         t_start = time.perf_counter()
-        bar = progress_bar(self.max_steps, f"{self.spec.name} / {self.controller.name}", enabled=progress)
+        if progress is None:
+            progress = self.max_steps > 200
+        bar = Progress(self.max_steps, f"{self.spec.name} / {self.controller.name}", unit="step", enabled=progress)
         for k in range(self.max_steps):
             t0 = time.perf_counter()
             self.step()

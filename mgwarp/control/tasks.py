@@ -19,13 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
+from ..defaults import TASKS
 from ..robot import Robot
 from ..sim.config import ObjectSpec, SceneConfig
 from ..skin import Skin
 from .controllers import Controller
 from .planner import PlannerConfig, Push
-
-TASKS = ("sequential", "simultaneous")
 
 
 @dataclass
