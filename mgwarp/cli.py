@@ -274,6 +274,29 @@ def _demo_tasks(robot, skin, checkpoint, out: Path, args: argparse.Namespace) ->
     return f"summary {out / 'summary.md'}, plots {out / 'plots'}, USD {out}/*.usd (every run)"
 
 
+def _planner_config(options: list[str]):
+    """``PlannerConfig`` with ``KEY=VALUE`` overrides (values as numbers; ``none`` for None)."""
+    import dataclasses
+
+    from .control.planner import PlannerConfig
+
+    fields = {f.name: f for f in dataclasses.fields(PlannerConfig)}
+    values = {}
+    for text in options:
+        key, sep, value = text.partition("=")
+        if not sep or key not in fields:
+            raise ValueError(f"--planner-option {text!r}: expected KEY=VALUE with KEY one of {', '.join(fields)}")
+        try:
+            values[key] = (
+                None
+                if value.lower() == "none"
+                else (int(value) if key in ("max_wait", "ik_iterations", "max_repushes") else float(value))
+            )
+        except ValueError:
+            raise ValueError(f"--planner-option {text!r}: {value!r} is not a number") from None
+    return PlannerConfig(**values)
+
+
 def cmd_tasks(args: argparse.Namespace) -> int:
     """The pushing tasks closed-loop, each controller in ``--worlds`` perturbed worlds."""
     from .cliutil import check_device
@@ -290,10 +313,11 @@ def cmd_tasks(args: argparse.Namespace) -> int:
         q0_std=args.q0_std,
         object_xy_std=args.xy_std,
         object_yaw_std=math.radians(args.yaw_std_deg),
-        seed=args.seed,
+        seed=args.perturb_seed,
         nominal_world=not args.no_nominal,
     )
     config = SceneConfig().fast() if args.fast else SceneConfig()
+    planner = _planner_config(args.planner_option)
     out = Path(args.out)
     print(f"{len(args.task)} task(s) x {len(args.controller)} controller(s), {args.worlds} world(s) each on {device}")
     run_tasks(
@@ -306,6 +330,7 @@ def cmd_tasks(args: argparse.Namespace) -> int:
         device=device,
         perturbation=perturbation,
         scene_config=config,
+        planner_config=planner,
         checkpoint=args.checkpoint,
         max_steps=args.max_steps,
         usd=not args.no_usd,
@@ -432,10 +457,18 @@ def build_parser() -> argparse.ArgumentParser:
     tasks.add_argument("--xy-std", type=float, default=0.0, help="object start offset per axis [m] (default 0)")
     tasks.add_argument("--yaw-std-deg", type=float, default=0.0, help="object start yaw noise [deg] (default 0)")
     tasks.add_argument("--no-nominal", action="store_true", help="perturb world 0 too")
+    tasks.add_argument("--perturb-seed", type=int, default=0, help="seed of the perturbations (default 0)")
     tasks.add_argument("--max-steps", type=positive_int, help="control steps per run (default: the task's 1500)")
     tasks.add_argument("--fast", action="store_true", help="SceneConfig.fast(): 2 substeps, one collision pass")
     tasks.add_argument("--no-usd", action="store_true", help="no USD stage for one-world runs")
     tasks.add_argument("--eager", action="store_true", help="no CUDA-graph capture of the step (CUDA)")
+    tasks.add_argument(
+        "--planner-option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a PlannerConfig field, e.g. steer=3 or tolerance=0.003 (repeatable)",
+    )
     tasks.add_argument("--device", default="cpu", help="cpu or cuda:N (default %(default)s)")
     tasks.add_argument("--out", default="runs/tasks", help="output folder (default %(default)s)")
     tasks.add_argument("--skin", help="skin file (default: the checkpoint's, else the default skin)")

@@ -153,3 +153,22 @@ def test_captured_loop_equals_eager_on_cuda(robot, skin, device):
     a, b = eager.run(progress=False), captured.run(progress=False)
     np.testing.assert_allclose(a.log["object_xy"], b.log["object_xy"], atol=WORLD_TOL["cuda"])
     assert b.summary["captured"] and not a.summary["captured"]
+
+
+def test_tasks_command_writes_summaries_csv_and_plots(tmp_path, capsys):
+    """``mgwarp tasks`` with 2 worlds for a few steps: summary JSON with every world, per-world CSV, the worlds
+    plot, summary.md, the planner option recorded; a bad option is one error line."""
+    import json
+
+    from mgwarp.cli import main
+
+    out = tmp_path / "tasks"
+    argv = ["tasks", "--task", "simultaneous", "--worlds", "2", "--max-steps", "3", "--out", str(out)]
+    assert main([*argv, "--xy-std", "0.005", "--planner-option", "steer=2.5"]) == 0
+    summary = json.loads((out / "simultaneous_dls_summary.json").read_text())
+    assert summary["n_worlds"] == 2 and len(summary["worlds"]) == 2 and summary["planner"]["steer"] == 2.5
+    assert (out / "simultaneous_dls_worlds.csv").read_text().count("\n") == 3
+    assert (out / "plots" / "simultaneous_dls_worlds.png").is_file() and (out / "summary.md").is_file()
+    assert "| simultaneous | dls | 2 |" in capsys.readouterr().out
+    assert main([*argv, "--planner-option", "stear=2"]) == 2
+    assert "expected KEY=VALUE with KEY one of" in capsys.readouterr().err

@@ -99,6 +99,8 @@ class PlannerConfig:
     line_recentre: float = 0.2  # the same for a line pusher
     face_weight: float = 0.5  # IK weight of a face push's other face MPs while pushing (the contact MP: 1)
     face_normal: float = 0.95  # face push: MPs whose link-frame normal is within acos(0.95) of the contact MP's
+    repush_tolerance: float = 0.02  # after its retreat, a push farther than this from its target starts again [m]
+    max_repushes: int = 1  # new pushes (each from the object's pose then, towards the target) per push
 
 
 def object_extent(kind: str, size: tuple, yaw, direction):
@@ -467,6 +469,7 @@ class PushPlanner:
             ),
             "scored": torch.full((E, self.n_scored), -1, dtype=torch.int64, device=tdev),
             "finished": torch.zeros(E, dtype=torch.bool, device=tdev),
+            "repushes": torch.zeros((E, P), dtype=torch.int64, device=tdev),
         }
         # the state lives in the same tensors from the first reset on (a captured step reads and writes them)
         for name, value in fresh.items():
@@ -636,8 +639,15 @@ class PushPlanner:
             step = torch.where(reach, step - dist, torch.where(part, torch.zeros_like(step), step))
             at = at + reach.long()
         path_done = go & (at >= self.path_end[:, i])
+        # a retreat that leaves the object off its target starts a new push from the object's pose now
+        off = torch.linalg.vector_norm(p.target - poses[:, p.obj, :2], dim=-1) > cfg.repush_tolerance
+        again = path_done & (phase == RETREAT) & off & (self.repushes[:, i] < cfg.max_repushes)
         new_phase = torch.where(give_up, DONE, phase)
         new_phase = torch.where(path_done, torch.where(phase == APPROACH, PUSH, DONE), new_phase)
+        new_phase = torch.where(again, APPROACH, new_phase)
+        self.started[:, i] &= ~again  # the next step's _start plans the new push (direction, contact, path)
+        self.has_aim[:, i] &= ~again
+        self.repushes[:, i] += again.long()
         self.failed[:, i] |= give_up & (phase == APPROACH)
         new_wait = torch.where(wait, waiting + 1, torch.where(go, 0, waiting))
         new_desired = _where(go, d_new, desired)

@@ -22,6 +22,7 @@ Metrics per world (``RunResult.worlds``; the keys of a one-world run's summary):
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -457,6 +458,7 @@ class ClosedLoop:
                 "nominal_world": self.perturbation.nominal_world,
             },
             "scene": self.scene.config.to_dict(),
+            "planner": dataclasses.asdict(self.planner.cfg),
             "steps_run": int(self.steps),
             "seconds": seconds,
             "world_steps_per_s": self.n_worlds * self.steps / seconds if seconds > 0 else None,
