@@ -147,6 +147,34 @@ class Kinematics:
         launch_skin_points(link, local, body_q, pos_wp, local_n, nrm_wp)
         return self._out(pos, squeeze), self._out(nrm, squeeze)
 
+    def torch_fk(self, device: Any = "cpu", dtype: Any = None):
+        """The skin's FK as a differentiable torch module (``mgwarp.model.fk.TorchSkinFK``) on ``device``:
+        ``q (B, dof) -> M (B, n_points, 3)`` [m], the chain of the Warp kernel repeated in torch (for losses
+        through the FK; the Warp kernel stays the FK of the project). ``dtype``: torch float type (float32)."""
+        import torch
+
+        from .model.fk import TorchSkinFK
+
+        skin = self._require_skin()
+        m = self.robot.model("cpu")
+        root = self.robot.arrays("cpu").root_transform
+        fk = TorchSkinFK(
+            joint_order=self.robot.joint_order,
+            joint_type=m.joint_type.numpy(),
+            joint_parent=m.joint_parent.numpy(),
+            joint_child=m.joint_child.numpy(),
+            joint_q_start=m.joint_q_start.numpy()[: m.joint_count],
+            joint_qd_start=m.joint_qd_start.numpy()[: m.joint_count],
+            joint_X_p=m.joint_X_p.numpy(),
+            joint_X_c=m.joint_X_c.numpy(),
+            joint_axis=m.joint_axis.numpy(),
+            point_link=skin.link,
+            point_local=skin.local_position,
+            root_transform=np.array(list(root), dtype=np.float64),
+            dtype=dtype or torch.float32,
+        )
+        return fk.to(device)
+
     def jacobians(self, q: Array, points: Array | None = None) -> tuple[Array, Array]:
         """Positions ``(B, K, 3)`` and position Jacobians ``(B, K, 3, dof)`` of the selected MPs.
 

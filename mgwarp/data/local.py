@@ -1,0 +1,157 @@
+"""Local-inverse training pairs: i.i.d. small joint moves around given (or uniformly drawn) configurations.
+
+A traversal pair joins two states of one IK traversal 10-150 steps apart, so a model trained on them learns long
+moves along the traversals it has seen. In the closed loop the controller is asked, every 10 ms, for the joint
+move that takes the body from its current morphology to one a few millimetres away, from states the traversals
+never visited. A local pair asks exactly that, everywhere: ``q0`` is a state of a pool (e.g. the states of
+traversals, or of a task region) plus an optional Gaussian jitter, or a configuration drawn uniformly within the
+joint limits; ``dq`` is a random move in all joints at a random scale (log-uniform between ``scale_min`` and
+``scale_max`` [rad or m] per pair, each joint moving with probability ``p_move``); ``q0`` and ``q0 + dq`` are kept
+inside the joint limits (``dq`` is the clipped move). M0 = FK(q0) and dM = FK(q0 + dq) - M0 come from the Warp
+FK kernel (one launch for both), so the batch is exact by construction.
+
+Batches are :class:`~mgwarp.data.stream.PairBatch` objects like the traversal sources'. The stream is endless
+(``steps_per_epoch`` of the training sets its epochs), or finite with ``batches`` (the same batches every
+pass: a validation set). Its randomness comes from a torch generator seeded by ``(seed, epoch)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+import torch
+import warp as wp
+
+from ..kinematics import Kinematics
+from ..robot import Robot
+from ..skin import Skin
+from .stream import PairBatch
+
+
+class LocalPairs:
+    """Batches of local pairs ``(q0, dq, M0, dM)`` (see the module docstring).
+
+    Args:
+        robot: The robot.
+        skin: Its skin.
+        batch_size: Pairs per batch.
+        states: ``(n_states, n_dof)`` pool of start configurations (numpy or torch) [rad or m]; None: every
+            ``q0`` drawn uniformly within ``robot.sampling_limits`` shrunk by ``margin``.
+        device: Warp/torch device of the batches.
+        seed: Seed of the stream.
+        scale_min: Smallest per-pair move scale [rad or m] (> 0).
+        scale_max: Largest per-pair move scale [rad or m] (>= ``scale_min``); each joint's move is the scale times
+            a standard normal draw.
+        p_move: Probability that a joint moves in a pair (each joint independently; a pair where none would is
+            given one).
+        state_noise: Standard deviation of a Gaussian jitter added to pool states [rad or m] (0: the states).
+        margin: Distance kept from the joint limits for ``q0`` [rad or m] (``q0 + dq`` may reach the limits).
+        batches: Number of batches of a finite stream (the same ones on every pass), None: endless.
+
+    Raises:
+        ValueError: Bad sizes, scales, probabilities or states outside the joint limits.
+    """
+
+    def __init__(
+        self,
+        robot: Robot,
+        skin: Skin,
+        batch_size: int,
+        states: np.ndarray | torch.Tensor | None = None,
+        device: wp.context.Devicelike = "cpu",
+        seed: int = 0,
+        scale_min: float = 1e-3,
+        scale_max: float = 0.05,
+        p_move: float = 1.0,
+        state_noise: float = 0.0,
+        margin: float = 0.0,
+        batches: int | None = None,
+    ):
+        if int(batch_size) < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if not (np.isfinite(scale_min) and np.isfinite(scale_max) and 0 < scale_min <= scale_max):
+            raise ValueError(f"need 0 < scale_min <= scale_max (finite), got {scale_min}, {scale_max}")
+        if not 0 < p_move <= 1:
+            raise ValueError(f"p_move must lie in (0, 1], got {p_move}")
+        if not (np.isfinite(state_noise) and state_noise >= 0 and np.isfinite(margin) and margin >= 0):
+            raise ValueError(f"state_noise and margin must be finite and >= 0, got {state_noise}, {margin}")
+        if batches is not None and int(batches) < 1:
+            raise ValueError(f"batches must be None (endless) or >= 1, got {batches}")
+        skin.check_robot(robot)
+        self.robot, self.skin, self.batch_size = robot, skin, int(batch_size)
+        self.device = str(wp.get_device(device))
+        self.torch_device = torch.device(wp.device_to_torch(self.device))
+        self.seed, self.epoch = int(seed), 0
+        self.scale_min, self.scale_max, self.p_move = float(scale_min), float(scale_max), float(p_move)
+        self.state_noise, self.margin = float(state_noise), float(margin)
+        self.batches = None if batches is None else int(batches)
+        self.kin = Kinematics(robot, skin, device=self.device)
+        limits = torch.as_tensor(robot.sampling_limits, dtype=torch.float32, device=self.torch_device)
+        self.lower, self.upper = limits[:, 0], limits[:, 1]
+        if torch.any(self.upper - self.lower <= 2 * self.margin):
+            raise ValueError(f"margin {self.margin} leaves no room inside some joint's limits")
+        self.states = None
+        if states is not None:
+            s = torch.as_tensor(states, dtype=torch.float32, device=self.torch_device)
+            if s.ndim != 2 or s.shape[1] != robot.dof_count or len(s) == 0:
+                raise ValueError(f"states must be (n_states >= 1, {robot.dof_count}), got {tuple(s.shape)}")
+            if not torch.isfinite(s).all():
+                raise ValueError("states contain NaN or inf")
+            tol = 1e-4
+            if torch.any(s < self.lower - tol) or torch.any(s > self.upper + tol):
+                raise ValueError("states lie outside the robot's joint limits")
+            self.states = s.contiguous()
+
+    def __len__(self) -> int:
+        if self.batches is None:
+            raise TypeError("an endless LocalPairs stream has no len(); pass batches= for a finite one")
+        return self.batches
+
+    def set_epoch(self, epoch: int) -> None:
+        """Restart an endless stream at the point fixed by ``(seed, epoch)`` (a finite one is the same always)."""
+        self.epoch = int(epoch)
+
+    def _generator(self) -> torch.Generator:
+        key = (self.seed, 0 if self.batches is not None else self.epoch, 0x10CA1)
+        g = torch.Generator(device=self.torch_device)
+        g.manual_seed(int(np.random.SeedSequence(key).generate_state(1, np.uint64)[0] >> np.uint64(1)))
+        return g
+
+    def draw(self, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        """One batch's ``q0`` and ``dq`` ``(batch_size, n_dof)``, drawn from ``generator``."""
+        b, n, dev = self.batch_size, self.robot.dof_count, self.torch_device
+        lo, hi = self.lower + self.margin, self.upper - self.margin
+        if self.states is None:
+            q0 = lo + (hi - lo) * torch.rand((b, n), generator=generator, device=dev)
+        else:
+            pick = torch.randint(len(self.states), (b,), generator=generator, device=dev)
+            q0 = self.states[pick]
+            if self.state_noise > 0:
+                q0 = q0 + self.state_noise * torch.randn((b, n), generator=generator, device=dev)
+            q0 = torch.minimum(torch.maximum(q0, lo), hi)
+        log_lo, log_hi = np.log(self.scale_min), np.log(self.scale_max)
+        scale = torch.exp(log_lo + (log_hi - log_lo) * torch.rand((b, 1), generator=generator, device=dev))
+        step = scale * torch.randn((b, n), generator=generator, device=dev)
+        if self.p_move < 1:
+            moving = torch.rand((b, n), generator=generator, device=dev) < self.p_move
+            none = ~moving.any(dim=1)
+            forced = torch.randint(n, (b,), generator=generator, device=dev)
+            moving[none, forced[none]] = True
+            step = step * moving
+        q1 = torch.minimum(torch.maximum(q0 + step, self.lower), self.upper)
+        return q0.contiguous(), (q1 - q0).contiguous()
+
+    def make_batch(self, q0: torch.Tensor, dq: torch.Tensor) -> PairBatch:
+        """The batch of given starts ``q0`` and moves ``dq`` ``(B, n_dof)``: M0 = FK(q0), dM = FK(q0 + dq) - M0."""
+        b = q0.shape[0]
+        m = self.kin.points(torch.cat([q0, q0 + dq]).contiguous())
+        m0 = m[:b]
+        return PairBatch(q0=q0, dq=dq, m0=m0, dm=m[b:] - m0)
+
+    def __iter__(self) -> Iterator[PairBatch]:
+        g = self._generator()
+        k = 0
+        while self.batches is None or k < self.batches:
+            yield self.make_batch(*self.draw(g))
+            k += 1

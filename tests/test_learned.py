@@ -1,0 +1,153 @@
+"""The learned controller's pieces: torch FK of the skin, local pairs, the iterated policy (with an oracle model)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from mgwarp.control.learned import LearnedPolicy, PolicyConfig
+from mgwarp.data.local import LocalPairs
+from mgwarp.kinematics import Kinematics
+
+
+def _random_q(robot, n: int, seed: int) -> torch.Tensor:
+    return torch.as_tensor(robot.sample_q(n, seed=seed, margin=0.05))
+
+
+def test_torch_fk_matches_warp_fk(robot, skin):
+    kin = Kinematics(robot, skin)
+    q = _random_q(robot, 16, seed=3)
+    for dtype, tol in ((torch.float64, 1e-5), (torch.float32, 1e-5)):
+        m_torch = kin.torch_fk(dtype=dtype)(q.to(dtype))
+        assert m_torch.shape == (16, skin.n_points, 3) and m_torch.dtype == dtype
+        np.testing.assert_allclose(m_torch.double().numpy(), kin.points(q).double().numpy(), atol=tol, rtol=0)
+
+
+def test_torch_fk_gradient_matches_finite_differences(robot, skin):
+    kin = Kinematics(robot, skin)
+    fk = kin.torch_fk(dtype=torch.float64)
+    q = _random_q(robot, 2, seed=5).double().requires_grad_(True)
+    weights = torch.randn((2, skin.n_points, 3), dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    (fk(q) * weights).sum().backward()
+    h = 1e-6
+    fd = torch.zeros_like(q)
+    with torch.no_grad():
+        for j in range(q.shape[1]):
+            e = torch.zeros_like(q)
+            e[:, j] = h
+            fd[:, j] = ((fk(q + e) - fk(q - e)) * weights).sum((1, 2)) / (2 * h)
+    np.testing.assert_allclose(q.grad.numpy(), fd.numpy(), rtol=1e-6, atol=1e-6)
+
+
+def test_torch_fk_rejects_bad_q(robot, skin):
+    fk = Kinematics(robot, skin).torch_fk()
+    with pytest.raises(ValueError, match="q must be"):
+        fk(torch.zeros(3, robot.dof_count + 1))
+
+
+def test_local_pairs_shapes_ranges_and_exact_dm(robot, skin):
+    states = robot.sample_q(5, seed=1, margin=0.1)
+    src = LocalPairs(robot, skin, 64, states=states, scale_min=1e-3, scale_max=0.02, p_move=0.5, batches=2)
+    batches = list(src)
+    assert len(batches) == len(src) == 2
+    again = list(src)  # a finite stream gives the same batches on every pass
+    lo, hi = (torch.as_tensor(x) for x in robot.sampling_limits.T)
+    kin = Kinematics(robot, skin)
+    for b, b2 in zip(batches, again, strict=True):
+        assert b.q0.shape == b.dq.shape == (64, robot.dof_count)
+        assert b.m0.shape == b.dm.shape == (64, skin.n_points, 3)
+        torch.testing.assert_close(b.dq, b2.dq)
+        # q0 is one of the pool's states (no jitter), q0 + dq within the limits
+        d = (b.q0[:, None] - torch.as_tensor(states)[None]).abs().amax(-1).min(dim=1).values
+        assert float(d.max()) < 1e-6
+        q1 = b.q0 + b.dq
+        assert bool(((q1 >= lo - 1e-6) & (q1 <= hi + 1e-6)).all())
+        assert float(b.dq.abs().max()) < 0.02 * 6  # scale_max times a normal draw
+        assert bool((b.dq != 0).any(dim=1).all())  # every pair moves some joint
+        torch.testing.assert_close(b.m0, kin.points(b.q0))
+        torch.testing.assert_close(b.m0 + b.dm, kin.points(q1), atol=1e-6, rtol=0)
+    # endless and uniform: q0 inside the margin, epochs differ
+    src = LocalPairs(robot, skin, 32, margin=0.05)
+    src.set_epoch(0)
+    b0 = next(iter(src))
+    src.set_epoch(1)
+    b1 = next(iter(src))
+    assert bool(((b0.q0 >= lo + 0.05 - 1e-6) & (b0.q0 <= hi - 0.05 + 1e-6)).all())
+    assert not torch.equal(b0.q0, b1.q0)
+
+
+def test_local_pairs_reject_bad_arguments(robot, skin):
+    with pytest.raises(ValueError, match="scale_min"):
+        LocalPairs(robot, skin, 8, scale_min=0.1, scale_max=0.01)
+    with pytest.raises(ValueError, match="outside"):
+        LocalPairs(robot, skin, 8, states=np.full((2, robot.dof_count), 50.0, np.float32))
+    with pytest.raises(ValueError, match="p_move"):
+        LocalPairs(robot, skin, 8, p_move=0.0)
+
+
+class _Oracle:
+    """dq = J(q*)^+ dM (+ bias): the pseudo-inverse of a central-difference Jacobian at one configuration."""
+
+    def __init__(self, kin: Kinematics, q_ref: torch.Tensor, bias: float = 0.0):
+        h, n = 1e-3, q_ref.shape[0]
+        cols = []
+        for j in range(n):
+            e = torch.zeros(n)
+            e[j] = h
+            cols.append(((kin.points(q_ref + e) - kin.points(q_ref - e)) / (2 * h)).reshape(-1))
+        self.pinv = torch.linalg.pinv(torch.stack(cols, 1).double()).float()  # (n, 3N)
+        self.bias = bias
+
+    def __call__(self, m0: torch.Tensor, dm: torch.Tensor) -> torch.Tensor:
+        return dm.reshape(dm.shape[0], -1) @ self.pinv.T + self.bias
+
+
+def test_policy_with_oracle_converges_to_reachable_target(robot, skin):
+    kin = Kinematics(robot, skin)
+    q0 = _random_q(robot, 1, seed=11)
+    q_goal = q0 + 0.05 * torch.randn(q0.shape, generator=torch.Generator().manual_seed(2))
+    mg = kin.points(q_goal)
+    lo, hi = robot.joint_limits.T
+    policy = LearnedPolicy(_Oracle(kin, q0[0]), kin.points, lo, hi, PolicyConfig(iterations=3, max_step=0.02))
+    q = q0.clone()
+    errors = []
+    for _ in range(30):
+        q = policy.step(q, kin.points(q), mg)
+        errors.append(float((kin.points(q) - mg).norm(dim=-1).max()))
+    assert errors[-1] < 1e-4, errors  # the FK feedback removes the error of the constant Jacobian
+    assert float((kin.points(q0) - mg).norm(dim=-1).max()) > 0.02
+    # the step limit holds
+    q1 = policy.step(q0, kin.points(q0), mg)
+    assert float((q1 - q0).abs().max()) <= 0.02 + 1e-6
+
+
+def test_policy_structural_zero_gives_no_motion_at_zero_dm(robot, skin):
+    kin = Kinematics(robot, skin)
+    q0 = _random_q(robot, 4, seed=12)
+    m0 = kin.points(q0)
+    lo, hi = robot.joint_limits.T
+    oracle = _Oracle(kin, q0[0], bias=0.01)
+    with_zero = LearnedPolicy(oracle, kin.points, lo, hi, PolicyConfig(iterations=2, structural_zero=True))
+    torch.testing.assert_close(with_zero.step(q0, m0, m0), q0, atol=1e-6, rtol=0)
+    without = LearnedPolicy(oracle, kin.points, lo, hi, PolicyConfig(iterations=1, structural_zero=False))
+    assert float((without.step(q0, m0, m0) - q0).abs().max()) > 0.005
+    # query_scale leaves a linear model's answer unchanged
+    scaled = LearnedPolicy(oracle, kin.points, lo, hi, PolicyConfig(iterations=1, query_scale=4.0))
+    mg = kin.points(q0 + 0.003)
+    plain = LearnedPolicy(oracle, kin.points, lo, hi, PolicyConfig(iterations=1))
+    torch.testing.assert_close(scaled.step(q0, m0, mg), plain.step(q0, m0, mg), atol=1e-5, rtol=0)
+
+
+def test_policy_rejects_bad_inputs(robot, skin):
+    kin = Kinematics(robot, skin)
+    lo, hi = robot.joint_limits.T
+    policy = LearnedPolicy(lambda m, d: torch.zeros(m.shape[0], robot.dof_count), kin.points, lo, hi)
+    q = _random_q(robot, 2, seed=0)
+    m = kin.points(q)
+    with pytest.raises(ValueError, match="q must be"):
+        policy.step(q[:, :3], m, m)
+    with pytest.raises(ValueError, match="NaN"):
+        policy.step(q, m, m * float("nan"))
+    with pytest.raises(ValueError, match="iterations"):
+        PolicyConfig(iterations=0)
