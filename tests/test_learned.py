@@ -151,3 +151,36 @@ def test_policy_rejects_bad_inputs(robot, skin):
         policy.step(q, m, m * float("nan"))
     with pytest.raises(ValueError, match="iterations"):
         PolicyConfig(iterations=0)
+
+
+def test_train_local_smoke(tmp_path):
+    from mgwarp.model.checkpoint import load_model
+    from mgwarp.train_local import LocalTrainConfig, train
+
+    for loss, states in (("rel+morph", "around"), ("joint", "uniform")):
+        out = tmp_path / loss.replace("+", "_")
+        cfg = LocalTrainConfig(
+            out=str(out), steps=3, batch_size=8, width=16, depth=1, encoder_hidden=8, loss=loss, states=states
+        )
+        record = train(cfg)
+        assert (out / "skin.npz").is_file() and (out / "train_local.json").is_file()
+        assert np.isfinite(record["final"]["5mm_oneshot_ratio_median"])
+        assert load_model(out / "model.safetensors").config.width == 16
+
+
+def test_shipped_small_model_tracks_the_plan_alone(robot):
+    """The shipped CPU model, the network alone with FK feedback, on the first 120 steps of the sequential task:
+    a broken model (or the old one-shot law) leaves contact points centimetres from the plan."""
+    from importlib.resources import files
+
+    from mgwarp import Skin
+    from mgwarp.control.learned import PolicyConfig, PolicyController
+    from mgwarp.control.tasks import make_task, run_task
+
+    path = files("mgwarp.assets") / "learned_small.safetensors"
+    skin = Skin.sample(robot)
+    controller = PolicyController(robot, skin, str(path), PolicyConfig(iterations=4))
+    result = run_task(make_task("sequential", robot), robot, skin, controller, max_steps=120)
+    errors = [e for row in result.log["contact_error"] for e in row.values()]
+    assert errors, "no push started within 120 steps"
+    assert max(errors) < 2e-3, max(errors)

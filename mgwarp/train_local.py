@@ -1,0 +1,368 @@
+"""Training the learned controller's model on the query it answers at run time: short local moves.
+
+``python -m mgwarp.train_local --out runs/local --steps 4000`` trains a MorphoGuard ``f(M0, dM) -> dq`` on
+:class:`~mgwarp.data.local.LocalPairs` (i.i.d. moves of 1 mm to a few cm of the MPs, around configurations drawn
+within the joint limits), or, for comparison, on the traversal pairs of ``mgwarp train --on-the-fly``
+(``--data traversal``: states 10-150 steps apart). Options the run-time law of
+:class:`~mgwarp.control.learned.LearnedPolicy` asks for:
+
+- ``--train-zero``: the model is trained as it is used with the structural zero, ``f(M0, dM) - f(M0, 0)``.
+- ``--loss``: ``joint`` (the paper's MSE of the normalised dq), ``rel`` (the same, divided per pair by the
+  move's own size, so that a 1 mm move counts as much as a 3 cm one), ``morph`` (the MP error the command leaves,
+  ``FK(q0 + dq_pred) - (M0 + dM)`` through the differentiable torch FK, relative to the move's size: a joint
+  counts by the MPs it moves), or ``rel+morph``. The paper's noise-estimation loss stays beside it
+  (``--noise-std``; 0 turns it off).
+
+The run folder gets ``model.safetensors`` (loadable by ``mgwarp.train.load_trained_model``), ``skin.npz`` (so the
+controllers find the skin beside it), ``train_local.json`` (these settings and the metrics) and ``metrics.csv``.
+Validation is on fresh configurations no training pair started from (another seed): the one-shot and iterated
+MP residual of local moves, and a fixed-goal probe of the policy (no physics).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .control.learned import LearnedPolicy, PolicyConfig
+from .data.local import LocalPairs
+from .kinematics import Kinematics
+from .model import ModelConfig, build_model
+from .model.checkpoint import save_model
+from .model.morphoguard import MorphoGuard
+from .robot import Robot
+from .skin import Skin
+
+LOSSES = ("joint", "rel", "morph", "rel+morph")
+
+
+@dataclasses.dataclass
+class LocalTrainConfig:
+    """Settings of one run (saved in ``train_local.json``)."""
+
+    out: str = "runs/local"
+    data: str = "local"  # local | traversal
+    steps: int = 4000
+    batch_size: int = 256
+    lr: float = 2e-3
+    weight_decay: float = 0.01
+    warmup: int = 100
+    loss: str = "rel"
+    train_zero: bool = True
+    scale_min: float = 1e-3
+    scale_max: float = 0.05
+    p_move: float = 1.0
+    margin: float = 0.05
+    states: str = "uniform"  # uniform | around (the task start pose, jittered by state_noise) | workspace
+    state_noise: float = 0.4
+    width: int = 256
+    depth: int = 3
+    encoder_hidden: int = 128
+    fusion: str = "additive"
+    backbone: str = "mlp"
+    noise_std: float = 0.1
+    lambda_g: float = 1.0
+    seed: int = 0
+    device: str = "cpu"
+    skin_seed: int = 0
+    eval_every: int = 1000
+    threads: int = 0
+
+    def __post_init__(self) -> None:
+        if self.loss not in LOSSES:
+            raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
+        if self.data not in ("local", "traversal"):
+            raise ValueError(f"data must be local or traversal, got {self.data!r}")
+
+
+def predict(
+    model: MorphoGuard,
+    m0: torch.Tensor,
+    dm: torch.Tensor,
+    zero: bool,
+    noise_std: float = 0.0,
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """``dq`` [rad] ``(B, n_dof)`` of the model (minus ``f(M0, 0)`` with ``zero``) and the noise loss (None
+    without noise). The same noise draw enters both evaluations, so that the structural zero cancels its bias."""
+    norm = model.normalizer
+    m0n, dmn = norm.normalize_m0(m0), norm.normalize_dm(dm)
+    z = model.features(m0n, dmn)
+    eps = None
+    if noise_std > 0:
+        eps = noise_std * torch.randn(z.shape, generator=generator, dtype=z.dtype)
+        z = z + eps
+    g, t = model.backbone(z)
+    h = model.head(g)
+    loss_g = None if eps is None else F.mse_loss(model.backbone.expand(model.noise_head(t)), eps)
+    if zero:
+        z0 = model.features(m0n, norm.normalize_dm(torch.zeros_like(dm)))
+        if eps is not None:
+            z0 = z0 + eps
+        g0, _ = model.backbone(z0)
+        return (h - model.head(g0)) * norm.dq_std, loss_g
+    return norm.denormalize_dq(h), loss_g
+
+
+def motion_losses(
+    dq_pred: torch.Tensor,
+    q0: torch.Tensor,
+    dq: torch.Tensor,
+    m0: torch.Tensor,
+    dm: torch.Tensor,
+    dq_std: torch.Tensor,
+    fk: torch.nn.Module | None,
+) -> dict[str, torch.Tensor]:
+    """``joint`` (MSE of normalised dq), ``rel`` (per-pair squared error over the move's squared size, normalised
+    joints) and, with ``fk``, ``morph`` (per-pair mean squared MP error of ``FK(q0 + dq_pred)`` against
+    ``M0 + dM`` over the mean squared ``dM``)."""
+    e = (dq_pred - dq) / dq_std
+    out = {"joint": (e**2).mean()}
+    out["rel"] = ((e**2).sum(1) / ((dq / dq_std) ** 2).sum(1).clamp_min(1e-8)).mean()
+    if fk is not None:
+        m_pred = fk(q0 + dq_pred)
+        err = ((m_pred - (m0 + dm)) ** 2).sum(-1).mean(-1)
+        size = (dm**2).sum(-1).mean(-1).clamp_min(1e-10)
+        out["morph"] = (err / size).mean()
+    return out
+
+
+def moving_points(robot: Robot, skin: Skin) -> np.ndarray:
+    return np.flatnonzero(robot.body_dof_mask.any(axis=1)[skin.link])
+
+
+@torch.no_grad()
+def evaluate(model: MorphoGuard, robot: Robot, skin: Skin, kin: Kinematics, seed: int = 987654) -> dict[str, Any]:
+    """Held-out metrics on fresh configurations (``seed``): per move scale, the one-shot MP residual ratio
+    ``rms(FK(q0 + dq_pred) - Mg) / rms(dM)`` and the ratio after 3 policy iterations; and a fixed-goal probe
+    (32 goals a random 0.15 rad move away, 60 policy steps of at most 0.02 rad): final max-MP error."""
+    model.eval()
+    pts = torch.as_tensor(moving_points(robot, skin))
+    out: dict[str, Any] = {}
+    lo, hi = robot.joint_limits.T
+    for name, (smin, smax) in {"1mm": (5e-4, 2e-3), "5mm": (3e-3, 1e-2), "3cm": (2e-2, 6e-2)}.items():
+        src = LocalPairs(robot, skin, 256, seed=seed, scale_min=smin, scale_max=smax, margin=0.05, batches=1)
+        b = next(iter(src))
+        mg = b.m0 + b.dm
+        size = b.dm[:, pts].norm(dim=-1).pow(2).mean(-1).sqrt()
+        dq_pred, _ = predict(model, b.m0, b.dm, zero=True)
+        r1 = (kin.points(b.q0 + dq_pred) - mg)[:, pts].norm(dim=-1).pow(2).mean(-1).sqrt() / size
+        policy = LearnedPolicy(model, kin.points, lo, hi, PolicyConfig(iterations=3, max_step=10.0))
+        q3 = policy.step(b.q0, b.m0, mg)
+        r3 = (kin.points(q3) - mg)[:, pts].norm(dim=-1).pow(2).mean(-1).sqrt() / size
+        rel = (dq_pred - b.dq).norm(dim=1) / b.dq.norm(dim=1)
+        out[name] = {
+            "move_rms_mm": float(1e3 * size.median()),
+            "oneshot_ratio_median": float(r1.median()),
+            "oneshot_ratio_p90": float(r1.quantile(0.9)),
+            "iter3_ratio_median": float(r3.median()),
+            "iter3_ratio_p90": float(r3.quantile(0.9)),
+            "joint_rel_err_median": float(rel.median()),
+        }
+    g = torch.Generator().manual_seed(seed + 1)
+    q0 = torch.as_tensor(robot.sample_q(32, seed=seed + 2, margin=0.15))
+    qg = torch.clamp(q0 + 0.15 * torch.randn(q0.shape, generator=g), torch.as_tensor(lo), torch.as_tensor(hi))
+    mg = kin.points(qg)
+    policy = LearnedPolicy(model, kin.points, lo, hi, PolicyConfig(iterations=2, max_step=0.02))
+    q = q0.clone()
+    for _ in range(60):
+        q = policy.step(q, kin.points(q), mg)
+    err = (kin.points(q) - mg)[:, pts].norm(dim=-1).amax(-1)
+    start = (kin.points(q0) - mg)[:, pts].norm(dim=-1).amax(-1)
+    out["probe"] = {
+        "start_max_mp_mm_median": float(1e3 * start.median()),
+        "final_max_mp_mm_median": float(1e3 * err.median()),
+        "final_max_mp_mm_p90": float(1e3 * err.quantile(0.9)),
+        "final_max_mp_mm_max": float(1e3 * err.max()),
+    }
+    return out
+
+
+def state_pool(kind: str, robot: Robot, skin: Skin, seed: int = 0) -> tuple[np.ndarray | None, float | None]:
+    """Start states of the local pairs: ``uniform`` (None: drawn within the joint limits), ``around`` (the
+    tasks' start pose, to be jittered) or ``workspace`` (uniform configurations whose hands both lie over the table
+    in front of the robot: x 0.15-0.65 m, |y| < 0.45 m, 0-0.30 m above the table top)."""
+    if kind == "uniform":
+        return None, None
+    from .control.tasks import default_q0
+
+    if kind == "around":
+        return default_q0(robot)[None], None
+    if kind != "workspace":
+        raise ValueError(f"states must be uniform, around or workspace, got {kind!r}")
+    import inspect
+
+    from .scene import Scene
+
+    table = float(inspect.signature(Scene.__init__).parameters["table_height"].default)
+    kin = Kinematics(robot, skin)
+    hands = [skin.region_indices(r) for r in ("left_hand", "right_hand")]
+    keep = []
+    for k in range(40):
+        q = robot.sample_q(20000, seed=seed * 1000 + k, margin=0.05)
+        m = kin.points(q)
+        ok = np.ones(len(q), bool)
+        for idx in hands:
+            c = m[:, idx].mean(1)
+            ok &= (c[:, 0] > 0.15) & (c[:, 0] < 0.65) & (np.abs(c[:, 1]) < 0.45)
+            ok &= (c[:, 2] > table) & (c[:, 2] < table + 0.30)
+        keep.append(q[ok])
+        if sum(len(x) for x in keep) >= 20000:
+            break
+    return np.concatenate(keep)[:20000], table
+
+
+def make_source(cfg: LocalTrainConfig, robot: Robot, skin: Skin):
+    if cfg.data == "local":
+        states, _ = state_pool(cfg.states, robot, skin, cfg.seed)
+        return LocalPairs(
+            robot,
+            skin,
+            cfg.batch_size,
+            states=states,
+            state_noise=cfg.state_noise if cfg.states == "around" else 0.0,
+            device=cfg.device,
+            seed=cfg.seed,
+            scale_min=cfg.scale_min,
+            scale_max=cfg.scale_max,
+            p_move=cfg.p_move,
+            margin=cfg.margin,
+        )
+    from .data.stream import OnTheFlyPairs
+
+    return OnTheFlyPairs(robot, skin, cfg.batch_size, device=cfg.device, seed=cfg.seed)
+
+
+def _batches(source):
+    epoch = 0
+    while True:
+        source.set_epoch(epoch)
+        yield from source
+        epoch += 1
+
+
+def train(cfg: LocalTrainConfig) -> dict[str, Any]:
+    """Trains, evaluates and saves one run; returns its record (also written to ``train_local.json``)."""
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    robot = Robot.default()
+    skin = Skin.sample(robot, seed=cfg.skin_seed)
+    skin.save(out / "skin.npz")
+    kin = Kinematics(robot, skin, device=cfg.device)
+    fk = kin.torch_fk(device=cfg.device) if "morph" in cfg.loss else None
+    mcfg = ModelConfig(
+        skin.n_points,
+        robot.dof_count,
+        backbone=cfg.backbone,
+        fusion=cfg.fusion,
+        width=cfg.width,
+        depth=cfg.depth,
+        encoder_hidden=cfg.encoder_hidden,
+        noise_std=cfg.noise_std,
+        lambda_g=cfg.lambda_g,
+    )
+    model = build_model(mcfg).to(cfg.device)
+    source = make_source(cfg, robot, skin)
+    batches = _batches(source)
+    first = [next(batches) for _ in range(8)]
+    model.normalizer.fit(
+        torch.cat([b.m0 for b in first]), torch.cat([b.dm for b in first]), torch.cat([b.dq for b in first])
+    )
+    params = [p for p in model.parameters() if p.requires_grad]
+    decay = [p for p in params if p.ndim >= 2]
+    rest = [p for p in params if p.ndim < 2]
+    opt = torch.optim.AdamW(
+        [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": rest, "weight_decay": 0.0}], lr=cfg.lr
+    )
+
+    def factor(step: int) -> float:
+        if step < cfg.warmup:
+            return (step + 1) / cfg.warmup
+        t = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
+        return 0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * t))
+
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
+    gen = torch.Generator().manual_seed(cfg.seed + 17)
+    history: list[dict[str, Any]] = []
+    t0 = time.time()
+    running: dict[str, float] = {}
+    weights = {
+        "joint": {"joint": 1.0},
+        "rel": {"rel": 1.0},
+        "morph": {"morph": 1.0},
+        "rel+morph": {"rel": 1, "morph": 1},
+    }
+    for step in range(cfg.steps):
+        model.train()
+        b = first[step] if step < len(first) else next(batches)
+        dq_pred, loss_g = predict(model, b.m0, b.dm, cfg.train_zero, cfg.noise_std, gen)
+        parts = motion_losses(dq_pred, b.q0, b.dq, b.m0, b.dm, model.normalizer.dq_std, fk)
+        loss = sum(w * parts[k] for k, w in weights[cfg.loss].items())
+        if loss_g is not None:
+            loss = loss + cfg.lambda_g * loss_g
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        opt.step()
+        sched.step()
+        for k, v in {**parts, "loss": loss}.items():
+            v = float(v.detach())
+            running[k] = 0.98 * running.get(k, v) + 0.02 * v
+        if (step + 1) % cfg.eval_every == 0 or step + 1 == cfg.steps:
+            metrics = evaluate(model, robot, skin, kin)
+            row = {
+                "step": step + 1,
+                "wall_s": round(time.time() - t0, 1),
+                **{f"train_{k}": v for k, v in running.items()},
+            }
+            for group, vals in metrics.items():
+                row.update({f"{group}_{k}": v for k, v in vals.items()})
+            history.append(row)
+            print(
+                f"step {step + 1} {row['wall_s']}s loss {running['loss']:.4f} | 5mm oneshot "
+                f"{metrics['5mm']['oneshot_ratio_median']:.3f} iter3 {metrics['5mm']['iter3_ratio_median']:.3f} "
+                f"| 3cm oneshot {metrics['3cm']['oneshot_ratio_median']:.3f} | probe final "
+                f"{metrics['probe']['final_max_mp_mm_median']:.1f}/{metrics['probe']['final_max_mp_mm_p90']:.1f} mm",
+                flush=True,
+            )
+    save_model(model, out / "model.safetensors")
+    record = {"config": dataclasses.asdict(cfg), "model": mcfg.to_dict(), "train_s": time.time() - t0}
+    record["final"] = history[-1] if history else {}
+    (out / "train_local.json").write_text(json.dumps(record, indent=1))
+    with open(out / "metrics.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(history[-1]))
+        w.writeheader()
+        w.writerows(history)
+    return record
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    for field in dataclasses.fields(LocalTrainConfig):
+        flag = "--" + field.name.replace("_", "-")
+        if field.type in ("bool", bool):
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=field.default)
+        else:
+            kind = {"int": int, "float": float, "str": str}[field.type if isinstance(field.type, str) else "str"]
+            parser.add_argument(flag, type=kind, default=field.default)
+    args = parser.parse_args(argv)
+    cfg = LocalTrainConfig(**vars(args))
+    train(cfg)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
