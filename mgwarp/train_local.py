@@ -65,6 +65,7 @@ class LocalTrainConfig:
     margin: float = 0.05
     states: str = "uniform"  # uniform | around (the task start pose, jittered by state_noise) | workspace
     state_noise: float = 0.4
+    uniform_share: float = 0.0  # workspace: share of the pool drawn uniformly within the joint limits instead
     width: int = 256
     depth: int = 3
     encoder_hidden: int = 128
@@ -83,6 +84,8 @@ class LocalTrainConfig:
             raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
         if self.data not in ("local", "traversal"):
             raise ValueError(f"data must be local or traversal, got {self.data!r}")
+        if not 0 <= self.uniform_share < 1:
+            raise ValueError(f"uniform_share must lie in [0, 1), got {self.uniform_share}")
 
 
 def predict(
@@ -100,7 +103,7 @@ def predict(
     z = model.features(m0n, dmn)
     eps = None
     if noise_std > 0:
-        eps = noise_std * torch.randn(z.shape, generator=generator, dtype=z.dtype)
+        eps = noise_std * torch.randn(z.shape, generator=generator, dtype=z.dtype, device=z.device)
         z = z + eps
     g, t = model.backbone(z)
     h = model.head(g)
@@ -147,11 +150,14 @@ def evaluate(model: MorphoGuard, robot: Robot, skin: Skin, kin: Kinematics, seed
     ``rms(FK(q0 + dq_pred) - Mg) / rms(dM)`` and the ratio after 3 policy iterations; and a fixed-goal probe
     (32 goals a random 0.15 rad move away, 60 policy steps of at most 0.02 rad): final max-MP error."""
     model.eval()
-    pts = torch.as_tensor(moving_points(robot, skin))
+    dev = next(model.parameters()).device
+    pts = torch.as_tensor(moving_points(robot, skin), device=dev)
     out: dict[str, Any] = {}
     lo, hi = robot.joint_limits.T
     for name, (smin, smax) in {"1mm": (5e-4, 2e-3), "5mm": (3e-3, 1e-2), "3cm": (2e-2, 6e-2)}.items():
-        src = LocalPairs(robot, skin, 256, seed=seed, scale_min=smin, scale_max=smax, margin=0.05, batches=1)
+        src = LocalPairs(
+            robot, skin, 256, device=str(dev), seed=seed, scale_min=smin, scale_max=smax, margin=0.05, batches=1
+        )
         b = next(iter(src))
         mg = b.m0 + b.dm
         size = b.dm[:, pts].norm(dim=-1).pow(2).mean(-1).sqrt()
@@ -172,6 +178,7 @@ def evaluate(model: MorphoGuard, robot: Robot, skin: Skin, kin: Kinematics, seed
     g = torch.Generator().manual_seed(seed + 1)
     q0 = torch.as_tensor(robot.sample_q(32, seed=seed + 2, margin=0.15))
     qg = torch.clamp(q0 + 0.15 * torch.randn(q0.shape, generator=g), torch.as_tensor(lo), torch.as_tensor(hi))
+    q0, qg = q0.to(dev), qg.to(dev)
     mg = kin.points(qg)
     policy = LearnedPolicy(model, kin.points, lo, hi, PolicyConfig(iterations=2, max_step=0.02))
     q = q0.clone()
@@ -225,6 +232,9 @@ def state_pool(kind: str, robot: Robot, skin: Skin, seed: int = 0) -> tuple[np.n
 def make_source(cfg: LocalTrainConfig, robot: Robot, skin: Skin):
     if cfg.data == "local":
         states, _ = state_pool(cfg.states, robot, skin, cfg.seed)
+        if states is not None and cfg.states == "workspace" and cfg.uniform_share > 0:
+            n = int(round(len(states) * cfg.uniform_share / (1 - cfg.uniform_share)))
+            states = np.concatenate([states, robot.sample_q(n, seed=cfg.seed + 5, margin=cfg.margin)])
         return LocalPairs(
             robot,
             skin,
@@ -295,7 +305,7 @@ def train(cfg: LocalTrainConfig) -> dict[str, Any]:
         return 0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * t))
 
     sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
-    gen = torch.Generator().manual_seed(cfg.seed + 17)
+    gen = torch.Generator(device=cfg.device).manual_seed(cfg.seed + 17)
     history: list[dict[str, Any]] = []
     t0 = time.time()
     running: dict[str, float] = {}
