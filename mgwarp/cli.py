@@ -256,9 +256,15 @@ def _check_demo_skin(robot, skin) -> None:
 
 
 def _demo_tasks(robot, skin, checkpoint, out: Path, args: argparse.Namespace) -> str:
+    from .control.controllers import SHIPPED_MODEL, checkpoint_skin
     from .control.evaluate import run_tasks
     from .control.tasks import TASKS
 
+    if checkpoint_skin(SHIPPED_MODEL, robot).point_difference(skin) is None:
+        model, which = SHIPPED_MODEL, f"the shipped model ({SHIPPED_MODEL.name}, trained on local moves)"
+    else:
+        model, which = checkpoint, "the model trained above (the shipped one is for the default skin)"
+    print(f"      learned and hybrid run {which}", flush=True)
     run_tasks(
         list(TASKS),
         ["dls", "learned", "hybrid"],
@@ -266,7 +272,7 @@ def _demo_tasks(robot, skin, checkpoint, out: Path, args: argparse.Namespace) ->
         skin,
         out,
         device=args.device,
-        checkpoint=checkpoint,
+        checkpoint=model,
         max_steps=args.max_steps,
         log=lambda line: print(f"      {line}", flush=True),
     )

@@ -75,8 +75,8 @@ def test_controllers_reduce_the_morphology_error(robot, small_skin, checkpoint, 
 def test_unknown_controller_missing_checkpoint_and_gain(robot, small_skin, checkpoint):
     with pytest.raises(ValueError, match="unknown controller"):
         make_controller("pid", robot, small_skin)
-    with pytest.raises(ValueError, match="checkpoint"):
-        make_controller("learned", robot, small_skin)
+    with pytest.raises(ValueError, match="expects 1038 MPs, the skin has"):
+        make_controller("learned", robot, small_skin)  # the shipped model, made for the default skin
     with pytest.raises(ValueError, match="gain"):
         make_controller("learned", robot, small_skin, checkpoint=checkpoint, gain=float("nan"))
     assert make_controller("hybrid", robot, small_skin, checkpoint=checkpoint, gain=0.7).learned.gain == 0.7

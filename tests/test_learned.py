@@ -171,16 +171,27 @@ def test_train_local_smoke(tmp_path):
 def test_shipped_small_model_tracks_the_plan_alone(robot):
     """The shipped CPU model, the network alone with FK feedback, on the first 120 steps of the sequential task:
     a broken model (or the old one-shot law) leaves contact points centimetres from the plan."""
-    from importlib.resources import files
-
     from mgwarp import Skin
-    from mgwarp.control.learned import PolicyConfig, PolicyController
+    from mgwarp.control.controllers import make_controller
     from mgwarp.control.tasks import make_task, run_task
 
-    path = files("mgwarp.assets") / "learned_small.safetensors"
     skin = Skin.sample(robot)
-    controller = PolicyController(robot, skin, str(path), PolicyConfig(iterations=4))
+    controller = make_controller("learned", robot, skin)  # the shipped model, PolicyConfig() (4 evaluations)
     result = run_task(make_task("sequential", robot), robot, skin, controller, max_steps=120)
     errors = [e for row in result.log["contact_error"] for e in row.values()]
     assert errors, "no push started within 120 steps"
     assert max(errors) < 2e-3, max(errors)
+
+
+def test_shipped_model_names_its_skin_and_refuses_another(robot, skin):
+    """The shipped model carries its skin (``learned_small.skin.npz``): the default skin passes, the skin of
+    another seed is refused by name, and ``checkpoint_skin`` finds it."""
+    from mgwarp import Skin
+    from mgwarp.control.controllers import SHIPPED_MODEL, checkpoint_skin, make_controller
+    from mgwarp.skin import SkinError
+
+    assert checkpoint_skin(SHIPPED_MODEL, robot).point_difference(skin) is None
+    make_controller("learned", robot, skin)
+    other = Skin.sample(robot, seed=1)
+    with pytest.raises((SkinError, ValueError), match="skin|MPs"):
+        make_controller("learned", robot, other)

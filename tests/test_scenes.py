@@ -56,7 +56,7 @@ def _scene(argv: list[str], monkeypatch) -> int:
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["--controller", "learned"], "needs --checkpoint"),
+        (["--controller", "learned", "--spacing-mismatch"], "unrecognized arguments"),
         (["--controller", "learned", "--checkpoint", "no/such/run"], "no model at no/such/run"),
         (["--device", "cuda:97"], "device 'cuda:97' is not available"),
     ],

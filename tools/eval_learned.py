@@ -1,8 +1,8 @@
-"""Both pushing tasks with the learned controller alone (:class:`mgwarp.control.learned.PolicyController`).
+"""Both pushing tasks with the learned controller alone (:class:`mgwarp.control.controllers.LearnedController`).
 
 python tools/eval_learned.py --checkpoint runs/local/model.safetensors --iterations 4 --out runs/local/eval
 
-The single-env runner (``mgwarp.control.tasks.run_task``) drives the scene; the controller is the network
+The one-world runner (``mgwarp.control.tasks.run_task``) drives the scene; the controller is the network
 iterated with FK feedback (no Jacobian, no IK). Prints one row per task and writes ``summary.json``.
 """
 
@@ -14,12 +14,11 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from mgwarp.cliutil import quiet_warp
-from mgwarp.control.controllers import checkpoint_skin
-from mgwarp.control.learned import PolicyConfig, PolicyController
+from mgwarp.control.controllers import LearnedController, checkpoint_skin
+from mgwarp.control.learned import PolicyConfig
 from mgwarp.control.tasks import TASKS, make_task, run_task
 from mgwarp.robot import Robot
 
@@ -53,13 +52,14 @@ def main(argv: list[str] | None = None) -> int:
         query_scale=args.query_scale,
         max_step=args.max_step,
     )
-    controller = PolicyController(robot, skin, args.checkpoint, config)
+    controller = LearnedController(robot, skin, args.checkpoint, policy=config)
     if args.noise_mm > 0:
-        rng = np.random.default_rng(0)
+        gen = torch.Generator(device=controller.torch_device).manual_seed(0)
         inner = controller.command
 
         def noisy(q, m0, mg):
-            return inner(q, m0 + rng.normal(0, 1e-3 * args.noise_mm, m0.shape).astype(np.float32), mg)
+            noise = torch.randn(m0.shape, generator=gen, device=m0.device, dtype=m0.dtype)
+            return inner(q, m0 + 1e-3 * args.noise_mm * noise, mg)
 
         controller.command = noisy
     rows = []

@@ -20,8 +20,8 @@ import numpy as np
 import torch
 
 from mgwarp.cliutil import quiet_warp
-from mgwarp.control.controllers import DLSController, checkpoint_skin
-from mgwarp.control.learned import PolicyConfig, PolicyController
+from mgwarp.control.controllers import DLSController, LearnedController, checkpoint_skin
+from mgwarp.control.learned import PolicyConfig
 from mgwarp.control.tasks import TASKS, TaskSpec, make_task, run_task
 from mgwarp.robot import Robot
 
@@ -68,7 +68,9 @@ def main(argv: list[str] | None = None) -> int:
     skin = checkpoint_skin(args.checkpoint, robot)
     controllers = {
         "dls": lambda: DLSController(robot, skin),
-        "learned": lambda: PolicyController(robot, skin, args.checkpoint, PolicyConfig(iterations=args.iterations)),
+        "learned": lambda: LearnedController(
+            robot, skin, args.checkpoint, policy=PolicyConfig(iterations=args.iterations)
+        ),
     }
     names = list(VARIANTS) if args.variants == ["all"] else args.variants
     rows = []

@@ -1,7 +1,8 @@
 """One controller family, batched over worlds: the next joint command from the current and the target morphology.
 
 - ``dls``: the Warp DLS IK, moving every MP towards Mg (the model-based baseline).
-- ``learned``: MorphoGuard predicts Δq from (M0, ΔM = Mg − M0); no Jacobian, no IK.
+- ``learned``: MorphoGuard predicts Δq from (M0, ΔM = Mg − M0), iterated with the skin's FK as feedback
+  (``mgwarp.control.learned``); no Jacobian, no IK.
 - ``hybrid``: the learned step, refined by a few DLS iterations towards Mg.
 
 Every controller works on torch tensors on its device, world-first: ``command(q (E, n_dof), m0 (E, N, 3),
@@ -12,6 +13,7 @@ CUDA graph; on CUDA, run it on a stream that torch and Warp share (``mgwarp.cont
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -23,8 +25,10 @@ from ..defaults import CONTROLLERS
 from ..ik import IKSolver
 from ..robot import Robot
 from ..skin import Skin
+from .learned import LearnedPolicy, PolicyConfig
 
-DEFAULT_GAIN = 0.2  # fraction of the learned Δq applied per control step
+#: The shipped model of the learned controller (``mgwarp/assets/learned_small.json`` says how it was trained).
+SHIPPED_MODEL = Path(__file__).resolve().parents[1] / "assets" / "learned_small.safetensors"
 DEFAULT_MAX_STEP = 0.02  # largest joint change per control step [rad or m]: 2 rad/s at 10 ms
 
 
@@ -129,9 +133,11 @@ class DLSController(Controller):
 
 
 class LearnedController(Controller):
-    """MorphoGuard: ``q_next = limit(q + gain * f(M0, Mg − M0))`` from a trained checkpoint (run folder or model
-    file); one forward of the model for all worlds. Its input checks are skipped on this path (a host sync):
-    the runner's ``check`` catches non-finite states."""
+    """MorphoGuard alone: the iterated policy of ``mgwarp.control.learned`` (``PolicyConfig``: model evaluations
+    per step, each followed by the skin's FK, with the structural zero) from a trained checkpoint (run folder or
+    model file), for all worlds at once. No Jacobian and no IK: the Warp FK kernel of the skin is the only
+    kinematics. The policy's input checks are skipped on this path (host syncs): the runner's ``check`` catches
+    non-finite states. ``gain`` (when given) replaces ``policy.gain``; ``policy.max_step`` bounds the command."""
 
     name = "learned"
 
@@ -139,18 +145,25 @@ class LearnedController(Controller):
         self,
         robot: Robot,
         skin: Skin,
-        checkpoint: str | Path,
+        checkpoint: str | Path | None = None,
         n_worlds: int = 1,
         device: Any = "cpu",
-        gain: float = DEFAULT_GAIN,
-        max_step: float = DEFAULT_MAX_STEP,
+        gain: float | None = None,
+        max_step: float | None = None,
+        policy: PolicyConfig | None = None,
     ):
-        super().__init__(robot, skin, n_worlds, device, max_step)
-        if not (np.isfinite(gain) and gain >= 0):
-            raise ValueError(f"gain must be a finite fraction >= 0, got {gain}")
-        from ..train import check_run_skin, load_trained_model
+        policy = policy or PolicyConfig()
+        changes = {k: v for k, v in (("gain", gain), ("max_step", max_step)) if v is not None}
+        if changes:
+            for name, value in changes.items():
+                if not (isinstance(value, (int, float)) and np.isfinite(value) and value > 0):
+                    raise ValueError(f"{name} must be a finite number > 0, got {value}")
+            policy = dataclasses.replace(policy, **changes)
+        super().__init__(robot, skin, n_worlds, device, policy.max_step)
+        from ..model.checkpoint import check_run_skin, load_trained_model
 
-        self.gain = float(gain)
+        checkpoint = SHIPPED_MODEL if checkpoint is None else checkpoint
+        self.checkpoint = checkpoint
         self.model = load_trained_model(checkpoint, device=self.torch_device)
         if self.model.config.n_points != skin.n_points:
             raise ValueError(
@@ -158,17 +171,42 @@ class LearnedController(Controller):
             )
         check_run_skin(checkpoint, skin)
         self._dtype = self.model.normalizer.dq_mean.dtype
+        self.policy = LearnedPolicy(self._model, self._fk, self.lower, self.upper, policy)
+        self._robot = robot.arrays(self.device)
+        self._link, self._local, _ = skin.arrays(self.device)
+        self._fk_rows = 0
+
+    @property
+    def gain(self) -> float:
+        return self.policy.config.gain
+
+    def _model(self, m0: torch.Tensor, dm: torch.Tensor) -> torch.Tensor:
+        norm = self.model.normalizer
+        m0_n, dm_n = norm.normalize_m0(m0.to(self._dtype)), norm.normalize_dm(dm.to(self._dtype))
+        return norm.denormalize_dq(self.model.predict_normalized(m0_n, dm_n)).to(torch.float32)
+
+    def _fk(self, q: torch.Tensor) -> torch.Tensor:
+        """The skin's FK by the Warp kernels into buffers made once per batch size (capturable)."""
+        from ..kernels.fk import launch_skin_points
+
+        if self._fk_rows != q.shape[0]:
+            rows = self._fk_rows = q.shape[0]
+            self._q_wp = wp.zeros((rows, self.robot.dof_count), dtype=float, device=self.device)
+            self._body_wp = wp.zeros((rows, self.robot.body_count), dtype=wp.transform, device=self.device)
+            self._m_wp = wp.zeros((rows, self.skin.n_points), dtype=wp.vec3, device=self.device)
+            self._q_view, self._m_view = wp.to_torch(self._q_wp), wp.to_torch(self._m_wp)
+        self._q_view.copy_(q)
+        self._robot.body_transforms(self._q_wp, self._body_wp)
+        launch_skin_points(self._link, self._local, self._body_wp, self._m_wp)
+        return self._m_view
 
     def delta(self, m0: torch.Tensor, mg: torch.Tensor) -> torch.Tensor:
-        """The model's Δq ``(E, n_dof)`` float32 for the move ``m0 -> mg``."""
-        norm = self.model.normalizer
+        """One evaluation's joint move ``(E, n_dof)`` for the move ``m0 -> mg`` (structural zero as configured)."""
         with torch.no_grad():
-            m0_n = norm.normalize_m0(m0.to(self._dtype))
-            dm_n = norm.normalize_dm((mg - m0).to(self._dtype))
-            return norm.denormalize_dq(self.model.predict_normalized(m0_n, dm_n)).to(torch.float32)
+            return self.policy.predict(m0.float(), mg.float())
 
     def command(self, q, m0, mg):
-        return self.limit(q, q + self.gain * self.delta(m0, mg))
+        return self.limit(q, self.policy.step(q, m0, mg, check=False))
 
 
 class HybridController(Controller):
@@ -180,15 +218,16 @@ class HybridController(Controller):
         self,
         robot: Robot,
         skin: Skin,
-        checkpoint: str | Path,
+        checkpoint: str | Path | None = None,
         n_worlds: int = 1,
         device: Any = "cpu",
         iterations: int = 2,
-        gain: float = DEFAULT_GAIN,
+        gain: float | None = None,
         max_step: float = DEFAULT_MAX_STEP,
+        policy: PolicyConfig | None = None,
     ):
         super().__init__(robot, skin, n_worlds, device, max_step)
-        self.learned = LearnedController(robot, skin, checkpoint, n_worlds, device, gain=gain, max_step=max_step)
+        self.learned = LearnedController(robot, skin, checkpoint, n_worlds, device, gain, max_step, policy)
         self.dls = DLSController(robot, skin, n_worlds, device, iterations=iterations, max_step=max_step)
         self.iterations = int(iterations)
 
@@ -203,11 +242,16 @@ def moving_points(robot: Robot, skin: Skin) -> np.ndarray:
 
 
 def checkpoint_skin(checkpoint: str | Path | None, robot: Robot, default: Skin | None = None) -> Skin:
-    """The skin a training run saved beside ``checkpoint`` (its model expects those MPs), else ``default``, else
-    the default skin."""
+    """The skin saved with ``checkpoint`` (``MODEL.skin.npz`` beside a model file, or its training run's
+    skin.npz: its model expects those MPs), else ``default``, else the default skin."""
+    from ..model.checkpoint import run_skin_path
+
     if checkpoint is not None:
         path = Path(checkpoint)
-        for candidate in (path / "skin.npz", path.parent / "skin.npz", path.parent.parent / "skin.npz"):
+        saved = run_skin_path(path)
+        candidates = [Path(saved)] if saved else []
+        candidates += [path / "skin.npz", path.parent / "skin.npz", path.parent.parent / "skin.npz"]
+        for candidate in candidates:
             if candidate.is_file():
                 return Skin.load(candidate, robot=robot)
     return default if default is not None else Skin.sample(robot)
@@ -220,16 +264,17 @@ def make_controller(
     n_worlds: int = 1,
     device: Any = "cpu",
     checkpoint: str | Path | None = None,
-    gain: float = DEFAULT_GAIN,
+    gain: float | None = None,
     max_step: float = DEFAULT_MAX_STEP,
+    policy: PolicyConfig | None = None,
 ) -> Controller:
-    """Controller by name for ``n_worlds`` worlds (``learned`` and ``hybrid`` need a checkpoint; ``gain`` is their
-    learned-step gain)."""
+    """Controller by name for ``n_worlds`` worlds. ``learned`` and ``hybrid`` run ``checkpoint`` (default: the
+    shipped model, ``SHIPPED_MODEL``) with the run-time law ``policy`` (``PolicyConfig()``; ``gain`` replaces its
+    gain)."""
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
     if name == "dls":
         return DLSController(robot, skin, n_worlds, device, max_step=max_step)
-    if checkpoint is None:
-        raise ValueError(f"controller {name!r} needs --checkpoint (a training run folder or model file)")
-    cls = LearnedController if name == "learned" else HybridController
-    return cls(robot, skin, checkpoint, n_worlds, device, gain=gain, max_step=max_step)
+    if name == "learned":
+        return LearnedController(robot, skin, checkpoint, n_worlds, device, gain, max_step, policy)
+    return HybridController(robot, skin, checkpoint, n_worlds, device, gain=gain, max_step=max_step, policy=policy)

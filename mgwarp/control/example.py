@@ -11,7 +11,7 @@ from ..cliutil import check_device, positive_int, quiet_warp, run_command
 from ..robot import Robot
 from ..sim.config import SceneConfig
 from ..skin import Skin
-from .controllers import CONTROLLERS, DEFAULT_GAIN, checkpoint_skin, make_controller
+from .controllers import CONTROLLERS, checkpoint_skin, make_controller
 from .tasks import make_task, plot_result, run_task, save_result, summary_table
 
 
@@ -21,11 +21,11 @@ class Example:
     Args:
         task: "sequential" or "simultaneous".
         controller: "learned", "dls" or "hybrid".
-        checkpoint: Training run folder or model file (learned and hybrid).
+        checkpoint: Training run folder or model file (learned and hybrid; default: the shipped model).
         device: Device of the whole loop: scene, planner, controller (``cpu`` or ``cuda:N``).
         output_path: USD file to write (optional); a preview PNG lands beside it.
         skin: Skin file matching the checkpoint (default: the checkpoint's, else the default skin).
-        gain: Fraction of the learned Δq applied per control step (learned and hybrid).
+        gain: Gain of each model evaluation (learned and hybrid; default: the policy's).
         solver: The scene's Newton solver, "steel" (default) or "xpbd" (faster; objects creep under friction, so
             their final positions are less accurate: BENCHMARKS.md).
         substeps: Solver steps per 10 ms control step (default 5).
@@ -41,7 +41,7 @@ class Example:
         device: str = "cpu",
         output_path=None,
         skin=None,
-        gain: float = DEFAULT_GAIN,
+        gain: float | None = None,
         solver: str = "steel",
         substeps: int = 5,
         collide_every: int = 1,
@@ -100,10 +100,12 @@ def main(task: str, argv: list[str] | None = None) -> int:
         help="device of the whole loop (scene, planner, controller), e.g. cuda:0 (default %(default)s)",
     )
     parser.add_argument("--controller", choices=CONTROLLERS, default="dls", help="(default %(default)s)")
-    parser.add_argument("--checkpoint", help="training run folder or model file (learned, hybrid)")
+    parser.add_argument(
+        "--checkpoint", help="training run folder or model file (learned, hybrid; default: the shipped model)"
+    )
     parser.add_argument("--skin", help="skin file (default: the checkpoint's, else the default skin)")
     parser.add_argument(
-        "--gain", type=float, default=DEFAULT_GAIN, help="learned-step gain (learned, hybrid; default %(default)s)"
+        "--gain", type=float, help="gain of each model evaluation (learned, hybrid; default: the policy's, 1.0)"
     )
     parser.add_argument(
         "--solver",

@@ -15,8 +15,10 @@ model trained on long moves then sees a query inside its training distribution) 
 Jacobian and no IK: the network makes every joint move, and the FK of the skin (``M = T(q) P_e``) feeds back the
 morphology it reached.
 
-:class:`LearnedPolicy` works on torch tensors, ``q (B, n_dof)``, morphologies ``(B, N, 3)``; ``PolicyController``
-plugs it into the single-env controller interface (``command(q, m0, mg) -> q_next`` on numpy arrays).
+:class:`LearnedPolicy` works on torch tensors, ``q (B, n_dof)``, morphologies ``(B, N, 3)``;
+``mgwarp.control.controllers.LearnedController`` runs it in the closed loop (the Warp FK kernel as ``FK``).
+``PolicyConfig(iterations=1, gain=0.2, structural_zero=False)`` is the law of the first learned controller
+(one forward, a fifth of the predicted move per step).
 """
 
 from __future__ import annotations
@@ -24,14 +26,8 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
-import numpy as np
 import torch
-
-from ..robot import Robot
-from ..skin import Skin
-from .controllers import Controller
 
 Model = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (M0 (B, N, 3), dM (B, N, 3)) [m] -> dq (B, n_dof)
 FK = Callable[[torch.Tensor], torch.Tensor]  # q (B, n_dof) -> M (B, N, 3) [m]
@@ -115,70 +111,28 @@ class LearnedPolicy:
         return dq / cfg.query_scale
 
     @torch.no_grad()
-    def step(self, q: torch.Tensor, m0: torch.Tensor, mg: torch.Tensor) -> torch.Tensor:
+    def step(self, q: torch.Tensor, m0: torch.Tensor, mg: torch.Tensor, check: bool = True) -> torch.Tensor:
         """The next joint command ``(B, n_dof)`` from ``q (B, n_dof)``, its morphology ``m0`` and the target ``mg``
-        ``(B, N, 3)`` [m].
+        ``(B, N, 3)`` [m]. ``check=False`` skips the shape and NaN checks (host syncs): the closed loop's fast path,
+        whose NaN guard is the scene's ``check``.
 
         Raises:
-            ValueError: Wrong shapes, or NaN/inf in any input or in a model output.
+            ValueError: Wrong shapes, or NaN/inf in any input or in a model output (with ``check``).
         """
-        self._check(q, m0, mg)
+        if check:
+            self._check(q, m0, mg)
         cfg = self.config
-        lower, upper = self.lower.to(q.device), self.upper.to(q.device)
+        if self.lower.device != q.device:
+            self.lower, self.upper = self.lower.to(q.device), self.upper.to(q.device)
+        lower, upper = self.lower, self.upper
         q_k, m_k = q.float(), m0.float()
         mg = mg.float()
         for k in range(cfg.iterations):
             dq = self.predict(m_k, mg)
-            if not bool(torch.isfinite(dq).all()):
+            if check and not bool(torch.isfinite(dq).all()):
                 raise ValueError("the model returned NaN or inf")
             q_k = torch.minimum(torch.maximum(q_k + cfg.gain * dq, lower), upper)
             if k + 1 < cfg.iterations:
                 m_k = self.fk(q_k.contiguous()).to(mg.dtype)
         step = torch.clamp(q_k - q, -cfg.max_step, cfg.max_step)
         return torch.minimum(torch.maximum(q + step, lower), upper)
-
-
-class PolicyController(Controller):
-    """:class:`LearnedPolicy` behind the single-env controller interface (``command(q, m0, mg) -> q_next``).
-
-    Args:
-        robot: The robot.
-        skin: Its skin (the model's MPs).
-        checkpoint: Training run folder or model file.
-        config: The policy's settings (its ``max_step`` also bounds the command, as for the other controllers).
-        device: Torch device of the model.
-    """
-
-    name = "learned"
-
-    def __init__(
-        self,
-        robot: Robot,
-        skin: Skin,
-        checkpoint: str | Path,
-        config: PolicyConfig | None = None,
-        device: str = "cpu",
-    ):
-        config = config or PolicyConfig()
-        super().__init__(robot, skin, max_step=config.max_step)
-        from ..kinematics import Kinematics
-        from ..train import check_run_skin, load_trained_model
-
-        self.model = load_trained_model(checkpoint, device=device)
-        if self.model.config.n_points != skin.n_points:
-            raise ValueError(
-                f"checkpoint {checkpoint} expects {self.model.config.n_points} MPs, the skin has {skin.n_points}"
-            )
-        check_run_skin(checkpoint, skin)
-        kin = Kinematics(robot, skin, device=device)
-        self.policy = LearnedPolicy(self.model, kin.points, self.lower, self.upper, config)
-        self.device = device
-
-    def command(self, q: np.ndarray, m0: np.ndarray, mg: np.ndarray) -> np.ndarray:
-        return self.command_batch(q[None], m0[None], mg[None])[0]
-
-    def command_batch(self, q: np.ndarray, m0: np.ndarray, mg: np.ndarray) -> np.ndarray:
-        """``command`` for B envs at once: q ``(B, n_dof)``, morphologies ``(B, N, 3)`` -> ``(B, n_dof)``."""
-        t = {"dtype": torch.float32, "device": self.device}
-        out = self.policy.step(torch.as_tensor(q, **t), torch.as_tensor(m0, **t), torch.as_tensor(mg, **t))
-        return out.cpu().numpy().astype(np.float32)

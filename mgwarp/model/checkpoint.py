@@ -109,7 +109,11 @@ def load_trained_model(path: str | Path, device: str = "cpu") -> MorphoGuard:
 
 
 def run_skin_path(path: str | Path) -> str | None:
-    """The skin.npz of the run directory holding ``path`` (a run, checkpoint or model file), if any."""
+    """The skin of a model: ``MODEL.skin.npz`` beside a model file ``MODEL.safetensors`` (a model shipped alone),
+    else the skin.npz of the run directory holding ``path`` (a run, checkpoint or model file), if any."""
+    beside = Path(path).with_suffix(".skin.npz")
+    if Path(path).suffix == ".safetensors" and beside.is_file():
+        return str(beside)
     for folder in (Path(path), *Path(path).parents)[:4]:
         if (folder / "skin.npz").is_file() and (folder / "config.json").is_file():
             return str(folder / "skin.npz")
@@ -119,7 +123,8 @@ def run_skin_path(path: str | Path) -> str | None:
 def check_run_skin(checkpoint: str | Path, skin: Skin) -> None:
     """Raises SkinError if the training run holding ``checkpoint`` (a run, checkpoint or model file) saved a
     skin.npz whose MPs differ from ``skin``'s (count, ids, links or local positions): the model reads its i-th
-    input as the i-th MP of its own skin. A model file outside a run directory is not checked."""
+    input as the i-th MP of its own skin. A model file with neither (no ``MODEL.skin.npz``, outside a run
+    directory) is not checked."""
     saved = run_skin_path(checkpoint)
     if saved is None or (skin.source and Path(skin.source).resolve() == Path(saved).resolve()):
         return
