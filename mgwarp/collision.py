@@ -8,14 +8,27 @@ its sphere reaches below the table top over the table's footprint.
   movable joints apart) and a start pose (pairs already touching there touch by design and are left out).
 - :class:`Clearance` evaluates, on the device and batched over worlds (``kernels/clearance.py``), self-contact
   counts, depths and per-pair distances, and table penetration.
+- :class:`ClearanceMonitor` is the per-control-step measurement of a batched runner: ``step(points)`` launches the
+  clearance of every world and accumulates it on the device (no host synchronisation); ``read()`` / ``summary()``
+  at the end.
+- :func:`run_clearance` measures a whole recorded run ``(T, N, 3)`` at once, for reports.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
+import warp as wp
 
+from .kernels.clearance import (
+    accumulate_clearance,
+    advance_step,
+    launch_clearance,
+    launch_push_out_targets,
+    launch_slot_bounds,
+)
 from .kinematics import Kinematics
 from .robot import Robot
 from .skin import Skin
@@ -221,3 +234,621 @@ def self_contact_pairs(
         touch_distance=touch,
         q_start=q.copy(),
     )
+
+
+# environment ------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Table:
+    """The table as the clearance sees it: a top face at ``top`` over the rectangle ``size`` centred at ``center``.
+
+    The defaults are the scene's default table (``mgwarp.scene.Scene``: ``table_height``, ``table_center`` and the
+    first two of ``table_size``; a test keeps them equal).
+
+    Attributes:
+        top: Height of the table top [m].
+        center: ``(x, y)`` of the top's centre [m].
+        size: ``(x, y)`` extent of the top [m].
+    """
+
+    top: float = 0.75
+    center: tuple[float, float] = (0.45, 0.0)
+    size: tuple[float, float] = (0.5, 1.0)
+
+    def __post_init__(self) -> None:
+        values = [self.top, *self.center, *self.size]
+        if len(self.center) != 2 or len(self.size) != 2 or not np.isfinite(values).all() or min(self.size) <= 0:
+            raise ValueError(f"a table needs a finite top, (x, y) centre and positive (x, y) size, got {self}")
+
+    @classmethod
+    def of_scene(cls, scene) -> Table:
+        """The table of a scene (anything with ``table_height``, ``table_center`` and ``table_size``)."""
+        return cls(
+            float(scene.table_height), tuple(map(float, scene.table_center)), tuple(map(float, scene.table_size[:2]))
+        )
+
+    def to_dict(self) -> dict:
+        return {"top": self.top, "center": list(self.center), "size": list(self.size)}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> Table:
+        return cls(float(data["top"]), tuple(data["center"]), tuple(data["size"]))
+
+    def depth(self, points: np.ndarray, radius: float = MP_RADIUS) -> np.ndarray:
+        """Deepest reach [m] of an MP sphere below the top over the footprint, per morphology (0: none), in numpy:
+        ``points (..., N, 3)`` -> ``(...)``."""
+        p = np.asarray(points, dtype=np.float64)
+        over = (np.abs(p[..., 0] - self.center[0]) <= self.size[0] / 2) & (
+            np.abs(p[..., 1] - self.center[1]) <= self.size[1] / 2
+        )
+        return np.where(over, self.top - (p[..., 2] - radius), 0.0).max(axis=-1, initial=0.0).clip(min=0.0)
+
+
+# the clearance kernel's host side ---------------------------------------------------------------------------------
+@dataclass
+class ClearanceArrays:
+    """The clearance of ``n_worlds`` morphologies as Warp arrays on the device (``Clearance.launch`` fills them).
+
+    Attributes:
+        pair_distance: ``(n_worlds, n_pairs)`` float32 smallest MP-centre distance of each checked link pair [m];
+            ``inf`` where none is closer than ``max_distance``.
+        pair_contacts: ``(n_worlds, n_pairs)`` int32 MP pairs of each link pair closer than ``contact_distance``.
+        self_contacts: ``(n_worlds,)`` int32 MP pairs in self-contact over all link pairs; -1: non-finite MPs.
+        self_overlap: ``(n_worlds,)`` float32 ``contact_distance`` minus the closest distance, 0 when clear [m]
+            (with the default ``contact_distance = 2 r``: how deep two MP spheres overlap); NaN: non-finite MPs.
+        closest_pair: ``(n_worlds,)`` int32 index of the link pair with the closest MPs; -1: none below
+            ``max_distance``.
+        closest_distance: ``(n_worlds,)`` float32 its distance [m] (``inf``: none below ``max_distance``).
+        table_depth: ``(n_worlds,)`` float32 deepest reach of an MP sphere into the table [m] (0: none; NaN:
+            non-finite MPs).
+        table_points: ``(n_worlds,)`` int32 MPs reaching into the table.
+    """
+
+    pair_distance: wp.array
+    pair_contacts: wp.array
+    self_contacts: wp.array
+    self_overlap: wp.array
+    closest_pair: wp.array
+    closest_distance: wp.array
+    table_depth: wp.array
+    table_points: wp.array
+    slot_center: wp.array = field(repr=False)
+    slot_radius: wp.array = field(repr=False)
+    nonfinite: wp.array = field(repr=False)
+
+    RESULTS = (
+        "pair_distance",
+        "pair_contacts",
+        "self_contacts",
+        "self_overlap",
+        "closest_pair",
+        "closest_distance",
+        "table_depth",
+        "table_points",
+    )
+
+
+@dataclass
+class ClearanceResult:
+    """``ClearanceArrays``' results as numpy arrays (numpy in) or torch tensors (torch in); same names, shapes
+    and units. ``in_self_contact`` ``(n_worlds,)`` bool: any MP pair in self-contact."""
+
+    pair_distance: Any
+    pair_contacts: Any
+    self_contacts: Any
+    self_overlap: Any
+    closest_pair: Any
+    closest_distance: Any
+    table_depth: Any
+    table_points: Any
+
+    @property
+    def in_self_contact(self):
+        return self.self_contacts > 0
+
+
+class Clearance:
+    """MP-sphere clearance of a skin's morphologies, batched over worlds (``kernels/clearance.py``).
+
+    Args:
+        skin: The skin (MP links and count).
+        pairs: The link pairs to check (:func:`self_contact_pairs`).
+        table: The table (None: no environment check).
+        radius: MP sphere radius [m]; default ``pairs.radius``.
+        contact_distance: MP centres closer than this are in self-contact [m]; default ``2 * radius``.
+        max_distance: Per-pair distances are resolved below this [m] (culling; ``>= contact_distance``).
+        device: Warp device.
+
+    ``launch(points, out)`` is the device path (Warp arrays in and out, no synchronisation, capturable);
+    ``evaluate(points)`` takes numpy arrays or torch tensors and returns a :class:`ClearanceResult`;
+    ``push_out_targets(points, ...)`` gives one-sided IK objectives.
+    """
+
+    def __init__(
+        self,
+        skin: Skin,
+        pairs: ContactPairs,
+        table: Table | None = Table(),
+        radius: float | None = None,
+        contact_distance: float | None = None,
+        max_distance: float = 0.1,
+        device: wp.context.Devicelike = "cpu",
+    ):
+        self.radius = float(pairs.radius if radius is None else radius)
+        self.contact_distance = float(2.0 * self.radius if contact_distance is None else contact_distance)
+        self.max_distance = float(max_distance)
+        if not (np.isfinite(self.radius) and self.radius > 0):
+            raise ValueError(f"radius must be a positive length [m], got {radius}")
+        if not (np.isfinite(self.contact_distance) and 0 <= self.contact_distance <= self.max_distance):
+            raise ValueError(
+                f"need 0 <= contact_distance <= max_distance [m], got {self.contact_distance} and {self.max_distance}"
+            )
+        if len(pairs.pairs) and pairs.pairs.max() >= len(skin.link_names):
+            raise ValueError("the pair list refers to links the skin does not have")
+        self.skin, self.pairs, self.table = skin, pairs, table
+        self.device = wp.get_device(device)
+        counts = np.bincount(skin.link, minlength=len(skin.link_names))
+        links = np.flatnonzero(counts)  # slots: the links that carry MPs
+        slot_of_link = np.full(len(skin.link_names), -1, dtype=np.int32)
+        slot_of_link[links] = np.arange(len(links), dtype=np.int32)
+        order = np.argsort(slot_of_link[skin.link], kind="stable").astype(np.int32)
+        start = np.concatenate([[0], np.cumsum(counts[links])]).astype(np.int32)
+        pair_slots = slot_of_link[pairs.pairs].reshape(-1, 2)
+        if (pair_slots < 0).any():
+            raise ValueError("every link of the pair list must carry MPs of this skin")
+        bigger_first = counts[links[pair_slots[:, 0]]] < counts[links[pair_slots[:, 1]]]
+        pair_slots[bigger_first] = pair_slots[bigger_first, ::-1]  # entries on the larger link: shorter inner loops
+        entry_pair = np.repeat(np.arange(len(pair_slots), dtype=np.int32), counts[links[pair_slots[:, 0]]])
+        entry_point = (
+            np.concatenate([order[start[s] : start[s + 1]] for s in pair_slots[:, 0]]).astype(np.int32)
+            if len(pair_slots)
+            else np.zeros(0, dtype=np.int32)
+        )
+        partners = [
+            sorted({int(b) for a, b in pair_slots if a == s} | {int(a) for a, b in pair_slots if b == s})
+            for s in range(len(links))
+        ]
+        partner_start = np.concatenate([[0], np.cumsum([len(p) for p in partners])]).astype(np.int32)
+        partner_slot = np.array([o for p in partners for o in p], dtype=np.int32)
+        dev = self.device
+
+        def arr(x, dtype=int):
+            return wp.array(np.ascontiguousarray(x), dtype=dtype, device=dev)
+
+        self.n_slots = len(links)
+        self._slot_start, self._slot_points, self._point_slot = arr(start), arr(order), arr(slot_of_link[skin.link])
+        self._pair_slots = wp.array(pair_slots.astype(np.int32).reshape(-1, 2), dtype=int, device=dev)
+        self._entry_pair, self._entry_point = arr(entry_pair), arr(entry_point)
+        self._partner_start, self._partner_slot = arr(partner_start), arr(partner_slot)
+        self._arrays: dict[int, ClearanceArrays] = {}
+
+    @property
+    def n_entries(self) -> int:
+        """Threads per world of the pair scan (the MPs of each pair's larger link)."""
+        return self._entry_pair.shape[0]
+
+    def allocate(self, n_worlds: int) -> ClearanceArrays:
+        """Output (and scratch) arrays for ``n_worlds`` worlds on the device."""
+        dev, n_pairs = self.device, self.pairs.n_pairs
+
+        def a(shape, dtype):
+            return wp.zeros(shape, dtype=dtype, device=dev)
+
+        return ClearanceArrays(
+            pair_distance=a((n_worlds, n_pairs), float),
+            pair_contacts=a((n_worlds, n_pairs), int),
+            self_contacts=a(n_worlds, int),
+            self_overlap=a(n_worlds, float),
+            closest_pair=a(n_worlds, int),
+            closest_distance=a(n_worlds, float),
+            table_depth=a(n_worlds, float),
+            table_points=a(n_worlds, int),
+            slot_center=a((n_worlds, self.n_slots), wp.vec3),
+            slot_radius=a((n_worlds, self.n_slots), float),
+            nonfinite=a(n_worlds, int),
+        )
+
+    def launch(self, points: wp.array, out: ClearanceArrays) -> None:
+        """Fill ``out`` (from :meth:`allocate`) with the clearance of ``points`` ``(n_worlds, n_points)`` vec3 [m]
+        on the device: four launches, no host work."""
+        if points.ndim != 2 or points.shape[1] != self.skin.n_points or points.dtype != wp.vec3:
+            raise ValueError(f"points must be a (n_worlds, {self.skin.n_points}) vec3 array, got {points.shape}")
+        t = self.table
+        launch_clearance(
+            points,
+            self._slot_start,
+            self._slot_points,
+            self._pair_slots,
+            self._entry_pair,
+            self._entry_point,
+            self.radius,
+            self.contact_distance,
+            self.max_distance,
+            t is not None,
+            0.0 if t is None else t.top,
+            (0.0, 0.0) if t is None else t.center,
+            (0.0, 0.0) if t is None else (t.size[0] / 2, t.size[1] / 2),
+            out.slot_center,
+            out.slot_radius,
+            out.nonfinite,
+            out.pair_distance,
+            out.pair_contacts,
+            out.self_contacts,
+            out.self_overlap,
+            out.closest_pair,
+            out.closest_distance,
+            out.table_depth,
+            out.table_points,
+        )
+
+    def _points(self, points) -> tuple[wp.array, bool, bool]:
+        """``points`` ``(n_worlds, N, 3)`` or ``(N, 3)`` as a Warp vec3 array; (array, was torch, was 2-D)."""
+        n = self.skin.n_points
+        shape = tuple(points.shape)
+        if len(shape) not in (2, 3) or shape[-2:] != (n, 3):
+            raise ValueError(f"points must have shape ({n}, 3) or (n_worlds, {n}, 3), got {shape}")
+        if _is_torch(points):
+            import torch
+
+            t = points.detach().reshape(-1, n, 3).to(device=wp.device_to_torch(self.device), dtype=torch.float32)
+            return wp.from_torch(t.contiguous(), dtype=wp.vec3), True, len(shape) == 2
+        a = np.ascontiguousarray(np.asarray(points, dtype=np.float32).reshape(-1, n, 3))
+        return wp.array(a, dtype=wp.vec3, device=self.device), False, len(shape) == 2
+
+    def _cached(self, n_worlds: int) -> ClearanceArrays:
+        if n_worlds not in self._arrays:
+            self._arrays[n_worlds] = self.allocate(n_worlds)
+        return self._arrays[n_worlds]
+
+    def evaluate(self, points) -> ClearanceResult:
+        """The clearance of morphologies ``points`` ``(n_worlds, N, 3)`` (or one, ``(N, 3)``) [m], numpy or torch.
+
+        Raises:
+            ValueError: A shape that is not the skin's, or non-finite MPs (naming the worlds).
+        """
+        q, torch_in, single = self._points(points)
+        out = self._cached(q.shape[0])
+        self.launch(q, out)
+        bad = np.flatnonzero(out.nonfinite.numpy())
+        if bad.size:
+            raise ValueError(f"points of worlds {bad[:10].tolist()} contain NaN or inf")
+        values = {}
+        for name in ClearanceArrays.RESULTS:
+            a = getattr(out, name)
+            v = wp.to_torch(a).clone() if torch_in else a.numpy().copy()
+            values[name] = v[0] if single else v
+        return ClearanceResult(**values)
+
+    def push_out_targets(
+        self,
+        points,
+        self_margin: float = 0.03,
+        table_clearance: float = 0.0,
+        self_mask=None,
+        table_mask=None,
+        self_weight: float = 1.0,
+        table_weight: float = 1.0,
+    ):
+        """One-sided clearance objectives for an IK: push-out targets and weights of every MP.
+
+        An MP closer than ``self_margin`` (centre to centre) to an MP of a link it is paired with gets a target
+        ``self_margin`` from the nearest such MP, straight away from it, with weight ``self_weight``; an MP over the
+        table's footprint whose centre is lower than ``table.top + radius + table_clearance`` gets its target
+        raised to that height (weight at least ``table_weight``). Other MPs get their own position and weight 0,
+        so feeding every MP is harmless; the push planner feeds such targets to its DLS IK with its other
+        objectives (as ``mgwarp.control.planner``'s object clearance).
+
+        Args:
+            points: MP centres ``(n_worlds, N, 3)`` or ``(N, 3)`` [m], numpy or torch.
+            self_margin: MP-centre distance kept between paired links [m] (``2 * radius``: the spheres touch).
+            table_clearance: Gap kept between MP spheres and the table top [m].
+            self_mask, table_mask: ``(N,)`` or ``(n_worlds, N)`` bool, the MPs that may get each kind of target
+                (default all; e.g. leave out the MPs meant to touch the table).
+            self_weight, table_weight: Weights of active targets (>= 0).
+
+        Returns:
+            ``(targets, weights)``: ``(n_worlds, N, 3)`` [m] and ``(n_worlds, N)`` (without the world axis for
+            ``(N, 3)`` input), numpy or torch as ``points``.
+        """
+        for name, v in (("self_margin", self_margin), ("self_weight", self_weight), ("table_weight", table_weight)):
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v}")
+        if not np.isfinite(table_clearance):
+            raise ValueError(f"table_clearance must be finite [m], got {table_clearance}")
+        q, torch_in, single = self._points(points)
+        n_worlds, n = q.shape
+        out = self._cached(n_worlds)
+        launch_slot_bounds(
+            q, self._slot_start, self._slot_points, out.slot_center, out.slot_radius, out.nonfinite,
+            out.table_depth, out.table_points,
+        )  # fmt: skip
+        bad = np.flatnonzero(out.nonfinite.numpy())
+        if bad.size:
+            raise ValueError(f"points of worlds {bad[:10].tolist()} contain NaN or inf")
+        masks = [self._mask(m, n_worlds, name) for m, name in ((self_mask, "self_mask"), (table_mask, "table_mask"))]
+        targets = wp.empty((n_worlds, n), dtype=wp.vec3, device=self.device)
+        weights = wp.empty((n_worlds, n), dtype=float, device=self.device)
+        t = self.table
+        launch_push_out_targets(
+            q,
+            self._point_slot,
+            self._slot_start,
+            self._slot_points,
+            self._partner_start,
+            self._partner_slot,
+            out.slot_center,
+            out.slot_radius,
+            masks[0],
+            masks[1],
+            float(self_margin),
+            t is not None,
+            0.0 if t is None else t.top + self.radius + float(table_clearance),
+            (0.0, 0.0) if t is None else t.center,
+            (0.0, 0.0) if t is None else (t.size[0] / 2, t.size[1] / 2),
+            float(self_weight),
+            float(table_weight),
+            targets,
+            weights,
+        )
+        if torch_in:
+            tg, wt = wp.to_torch(targets), wp.to_torch(weights)
+        else:
+            tg, wt = targets.numpy(), weights.numpy()
+        return (tg[0], wt[0]) if single else (tg, wt)
+
+    def _mask(self, mask, n_worlds: int, name: str) -> wp.array:
+        n = self.skin.n_points
+        if mask is None:
+            return wp.ones((n_worlds, n), dtype=int, device=self.device)
+        m = mask.detach().cpu().numpy() if _is_torch(mask) else np.asarray(mask)
+        if m.shape not in ((n,), (n_worlds, n)):
+            raise ValueError(f"{name} must have shape ({n},) or ({n_worlds}, {n}), got {m.shape}")
+        m = np.broadcast_to(m.astype(bool), (n_worlds, n)).astype(np.int32)
+        return wp.array(np.ascontiguousarray(m), dtype=int, device=self.device)
+
+
+def _is_torch(x) -> bool:
+    return type(x).__module__.startswith("torch")
+
+
+# per control step, accumulated on the device ----------------------------------------------------------------------
+class ClearanceMonitor:
+    """The clearance of ``n_worlds`` worlds at every control step, accumulated on the device.
+
+    Per step, :meth:`step` launches :meth:`Clearance.launch` on the worlds' MP centres and folds the result into
+    running totals (and, with ``history_steps``, into per-step rows): no host synchronisation, no allocation, so
+    a runner can call it inside a captured CUDA graph (the step index lives on the device). :meth:`read` copies
+    everything to the host once, at the end.
+
+    Args:
+        clearance: The clearance evaluator (skin, pair list, table, radius, thresholds, device).
+        n_worlds: Worlds per step.
+        history_steps: Steps whose per-step values are kept (0: totals only). Steps past it still count in the
+            totals.
+        press_depth: A step whose deepest table reach exceeds this is a table press [m] (``run_task``'s 1 mm).
+
+    Totals (device arrays, ``(n_worlds, ...)``): ``self_contact_steps``, ``self_overlap_max`` [m],
+    ``pair_min_distance`` ``(n_worlds, n_pairs)`` [m] (``inf``: never closer than ``max_distance``),
+    ``pair_contact_steps`` ``(n_worlds, n_pairs)``, ``table_depth_max`` [m], ``table_press_steps``; history
+    (``(history_steps, n_worlds, ...)``): ``history_pair_distance``, ``history_self_contacts``,
+    ``history_self_overlap``, ``history_closest_pair``, ``history_table_depth``. ``current`` holds the last
+    step's :class:`ClearanceArrays`.
+    """
+
+    TOTALS = (
+        "self_contact_steps",
+        "self_overlap_max",
+        "pair_min_distance",
+        "pair_contact_steps",
+        "table_depth_max",
+        "table_press_steps",
+    )
+    HISTORY = (
+        "history_pair_distance",
+        "history_self_contacts",
+        "history_self_overlap",
+        "history_closest_pair",
+        "history_table_depth",
+    )
+
+    def __init__(self, clearance: Clearance, n_worlds: int, history_steps: int = 0, press_depth: float = 1e-3):
+        if n_worlds < 1 or history_steps < 0:
+            raise ValueError(f"need n_worlds >= 1 and history_steps >= 0, got {n_worlds}, {history_steps}")
+        if not (np.isfinite(press_depth) and press_depth >= 0):
+            raise ValueError(f"press_depth must be a length >= 0 [m], got {press_depth}")
+        self.clearance, self.n_worlds = clearance, int(n_worlds)
+        self.history_steps, self.press_depth = int(history_steps), float(press_depth)
+        dev, n_pairs, h = clearance.device, clearance.pairs.n_pairs, max(int(history_steps), 1)
+        self.current = clearance.allocate(self.n_worlds)
+        self.steps = wp.zeros(1, dtype=int, device=dev)
+        self.pair_min_distance = wp.zeros((n_worlds, n_pairs), dtype=float, device=dev)
+        self.pair_contact_steps = wp.zeros((n_worlds, n_pairs), dtype=int, device=dev)
+        self.self_contact_steps = wp.zeros(n_worlds, dtype=int, device=dev)
+        self.self_overlap_max = wp.zeros(n_worlds, dtype=float, device=dev)
+        self.table_depth_max = wp.zeros(n_worlds, dtype=float, device=dev)
+        self.table_press_steps = wp.zeros(n_worlds, dtype=int, device=dev)
+        self.history_pair_distance = wp.zeros((h, n_worlds, n_pairs), dtype=float, device=dev)
+        self.history_self_contacts = wp.zeros((h, n_worlds), dtype=int, device=dev)
+        self.history_self_overlap = wp.zeros((h, n_worlds), dtype=float, device=dev)
+        self.history_closest_pair = wp.zeros((h, n_worlds), dtype=int, device=dev)
+        self.history_table_depth = wp.zeros((h, n_worlds), dtype=float, device=dev)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every step (totals, history and the step count)."""
+        self.steps.zero_()
+        self.pair_min_distance.fill_(np.inf)
+        for a in (self.pair_contact_steps, self.self_contact_steps, self.self_overlap_max):
+            a.zero_()
+        for a in (self.table_depth_max, self.table_press_steps):
+            a.zero_()
+        for name in self.HISTORY:
+            getattr(self, name).zero_()
+
+    def step(self, points) -> ClearanceArrays:
+        """Measure one step: ``points`` ``(n_worlds, N)`` vec3 Warp array, or a ``(n_worlds, N, 3)`` float32
+        torch tensor on the clearance's device (viewed zero-copy) [m]. Returns this step's arrays (``current``,
+        overwritten by the next step)."""
+        q = points
+        if _is_torch(points):
+            q = wp.from_torch(points, dtype=wp.vec3)  # a (E, N, 3) tensor viewed as (E, N) vec3, zero-copy
+        if q.shape[0] != self.n_worlds:
+            raise ValueError(f"the monitor has {self.n_worlds} worlds, got points of {q.shape[0]}")
+        c, out = self.clearance, self.current
+        c.launch(q, out)
+        wp.launch(
+            accumulate_clearance,
+            dim=(self.n_worlds, max(c.pairs.n_pairs, 1)),
+            inputs=[
+                self.steps,
+                out.pair_distance,
+                out.pair_contacts,
+                out.self_contacts,
+                out.self_overlap,
+                out.closest_pair,
+                out.table_depth,
+                self.press_depth,
+                int(self.history_steps > 0),
+            ],
+            outputs=[
+                self.pair_min_distance,
+                self.pair_contact_steps,
+                self.self_contact_steps,
+                self.self_overlap_max,
+                self.table_depth_max,
+                self.table_press_steps,
+                *(getattr(self, name) for name in self.HISTORY),
+            ],
+            device=c.device,
+        )
+        wp.launch(advance_step, dim=1, outputs=[self.steps], device=c.device)
+        return out
+
+    def read(self) -> dict[str, np.ndarray]:
+        """Everything on the host (one synchronisation): ``steps`` (int), the totals and, with a history, its rows
+        for the steps measured (at most ``history_steps``)."""
+        steps = int(self.steps.numpy()[0])
+        out: dict = {"steps": steps}
+        out.update({name: getattr(self, name).numpy() for name in self.TOTALS})
+        if self.history_steps:
+            n = min(steps, self.history_steps)
+            out.update({name[len("history_") :]: getattr(self, name).numpy()[:n] for name in self.HISTORY})
+        return out
+
+    def summary(self, world: int = 0, top: int = 5) -> dict:
+        """One world's numbers as a summary JSON records them (see :func:`clearance_summary`)."""
+        r = self.read()
+        return clearance_summary(
+            self.clearance.pairs,
+            steps=r["steps"],
+            self_contact_steps=int(r["self_contact_steps"][world]),
+            self_overlap_max=float(r["self_overlap_max"][world]),
+            pair_min_distance=r["pair_min_distance"][world],
+            pair_contact_steps=r["pair_contact_steps"][world],
+            table_depth_max=float(r["table_depth_max"][world]),
+            table_press_steps=int(r["table_press_steps"][world]),
+            contact_distance=self.clearance.contact_distance,
+            top=top,
+        )
+
+
+def clearance_summary(
+    pairs: ContactPairs,
+    steps: int,
+    self_contact_steps: int,
+    self_overlap_max: float,
+    pair_min_distance: np.ndarray,
+    pair_contact_steps: np.ndarray,
+    table_depth_max: float,
+    table_press_steps: int,
+    contact_distance: float,
+    top: int = 5,
+) -> dict:
+    """The clearance of one run as a summary JSON records it (lengths in mm): ``self_contact_steps``,
+    ``self_overlap_max_mm``, ``table_depth_max_mm``, ``table_press_steps``, ``self_contact_distance_mm``, and
+    ``closest_pairs``: the ``top`` link pairs that came closest, each with its smallest MP-centre distance and its
+    steps in contact (pairs never closer than the culling distance are left out)."""
+    order = np.argsort(pair_min_distance, kind="stable")
+    closest = [
+        {
+            "pair": pairs.label(int(i)),
+            "min_distance_mm": float(1e3 * pair_min_distance[i]),
+            "contact_steps": int(pair_contact_steps[i]),
+        }
+        for i in order[:top]
+        if np.isfinite(pair_min_distance[i])
+    ]
+    return {
+        "clearance_steps": int(steps),
+        "self_contact_steps": int(self_contact_steps),
+        "self_overlap_max_mm": float(1e3 * self_overlap_max),
+        "self_contact_distance_mm": float(1e3 * contact_distance),
+        "closest_pairs": closest,
+        "table_depth_max_mm": float(1e3 * table_depth_max),
+        "table_press_steps": int(table_press_steps),
+    }
+
+
+@dataclass
+class RunClearance:
+    """The clearance of every step of a recorded run (:func:`run_clearance`); the fields of
+    :class:`ClearanceResult`, each with a leading ``(T,)`` step axis, as numpy arrays."""
+
+    pair_distance: np.ndarray
+    pair_contacts: np.ndarray
+    self_contacts: np.ndarray
+    self_overlap: np.ndarray
+    closest_pair: np.ndarray
+    closest_distance: np.ndarray
+    table_depth: np.ndarray
+    table_points: np.ndarray
+    contact_distance: float
+
+    @property
+    def in_self_contact(self) -> np.ndarray:
+        return self.self_contacts > 0
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The per-step arrays by name (for ``np.savez``)."""
+        return {name: getattr(self, name) for name in ClearanceArrays.RESULTS}
+
+    def summary(self, pairs: ContactPairs, press_depth: float = 1e-3, top: int = 5) -> dict:
+        """As :func:`clearance_summary` (the same numbers a :class:`ClearanceMonitor` gives)."""
+        finite = np.isfinite(self.pair_distance)
+        return clearance_summary(
+            pairs,
+            steps=len(self.self_contacts),
+            self_contact_steps=int(np.count_nonzero(self.self_contacts != 0)),
+            self_overlap_max=float(self.self_overlap.max(initial=0.0)),
+            pair_min_distance=np.where(finite, self.pair_distance, np.inf).min(axis=0, initial=np.inf),
+            pair_contact_steps=(self.pair_contacts > 0).sum(axis=0),
+            table_depth_max=float(self.table_depth.max(initial=0.0)),
+            table_press_steps=int(np.count_nonzero(~(self.table_depth <= press_depth))),
+            contact_distance=self.contact_distance,
+            top=top,
+        )
+
+
+def run_clearance(
+    points,
+    skin: Skin,
+    pairs: ContactPairs,
+    table: Table | None = Table(),
+    chunk: int = 4096,
+    device: wp.context.Devicelike = "cpu",
+    **clearance_kwargs,
+) -> RunClearance:
+    """The clearance of every step of a recorded run: ``points`` ``(T, N, 3)`` MP centres [m] (numpy or torch),
+    measured ``chunk`` steps at a time as worlds of one :class:`Clearance` (``clearance_kwargs``: its
+    ``radius``, ``contact_distance``, ``max_distance``). Raises ``ValueError`` on non-finite MPs."""
+    clearance = Clearance(skin, pairs, table=table, device=device, **clearance_kwargs)
+    p = points.detach().cpu().numpy() if _is_torch(points) else np.asarray(points, dtype=np.float32)
+    if p.ndim != 3:
+        raise ValueError(f"points must be (T, N, 3), got shape {p.shape}")
+    parts = [clearance.evaluate(p[i : i + chunk]) for i in range(0, len(p), max(int(chunk), 1))]
+    values = {
+        name: np.concatenate([getattr(r, name) for r in parts])
+        if parts
+        else np.zeros((0, pairs.n_pairs) if name.startswith("pair_") else 0)
+        for name in ClearanceArrays.RESULTS
+    }
+    return RunClearance(**values, contact_distance=clearance.contact_distance)

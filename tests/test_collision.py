@@ -166,3 +166,215 @@ def test_pairs_of_a_synthetic_chain(chain):
             np.testing.assert_allclose(folded.start_distance[i], d, rtol=0, atol=1e-7)
     touching = {frozenset(ex.names) for ex in folded.excluded if "touching by design" in ex.reason}
     assert touching == {frozenset(("base", "l3")), frozenset(("base", "l4"))}
+
+
+# the clearance kernel ----------------------------------------------------------------------------------------------
+AMBIGUITY = 2e-6  # [m] float32 kernel vs float64 reference: distances this close to a threshold are not compared
+DIST_TOL = 2e-6  # [m]
+
+
+def _brute_clearance(points, link, pairs, contact=0.02, max_distance=0.1):
+    """All-pairs float64 reference: per world and pair the smallest distance and the distances themselves."""
+    p = np.asarray(points, dtype=np.float64)
+    n_worlds = len(p)
+    dmin = np.full((n_worlds, len(pairs)), np.inf)
+    low = np.zeros((n_worlds, len(pairs)), dtype=np.int64)  # MP pairs surely in contact
+    high = np.zeros((n_worlds, len(pairs)), dtype=np.int64)  # ... or possibly, within the float32 ambiguity
+    for k, (a, b) in enumerate(pairs):
+        d = np.linalg.norm(p[:, link == a][:, :, None] - p[:, link == b][:, None, :], axis=-1)
+        dmin[:, k] = d.min(axis=(1, 2))
+        low[:, k] = (d < contact - AMBIGUITY).sum(axis=(1, 2))
+        high[:, k] = (d < contact + AMBIGUITY).sum(axis=(1, 2))
+    return dmin, low, high
+
+
+def _scene_table():
+    """A stand-in with the scene's default table and MP radius, for ``mgwarp.control.tasks.table_depth``."""
+    import inspect
+    from types import SimpleNamespace
+
+    from mgwarp.scene import Scene
+
+    defaults = {k: v.default for k, v in inspect.signature(Scene.__init__).parameters.items()}
+    return SimpleNamespace(
+        table_height=defaults["table_height"],
+        table_center=defaults["table_center"],
+        table_size=defaults["table_size"],
+        mp_radius=defaults["mp_radius"],
+    )
+
+
+def _check_against_brute_force(clearance, points, link, pairs, max_distance=0.1):
+    from mgwarp.control.tasks import table_depth
+
+    res = clearance.evaluate(points)
+    dmin, low, high = _brute_clearance(points, link, pairs.pairs, max_distance=max_distance)
+    want = np.where(dmin < max_distance, dmin, np.inf)
+    sure = np.abs(dmin - max_distance) > AMBIGUITY
+    got = res.pair_distance
+    assert np.array_equal(np.isinf(got[sure]), np.isinf(want[sure]))
+    finite = sure & np.isfinite(want)
+    np.testing.assert_allclose(got[finite], want[finite], rtol=0, atol=DIST_TOL)
+    assert np.all((low <= res.pair_contacts) & (res.pair_contacts <= high))
+    assert np.all((low.sum(1) <= res.self_contacts) & (res.self_contacts <= high.sum(1)))
+    closest = dmin.min(axis=1)
+    np.testing.assert_allclose(res.self_overlap, np.maximum(0.02 - closest, 0.0), rtol=0, atol=DIST_TOL)
+    near = closest < max_distance - AMBIGUITY
+    np.testing.assert_allclose(res.closest_distance[near], closest[near], rtol=0, atol=DIST_TOL)
+    picked = dmin[np.flatnonzero(near), res.closest_pair[near]]  # ties: any pair at the smallest distance
+    np.testing.assert_allclose(picked, closest[near], rtol=0, atol=DIST_TOL)
+    scene = _scene_table()
+    reference = np.array([table_depth(scene, p) for p in np.asarray(points)])
+    np.testing.assert_allclose(res.table_depth, reference, rtol=0, atol=1e-6)
+    return res
+
+
+@pytest.fixture(scope="module")
+def pairs(robot, skin):
+    return self_contact_pairs(robot, skin, q_start=default_q0(robot))
+
+
+def _contact_configurations(robot, n, seed):
+    """Random configurations, the tasks' start pose, and the right forearm swung into the torso."""
+    q = robot.sample_q(n, seed=seed)
+    q[0] = default_q0(robot)
+    q[1] = default_q0(robot)
+    for name, value in {"right_shoulder_pitch": 0.0, "right_shoulder_roll": 0.0, "right_shoulder_yaw": 0.75}.items():
+        q[1, robot.joint_names.index(name)] = value
+    q[1, robot.joint_names.index("right_elbow")] = -1.5
+    return q
+
+
+def test_clearance_equals_brute_force(robot, skin, pairs, device):
+    from mgwarp.collision import Clearance
+
+    clearance = Clearance(skin, pairs, device=device)
+    q = _contact_configurations(robot, 24, seed=3)
+    points = Kinematics(robot, skin).points(q)
+    res = _check_against_brute_force(clearance, points, skin.link, pairs)
+    assert res.self_contacts[0] == 0 and res.table_depth[0] == 0  # the start pose is clear
+    assert res.self_contacts[1] > 0 and res.in_self_contact.sum() >= 5 and (res.table_depth > 0).sum() >= 2
+    assert pairs.names[res.closest_pair[1]] == ("torso", "right_forearm")
+    # a skin whose MPs are not grouped by link (a shuffled subset), and a tight culling distance
+    order = np.random.default_rng(0).permutation(skin.n_points)[:700]
+    shuffled = skin.subset(order)
+    tight = Clearance(shuffled, pairs, device=device, max_distance=0.03)
+    _check_against_brute_force(tight, points[:, order], shuffled.link, pairs, max_distance=0.03)
+
+
+def test_clearance_of_one_morphology_and_of_torch_tensors(robot, skin, pairs, device):
+    import torch
+    import warp as wp
+
+    from mgwarp.collision import Clearance
+
+    clearance = Clearance(skin, pairs, device=device)
+    points = Kinematics(robot, skin).points(_contact_configurations(robot, 4, seed=5))
+    batch = clearance.evaluate(points)
+    one = clearance.evaluate(points[1])
+    assert one.pair_distance.shape == (pairs.n_pairs,) and np.ndim(one.self_contacts) == 0
+    np.testing.assert_array_equal(one.pair_distance, batch.pair_distance[1])
+    tensor = torch.as_tensor(points, device=wp.device_to_torch(device))
+    from_torch = clearance.evaluate(tensor)
+    assert isinstance(from_torch.pair_distance, torch.Tensor) and from_torch.pair_distance.device == tensor.device
+    np.testing.assert_array_equal(from_torch.pair_distance.cpu().numpy(), batch.pair_distance)
+    np.testing.assert_array_equal(from_torch.self_contacts.cpu().numpy(), batch.self_contacts)
+
+
+def test_worlds_do_not_leak_and_every_output_is_written(robot, skin, pairs, device):
+    """Perturbing one world changes its results only (the others bit-identical); outputs pre-filled with
+    garbage are overwritten; a world with a NaN MP reads NaN / -1 on the device path and is named by evaluate."""
+    import warp as wp
+
+    from mgwarp.collision import Clearance, ClearanceArrays
+
+    clearance = Clearance(skin, pairs, device=device)
+    q = _contact_configurations(robot, 6, seed=11)
+    points = Kinematics(robot, skin).points(q)
+    base = clearance.evaluate(points)
+    moved = points.copy()
+    moved[3] += np.random.default_rng(1).normal(scale=0.02, size=moved[3].shape).astype(np.float32)
+    moved[3, skin.link == robot.link_index("right_hand")] = points[1, skin.link == robot.link_index("torso")][:1]
+    out = clearance.allocate(6)
+    for name in ClearanceArrays.RESULTS:
+        a = getattr(out, name)
+        a.fill_(7 if a.dtype == wp.int32 else 12345.0)
+    clearance.launch(wp.array(moved, dtype=wp.vec3, device=device), out)
+    others = [0, 1, 2, 4, 5]
+    for name in ClearanceArrays.RESULTS:
+        np.testing.assert_array_equal(getattr(out, name).numpy()[others], getattr(base, name)[others])
+    assert out.self_contacts.numpy()[3] > 0 and out.self_contacts.numpy()[3] != base.self_contacts[3]
+    _check_against_brute_force(clearance, moved, skin.link, pairs)
+    bad = moved.copy()
+    bad[4, 10] = np.nan
+    clearance.launch(wp.array(bad, dtype=wp.vec3, device=device), out)
+    assert out.self_contacts.numpy()[4] == -1 and np.isnan(out.self_overlap.numpy()[4])
+    assert np.isnan(out.table_depth.numpy()[4]) and out.closest_pair.numpy()[4] == -1
+    np.testing.assert_array_equal(
+        out.pair_distance.numpy()[[0, 1, 2, 3, 5]], clearance.evaluate(moved).pair_distance[[0, 1, 2, 3, 5]]
+    )
+    with pytest.raises(ValueError, match=r"worlds \[4\] contain NaN"):
+        clearance.evaluate(bad)
+    with pytest.raises(ValueError, match="points must have shape"):
+        clearance.evaluate(points[:, :10])
+    with pytest.raises(ValueError, match="contact_distance <= max_distance"):
+        Clearance(skin, pairs, contact_distance=0.2)
+
+
+def test_table_defaults_are_the_scenes():
+    from mgwarp.collision import Table
+
+    scene = _scene_table()
+    t = Table()
+    assert (t.top, t.center, t.size) == (scene.table_height, scene.table_center, scene.table_size[:2])
+    assert Table.of_scene(scene) == t and Table.from_dict(t.to_dict()) == t
+    with pytest.raises(ValueError, match="positive"):
+        Table(size=(0.0, 1.0))
+
+
+def test_monitor_accumulates_steps_on_the_device(robot, skin, pairs, device):
+    """Per-step totals and history of a ClearanceMonitor equal the per-step brute-force numbers folded on the host;
+    a torch tensor is viewed zero-copy; run_clearance of the same steps gives the same summary."""
+    import torch
+    import warp as wp
+
+    from mgwarp.collision import Clearance, ClearanceMonitor, run_clearance
+
+    n_worlds, n_steps = 3, 5
+    q = _contact_configurations(robot, n_worlds * n_steps, seed=21)
+    points = Kinematics(robot, skin).points(q).reshape(n_steps, n_worlds, skin.n_points, 3)
+    clearance = Clearance(skin, pairs, device=device)
+    monitor = ClearanceMonitor(clearance, n_worlds, history_steps=4)
+    for t in range(n_steps):
+        tensor = torch.as_tensor(points[t], device=wp.device_to_torch(device)).contiguous()
+        if t == 0:
+            assert wp.from_torch(tensor, dtype=wp.vec3).ptr == tensor.data_ptr()
+        monitor.step(tensor if t % 2 else wp.array(points[t], dtype=wp.vec3, device=device))
+    got = monitor.read()
+    per_step = [clearance.evaluate(points[t]) for t in range(n_steps)]
+    dmin = np.stack([_brute_clearance(points[t], skin.link, pairs.pairs)[0] for t in range(n_steps)])
+    assert got["steps"] == n_steps
+    want_min = np.where(dmin < 0.1, dmin, np.inf).min(axis=0)
+    finite = np.isfinite(want_min)
+    np.testing.assert_allclose(got["pair_min_distance"][finite], want_min[finite], rtol=0, atol=DIST_TOL)
+    assert np.array_equal(np.isinf(got["pair_min_distance"]), ~finite)
+    contacts = np.stack([r.self_contacts for r in per_step])  # (steps, worlds), kernel vs brute force tested above
+    np.testing.assert_array_equal(got["self_contact_steps"], (contacts > 0).sum(0))
+    np.testing.assert_array_equal(got["pair_contact_steps"], sum((r.pair_contacts > 0).astype(int) for r in per_step))
+    overlap = np.stack([np.maximum(0.02 - d.min(axis=1), 0) for d in dmin])
+    np.testing.assert_allclose(got["self_overlap_max"], overlap.max(0), rtol=0, atol=DIST_TOL)
+    depth = np.stack([r.table_depth for r in per_step])
+    np.testing.assert_allclose(got["table_depth_max"], depth.max(0), rtol=0, atol=1e-7)
+    np.testing.assert_array_equal(got["table_press_steps"], (depth > 1e-3).sum(0))
+    assert got["self_contacts"].shape == (4, n_worlds)  # the history keeps its first 4 steps
+    np.testing.assert_array_equal(got["self_contacts"], contacts[:4])
+    np.testing.assert_array_equal(got["closest_pair"], np.stack([r.closest_pair for r in per_step])[:4])
+    np.testing.assert_array_equal(got["pair_distance"], np.stack([r.pair_distance for r in per_step])[:4])
+    # one world's run through run_clearance: the same summary
+    run = run_clearance(points[:, 1], skin, pairs, device=device)
+    assert run.self_contacts.shape == (n_steps,) and run.pair_distance.shape == (n_steps, pairs.n_pairs)
+    a, b = run.summary(pairs), monitor.summary(world=1)
+    assert a == b and a["clearance_steps"] == n_steps
+    assert a["closest_pairs"][0]["min_distance_mm"] == pytest.approx(1e3 * want_min[1].min(), abs=1e-3)
+    monitor.reset()
+    assert monitor.read()["steps"] == 0 and monitor.read()["self_contact_steps"].sum() == 0
