@@ -278,6 +278,7 @@ def launch_accumulate(
     jtr: wp.array,
     error_sq: wp.array,
     error_max: wp.array,
+    extra: tuple[wp.array, wp.array, wp.array, wp.array, wp.array] | None = None,
 ) -> None:
     """Gather every target's moments on its body (``moments`` zeroed first) and every dof's world axis, then
     assemble the normal equations from them, one upper-triangle entry per thread. ``targeted_body`` ``(n_b,)``:
@@ -285,7 +286,8 @@ def launch_accumulate(
     (shared by every problem) or ``(batch, n_targets)`` (a point per problem): each target's body, its index
     into ``targeted_body`` (:func:`targeted_bodies`) and its offset in the body frame [m]; scratch: ``moments``
     ``(batch, n_b, MOMENT_COUNT)``, ``dof_axis`` and ``dof_anchor`` ``(batch, n_dof)`` ``wp.vec3``; ``arrays``:
-    ``RobotArrays``."""
+    ``RobotArrays``. ``extra``: a second set of targets ``(body, slot, local, position, weight)`` of the same
+    layout (e.g. clearance push-out targets) accumulated into the same moments, so both enter one solve."""
     moments.zero_()
     device = body_q.device
     wp.launch(
@@ -295,6 +297,14 @@ def launch_accumulate(
         outputs=[moments],
         device=device,
     )
+    if extra is not None and extra[3].shape[0] * extra[3].shape[1] > 0:
+        wp.launch(
+            accumulate_target_moments,
+            dim=extra[3].shape,
+            inputs=[*extra, body_q],
+            outputs=[moments],
+            device=device,
+        )
     wp.launch(
         eval_dof_world_axes,
         dim=dof_axis.shape,

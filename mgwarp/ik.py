@@ -74,6 +74,10 @@ class IKSolver:
         points_per_problem: Every problem has its own targeted points: ``target_body`` and ``target_local`` are
             ``(batch, n_targets)`` (set them with ``set_point_frames``; they start as ``points``' MPs) and every
             body of the robot may be targeted. False (default): one shared row of ``points``' MPs.
+        clearance: A ``mgwarp.collision.ClearanceObjective``: every iteration, MPs closer than its margin to MPs
+            of the links they are paired with, and MPs sunk below its table floor, get one-sided push-out
+            targets accumulated into the same normal equations (``error_sq`` and ``error_max`` then include
+            them). None (default): no clearance term, the solver as before.
     """
 
     def __init__(
@@ -91,6 +95,7 @@ class IKSolver:
         hold_pinned: bool = True,
         error_damping: float = ERROR_DAMPING,
         points_per_problem: bool = False,
+        clearance=None,
     ):
         robot.require_dof("IK")
         skin.check_robot(robot)
@@ -130,6 +135,14 @@ class IKSolver:
         else:
             bodies, slots = targeted_bodies(skin.link[idx])
             self.target_slot = wp.array(slots[None], dtype=int, device=dev)
+        self.clearance = None
+        if clearance is not None:  # every body may get push-out targets: the other bodies get slots after these
+            bodies = np.concatenate([bodies, np.setdiff1d(np.arange(robot.body_count), bodies)]).astype(np.int32)
+            body_slot = np.empty(robot.body_count, dtype=np.int32)
+            body_slot[bodies] = np.arange(robot.body_count, dtype=np.int32)
+            from .collision import ClearanceTerm
+
+            self.clearance = ClearanceTerm(clearance, skin, batch, dev, body_slot)
         self.targeted_body = wp.array(bodies, dtype=int, device=dev)
         self.moments = wp.zeros((batch, len(bodies), MOMENT_COUNT), dtype=float, device=dev)
         self.dof_axis = wp.zeros((batch, n), dtype=wp.vec3, device=dev)
@@ -153,9 +166,12 @@ class IKSolver:
         self._graphs: dict[int, Any] = {}  # iterations -> captured graph
 
     # one iteration ----------------------------------------------------------------------------------------------
-    def _iteration(self, active: wp.array) -> None:
+    def _accumulate(self) -> None:
+        """FK at ``q``, then the normal equations ``jtj``, ``jtr``, ``error_sq`` and ``error_max`` (with the
+        clearance targets, if any)."""
         a = self.arrays
         a.body_transforms(self.q, self.body_q)
+        extra = None if self.clearance is None else self.clearance.launch(self.body_q)
         launch_accumulate(
             a,
             self.target_body,
@@ -172,7 +188,11 @@ class IKSolver:
             self.jtr,
             self.error_sq,
             self.error_max,
+            extra=extra,
         )
+
+    def _iteration(self, active: wp.array) -> None:
+        self._accumulate()
         launch_solve(
             self.lower,
             self.upper,

@@ -378,3 +378,116 @@ def test_monitor_accumulates_steps_on_the_device(robot, skin, pairs, device):
     assert a["closest_pairs"][0]["min_distance_mm"] == pytest.approx(1e3 * want_min[1].min(), abs=1e-3)
     monitor.reset()
     assert monitor.read()["steps"] == 0 and monitor.read()["self_contact_steps"].sum() == 0
+
+
+# clearance objectives in the DLS IK ---------------------------------------------------------------------------------
+def _arm_into_torso(robot):
+    """The start pose with the right forearm swung into the torso (and the hand into the table)."""
+    return _contact_configurations(robot, 2, seed=0)[1]
+
+
+def test_ik_clearance_is_zero_outside_the_margin(robot, skin, pairs, device):
+    """Away from every margin the clearance term adds nothing: the solve is the plain one, bit for bit."""
+    from mgwarp.collision import ClearanceObjective
+    from mgwarp.ik import IKSolver
+
+    kin = Kinematics(robot, skin)
+    q0 = default_q0(robot)
+    q_goal = q0 + np.float32(0.05) * np.sin(np.arange(robot.dof_count, dtype=np.float32))
+    pts = skin.region_indices("right_hand")
+    targets = kin.points(q_goal)[pts][None]
+    plain = IKSolver(robot, skin, pts, 1, device=device, error_damping=0.0)
+    avoid = IKSolver(robot, skin, pts, 1, device=device, error_damping=0.0, clearance=ClearanceObjective(pairs))
+    a = plain.solve(q0[None], targets, iterations=20)
+    b = avoid.solve(q0[None], targets, iterations=20)
+    np.testing.assert_array_equal(a.q, b.q)
+    np.testing.assert_array_equal(a.error, b.error)
+    assert avoid.clearance.weight.numpy().max() == 0  # no MP inside a margin at the end either
+
+
+def test_ik_clearance_ends_a_colliding_solution_clear(robot, skin, pairs, device):
+    """Right-hand targets whose plain IK solution drives the forearm into the torso and the hand into the table:
+    with the clearance term the solution is clear of every checked pair (brute force over all MP pairs) and the
+    table dip is small; the hand ends close to its targets."""
+    from mgwarp.collision import ClearanceObjective, Table
+    from mgwarp.ik import IKSolver
+
+    kin = Kinematics(robot, skin)
+    q0 = default_q0(robot)
+    goal = kin.points(_arm_into_torso(robot))
+    pts = skin.region_indices("right_hand")
+    ends = {}
+    for name, objective in (("plain", None), ("avoid", ClearanceObjective(pairs))):
+        s = IKSolver(robot, skin, pts, 2, device=device, error_damping=0.0, clearance=objective)
+        s.solve(np.tile(q0, (2, 1)), np.tile(goal[pts], (2, 1, 1)), iterations=100)
+        ends[name] = kin.points(s.q.numpy())  # the last iterate (the trackers command it)
+    for name, p in ends.items():
+        dmin, _, _ = _brute_clearance(p, skin.link, pairs.pairs)
+        closest, depth = dmin.min(axis=1), Table().depth(p)
+        if name == "plain":
+            assert np.all(closest < 0.01) and np.all(depth > 0.01)  # deep in the torso and in the table
+        else:
+            assert np.all(closest > 0.0245) and np.all(depth < 0.003)  # the 25 mm margin, 20 mm is contact
+            assert np.linalg.norm(p[:, pts] - goal[pts], axis=-1).max() < 0.03
+
+
+@pytest.mark.parametrize("term", ["self", "table"])
+def test_ik_clearance_gradient_matches_finite_differences(robot, skin, pairs, term):
+    """The clearance term's JᵀWr equals −∂E/∂q by central differences, E the term's energy with its active set
+    and (self term) each MP's partner held at their positions at q: ``½ Σ w (m − |x_i(q) − y_i|)²`` over the MPs
+    inside the margin, ``½ Σ w (floor − z_i(q))²`` over those below the floor; the IK's own targets weigh 0."""
+    from mgwarp.collision import ClearanceObjective, Table
+    from mgwarp.ik import IKSolver
+
+    kin = Kinematics(robot, skin)
+    q = _arm_into_torso(robot).astype(np.float64)
+    q[robot.joint_names.index("right_elbow")] += 0.3  # a few MPs inside the margin, not too many
+    w, m, table = 7.0, 0.03, Table()
+    objective = (
+        ClearanceObjective(pairs, table=None, self_margin=m, self_weight=w)
+        if term == "self"
+        else ClearanceObjective(pairs, self_points=[], table_clearance=0.004, table_weight=w)
+    )
+    s = IKSolver(robot, skin, [0], 1, error_damping=0.0, clearance=objective)
+    s.weights.zero_()
+    s.reset(q[None].astype(np.float32))
+    s._accumulate()
+    jtr = s.jtr.numpy()[0].astype(np.float64)
+    p = kin.points(q.astype(np.float32)).astype(np.float64)
+    if term == "self":
+        partner = {int(a): int(b) for a, b in pairs.pairs} | {int(b): int(a) for a, b in pairs.pairs}
+        active, anchor = [], []
+        for i in range(skin.n_points):
+            links = [x for x, y in pairs.pairs if y == skin.link[i]] + [y for x, y in pairs.pairs if x == skin.link[i]]
+            others = np.flatnonzero(np.isin(skin.link, links))
+            if others.size:
+                d = np.linalg.norm(p[others] - p[i], axis=1)
+                if d.min() < m:
+                    active.append(i)
+                    anchor.append(p[others[np.argmin(d)]])
+        assert partner and 4 <= len(active) < 200
+        active, anchor = np.array(active), np.array(anchor)
+
+        def energy(x):
+            return 0.5 * w * np.sum((m - np.linalg.norm(x[active] - anchor, axis=1)) ** 2)
+    else:
+        floor = table.top + RADIUS + 0.004
+        over = (np.abs(p[:, 0] - table.center[0]) <= table.size[0] / 2) & (
+            np.abs(p[:, 1] - table.center[1]) <= table.size[1] / 2
+        )
+        active = np.flatnonzero(over & (p[:, 2] < floor))
+        assert len(active) >= 4
+
+        def energy(x):
+            return 0.5 * w * np.sum((floor - x[active, 2]) ** 2)
+
+    h = 1e-3
+    grad = np.zeros(robot.dof_count)
+    for k in range(robot.dof_count):
+        e = np.zeros(robot.dof_count)
+        e[k] = h
+        hi = kin.points((q + e).astype(np.float32)).astype(np.float64)
+        lo = kin.points((q - e).astype(np.float32)).astype(np.float64)
+        grad[k] = (energy(hi) - energy(lo)) / (2 * h)
+    assert np.abs(jtr).max() > 1e-3
+    np.testing.assert_allclose(jtr, -grad, rtol=0, atol=2e-3 * np.abs(grad).max())
