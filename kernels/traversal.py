@@ -9,7 +9,10 @@ targets.
 
 Waypoint coordinates come from a counter-based hash (SplitMix64 of the traversal's 64-bit key plus a counter):
 coordinate ``d`` of waypoint ``j`` is a pure function of ``(key, j, d)``, so a traversal's plan does not depend
-on the batch it is planned in, on the device, or on how many waypoints it ends up using.
+on the batch it is planned in, on the device, or on how many waypoints it ends up using. A ``waypoint_index``
+``(n, n_waypoints)`` row picks which of those drawn waypoints the walk visits, in order (e.g. only those whose
+segments are collision-free; the last one repeats once the row runs out); an empty ``(n, 0)`` array: all of
+them, ``0, 1, 2, ...``.
 """
 
 from __future__ import annotations
@@ -61,6 +64,14 @@ def draw_traversal_waypoints(
     waypoints[i, j, d] = waypoint_coordinate(traversal_key[i], j, d, n_dof, sample_lo[d], sample_hi[d])
 
 
+@wp.func
+def visited_waypoint(waypoint_index: wp.array2d[int], i: int, j: int) -> int:
+    """The drawn waypoint that traversal ``i`` visits ``j``-th (``j`` itself when ``waypoint_index`` is empty)."""
+    if waypoint_index.shape[1] == 0:
+        return j
+    return waypoint_index[i, wp.min(j, waypoint_index.shape[1] - 1)]
+
+
 @wp.kernel
 def plan_traversal_targets(
     joint_order: wp.array[int],
@@ -79,6 +90,7 @@ def plan_traversal_targets(
     sample_hi: wp.array[float],  # (n_dof,)
     traversal_key: wp.array[wp.uint64],  # (n,)
     spacing: wp.float64,  # largest tracked-MP move between consecutive targets [m]
+    waypoint_index: wp.array2d[int],  # (n, n_visited) drawn waypoints visited in order; (n, 0): all
     # scratch, one row per traversal
     q_a: wp.array2d[float],  # (n, n_dof) the segment's start waypoint
     q_b: wp.array2d[float],  # (n, n_dof) its end waypoint
@@ -95,7 +107,7 @@ def plan_traversal_targets(
     dense = reach.shape[1] - 1
     key = traversal_key[i]
     for d in range(n_dof):
-        q = waypoint_coordinate(key, 0, d, n_dof, sample_lo[d], sample_hi[d])
+        q = waypoint_coordinate(key, visited_waypoint(waypoint_index, i, 0), d, n_dof, sample_lo[d], sample_hi[d])
         q_a[i, d] = q
         q_start[i, d] = q
         q_work[i, d] = q
@@ -108,8 +120,9 @@ def plan_traversal_targets(
     count = int(1)
     segment = int(0)
     while count < steps:
+        j = visited_waypoint(waypoint_index, i, segment + 1)
         for d in range(n_dof):
-            q_b[i, d] = waypoint_coordinate(key, segment + 1, d, n_dof, sample_lo[d], sample_hi[d])
+            q_b[i, d] = waypoint_coordinate(key, j, d, n_dof, sample_lo[d], sample_hi[d])
         # pass 1: the cumulative largest tracked-MP move over the dense samples s = 0, 1/DENSE, ..., 1
         total = wp.float64(0.0)
         reach[i, 0] = total
@@ -185,13 +198,17 @@ def launch_plan_traversals(
     q_start: wp.array,
     targets: wp.array,
     temporaries: list | None = None,
+    waypoint_index: wp.array | None = None,
 ) -> None:
     """Plan ``n = traversal_key.shape[0]`` traversals: ``q_start (n, n_dof)`` and ``targets (steps, n, n_tracked)``
     (``robot_arrays``: a ``mgwarp.robot.RobotArrays``; scratch is allocated here and, with ``temporaries``, appended
-    to it, for a caller that must keep it alive until its stream has run the kernel)."""
+    to it, for a caller that must keep it alive until its stream has run the kernel). ``waypoint_index``
+    ``(n, n_visited)`` int: the drawn waypoints each traversal visits (None: all, in order)."""
     n, n_dof = q_start.shape
     device = q_start.device
     R = robot_arrays
+    if waypoint_index is None:  # empty: no memory the pool could hand out under the kernel, so not kept
+        waypoint_index = wp.zeros((n, 0), dtype=int, device=device)
 
     def scratch(shape, dtype=float):
         a = wp.empty(shape, dtype=dtype, device=device)
@@ -219,6 +236,7 @@ def launch_plan_traversals(
             sample_hi,
             traversal_key,
             wp.float64(spacing),
+            waypoint_index,
             scratch((n, n_dof)),
             scratch((n, n_dof)),
             scratch((n, n_dof)),

@@ -878,6 +878,8 @@ class ClearanceObjective:
         self_points, table_points: Skin indices of the MPs that get each kind of target (None: all; an empty
             list switches that term off).
         max_distance: Culling distance of the clearance kernel [m].
+        skin: The MPs whose clearance is kept (None: the solver's own skin; give the robot's skin to a solver
+            whose "skin" is a few target points, as the push planner's).
     """
 
     pairs: ContactPairs
@@ -890,6 +892,7 @@ class ClearanceObjective:
     self_points: Any = None
     table_points: Any = None
     max_distance: float = 0.1
+    skin: Skin | None = None
 
     def __post_init__(self) -> None:
         for name in ("self_margin", "self_weight", "table_weight"):
@@ -929,6 +932,7 @@ class ClearanceTerm:
 
     def __init__(self, objective: ClearanceObjective, skin: Skin, batch: int, device, body_slot: np.ndarray):
         self.objective = objective
+        skin = objective.skin if objective.skin is not None else skin
         self.clearance = Clearance(
             skin,
             objective.pairs,

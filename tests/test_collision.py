@@ -491,3 +491,87 @@ def test_ik_clearance_gradient_matches_finite_differences(robot, skin, pairs, te
         grad[k] = (energy(hi) - energy(lo)) / (2 * h)
     assert np.abs(jtr).max() > 1e-3
     np.testing.assert_allclose(jtr, -grad, rtol=0, atol=2e-3 * np.abs(grad).max())
+
+
+# collision-free traversals ------------------------------------------------------------------------------------------
+def test_a_clearance_dataset_has_no_state_in_self_contact_or_in_the_table(robot, skin, tmp_path):
+    """A small dataset generated with TraversalConfig(clearance=True): every stored state is clear by brute force
+    (no MP pair of a checked link pair closer than 20 mm, no MP sphere below the table top over it), while the
+    same traversals without it collide; the manifest records the settings, and a default config's does not."""
+    from mgwarp.collision import Table
+    from mgwarp.data.store import Dataset, generate_dataset
+    from mgwarp.data.traversal import TraversalConfig, clearance_pairs
+
+    pairs = clearance_pairs(robot, skin)
+    kin = Kinematics(robot, skin)
+
+    def states(config, name):
+        generate_dataset(
+            tmp_path / name, 600, robot, skin, seed=3, traversal=config, traversals_per_shard=4, progress=False
+        )
+        data = Dataset(tmp_path / name)
+        q = np.concatenate([data.split(s).q for s in ("train", "val", "test")])
+        return data, kin.points(q)
+
+    plain_cfg = TraversalConfig(steps=100)
+    clear_cfg = TraversalConfig(steps=100, clearance=True)
+    plain, p_plain = states(plain_cfg, "plain")
+    clear, p_clear = states(clear_cfg, "clear")
+    assert len(p_clear) == len(p_plain) >= 400 and clear.n_pairs == plain.n_pairs == 600
+    for points, want_clear in ((p_clear, True), (p_plain, False)):
+        dmin, _, _ = _brute_clearance(points, skin.link, pairs.pairs)
+        in_contact = dmin.min(axis=1) < 2 * RADIUS
+        in_table = Table().depth(points) > 0
+        if want_clear:
+            assert not in_contact.any() and not in_table.any()
+        else:
+            assert in_contact.mean() > 0.05  # today's traversals collide
+    traversal = clear.config["traversal"]
+    assert traversal["clearance"] is True and traversal["clearance_margin"] == 0.025
+    assert "clearance" not in plain.config["traversal"]
+
+
+def test_clear_waypoints_depend_on_the_traversal_alone(robot, skin):
+    """The waypoints a clearance traversal visits are clear and do not depend on the batch it is planned in; a
+    plan without a visit list is the plan of the identity list."""
+    import warp as wp
+
+    from mgwarp.collision import Clearance, Table
+    from mgwarp.data.traversal import (
+        CLEAR_VISITS,
+        TraversalConfig,
+        clear_waypoint_index,
+        clearance_pairs,
+        plan_traversals,
+        tracked_points,
+        traversal_waypoints,
+    )
+    from mgwarp.kernels.traversal import launch_plan_traversals
+
+    config = TraversalConfig(steps=50, clearance=True)
+    both = clear_waypoint_index(robot, skin, config, 5, [3, 8])
+    alone = clear_waypoint_index(robot, skin, config, 5, [8])
+    np.testing.assert_array_equal(both[1], alone[0])
+    assert both.shape == (2, CLEAR_VISITS) and np.all(np.diff(both, axis=1) >= 0)
+    cand = traversal_waypoints(robot, config, 5, [3, 8], int(both.max()) + 1)
+    visited = cand[np.arange(2)[:, None], both]
+    r = Clearance(skin, clearance_pairs(robot, skin), Table(), contact_distance=0.025).evaluate(
+        Kinematics(robot, skin).points(visited.reshape(-1, robot.dof_count))
+    )
+    assert np.all(r.self_contacts == 0) and np.all(r.table_depth == 0)
+    # the kernel with an explicit identity list gives the default plan
+    plain = TraversalConfig(steps=50)
+    points = tracked_points(skin, plain.tracked_regions)
+    q0, targets = plan_traversals(robot, skin, points, plain, 5, [3, 8])
+    from mgwarp.data.traversal import _sampling_range, traversal_keys
+
+    link, local, _ = skin.subset(points).arrays("cpu")
+    lo, hi = _sampling_range(robot, plain, "cpu")
+    q1 = wp.empty_like(q0)
+    t1 = wp.empty_like(targets)
+    ident = wp.array(np.tile(np.arange(64, dtype=np.int32), (2, 1)), dtype=int)
+    keys = wp.array(traversal_keys(5, [3, 8]), dtype=wp.uint64)
+    launch_plan_traversals(robot.arrays("cpu"), link, local, lo, hi, keys, plain.spacing, robot.body_count, q1, t1,
+                           waypoint_index=ident)  # fmt: skip
+    np.testing.assert_array_equal(q0.numpy(), q1.numpy())
+    np.testing.assert_array_equal(targets.numpy(), t1.numpy())

@@ -46,6 +46,17 @@ class TraversalConfig:
             others (``IKSolver(hold_pinned=...)``). Off by default, so that datasets are those recorded in
             RESULTS.md; on, the tracking error's 99th percentile falls from 57 mm to 1.8 mm (256 default
             traversals, seed 0, development CPU), the median staying at 0.005 mm.
+        clearance: Collision-free traversals (off by default, so that datasets are those recorded in
+            RESULTS.md). Clear means: no two MPs of links at least ``MIN_JOINTS`` movable joints apart (pairs
+            checked at the tasks' start pose) closer than ``clearance_margin`` centre to centre, and no MP sphere
+            over the scene's default table below its top. (1) The walk visits only drawn waypoints that are clear
+            and whose joint-space segment from the previous one is clear at ``CLEAR_SAMPLES`` samples (the first
+            such of ``CLEAR_CANDIDATES`` drawn per traversal; :func:`clear_waypoint_index`). (2) With
+            ``clearance_ik``, the tracking IK also carries the clearance objectives
+            (``IKSolver(clearance=ClearanceObjective(...))``), for the arm's free motion between samples.
+        clearance_margin: MP-centre distance kept between paired links [m] (20 mm is contact).
+        clearance_weight: Weight of an active clearance target in the IK (a tracked MP weighs 1).
+        clearance_ik: Part (2) of ``clearance``.
     """
 
     steps: int = 400
@@ -56,6 +67,10 @@ class TraversalConfig:
     damping: float = 1e-3
     max_step: float = 0.1
     hold_pinned: bool = False
+    clearance: bool = False
+    clearance_margin: float = 0.025
+    clearance_weight: float = 50.0
+    clearance_ik: bool = True
 
     def __post_init__(self) -> None:
         if self.steps < 2 or self.ik_iterations < 1:
@@ -69,7 +84,96 @@ class TraversalConfig:
         d["tracked_regions"] = list(self.tracked_regions)
         if not self.hold_pinned:
             del d["hold_pinned"]
+        if not self.clearance:  # manifests before it, and those without it, stay as they were
+            for key in ("clearance", "clearance_margin", "clearance_weight", "clearance_ik"):
+                del d[key]
         return d
+
+    def clearance_objective(self, robot: Robot, skin: Skin):
+        """The IK's ``ClearanceObjective`` of ``clearance`` (None when off, or without ``clearance_ik``)."""
+        if not (self.clearance and self.clearance_ik):
+            return None
+        from ..collision import ClearanceObjective
+
+        pairs = clearance_pairs(robot, skin)
+        w = float(self.clearance_weight)
+        return ClearanceObjective(pairs, self_margin=float(self.clearance_margin), self_weight=w, table_weight=w)
+
+
+#: Waypoints drawn per traversal from which ``clearance`` picks the clear ones.
+CLEAR_CANDIDATES = 128
+#: Waypoints a ``clearance`` traversal visits at most (the last one is held once they run out).
+CLEAR_VISITS = 8
+#: Samples of a joint-space segment checked by ``clearance`` (both ends included).
+CLEAR_SAMPLES = 32
+
+
+def clearance_pairs(robot: Robot, skin: Skin):
+    """The self-contact link pairs of ``TraversalConfig.clearance``: links at least ``MIN_JOINTS`` movable joints
+    apart, checked at the tasks' start pose (``mgwarp.control.tasks.default_q0``)."""
+    from ..collision import self_contact_pairs
+    from ..control.tasks import default_q0
+
+    return self_contact_pairs(robot, skin, q_start=default_q0(robot))
+
+
+def clear_waypoint_index(
+    robot: Robot,
+    skin: Skin,
+    config: TraversalConfig,
+    seed: int,
+    traversal_ids,
+    device: wp.context.Devicelike = "cpu",
+) -> np.ndarray:
+    """``(n, CLEAR_VISITS)`` int32: the drawn waypoints (indices into each traversal's ``CLEAR_CANDIDATES``) that
+    a ``clearance`` traversal visits, for ``launch_plan_traversals(waypoint_index=...)``.
+
+    Visit 0 is the first clear candidate; visit ``v`` the first clear candidate after visit ``v - 1`` whose
+    straight joint-space segment from it is clear at ``CLEAR_SAMPLES`` evenly spaced samples ("clear" as in
+    ``TraversalConfig.clearance``, measured by ``mgwarp.collision.Clearance``). Where no candidate is left, the
+    previous visit repeats (the traversal holds still, clear). Each traversal's choice depends only on its own
+    candidates: on ``(seed, id)``, not on the batch."""
+    from ..collision import Clearance, Table
+    from ..kinematics import Kinematics
+
+    ids = np.asarray(traversal_ids, dtype=np.int64).reshape(-1)
+    n, k, dof = len(ids), CLEAR_CANDIDATES, robot.dof_count
+    cand = traversal_waypoints(robot, config, seed, ids, k, device)  # (n, k, dof)
+    clearance = Clearance(
+        skin, clearance_pairs(robot, skin), Table(), contact_distance=config.clearance_margin, device=device
+    )
+    kin = Kinematics(robot, skin, device=device)
+
+    def clear(q: np.ndarray) -> np.ndarray:
+        out = []
+        for i in range(0, len(q), 8192):
+            r = clearance.evaluate(kin.points(q[i : i + 8192]))
+            out.append((r.self_contacts == 0) & (r.table_depth <= 0))
+        return np.concatenate(out) if out else np.zeros(0, dtype=bool)
+
+    ok = clear(cand.reshape(-1, dof)).reshape(n, k)
+    index = np.zeros((n, CLEAR_VISITS), dtype=np.int32)
+    index[:, 0] = np.where(ok.any(axis=1), ok.argmax(axis=1), 0)
+    s = np.linspace(0.0, 1.0, CLEAR_SAMPLES)[1:-1, None]  # the ends are clear candidates
+    for v in range(1, CLEAR_VISITS):
+        prev = index[:, v - 1]
+        index[:, v] = prev  # where nothing is found: hold
+        ptr = prev + 1
+        pending = np.ones(n, dtype=bool)
+        while pending.any():
+            after = ok & (np.arange(k)[None] >= ptr[:, None])
+            nxt = np.where(after.any(axis=1), after.argmax(axis=1), k)
+            pending &= nxt < k
+            todo = np.flatnonzero(pending)
+            if todo.size == 0:
+                break
+            a, b = cand[todo, prev[todo]], cand[todo, nxt[todo]]  # (m, dof)
+            seg = a[:, None] + s[None] * (b - a)[:, None]  # (m, samples, dof)
+            good = clear(seg.reshape(-1, dof)).reshape(len(todo), -1).all(axis=1)
+            index[todo[good], v] = nxt[todo[good]]
+            pending[todo[good]] = False
+            ptr[todo] = nxt[todo] + 1
+    return index
 
 
 def tracked_points(skin: Skin, regions: tuple[str, ...]) -> np.ndarray:
@@ -158,11 +262,14 @@ def plan_traversals(
     targets = wp.empty((config.steps, ids.size, points.size), dtype=wp.vec3, device=dev)
     keys = wp.array(traversal_keys(seed, ids), dtype=wp.uint64, device=dev)
     arrays = robot.arrays(dev)
+    visits = None
+    if config.clearance:  # host work (the clearance of the candidate waypoints and segments), then the plan
+        visits = wp.array(clear_waypoint_index(robot, skin, config, seed, ids, dev), dtype=int, device=dev)
     launch_plan_traversals(
-        arrays, link, local, lo, hi, keys, config.spacing, robot.body_count, q_start, targets, temporaries
+        arrays, link, local, lo, hi, keys, config.spacing, robot.body_count, q_start, targets, temporaries, visits
     )
     if temporaries is not None:
-        temporaries.extend((link, local, lo, hi, keys))
+        temporaries.extend((link, local, lo, hi, keys) + (() if visits is None else (visits,)))
     return q_start, targets
 
 
@@ -236,6 +343,7 @@ class TraversalRunner:
             max_step=config.max_step,
             hold_pinned=config.hold_pinned,
             error_damping=0.0,  # the constant damping of every recorded dataset; 2 mm steps start near the target
+            clearance=config.clearance_objective(robot, skin),
         )
         self._records = [  # (q, tracking error) of a round
             (
