@@ -1,0 +1,160 @@
+"""Self-contact and table clearance of closed-loop task runs (issue 44's measurement), one run at a time on the CPU.
+
+    python tools/clearance_runs.py --out results/clearance                 # dls, both tasks, avoidance off
+    python tools/clearance_runs.py --out results/clearance --avoid         # the DLS IK with clearance objectives
+
+Each run is ``mgwarp.control.tasks.run_task`` (used as it is); its commanded configurations are taken from the
+``recorder`` hook, their morphologies rebuilt by FK and measured with ``mgwarp.collision.run_clearance``.
+``--avoid`` builds the controller's IK with ``IKSolver(clearance=ClearanceObjective(...))`` (the runner and the
+controller are not changed: the controller's solver is replaced after construction). Writes
+``OUT/<task>_<controller><suffix>.json`` (the run's summary plus the clearance numbers) and ``.npz`` (per-step q
+and clearance).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+class _QRecorder:
+    """A ``run_task`` recorder that keeps the commanded configuration of every control step."""
+
+    def __init__(self):
+        self.q: list[np.ndarray] = []
+
+    def add_object(self, *args, **kwargs) -> None:
+        pass
+
+    def record(self, t, q, **kwargs) -> None:
+        self.q.append(np.asarray(q, dtype=np.float32).copy())
+
+
+def avoiding_dls(robot, skin, pairs, margin: float, table_clearance: float, weight: float, **kw):
+    """A ``dls`` controller whose IK carries the clearance objectives (self pairs and the table top)."""
+    from mgwarp.collision import ClearanceObjective
+    from mgwarp.control.controllers import DLSController
+    from mgwarp.ik import IKSolver
+
+    c = DLSController(robot, skin, **kw)
+    objective = ClearanceObjective(
+        pairs, self_margin=margin, table_clearance=table_clearance, self_weight=weight, table_weight=weight
+    )
+    old = c.solver
+    c.solver = IKSolver(
+        robot, skin, c.points, 1, damping=old.damping, max_step=old.max_step, error_damping=0.0, clearance=objective
+    )
+    return c
+
+
+def planner_avoidance(robot, skin, pairs, args):
+    """Give the push planner's IK solvers the self-clearance objective (on the robot's whole skin; the planner
+    keeps its own table and object clearances) by wrapping the ``IKSolver`` its module uses; returns the undo."""
+    import mgwarp.control.planner as planner
+    from mgwarp.collision import ClearanceObjective
+    from mgwarp.ik import IKSolver
+
+    objective = ClearanceObjective(
+        pairs, table=None, self_margin=args.planner_margin, self_weight=args.planner_weight, skin=skin
+    )
+
+    def solver(*a, **kw):
+        return IKSolver(*a, clearance=objective, **kw)
+
+    planner.IKSolver = solver
+
+    def restore():
+        planner.IKSolver = IKSolver
+
+    return restore
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", type=Path, default=Path("results/clearance"))
+    p.add_argument("--task", action="append", choices=["sequential", "simultaneous"])
+    p.add_argument("--avoid", action="store_true", help="clearance objectives in the controller's DLS IK")
+    p.add_argument("--margin", type=float, default=0.025, help="self margin, MP centre to centre [m]")
+    p.add_argument("--table-clearance", type=float, default=0.0, help="gap kept above the table top [m]")
+    p.add_argument("--weight", type=float, default=50.0, help="weight of an active clearance target")
+    p.add_argument("--planner-avoid", action="store_true", help="self clearance in the planner's IK as well")
+    p.add_argument("--planner-weight", type=float, default=50.0)
+    p.add_argument("--planner-margin", type=float, default=0.03)
+    p.add_argument("--face-table-clearance", type=float, default=None, help="PlannerConfig.face_table_clearance")
+    p.add_argument("--max-steps", type=int, default=None)
+    p.add_argument("--suffix", default="")
+    args = p.parse_args(argv)
+
+    from mgwarp import Robot, Skin
+    from mgwarp.collision import MIN_JOINTS, Table, run_clearance, self_contact_pairs
+    from mgwarp.control.controllers import DLSController
+    from mgwarp.control.tasks import make_task, run_task
+    from mgwarp.kinematics import Kinematics
+
+    robot = Robot.default()
+    skin = Skin.sample(robot)
+    kin = Kinematics(robot, skin)
+    args.out.mkdir(parents=True, exist_ok=True)
+    for name in args.task or ["sequential", "simultaneous"]:
+        spec = make_task(name, robot)
+        pairs = self_contact_pairs(robot, skin, min_joints=MIN_JOINTS, q_start=spec.q0)
+        if args.avoid:
+            ctrl = avoiding_dls(robot, skin, pairs, args.margin, args.table_clearance, args.weight)
+        else:
+            ctrl = DLSController(robot, skin)
+        rec = _QRecorder()
+        planner_config = None
+        if args.face_table_clearance is not None:
+            from mgwarp.control.planner import PlannerConfig
+
+            planner_config = PlannerConfig(face_table_clearance=args.face_table_clearance)
+        restore = planner_avoidance(robot, skin, pairs, args) if args.planner_avoid else None
+        t0 = time.perf_counter()
+        try:
+            result = run_task(
+                spec, robot, skin, ctrl, recorder=rec, max_steps=args.max_steps, planner_config=planner_config
+            )
+        finally:
+            if restore:
+                restore()
+        wall = time.perf_counter() - t0
+        q = np.stack(rec.q)
+        report = run_clearance(kin.points(q), skin, pairs, Table())
+        summary = dict(result.summary)
+        summary.update(report.summary(pairs))
+        summary["wall_s"] = wall
+        summary["avoid"] = (
+            {"margin": args.margin, "table_clearance": args.table_clearance, "weight": args.weight}
+            if args.avoid
+            else None
+        )
+        summary["planner_avoid"] = (
+            {"margin": args.planner_margin, "weight": args.planner_weight} if args.planner_avoid else None
+        )
+        summary["face_table_clearance"] = args.face_table_clearance
+        stem = f"{name}_dls{'_avoid' if args.avoid else ''}{'_plan' if args.planner_avoid else ''}{args.suffix}"
+        (args.out / f"{stem}.json").write_text(json.dumps(summary, indent=1))
+        np.savez_compressed(args.out / f"{stem}.npz", q=q, **report.arrays())
+        keys = [
+            "steps",
+            "success",
+            "contact_error_median_mm",
+            "contact_error_p95_mm",
+            "object_final_error_mm",
+            "self_contact_steps",
+            "self_overlap_max_mm",
+            "table_depth_max_mm",
+            "table_press_steps",
+            "closest_pairs",
+        ]
+        print(stem, json.dumps({k: summary.get(k) for k in keys}), f"{wall:.0f} s", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
