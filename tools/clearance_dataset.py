@@ -21,7 +21,9 @@ from pathlib import Path
 import numpy as np
 
 
-def measure(n: int, seed: int, clearance: bool, steps: int, margin: float, weight: float, ik: bool = True) -> dict:
+def measure(
+    n: int, seed: int, clearance: bool, steps: int, margin: float, weight: float, ik: bool = True, hold: bool = False
+) -> dict:
     from mgwarp import Robot, Skin
     from mgwarp.collision import Table, run_clearance, self_contact_pairs
     from mgwarp.control.tasks import default_q0
@@ -31,7 +33,12 @@ def measure(n: int, seed: int, clearance: bool, steps: int, margin: float, weigh
     robot = Robot.default()
     skin = Skin.sample(robot)
     config = TraversalConfig(
-        steps=steps, clearance=clearance, clearance_margin=margin, clearance_weight=weight, clearance_ik=ik
+        steps=steps,
+        clearance=clearance,
+        clearance_margin=margin,
+        clearance_weight=weight,
+        clearance_ik=ik,
+        hold_pinned=hold,
     )
     t0 = time.perf_counter()
     batch = run_traversals(robot, skin, np.arange(n), config, seed)
@@ -62,6 +69,7 @@ def measure(n: int, seed: int, clearance: bool, steps: int, margin: float, weigh
         "clearance_margin": margin if clearance else None,
         "clearance_weight": weight if clearance else None,
         "clearance_ik": ik if clearance else None,
+        "hold_pinned": hold,
         "states": int(q.shape[0] * q.shape[1]),
         "self_contact_share": float(colliding.mean()),
         "table_share": float(table.mean()),
@@ -90,9 +98,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--margin", type=float, default=0.025)
     p.add_argument("--weight", type=float, default=50.0)
     p.add_argument("--no-ik", action="store_true", help="clearance: waypoint selection only, no IK term")
+    p.add_argument("--hold-pinned", action="store_true", help="TraversalConfig(hold_pinned=True)")
     p.add_argument("--out", type=Path)
     args = p.parse_args(argv)
-    summary = measure(args.n, args.seed, args.clearance, args.steps, args.margin, args.weight, not args.no_ik)
+    summary = measure(
+        args.n, args.seed, args.clearance, args.steps, args.margin, args.weight, not args.no_ik, args.hold_pinned
+    )
     text = json.dumps(summary, indent=1)
     print(text)
     if args.out:

@@ -35,7 +35,9 @@ class _QRecorder:
         self.q.append(np.asarray(q, dtype=np.float32).copy())
 
 
-def avoiding_dls(robot, skin, pairs, margin: float, table_clearance: float, weight: float, **kw):
+def avoiding_dls(
+    robot, skin, pairs, margin: float, table_clearance: float, weight: float, table_weight: float | None = None, **kw
+):
     """A ``dls`` controller whose IK carries the clearance objectives (self pairs and the table top)."""
     from mgwarp.collision import ClearanceObjective
     from mgwarp.control.controllers import DLSController
@@ -43,7 +45,11 @@ def avoiding_dls(robot, skin, pairs, margin: float, table_clearance: float, weig
 
     c = DLSController(robot, skin, **kw)
     objective = ClearanceObjective(
-        pairs, self_margin=margin, table_clearance=table_clearance, self_weight=weight, table_weight=weight
+        pairs,
+        self_margin=margin,
+        table_clearance=table_clearance,
+        self_weight=weight,
+        table_weight=weight if table_weight is None else table_weight,
     )
     old = c.solver
     c.solver = IKSolver(
@@ -82,9 +88,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--margin", type=float, default=0.025, help="self margin, MP centre to centre [m]")
     p.add_argument("--table-clearance", type=float, default=0.0, help="gap kept above the table top [m]")
     p.add_argument("--weight", type=float, default=50.0, help="weight of an active clearance target")
+    p.add_argument("--table-weight", type=float, default=None, help="table target weight (default --weight)")
     p.add_argument("--planner-avoid", action="store_true", help="self clearance in the planner's IK as well")
     p.add_argument("--planner-weight", type=float, default=50.0)
-    p.add_argument("--planner-margin", type=float, default=0.03)
+    p.add_argument("--planner-margin", type=float, default=0.022)
     p.add_argument("--face-table-clearance", type=float, default=None, help="PlannerConfig.face_table_clearance")
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--suffix", default="")
@@ -104,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
         spec = make_task(name, robot)
         pairs = self_contact_pairs(robot, skin, min_joints=MIN_JOINTS, q_start=spec.q0)
         if args.avoid:
-            ctrl = avoiding_dls(robot, skin, pairs, args.margin, args.table_clearance, args.weight)
+            ctrl = avoiding_dls(robot, skin, pairs, args.margin, args.table_clearance, args.weight, args.table_weight)
         else:
             ctrl = DLSController(robot, skin)
         rec = _QRecorder()
@@ -129,7 +136,12 @@ def main(argv: list[str] | None = None) -> int:
         summary.update(report.summary(pairs))
         summary["wall_s"] = wall
         summary["avoid"] = (
-            {"margin": args.margin, "table_clearance": args.table_clearance, "weight": args.weight}
+            {
+                "margin": args.margin,
+                "table_clearance": args.table_clearance,
+                "weight": args.weight,
+                "table_weight": args.weight if args.table_weight is None else args.table_weight,
+            }
             if args.avoid
             else None
         )
