@@ -991,3 +991,36 @@ class ClearanceTerm:
             self.weight,
         )
         return self.body, self.slot, self.local2, self.target, self.weight
+
+
+def plot_clearance(
+    run: RunClearance, pairs: ContactPairs, out, dt: float = 0.01, near: float = 0.05, title: str = ""
+) -> None:
+    """Clearance over time as a PNG at ``out``: the smallest MP-centre distance of every link pair that came
+    closer than ``near`` [m] (the contact distance dashed), and the deepest table reach below it; ``dt``: seconds
+    per step."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = dt * np.arange(len(run.self_contacts))
+    fig, (a, b) = plt.subplots(2, 1, figsize=(7, 5), sharex=True, gridspec_kw={"height_ratios": [3, 1]})
+    d = np.where(np.isfinite(run.pair_distance), run.pair_distance, np.nan)
+    close = np.flatnonzero(np.nanmin(np.where(np.isnan(d), np.inf, d), axis=0, initial=np.inf) < near)
+    for k in close:
+        a.plot(t, 1e3 * d[:, k], label=pairs.label(int(k)), linewidth=1)
+    a.axhline(1e3 * run.contact_distance, color="k", linestyle="--", linewidth=0.8, label="contact")
+    a.set_ylabel("closest MP centres [mm]")
+    a.set_ylim(0, 1e3 * max(near, run.contact_distance) * 1.5)
+    a.legend(fontsize=7, ncol=2)
+    a.set_title(title or f"self-contact: {int(np.count_nonzero(run.self_contacts))} of {len(t)} steps")
+    b.plot(t, 1e3 * run.table_depth, color="tab:brown")
+    b.set_ylabel("table dip [mm]")
+    b.set_xlabel("time [s]")
+    fig.tight_layout()
+    from pathlib import Path
+
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)

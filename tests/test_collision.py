@@ -575,3 +575,12 @@ def test_clear_waypoints_depend_on_the_traversal_alone(robot, skin):
                            waypoint_index=ident)  # fmt: skip
     np.testing.assert_array_equal(q0.numpy(), q1.numpy())
     np.testing.assert_array_equal(targets.numpy(), t1.numpy())
+
+
+def test_plot_clearance_writes_a_png(robot, skin, pairs, tmp_path):
+    from mgwarp.collision import plot_clearance, run_clearance
+
+    points = Kinematics(robot, skin).points(_contact_configurations(robot, 6, seed=2))
+    run = run_clearance(points, skin, pairs)
+    plot_clearance(run, pairs, tmp_path / "c.png")
+    assert (tmp_path / "c.png").stat().st_size > 1000

@@ -8,7 +8,7 @@ Each run is ``mgwarp.control.tasks.run_task`` (used as it is); its commanded con
 ``--avoid`` builds the controller's IK with ``IKSolver(clearance=ClearanceObjective(...))`` (the runner and the
 controller are not changed: the controller's solver is replaced after construction). Writes
 ``OUT/<task>_<controller><suffix>.json`` (the run's summary plus the clearance numbers) and ``.npz`` (per-step q
-and clearance).
+and clearance) and ``_clearance.png`` (clearance over time).
 """
 
 from __future__ import annotations
@@ -98,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
 
     from mgwarp import Robot, Skin
-    from mgwarp.collision import MIN_JOINTS, Table, run_clearance, self_contact_pairs
+    from mgwarp.collision import MIN_JOINTS, Table, plot_clearance, run_clearance, self_contact_pairs
     from mgwarp.control.controllers import DLSController
     from mgwarp.control.tasks import make_task, run_task
     from mgwarp.kinematics import Kinematics
@@ -152,6 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         stem = f"{name}_dls{'_avoid' if args.avoid else ''}{'_plan' if args.planner_avoid else ''}{args.suffix}"
         (args.out / f"{stem}.json").write_text(json.dumps(summary, indent=1))
         np.savez_compressed(args.out / f"{stem}.npz", q=q, **report.arrays())
+        plot_clearance(report, pairs, args.out / f"{stem}_clearance.png", title=f"{name} / dls{args.suffix}")
         keys = [
             "steps",
             "success",
