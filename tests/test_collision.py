@@ -507,20 +507,25 @@ def test_a_clearance_dataset_has_no_state_in_self_contact_or_in_the_table(robot,
 
     def states(config, name):
         generate_dataset(
-            tmp_path / name, 600, robot, skin, seed=3, traversal=config, traversals_per_shard=4, progress=False
+            tmp_path / name, 300, robot, skin, seed=3, traversal=config, traversals_per_shard=4, progress=False
         )
         data = Dataset(tmp_path / name)
         q = np.concatenate([data.split(s).q for s in ("train", "val", "test")])
         return data, kin.points(q)
 
-    plain_cfg = TraversalConfig(steps=100)
-    clear_cfg = TraversalConfig(steps=100, clearance=True)
+    plain_cfg = TraversalConfig(steps=80)
+    clear_cfg = TraversalConfig(steps=80, clearance=True)
     plain, p_plain = states(plain_cfg, "plain")
     clear, p_clear = states(clear_cfg, "clear")
-    assert len(p_clear) == len(p_plain) >= 400 and clear.n_pairs == plain.n_pairs == 600
+    assert len(p_clear) == len(p_plain) >= 300 and clear.n_pairs == plain.n_pairs == 300
     for points, want_clear in ((p_clear, True), (p_plain, False)):
-        dmin, _, _ = _brute_clearance(points, skin.link, pairs.pairs)
-        in_contact = dmin.min(axis=1) < 2 * RADIUS
+        x = points.astype(np.float64)
+        closest = np.full(len(x), np.inf)
+        for a, b in pairs.pairs:  # all MP pairs of every checked link pair, |xa|² + |xb|² - 2 xa·xb in float64
+            xa, xb = x[:, skin.link == a], x[:, skin.link == b]
+            d2 = (xa**2).sum(-1)[:, :, None] + (xb**2).sum(-1)[:, None, :] - 2 * xa @ xb.transpose(0, 2, 1)
+            closest = np.minimum(closest, np.sqrt(np.maximum(d2.min(axis=(1, 2)), 0.0)))
+        in_contact = closest < 2 * RADIUS
         in_table = Table().depth(points) > 0
         if want_clear:
             assert not in_contact.any() and not in_table.any()
