@@ -101,6 +101,7 @@ def write_run(result: RunResult, spec, out: Path) -> list[Path]:
             "contact_error_max_mm",
             "table_depth_max_mm",
             "stray_contact_steps",
+            "self_contact_steps",
         ]
     )
     for e, s in enumerate(result.worlds):
@@ -114,6 +115,7 @@ def write_run(result: RunResult, spec, out: Path) -> list[Path]:
                 s["contact_error_max_mm"],
                 s["table_depth_max_mm"],
                 s["stray_contact_steps"],
+                s["self_contact_steps"],
             ]
         )
     write_text_atomic(paths[1], rows.getvalue())
@@ -188,7 +190,8 @@ def results_table(results: list[RunResult]) -> str:
         text += ("\n" if text else "") + (
             "| task | controller | worlds | success | finished | final object error median / p95 / max [mm] "
             "| contact error p95 / max [mm] | table press max, worst world [mm] | stray-contact worlds "
-            "| world-steps/s |\n|---|---|---:|---:|---:|---|---|---:|---:|---:|\n"
+            "| self-contact worlds | collision-free | world-steps/s |\n"
+            "|---|---|---:|---:|---:|---|---|---:|---:|---:|---:|---:|\n"
         )
 
         def f(x):
@@ -204,6 +207,7 @@ def results_table(results: list[RunResult]) -> str:
                 f"| {s['task']} | {s['controller']} | {s['n_worlds']} | {100 * s['success_rate']:.1f}% "
                 f"| {100 * s['finished_rate']:.1f}% | {finals} | {f(c['p95'])} / {f(c['max'])} "
                 f"| {f(s['table_depth_max_mm']['max'])} | {s['stray_contact_worlds']} "
+                f"| {s['self_contact_worlds']} | {100 * s['collision_free_rate']:.1f}% "
                 f"| {s['world_steps_per_s']:,.0f} |\n"
             )
     return text

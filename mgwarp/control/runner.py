@@ -16,7 +16,11 @@ Metrics per world (``RunResult.worlds``; the keys of a one-world run's summary):
 - ``success``: the world finished, no push failed and every pushed object ends within ``SUCCESS_TOLERANCE``;
 - stray contact: steps in which an MP pushed an object that no active push is pushing;
 - table press: the deepest reach of an MP sphere below the table top (over the table's footprint) and the steps
-  deeper than 1 mm.
+  deeper than 1 mm;
+- self-contact (``mgwarp.collision``): steps in which MP spheres of link pairs at least three joints apart (the
+  pair list from the kinematic tree, links touching at the start pose excluded) come closer than two radii, the
+  deepest overlap and the closest pairs; ``collision_free``: no self-contact step and a table press of at most
+  ``COLLISION_FREE_DEPTH``. Measured in every step, those after a world finished (it holds still) included.
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ import numpy as np
 import torch
 import warp as wp
 
+from ..collision import clearance_summary
 from ..robot import Robot
 from ..sim.config import SceneConfig
 from ..sim.scene import Scene, warp_device
@@ -41,6 +46,7 @@ from .planner import PlannerConfig, PushPlanner
 SUCCESS_TOLERANCE = 0.02  # final object distance to its target counted as delivered [m]
 PRESS_DEPTH = 1e-3  # a table press deeper than this counts as a press step [m]
 STRAY_FORCE = 1e-3  # MP force on an object that counts as touching it [N]
+COLLISION_FREE_DEPTH = 2e-3  # the deepest table press a collision-free run may have [m]
 
 
 @dataclass
@@ -183,6 +189,13 @@ class ClosedLoop:
             self._streams = lambda: _both_streams(stream, wp_stream)
             self._torch_stream = stream
         self._allocate()
+        from ..collision import Clearance, ClearanceMonitor, Table, self_contact_pairs
+
+        c = self.scene.config
+        self.contact_pairs = self_contact_pairs(robot, skin, radius=c.mp_radius, q_start=spec.q0)
+        table = Table(c.table_height, tuple(c.table_center), tuple(c.table_size[:2]))
+        clearance = Clearance(skin, self.contact_pairs, table=table, radius=c.mp_radius, device=self.device)
+        self.clearance = ClearanceMonitor(clearance, E)
         self._replay = None
         self.reset()
         if self.capture:
@@ -243,6 +256,7 @@ class ClosedLoop:
         self.object_xy.index_copy_(0, at, poses[..., :2][None])
         depth = table_depth(achieved, self.scene.config)
         self.table_depth.index_copy_(0, at, torch.where(running, depth, 0.0)[None])
+        self.clearance.step(achieved)
         if self._tactile_obj is not None:
             pushing = (p.active().float() @ self._push_obj.float()) > 0  # (E, n_objects)
             force = torch.linalg.vector_norm(self._tactile_obj, dim=-1)
@@ -292,6 +306,7 @@ class ClosedLoop:
             self.done.zero_()
             self.finish_step.fill_(self.max_steps)
             self.final_poses.zero_()
+            self.clearance.reset()
         self.steps = 0
 
     def step(self) -> None:
@@ -397,6 +412,7 @@ class ClosedLoop:
                 np.float64
             )
             failed = self.planner.failed.cpu().numpy()
+            clear = self.clearance.read()
         log["steps"] = np.where(done, finish + 1, T)
         names = [o.name for o in self.spec.objects]
         targets = {p.obj: np.asarray(p.target, dtype=np.float64) for stage in self.spec.stages for p in stage}
@@ -410,6 +426,19 @@ class ClosedLoop:
                 for i, n in enumerate(names)
             }
             failed_pushes = [p.push.obj for p in self.planner.pushes if failed[e, p.index]]
+            cs = clearance_summary(
+                self.contact_pairs,
+                steps=clear["steps"],
+                self_contact_steps=int(clear["self_contact_steps"][e]),
+                self_overlap_max=float(clear["self_overlap_max"][e]),
+                pair_min_distance=clear["pair_min_distance"][e],
+                pair_contact_steps=clear["pair_contact_steps"][e],
+                table_depth_max=float(clear["table_depth_max"][e]),
+                table_press_steps=int(clear["table_press_steps"][e]),
+                contact_distance=self.clearance.clearance.contact_distance,
+                top=3,
+            )
+            table_max = float(1e3 * log["table_depth"][:, e].max(initial=0.0))
             worlds.append(
                 {
                     "task": self.spec.name,
@@ -431,8 +460,12 @@ class ClosedLoop:
                     ),
                     "failed_pushes": failed_pushes,
                     "stray_contact_steps": int(log["stray"][:, e].sum()),
-                    "table_depth_max_mm": float(1e3 * log["table_depth"][:, e].max(initial=0.0)),
+                    "table_depth_max_mm": table_max,
                     "table_press_steps": int((log["table_depth"][:, e] > PRESS_DEPTH).sum()),
+                    "self_contact_steps": cs["self_contact_steps"],
+                    "self_overlap_max_mm": cs["self_overlap_max_mm"],
+                    "closest_pairs": cs["closest_pairs"],
+                    "collision_free": cs["self_contact_steps"] == 0 and table_max <= 1e3 * COLLISION_FREE_DEPTH,
                     "control_step_ms_median": float(np.median(step_ms)) if step_ms.size else None,
                 }
             )
@@ -472,6 +505,9 @@ class ClosedLoop:
             "object_final_error_mm": {n: _stats([w["object_final_error_mm"][n] for w in worlds]) for n in pushed},
             "table_depth_max_mm": _stats([w["table_depth_max_mm"] for w in worlds]),
             "stray_contact_worlds": int(sum(w["stray_contact_steps"] > 0 for w in worlds)),
+            "self_contact_worlds": int(sum(w["self_contact_steps"] > 0 for w in worlds)),
+            "self_contact_steps": _stats([w["self_contact_steps"] for w in worlds]),
+            "collision_free_rate": float(np.mean([w["collision_free"] for w in worlds])),
         }
 
 

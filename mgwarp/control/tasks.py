@@ -155,8 +155,8 @@ def summary_table(results: list[TaskResult]) -> str:
     """Markdown table of task summaries."""
     head = (
         "| task | controller | steps | success | contact err median / p95 / max [mm] | final object error [mm] "
-        "| stray-contact steps | table press max [mm] / steps > 1 mm | control step [ms] |\n"
-        "|---|---|---:|---|---|---|---:|---|---:|\n"
+        "| stray-contact steps | table press max [mm] / steps > 1 mm | self-contact steps | control step [ms] |\n"
+        "|---|---|---:|---|---|---|---:|---|---:|---:|\n"
     )
 
     def f(x):
@@ -170,7 +170,7 @@ def summary_table(results: list[TaskResult]) -> str:
             f"| {s['task']} | {s['controller']} | {s['steps']} | {'yes' if s['success'] else 'no'} "
             f"| {f(s['contact_error_median_mm'])} / {f(s['contact_error_p95_mm'])} / {f(s['contact_error_max_mm'])} "
             f"| {finals} | {s['stray_contact_steps']} | {f(s['table_depth_max_mm'])} / {s['table_press_steps']} "
-            f"| {f(s['control_step_ms_median'])} |\n"
+            f"| {s.get('self_contact_steps', 'n/a')} | {f(s['control_step_ms_median'])} |\n"
         )
     return head + rows
 
