@@ -8,6 +8,7 @@ import pytest
 import torch
 import warp as wp
 
+from mgwarp import Skin
 from mgwarp.control.controllers import make_controller
 from mgwarp.control.runner import ClosedLoop, Perturbation
 from mgwarp.control.tasks import make_task, run_task
@@ -125,8 +126,8 @@ def test_bad_loops_are_named(robot, skin, device):
     spec = make_task("sequential", robot)
     with pytest.raises(ValueError, match="controller is for 2 worlds"):
         ClosedLoop(spec, robot, skin, make_controller("dls", robot, skin, 2, device), 3, device)
-    with pytest.raises(ValueError, match="checkpoint"):
-        ClosedLoop(spec, robot, skin, "learned", 1, device)
+    with pytest.raises(ValueError, match="expects 1038 MPs"):
+        ClosedLoop(spec, robot, Skin.sample(robot, spacing=0.05), "learned", 1, device)  # the shipped model's skin
     with pytest.raises(ValueError, match="unknown controller"):
         ClosedLoop(spec, robot, skin, "pid", 1, device)
     if not wp.get_device(device).is_cuda:

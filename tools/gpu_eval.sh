@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
 # One GPU call (after the wheels are installed): the closed loop of both pushing tasks on the device.
-#   1. `mgwarp tasks` with dls in WORLDS (default 1024) perturbed worlds (q0 + N(0, 0.02 rad), objects moved by
-#      N(0, 5 mm) and turned by N(0, 3 deg); world 0 nominal), every world re-planning from its own poses;
+#   1. `mgwarp tasks` with every controller (dls, and learned / hybrid with the shipped model or CHECKPOINT) in
+#      WORLDS (default 1024) perturbed worlds (q0 + N(0, 0.02 rad), objects moved by N(0, 5 mm) and turned by
+#      N(0, 3 deg); world 0 nominal), every world re-planning from its own poses;
 #   2. the same in one nominal world (the one-world loop on the GPU);
-#   3. tools/bench_control.py: one world and many, eager vs captured, and the fast scene for one world.
-#   CHECKPOINT=RUN adds the learned and hybrid controllers to 1 and 2.
-# Usage on the GPU machine: bash tools/gpu_eval.sh   (results under $OUT, or /tmp/gpu_out)
+#   3. the CUDA variants of the closed-loop tests (runner, worlds, collision);
+#   4. tools/bench_control.py: one world and many, eager vs captured, dls and learned.
+# Usage on the GPU machine: WARP_CACHE_PATH=runs/cuda_cache bash tools/gpu_eval.sh   (results under $OUT)
 # A captured run that fails is retried eagerly (--eager), so one call always brings numbers back.
 set -uo pipefail
 OUT=${OUT:-/tmp/gpu_out}
@@ -16,8 +17,7 @@ source tools/gpu_env.sh
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
 git log --oneline -1 2>/dev/null | cat
 t0=$SECONDS
-controllers=(dls)
-[ -n "${CHECKPOINT:-}" ] && controllers+=(learned hybrid)
+controllers=(dls learned hybrid)
 tasks() {  # TAG LIMIT_S ARGS...: one `mgwarp tasks` call (retried eagerly if the captured one fails)
   local tag=$1 limit=$2
   shift 2
@@ -30,16 +30,18 @@ tasks() {  # TAG LIMIT_S ARGS...: one `mgwarp tasks` call (retried eagerly if th
       > "$OUT/$tag.eager.log" 2>&1
     rc=$?
   fi
-  echo "[$tag] rc=$rc at $((SECONDS - t0)) s"
+  echo "[$tag] rc=$rc at $((SECONDS - t0)) s, modules compiled: $(grep -c '(compiled)' "$OUT/$tag.log")"
   [ -f "$OUT/$tag/summary.md" ] && cat "$OUT/$tag/summary.md"
+  rm -f "$OUT/$tag"/*.csv "$OUT/$tag"/plots/*contact_error.png
 }
-tasks worlds "${LIMIT_WORLDS:-240}" --worlds "$WORLDS" --q0-std 0.02 --xy-std 0.005 --yaw-std-deg 3 \
+tasks worlds "${LIMIT_WORLDS:-200}" --worlds "$WORLDS" --q0-std 0.02 --xy-std 0.005 --yaw-std-deg 3 \
   --controller "${controllers[@]}" ${CHECKPOINT:+--checkpoint "$CHECKPOINT"}
-tasks one "${LIMIT_ONE:-120}" --controller "${controllers[@]}" ${CHECKPOINT:+--checkpoint "$CHECKPOINT"}
-timeout "${LIMIT_BENCH:-150}" python tools/bench_control.py --device cuda:0 --envs 1 1024 4096 --steps 100 \
+tasks one "${LIMIT_ONE:-90}" --controller "${controllers[@]}" ${CHECKPOINT:+--checkpoint "$CHECKPOINT"}
+timeout "${LIMIT_TESTS:-150}" python -m pytest -q -x -k cuda tests/test_runner.py tests/test_worlds.py \
+  tests/test_collision.py -p no:cacheprovider > "$OUT/pytest_cuda.log" 2>&1
+echo "[pytest -k cuda] rc=$? at $((SECONDS - t0)) s: $(tail -n 1 "$OUT/pytest_cuda.log")"
+timeout "${LIMIT_BENCH:-100}" python tools/bench_control.py --device cuda:0 --envs 1 1024 4096 --steps 50 \
+  --controller dls learned --checkpoint mgwarp/assets/learned_small.safetensors \
   --json "$OUT/bench_control.json" > "$OUT/bench_control.log" 2>&1
 echo "[bench_control] rc=$? at $((SECONDS - t0)) s"
-timeout "${LIMIT_FAST:-60}" python tools/bench_control.py --device cuda:0 --envs 1 --steps 200 --modes captured \
-  --substeps 2 --collide step --json "$OUT/bench_control_fast.json" >> "$OUT/bench_control.log" 2>&1
-echo "[bench_control fast] rc=$? at $((SECONDS - t0)) s"
 grep "^|\|One env" "$OUT/bench_control.log"

@@ -20,7 +20,7 @@ Metrics per world (``RunResult.worlds``; the keys of a one-world run's summary):
 - self-contact (``mgwarp.collision``): steps in which MP spheres of link pairs at least three joints apart (the
   pair list from the kinematic tree, links touching at the start pose excluded) come closer than two radii, the
   deepest overlap and the closest pairs; ``collision_free``: no self-contact step and a table press of at most
-  ``COLLISION_FREE_DEPTH``. Measured in every step, those after a world finished (it holds still) included.
+  ``COLLISION_FREE_DEPTH``. Counted over the steps before a world finished.
 """
 
 from __future__ import annotations
@@ -221,6 +221,7 @@ class ClosedLoop:
         self.done = torch.zeros(E, dtype=torch.bool, device=tdev)  # finished before this step's plan
         self.finish_step = torch.full((E,), T, dtype=torch.int64, device=tdev)
         self.final_poses = torch.zeros((E, n_obj, 7), dtype=torch.float32, device=tdev)
+        self._m_start = torch.zeros_like(self._m)
         names = [o.name for o in self.spec.objects]
         # (n_pushes, n_objects): which object each push pushes
         self._push_obj = torch.zeros((len(p.pushes), n_obj), dtype=torch.bool, device=tdev)
@@ -256,7 +257,8 @@ class ClosedLoop:
         self.object_xy.index_copy_(0, at, poses[..., :2][None])
         depth = table_depth(achieved, self.scene.config)
         self.table_depth.index_copy_(0, at, torch.where(running, depth, 0.0)[None])
-        self.clearance.step(achieved)
+        # a finished world holds still: its start morphology (clear by the pair list's construction) stands in
+        self.clearance.step(torch.where(running[:, None, None], achieved, self._m_start))
         if self._tactile_obj is not None:
             pushing = (p.active().float() @ self._push_obj.float()) > 0  # (E, n_objects)
             force = torch.linalg.vector_norm(self._tactile_obj, dim=-1)
@@ -297,6 +299,7 @@ class ClosedLoop:
                 self.q0 = np.asarray(q0, dtype=np.float32)
             self.scene.reset(self.q0)
             self.planner.reset(self.q0)
+            self._m_start.copy_(self._m)
             self._t.zero_()
             self.errors.fill_(float("nan"))
             self.scored.fill_(-1)
