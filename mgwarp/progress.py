@@ -151,7 +151,9 @@ class Progress:
             self.file.flush()
 
     def __del__(self) -> None:
-        self._stop.set()  # a phase left by an exception, never closed: its lines stop once it is gone
+        stop = getattr(self, "_stop", None)  # None: __init__ failed before making it
+        if stop is not None:
+            stop.set()  # a phase left by an exception, never closed: its lines stop once it is gone
 
 
 def _beat(ref: weakref.ref[Progress], stop: threading.Event) -> None:
