@@ -58,6 +58,7 @@ class Progress:
         leave: Keep the bar, and write a last line at :meth:`close` off a terminal.
         interval: Most seconds between two lines off a terminal (default: ``MGWARP_PROGRESS_INTERVAL`` or 10).
         file: Stream to write to (default: stderr); a bar when it is a terminal.
+        unit_scale: The bar counts in k, M (the lines always count in full).
     """
 
     def __init__(
@@ -70,6 +71,7 @@ class Progress:
         leave: bool = True,
         interval: float | None = None,
         file: TextIO | None = None,
+        unit_scale: bool = False,
     ) -> None:
         self.total, self.desc, self.unit, self.n, self.leave = int(total), desc, unit, int(initial), leave
         self.file = file if file is not None else sys.stderr
@@ -85,7 +87,14 @@ class Progress:
             from tqdm.auto import tqdm
 
             self._bar = tqdm(
-                total=total, initial=initial, desc=desc, unit=unit, leave=leave, dynamic_ncols=True, file=self.file
+                total=total,
+                initial=initial,
+                desc=desc,
+                unit=unit,
+                unit_scale=unit_scale,
+                leave=leave,
+                dynamic_ncols=True,
+                file=self.file,
             )
             return
         self._lines = True

@@ -167,7 +167,7 @@ def generate_dataset(
         expected += len(todo[-1][1])
     if fresh and todo:
         out.mkdir(parents=True, exist_ok=True)
-    with Progress(n_pairs, "data", unit="pair", initial=done_pairs, enabled=progress) as bar:
+    with Progress(n_pairs, "data", unit="pair", initial=done_pairs, enabled=progress, unit_scale=True) as bar:
         for shard in _run_shard_jobs(job, todo, robot, workers):
             if fresh:
                 skin.save(out / "skin.npz")
