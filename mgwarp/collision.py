@@ -241,7 +241,7 @@ def self_contact_pairs(
 class Table:
     """The table as the clearance sees it: a top face at ``top`` over the rectangle ``size`` centred at ``center``.
 
-    The defaults are the scene's default table (``mgwarp.scene.Scene``: ``table_height``, ``table_center`` and the
+    The defaults are the scene's default table (``mgwarp.sim.SceneConfig``: ``table_height``, ``table_center`` and the
     first two of ``table_size``; a test keeps them equal).
 
     Attributes:

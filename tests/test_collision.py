@@ -189,23 +189,16 @@ def _brute_clearance(points, link, pairs, contact=0.02, max_distance=0.1):
 
 
 def _scene_table():
-    """A stand-in with the scene's default table and MP radius, for ``mgwarp.control.tasks.table_depth``."""
-    import inspect
-    from types import SimpleNamespace
+    """The scene's default table and MP radius (``SceneConfig()``), for ``mgwarp.control.runner.table_depth``."""
+    from mgwarp.sim import SceneConfig
 
-    from mgwarp.scene import Scene
-
-    defaults = {k: v.default for k, v in inspect.signature(Scene.__init__).parameters.items()}
-    return SimpleNamespace(
-        table_height=defaults["table_height"],
-        table_center=defaults["table_center"],
-        table_size=defaults["table_size"],
-        mp_radius=defaults["mp_radius"],
-    )
+    return SceneConfig()
 
 
 def _check_against_brute_force(clearance, points, link, pairs, max_distance=0.1):
-    from mgwarp.control.tasks import table_depth
+    import torch
+
+    from mgwarp.control.runner import table_depth
 
     res = clearance.evaluate(points)
     dmin, low, high = _brute_clearance(points, link, pairs.pairs, max_distance=max_distance)
@@ -224,7 +217,7 @@ def _check_against_brute_force(clearance, points, link, pairs, max_distance=0.1)
     picked = dmin[np.flatnonzero(near), res.closest_pair[near]]  # ties: any pair at the smallest distance
     np.testing.assert_allclose(picked, closest[near], rtol=0, atol=DIST_TOL)
     scene = _scene_table()
-    reference = np.array([table_depth(scene, p) for p in np.asarray(points)])
+    reference = table_depth(torch.as_tensor(np.asarray(points, dtype=np.float32)), scene).numpy()
     np.testing.assert_allclose(res.table_depth, reference, rtol=0, atol=1e-6)
     return res
 

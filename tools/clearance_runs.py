@@ -3,10 +3,11 @@
     python tools/clearance_runs.py --out results/clearance                 # dls, both tasks, avoidance off
     python tools/clearance_runs.py --out results/clearance --avoid         # the DLS IK with clearance objectives
 
-Each run is ``mgwarp.control.tasks.run_task`` (used as it is); its commanded configurations are taken from the
-``recorder`` hook, their morphologies rebuilt by FK and measured with ``mgwarp.collision.run_clearance``.
-``--avoid`` builds the controller's IK with ``IKSolver(clearance=ClearanceObjective(...))`` (the runner and the
-controller are not changed: the controller's solver is replaced after construction). Writes
+Each run is one world of ``mgwarp.control.runner.ClosedLoop``; its commanded configurations are taken from the
+``recorder`` hook, their morphologies rebuilt by FK and measured with ``mgwarp.collision.run_clearance`` (the
+runner's own summary counts the same self-contact steps). ``--avoid`` gives the controller's DLS IK the clearance
+objectives (``DLSController(clearance=ClearanceObjective(...))``), ``--planner-avoid`` the planner's IK the self
+term (``ClosedLoop(planner_clearance=...)``). Writes
 ``OUT/<task>_<controller><suffix>.json`` (the run's summary plus the clearance numbers) and ``.npz`` (per-step q
 and clearance) and ``_clearance.png`` (clearance over time).
 """
@@ -41,9 +42,7 @@ def avoiding_dls(
     """A ``dls`` controller whose IK carries the clearance objectives (self pairs and the table top)."""
     from mgwarp.collision import ClearanceObjective
     from mgwarp.control.controllers import DLSController
-    from mgwarp.ik import IKSolver
 
-    c = DLSController(robot, skin, **kw)
     objective = ClearanceObjective(
         pairs,
         self_margin=margin,
@@ -51,33 +50,17 @@ def avoiding_dls(
         self_weight=weight,
         table_weight=weight if table_weight is None else table_weight,
     )
-    old = c.solver
-    c.solver = IKSolver(
-        robot, skin, c.points, 1, damping=old.damping, max_step=old.max_step, error_damping=0.0, clearance=objective
-    )
-    return c
+    return DLSController(robot, skin, clearance=objective, **kw)
 
 
-def planner_avoidance(robot, skin, pairs, args):
-    """Give the push planner's IK solvers the self-clearance objective (on the robot's whole skin; the planner
-    keeps its own table and object clearances) by wrapping the ``IKSolver`` its module uses; returns the undo."""
-    import mgwarp.control.planner as planner
+def planner_objective(skin, pairs, args):
+    """The self-clearance objective of the push planner's IK (on the robot's whole skin; the planner keeps its own
+    table and object clearances)."""
     from mgwarp.collision import ClearanceObjective
-    from mgwarp.ik import IKSolver
 
-    objective = ClearanceObjective(
+    return ClearanceObjective(
         pairs, table=None, self_margin=args.planner_margin, self_weight=args.planner_weight, skin=skin
     )
-
-    def solver(*a, **kw):
-        return IKSolver(*a, clearance=objective, **kw)
-
-    planner.IKSolver = solver
-
-    def restore():
-        planner.IKSolver = IKSolver
-
-    return restore
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -100,7 +83,8 @@ def main(argv: list[str] | None = None) -> int:
     from mgwarp import Robot, Skin
     from mgwarp.collision import MIN_JOINTS, Table, plot_clearance, run_clearance, self_contact_pairs
     from mgwarp.control.controllers import DLSController
-    from mgwarp.control.tasks import make_task, run_task
+    from mgwarp.control.runner import ClosedLoop
+    from mgwarp.control.tasks import TaskResult, make_task
     from mgwarp.kinematics import Kinematics
 
     robot = Robot.default()
@@ -120,15 +104,18 @@ def main(argv: list[str] | None = None) -> int:
             from mgwarp.control.planner import PlannerConfig
 
             planner_config = PlannerConfig(face_table_clearance=args.face_table_clearance)
-        restore = planner_avoidance(robot, skin, pairs, args) if args.planner_avoid else None
+        objective = planner_objective(skin, pairs, args) if args.planner_avoid else None
         t0 = time.perf_counter()
-        try:
-            result = run_task(
-                spec, robot, skin, ctrl, recorder=rec, max_steps=args.max_steps, planner_config=planner_config
-            )
-        finally:
-            if restore:
-                restore()
+        loop = ClosedLoop(
+            spec,
+            robot,
+            skin,
+            ctrl,
+            planner_config=planner_config,
+            max_steps=args.max_steps,
+            planner_clearance=objective,
+        )
+        result = TaskResult.from_run(loop.run(recorder=rec))
         wall = time.perf_counter() - t0
         q = np.stack(rec.q)
         report = run_clearance(kin.points(q), skin, pairs, Table())

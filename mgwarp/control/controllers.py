@@ -82,7 +82,8 @@ class Controller:
 
 class DLSController(Controller):
     """``iterations`` DLS steps of one ``IKSolver(batch=n_worlds)`` on all moving MPs towards Mg, warm-started from
-    ``q`` every control step, then the per-step joint limit."""
+    ``q`` every control step, then the per-step joint limit. ``clearance``: a ``mgwarp.collision.ClearanceObjective``
+    for the IK (self and table clearance as one-sided objectives; None: off)."""
 
     name = "dls"
     uses_torch = True
@@ -96,6 +97,7 @@ class DLSController(Controller):
         iterations: int = 3,
         damping: float = 5e-3,
         max_step: float = DEFAULT_MAX_STEP,
+        clearance=None,
     ):
         super().__init__(robot, skin, n_worlds, device, max_step)
         if int(iterations) < 1:
@@ -114,6 +116,7 @@ class DLSController(Controller):
             max_step=self.max_step,
             error_damping=0.0,
             capture=False,
+            clearance=clearance,
         )
         self._points_t = torch.as_tensor(self.points, dtype=torch.int64, device=self.torch_device)
         self._targets = wp.to_torch(self.solver.targets)

@@ -242,6 +242,8 @@ class PushPlanner:
         config: Planner settings.
         table_top: Height of the table top [m] (default: the lowest object base at the first ``plan``).
         device: Warp/torch device of the planner's tensors and IK.
+        clearance: A ``mgwarp.collision.ClearanceObjective`` (made with ``skin=`` the robot's skin) for the
+            planner's IK: self-clearance as one-sided objectives in every solve (None: off).
 
     Attributes:
         q_plan: ``(n_worlds, n_dof)`` float32 planned configuration (torch).
@@ -264,11 +266,13 @@ class PushPlanner:
         config: PlannerConfig | None = None,
         table_top: float | None = None,
         device: wp.context.Devicelike = "cpu",
+        clearance=None,
     ):
         if int(n_worlds) < 1:
             raise ValueError(f"n_worlds must be >= 1, got {n_worlds}")
         skin.check_robot(robot)
         self.robot, self.skin, self.stages = robot, skin, stages
+        self._clearance_objective = clearance
         self.n_worlds = E = int(n_worlds)
         self.cfg = config or PlannerConfig()
         self.mp_radius = float(mp_radius)
@@ -424,6 +428,7 @@ class PushPlanner:
             error_damping=0.0,  # steps along a planned path: the constant damping the plans were tuned with
             points_per_problem=True,
             capture=not wp.get_device(self.device).is_cuda,  # on CUDA a caller may capture the whole step
+            clearance=self._clearance_objective,
         )
         s = self.solver
         self._ik_targets = wp.to_torch(s.targets).view(self.n_worlds, self.n_copies, k, 3)

@@ -123,6 +123,7 @@ class ClosedLoop:
         max_steps: Steps at most (``spec.max_steps``); the logs hold this many.
         capture: Capture the step in a CUDA graph; None (default): on CUDA.
         checkpoint, gain: For controllers given by name.
+        planner_clearance: A ``mgwarp.collision.ClearanceObjective`` for the planner's IK (None: off).
     """
 
     def __init__(
@@ -140,6 +141,7 @@ class ClosedLoop:
         capture: bool | None = None,
         checkpoint=None,
         gain: float | None = None,
+        planner_clearance=None,
     ):
         self.spec, self.robot, self.skin = spec, robot, skin
         self.device = warp_device(device)
@@ -177,6 +179,7 @@ class ClosedLoop:
             planner_config,
             table_top=self.scene.table_top,
             device=self.device,
+            clearance=planner_clearance,
         )
         self._streams = contextlib.nullcontext
         self._torch_stream = None
