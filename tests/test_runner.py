@@ -173,3 +173,24 @@ def test_tasks_command_writes_summaries_csv_and_plots(tmp_path, capsys):
     assert "| simultaneous | dls | 2 |" in capsys.readouterr().out
     assert main([*argv, "--planner-option", "stear=2"]) == 2
     assert "expected KEY=VALUE with KEY one of" in capsys.readouterr().err
+
+
+def test_replanning_recovers_a_box_moved_mid_push(robot, skin):
+    """World 1's box is moved 15 mm sideways and 10 mm along the push in the middle of its push: that world's
+    planner re-aims from the box's new pose and still delivers it; world 0, untouched, delivers its box too."""
+    spec = _sequential_first_push(robot)
+    loop = ClosedLoop(spec, robot, skin, "dls", 2, max_steps=700)
+    loop.reset()
+    for _ in range(200):
+        loop.step()
+    before = loop.scene.object_poses().numpy()[1, 0, :2].copy()
+    assert (loop.scored[199, 1] >= 0).any(), "world 1 is pushing when its box is moved"
+    loop.scene.move_object(1, "box_a", (0.015, -0.010))
+    np.testing.assert_allclose(loop.scene.object_poses().numpy()[1, 0, :2], before + (0.015, -0.010), atol=1e-6)
+    result = loop.run(progress=False, reset=False)
+    for w in result.worlds:
+        assert w["finished"] and w["success"] and w["object_final_error_mm"]["box_a"] < 15.0, w
+    xy = result.log["object_xy"][:, :, 0]
+    assert np.abs(xy[-1, 1] - xy[-1, 0]).max() < 0.02 and np.abs(xy[210, 1] - xy[210, 0]).max() > 0.012
+    with pytest.raises(ValueError, match="no object"):
+        loop.scene.move_object(2, "box_a", (0.0, 0.0))

@@ -338,10 +338,19 @@ class ClosedLoop:
             return bool(self.done.all())
 
     # the run ----------------------------------------------------------------------------------------------------
-    def run(self, check_every: int = 50, progress: bool | None = None, recorder=None, record_world: int = 0):
+    def run(
+        self,
+        check_every: int = 50,
+        progress: bool | None = None,
+        recorder=None,
+        record_world: int = 0,
+        reset: bool = True,
+    ):
         """Run every world from its start until all have finished or ``max_steps``; returns a ``RunResult``.
 
         Args:
+            reset: Start from the worlds' starts (default); False: go on from the steps taken so far (``step``),
+                e.g. after disturbing a world (``Scene.move_object``).
             check_every: The NaN/explosion guard and the all-finished test every this many steps.
             progress: A progress bar (a line every ~10 s off a TTY); None: when more than 200 steps.
             recorder: An ``mgwarp.usd.UsdRecorder`` that gets ``record_world``'s every step (eager, host copies).
@@ -350,7 +359,8 @@ class ClosedLoop:
 
         if recorder is not None and self._replay is not None:
             raise ValueError("recording copies every step to the host: build the ClosedLoop with capture=False")
-        self.reset()
+        if reset:
+            self.reset()
         if recorder is not None:
             for o in self.spec.objects:
                 recorder.add_object(o.name, o.kind, o.size)
@@ -361,7 +371,7 @@ class ClosedLoop:
         if progress is None:
             progress = self.max_steps > 200
         bar = Progress(self.max_steps, f"{self.spec.name} / {self.controller.name}", unit="step", enabled=progress)
-        for k in range(self.max_steps):
+        for k in range(self.steps, self.max_steps):
             t0 = time.perf_counter()
             self.step()
             if recorder is not None:

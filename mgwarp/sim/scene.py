@@ -251,6 +251,7 @@ class Scene:
         joint_of_body = np.full(self.model.body_count, -1, dtype=np.int64)
         joint_of_body[self.model.joint_child.numpy()] = np.arange(self.model.joint_count)
         self._object_q_start = self.model.joint_q_start.numpy()[joint_of_body[bodies]]  # free joints: (p, quat)
+        self._object_qd_start = self.model.joint_qd_start.numpy()[joint_of_body[bodies]]
         self._start_xy = np.array([self._start_center(o)[:2] for o in self.objects], dtype=np.float64).reshape(n_obj, 2)
         self._start_yaw = np.array([float(o.yaw) for o in self.objects], dtype=np.float64)
 
@@ -284,6 +285,32 @@ class Scene:
         state = self.model.state()
         newton.eval_fk(self.model, self.model.joint_q, self.model.joint_qd, state)
         wp.copy(self.model.body_q, state.body_q)
+
+    def move_object(self, world: int, name: str, dxy) -> None:
+        """Move ``world``'s object ``name`` by ``dxy`` ``(dx, dy)`` [m] now, at rest (a disturbance mid-run; the
+        other worlds' states are left as they are). Host work, not the fast path."""
+        if not 0 <= int(world) < self.n_worlds or name not in self.object_names:
+            raise ValueError(f"no object {name!r} in world {world} (worlds 0-{self.n_worlds - 1}: {self.object_names})")
+        d = np.asarray(dxy, dtype=np.float64).reshape(-1)
+        if d.shape != (2,) or not np.isfinite(d).all():
+            raise ValueError(f"dxy must be a finite (dx, dy) [m], got {dxy}")
+        i = self.object_names.index(name)
+        start, body = int(self._object_q_start[world, i]), int(self.object_bodies[world, i])
+        for state in (self.state, self._next):
+            joint_q = state.joint_q.numpy()
+            joint_q[start : start + 2] += d.astype(np.float32)
+            state.joint_q.assign(joint_q)
+            joint_qd = state.joint_qd.numpy()
+            qd_start = int(self._object_qd_start[world, i])
+            joint_qd[qd_start : qd_start + 6] = 0.0
+            state.joint_qd.assign(joint_qd)
+            qd = state.body_qd.numpy()
+            qd[body] = 0.0
+            state.body_qd.assign(qd)
+            body_q = state.body_q.numpy()
+            body_q[body, :2] += d.astype(np.float32)
+            state.body_q.assign(body_q)
+        self._gather_poses()
 
     # simulation -------------------------------------------------------------------------------------------------
     def reset(self, q) -> None:
