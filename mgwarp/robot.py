@@ -147,23 +147,35 @@ class Robot:
 
     # construction -----------------------------------------------------------------------------------------------
     @classmethod
-    def from_file(cls, path: str | Path, floating: bool = False, **importer_kwargs) -> Robot:
+    def from_file(
+        cls, path: str | Path, floating: bool = False, allow_missing_meshes: bool = False, **importer_kwargs
+    ) -> Robot:
         """Load a URDF (``.urdf``), MJCF (``.xml``/``.mjcf``) or USD (``.usd*``) file through Newton.
 
         Args:
             path: Robot description file.
             floating: Keep a free root joint; mgwarp's kinematics need ``False`` (fixed base).
-            importer_kwargs: Passed to ``ModelBuilder.add_urdf`` / ``add_mjcf`` / ``add_usd``.
+            allow_missing_meshes: Load a robot whose meshes cannot all be found (``package://`` URIs that do not
+                resolve, missing files), warning per mesh: those links get no geometry and no skin. False
+                (default): an error naming them.
+            importer_kwargs: Passed to ``ModelBuilder.add_urdf`` / ``add_mjcf`` / ``add_usd`` (e.g.
+                ``package_dirs=[...]``, the folders holding the URDF's ``package://`` packages).
 
         Raises:
             FileNotFoundError: The file does not exist.
-            RobotError: The file cannot be parsed, refers to a mesh file that does not exist, or the robot has
+            RobotError: The file cannot be parsed, refers to a mesh that does not exist or a ``package://`` /
+                ``model://`` URI that does not resolve (unless ``allow_missing_meshes``), or the robot has
                 unsupported joints.
         """
         path = Path(path).expanduser().resolve()
         if not path.is_file():
             raise FileNotFoundError(f"robot file not found: {path}")
         suffix = path.suffix.lower()
+        if suffix in URDF_SUFFIXES:  # the packages the URDF sits in resolve as ROS tools resolve them
+            own = _enclosing_package_dirs(path)
+            given = [str(d) for d in importer_kwargs.get("package_dirs") or []]
+            if own or given:
+                importer_kwargs = {**importer_kwargs, "package_dirs": given + [d for d in own if d not in given]}
         builder = newton.ModelBuilder()
         try:
             with warnings.catch_warnings(record=True) as caught:
@@ -184,10 +196,27 @@ class Robot:
         except Exception as exc:  # importers raise many kinds (ParseError, KeyError, ValueError ...)
             raise RobotError(f"{path}: cannot load robot description: {type(exc).__name__}: {exc}") from exc
         missing = [m.group(1) for w in caught if (m := _MISSING_ASSET.match(str(w.message)))]
-        if missing:  # the importer skips such a mesh: the link would have no geometry and no skin
-            where = _mesh_links(path, missing) if suffix in URDF_SUFFIXES else {}
-            files = ", ".join(f"{f}" + (f" (link {', '.join(where[f])})" if where.get(f) else "") for f in missing)
-            raise RobotError(f"{path}: mesh file not found: {files}")
+        unresolved = [m.group(1) for w in caught if (m := _UNRESOLVED_URI.search(str(w.message)))]
+        if missing or unresolved:  # the importer skips such a mesh: the link would have no geometry and no skin
+            where = _mesh_links(path, missing + unresolved) if suffix in URDF_SUFFIXES else {}
+
+            def named(files):
+                return ", ".join(f + (f" (link {', '.join(where[f])})" if where.get(f) else "") for f in files)
+
+            problems = []
+            if missing:
+                problems.append(f"mesh file not found: {named(missing)}")
+            if unresolved:
+                dirs = [str(d) for d in importer_kwargs.get("package_dirs") or []]
+                problems.append(
+                    f"mesh URI not resolved: {named(unresolved)}; searched the URDF's own package tree"
+                    + (f" and package_dirs {dirs}" if dirs else "")
+                    + " (pass package_dirs=[FOLDER holding the package] or set ROS_PACKAGE_PATH)"
+                )
+            text = f"{path}: " + "; ".join(problems)
+            if not allow_missing_meshes:
+                raise RobotError(text + "; allow_missing_meshes=True loads it without those meshes (no skin there)")
+            warnings.warn(text + ": loaded without them (allow_missing_meshes), those links get no skin", stacklevel=2)
         return cls(builder, name=path.stem, source=path)
 
     @classmethod
@@ -295,6 +324,24 @@ class Robot:
 
 
 _MISSING_ASSET = re.compile(r"Asset file (.+) does not exist$")  # Newton importers' warning for a missing mesh
+#: Newton's URDF importer's warnings for a ``package://`` / ``model://`` URI it could not resolve (the mesh skipped)
+_UNRESOLVED_URI = re.compile(r'resolve (?:package "[^"]*" in )?(?:model:// )?URI "([^"]+)"')
+
+
+def _enclosing_package_dirs(urdf: Path) -> list[str]:
+    """For every ``package://NAME/`` the URDF names, the folder above an enclosing folder called NAME (a URDF inside
+    its package tree finds its own meshes without ``ROS_PACKAGE_PATH``)."""
+    try:
+        names = set(re.findall(r"package://([^/\"']+)/", urdf.read_text(errors="replace")))
+    except OSError:
+        return []
+    dirs = []
+    for name in sorted(names):
+        for folder in urdf.parents:
+            if folder.name == name:
+                dirs.append(str(folder.parent))
+                break
+    return dirs
 
 
 def _mesh_links(urdf: Path, files: list[str]) -> dict[str, list[str]]:

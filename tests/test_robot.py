@@ -169,3 +169,20 @@ def test_robot_without_movable_joints_is_refused_clearly(tmp_path, capsys):
     assert main(["data", "generate", "--robot", str(path), "--out", str(tmp_path / "d0"), "--pairs", "1000"]) == 2
     assert "robot has no movable joints" in capsys.readouterr().err
     assert not (tmp_path / "d").exists() and not (tmp_path / "d0").exists()
+
+
+def test_unresolved_package_meshes_are_an_error_naming_them(tmp_path):
+    """A URDF copied out of its package tree: its ``package://`` meshes cannot be resolved. That is an error naming
+    the URIs and their links (it used to load with the meshes dropped and almost no skin); ``package_dirs`` finds
+    them; ``allow_missing_meshes`` loads it with a warning."""
+    import shutil
+
+    source = robot_data_file("panda_description/urdf/panda.urdf")
+    copy = tmp_path / "panda.urdf"
+    shutil.copy(source, copy)
+    with pytest.raises(RobotError, match=r"mesh URI not resolved: package://.*\(link panda_link\d"):
+        Robot.from_file(copy)
+    with pytest.warns(UserWarning, match="allow_missing_meshes"):
+        Robot.from_file(copy, allow_missing_meshes=True)
+    found = Robot.from_file(copy, package_dirs=[str(source.parents[4])])  # the folder holding the package
+    assert found.dof_count == Robot.from_file(source).dof_count

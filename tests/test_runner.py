@@ -77,27 +77,36 @@ def test_a_world_of_a_batch_runs_as_it_would_alone(robot, skin, device):
 
 
 def test_every_world_replans_from_its_own_object_poses(robot, skin):
-    """The box starts 2 cm off and turned 5 deg in world 1: re-planning from world 1's own poses delivers it to
-    the target anyway, along another path; world 0 (nominal) delivers it too; the summary counts both."""
+    """World 1's box starts 2 cm off and turned 5 deg; world 0's box is moved 15 mm / 10 mm in the middle of its
+    push (``Scene.move_object``). Each world's planner re-aims from its own box's pose and delivers it; the summary
+    counts both."""
     spec = _sequential_first_push(robot)
-    loop = ClosedLoop(spec, robot, skin, "dls", 2, max_steps=600)
+    loop = ClosedLoop(spec, robot, skin, "dls", 2, max_steps=700)
     offsets = np.zeros((2, 2, 3))
     offsets[1, 0] = (0.02, -0.015, np.radians(5))
     loop.reset(object_offsets=offsets)
-    result = loop.run(progress=False)
+    for _ in range(200):
+        loop.step()
+    assert (loop.scored[199, 0] >= 0).any(), "world 0 is pushing when its box is moved"
+    before = loop.scene.object_poses().numpy()[0, 0, :2].copy()
+    loop.scene.move_object(0, "box_a", (0.015, -0.010))
+    np.testing.assert_allclose(loop.scene.object_poses().numpy()[0, 0, :2], before + (0.015, -0.010), atol=1e-6)
+    result = loop.run(progress=False, reset=False)
     for w in result.worlds:
         assert w["finished"] and w["success"] and not w["failed_pushes"], w
         assert w["object_final_error_mm"]["box_a"] < 15.0, w
         assert w["contact_error_max_mm"] < 10.0 and w["stray_contact_steps"] == 0, w
     xy = result.log["object_xy"][:, :, 0]
     np.testing.assert_allclose(xy[0, 1] - xy[0, 0], (0.02, -0.015), atol=1e-6)
-    assert np.abs(xy[:, 1] - xy[:, 0]).max() > 0.01, "world 1's box took its own path"
+    np.testing.assert_allclose(xy[200, 0] - xy[199, 0], (0.015, -0.010), atol=2e-3)  # the move, and one step
     s = result.summary
     assert s["n_worlds"] == 2 and s["success_rate"] == 1.0 and s["finished_rate"] == 1.0
     assert s["object_final_error_mm"]["box_a"]["max"] == pytest.approx(
         max(w["object_final_error_mm"]["box_a"] for w in result.worlds)
     )
     assert result.log["steps"].tolist() == [w["steps"] for w in result.worlds]
+    with pytest.raises(ValueError, match="no object"):
+        loop.scene.move_object(2, "box_a", (0.0, 0.0))
 
 
 def test_run_task_is_a_one_world_loop(robot, skin):
@@ -173,24 +182,3 @@ def test_tasks_command_writes_summaries_csv_and_plots(tmp_path, capsys):
     assert "| simultaneous | dls | 2 |" in capsys.readouterr().out
     assert main([*argv, "--planner-option", "stear=2"]) == 2
     assert "expected KEY=VALUE with KEY one of" in capsys.readouterr().err
-
-
-def test_replanning_recovers_a_box_moved_mid_push(robot, skin):
-    """World 1's box is moved 15 mm sideways and 10 mm along the push in the middle of its push: that world's
-    planner re-aims from the box's new pose and still delivers it; world 0, untouched, delivers its box too."""
-    spec = _sequential_first_push(robot)
-    loop = ClosedLoop(spec, robot, skin, "dls", 2, max_steps=700)
-    loop.reset()
-    for _ in range(200):
-        loop.step()
-    before = loop.scene.object_poses().numpy()[1, 0, :2].copy()
-    assert (loop.scored[199, 1] >= 0).any(), "world 1 is pushing when its box is moved"
-    loop.scene.move_object(1, "box_a", (0.015, -0.010))
-    np.testing.assert_allclose(loop.scene.object_poses().numpy()[1, 0, :2], before + (0.015, -0.010), atol=1e-6)
-    result = loop.run(progress=False, reset=False)
-    for w in result.worlds:
-        assert w["finished"] and w["success"] and w["object_final_error_mm"]["box_a"] < 15.0, w
-    xy = result.log["object_xy"][:, :, 0]
-    assert np.abs(xy[-1, 1] - xy[-1, 0]).max() < 0.02 and np.abs(xy[210, 1] - xy[210, 0]).max() > 0.012
-    with pytest.raises(ValueError, match="no object"):
-        loop.scene.move_object(2, "box_a", (0.0, 0.0))
