@@ -72,6 +72,7 @@ class LocalTrainConfig:
     fusion: str = "additive"
     backbone: str = "mlp"
     noise_std: float = 0.1
+    input_noise_mm: float = 0.0  # observation noise on M0 in training: sigma ~ U(0, this) per pair [mm], per MP
     lambda_g: float = 1.0
     seed: int = 0
     device: str = "cpu"
@@ -318,7 +319,12 @@ def train(cfg: LocalTrainConfig) -> dict[str, Any]:
     for step in range(cfg.steps):
         model.train()
         b = first[step] if step < len(first) else next(batches)
-        dq_pred, loss_g = predict(model, b.m0, b.dm, cfg.train_zero, cfg.noise_std, gen)
+        m0_obs, dm_obs = b.m0, b.dm
+        if cfg.input_noise_mm > 0:  # the observed M0 is noisy, the target Mg = M0 + dM is not
+            sigma = 1e-3 * cfg.input_noise_mm * torch.rand((len(b.m0), 1, 1), generator=gen, device=b.m0.device)
+            n = sigma * torch.randn(b.m0.shape, generator=gen, device=b.m0.device)
+            m0_obs, dm_obs = b.m0 + n, b.dm - n
+        dq_pred, loss_g = predict(model, m0_obs, dm_obs, cfg.train_zero, cfg.noise_std, gen)
         parts = motion_losses(dq_pred, b.q0, b.dq, b.m0, b.dm, model.normalizer.dq_std, fk)
         loss = sum(w * parts[k] for k, w in weights[cfg.loss].items())
         if loss_g is not None:

@@ -3,8 +3,9 @@
 python tools/variants_learned.py --checkpoint mgwarp/assets/learned_small.safetensors --variants all
 
 Each variant changes one of the shipped tasks (``mgwarp.control.tasks.make_task``): ``start_s<seed>`` (the start
-pose perturbed by N(0, 0.1 rad) per joint), ``shift`` (every object and its target moved by (+2, -2) cm),
-``small`` (boxes 6 cm instead of 7 cm, the cylinder 3 cm instead of 3.5 cm radius). Prints one row per run.
+pose perturbed by N(0, 0.1 rad) per joint; ``wide_s<seed>``: 0.3 rad), ``shift`` (every object and its target
+moved by (+2, -2) cm), ``small`` (boxes 6 cm instead of 7 cm, the cylinder 3 cm instead of 3.5 cm radius). Prints
+one row per run.
 """
 
 from __future__ import annotations
@@ -25,15 +26,16 @@ from mgwarp.control.learned import PolicyConfig, PolicyController
 from mgwarp.control.tasks import TASKS, TaskSpec, make_task, run_task
 from mgwarp.robot import Robot
 
-VARIANTS = ("start_s1", "start_s2", "shift", "small")
+VARIANTS = ("start_s1", "start_s2", "wide_s1", "wide_s2", "shift", "small")
 
 
 def variant(spec: TaskSpec, name: str, robot: Robot) -> TaskSpec:
     """``spec`` changed as the module docstring says."""
-    if name.startswith("start_s"):
-        rng = np.random.default_rng(int(name[len("start_s") :]))
+    if name.startswith(("start_s", "wide_s")):
+        rng = np.random.default_rng(int(name.split("_s")[-1]))
         lo, hi = robot.joint_limits.T
-        q0 = np.clip(spec.q0 + rng.normal(0, 0.1, spec.q0.shape), lo, hi).astype(np.float32)
+        sigma = 0.1 if name.startswith("start_s") else 0.3
+        q0 = np.clip(spec.q0 + rng.normal(0, sigma, spec.q0.shape), lo, hi).astype(np.float32)
         return dataclasses.replace(spec, q0=q0)
     if name == "shift":
         d = np.array([0.02, -0.02])
@@ -74,8 +76,8 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for task in args.tasks:
         for name in names:
-            spec = variant(make_task(task, robot), name, robot)
             for c in args.controllers:
+                spec = variant(make_task(task, robot), name, robot)  # fresh: a run changes its pushes' state
                 t0 = time.time()
                 s = run_task(spec, robot, skin, controllers[c]()).summary
                 s["variant"], s["wall_s"] = name, time.time() - t0
