@@ -56,7 +56,7 @@ def _scene(argv: list[str], monkeypatch) -> int:
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["--controller", "learned", "--spacing-mismatch"], "unrecognized arguments"),
+        (["--controller", "learned", "--gain", "nan"], "gain must be a finite number >= 0"),
         (["--controller", "learned", "--checkpoint", "no/such/run"], "no model at no/such/run"),
         (["--device", "cuda:97"], "device 'cuda:97' is not available"),
     ],

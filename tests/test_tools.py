@@ -130,19 +130,21 @@ def test_probe_learned_law_tables_and_skin_check(tmp_path, capsys):
     import torch
 
     from mgwarp.control.controllers import LearnedController
+    from mgwarp.control.learned import PolicyConfig
     from mgwarp.kinematics import Kinematics
 
     tool = _load("probe_learned")
     robot, skin, _, run = _tiny_run(tmp_path, 2000)
 
-    controller = LearnedController(robot, skin, run, gain=0.5)
+    law = PolicyConfig(iterations=1, gain=0.5, structural_zero=False)  # the one-shot law the tool probes
+    controller = LearnedController(robot, skin, run, policy=law)
     kin = Kinematics(robot, skin)
     q0, qg, intervals = tool.goal_pairs(robot, skin, str(tmp_path / "data"), 4, seed=0)
     assert q0.shape == qg.shape == (4, robot.dof_count) and ((10 <= intervals) & (intervals <= 150)).all()
     m0, mg = kin.points(q0), kin.points(qg)
-    batch = controller.command_batch(q0, m0, mg)
+    batch = controller.command_numpy(q0, m0, mg)
     for i in range(4):  # the batch path is the per-env law
-        assert np.allclose(batch[i], controller.command(q0[i], m0[i], mg[i]), atol=1e-6)
+        assert np.allclose(batch[i], controller.command_numpy(q0[i], m0[i], mg[i]), atol=1e-6)
         with torch.no_grad():
             dq = controller.model(torch.as_tensor(m0[i])[None], torch.as_tensor(mg[i] - m0[i])[None])[0].numpy()
         expected = np.clip(q0[i] + np.clip(0.5 * dq, -0.02, 0.02), *robot.joint_limits.T)

@@ -27,6 +27,7 @@ from tqdm import tqdm
 from mgwarp import Robot
 from mgwarp.cliutil import check_device, quiet_warp, run_command
 from mgwarp.control.controllers import LearnedController, checkpoint_skin, moving_points
+from mgwarp.control.learned import PolicyConfig
 from mgwarp.data.pairs import IntervalMixture, build_pairs
 from mgwarp.data.store import Dataset
 from mgwarp.data.traversal import TraversalConfig, run_traversals
@@ -174,7 +175,9 @@ def _run(args: argparse.Namespace) -> int:
         raise ValueError(
             f"the dataset {args.data} has another skin than {skin.source or args.checkpoint}: {difference}"
         )
-    controller = LearnedController(robot, skin, args.checkpoint, device=check_device(args.device))
+    # the one-shot law the gains are probed for: one evaluation per step, no structural zero
+    law = PolicyConfig(iterations=1, gain=1.0, structural_zero=False)
+    controller = LearnedController(robot, skin, args.checkpoint, device=check_device(args.device), policy=law)
     kin = Kinematics(robot, skin)
     q0, qg, intervals = goal_pairs(robot, skin, data, args.pairs, args.seed)
     results = probe(controller, kin, q0, qg, args.gains, args.steps)

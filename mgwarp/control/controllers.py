@@ -158,9 +158,7 @@ class LearnedController(Controller):
         policy = policy or PolicyConfig()
         changes = {k: v for k, v in (("gain", gain), ("max_step", max_step)) if v is not None}
         if changes:
-            for name, value in changes.items():
-                if not (isinstance(value, (int, float)) and np.isfinite(value) and value > 0):
-                    raise ValueError(f"{name} must be a finite number > 0, got {value}")
+            # PolicyConfig checks them
             policy = dataclasses.replace(policy, **changes)
         super().__init__(robot, skin, n_worlds, device, policy.max_step)
         from ..model.checkpoint import check_run_skin, load_trained_model
@@ -181,7 +179,12 @@ class LearnedController(Controller):
 
     @property
     def gain(self) -> float:
+        """The policy's gain (each model evaluation's share of its predicted move)."""
         return self.policy.config.gain
+
+    @gain.setter
+    def gain(self, value: float) -> None:
+        self.policy.config = dataclasses.replace(self.policy.config, gain=float(value))
 
     def _model(self, m0: torch.Tensor, dm: torch.Tensor) -> torch.Tensor:
         norm = self.model.normalizer

@@ -54,7 +54,9 @@ class PolicyConfig:
     def __post_init__(self) -> None:
         if not (isinstance(self.iterations, int) and not isinstance(self.iterations, bool) and self.iterations >= 1):
             raise ValueError(f"PolicyConfig.iterations must be an int >= 1, got {self.iterations!r}")
-        for name in ("gain", "query_scale", "max_step"):
+        if not (isinstance(self.gain, (int, float)) and math.isfinite(self.gain) and self.gain >= 0):
+            raise ValueError(f"PolicyConfig.gain must be a finite number >= 0 (0: no motion), got {self.gain!r}")
+        for name in ("query_scale", "max_step"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"PolicyConfig.{name} must be a finite number > 0, got {value!r}")
