@@ -321,6 +321,7 @@ def cmd_tasks(args: argparse.Namespace) -> int:
         object_yaw_std=math.radians(args.yaw_std_deg),
         seed=args.perturb_seed,
         nominal_world=not args.no_nominal,
+        observation_noise=1e-3 * args.obs_noise_mm,
     )
     config = SceneConfig().fast() if args.fast else SceneConfig()
     planner = _planner_config(args.planner_option)
@@ -463,6 +464,12 @@ def build_parser() -> argparse.ArgumentParser:
     tasks.add_argument("--xy-std", type=float, default=0.0, help="object start offset per axis [m] (default 0)")
     tasks.add_argument("--yaw-std-deg", type=float, default=0.0, help="object start yaw noise [deg] (default 0)")
     tasks.add_argument("--no-nominal", action="store_true", help="perturb world 0 too")
+    tasks.add_argument(
+        "--obs-noise-mm",
+        type=float,
+        default=0.0,
+        help="Gaussian noise on the morphology the controller observes, per MP coordinate and step [mm] (default 0)",
+    )
     tasks.add_argument("--perturb-seed", type=int, default=0, help="seed of the perturbations (default 0)")
     tasks.add_argument("--max-steps", type=positive_int, help="control steps per run (default: the task's 1500)")
     tasks.add_argument("--fast", action="store_true", help="SceneConfig.fast(): 2 substeps, one collision pass")

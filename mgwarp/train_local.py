@@ -208,11 +208,9 @@ def state_pool(kind: str, robot: Robot, skin: Skin, seed: int = 0) -> tuple[np.n
         return default_q0(robot)[None], None
     if kind != "workspace":
         raise ValueError(f"states must be uniform, around or workspace, got {kind!r}")
-    import inspect
+    from .sim.config import SceneConfig
 
-    from .scene import Scene
-
-    table = float(inspect.signature(Scene.__init__).parameters["table_height"].default)
+    table = float(SceneConfig().table_height)
     kin = Kinematics(robot, skin)
     hands = [skin.region_indices(r) for r in ("left_hand", "right_hand")]
     keep = []

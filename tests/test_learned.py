@@ -168,6 +168,25 @@ def test_train_local_smoke(tmp_path):
         assert load_model(out / "model.safetensors").config.width == 16
 
 
+def test_workspace_states_put_both_hands_over_the_table(robot, skin):
+    """The shipped model's training states (``--states workspace``): the configurations (of 40 x 20,000 drawn; at
+    most 20,000 kept) within the limits whose hand MPs' centres lie over the table in front, checked on a sample by
+    a fresh FK."""
+    from mgwarp.kinematics import Kinematics
+    from mgwarp.sim import SceneConfig
+    from mgwarp.train_local import state_pool
+
+    states, table = state_pool("workspace", robot, skin, seed=0)
+    assert table == SceneConfig().table_height and 5000 < len(states) <= 20000 and states.shape[1] == robot.dof_count
+    lo, hi = robot.joint_limits.T
+    assert np.all(states >= lo) and np.all(states <= hi)
+    m = Kinematics(robot, skin).points(states[::100])
+    for region in ("left_hand", "right_hand"):
+        c = m[:, skin.region_indices(region)].mean(1)
+        assert np.all((c[:, 0] > 0.15) & (c[:, 0] < 0.65) & (np.abs(c[:, 1]) < 0.45))
+        assert np.all((c[:, 2] > table) & (c[:, 2] < table + 0.30))
+
+
 def test_shipped_small_model_tracks_the_plan_alone(robot):
     """The shipped CPU model, the network alone with FK feedback, on the first 120 steps of the sequential task:
     a broken model (or the old one-shot law) leaves contact points centimetres from the plan."""

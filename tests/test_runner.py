@@ -131,6 +131,49 @@ def test_perturbations_are_drawn_within_the_limits_and_world_zero_is_nominal(rob
         Perturbation(q0_std=-1.0).draw(spec.q0, robot, 2, 2)
 
 
+def test_observation_noise_reaches_the_controller_only_and_repeats(robot, skin, device):
+    """``Perturbation.observation_noise``: the controller sees M + N(0, sigma) per MP coordinate, new every step;
+    the learned controller (the shipped model; its first evaluation reads M0) commands otherwise than without
+    noise; a reset draws the same noise again. (dls works from q alone: the noise does not reach it.)"""
+    spec = _sequential_first_push(robot)
+    sigma = 0.004
+    controller = make_controller("learned", robot, skin, 2, device)
+    loop = ClosedLoop(
+        spec,
+        robot,
+        skin,
+        controller,
+        2,
+        device,
+        perturbation=Perturbation(observation_noise=sigma),
+        max_steps=30,
+        capture=False,
+    )
+    seen = []
+    inner = controller.command
+
+    def spy(q, m0, mg):
+        seen.append((m0 - loop._m).detach().cpu().numpy())
+        return inner(q, m0, mg)
+
+    controller.command = spy
+    a = loop.run(progress=False)
+    noise = np.stack(seen)
+    assert noise.shape[0] == 30 and abs(noise.std() / sigma - 1) < 0.02 and abs(noise.mean()) < 1e-4
+    assert not np.allclose(noise[0], noise[1]) and not np.allclose(noise[:, 0], noise[:, 1])  # new per step, world
+    assert a.summary["perturbation"]["observation_noise_m"] == sigma
+    q_noisy = loop._q.cpu().numpy().copy()
+    clean = ClosedLoop(spec, robot, skin, "learned", 2, device, max_steps=30, capture=False)
+    clean.run(progress=False)
+    assert np.abs(q_noisy - clean._q.cpu().numpy()).max() > 1e-5, "the noisy observations changed the commands"
+    seen.clear()
+    b = loop.run(progress=False)
+    np.testing.assert_array_equal(np.stack(seen), noise)  # the reset re-seeds the draw
+    np.testing.assert_array_equal(a.log["object_xy"], b.log["object_xy"])
+    with pytest.raises(ValueError, match="observation_noise"):
+        ClosedLoop(spec, robot, skin, "dls", 1, device, perturbation=Perturbation(observation_noise=float("nan")))
+
+
 def test_bad_loops_are_named(robot, skin, device):
     spec = make_task("sequential", robot)
     with pytest.raises(ValueError, match="controller is for 2 worlds"):
@@ -174,9 +217,10 @@ def test_tasks_command_writes_summaries_csv_and_plots(tmp_path, capsys):
 
     out = tmp_path / "tasks"
     argv = ["tasks", "--task", "simultaneous", "--worlds", "2", "--max-steps", "3", "--out", str(out)]
-    assert main([*argv, "--xy-std", "0.005", "--planner-option", "steer=2.5"]) == 0
+    assert main([*argv, "--xy-std", "0.005", "--obs-noise-mm", "2", "--planner-option", "steer=2.5"]) == 0
     summary = json.loads((out / "simultaneous_dls_summary.json").read_text())
     assert summary["n_worlds"] == 2 and len(summary["worlds"]) == 2 and summary["planner"]["steer"] == 2.5
+    assert summary["perturbation"]["observation_noise_m"] == 0.002
     assert (out / "simultaneous_dls_worlds.csv").read_text().count("\n") == 3
     assert (out / "plots" / "simultaneous_dls_worlds.png").is_file() and (out / "summary.md").is_file()
     assert "| simultaneous | dls | 2 |" in capsys.readouterr().out

@@ -51,14 +51,17 @@ COLLISION_FREE_DEPTH = 2e-3  # the deepest table press a collision-free run may 
 
 @dataclass
 class Perturbation:
-    """Per-world random start perturbations (world 0 stays nominal with ``nominal_world``).
+    """Per-world random start perturbations (world 0 starts nominal with ``nominal_world``) and observation noise.
 
     Attributes:
         q0_std: Std of the start configuration's noise per joint [rad] (clipped to the limits).
         object_xy_std: Std of each object's start offset per horizontal axis [m].
         object_yaw_std: Std of each object's start yaw offset [rad].
         seed: Seed of the draws.
-        nominal_world: World 0 starts unperturbed.
+        nominal_world: World 0 starts unperturbed (the observation noise reaches it too).
+        observation_noise: Std of Gaussian noise on the morphology the controller observes, per MP coordinate,
+            drawn anew every step and in every world [m] (the robot, the planner and the metrics see the true
+            morphology).
     """
 
     q0_std: float = 0.0
@@ -66,10 +69,11 @@ class Perturbation:
     object_yaw_std: float = 0.0
     seed: int = 0
     nominal_world: bool = True
+    observation_noise: float = 0.0
 
     def draw(self, q0: np.ndarray, robot: Robot, n_worlds: int, n_objects: int) -> tuple[np.ndarray, np.ndarray]:
         """``(q0 (E, n_dof) float32, object_offsets (E, n_objects, 3) float64)``."""
-        for name in ("q0_std", "object_xy_std", "object_yaw_std"):
+        for name in ("q0_std", "object_xy_std", "object_yaw_std", "observation_noise"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
                 raise ValueError(f"Perturbation.{name} must be a finite number >= 0, got {value}")
@@ -216,6 +220,9 @@ class ClosedLoop:
         self._command = wp.to_torch(s.command)
         self._tactile_obj = wp.to_torch(s._wrench)[:, :n_obj, :3] if n_obj else None
         self._t = torch.zeros((), dtype=torch.int64, device=tdev)
+        sigma = float(self.perturbation.observation_noise)
+        self._noise = sigma if sigma > 0 else None
+        self._noise_gen = torch.Generator(device=tdev)
         self.errors = torch.full((T, E, S), float("nan"), dtype=torch.float32, device=tdev)
         self.scored = torch.full((T, E, S), -1, dtype=torch.int32, device=tdev)
         self.object_xy = torch.zeros((T, E, n_obj, 2), dtype=torch.float32, device=tdev)
@@ -244,6 +251,8 @@ class ClosedLoop:
         self.done |= p.finished
         running = ~self.done
         m0 = self._m
+        if self._noise is not None:
+            m0 = m0 + self._noise * torch.randn(m0.shape, generator=self._noise_gen, device=m0.device, dtype=m0.dtype)
         q_next = self.controller.command(q, m0, p.mg)
         self._command.copy_(torch.where(running[:, None], q_next, q))
         s.simulate()
@@ -275,6 +284,8 @@ class ClosedLoop:
         with self._streams():
             launches()
             graph = torch.cuda.CUDAGraph()
+            if self._noise is not None:
+                graph.register_generator_state(self._noise_gen)
             # torch opens the capture (its allocator must know about it); Warp joins it in the same mode
             with torch.cuda.graph(graph, stream=self._torch_stream, capture_error_mode="thread_local"):
                 wp.capture_begin(
@@ -302,6 +313,7 @@ class ClosedLoop:
                 self.q0 = np.asarray(q0, dtype=np.float32)
             self.scene.reset(self.q0)
             self.planner.reset(self.q0)
+            self._noise_gen.manual_seed(int(self.perturbation.seed) + 7919)
             self._m_start.copy_(self._m)
             self._t.zero_()
             self.errors.fill_(float("nan"))
@@ -505,6 +517,7 @@ class ClosedLoop:
                 "object_yaw_std_rad": self.perturbation.object_yaw_std,
                 "seed": self.perturbation.seed,
                 "nominal_world": self.perturbation.nominal_world,
+                "observation_noise_m": self.perturbation.observation_noise,
             },
             "scene": self.scene.config.to_dict(),
             "planner": dataclasses.asdict(self.planner.cfg),
