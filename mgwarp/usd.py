@@ -48,6 +48,7 @@ TARGET_COLOR, PLANNED_COLOR, ACHIEVED_COLOR = (0.1, 0.75, 0.2), (0.15, 0.4, 1.0)
 MARKER_RADIUS = 0.008  # [m], targets and contact points
 CURVE_WIDTH = 0.004  # [m]
 VALUE_CMAP = "viridis"
+MP_FORCE_LABEL = "MP normal force on objects and table [N]"  # what the closed loop records as mp_values
 OBJECT_PALETTE = "Dark2"
 TARGETS, PLANNED, ACHIEVED = "/World/Targets", "/World/Contacts/Planned", "/World/Contacts/Achieved"
 _EMPTY = np.zeros((0, 3))
@@ -208,6 +209,8 @@ class UsdRecorder:
         value_range: ``(low, high)`` of ``mp_values`` mapped onto the colour map; default
             ``(min(0, smallest value), largest value)`` over the whole recording.
         preview: Write ``<stem>_preview.png`` beside the stage at ``close()``.
+        value_label: What ``mp_values`` are, with their unit: the preview's colour-bar label and the stage's
+            ``mgwarp:valueLabel`` (e.g. ``"MP normal force [N]"``, what the closed loop records).
 
     Raises:
         ValueError: Unknown suffix or ``color_by``, ``fps`` not positive, or a skin of another robot.
@@ -224,6 +227,7 @@ class UsdRecorder:
         mp_radius: float = MP_RADIUS,
         value_range: tuple[float, float] | None = None,
         preview: bool = True,
+        value_label: str = "MP value",
     ):
         self.path = Path(path).expanduser().resolve()
         if self.path.suffix.lower() not in USD_SUFFIXES:
@@ -238,6 +242,7 @@ class UsdRecorder:
             raise ValueError(f"value_range must be (low, high) with low < high, got {value_range}")
         self.robot, self.skin, self.fps, self.color_by = robot, skin, float(fps), color_by
         self.mp_radius, self.value_range, self.preview = float(mp_radius), value_range, preview
+        self.value_label = str(value_label)
         self.preview_path = self.path.with_name(f"{self.path.stem}_preview.png")
         self.kinematics = Kinematics(robot, skin)  # checks the skin against the robot
         self.frames: list[int] = []
@@ -448,9 +453,9 @@ class UsdRecorder:
         else:
             for frame, values in zip(self.frames, self._values, strict=True):
                 color_pv.Set(Vt.Vec3fArray.FromNumpy(self._colors(values, limits)), frame)
-            self._skin.GetPrim().CreateAttribute("mgwarp:valueRange", Sdf.ValueTypeNames.Float2, custom=True).Set(
-                Gf.Vec2f(*limits)
-            )
+            prim = self._skin.GetPrim()
+            prim.CreateAttribute("mgwarp:valueRange", Sdf.ValueTypeNames.Float2, custom=True).Set(Gf.Vec2f(*limits))
+            prim.CreateAttribute("mgwarp:valueLabel", Sdf.ValueTypeNames.String, custom=True).Set(self.value_label)
 
         colors = {TARGETS: TARGET_COLOR, PLANNED: PLANNED_COLOR, ACHIEVED: ACHIEVED_COLOR}
         for path, history in self._markers.items():
@@ -538,7 +543,7 @@ class UsdRecorder:
             from matplotlib.colors import Normalize
 
             mappable = ScalarMappable(Normalize(*limits), colormaps[VALUE_CMAP])
-            fig.colorbar(mappable, ax=fig.axes, shrink=0.6, label="MP value")
+            fig.colorbar(mappable, ax=fig.axes, shrink=0.6, label=self.value_label)
         fig.savefig(self.preview_path, bbox_inches="tight")
 
     def __enter__(self) -> UsdRecorder:

@@ -242,8 +242,10 @@ def test_dataset_splits_are_disjoint_and_pairs_stay_in_their_traversal(robot, sm
     assert ds.mixture == IntervalMixture()  # the mixture the pairs were drawn with, read back from the manifest
     wide = IntervalMixture(means=(30.0, 90.0), stds=(5.0, 30.0), weights=(0.5, 0.5), low=12, high=140)
     assert IntervalMixture.from_dict(json.loads(json.dumps(wide.to_dict()))) == wide
-    report = split_report(tmp_path / "ds", tmp_path / "report")
+    report = split_report(tmp_path / "ds", tmp_path / "report", max_pairs=200)
     assert (tmp_path / "report" / "split_distributions.png").stat().st_size > 0
+    assert report["pairs"] == {s: len(parts[s].pairs) for s in parts}  # the split's size, not the draw's
+    assert report["pairs_drawn"]["train"] == 200 < report["pairs"]["train"]
     assert report["features"]["interval"]["val"]["ks_pvalue_vs_train"] > 1e-4
 
 

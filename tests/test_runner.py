@@ -172,6 +172,17 @@ def test_observation_noise_reaches_the_controller_only_and_repeats(robot, skin, 
     np.testing.assert_array_equal(a.log["object_xy"], b.log["object_xy"])
     with pytest.raises(ValueError, match="observation_noise"):
         ClosedLoop(spec, robot, skin, "dls", 1, device, perturbation=Perturbation(observation_noise=float("nan")))
+    if wp.get_device(device).is_cuda:  # the draw inside the captured graph: repeats after a reset, and acts
+        captured = ClosedLoop(
+            spec, robot, skin, "learned", 2, device, perturbation=Perturbation(observation_noise=sigma), max_steps=30
+        )
+        assert captured._replay is not None
+        c1 = captured.run(progress=False)
+        q1 = captured._q.cpu().numpy().copy()
+        c2 = captured.run(progress=False)
+        np.testing.assert_array_equal(q1, captured._q.cpu().numpy())
+        np.testing.assert_array_equal(c1.log["object_xy"], c2.log["object_xy"])
+        assert np.abs(q1 - clean._q.cpu().numpy()).max() > 1e-5
 
 
 def test_bad_loops_are_named(robot, skin, device):

@@ -45,7 +45,7 @@ def recording(tmp_path_factory, robot, skin):
     targets = {k: rng.uniform(-1, 1, (5, 3)) for k in (1, 2, 3)}
     achieved = {k: rng.uniform(-1, 1, (k + 1, 3)) for k in range(N_FRAMES)}
     planned = rng.uniform(-1, 1, (3, 3))
-    rec = UsdRecorder(path, robot, skin, fps=FPS)
+    rec = UsdRecorder(path, robot, skin, fps=FPS, value_label="pressure [kPa]")
     rec.add_object("box", "box", (0.2, 0.3, 0.1), color=(0.9, 0.5, 0.1))
     rec.add_object("can", "cylinder", (0.04, 0.12))
     rec.add_object("ball", "sphere", 0.05)
@@ -151,6 +151,7 @@ def test_skin_points_and_colours(recording, robot, skin):
 
     np.testing.assert_allclose(np.array(color.Get(FIRST + 1))[top], colormaps["viridis"](1.0)[:3], atol=1e-6)
     assert tuple(stage.GetPrimAtPath("/World/Skin").GetAttribute("mgwarp:valueRange").Get()) == pytest.approx((lo, hi))
+    assert stage.GetPrimAtPath("/World/Skin").GetAttribute("mgwarp:valueLabel").Get() == "pressure [kPa]"
 
 
 def test_objects_point_sets_and_trajectories(recording):

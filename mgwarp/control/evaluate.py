@@ -62,9 +62,11 @@ def run_tasks(
             )
             recorder = None
             if record:
-                from ..usd import UsdRecorder
+                from ..usd import MP_FORCE_LABEL, UsdRecorder
 
-                recorder = UsdRecorder(out / f"{task}_{name}.usd", robot, skin, fps=1.0 / loop.scene.control_dt)
+                recorder = UsdRecorder(
+                    out / f"{task}_{name}.usd", robot, skin, fps=1.0 / loop.scene.control_dt, value_label=MP_FORCE_LABEL
+                )
             result = loop.run(progress=progress, recorder=recorder)
             if recorder is not None:
                 recorder.close()

@@ -66,9 +66,15 @@ class Example:
             raise ValueError(f"num_frames must be >= 1 (or None: the task's length), got {num_frames}")
         recorder = None
         if self.output_path is not None:
-            from ..usd import UsdRecorder
+            from ..usd import MP_FORCE_LABEL, UsdRecorder
 
-            recorder = UsdRecorder(self.output_path, self.robot, self.skin, fps=1.0 / self.scene_config.control_dt)
+            recorder = UsdRecorder(
+                self.output_path,
+                self.robot,
+                self.skin,
+                fps=1.0 / self.scene_config.control_dt,
+                value_label=MP_FORCE_LABEL,
+            )
         self.result = run_task(
             self.spec,
             self.robot,

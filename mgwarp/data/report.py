@@ -34,10 +34,11 @@ def motion_features(dataset: Dataset, split: str, max_pairs: int = 20000, seed: 
 
 
 def split_report(dataset_path: str | Path, out: str | Path | None = None, max_pairs: int = 20000) -> dict:
-    """Summary statistics per split, two-sample KS tests of val/test against train, and a histogram PNG.
+    """Summary statistics per split, two-sample KS tests of val/test against train, and a histogram PNG (each
+    split's legend gives its pairs and, where it holds more than ``max_pairs``, how many were drawn).
 
-    Returns a dict (also written as ``split_report.json`` beside ``split_distributions.png`` in ``out``,
-    default: the dataset folder).
+    Returns a dict (``pairs``: per split; ``pairs_drawn``: those the statistics use), also written as
+    ``split_report.json`` beside ``split_distributions.png`` in ``out`` (default: the dataset folder).
     """
     import matplotlib
 
@@ -48,7 +49,12 @@ def split_report(dataset_path: str | Path, out: str | Path | None = None, max_pa
     out = Path(out) if out is not None else dataset.path
     out.mkdir(parents=True, exist_ok=True)
     features = {s: motion_features(dataset, s, max_pairs) for s in SPLITS}
-    report: dict = {"pairs": {s: int(len(features[s]["interval"])) for s in SPLITS}, "features": {}}
+    totals = {s: int(len(dataset.split(s).pairs)) for s in SPLITS}
+    report: dict = {
+        "pairs": totals,
+        "pairs_drawn": {s: int(len(features[s]["interval"])) for s in SPLITS},
+        "features": {},
+    }
     fig, axes = plt.subplots(1, len(FEATURES), figsize=(4.2 * len(FEATURES), 3.4))
     for ax, (label, key) in zip(axes, FEATURES.items(), strict=True):
         entry = {}
@@ -63,7 +69,9 @@ def split_report(dataset_path: str | Path, out: str | Path | None = None, max_pa
                 ks = stats.ks_2samp(x, features["train"][key])
                 entry[s]["ks_statistic_vs_train"] = float(ks.statistic)
                 entry[s]["ks_pvalue_vs_train"] = float(ks.pvalue)
-            ax.hist(x, bins=bins, density=True, histtype="step", linewidth=1.5, label=f"{s} ({len(x)})")
+            drawn = "" if len(x) == totals[s] else f", {len(x):,} drawn"
+            label_s = f"{s} ({totals[s]:,} pairs{drawn})"
+            ax.hist(x, bins=bins, density=True, histtype="step", linewidth=1.5, label=label_s)
         ax.set_xlabel(label)
         ax.set_ylabel("density")
         report["features"][key] = entry

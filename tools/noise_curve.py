@@ -1,0 +1,144 @@
+"""The learned controller against observation noise: success and contact error vs sigma, per model and law.
+
+python tools/noise_curve.py --device cuda:0 --worlds 256 --model on=mgwarp/assets/learned_small.safetensors \
+    --model off=runs/I_noiseoff_5k/model.safetensors --iterations 4 1 --out runs/noise
+
+Every world of a run starts nominal (no start perturbation); the morphology the controller observes carries
+Gaussian noise of std sigma per MP coordinate, drawn anew every step and in every world
+(``Perturbation.observation_noise``), so a run of E worlds is E noise draws. ``dls`` works from q (its FK), not from
+the observed morphology: it is run once per task, noise-free, as the reference. Writes ``noise_curve.csv``,
+``noise_curve.json`` and ``noise_curve.png`` (success rate and median / max contact error against sigma).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import time
+from pathlib import Path
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--model", action="append", required=True, metavar="NAME=PATH", help="repeatable")
+    parser.add_argument("--sigmas-mm", type=float, nargs="+", default=[0.0, 1.0, 2.0, 5.0, 10.0])
+    parser.add_argument("--iterations", type=int, nargs="+", default=[4], help="model evaluations per step")
+    parser.add_argument("--tasks", nargs="+", default=["sequential", "simultaneous"])
+    parser.add_argument("--worlds", type=int, default=64)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--max-steps", type=int, default=None, help="control steps per run (default: the task's)")
+    parser.add_argument("--out", default="runs/noise")
+    args = parser.parse_args(argv)
+
+    import torch
+
+    from mgwarp.cliutil import quiet_warp
+    from mgwarp.control.controllers import LearnedController, checkpoint_skin, make_controller
+    from mgwarp.control.learned import PolicyConfig
+    from mgwarp.control.runner import ClosedLoop, Perturbation
+    from mgwarp.control.tasks import make_task
+    from mgwarp.robot import Robot
+
+    quiet_warp()
+    torch.set_num_threads(1)
+    models = dict(m.split("=", 1) for m in args.model)
+    robot = Robot.default()
+    skin = checkpoint_skin(next(iter(models.values())), robot)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows: list[dict] = []
+
+    def record(task: str, name: str, iters: int | None, sigma: float, loop: ClosedLoop) -> None:
+        t0 = time.time()
+        s = loop.run(progress=False).summary
+        row = {
+            "task": task,
+            "controller": name,
+            "iterations": iters,
+            "sigma_mm": sigma,
+            "worlds": s["n_worlds"],
+            "success_rate": s["success_rate"],
+            "finished_rate": s["finished_rate"],
+            "contact_error_median_mm": s["contact_error_mm"]["median"],
+            "contact_error_p95_mm": s["contact_error_mm"]["p95"],
+            "contact_error_max_mm": s["contact_error_mm"]["max"],
+            "table_depth_max_mm": s["table_depth_max_mm"]["max"],
+            "wall_s": round(time.time() - t0, 1),
+        }
+        rows.append(row)
+        print(" ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()), flush=True)
+        (out / "noise_curve.json").write_text(json.dumps(rows, indent=1))
+
+    for task in args.tasks:
+        spec = make_task(task, robot)
+        ref = make_controller("dls", robot, skin, args.worlds, args.device)
+        loop = ClosedLoop(spec, robot, skin, ref, args.worlds, args.device, max_steps=args.max_steps)
+        record(task, "dls", None, 0.0, loop)
+        for name, path in models.items():
+            for iters in args.iterations:
+                controller = LearnedController(
+                    robot, skin, path, args.worlds, args.device, policy=PolicyConfig(iterations=iters)
+                )
+                for sigma in args.sigmas_mm:
+                    pert = Perturbation(observation_noise=1e-3 * sigma, seed=args.seed)
+                    loop = ClosedLoop(
+                        spec,
+                        robot,
+                        skin,
+                        controller,
+                        args.worlds,
+                        args.device,
+                        perturbation=pert,
+                        max_steps=args.max_steps,
+                    )
+                    record(task, f"learned_{name}", iters, sigma, loop)
+    with (out / "noise_curve.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    _plot(rows, out / "noise_curve.png")
+    print(f"wrote {out}/noise_curve.csv, .json, .png")
+    return 0
+
+
+def _plot(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = sorted({r["task"] for r in rows}, reverse=True)
+    fig, axes = plt.subplots(2, len(tasks), figsize=(5.5 * len(tasks), 7), squeeze=False)
+    for j, task in enumerate(tasks):
+        curves = sorted({(r["controller"], r["iterations"]) for r in rows if r["task"] == task and r["iterations"]})
+        for name, iters in curves:
+            pts = sorted(
+                (r["sigma_mm"], r) for r in rows if (r["task"], r["controller"], r["iterations"]) == (task, name, iters)
+            )
+            x = [p[0] for p in pts]
+            label = f"{name.removeprefix('learned_')} noise loss, {iters} eval/step"
+            style = "-o" if iters > 1 else "--s"
+            axes[0, j].plot(x, [100 * p[1]["success_rate"] for p in pts], style, label=label)
+            axes[1, j].plot(x, [p[1]["contact_error_median_mm"] for p in pts], style, label=f"{label}, median")
+        for r in rows:
+            if r["task"] == task and r["controller"] == "dls":
+                axes[0, j].axhline(100 * r["success_rate"], color="k", lw=0.8, ls=":", label="dls (noise-free, from q)")
+        axes[0, j].set(title=f"{task}: success", xlabel="observation noise sigma [mm]", ylabel="worlds succeeding [%]")
+        axes[1, j].set(
+            title=f"{task}: contact-point error",
+            xlabel="observation noise sigma [mm]",
+            ylabel="median over steps and worlds [mm]",
+            yscale="symlog",
+        )
+        for ax in axes[:, j]:
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
