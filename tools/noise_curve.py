@@ -22,7 +22,12 @@ from pathlib import Path
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--model", action="append", required=True, metavar="NAME=PATH", help="repeatable")
+    parser.add_argument("--model", action="append", default=[], metavar="NAME=PATH", help="repeatable")
+    parser.add_argument(
+        "--replot",
+        action="store_true",
+        help="only write the CSV and plot from --out's noise_curve.json (e.g. a cut run)",
+    )
     parser.add_argument("--sigmas-mm", type=float, nargs="+", default=[0.0, 1.0, 2.0, 5.0, 10.0])
     parser.add_argument("--iterations", type=int, nargs="+", default=[4], help="model evaluations per step")
     parser.add_argument("--tasks", nargs="+", default=["sequential", "simultaneous"])
@@ -32,6 +37,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-steps", type=int, default=None, help="control steps per run (default: the task's)")
     parser.add_argument("--out", default="runs/noise")
     args = parser.parse_args(argv)
+    out = Path(args.out)
+    if args.replot:
+        _write(json.loads((out / "noise_curve.json").read_text()), out)
+        return 0
+    if not args.model:
+        parser.error("--model NAME=PATH is required (repeatable)")
 
     import torch
 
@@ -47,7 +58,6 @@ def main(argv: list[str] | None = None) -> int:
     models = dict(m.split("=", 1) for m in args.model)
     robot = Robot.default()
     skin = checkpoint_skin(next(iter(models.values())), robot)
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows: list[dict] = []
 
@@ -95,13 +105,17 @@ def main(argv: list[str] | None = None) -> int:
                         max_steps=args.max_steps,
                     )
                     record(task, f"learned_{name}", iters, sigma, loop)
+    _write(rows, out)
+    return 0
+
+
+def _write(rows: list[dict], out: Path) -> None:
     with (out / "noise_curve.csv").open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
     _plot(rows, out / "noise_curve.png")
     print(f"wrote {out}/noise_curve.csv, .json, .png")
-    return 0
 
 
 def _plot(rows: list[dict], path: Path) -> None:
@@ -110,19 +124,29 @@ def _plot(rows: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    tasks = sorted({r["task"] for r in rows}, reverse=True)
-    fig, axes = plt.subplots(2, len(tasks), figsize=(5.5 * len(tasks), 7), squeeze=False)
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    models = list(dict.fromkeys(r["controller"] for r in rows if r["iterations"]))
+    colors = {m: f"C{i}" for i, m in enumerate(models)}
+    fig, axes = plt.subplots(2, len(tasks), figsize=(5.5 * len(tasks), 7.5), squeeze=False)
     for j, task in enumerate(tasks):
-        curves = sorted({(r["controller"], r["iterations"]) for r in rows if r["task"] == task and r["iterations"]})
+        curves = list(dict.fromkeys((r["controller"], r["iterations"]) for r in rows if r["task"] == task))
         for name, iters in curves:
+            if iters is None:
+                continue
             pts = sorted(
                 (r["sigma_mm"], r) for r in rows if (r["task"], r["controller"], r["iterations"]) == (task, name, iters)
             )
             x = [p[0] for p in pts]
-            label = f"{name.removeprefix('learned_')} noise loss, {iters} eval/step"
-            style = "-o" if iters > 1 else "--s"
-            axes[0, j].plot(x, [100 * p[1]["success_rate"] for p in pts], style, label=label)
-            axes[1, j].plot(x, [p[1]["contact_error_median_mm"] for p in pts], style, label=f"{label}, median")
+            label = f"{name.removeprefix('learned_')}: {iters} eval/step"
+            kw = {
+                "color": colors[name],
+                "ls": "-" if iters > 1 else "--",
+                "marker": "o" if models.index(name) % 2 == 0 else "s",
+                "ms": 8 if models.index(name) % 2 == 0 else 5,
+                "fillstyle": "full" if models.index(name) % 2 == 0 else "none",
+            }
+            axes[0, j].plot(x, [100 * p[1]["success_rate"] for p in pts], label=label, **kw)
+            axes[1, j].plot(x, [p[1]["contact_error_median_mm"] for p in pts], label=label, **kw)
         for r in rows:
             if r["task"] == task and r["controller"] == "dls":
                 axes[0, j].axhline(100 * r["success_rate"], color="k", lw=0.8, ls=":", label="dls (noise-free, from q)")
@@ -131,11 +155,12 @@ def _plot(rows: list[dict], path: Path) -> None:
             title=f"{task}: contact-point error",
             xlabel="observation noise sigma [mm]",
             ylabel="median over steps and worlds [mm]",
-            yscale="symlog",
+            yscale="log",
         )
         for ax in axes[:, j]:
             ax.grid(alpha=0.3)
             ax.legend(fontsize=7)
+    fig.suptitle("learned controller vs observation noise (model name: the paper's noise loss on / off in training)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
