@@ -33,7 +33,6 @@ directory; the checkpoints hold every rank's RNG state.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import csv
 import dataclasses
@@ -63,23 +62,19 @@ from mgwarp.model import (
     MorphoGuard,
     build_model,
     check_run_skin,
-    format_model_table,
     list_checkpoints,
     load_model_file,
     load_trained_model,
     morphoguard_loss,
     resolve_model_file,
-    run_skin_path,
     save_model,
     save_weights,
 )
 from mgwarp.progress import Progress
 from mgwarp.robot import Robot
-from mgwarp.skin import Skin, SkinError
+from mgwarp.skin import Skin
 from mgwarp.train_config import (
     DISTRIBUTED_BACKENDS,
-    ON_THE_FLY_EVAL_BATCHES,
-    ON_THE_FLY_STEPS_PER_EPOCH,
     TrainConfig,
 )
 
@@ -835,7 +830,7 @@ def save_checkpoint(
     return final
 
 
-def _read_json(path: Path, what: str) -> dict[str, Any]:
+def read_json(path: Path, what: str) -> dict[str, Any]:
     try:
         data = json.loads(path.read_text())
     except FileNotFoundError:
@@ -858,7 +853,7 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tup
         CheckpointError: A file is missing, truncated or corrupt (the message names it).
     """
     path = Path(path)
-    meta = _read_json(path / "meta.json", "checkpoint metadata")
+    meta = read_json(path / "meta.json", "checkpoint metadata")
     if meta.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path / 'meta.json'}: format {meta.get('format')!r}, expected {CHECKPOINT_FORMAT}")
     for name, expected in meta.get("files", {}).items():
@@ -1000,7 +995,7 @@ def _start_run(
     if checkpoints and not resume:
         raise ValueError(f"{run_dir} already holds a run; resume it (--resume) or choose another output directory")
     if resume and (run_dir / "config.json").exists():
-        _check_same_run(run_dir / "config.json", _read_json(run_dir / "config.json", "run config"), record)
+        _check_same_run(run_dir / "config.json", read_json(run_dir / "config.json", "run config"), record)
     saved = None
     if resume and checkpoints:
         model, saved, meta = load_checkpoint(checkpoints[-1], device)
@@ -1393,7 +1388,7 @@ def evaluate(
 
 
 # command line -----------------------------------------------------------------------------------------------------
-def _open_sources(
+def open_sources(
     data: str,
     batch_size: int,
     device: str,
@@ -1447,129 +1442,3 @@ def _open_sources(
             print(f"mgwarp train: no validation split in {data} ({exc}); training without validation", file=sys.stderr)
         val_src = None
     return train_src, val_src, train_src.robot, train_src.skin
-
-
-#: CLI options that map one-to-one onto TrainConfig fields.
-_ARG_FIELDS = tuple(
-    "epochs steps_per_epoch batch_size lr weight_decay warmup_steps min_lr_ratio grad_clip amp compile cuda_graph seed "
-    "device "
-    "val_batches norm_batches checkpoint_every keep_checkpoints progress cudnn_benchmark".split()
-)
-_LAUNCH = "torchrun --nproc-per-node N -m mgwarp.cli train --distributed ..."
-
-
-def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    """The TrainConfig of ``mgwarp train`` arguments; with ``--resume``, the saved run's config updated by the
-    options given explicitly."""
-    saved = Path(args.out) / "config.json"
-    data = None
-    if args.data or args.on_the_fly:
-        data = "on-the-fly" if args.on_the_fly else str(Path(args.data).resolve())
-    if args.resume and saved.is_file():
-        base = TrainConfig.from_dict(_read_json(saved, "run config")["train"])
-        base = dataclasses.replace(base, stop_by=None)  # an earlier call's time limit is not this call's
-        if data is not None and base.data and data != base.data:
-            raise CheckpointError(
-                f"{saved}: the data differ from the saved run: saved {base.data!r}, now {data!r}; resume without "
-                "--data/--on-the-fly to continue on the saved run's data, or give a new --out"
-            )
-    elif args.resume and data is None:
-        raise ValueError(f"no run to resume in {args.out} (no config.json); start one with --data DIR or --on-the-fly")
-    else:
-        base = TrainConfig()
-    changes: dict[str, Any] = {k: getattr(args, k) for k in _ARG_FIELDS if getattr(args, k) is not None}
-    changes["out_dir"] = args.out
-    if args.time_limit is not None:
-        if not args.time_limit > 0:
-            raise ValueError(f"--time-limit must be > 0 seconds, got {args.time_limit:g}")
-        changes["stop_by"] = time.time() + args.time_limit
-    if data is not None:
-        changes["data"] = data
-    if args.config:
-        overrides = _read_json(Path(args.config), "model config")
-        changes["preset"] = overrides.pop("preset", None)
-        changes["model"] = overrides
-    if args.preset:
-        changes["preset"] = args.preset
-    config = dataclasses.replace(base, **changes)
-    if not config.data:
-        raise ValueError("give the training data: --data DIR or --on-the-fly")
-    if config.data == "on-the-fly" and config.steps_per_epoch is None:
-        config = dataclasses.replace(config, steps_per_epoch=ON_THE_FLY_STEPS_PER_EPOCH)
-    return config
-
-
-def cmd_train(args: argparse.Namespace) -> int:
-    """``mgwarp train``; with ``--distributed``, one process of a torchrun job."""
-    env = torchrun_env()
-    if not args.distributed:
-        if env is not None and env[2] > 1:
-            raise ValueError(
-                f"started by torchrun with WORLD_SIZE={env[2]} but without --distributed: every process would train "
-                f"alone into the same run directory; add --distributed ({_LAUNCH})"
-            )
-        if args.backend:
-            raise ValueError("--backend applies to --distributed only")
-        return _train_from_args(args, config_from_args(args))
-    if env is None:
-        raise ValueError(f"--distributed needs the environment torchrun sets (RANK, LOCAL_RANK, WORLD_SIZE): {_LAUNCH}")
-    config = config_from_args(args)
-    per_rank_batch_size(config.batch_size, env[2])  # fails before the rendezvous
-    with init_distributed(config.device, args.backend) as ctx:
-        return _train_from_args(args, dataclasses.replace(config, device=ctx.device), ctx)
-
-
-def _train_from_args(args: argparse.Namespace, config: TrainConfig, ctx: DistributedContext | None = None) -> int:
-    skin_path = args.skin
-    if config.data == "on-the-fly" and skin_path is None and args.resume:
-        skin_path = run_skin_path(args.out)
-    common = (config.data, config.batch_size, config.device, config.seed, skin_path)
-    if config.data != "on-the-fly" and (ctx is None or ctx.rank == 0):
-        from mgwarp.data.store import incomplete_warning, read_manifest
-
-        warning = incomplete_warning(read_manifest(config.data), config.data)
-        if warning:
-            print(f"mgwarp train: {warning}", file=sys.stderr)
-    if ctx is None:
-        train_src, val_src, robot, skin = _open_sources(*common)
-    else:
-        train_src, val_src, robot, skin = _open_sources(*common, rank=ctx.rank, world_size=ctx.world_size)
-    if args.resume:
-        try:
-            check_run_skin(args.out, skin)
-        except SkinError as exc:
-            raise SkinError(f"{Path(args.out) / 'config.json'}: the data differ from the saved run: {exc}") from exc
-    summary = train(config, train_src, val_src, robot, skin, resume=args.resume)
-    if ctx is not None and ctx.rank != 0:
-        return 0
-    if ctx is not None:
-        per_rank = config.batch_size // ctx.world_size
-        print(f"{ctx.world_size} processes ({ctx.backend}), {per_rank} samples per process and step")
-    final = summary["final"]
-    print(f"run {summary['run_dir']}: {summary['epochs']} epochs, {summary['steps']} steps")
-    if final is not None:
-        print(format_metrics_table({k: final[k] for k in METRIC_COLUMNS if final[k] is not None}, "last epoch"))
-    print(f"checkpoint: {summary['checkpoint']}")
-    return 0
-
-
-def cmd_eval(args: argparse.Namespace) -> int:
-    """``mgwarp eval``."""
-    if bool(args.data) == bool(args.on_the_fly):
-        raise ValueError("give the evaluation data: --data DIR or --on-the-fly")
-    data = "on-the-fly" if args.on_the_fly else args.data
-    skin_path = args.skin or (run_skin_path(args.checkpoint) if args.on_the_fly else None)
-    source, _, robot, skin = _open_sources(data, args.batch_size, args.device, args.seed, skin_path, split=args.split)
-    max_batches = args.batches or (ON_THE_FLY_EVAL_BATCHES if args.on_the_fly else None)
-    metrics = evaluate(args.checkpoint, source, robot, skin, args.device, max_batches, progress=True)
-    title = "on-the-fly" if args.on_the_fly else f"{Path(args.data).name} / {args.split}"
-    print(format_metrics_table(metrics, title))
-    if args.json:
-        write_text_atomic(Path(args.json), json.dumps(metrics, indent=1))
-    return 0
-
-
-def cmd_model_list(args: argparse.Namespace) -> int:
-    """``mgwarp model list``."""
-    print(format_model_table(args.n_points, args.n_dof))
-    return 0

@@ -149,3 +149,50 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.model.{name}={self.model[name]} but the data has {name}={size}")
         base = get_preset(self.preset, n_points, n_dof) if self.preset else ModelConfig(n_points, n_dof)
         return dataclasses.replace(base, **self.model)
+
+
+#: Losses of :class:`LocalTrainConfig` (``mgwarp train-local --loss``).
+LOSSES = ("joint", "rel", "morph", "rel+morph")
+
+
+@dataclasses.dataclass
+class LocalTrainConfig:
+    """Settings of one run (saved in ``train_local.json``)."""
+
+    out: str = "runs/local"
+    data: str = "local"  # local | traversal
+    steps: int = 4000
+    batch_size: int = 256
+    lr: float = 2e-3
+    weight_decay: float = 0.01
+    warmup: int = 100
+    loss: str = "rel"
+    train_zero: bool = True
+    scale_min: float = 1e-3
+    scale_max: float = 0.05
+    p_move: float = 1.0
+    margin: float = 0.05
+    states: str = "uniform"  # uniform | around (the task start pose, jittered by state_noise) | workspace
+    state_noise: float = 0.4
+    uniform_share: float = 0.0  # workspace: share of the pool drawn uniformly within the joint limits instead
+    width: int = 256
+    depth: int = 3
+    encoder_hidden: int = 128
+    fusion: str = "additive"
+    backbone: str = "mlp"
+    noise_std: float = 0.1
+    input_noise_mm: float = 0.0  # observation noise on M0 in training: sigma ~ U(0, this) per pair [mm], per MP
+    lambda_g: float = 1.0
+    seed: int = 0
+    device: str = "cpu"
+    skin_seed: int = 0
+    eval_every: int = 1000
+    threads: int = 0
+
+    def __post_init__(self) -> None:
+        if self.loss not in LOSSES:
+            raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
+        if self.data not in ("local", "traversal"):
+            raise ValueError(f"data must be local or traversal, got {self.data!r}")
+        if not 0 <= self.uniform_share < 1:
+            raise ValueError(f"uniform_share must lie in [0, 1), got {self.uniform_share}")

@@ -1,6 +1,6 @@
 """Training the learned controller's model on the query it answers at run time: short local moves.
 
-``python -m mgwarp.train_local --out runs/local --steps 4000`` trains a MorphoGuard ``f(M0, dM) -> dq`` on
+``mgwarp train-local --out runs/local --steps 4000`` trains a MorphoGuard ``f(M0, dM) -> dq`` on
 :class:`~mgwarp.data.local.LocalPairs` (i.i.d. moves of 1 mm to a few cm of the MPs, around configurations drawn
 within the joint limits), or, for comparison, on the traversal pairs of ``mgwarp train --on-the-fly``
 (``--data traversal``: states 10-150 steps apart). Options the run-time law of
@@ -13,7 +13,7 @@ within the joint limits), or, for comparison, on the traversal pairs of ``mgwarp
   counts by the MPs it moves), or ``rel+morph``. The paper's noise-estimation loss stays beside it
   (``--noise-std``; 0 turns it off).
 
-The run folder gets ``model.safetensors`` (loadable by ``mgwarp.train.load_trained_model``), ``skin.npz`` (so the
+The run folder gets ``model.safetensors`` (loadable by ``mgwarp.model.load_trained_model``), ``skin.npz`` (so the
 controllers find the skin beside it), ``train_local.json`` (these settings and the metrics) and ``metrics.csv``.
 Validation is on fresh configurations no training pair started from (another seed): the one-shot and iterated
 MP residual of local moves, and a fixed-goal probe of the policy (no physics).
@@ -21,7 +21,6 @@ MP residual of local moves, and a fixed-goal probe of the policy (no physics).
 
 from __future__ import annotations
 
-import argparse
 import csv
 import dataclasses
 import json
@@ -42,51 +41,7 @@ from .model.checkpoint import save_model
 from .model.morphoguard import MorphoGuard
 from .robot import Robot
 from .skin import Skin
-
-LOSSES = ("joint", "rel", "morph", "rel+morph")
-
-
-@dataclasses.dataclass
-class LocalTrainConfig:
-    """Settings of one run (saved in ``train_local.json``)."""
-
-    out: str = "runs/local"
-    data: str = "local"  # local | traversal
-    steps: int = 4000
-    batch_size: int = 256
-    lr: float = 2e-3
-    weight_decay: float = 0.01
-    warmup: int = 100
-    loss: str = "rel"
-    train_zero: bool = True
-    scale_min: float = 1e-3
-    scale_max: float = 0.05
-    p_move: float = 1.0
-    margin: float = 0.05
-    states: str = "uniform"  # uniform | around (the task start pose, jittered by state_noise) | workspace
-    state_noise: float = 0.4
-    uniform_share: float = 0.0  # workspace: share of the pool drawn uniformly within the joint limits instead
-    width: int = 256
-    depth: int = 3
-    encoder_hidden: int = 128
-    fusion: str = "additive"
-    backbone: str = "mlp"
-    noise_std: float = 0.1
-    input_noise_mm: float = 0.0  # observation noise on M0 in training: sigma ~ U(0, this) per pair [mm], per MP
-    lambda_g: float = 1.0
-    seed: int = 0
-    device: str = "cpu"
-    skin_seed: int = 0
-    eval_every: int = 1000
-    threads: int = 0
-
-    def __post_init__(self) -> None:
-        if self.loss not in LOSSES:
-            raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
-        if self.data not in ("local", "traversal"):
-            raise ValueError(f"data must be local or traversal, got {self.data!r}")
-        if not 0 <= self.uniform_share < 1:
-            raise ValueError(f"uniform_share must lie in [0, 1), got {self.uniform_share}")
+from .train_config import LocalTrainConfig
 
 
 def predict(
@@ -208,11 +163,9 @@ def state_pool(kind: str, robot: Robot, skin: Skin, seed: int = 0) -> tuple[np.n
         return default_q0(robot)[None], None
     if kind != "workspace":
         raise ValueError(f"states must be uniform, around or workspace, got {kind!r}")
-    import inspect
+    from .sim.config import SceneConfig
 
-    from .scene import Scene
-
-    table = float(inspect.signature(Scene.__init__).parameters["table_height"].default)
+    table = SceneConfig().table_height
     kin = Kinematics(robot, skin)
     hands = [skin.region_indices(r) for r in ("left_hand", "right_hand")]
     keep = []
@@ -262,7 +215,7 @@ def _batches(source):
         epoch += 1
 
 
-def train(cfg: LocalTrainConfig) -> dict[str, Any]:
+def train_local(cfg: LocalTrainConfig) -> dict[str, Any]:
     """Trains, evaluates and saves one run; returns its record (also written to ``train_local.json``)."""
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -363,22 +316,3 @@ def train(cfg: LocalTrainConfig) -> dict[str, Any]:
         w.writeheader()
         w.writerows(history)
     return record
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    for field in dataclasses.fields(LocalTrainConfig):
-        flag = "--" + field.name.replace("_", "-")
-        if field.type in ("bool", bool):
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=field.default)
-        else:
-            kind = {"int": int, "float": float, "str": str}[field.type if isinstance(field.type, str) else "str"]
-            parser.add_argument(flag, type=kind, default=field.default)
-    args = parser.parse_args(argv)
-    cfg = LocalTrainConfig(**vars(args))
-    train(cfg)
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

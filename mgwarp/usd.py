@@ -24,9 +24,7 @@ goes through ``pxr``.
 
 from __future__ import annotations
 
-import argparse
 import os
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -565,31 +563,3 @@ def export_robot(robot: Robot, skin: Skin, path: str | Path, q: Any | None = Non
     recorder = UsdRecorder(path, robot, skin, color_by=color_by)
     recorder.record(0.0, robot.neutral_q() if q is None else q)
     return recorder.close()
-
-
-# command line -----------------------------------------------------------------------------------------------------
-def _outside_limits(robot: Robot, q: np.ndarray, tol: float = 1e-6) -> str:
-    """The joints of ``q`` outside ``robot``'s limits, as ``name = value not in [lower, upper]`` ("" if none)."""
-    lower, upper = robot.joint_limits[:, 0], robot.joint_limits[:, 1]
-    bad = np.flatnonzero(~((q >= lower - tol) & (q <= upper + tol)))
-    return "; ".join(f"{robot.joint_names[j]} = {q[j]:g} not in [{lower[j]:g}, {upper[j]:g}]" for j in bad)
-
-
-def cmd_export_robot(args: argparse.Namespace) -> int:
-    """``mgwarp export robot``: a static USD stage of a robot and its skin."""
-    robot = Robot.default() if args.path is None else Robot.from_file(args.path)
-    if args.skin:
-        skin = Skin.load(args.skin, robot=robot)
-    else:
-        skin = Skin.sample(robot, spacing=args.spacing, seed=args.seed)
-    if args.q is not None and len(args.q) != robot.dof_count:
-        raise ValueError(
-            f"--q needs {robot.dof_count} values for {robot.name} ({', '.join(robot.joint_names)}), got {len(args.q)}"
-        )
-    if args.q is not None:
-        outside = _outside_limits(robot, np.asarray(args.q, dtype=np.float64))
-        if outside:
-            print(f"mgwarp export robot: warning: --q is outside the joint limits: {outside}", file=sys.stderr)
-    path = export_robot(robot, skin, args.out, q=None if args.q is None else np.asarray(args.q), color_by=args.color_by)
-    print(f"wrote {path} ({robot.body_count} links, {skin.n_points} MPs) and {path.stem}_preview.png beside it")
-    return 0

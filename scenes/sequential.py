@@ -5,7 +5,7 @@ python scenes/sequential.py --device cpu --controller hybrid --checkpoint RUN_DI
 
 import sys
 
-from mgwarp.control.example import main
+from mgwarp.cli.scene import main
 
 if __name__ == "__main__":
     sys.exit(main("sequential"))

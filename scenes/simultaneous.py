@@ -5,7 +5,7 @@ python scenes/simultaneous.py --device cpu --controller hybrid --checkpoint RUN_
 
 import sys
 
-from mgwarp.control.example import main
+from mgwarp.cli.scene import main
 
 if __name__ == "__main__":
     sys.exit(main("simultaneous"))

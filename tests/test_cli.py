@@ -66,12 +66,12 @@ def test_errors_are_reported_not_raised(tmp_path, capsys):
 
 
 def test_ctrl_c_is_one_line_and_exit_code_130(monkeypatch, capsys):
-    from mgwarp import cli
+    from mgwarp.cli import robot
 
     def interrupted(args):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(cli, "cmd_robot_info", interrupted)
+    monkeypatch.setattr(robot, "cmd_robot_info", interrupted)
     assert main(["robot", "info"]) == 130
     err = capsys.readouterr().err
     assert err.startswith("mgwarp: interrupted; what was written is complete") and "--resume" in err

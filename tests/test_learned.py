@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -155,17 +157,37 @@ def test_policy_rejects_bad_inputs(robot, skin):
 
 def test_train_local_smoke(tmp_path):
     from mgwarp.model.checkpoint import load_model
-    from mgwarp.train_local import LocalTrainConfig, train
+    from mgwarp.train_config import LocalTrainConfig
+    from mgwarp.train_local import train_local
 
     for loss, states in (("rel+morph", "around"), ("joint", "uniform")):
         out = tmp_path / loss.replace("+", "_")
         cfg = LocalTrainConfig(
             out=str(out), steps=3, batch_size=8, width=16, depth=1, encoder_hidden=8, loss=loss, states=states
         )
-        record = train(cfg)
+        record = train_local(cfg)
         assert (out / "skin.npz").is_file() and (out / "train_local.json").is_file()
         assert np.isfinite(record["final"]["5mm_oneshot_ratio_median"])
         assert load_model(out / "model.safetensors").config.width == 16
+
+
+def test_train_local_command_writes_a_run_the_controllers_load(tmp_path, capsys):
+    """``mgwarp train-local`` (the command of the shipped model, mgwarp/assets/learned_small.json) on states around
+    the tasks' start pose: its options reach LocalTrainConfig and the run folder holds the model and its record."""
+    from mgwarp.cli import main
+    from mgwarp.model.checkpoint import load_model
+
+    out = tmp_path / "local"
+    argv = ["train-local", "--out", str(out), "--steps", "2", "--batch-size", "8", "--width", "16", "--depth", "1"]
+    argv += ["--encoder-hidden", "8", "--states", "around", "--no-train-zero", "--eval-every", "2"]
+    assert main(argv) == 0
+    record = json.loads((out / "train_local.json").read_text())
+    assert record["config"]["states"] == "around" and record["config"]["train_zero"] is False
+    assert record["config"]["steps"] == 2 and "step 2 " in capsys.readouterr().out
+    assert load_model(out / "model.safetensors").config.width == 16
+    with pytest.raises(SystemExit):
+        main(["train-local", "--out", str(out), "--loss", "huber"])
+    assert "invalid choice: 'huber'" in capsys.readouterr().err
 
 
 def test_shipped_small_model_tracks_the_plan_alone(robot):

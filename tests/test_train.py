@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import time
@@ -14,7 +13,7 @@ import torch
 from safetensors.torch import load_file
 
 from mgwarp import Skin, train
-from mgwarp.cli import add_train_commands
+from mgwarp.cli import build_parser
 from mgwarp.kinematics import Kinematics
 from mgwarp.model import PRESETS
 from mgwarp.train import CheckpointError, TrainConfig, evaluate, list_checkpoints
@@ -250,9 +249,8 @@ def test_config_errors_are_clear(tmp_path, pairs, robot, small_skin):
 
 
 def _cli(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="mgwarp")
-    add_train_commands(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
+    """``mgwarp ARGV`` with its errors raised (``mgwarp.cli.main`` prints them)."""
+    args = build_parser().parse_args(argv)
     return args.func(args)
 
 
@@ -269,7 +267,7 @@ def test_cli_train_resume_and_eval(tmp_path, monkeypatch, capsys, pairs, robot, 
         opened.append((data, batch_size, split))
         return pairs[0], (None if split else pairs[1]), robot, small_skin
 
-    monkeypatch.setattr(train, "_open_sources", open_sources)
+    monkeypatch.setattr(train, "open_sources", open_sources)
     config = tmp_path / "model.json"
     config.write_text(json.dumps(TINY_MODEL))
     out = tmp_path / "run"
@@ -294,7 +292,7 @@ def test_cli_train_resume_and_eval(tmp_path, monkeypatch, capsys, pairs, robot, 
 def test_cli_time_limit_stops_and_resume_ignores_the_saved_limit(
     tmp_path, monkeypatch, capsys, pairs, robot, small_skin
 ):
-    monkeypatch.setattr(train, "_open_sources", lambda *a, **k: (pairs[0], pairs[1], robot, small_skin))
+    monkeypatch.setattr(train, "open_sources", lambda *a, **k: (pairs[0], pairs[1], robot, small_skin))
     config = tmp_path / "model.json"
     config.write_text(json.dumps(TINY_MODEL))
     out = tmp_path / "run"
@@ -455,7 +453,7 @@ def test_cli_resume_names_a_missing_run_and_other_data_first(tmp_path, monkeypat
         skin = Skin.load(skin_path, robot=robot) if skin_path else small_skin
         return pairs[0], (None if split else pairs[1]), robot, skin
 
-    monkeypatch.setattr(train, "_open_sources", open_sources)
+    monkeypatch.setattr(train, "open_sources", open_sources)
     with pytest.raises(ValueError, match=r"no run to resume in \S+none \(no config\.json\)"):
         _cli(["train", "--out", str(tmp_path / "none"), "--resume"])
     config = tmp_path / "model.json"

@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import argparse
-
 import numpy as np
 import pytest
 from pxr import Gf, Usd, UsdGeom
 
-from mgwarp.cli import add_export_commands
+from mgwarp.cli import build_parser
 from mgwarp.kinematics import Kinematics
 from mgwarp.skin import collision_shapes
 from mgwarp.usd import UsdRecorder, export_robot
@@ -256,8 +254,7 @@ def test_bad_input_is_reported(tmp_path, robot, skin):
 
 
 def test_export_cli(tmp_path, robot, skin, capsys):
-    parser = argparse.ArgumentParser(prog="mgwarp")
-    add_export_commands(parser.add_subparsers(dest="command", required=True))
+    parser = build_parser()
     skin_path = skin.save(tmp_path / "skin.npz")
     q = robot.sample_q(1, seed=4)[0]
     out = tmp_path / "cli.usda"

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import torch
 
-from mgwarp.cliutil import quiet_warp
+from mgwarp.cli.common import quiet_warp
 from mgwarp.control.controllers import LearnedController, checkpoint_skin
 from mgwarp.control.learned import PolicyConfig
 from mgwarp.control.tasks import TASKS, make_task, run_task

@@ -27,7 +27,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     from mgwarp import Robot, Skin
-    from mgwarp.cliutil import quiet_warp
+    from mgwarp.cli.common import quiet_warp
     from mgwarp.control.controllers import DLSController, LearnedController, moving_points
     from mgwarp.control.runner import ClosedLoop
     from mgwarp.control.tasks import make_task

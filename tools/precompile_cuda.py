@@ -177,7 +177,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from mgwarp.cliutil import run_tool
+    from mgwarp.cli.common import run_tool
 
     return run_tool(build_parser(), _run, argv)
 

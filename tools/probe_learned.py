@@ -25,7 +25,7 @@ import numpy as np
 from tqdm import tqdm
 
 from mgwarp import Robot
-from mgwarp.cliutil import check_device, quiet_warp, run_command
+from mgwarp.cli.common import check_device, quiet_warp, run_command
 from mgwarp.control.controllers import LearnedController, checkpoint_skin, moving_points
 from mgwarp.control.learned import PolicyConfig
 from mgwarp.data.pairs import IntervalMixture, build_pairs

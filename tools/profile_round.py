@@ -72,7 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from mgwarp.cliutil import check_device
+    from mgwarp.cli.common import check_device
 
     if args.rounds < 1 or (args.traversals is not None and args.traversals < 1):
         raise ValueError("--rounds and --traversals must be >= 1")
@@ -89,7 +89,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from mgwarp.cliutil import run_tool
+    from mgwarp.cli.common import run_tool
 
     return run_tool(build_parser(), _run, argv)
 

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mgwarp.cliutil import check_device, quiet_warp, run_command
+from mgwarp.cli.common import check_device, quiet_warp, run_command
 from mgwarp.data.pairs import FRESH_PAIRS_SEED, fresh_pairs, paired_traversals
 from mgwarp.fileio import write_text_atomic
 

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mgwarp.cliutil import quiet_warp
+from mgwarp.cli.common import quiet_warp
 from mgwarp.control.controllers import DLSController, LearnedController, checkpoint_skin
 from mgwarp.control.learned import PolicyConfig
 from mgwarp.control.tasks import TASKS, TaskSpec, make_task, run_task

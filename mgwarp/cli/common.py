@@ -1,9 +1,13 @@
 """Shared command-line plumbing of ``mgwarp``, the scene scripts and the tools.
 
 - :func:`run_command`: user errors as one ``PROG: error: MESSAGE`` line (exit 2), Ctrl-C as one line (exit 130).
+- :func:`run_tool`: a tool's ``main`` (parse, quiet Warp, :func:`run_command`).
 - :func:`quiet_warp`: no Warp start-up banner or module-load lines.
 - :func:`int_at_least`, :data:`positive_int`: argparse types for counts with a lower bound.
 - :func:`check_device`: a Warp/torch device name that exists on this machine.
+- :func:`skin_options`, :func:`load_robot`, :func:`load_or_sample_skin`: the robot and skin options of the verbs.
+
+Nothing here imports Newton, Warp or torch at module level (``--help`` stays quick).
 """
 
 from __future__ import annotations
@@ -12,6 +16,8 @@ import argparse
 import sys
 from collections.abc import Callable
 from typing import Any
+
+from ..defaults import DEFAULT_SPACING
 
 #: Exceptions that report a problem with the user's input (files, settings, data) rather than a bug.
 USER_ERRORS: tuple[type[BaseException], ...] = (OSError, ValueError, KeyError)
@@ -79,3 +85,25 @@ def check_device(device: str) -> str:
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"device {device!r}: this torch build or machine has no CUDA")
     return name
+
+
+def skin_options(parser: argparse.ArgumentParser) -> None:
+    """``--spacing`` and ``--seed`` of a sampled skin."""
+    parser.add_argument("--spacing", type=float, default=DEFAULT_SPACING, help="MP spacing [m] (default %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="sampling seed (default %(default)s)")
+
+
+def load_robot(path: str | None):
+    """The robot in ``path`` (URDF/MJCF/USD), or the shipped dual-arm robot for None."""
+    from ..robot import Robot
+
+    return Robot.default() if path is None else Robot.from_file(path)
+
+
+def load_or_sample_skin(robot, skin_path: str | None, spacing: float, seed: int):
+    """The skin in ``skin_path``, or one sampled on ``robot`` at ``spacing`` [m] with ``seed``."""
+    from ..skin import Skin
+
+    if skin_path:
+        return Skin.load(skin_path, robot=robot)
+    return Skin.sample(robot, spacing=spacing, seed=seed)
