@@ -87,8 +87,8 @@ def test_another_skin_with_the_same_count_and_a_truncated_model_are_refused(robo
     import dataclasses
     import shutil
 
+    from mgwarp.model import CheckpointError, resolve_model_file
     from mgwarp.skin import SkinError
-    from mgwarp.train import CheckpointError, resolve_model_file
 
     moved = dataclasses.replace(small_skin, local_position=small_skin.local_position + np.float32(0.01))
     moved.save(tmp_path / "moved.npz")

@@ -20,7 +20,8 @@ from safetensors.torch import load_file
 
 from mgwarp import Skin
 from mgwarp.cli import main
-from mgwarp.train import list_checkpoints, per_rank_batch_size
+from mgwarp.model import list_checkpoints
+from mgwarp.train import per_rank_batch_size
 
 WORLD = 2
 GLOBAL_BATCH = 32  # 16 per rank

@@ -157,8 +157,8 @@ def test_policy_rejects_bad_inputs(robot, skin):
 
 def test_train_local_smoke(tmp_path):
     from mgwarp.model.checkpoint import load_model
-    from mgwarp.train_config import LocalTrainConfig
-    from mgwarp.train_local import train_local
+    from mgwarp.train.config import LocalTrainConfig
+    from mgwarp.train.local import train_local
 
     for loss, states in (("rel+morph", "around"), ("joint", "uniform")):
         out = tmp_path / loss.replace("+", "_")

@@ -137,7 +137,7 @@ def test_a_run_cut_off_on_one_machine_finishes_on_another_as_if_never_stopped(tm
     """A tiny sweep run killed after its first of two epochs is sent by `gpu_sweep.sh --send`, staged, received
     into a fresh machine's folders and resumed by the next `gpu_sweep.sh` call there: its metrics are those of
     the same run trained without a stop."""
-    import mgwarp.train
+    import mgwarp.train.runs
 
     sweep = _load("sweep")
     tiny = ["--tiny", "--seeds", "1", "--epochs", "2", "--steps-per-epoch", "2", "--batch-size", "16", "--shrink", "64"]
@@ -146,17 +146,17 @@ def test_a_run_cut_off_on_one_machine_finishes_on_another_as_if_never_stopped(tm
     assert sweep.main(["backbone", *tiny, "--out", str(reference), "--checkpoint-every", "1"]) == 0
     data = reference / "data-tiny"
 
-    save, saved = mgwarp.train.save_checkpoint, []
+    save, saved = mgwarp.train.runs.save_checkpoint, []
 
     def killed_after_the_first(*args, **kwargs):
         saved.append(save(*args, **kwargs))
         raise KeyboardInterrupt  # the call's time ran out
 
-    monkeypatch.setattr(mgwarp.train, "save_checkpoint", killed_after_the_first)
+    monkeypatch.setattr(mgwarp.train.runs, "save_checkpoint", killed_after_the_first)
     machine_a = tmp_path / "machine_a"
     with pytest.raises(KeyboardInterrupt):
         sweep.main(["backbone", *tiny, "--out", str(machine_a), "--data", str(data), "--checkpoint-every", "1"])
-    monkeypatch.setattr(mgwarp.train, "save_checkpoint", save)
+    monkeypatch.setattr(mgwarp.train.runs, "save_checkpoint", save)
     assert [p.name for p in saved] == ["epoch_0001"]
 
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}", "DEVICE": "cpu"}

@@ -15,8 +15,8 @@ from safetensors.torch import load_file
 from mgwarp import Skin, train
 from mgwarp.cli import build_parser
 from mgwarp.kinematics import Kinematics
-from mgwarp.model import PRESETS
-from mgwarp.train import CheckpointError, TrainConfig, evaluate, list_checkpoints
+from mgwarp.model import PRESETS, CheckpointError, list_checkpoints
+from mgwarp.train import TrainConfig, evaluate
 
 try:
     from mgwarp.data.stream import PairBatch
@@ -632,7 +632,9 @@ def test_graphed_training_on_a_dataset_matches_eager_training(tmp_path, dataset_
 
 def test_cudnn_benchmark_is_set_for_cuda_runs_only_and_restored(monkeypatch, tmp_path):
     seen = []
-    monkeypatch.setattr(train, "_train", lambda config, *rest: seen.append(torch.backends.cudnn.benchmark) or {})
+    from mgwarp.train import loop
+
+    monkeypatch.setattr(loop, "_train", lambda config, *rest: seen.append(torch.backends.cudnn.benchmark) or {})
     before = torch.backends.cudnn.benchmark
     for device, on in (("cuda:0", True), ("cuda:0", False), ("cpu", True)):
         train.train(tiny_config(tmp_path, device=device, cudnn_benchmark=on), [], None, None, None)

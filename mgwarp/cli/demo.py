@@ -21,7 +21,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from ..data.stream import DatasetPairs
     from ..model import CheckpointError
     from ..train import evaluate, format_metrics_table, train
-    from ..train_config import TrainConfig
+    from ..train.config import TrainConfig
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

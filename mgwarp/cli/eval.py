@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from ..train_config import ON_THE_FLY_EVAL_BATCHES, TrainConfig
+from ..train.config import ON_THE_FLY_EVAL_BATCHES, TrainConfig
 from .common import int_at_least
 
 SYNOPSIS = ("mgwarp eval CKPT --data DIR         metrics on a split (loss, joint error, morphology error)",)

@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ..train_config import (
+from ..train.config import (
     DISTRIBUTED_BACKENDS,
     LOSSES,
     ON_THE_FLY_STEPS_PER_EPOCH,
@@ -186,7 +186,7 @@ def _train_from_args(args: argparse.Namespace, config: TrainConfig, ctx=None) ->
 
 def cmd_train_local(args: argparse.Namespace) -> int:
     """``mgwarp train-local``."""
-    from ..train_local import train_local
+    from ..train.local import train_local
 
     train_local(LocalTrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(LocalTrainConfig)}))
     return 0

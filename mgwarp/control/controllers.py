@@ -137,7 +137,7 @@ class DLSController(Controller):
 
 class LearnedController(Controller):
     """MorphoGuard alone: the iterated policy of ``mgwarp.control.learned`` (``PolicyConfig``: model evaluations
-    per step, each followed by the skin's FK, with the structural zero) from a trained checkpoint (run folder or
+    per step, each followed by the skin's FK, with the structural zero) running a trained checkpoint (run folder or
     model file), for all worlds at once. No Jacobian and no IK: the Warp FK kernel of the skin is the only
     kinematics. The policy's input checks are skipped on this path (host syncs): the runner's ``check`` catches
     non-finite states. ``gain`` (when given) replaces ``policy.gain``; ``policy.max_step`` bounds the command."""

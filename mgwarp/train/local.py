@@ -33,15 +33,15 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .control.learned import LearnedPolicy, PolicyConfig
-from .data.local import LocalPairs
-from .kinematics import Kinematics
-from .model import ModelConfig, build_model
-from .model.checkpoint import save_model
-from .model.morphoguard import MorphoGuard
-from .robot import Robot
-from .skin import Skin
-from .train_config import LocalTrainConfig
+from ..control.learned import LearnedPolicy, PolicyConfig
+from ..data.local import LocalPairs
+from ..kinematics import Kinematics
+from ..model import ModelConfig, build_model
+from ..model.checkpoint import save_model
+from ..model.morphoguard import MorphoGuard
+from ..robot import Robot
+from ..skin import Skin
+from .config import LocalTrainConfig
 
 
 def predict(
@@ -157,13 +157,13 @@ def state_pool(kind: str, robot: Robot, skin: Skin, seed: int = 0) -> tuple[np.n
     in front of the robot: x 0.15-0.65 m, |y| < 0.45 m, 0-0.30 m above the table top)."""
     if kind == "uniform":
         return None, None
-    from .control.tasks import default_q0
+    from ..control.tasks import default_q0
 
     if kind == "around":
         return default_q0(robot)[None], None
     if kind != "workspace":
         raise ValueError(f"states must be uniform, around or workspace, got {kind!r}")
-    from .sim.config import SceneConfig
+    from ..sim.config import SceneConfig
 
     table = SceneConfig().table_height
     kin = Kinematics(robot, skin)
@@ -202,7 +202,7 @@ def make_source(cfg: LocalTrainConfig, robot: Robot, skin: Skin):
             p_move=cfg.p_move,
             margin=cfg.margin,
         )
-    from .data.stream import OnTheFlyPairs
+    from ..data.stream import OnTheFlyPairs
 
     return OnTheFlyPairs(robot, skin, cfg.batch_size, device=cfg.device, seed=cfg.seed)
 

@@ -1,6 +1,7 @@
-"""The settings of a training run, and the command-line defaults of ``mgwarp train`` / ``mgwarp eval``.
+"""The settings of a training run (:class:`TrainConfig`) and of a local-moves run (:class:`LocalTrainConfig`), and
+the command-line defaults of ``mgwarp train`` / ``mgwarp eval`` / ``mgwarp train-local``.
 
-Kept apart from :mod:`mgwarp.train` (which imports torch), so that ``--help`` can show the defaults without it.
+Imports no torch, so that ``--help`` can show the defaults without it.
 """
 
 from __future__ import annotations
@@ -18,6 +19,19 @@ ON_THE_FLY_STEPS_PER_EPOCH = 1000
 ON_THE_FLY_EVAL_BATCHES = 16
 #: ``torch.distributed`` backends of ``mgwarp train --distributed``.
 DISTRIBUTED_BACKENDS = ("nccl", "gloo")
+#: TrainConfig fields that may differ when a run is resumed (none changes the losses or weights); all others must
+#: match the saved run.
+RESUMABLE_FIELDS = (
+    "device",
+    "out_dir",
+    "progress",
+    "compile",
+    "cuda_graph",
+    "checkpoint_every",
+    "keep_checkpoints",
+    "stop_by",
+    "cudnn_benchmark",
+)
 #: Smallest value of each integer TrainConfig field.
 _INT_MINIMA = {
     "epochs": 1,
