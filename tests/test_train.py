@@ -229,6 +229,32 @@ def test_metrics_vanish_for_the_label_only(kin, pairs):
     assert train.joint_error(off, batch.dq) == pytest.approx(torch.full((16,), 0.05), abs=1e-6)
 
 
+@pytest.mark.parametrize("epochs", [1, 2, 7])
+def test_loss_curves_have_integer_epoch_ticks_and_distinguishable_lines(epochs):
+    """loss.png: whole-epoch ticks only; within a panel no two curves share colour, marker and line style; L_m,
+    L_g and the errors each have their panel (the total loss, nearly L_m, is not drawn over it)."""
+    from mgwarp.train.metrics import curves_figure
+
+    history = [
+        {"epoch": e, "train_loss": 1 / e + 1e-3, "train_loss_m": 1 / e, "train_loss_g": 1e-3 / e, "val_loss": 1.2 / e}
+        | {"val_joint_err_deg": 5.0 / e, "val_morph_err_mm": 20.0 / e}
+        for e in range(1, epochs + 1)
+    ]
+    fig = curves_figure(history)
+    fig.canvas.draw()
+    titles = [ax.get_title() for ax in fig.axes]
+    assert titles[:3] == ["motion loss L_m", "noise-estimation loss L_g", "validation error"]
+    for ax in fig.axes:
+        lo, hi = ax.get_xlim()
+        ticks = [t for t in ax.get_xticks() if lo <= t <= hi]
+        assert ticks and all(float(t).is_integer() for t in ticks), (ax.get_title(), ticks)
+    panels = [fig.axes[0], fig.axes[1], [*fig.axes[2].get_lines(), *fig.axes[3].get_lines()]]
+    for lines in (p if isinstance(p, list) else p.get_lines() for p in panels):
+        styles = [(line.get_color(), line.get_marker(), line.get_linestyle()) for line in lines]
+        assert len(set(styles)) == len(styles), styles
+    assert [len(ax.get_lines()) for ax in fig.axes[:2]] == [2, 1]
+
+
 def test_schedule_warms_up_then_decays():
     factors = [train.lr_factor(s, 4, 20, 0.1) for s in range(20)]
     assert factors[:4] == [0.25, 0.5, 0.75, 1.0]
@@ -333,6 +359,44 @@ def test_cli_on_real_sources(tmp_path, capsys, robot, small_skin):
     assert _cli(["train", "--out", str(tmp_path / "otf"), "--resume", "--no-progress"]) == 0  # the run's skin.npz
     assert _cli(["eval", str(tmp_path / "otf"), "--on-the-fly", "--batches", "1", "--batch-size", "16"]) == 0
     assert "| on-the-fly | value |" in capsys.readouterr().out
+
+
+def test_cli_train_defaults_to_a_cpu_sized_preset_on_the_cpu(tmp_path, monkeypatch, capsys, pairs, robot, small_skin):
+    """A new run without --preset or --config: small_5m on the CPU, the paper's medium_25m on a GPU (what --help
+    says, and the log names it); --preset, --config and a resumed run's saved preset win."""
+    from mgwarp.cli.train import config_from_args
+
+    def config(*argv: str) -> TrainConfig:
+        return config_from_args(build_parser().parse_args(["train", "--on-the-fly", "--out", str(tmp_path), *argv]))
+
+    assert TrainConfig().preset == "medium_25m"  # the library's default is the paper's
+    assert config().preset == "small_5m" and config("--device", "cpu").preset == "small_5m"
+    assert config("--device", "cuda:0").preset == config("--device", "cuda").preset == "medium_25m"
+    assert config("--preset", "medium_25m").preset == "medium_25m"
+    assert config("--device", "cuda:0", "--preset", "mlp_1_5m").preset == "mlp_1_5m"
+    model = tmp_path / "model.json"
+    model.write_text(json.dumps(TINY_MODEL))
+    assert config("--config", str(model)).preset is None
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["train", "--help"])
+    assert "small_5m on the CPU" in " ".join(capsys.readouterr().out.split())
+
+    monkeypatch.setattr(train, "open_sources", lambda *a, **k: (pairs[0], pairs[1], robot, small_skin))
+    monkeypatch.setattr(
+        train,
+        "train",
+        lambda config, *a, **k: (
+            {"run_dir": "r", "epochs": 0, "steps": 0, "final": None, "checkpoint": None} | {"preset": config.preset}
+        ),
+    )
+    assert _cli(["train", "--on-the-fly", "--out", str(tmp_path / "run"), "--no-progress"]) == 0
+    assert "model preset small_5m, the default on cpu (medium_25m on the GPU" in capsys.readouterr().out
+    saved = tmp_path / "saved"
+    saved.mkdir()
+    record = {"train": TrainConfig(preset="medium_10m", data="on-the-fly", out_dir=str(saved)).to_dict()}
+    (saved / "config.json").write_text(json.dumps(record))
+    resumed = config_from_args(build_parser().parse_args(["train", "--out", str(saved), "--resume"]))
+    assert resumed.preset == "medium_10m"
 
 
 def test_cli_train_warns_about_an_incomplete_dataset(tmp_path, capsys, robot, small_skin):

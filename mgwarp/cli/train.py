@@ -10,12 +10,15 @@ import time
 from pathlib import Path
 from typing import Any
 
+from ..model.presets import DEFAULT_PRESET
 from ..train.config import (
+    CPU_PRESET,
     DISTRIBUTED_BACKENDS,
     LOSSES,
     ON_THE_FLY_STEPS_PER_EPOCH,
     LocalTrainConfig,
     TrainConfig,
+    default_preset,
 )
 
 SYNOPSIS = (
@@ -117,9 +120,18 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     config = dataclasses.replace(base, **changes)
     if not config.data:
         raise ValueError("give the training data: --data DIR or --on-the-fly")
+    if _defaults_preset(args):
+        config = dataclasses.replace(config, preset=default_preset(config.device))
     if config.data == "on-the-fly" and config.steps_per_epoch is None:
         config = dataclasses.replace(config, steps_per_epoch=ON_THE_FLY_STEPS_PER_EPOCH)
     return config
+
+
+def _defaults_preset(args: argparse.Namespace) -> bool:
+    """Whether ``mgwarp train`` picks the model preset for the device: a new run with neither --preset nor
+    --config."""
+    resumed = args.resume and (Path(args.out) / "config.json").is_file()
+    return not (args.preset or args.config or resumed)
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -170,6 +182,13 @@ def _train_from_args(args: argparse.Namespace, config: TrainConfig, ctx=None) ->
             check_run_skin(args.out, skin)
         except SkinError as exc:
             raise SkinError(f"{Path(args.out) / 'config.json'}: the data differ from the saved run: {exc}") from exc
+    if _defaults_preset(args) and (ctx is None or ctx.rank == 0):
+        other = DEFAULT_PRESET if config.preset == CPU_PRESET else CPU_PRESET
+        print(
+            f"mgwarp train: model preset {config.preset}, the default on {config.device} ({other} on the "
+            f"{'GPU' if other == DEFAULT_PRESET else 'CPU'}; --preset NAME for another)",
+            flush=True,
+        )
     summary = train(config, train_src, val_src, robot, skin, resume=args.resume)
     if ctx is not None and ctx.rank != 0:
         return 0
@@ -216,7 +235,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--skin", metavar="FILE", help="skin .npz for --on-the-fly (default: the run's on resume, else sampled)"
     )
     p.add_argument(
-        "--preset", metavar="NAME", help=f"model preset (default {d.preset}; `mgwarp model list` shows them)"
+        "--preset",
+        metavar="NAME",
+        help=f"model preset (default for a new run: {CPU_PRESET} on the CPU, the paper's {DEFAULT_PRESET} on a GPU; "
+        "`mgwarp model list` shows them)",
     )
     p.add_argument("--config", metavar="FILE.json", help="model config overrides as JSON (may name a base 'preset')")
     p.add_argument("--out", default=d.out_dir, metavar="DIR", help="run directory (default %(default)s)")

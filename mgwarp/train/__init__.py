@@ -47,6 +47,7 @@ from typing import Any
 
 #: Public name -> the submodule that defines it.
 _SUBMODULE = {
+    "CPU_PRESET": "config",
     "DISTRIBUTED_BACKENDS": "config",
     "LOSSES": "config",
     "LocalTrainConfig": "config",
@@ -54,6 +55,7 @@ _SUBMODULE = {
     "ON_THE_FLY_STEPS_PER_EPOCH": "config",
     "RESUMABLE_FIELDS": "config",
     "TrainConfig": "config",
+    "default_preset": "config",
     "DistributedContext": "distributed",
     "RANK_SEED_STRIDE": "distributed",
     "init_distributed": "distributed",

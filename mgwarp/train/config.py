@@ -32,6 +32,10 @@ RESUMABLE_FIELDS = (
     "stop_by",
     "cudnn_benchmark",
 )
+#: ``mgwarp train``'s model preset on the CPU when neither --preset nor --config names one: the paper's smallest
+#: scale (5.8M parameters; a step of 256 pairs takes ~0.21 s on one core of the 2-core development CPU, against
+#: ~1.06 s for the 26M DEFAULT_PRESET).
+CPU_PRESET = "small_5m"
 #: Smallest value of each integer TrainConfig field.
 _INT_MINIMA = {
     "epochs": 1,
@@ -43,6 +47,12 @@ _INT_MINIMA = {
     "val_batches": 0,
     "seed": 0,
 }
+
+
+def default_preset(device: str) -> str:
+    """The model preset ``mgwarp train`` starts a run with on ``device`` when none is given: :data:`CPU_PRESET` on
+    the CPU, the paper's :data:`~mgwarp.model.presets.DEFAULT_PRESET` on a GPU."""
+    return CPU_PRESET if str(device).split(":")[0] == "cpu" else DEFAULT_PRESET
 
 
 @dataclasses.dataclass

@@ -190,28 +190,55 @@ def write_metrics_csv(path: Path, history: list[dict[str, Any]]) -> None:
 
 
 def plot_curves(path: Path, history: list[dict[str, Any]]) -> None:
-    """Loss curves and validation errors per epoch, rendered with the Agg canvas (no global backend change)."""
+    """Writes loss.png (:func:`curves_figure`) atomically."""
+    fig = curves_figure(history)
+    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=100))
+
+
+def curves_figure(history: list[dict[str, Any]]):
+    """The figure of loss.png: the motion loss L_m (train and validation), the noise-estimation loss L_g (train)
+    and the validation errors per epoch, in three panels with integer epoch ticks, on the Agg canvas (no global
+    backend change). The total training loss (L_m and L_g weighted) is in metrics.csv."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
+    from matplotlib.ticker import MaxNLocator
 
-    def series(key: str) -> list[list]:
-        points = [(row["epoch"], row[key]) for row in history if row[key] is not None]
+    def series(key: str, positive: bool = False) -> list[list]:
+        points = [
+            (row["epoch"], row[key]) for row in history if row[key] is not None and (row[key] > 0 or not positive)
+        ]
         return [list(axis) for axis in zip(*points, strict=True)] or [[], []]
 
-    fig = Figure(figsize=(10, 4), layout="constrained")
+    fig = Figure(figsize=(14, 4), layout="constrained")
     FigureCanvasAgg(fig)
-    ax_loss, ax_joint = fig.subplots(1, 2)
-    for key, label in (("train_loss", "train (L_m + L_g)"), ("train_loss_m", "train L_m"), ("val_loss", "val L_m")):
-        ax_loss.plot(*series(key), marker=".", label=label)
-    ax_loss.set(xlabel="epoch", ylabel="loss (normalised)", yscale="log", title="loss")
-    ax_loss.legend()
+    ax_m, ax_g, ax_joint = fig.subplots(1, 3)
+    ax_m.plot(*series("train_loss_m", True), "-o", color="C0", label="train")
+    ax_m.plot(*series("val_loss", True), "--s", color="C1", mfc="none", label="validation")
+    ax_m.set(ylabel="L_m (normalised dq MSE)", yscale="log", title="motion loss L_m")
+    ax_g.set(ylabel="L_g (noise-estimation MSE)", title="noise-estimation loss L_g")
+    if series("train_loss_g", True)[0]:
+        ax_g.plot(*series("train_loss_g", True), "-^", color="C2", label="train")
+        ax_g.set_yscale("log")
+    else:
+        ax_g.text(0.5, 0.5, "no noise injection\n(L_g = 0)", ha="center", va="center", transform=ax_g.transAxes)
     ax_morph = ax_joint.twinx()
-    ax_joint.plot(*series("val_joint_err_deg"), marker=".", color="C0")
-    ax_morph.plot(*series("val_morph_err_mm"), marker=".", color="C3")
-    ax_joint.set(xlabel="epoch", title="validation error")
+    joint = ax_joint.plot(*series("val_joint_err_deg"), "-o", color="C0", label="joint error [deg]")
+    morph = ax_morph.plot(*series("val_morph_err_mm"), "--s", color="C3", mfc="none", label="morphology error [mm]")
+    ax_joint.set(title="validation error")
     ax_joint.set_ylabel("joint error [deg]", color="C0")
     ax_morph.set_ylabel("morphology error [mm]", color="C3")
-    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=100))
+    if series("val_joint_err_deg")[0]:
+        ax_joint.legend(handles=joint + morph, loc="upper right")
+    last = max((row["epoch"] for row in history), default=1)
+    for ax in (ax_m, ax_g, ax_joint):
+        ax.set_xlabel("epoch")
+        ax.set_xlim(0.5, last + 0.5)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True, min_n_ticks=1))
+        ax.grid(alpha=0.3)
+    for ax in (ax_m, ax_g):
+        if any(line.get_xdata().size for line in ax.get_lines()):
+            ax.legend(loc="upper right")
+    return fig
 
 
 def summary_writer(run_dir: Path, purge_step: int | None):
