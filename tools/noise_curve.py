@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from mgwarp.cliutil import quiet_warp
+    from mgwarp.cli.common import quiet_warp
     from mgwarp.control.controllers import LearnedController, checkpoint_skin, make_controller
     from mgwarp.control.learned import PolicyConfig
     from mgwarp.control.runner import ClosedLoop, Perturbation
