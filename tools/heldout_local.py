@@ -1,0 +1,119 @@
+"""Held-out check of local-pair models: the loss on the training states against the loss on fresh states.
+
+python tools/heldout_local.py runs/I_workspace_rel_5k runs/I_noiseoff_5k ... --out results/learned/heldout.md
+
+The traversal models memorised (validation loss 0.007 on new pairs of seen traversals, 0.5-0.8 on held-out
+traversals). A local-pair model (``mgwarp train-local``) draws its start states from a pool (``--states``): the
+analogue of "by pair" is new local moves from the pool's own states, of "by traversal" new moves from a fresh pool
+of the same kind (another seed; for ``uniform`` every state is fresh anyway). Both get the training's relative
+joint loss (``rel``, structural zero as trained, no noise) over the same number of pairs (other move draws for the
+fresh arm), and the ratio fresh / training is the memorisation measure (the learned-controller issue asks for
+<= 3).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("runs", nargs="+", type=Path, help="train_local run folders (train_local.json, model)")
+    parser.add_argument("--pairs", type=int, default=2048, help="pairs per evaluation (default %(default)s)")
+    parser.add_argument("--seed", type=int, default=777, help="seed of the evaluation moves")
+    parser.add_argument("--out", type=Path, help="write the table (markdown) and a JSON beside it")
+    args = parser.parse_args(argv)
+
+    from mgwarp.cli.common import quiet_warp
+    from mgwarp.data.local import LocalPairs
+    from mgwarp.model.checkpoint import load_model
+    from mgwarp.robot import Robot
+    from mgwarp.skin import Skin
+    from mgwarp.train.local import LocalTrainConfig, motion_losses, predict, state_pool
+
+    quiet_warp()
+    torch.set_num_threads(1)
+    robot = Robot.default()
+    pools: dict[tuple, np.ndarray | None] = {}
+
+    def pool(cfg: LocalTrainConfig, seed: int, skin: Skin) -> np.ndarray | None:
+        key = (cfg.states, seed, cfg.uniform_share, cfg.margin)
+        if key not in pools:
+            states, _ = state_pool(cfg.states, robot, skin, seed)
+            if states is not None and cfg.states == "workspace" and cfg.uniform_share > 0:
+                n = int(round(len(states) * cfg.uniform_share / (1 - cfg.uniform_share)))
+                states = np.concatenate([states, robot.sample_q(n, seed=seed + 5, margin=cfg.margin)])
+            pools[key] = states
+        return pools[key]
+
+    @torch.no_grad()
+    def loss(model, cfg: LocalTrainConfig, skin: Skin, states: np.ndarray | None, seed: int) -> float:
+        source = LocalPairs(
+            robot,
+            skin,
+            256,
+            states=states,
+            state_noise=cfg.state_noise if cfg.states == "around" else 0.0,
+            seed=seed,
+            scale_min=cfg.scale_min,
+            scale_max=cfg.scale_max,
+            p_move=cfg.p_move,
+            margin=cfg.margin,
+            batches=max(1, args.pairs // 256),
+        )
+        total, n = 0.0, 0
+        for b in source:
+            dq, _ = predict(model, b.m0, b.dm, cfg.train_zero)
+            parts = motion_losses(dq, b.q0, b.dq, b.m0, b.dm, model.normalizer.dq_std, None)
+            total, n = total + float(parts["rel"]) * len(b.q0), n + len(b.q0)
+        return total / n
+
+    fields = {f.name for f in dataclasses.fields(LocalTrainConfig)}
+    rows = []
+    for run in args.runs:
+        record = json.loads((run / "train_local.json").read_text())
+        cfg = LocalTrainConfig(**{k: v for k, v in record["config"].items() if k in fields})
+        if cfg.data != "local":
+            print(f"{run.name}: data {cfg.data!r} (not local pairs): skipped")
+            continue
+        skin = Skin.load(run / "skin.npz")
+        model = load_model(run / "model.safetensors").eval()
+        train_states = pool(cfg, cfg.seed, skin)
+        fresh_states = pool(cfg, cfg.seed + 101, skin)
+        a = loss(model, cfg, skin, train_states, args.seed)
+        b = loss(model, cfg, skin, fresh_states, args.seed + 1)
+        n_pool = "endless" if train_states is None else str(len(train_states))
+        row = {"run": run.name, "states": cfg.states, "pool": n_pool, "train_states": a, "fresh_states": b}
+        row["ratio"] = b / a
+        rows.append(row)
+        print(
+            f"{run.name}: states {cfg.states} (pool {n_pool}) rel loss {a:.4f} training states, {b:.4f} fresh: "
+            f"ratio {b / a:.2f}",
+            flush=True,
+        )
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        lines = [
+            "| run | start states (pool) | rel loss, training states | rel loss, fresh states | fresh / training |",
+            "|---|---|---:|---:|---:|",
+        ]
+        lines += [
+            f"| {r['run']} | {r['states']} ({r['pool']}) | {r['train_states']:.4f} | {r['fresh_states']:.4f} | "
+            f"{r['ratio']:.2f} |"
+            for r in rows
+        ]
+        args.out.write_text("\n".join(lines) + "\n")
+        args.out.with_suffix(".json").write_text(json.dumps(rows, indent=1))
+        print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
