@@ -231,8 +231,9 @@ def test_metrics_vanish_for_the_label_only(kin, pairs):
 
 @pytest.mark.parametrize("epochs", [1, 2, 7])
 def test_loss_curves_have_integer_epoch_ticks_and_distinguishable_lines(epochs):
-    """loss.png: whole-epoch ticks only; within a panel no two curves share colour, marker and line style; L_m,
-    L_g and the errors each have their panel (the total loss, nearly L_m, is not drawn over it)."""
+    """loss.png: whole-epoch ticks only; within a panel no two curves share colour, marker and line style, nor lie
+    on top of each other on the canvas; L_m, L_g, the joint error and the morphology error each have their panel
+    (the total loss, nearly L_m, is not drawn over it; two errors on twin axes always coincide with two epochs)."""
     from mgwarp.train.metrics import curves_figure
 
     history = [
@@ -243,16 +244,24 @@ def test_loss_curves_have_integer_epoch_ticks_and_distinguishable_lines(epochs):
     fig = curves_figure(history)
     fig.canvas.draw()
     titles = [ax.get_title() for ax in fig.axes]
-    assert titles[:3] == ["motion loss L_m", "noise-estimation loss L_g", "validation error"]
+    assert titles == [
+        "motion loss L_m",
+        "noise-estimation loss L_g",
+        "validation joint error",
+        "validation morphology error",
+    ]
     for ax in fig.axes:
         lo, hi = ax.get_xlim()
         ticks = [t for t in ax.get_xticks() if lo <= t <= hi]
         assert ticks and all(float(t).is_integer() for t in ticks), (ax.get_title(), ticks)
-    panels = [fig.axes[0], fig.axes[1], [*fig.axes[2].get_lines(), *fig.axes[3].get_lines()]]
-    for lines in (p if isinstance(p, list) else p.get_lines() for p in panels):
+        lines = ax.get_lines()
         styles = [(line.get_color(), line.get_marker(), line.get_linestyle()) for line in lines]
         assert len(set(styles)) == len(styles), styles
-    assert [len(ax.get_lines()) for ax in fig.axes[:2]] == [2, 1]
+        pixels = [ax.transData.transform(line.get_xydata()) for line in lines]
+        for i in range(len(pixels)):
+            for j in range(i):
+                assert np.abs(pixels[i] - pixels[j]).max() > 3, f"{ax.get_title()}: two curves on top of each other"
+    assert [len(ax.get_lines()) for ax in fig.axes] == [2, 1, 1, 1]
 
 
 def test_schedule_warms_up_then_decays():

@@ -196,9 +196,10 @@ def plot_curves(path: Path, history: list[dict[str, Any]]) -> None:
 
 
 def curves_figure(history: list[dict[str, Any]]):
-    """The figure of loss.png: the motion loss L_m (train and validation), the noise-estimation loss L_g (train)
-    and the validation errors per epoch, in three panels with integer epoch ticks, on the Agg canvas (no global
-    backend change). The total training loss (L_m and L_g weighted) is in metrics.csv."""
+    """The figure of loss.png: the motion loss L_m (train and validation), the noise-estimation loss L_g (train),
+    the validation joint error and the validation morphology error per epoch, in four panels with integer epoch
+    ticks, on the Agg canvas (no global backend change). The total training loss (L_m and L_g weighted) is in
+    metrics.csv."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     from matplotlib.ticker import MaxNLocator
@@ -209,9 +210,9 @@ def curves_figure(history: list[dict[str, Any]]):
         ]
         return [list(axis) for axis in zip(*points, strict=True)] or [[], []]
 
-    fig = Figure(figsize=(14, 4), layout="constrained")
+    fig = Figure(figsize=(17, 4), layout="constrained")
     FigureCanvasAgg(fig)
-    ax_m, ax_g, ax_joint = fig.subplots(1, 3)
+    ax_m, ax_g, ax_joint, ax_morph = fig.subplots(1, 4)
     ax_m.plot(*series("train_loss_m", True), "-o", color="C0", label="train")
     ax_m.plot(*series("val_loss", True), "--s", color="C1", mfc="none", label="validation")
     ax_m.set(ylabel="L_m (normalised dq MSE)", yscale="log", title="motion loss L_m")
@@ -221,23 +222,19 @@ def curves_figure(history: list[dict[str, Any]]):
         ax_g.set_yscale("log")
     else:
         ax_g.text(0.5, 0.5, "no noise injection\n(L_g = 0)", ha="center", va="center", transform=ax_g.transAxes)
-    ax_morph = ax_joint.twinx()
-    joint = ax_joint.plot(*series("val_joint_err_deg"), "-o", color="C0", label="joint error [deg]")
-    morph = ax_morph.plot(*series("val_morph_err_mm"), "--s", color="C3", mfc="none", label="morphology error [mm]")
-    ax_joint.set(title="validation error")
-    ax_joint.set_ylabel("joint error [deg]", color="C0")
-    ax_morph.set_ylabel("morphology error [mm]", color="C3")
-    if series("val_joint_err_deg")[0]:
-        ax_joint.legend(handles=joint + morph, loc="upper right")
+    # one panel each: on twin axes two short series always coincide
+    ax_joint.plot(*series("val_joint_err_deg"), "-o", color="C0", label="validation")
+    ax_joint.set(ylabel="joint error [deg]", title="validation joint error")
+    ax_morph.plot(*series("val_morph_err_mm"), "-s", color="C3", label="validation")
+    ax_morph.set(ylabel="morphology error [mm]", title="validation morphology error")
     last = max((row["epoch"] for row in history), default=1)
-    for ax in (ax_m, ax_g, ax_joint):
+    for ax in (ax_m, ax_g, ax_joint, ax_morph):
         ax.set_xlabel("epoch")
         ax.set_xlim(0.5, last + 0.5)
         ax.xaxis.set_major_locator(MaxNLocator(integer=True, min_n_ticks=1))
         ax.grid(alpha=0.3)
-    for ax in (ax_m, ax_g):
         if any(line.get_xdata().size for line in ax.get_lines()):
-            ax.legend(loc="upper right")
+            ax.legend(loc="best")
     return fig
 
 
