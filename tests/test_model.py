@@ -262,9 +262,11 @@ def gat_reference(layer: GATLayer, x: torch.Tensor, neighbors: torch.Tensor) -> 
     return out + layer.ffn(layer.norm2(out))
 
 
-def test_gat_layer_matches_node_by_node_reference():
+@pytest.mark.parametrize("aggregate", ["embedding_bag", "gather"])
+def test_gat_layer_matches_node_by_node_reference(aggregate):
     torch.manual_seed(3)
     layer = GATLayer(dim=8, heads=3, dropout=0.0).double()
+    layer.aggregate = aggregate
     with torch.no_grad():
         for p in layer.parameters():
             p.add_(0.1 * torch.randn_like(p))  # LayerNorm weights and biases away from 1 and 0
@@ -510,6 +512,7 @@ def test_gat_layer_under_autocast_gathers_in_bf16_with_the_float32_results():
     those of gathering in float32 and letting the product cast (gather_in_compute_dtype = False)."""
     torch.manual_seed(1)
     layer = GATLayer(dim=16, heads=2, dropout=0.0)
+    layer.aggregate = "gather"  # the setting applies to the gathering path
     neighbors = knn_graph(torch.rand(12, 3), k=4)
     z = torch.randn(3, 12, 16)
     results = {}

@@ -17,7 +17,9 @@ Every backbone is built as ``cls(config, reference_points)`` and exposes:
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, ClassVar
+from contextlib import nullcontext
+from functools import partial
+from typing import TYPE_CHECKING, ClassVar, NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -104,6 +106,17 @@ def linear_upsampling(
     return F.interpolate(eye, size=length_out, mode="linear", align_corners=False)[0].T.to(dtype)
 
 
+def cnn_token_length(n_points: int, kernel_size: int) -> int:
+    """L', the length of :class:`CNNBackbone`'s final feature map for a sequence of ``n_points``: the stem's
+    stride-2 convolution (7 taps, padding 3) and max pooling (3, stride 2, padding 1), then the stride-2 first
+    block of stages 2-4 (``kernel_size`` taps, padding ``kernel_size // 2``)."""
+    length = (n_points + 2 * 3 - 7) // 2 + 1
+    length = (length + 2 * 1 - 3) // 2 + 1
+    for _ in range(3):
+        length = (length + 2 * (kernel_size // 2) - kernel_size) // 2 + 1
+    return length
+
+
 def _conv_2d(x: torch.Tensor, conv: nn.Conv1d) -> torch.Tensor:
     """``conv`` on (B, C, 1, L) as a 2-D convolution of height 1 (the weight viewed as (C_out, C_in, 1, k))."""
     weight = conv.weight.unsqueeze(2).contiguous(memory_format=torch.channels_last)
@@ -127,22 +140,24 @@ class CNNBackbone(nn.Module):
     depth = 2 and k = 9 taps (as many as ResNet-18's 3x3 kernels) this has ~11.2M parameters. t is the final
     feature map, (B, L', 8w) with L' ~ N/32; :meth:`expand` interpolates it linearly back to length N.
 
-    The interpolation is a product with its (N, L') matrix (:func:`linear_upsampling`): on CUDA,
+    The interpolation is a product with its (N, L') matrix (:func:`linear_upsampling`, made once at
+    construction as the buffer ``upsampling``, float64, not saved with the model): on CUDA,
     ``F.interpolate``'s linear 1-D kernels run one thread per output sample that loops over batch x channels,
     and the backward adds with atomics, which made them most of a training step at N = 1038, batch 256 and 512
     channels. ``upsample = "interpolate"`` (an attribute, not a setting: the results are the same) runs
     ``F.interpolate`` for comparison.
 
-    ``layout = "channels_last"`` (an attribute, for comparison; the same parameters and results) runs the
-    network as 2-D convolutions of height 1 on channels-last tensors, (B, C, 1, L) stored as (B, L, C): the
-    layout of the input z and of t, and the one cuDNN's tensor-core kernels read without transposing.
+    ``layout = "channels_last"`` (the default) runs the network as 2-D convolutions of height 1 on channels-last
+    tensors, (B, C, 1, L) stored as (B, L, C): the layout of the input z and of t, and the one cuDNN's
+    tensor-core kernels read without transposing. ``layout = "ncl"`` (an attribute, for comparison; the same
+    parameters and results) runs the Conv1d modules on (B, C, L) tensors.
     """
 
     per_point: ClassVar[bool] = True
     #: How t is brought back to length N: ``"matmul"`` or ``"interpolate"`` (the same values).
     upsample: str = "matmul"
-    #: Memory layout of the convolutions: ``"ncl"`` (Conv1d) or ``"channels_last"`` (the same values).
-    layout: str = "ncl"
+    #: Memory layout of the convolutions: ``"channels_last"`` or ``"ncl"`` (Conv1d; the same values).
+    layout: str = "channels_last"
 
     def __init__(self, config: ModelConfig, reference_points: torch.Tensor | None = None) -> None:
         super().__init__()
@@ -159,6 +174,9 @@ class CNNBackbone(nn.Module):
         self.drop = nn.Dropout(config.dropout)
         self.out_dim = self.token_dim = 8 * w
         self.n_points = config.n_points
+        # the (N, L') interpolation matrix, made once (float64; cast to t's dtype by expand); not saved with the model
+        length = cnn_token_length(config.n_points, config.kernel_size)
+        self.register_buffer("upsampling", linear_upsampling(length, config.n_points, dtype=torch.float64), False)
 
     def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, N, C) -> g (B, 8w), t (B, L', 8w)."""
@@ -192,7 +210,10 @@ class CNNBackbone(nn.Module):
         if self.upsample == "interpolate":
             return F.interpolate(y.transpose(1, 2), size=n, mode="linear", align_corners=False).transpose(1, 2)
         if self.upsample == "matmul":
-            return torch.matmul(linear_upsampling(y.shape[1], n, y.device, y.dtype), y)  # (N, L') @ (B, L', c)
+            matrix = self.upsampling
+            if matrix.shape != (n, y.shape[1]):  # a sequence of another length than the config's N gives
+                matrix = linear_upsampling(y.shape[1], n, y.device, torch.float64)
+            return torch.matmul(matrix.to(y.dtype), y)  # (N, L') @ (B, L', c)
         raise ValueError(f"CNNBackbone.upsample must be 'matmul' or 'interpolate', got {self.upsample!r}")
 
 
@@ -221,9 +242,15 @@ class TransformerBackbone(nn.Module):
     tokens, embedded by Linear(P*C, D) plus a learned position embedding (the MP order is fixed, so a token's
     index identifies its body region), passed through ``depth`` :class:`TransformerBlock` and a LayerNorm, and
     mean-pooled into g. t holds the T tokens; :meth:`expand` repeats every token for its P points.
+
+    :meth:`expand` repeats by broadcasting (a copy whose backward sums over the P copies);
+    ``expand_by = "repeat_interleave"`` (an attribute, for comparison; the same values and gradients) runs
+    ``Tensor.repeat_interleave``, an index gather whose backward adds with atomics.
     """
 
     per_point: ClassVar[bool] = True
+    #: How :meth:`expand` repeats the tokens: ``"broadcast"`` or ``"repeat_interleave"`` (the same values).
+    expand_by: str = "broadcast"
 
     def __init__(self, config: ModelConfig, reference_points: torch.Tensor | None = None) -> None:
         super().__init__()
@@ -245,7 +272,14 @@ class TransformerBackbone(nn.Module):
 
     def expand(self, y: torch.Tensor) -> torch.Tensor:
         """(B, T, c) -> (B, N, c): every token repeated for its P points (the padding's dropped)."""
-        return y.repeat_interleave(self.patch, dim=1)[:, : self.n_points]
+        if self.expand_by == "broadcast":
+            b, t, c = y.shape
+            return y.unsqueeze(2).expand(b, t, self.patch, c).reshape(b, t * self.patch, c)[:, : self.n_points]
+        if self.expand_by == "repeat_interleave":
+            return y.repeat_interleave(self.patch, dim=1)[:, : self.n_points]
+        raise ValueError(
+            f"TransformerBackbone.expand_by must be 'broadcast' or 'repeat_interleave', got {self.expand_by!r}"
+        )
 
 
 def knn_graph(points: torch.Tensor, k: int) -> torch.Tensor:
@@ -290,6 +324,124 @@ def gather_rows(x: torch.Tensor, index: torch.Tensor, dtype: torch.dtype | None 
     return _GatherRows.apply(x, index, dtype)
 
 
+class NeighbourTables(NamedTuple):
+    """Index tables of :func:`neighbour_sum` for one batch size (:func:`neighbour_tables`), int32.
+
+    Attributes:
+        forward: (B N H, k) rows of the (B N, C) features summed into each bag (b, i, h): b N + nbr[i, j].
+        reverse: (B N k H,) rows of the (B N H, C) incoming gradient summed into each bag (b, m), grouped by m:
+            every (i, j, h) with nbr[i, j] = m, as (b N + i) H + h.
+        reverse_weight: (B N k H,) where each reverse entry's weight is in the (B N H k,) flat weights:
+            ((b N + i) H + h) k + j.
+        reverse_offsets: (B N,) start of each bag (b, m) in ``reverse``.
+    """
+
+    forward: torch.Tensor
+    reverse: torch.Tensor
+    reverse_weight: torch.Tensor
+    reverse_offsets: torch.Tensor
+
+
+def neighbour_tables(neighbors: torch.Tensor, batch: int, heads: int) -> NeighbourTables:
+    """The tables of :func:`neighbour_sum` for ``neighbors`` (N, k) at ``batch`` and ``heads``, on its device.
+
+    Built on the CPU from the graph and copied (outside any CUDA-graph capture: the graph step's eager warm-up
+    steps build them); on the meta device, tables of the right shapes.
+
+    Raises:
+        ValueError: An index out of [0, N), or tables of 2**31 entries or more.
+    """
+    n, k = neighbors.shape
+    if batch * n * k * heads >= 2**31:
+        raise ValueError(f"neighbour_tables: {batch} x {n} x {k} x {heads} entries do not fit int32 indices")
+    device = neighbors.device
+    if device.type == "meta":
+        empty = partial(torch.zeros, dtype=torch.int32, device=device)
+        return NeighbourTables(
+            empty(batch * n * heads, k), empty(batch * n * k * heads), empty(batch * n * k * heads), empty(batch * n)
+        )
+    if device.type == "cuda" and torch.cuda.is_current_stream_capturing():
+        raise RuntimeError("neighbour_tables: built during a CUDA-graph capture; run the step once eagerly first")
+    nbr = neighbors.detach().to("cpu", torch.int64)
+    if nbr.numel() and (int(nbr.min()) < 0 or int(nbr.max()) >= n):
+        raise ValueError(f"neighbour_tables: neighbour indices must lie in [0, {n})")
+    b = torch.arange(batch).view(batch, 1, 1, 1)
+    forward = (b * n + nbr.view(1, n, 1, k)).expand(batch, n, heads, k).reshape(batch * n * heads, k)
+    target = nbr.reshape(-1)  # edge e = i k + j -> m
+    order = torch.sort(target, stable=True).indices  # edges grouped by target m
+    i, j = (order // k).view(-1, 1), (order % k).view(-1, 1)
+    h = torch.arange(heads).view(1, heads)
+    rows = (i * heads + h).reshape(-1)  # per edge of m's group, every head: (i H + h) for b = 0
+    weight = ((i * heads + h) * k + j).reshape(-1)
+    reverse = (b.view(batch, 1) * (n * heads) + rows).reshape(-1)
+    reverse_weight = (b.view(batch, 1) * (n * heads * k) + weight).reshape(-1)
+    starts = torch.cumsum(torch.bincount(target, minlength=n) * heads, 0) - torch.bincount(target, minlength=n) * heads
+    offsets = (b.view(batch, 1) * (n * k * heads) + starts).reshape(-1)
+    tables = (forward, reverse, reverse_weight, offsets)
+    return NeighbourTables(*(t.to(device=device, dtype=torch.int32) for t in tables))
+
+
+class _NeighbourSum(torch.autograd.Function):
+    """:func:`neighbour_sum`: forward and backward as ``F.embedding_bag`` sums over the fixed graph's tables."""
+
+    @staticmethod
+    def forward(ctx, y, alpha, tables, dtype):
+        b, n, c = y.shape
+        k, heads = alpha.shape[2], alpha.shape[3]
+        with torch.autocast(y.device.type, enabled=False) if y.device.type in ("cuda", "cpu") else nullcontext():
+            rows = y.detach().to(dtype).reshape(b * n, c)
+            weights = alpha.detach().to(dtype).transpose(2, 3).reshape(b * n * heads, k)
+            pooled = F.embedding_bag(tables.forward, rows, mode="sum", per_sample_weights=weights)
+        ctx.save_for_backward(rows, weights)
+        ctx.tables, ctx.shape, ctx.dtypes = tables, (b, n, c, k, heads), (y.dtype, alpha.dtype)
+        return pooled.view(b, n, heads, c)
+
+    @staticmethod
+    def backward(ctx, grad):
+        rows, weights = ctx.saved_tensors
+        tables, (b, n, c, k, heads) = ctx.tables, ctx.shape
+        grad_y = grad_alpha = None
+        device = rows.device.type
+        with torch.autocast(device, enabled=False) if device in ("cuda", "cpu") else nullcontext():
+            g = grad.to(rows.dtype).reshape(b * n * heads, c)
+            if ctx.needs_input_grad[0]:  # d y[b, m] = sum over (i, j, h) with nbr[i, j] = m of alpha g[b, i, h]
+                reverse_weights = weights.reshape(-1).index_select(0, tables.reverse_weight)
+                grad_y = F.embedding_bag(
+                    tables.reverse, g, tables.reverse_offsets, mode="sum", per_sample_weights=reverse_weights
+                )
+                grad_y = grad_y.view(b, n, c).to(ctx.dtypes[0])
+            if ctx.needs_input_grad[1]:  # d alpha[b, i, j, h] = g[b, i, h] . y[b, nbr[i, j]]: embedding_bag's own
+                with torch.enable_grad():
+                    w = weights.detach().requires_grad_(True)
+                    out = F.embedding_bag(tables.forward, rows, mode="sum", per_sample_weights=w)
+                    (grad_w,) = torch.autograd.grad(out, w, g)
+                grad_alpha = grad_w.view(b, n, heads, k).transpose(2, 3).to(ctx.dtypes[1])
+        return grad_y, grad_alpha, None, None
+
+
+def neighbour_sum(
+    y: torch.Tensor, alpha: torch.Tensor, tables: NeighbourTables, dtype: torch.dtype | None = None
+) -> torch.Tensor:
+    """``pooled[b, i, h] = sum_j alpha[b, i, j, h] y[b, nbr[i, j]]`` for y (B, N, C), alpha (B, N, k, H): (B, N, H, C).
+
+    The same values as gathering the neighbours, (B, N, k, C), and multiplying by alpha, without making that
+    tensor: the forward is one ``F.embedding_bag`` weighted sum over the (B N, C) rows of y per bag (b, i, h); the
+    backward sums the incoming gradient into y over the graph's reverse table (another ``embedding_bag``: no
+    atomics, no sort) and takes alpha's gradient from ``embedding_bag``'s per-sample-weight backward (a fused dot
+    product per edge). Both inputs are cast to ``dtype`` (default y's) and the sums accumulate in float32 at
+    least; the result is in ``dtype``, the gradients in the inputs' dtypes. ``tables``: :func:`neighbour_tables`.
+    """
+    if dtype is None:
+        dtype = y.dtype
+    b, n, _ = y.shape
+    if alpha.shape[:2] != (b, n) or tables.forward.shape != (b * n * alpha.shape[3], alpha.shape[2]):
+        raise ValueError(
+            f"neighbour_sum: y {tuple(y.shape)} and alpha {tuple(alpha.shape)} do not match tables made for "
+            f"{tables.forward.shape[0]} bags of {tables.forward.shape[1]} neighbours"
+        )
+    return _NeighbourSum.apply(y, alpha, tables, dtype)
+
+
 class GATLayer(nn.Module):
     """Graph-attention layer (Velickovic et al.) on a fixed k-NN graph, in a pre-norm residual block.
 
@@ -304,10 +456,17 @@ class GATLayer(nn.Module):
     autocast dtype (:func:`gather_rows`; the same values and gradients as gathering in float32 and casting,
     at a third of the memory traffic); ``gather_in_compute_dtype = False`` (an attribute, for comparison)
     gathers in float32.
+
+    ``aggregate = "embedding_bag"`` (the default) does not gather at all: :func:`neighbour_sum` forms
+    sum_j alpha_ij y_j from the rows of y, and its backward sums over the graph's reverse table, instead of a
+    (B, N, k, C) gathered tensor, its (B, N, k, C) gradient and the atomic index-add of that gradient into y.
+    ``aggregate = "gather"`` (an attribute, for comparison; the same values) gathers as described above.
     """
 
     #: Gather the neighbours' features in the autocast dtype (True) or in the features' own dtype (False).
     gather_in_compute_dtype: bool = True
+    #: How sum_j alpha_ij y_j is formed: ``"embedding_bag"`` (:func:`neighbour_sum`) or ``"gather"``.
+    aggregate: str = "embedding_bag"
 
     def __init__(self, dim: int, heads: int, dropout: float) -> None:
         super().__init__()
@@ -320,8 +479,9 @@ class GATLayer(nn.Module):
         self.ffn = nn.Sequential(nn.Linear(dim, 2 * dim), nn.GELU(), nn.Dropout(dropout), nn.Linear(2 * dim, dim))
         self.drop = nn.Dropout(dropout)
 
-    def forward(self, x: torch.Tensor, neighbors: torch.Tensor) -> torch.Tensor:
-        """x (B, N, C), neighbors (N, k) -> (B, N, C)."""
+    def forward(self, x: torch.Tensor, neighbors: torch.Tensor, tables: NeighbourTables | None = None) -> torch.Tensor:
+        """x (B, N, C), neighbors (N, k) -> (B, N, C). ``tables``: :func:`neighbour_tables` of ``neighbors`` at
+        x's batch size and this layer's heads (made here if None; :class:`GNNBackbone` keeps them per batch size)."""
         b, n, c = x.shape
         heads, k = self.heads, neighbors.shape[1]
         flat = neighbors.reshape(-1)
@@ -334,8 +494,14 @@ class GATLayer(nn.Module):
         kind = y.device.type
         autocast = kind in ("cuda", "cpu") and torch.is_autocast_enabled(kind)  # (no autocast on "meta")
         dtype = torch.get_autocast_dtype(kind) if autocast else None
-        neighbours = gather_rows(y, flat, dtype if self.gather_in_compute_dtype else None).view(b, n, k, c)
-        pooled = alpha.transpose(2, 3) @ neighbours  # sum_j alpha_ij y_j, (B, N, H, C)
+        if self.aggregate == "embedding_bag":
+            tables = neighbour_tables(neighbors, b, heads) if tables is None else tables
+            pooled = neighbour_sum(y, alpha, tables, dtype)  # sum_j alpha_ij y_j, (B, N, H, C)
+        elif self.aggregate == "gather":
+            neighbours = gather_rows(y, flat, dtype if self.gather_in_compute_dtype else None).view(b, n, k, c)
+            pooled = alpha.transpose(2, 3) @ neighbours  # sum_j alpha_ij y_j, (B, N, H, C)
+        else:
+            raise ValueError(f"GATLayer.aggregate must be 'embedding_bag' or 'gather', got {self.aggregate!r}")
         w_out = torch.einsum("phc,hcd->phd", self.out.weight.view(c, heads, c), w).reshape(c, heads * c)
         x = x + F.linear(pooled.reshape(b, n, heads * c), w_out, self.out.bias)
         return x + self.ffn(self.norm2(x))
@@ -365,12 +531,24 @@ class GNNBackbone(nn.Module):
         self.layers = nn.ModuleList(GATLayer(config.width, config.heads, config.dropout) for _ in range(config.depth))
         self.norm = nn.LayerNorm(config.width)
         self.out_dim = self.token_dim = config.width
+        self.heads = config.heads
+        self._tables: dict[tuple[int, str, int], NeighbourTables] = {}  # (batch, device) -> the layers' index tables
+
+    def tables(self, batch: int) -> NeighbourTables:
+        """:func:`neighbour_tables` of the graph at ``batch``, made once per batch size, device and value of the
+        graph (a loaded state dict writes ``neighbors`` in place, which bumps its version counter)."""
+        key = (batch, str(self.neighbors.device), self.neighbors._version)
+        if key not in self._tables:
+            self._tables[key] = neighbour_tables(self.neighbors, batch, self.heads)
+        return self._tables[key]
 
     def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, N, C) -> g (B, C), t (B, N, C)."""
         x = z
+        uses_tables = any(layer.aggregate == "embedding_bag" for layer in self.layers)
+        tables = self.tables(z.shape[0]) if uses_tables else None
         for layer in self.layers:
-            x = layer(x, self.neighbors)
+            x = layer(x, self.neighbors, tables)
         x = self.norm(x)
         return x.mean(dim=1), x
 

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
 from mgwarp.model.config import ModelConfig
+from mgwarp.model.loss import morphoguard_loss
 from mgwarp.model.morphoguard import MorphoGuard
 from mgwarp.model.presets import PAPER_N_DOF, PAPER_N_POINTS, PRESETS, get_preset
 
@@ -23,16 +26,47 @@ def meta_model(config: ModelConfig) -> MorphoGuard:
         return MorphoGuard(config, reference).eval()
 
 
+def _embedding_bag_flops(weight_shape, indices_shape, *args, **kwargs) -> int:
+    """2 FLOPs per (index, feature) of an ``embedding_bag`` weighted sum (the GNN's :func:`neighbour_sum`): the
+    multiply-accumulates of the product it replaces."""
+    return 2 * math.prod(indices_shape) * weight_shape[-1]
+
+
+#: FLOP formulas ``FlopCounterMode`` lacks, for the ops the models run (``_embedding_bag_forward_only`` where no
+#: gradient is recorded, as inside an autograd Function's forward).
+FLOP_FORMULAS = {
+    op: _embedding_bag_flops for op in (torch.ops.aten._embedding_bag, torch.ops.aten._embedding_bag_forward_only)
+}
+
+
 def flops_per_sample(config: ModelConfig) -> int:
     """FLOPs of one inference forward pass (batch of 1), counted by ``FlopCounterMode`` on the meta device.
 
-    Counts matrix products, convolutions and attention at 2 FLOPs per multiply-accumulate; element-wise ops,
-    normalisation and the training-only noise head are not included.
+    Counts matrix products, convolutions, attention and the GNN's neighbour sums (:data:`FLOP_FORMULAS`) at
+    2 FLOPs per multiply-accumulate; element-wise ops, normalisation and the training-only noise head are not
+    included.
     """
     model = meta_model(config)
     x = torch.zeros(1, config.n_points, 3, device="meta")
-    with FlopCounterMode(display=False) as counter:
+    with FlopCounterMode(display=False, custom_mapping=FLOP_FORMULAS) as counter:
         model.predict_normalized(x, x)
+    return counter.get_total_flops()
+
+
+def training_step_flops(config: ModelConfig, batch_size: int) -> int:
+    """FLOPs of one training step's loss and backward pass at ``batch_size`` (noise head included; the
+    optimiser's element-wise update not), counted as :func:`flops_per_sample` counts them, on the meta device."""
+    model = meta_model(config).train()
+    x = torch.zeros(batch_size, config.n_points, 3, device="meta")
+    dq = torch.zeros(batch_size, config.n_dof, device="meta")
+    with FlopCounterMode(display=False, custom_mapping=FLOP_FORMULAS) as counter:
+        # MorphoGuard.loss without its input checks (a value check cannot run on the meta device)
+        z = model.features(x, x)
+        noise = config.noise_std * torch.randn(z.shape, device="meta")
+        g, t = model.backbone(z + noise)
+        noise_pred = model.backbone.expand(model.noise_head(t))
+        losses = morphoguard_loss(model.head(g), dq, noise_pred, noise, config.lambda_m, config.lambda_g)
+        losses["loss"].backward()
     return counter.get_total_flops()
 
 

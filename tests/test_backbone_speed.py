@@ -1,0 +1,245 @@
+"""The backbones' faster paths compute what the paths they replace compute (CPU; float64, float32 and bf16).
+
+Each faster path keeps the one it replaces selectable by a class attribute (for the GPU benchmark's
+before-vs-after): ``GATLayer.aggregate`` ("embedding_bag" / "gather"), ``TransformerBackbone.expand_by``
+("broadcast" / "repeat_interleave"), ``CNNBackbone.layout`` ("channels_last" / "ncl"); the CNN's interpolation
+matrix is made once (the buffer ``upsampling``) instead of at every step.
+"""
+
+import itertools
+
+import pytest
+import torch
+
+from mgwarp.model import ModelConfig, build_model, flops_per_sample
+from mgwarp.model.backbones import (
+    CNNBackbone,
+    GATLayer,
+    GNNBackbone,
+    TransformerBackbone,
+    cnn_token_length,
+    knn_graph,
+    linear_upsampling,
+    neighbour_sum,
+    neighbour_tables,
+)
+from mgwarp.model.profiling import training_step_flops
+
+#: bf16 autocast: how far the faster path's loss and gradients may be from the old path's, relative to the
+#: largest entry of each tensor (both paths round their inputs to bf16 and sum in float32; they differ in where
+#: partial sums are rounded to bf16). Measured on this test's models: the GNN's gradients within 0.75 % of each
+#: tensor's largest entry, the CNN's and the GNN's losses within 0.2 %, the Transformer's paths bit-equal.
+BF16_RTOL = 2e-2
+
+
+def _config(backbone: str, **overrides) -> ModelConfig:
+    fields = dict(n_points=70, n_dof=5, width=32, depth=2, encoder_hidden=16, knn=6, patch_size=4, heads=2)
+    return ModelConfig(backbone=backbone, noise_std=0.3, **(fields | overrides))
+
+
+def _batch(config: ModelConfig, size: int = 3):
+    g = torch.Generator().manual_seed(1)
+    m0 = torch.rand(size, config.n_points, 3, generator=g)
+    return m0, 0.05 * torch.randn(size, config.n_points, 3, generator=g), torch.randn(size, config.n_dof, generator=g)
+
+
+def _reference_sum(y: torch.Tensor, alpha: torch.Tensor, neighbors: torch.Tensor) -> torch.Tensor:
+    """sum_j alpha[b, i, j, h] y[b, nbr[i, j]] by an explicit gather, (B, N, H, C)."""
+    gathered = y[:, neighbors]  # (B, N, k, C)
+    return torch.einsum("bnkh,bnkc->bnhc", alpha, gathered)
+
+
+def test_neighbour_tables_list_every_edge_once_per_head_and_batch():
+    """Brute force: forward bag (b, i, h) holds b N + nbr[i, j] for j = 0..k-1; reverse bag (b, m) holds, for
+    every (i, j) with nbr[i, j] = m and every head h, the row (b N + i) H + h and the weight ((b N + i) H + h) k + j."""
+    torch.manual_seed(0)
+    n, k, batch, heads = 9, 3, 2, 2
+    nbr = knn_graph(torch.rand(n, 3), k)
+    tables = neighbour_tables(nbr, batch, heads)
+    assert all(t.dtype == torch.int32 for t in tables)
+    for b, i, h in itertools.product(range(batch), range(n), range(heads)):
+        assert tables.forward[(b * n + i) * heads + h].tolist() == (b * n + nbr[i]).tolist()
+    offsets = tables.reverse_offsets.tolist() + [len(tables.reverse)]
+    assert offsets[0] == 0 and all(a <= c for a, c in zip(offsets, offsets[1:], strict=False))
+    for b, m in itertools.product(range(batch), range(n)):
+        lo, hi = offsets[b * n + m], offsets[b * n + m + 1]
+        got = sorted(zip(tables.reverse[lo:hi].tolist(), tables.reverse_weight[lo:hi].tolist(), strict=True))
+        want = sorted(
+            ((b * n + i) * heads + h, ((b * n + i) * heads + h) * k + j)
+            for i, j, h in itertools.product(range(n), range(k), range(heads))
+            if nbr[i, j] == m
+        )
+        assert got == want, (b, m)
+
+
+def test_neighbour_tables_refuse_indices_outside_the_graph():
+    with pytest.raises(ValueError, match=r"must lie in \[0, 4\)"):
+        neighbour_tables(torch.tensor([[0, 4], [1, 2], [2, 3], [3, 0]]), 2, 1)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_neighbour_sum_equals_the_gathered_product_with_its_gradients(dtype):
+    torch.manual_seed(2)
+    n, k, batch, heads, c = 13, 4, 3, 2, 5
+    nbr = knn_graph(torch.rand(n, 3), k)
+    y0, a0 = torch.randn(batch, n, c, dtype=dtype), torch.rand(batch, n, k, heads, dtype=dtype)
+    weights = torch.randn(batch, n, heads, c, dtype=dtype)
+    tables = neighbour_tables(nbr, batch, heads)
+    results = []
+    for fn in (lambda y, a: neighbour_sum(y, a, tables), lambda y, a: _reference_sum(y, a, nbr)):
+        y, a = y0.clone().requires_grad_(True), a0.clone().requires_grad_(True)
+        out = fn(y, a)
+        (out * weights).sum().backward()
+        results.append((out.detach(), y.grad, a.grad))
+    tol = {"rtol": 1e-12, "atol": 1e-12} if dtype == torch.float64 else {"rtol": 1e-5, "atol": 1e-6}
+    for name, got, want in zip(("sum", "d y", "d alpha"), *results, strict=True):
+        torch.testing.assert_close(got, want, msg=name, **tol)
+
+
+def test_neighbour_sum_in_another_dtype_returns_it_and_the_inputs_gradients_in_theirs():
+    torch.manual_seed(3)
+    nbr = knn_graph(torch.rand(8, 3), 3)
+    y = torch.randn(2, 8, 4, dtype=torch.float64, requires_grad=True)
+    a = torch.rand(2, 8, 3, 2, dtype=torch.float64, requires_grad=True)
+    out = neighbour_sum(y, a, neighbour_tables(nbr, 2, 2), torch.float32)
+    assert out.dtype == torch.float32
+    out.sum().backward()
+    assert y.grad.dtype == a.grad.dtype == torch.float64
+    want = _reference_sum(y.detach().float(), a.detach().float(), nbr)
+    torch.testing.assert_close(out.detach(), want, rtol=1e-5, atol=1e-6)
+
+
+def test_neighbour_sum_refuses_tables_of_another_batch_size():
+    nbr = knn_graph(torch.rand(8, 3), 3)
+    with pytest.raises(ValueError, match="do not match tables made for"):
+        neighbour_sum(torch.randn(2, 8, 4), torch.rand(2, 8, 3, 2), neighbour_tables(nbr, 3, 2))
+
+
+def test_gnn_backbone_keeps_its_tables_per_batch_size_and_remakes_them_for_a_loaded_graph():
+    config = _config("gnn")
+    torch.manual_seed(0)
+    model = GNNBackbone(config, torch.rand(config.n_points, 3))
+    other = GNNBackbone(config, torch.rand(config.n_points, 3))
+    z = torch.randn(3, config.n_points, config.width)
+    model(z), model(z[:2]), model(z)
+    assert sorted(key[0] for key in model._tables) == [2, 3]
+    model.load_state_dict(other.state_dict())  # another graph, written into the same buffer
+    torch.testing.assert_close(model(z)[1], other(z)[1], rtol=0, atol=0)
+    assert len(model._tables) == 3
+
+
+def _loss_and_grads(model, config, precision: str):
+    model.zero_grad()
+    dtype = torch.float64 if precision == "float64" else torch.float32
+    m0, dm, dq = (x.to(dtype) for x in _batch(config))
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+        losses = model.loss(m0, dm, dq, generator=torch.Generator().manual_seed(5))
+    losses["loss"].backward()
+    grads = {name: p.grad.clone() for name, p in model.named_parameters() if p.grad is not None}
+    return {k: v.detach() for k, v in losses.items()}, grads
+
+
+#: (backbone, (class, attribute), faster value, old value)
+PATHS = [
+    ("gnn", (GATLayer, "aggregate"), "embedding_bag", "gather"),
+    ("transformer", (TransformerBackbone, "expand_by"), "broadcast", "repeat_interleave"),
+    ("cnn", (CNNBackbone, "layout"), "channels_last", "ncl"),
+]
+#: Relative tolerance of the losses, and of each gradient against its tensor's largest entry, by precision.
+TOLERANCE = {"float64": 1e-10, "float32": 1e-5, "bf16": BF16_RTOL}
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32", "bf16"])
+@pytest.mark.parametrize(("backbone", "attribute", "fast", "old"), PATHS, ids=[p[0] for p in PATHS])
+def test_a_training_step_of_the_faster_path_equals_the_old_one(backbone, attribute, fast, old, precision, monkeypatch):
+    """The whole model's losses and every parameter gradient with the faster and the old path of one backbone,
+    in float64, float32 and under bf16 autocast (:data:`TOLERANCE`).
+
+    The CNN's gradients are compared in float64 only: its BatchNorm layers subtract the mean of the incoming
+    gradient, which leaves small differences of large terms, so two summation orders of the same float32
+    convolution give gradients up to 16 % of a tensor's largest entry apart (bf16: 77 %), where float64 gives
+    them equal to 1e-13: the two layouts compute the same function, whose float32 gradient is that sensitive."""
+    config = _config(backbone)
+    torch.manual_seed(0)
+    reference = torch.rand(config.n_points, 3) if backbone == "gnn" else None
+    model = build_model(config, reference).train()
+    if precision == "float64":
+        model = model.double()
+    cls, name = attribute
+    results = {}
+    for value in (fast, old):
+        monkeypatch.setattr(cls, name, value)
+        results[value] = _loss_and_grads(model, config, precision)
+    (loss_fast, grads_fast), (loss_old, grads_old) = results[fast], results[old]
+    assert float(loss_fast["loss_g"]) > 0 and grads_fast.keys() == grads_old.keys()
+    tol = TOLERANCE[precision]
+    for key in ("loss", "loss_m", "loss_g"):
+        torch.testing.assert_close(loss_fast[key], loss_old[key], rtol=tol, atol=0.0, msg=key)
+    if backbone == "cnn" and precision != "float64":
+        return
+    for key, grad in grads_fast.items():
+        atol = tol * float(grads_old[key].abs().max()) + 1e-30
+        torch.testing.assert_close(grad, grads_old[key], rtol=0.0, atol=atol, msg=key)
+
+
+def test_the_faster_paths_are_the_defaults_and_the_old_values_are_named_in_errors():
+    assert (GATLayer.aggregate, TransformerBackbone.expand_by, CNNBackbone.layout) == (
+        "embedding_bag",
+        "broadcast",
+        "channels_last",
+    )
+    layer = GATLayer(8, 2, 0.0)
+    layer.aggregate = "scatter"
+    with pytest.raises(ValueError, match="aggregate must be 'embedding_bag' or 'gather'"):
+        layer(torch.randn(1, 5, 8), knn_graph(torch.rand(5, 3), 2))
+    transformer = TransformerBackbone(_config("transformer"))
+    transformer.expand_by = "tile"
+    with pytest.raises(ValueError, match="expand_by must be 'broadcast' or 'repeat_interleave'"):
+        transformer.expand(torch.randn(1, 18, 4))
+
+
+def test_transformer_expand_by_broadcast_equals_repeat_interleave_with_its_gradient():
+    backbone = TransformerBackbone(_config("transformer"))
+    y0 = torch.randn(2, 18, 3, dtype=torch.float64)
+    weights = torch.randn(2, 70, 3, dtype=torch.float64)
+    results = []
+    for mode in ("broadcast", "repeat_interleave"):
+        backbone.expand_by = mode
+        y = y0.clone().requires_grad_(True)
+        out = backbone.expand(y)
+        (out * weights).sum().backward()
+        results.append((out.detach(), y.grad))
+    for got, want in zip(*results, strict=True):
+        assert torch.equal(got, want)
+
+
+@pytest.mark.parametrize(("n_points", "kernel_size"), [(1038, 9), (1000, 9), (70, 3), (255, 5), (33, 9)])
+def test_cnn_token_length_is_the_length_of_the_final_feature_map(n_points, kernel_size):
+    config = _config("cnn", n_points=n_points, kernel_size=kernel_size, width=8)
+    backbone = CNNBackbone(config).eval()
+    _, t = backbone(torch.randn(1, n_points, config.width))
+    assert t.shape[1] == cnn_token_length(n_points, kernel_size)
+
+
+def test_cnn_interpolation_matrix_is_made_once_and_not_saved():
+    config = _config("cnn")
+    backbone = CNNBackbone(config)
+    length = cnn_token_length(config.n_points, config.kernel_size)
+    assert torch.equal(backbone.upsampling, linear_upsampling(length, config.n_points, dtype=torch.float64))
+    assert "upsampling" not in backbone.state_dict()
+    y = torch.randn(2, length, 4)
+    torch.testing.assert_close(backbone.expand(y), linear_upsampling(length, config.n_points) @ y)
+    shorter = torch.randn(2, length - 1, 4)  # another length: the matrix of that length, made for the call
+    torch.testing.assert_close(backbone.expand(shorter), linear_upsampling(length - 1, config.n_points) @ shorter)
+
+
+def test_flops_count_the_neighbour_sum_as_the_product_it_replaces(monkeypatch):
+    config = _config("gnn", n_points=40)
+    counts = {}
+    for mode in ("embedding_bag", "gather"):
+        monkeypatch.setattr(GATLayer, "aggregate", mode)
+        counts[mode] = [flops_per_sample(config)] + [training_step_flops(config, b) for b in (4, 8, 12)]
+    assert counts["embedding_bag"] == counts["gather"]
+    forward, step4, step8, step12 = counts["gather"]
+    assert step12 - step8 == step8 - step4  # affine in the batch (the layers' weight folding is per step)
+    assert 2 * 4 * forward < step8 - step4 < 4 * 4 * forward  # backward about twice the forward, plus the noise head
