@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -107,7 +109,6 @@ def test_bench_ddp_regenerates_until_the_train_split_is_big_enough(tmp_path, mon
 
 
 def test_bench_help_describes_every_option_without_the_warp_banner():
-    import subprocess
     import sys
 
     tools = Path(__file__).resolve().parents[1] / "tools"
@@ -267,7 +268,6 @@ def test_bench_data_compares_worker_processes_with_one(robot):
 
 def test_gpu_model_join_checks_the_parts(tmp_path):
     """`tools/gpu_model.sh --join` rebuilds the model file the GPU call split into 15 MiB parts, or refuses."""
-    import subprocess
 
     script = Path(__file__).resolve().parents[1] / "tools" / "gpu_model.sh"
     data = np.random.default_rng(0).bytes(33 * 2**20)  # three parts: 15 + 15 + 3 MiB
@@ -286,42 +286,118 @@ def test_gpu_model_join_checks_the_parts(tmp_path):
     assert usage.returncode == 0 and "--join DIR" in usage.stdout
 
 
-def test_bench_backbones_times_the_cnn_both_ways_and_projects_a_full_run(tmp_path, capsys):
+def test_bench_backbones_times_every_cnn_path_and_projects_a_full_run(tmp_path, capsys):
     bench = _load("bench_backbones")
     out = tmp_path / "bb.json"
     assert bench.main(["--quick", "--device", "cpu", "--backbones", "cnn", "--points", "64", "--json", str(out)]) == 0
     rows = json.loads(out.read_text())["rows"]
-    assert [(r["preset"], r["upsample"], r["layout"], r["cudnn_benchmark"]) for r in rows] == [
-        ("cnn_resnet18", "interpolate", "ncl", False),
-        ("cnn_resnet18", "matmul", "ncl", False),
-        ("cnn_resnet18", "matmul", "channels_last", False),
+    assert [(r["preset"], r["upsample"], r["layout"], r["cudnn_benchmark"], r["default"]) for r in rows] == [
+        ("cnn_resnet18", "interpolate", "ncl", False, False),
+        ("cnn_resnet18", "matmul", "ncl", False, False),
+        ("cnn_resnet18", "matmul", "channels_last", False, True),
     ]
     assert rows[0]["speedup"] == 1.0
     for r in rows:
-        assert r["step_ms"] > 0 and r["n_points"] == 64 and r["batch_size"] == 4
+        assert r["step_ms"] > 0 and r["n_points"] == 64 and r["batch_size"] == 4 and not r["graphed"]
         assert r["speedup"] == pytest.approx(rows[0]["step_ms"] / r["step_ms"])
         assert r["run_s"] == pytest.approx(bench.RUN_STEPS * r["step_ms"] / 1000)
         assert r["study_s"] == pytest.approx(bench.SEEDS * r["run_s"])
-    table = capsys.readouterr().out
-    assert "| cnn_resnet18 | 11.24M |" in table and "| upsample interpolate |" in table and "matmul" in table
-    assert "| upsample matmul, channels last |" in table
-    model = bench._build("cnn_resnet18", 64, 14, "cpu", "matmul", layout="channels_last")
-    assert (model.backbone.upsample, model.backbone.layout) == ("matmul", "channels_last")
+        assert r["tflop_per_step"] > 3 * 4 * r["gflops_per_sample"] / 1e3 * 0.9  # about 3x the forward, x batch 4
+        assert r["flop_bound_ms"] is None and r["peak_mem_gib"] is None  # no bf16 peak, no CUDA memory on the CPU
+    report = capsys.readouterr().out
+    assert "- cnn_resnet18: 11.24M parameters" in report
+    assert "| cnn_resnet18 | upsample interpolate, Conv1d | eager | off |" in report
+    assert "| cnn_resnet18 | upsample matmul, channels last (default) | eager | off |" in report
+    model = bench._build("cnn_resnet18", 64, 14, "cpu", {"upsample": "interpolate", "layout": "ncl"})
+    assert (model.backbone.upsample, model.backbone.layout) == ("interpolate", "ncl")
+    assert type(model.backbone).layout == "channels_last"  # set on the module, not its class
 
 
-def test_bench_backbones_times_the_gnn_gather_both_ways(tmp_path):
+def test_bench_backbones_times_the_gnn_gathers_and_its_embedding_bag_sum(tmp_path):
     bench = _load("bench_backbones")
     seen = []  # the report is rewritten after every row
     rows = bench.run(["gnn"], "cpu", batch_size=2, n_points=32, steps=1, on_row=lambda r: seen.append(len(r)))
-    assert seen == [1, 2]
-    assert [(r["gather"], r["upsample"], r["cudnn_benchmark"], r["error"]) for r in rows] == [
-        ("float32", None, False, None),
-        ("compute dtype", None, False, None),
+    assert seen == [1, 2, 3]
+    assert [(r["aggregate"], r["gather"], r["upsample"], r["cudnn_benchmark"], r["error"]) for r in rows] == [
+        ("gather", "float32", None, False, None),
+        ("gather", "compute dtype", None, False, None),
+        ("embedding_bag", None, None, False, None),
     ]
-    assert rows[0]["speedup"] == 1.0 and rows[1]["step_ms"] > 0
-    assert "| gather compute dtype |" in bench.format_table(rows)
-    model = bench._build("gnn_gat4x128", 32, 14, "cpu", None, "float32")
-    assert [layer.gather_in_compute_dtype for layer in model.backbone.layers] == [False] * 4
+    assert rows[0]["speedup"] == 1.0 and all(r["step_ms"] > 0 for r in rows)
+    table = bench.format_table(rows)
+    assert "| gather compute dtype |" in table and "| embedding_bag sum (default) |" in table
+    model = bench._build("gnn_gat4x128", 32, 14, "cpu", {"aggregate": "gather", "gather": "float32"})
+    assert [(layer.aggregate, layer.gather_in_compute_dtype) for layer in model.backbone.layers] == [
+        ("gather", False)
+    ] * 4
+
+
+def test_bench_backbones_plan_times_the_defaults_first_and_reports_them_last_per_preset():
+    """On CUDA: the defaults' CUDA-graph rows first, then the older paths (the CNN's matrix paths also with cuDNN's
+    benchmark on), then the defaults' eager rows; in the report each preset's eager row comes first and its
+    default's CUDA-graph row last (a reader taking a preset's last matching row takes the sweep's time)."""
+    bench = _load("bench_backbones")
+    wanted = bench.plan(["mlp", "cnn", "gnn"], cuda=True)
+    first = [(r["preset"], r["graphed"]) for r in wanted[:3]]
+    assert first == [("mlp_1_5m", True), ("cnn_resnet18", True), ("gnn_gat4x128", True)]
+    assert all(r["default"] and not r["cudnn_benchmark"] for r in wanted[:3])
+    assert [r["graphed"] for r in wanted[-3:]] == [False] * 3 and all(r["default"] for r in wanted[-3:])
+    cnn = [r for r in wanted if r["backbone"] == "cnn"]
+    assert sorted((r["upsample"], r["layout"], r["cudnn_benchmark"], r["graphed"]) for r in cnn) == [
+        ("interpolate", "ncl", False, True),
+        ("matmul", "channels_last", False, False),
+        ("matmul", "channels_last", False, True),
+        ("matmul", "channels_last", True, True),
+        ("matmul", "ncl", False, True),
+        ("matmul", "ncl", True, True),
+    ]
+    timed = [{**r, "step_ms": 1.0 + i} for i, r in enumerate(wanted)]
+    for preset in ("mlp_1_5m", "cnn_resnet18", "gnn_gat4x128"):
+        mine = [r for r in bench.ordered(timed) if r["preset"] == preset]
+        assert not mine[0]["graphed"] and mine[-1]["default"] and mine[-1]["graphed"]
+    assert [r["graphed"] for r in bench.plan(["cnn"], cuda=False)] == [False] * 3
+
+
+def test_bench_backbones_skips_the_rows_past_its_budget(capsys):
+    bench = _load("bench_backbones")
+    rows = bench.run(["mlp", "gnn"], "cpu", batch_size=2, n_points=32, steps=1, budget_s=0.0)
+    assert [r["error"] for r in rows] == ["skipped: the budget of 0 s was spent"] * 4
+    assert all(r["step_ms"] is None and r["speedup"] is None for r in rows)
+    assert bench.format_table(rows).count("| skipped: skipped: the budget") == 0
+    assert bench.format_table(rows).count("| skipped: the budget of 0 s was spent |") == 4
+
+
+def test_bench_backbones_states_the_flop_bound_time_at_the_named_gpus_bf16_peak():
+    bench = _load("bench_backbones")
+    assert bench.peak_bf16_flops("NVIDIA H100 80GB HBM3") == pytest.approx(989.4e12)
+    assert bench.peak_bf16_flops("NVIDIA H100 PCIe") == pytest.approx(756e12)
+    assert bench.peak_bf16_flops("NVIDIA H200") == pytest.approx(989.4e12)
+    assert bench.peak_bf16_flops("AMD EPYC (2 logical cores)") is None
+    row = {"preset": "cnn_resnet18", "backbone": "cnn", "default": True, "step": "CUDA graph, bf16 autocast"}
+    row.update(dict.fromkeys(bench.PATH_FIELDS), upsample="matmul", layout="channels_last", cudnn_benchmark=False)
+    row.update(error=None, step_ms=4.0, samples_per_s=64000.0, speedup=2.0, flop_bound_ms=1.0, peak_mem_gib=3.25)
+    row.update(run_s=80.0, study_s=240.0)
+    line = bench.format_table([row]).splitlines()[-1]
+    assert "| 4.00 | 64,000 | 2.00x | 1.00 | 25% | 3.2 GiB | 80 s | 4.0 min |" in line
+
+
+def test_gpu_backbones_script_writes_one_markdown_and_one_json(tmp_path):
+    """`tools/gpu_backbones.sh` here on the CPU, with no time for any row (BUDGET 0) and no data: the report and
+    its JSON in $OUT, every row and profile listed as skipped, and nothing else there."""
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "OUT": str(tmp_path / "out"), "SWEEP_ROOT": str(tmp_path / "sweep"), "DEVICE": "cpu"}
+    env["DATA"] = "0"
+    done = subprocess.run(
+        ["bash", "tools/gpu_backbones.sh", "0"], cwd=root, env=env, capture_output=True, text=True, timeout=300
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["backbones.json", "backbones.md"]
+    report = json.loads((tmp_path / "out" / "backbones.json").read_text())
+    assert len(report["rows"]) == 9 and all(r["error"].startswith("skipped") for r in report["rows"])
+    assert set(report["profiles"]) == {"mlp_1_5m", "cnn_resnet18", "transformer_6x512", "gnn_gat4x128"}
+    assert "bench_backbones.py: status 0" in done.stdout and "| skipped: the budget of 0 s was spent |" in done.stdout
+    bad = subprocess.run(["bash", "tools/gpu_backbones.sh", "soon"], cwd=root, env=env, capture_output=True, text=True)
+    assert bad.returncode == 1 and "BUDGET must be a whole number" in bad.stderr
 
 
 def test_bench_backbones_reports_a_failing_variant_and_runs_the_others(tmp_path, monkeypatch, capsys):
@@ -344,8 +420,8 @@ def test_bench_backbones_reports_a_failing_variant_and_runs_the_others(tmp_path,
     assert rows[1]["step_ms"] > 0 and rows[1]["speedup"] is None and rows[3]["speedup"] == 1.0
     table = bench.format_table(rows)
     assert "failed: RuntimeError: out of memory" in table
-    matmul = next(line for line in table.splitlines() if "| upsample matmul |" in line)
-    assert matmul.split("|")[8].strip() == "—"  # no speed against a reference that failed
+    matmul = next(line for line in table.splitlines() if "| upsample matmul, Conv1d |" in line)
+    assert matmul.split("|")[7].strip() == "—"  # no speed against a reference that failed
 
 
 def test_bench_backbones_profile_lists_where_a_step_spends_its_time(tmp_path):

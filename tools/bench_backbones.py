@@ -1,27 +1,29 @@
-"""Training step time of the backbone study's models at full size, and what a full run of each would take.
+"""Training step time of the backbone study's models at full size, before and after their faster paths.
 
 Each backbone preset of ``tools/sweep.py backbone`` (``mlp_1_5m``, ``cnn_resnet18``, ``transformer_6x512``,
-``gnn_gat4x128``) runs optimiser steps on one resident random batch as the sweep trains them (bf16 autocast and
-CUDA-graph steps on CUDA, eager float32 on the CPU): median step time, samples/s, and the time of the sweep's
-20,000 steps per run and of its 3 seeds (training steps only: validation and checkpoints are not included).
-Side by side, in the same process:
+``gnn_gat4x128``) runs optimiser steps on one resident random batch as the sweep trains them (bf16 autocast on
+CUDA, eager float32 on the CPU): median step time, samples/s, peak memory (CUDA), the time of the sweep's 20,000
+steps per run and of its 3 seeds (training steps only), and beside it the FLOP-bound time: the step's FLOPs
+(``mgwarp.model.profiling.training_step_flops``: forward and backward, noise head included) over the device's
+dense bf16 peak (:data:`PEAK_BF16_TFLOPS`, by name). Every path a backbone still has is timed in the same
+process (:data:`VARIANTS`; the last of each backbone is the one the sweep trains now, the others what it ran
+before):
 
-- the CNN's token features brought back to length N by a matrix product (the default) and by ``F.interpolate``
-  (``CNNBackbone.upsample = "interpolate"``, what the CNN ran before); the speed column is against the latter;
-- the CNN's convolutions also on channels-last tensors (``CNNBackbone.layout = "channels_last"``, 2-D
-  convolutions of height 1; the same results);
-- the GNN's neighbour features gathered in the autocast dtype (the default) and in float32
-  (``GATLayer.gather_in_compute_dtype = False``, what the GNN ran before); the same values and gradients;
-- on CUDA, the CNN with ``torch.backends.cudnn.benchmark`` on (cuDNN times its convolution algorithms
-  for the step's shapes) against off (PyTorch's default; ``tools/sweep.py --cudnn-benchmark`` and
-  ``mgwarp train --cudnn-benchmark`` turn it on).
+- CNN: the upsampling by ``F.interpolate`` (the path of the H100's 130 ms steps) and by the interpolation
+  matrix; Conv1d on (B, C, L) tensors and (the default) 2-D convolutions on channels-last tensors; on CUDA,
+  each matrix path also with ``torch.backends.cudnn.benchmark`` on (``sweep.py --cudnn-benchmark``);
+- Transformer: the tokens expanded by ``repeat_interleave`` and (the default) by broadcasting;
+- GNN: the neighbours gathered in float32, in the compute dtype, and (the default) no gather: the
+  ``embedding_bag`` neighbour sum over fixed tables (``GATLayer.aggregate``).
 
-With ``--profile FILE``, each backbone as the sweep trains it (matrix upsampling, cuDNN benchmark off) also runs
-a few eager steps under ``torch.profiler``: the kernels (on the CPU: operators) that take the most time per step,
-and how much of the step's wall time the device was busy, in Markdown.
+On CUDA every path runs CUDA-graph steps (as the sweep does), and each default also eager steps. The defaults
+are timed first, then (``--profile``) each default's eager step runs under ``torch.profiler`` (the kernels that
+take most of its time), then the older paths and the eager steps. With ``--budget S`` a row that would start
+after S seconds is skipped and listed as such, so a call's limit keeps the rows that matter most; the report
+files are rewritten after every row.
 
     python tools/bench_backbones.py [--device cuda:0] [--backbones cnn transformer] [--steps 20]
-    python tools/bench_backbones.py --profile profile.md        # and where each step's time goes
+    python tools/bench_backbones.py --profile --markdown bb.md --json bb.json   # the GPU call: one md, one json
     python tools/bench_backbones.py --quick --device cpu        # a CPU smoke run: batch 4, 256 MPs
 """
 
@@ -42,7 +44,7 @@ import benchutil  # noqa: E402
 from bench_train import _step_fn, bench_training  # noqa: E402
 
 from mgwarp.model import build_model, count_parameters, flops_per_sample, get_preset  # noqa: E402
-from mgwarp.model.profiling import meta_model  # noqa: E402
+from mgwarp.model.profiling import meta_model, training_step_flops  # noqa: E402
 
 #: Backbone -> the sweep's preset for it.
 PRESETS = {"mlp": "mlp_1_5m", "cnn": "cnn_resnet18", "transformer": "transformer_6x512", "gnn": "gnn_gat4x128"}
@@ -50,34 +52,73 @@ PRESETS = {"mlp": "mlp_1_5m", "cnn": "cnn_resnet18", "transformer": "transformer
 RUN_STEPS, SEEDS = 20_000, 3
 #: The default skin's material points and the shipped robot's joints.
 N_POINTS, N_DOF = 1038, 14
+#: Dense bf16 tensor-core peak [TFLOP/s] by device name (NVIDIA datasheets; the first key the name contains).
+PEAK_BF16_TFLOPS = (("H100 PCIe", 756.0), ("H100 NVL", 835.0), ("H100", 989.4), ("H200", 989.4))
+#: The fields of a row that name its path (None where a backbone has no such setting).
+PATH_FIELDS = ("upsample", "layout", "expand_by", "aggregate", "gather")
+#: Every path of each backbone, oldest first; the last is the sweep's default. ``gather``: the GNN's gather in
+#: "float32" or in the "compute dtype" (``GATLayer.gather_in_compute_dtype``), with ``aggregate = "gather"``.
+VARIANTS: dict[str, list[dict]] = {
+    "mlp": [{}],
+    "cnn": [
+        {"upsample": "interpolate", "layout": "ncl"},
+        {"upsample": "matmul", "layout": "ncl"},
+        {"upsample": "matmul", "layout": "channels_last"},
+    ],
+    "transformer": [{"expand_by": "repeat_interleave"}, {"expand_by": "broadcast"}],
+    "gnn": [
+        {"aggregate": "gather", "gather": "float32"},
+        {"aggregate": "gather", "gather": "compute dtype"},
+        {"aggregate": "embedding_bag"},
+    ],
+}
 
 
-def _variants(backbone: str, cuda: bool) -> list[dict]:
-    """(upsample, layout, gather, cudnn benchmark) settings to time; the first is the reference of the speed
-    column. On CUDA, the CNN's settings after the first run with cuDNN's benchmark off and on (the other
-    backbones have no convolutions for it to choose)."""
-    none = {"upsample": None, "layout": None, "gather": None}
-    if backbone == "cnn":
-        settings = [{**none, "upsample": u, "layout": lay} for u, lay in (("interpolate", "ncl"), ("matmul", "ncl"))]
-        settings.append({**none, "upsample": "matmul", "layout": "channels_last"})
-    elif backbone == "gnn":
-        settings = [{**none, "gather": g} for g in ("float32", "compute dtype")]
-    else:
-        settings = [none]
-    out = []
-    for i, setting in enumerate(settings):
-        out.append({**setting, "cudnn_benchmark": False})
-        if cuda and backbone == "cnn" and i > 0:
-            out.append({**setting, "cudnn_benchmark": True})
-    return out
+def peak_bf16_flops(name: str) -> float | None:
+    """Dense bf16 peak of a GPU by name [FLOP/s], or None (CPUs, GPUs missing from :data:`PEAK_BF16_TFLOPS`)."""
+    for key, tflops in PEAK_BF16_TFLOPS:
+        if key.lower() in name.lower():
+            return tflops * 1e12
+    return None
+
+
+def plan(backbones: list[str], cuda: bool) -> list[dict]:
+    """The rows to time, most wanted first: each backbone's default (CUDA-graph steps on CUDA), then the older
+    paths (on CUDA the CNN's matrix paths also with cuDNN's benchmark on), then on CUDA each default's eager
+    steps. Each row: the path's fields (None where the backbone lacks them), ``cudnn_benchmark``, ``graphed``,
+    ``default`` and ``order``: its place in the report (by backbone; eager rows first, the defaults last, so a
+    reader that takes a preset's last matching row takes the default's CUDA-graph time)."""
+    wanted: dict[str, list[dict]] = {"default": [], "older": [], "eager": []}
+    for b_index, backbone in enumerate(backbones):
+        variants = VARIANTS[backbone]
+        for v_index, variant in enumerate(variants):
+            default = v_index == len(variants) - 1
+            base = {"backbone": backbone, "preset": PRESETS[backbone], **dict.fromkeys(PATH_FIELDS), **variant}
+            base["default"] = default
+            with_benchmark = cuda and variant.get("upsample") == "matmul"
+            for bench_on in (False, True) if with_benchmark else (False,):
+                row = {**base, "cudnn_benchmark": bench_on, "graphed": cuda, "order": [b_index, 1, v_index, bench_on]}
+                wanted["default" if default and not bench_on else "older"].append(row)
+            if cuda and default:
+                wanted["eager"].append(
+                    {**base, "cudnn_benchmark": False, "graphed": False, "order": [b_index, 0, 0, 0]}
+                )
+    return wanted["default"] + wanted["older"] + wanted["eager"]
 
 
 def _variant_label(row: dict) -> str:
+    parts = []
     if row.get("upsample"):
-        return f"upsample {row['upsample']}" + (", channels last" if row.get("layout") == "channels_last" else "")
-    if row.get("gather"):
-        return f"gather {row['gather']}"
-    return "—"
+        parts.append(f"upsample {row['upsample']}")
+    if row.get("layout"):
+        parts.append("channels last" if row["layout"] == "channels_last" else "Conv1d")
+    if row.get("expand_by"):
+        parts.append(f"expand by {row['expand_by'].replace('_', ' ')}")
+    if row.get("aggregate") == "gather":
+        parts.append(f"gather {row['gather']}")
+    elif row.get("aggregate"):
+        parts.append("embedding_bag sum")
+    return ", ".join(parts) or "—"
 
 
 @contextlib.contextmanager
@@ -90,26 +131,22 @@ def _cudnn_benchmark(on: bool):
         torch.backends.cudnn.benchmark = before
 
 
-def _build(
-    preset: str,
-    n_points: int,
-    n_dof: int,
-    device: torch.device,
-    upsample: str | None,
-    gather: str | None = None,
-    layout: str | None = None,
-):
+def _build(preset: str, n_points: int, n_dof: int, device: torch.device | str, path: dict | None = None):
+    """The preset's model on ``device`` (seed 0), with the row's path (:data:`PATH_FIELDS`) set on its modules."""
     config = get_preset(preset, n_points, n_dof)
     torch.manual_seed(0)
     reference = torch.rand(n_points, 3) if config.backbone == "gnn" else None
     model = build_model(config, reference).to(device)
-    if upsample is not None:
-        model.backbone.upsample = upsample
-    if layout is not None:
-        model.backbone.layout = layout
-    if gather is not None:
-        for layer in model.backbone.layers:
-            layer.gather_in_compute_dtype = gather == "compute dtype"
+    path = {k: v for k, v in (path or {}).items() if k in PATH_FIELDS and v is not None}
+    backbone = model.backbone
+    for key in ("upsample", "layout", "expand_by"):
+        if key in path:
+            setattr(backbone, key, path[key])
+    for layer in getattr(backbone, "layers", []):
+        if "aggregate" in path:
+            layer.aggregate = path["aggregate"]
+        if "gather" in path:
+            layer.gather_in_compute_dtype = path["gather"] == "compute dtype"
     return model
 
 
@@ -121,6 +158,21 @@ def _random_batch(batch_size: int, n_points: int, n_dof: int, device: torch.devi
     return tuple(t.to(device) for t in (m0, dm, torch.randn(batch_size, n_dof, generator=g)))
 
 
+def ordered(rows: list[dict]) -> list[dict]:
+    """The rows in report order, each with ``speedup`` against its backbone's oldest path of the same kind of
+    step (CUDA graph or eager, cuDNN benchmark off); None where that row failed or was not timed."""
+    rows = sorted(rows, key=lambda r: r["order"])
+    for row in rows:
+        oldest = [
+            r
+            for r in rows
+            if r["preset"] == row["preset"] and r["graphed"] == row["graphed"] and not r["cudnn_benchmark"]
+        ]
+        reference = oldest[0].get("step_ms") if oldest else None
+        row["speedup"] = reference / row["step_ms"] if reference and row.get("step_ms") else None
+    return rows
+
+
 def run(
     backbones: list[str],
     device: str,
@@ -129,46 +181,67 @@ def run(
     n_dof: int = N_DOF,
     steps: int = 20,
     on_row: Callable[[list[dict]], None] | None = None,
+    rows: list[dict] | None = None,
+    done: list[dict] | None = None,
+    budget_s: float | None = None,
+    t0: float | None = None,
 ) -> list[dict]:
-    """One row per (backbone, variant): ``step_ms``, ``samples_per_s``, ``speedup`` against the backbone's first
-    variant, ``run_s`` / ``study_s``: ``RUN_STEPS`` steps, and ``SEEDS`` runs of them, at that step time.
-    ``on_row(rows)`` is called with the rows so far after each one (e.g. to rewrite the report files)."""
+    """Times ``rows`` (default: :func:`plan` of ``backbones``): each gets ``step_ms``, ``samples_per_s``,
+    ``run_s`` / ``study_s`` (``RUN_STEPS`` steps, and ``SEEDS`` runs of them, at that step time), ``tflop_per_step``,
+    ``flop_bound_ms`` (None without a known peak), ``peak_mem_gib`` (CUDA), ``wall_s``, or ``error``; a row that
+    would start ``budget_s`` after ``t0`` is skipped (``error`` says so). Returns ``done`` plus these rows,
+    :func:`ordered`; ``on_row`` gets that list after each row (e.g. to rewrite the report files)."""
     dev = torch.device(device)
     cuda = dev.type == "cuda"
+    t0 = time.perf_counter() if t0 is None else t0
+    peak = peak_bf16_flops(benchutil.device_name(str(dev))) if cuda else None
     batch = _random_batch(batch_size, n_points, n_dof, dev)
-    rows = []
-    for backbone in backbones:
-        preset = PRESETS[backbone]
-        reference_ms = None
-        for index, variant in enumerate(_variants(backbone, cuda)):
-            benchutil.log(f"backbones: {preset} {variant}")
+    out = list(done or [])
+    sizes: dict[str, tuple[float, float, float]] = {}
+    for row in plan(backbones, cuda) if rows is None else rows:
+        row = {**row, "device": str(dev), "batch_size": batch_size, "n_points": n_points, "error": None}
+        preset = row["preset"]
+        row["step"] = ("CUDA graph" if row["graphed"] else "eager") + (", bf16 autocast" if cuda else ", fp32")
+        if preset not in sizes:
             config = get_preset(preset, n_points, n_dof)
-            row = {"backbone": backbone, "preset": preset, **variant, "device": str(dev), "batch_size": batch_size}
-            row.update(n_points=n_points, step="CUDA graph, bf16 autocast" if cuda else "eager, fp32", error=None)
-            row["params_m"] = count_parameters(meta_model(config)) / 1e6
-            row["gflops_per_sample"] = flops_per_sample(config) / 1e9
-            model = None
-            try:  # a failing variant is reported in its row and the others still run
-                model = _build(preset, n_points, n_dof, dev, variant["upsample"], variant["gather"], variant["layout"])
-                with _cudnn_benchmark(variant["cudnn_benchmark"]):
-                    rate = bench_training(model, batch, warmup=max(2, steps // 4), steps=steps, graphed=cuda)
-            except Exception as exc:
-                row["error"] = f"{type(exc).__name__}: {exc}"
-                benchutil.log(f"backbones: {preset} {variant} FAILED: {row['error']}")
-                row.update(step_ms=None, samples_per_s=None, speedup=None, run_s=None, study_s=None)
-            else:
-                step_ms = 1000.0 * batch_size / rate
-                reference_ms = step_ms if index == 0 else reference_ms
-                row.update(step_ms=step_ms, samples_per_s=rate, speedup=reference_ms and reference_ms / step_ms)
-                row.update(run_s=RUN_STEPS * step_ms / 1000.0, study_s=SEEDS * RUN_STEPS * step_ms / 1000.0)
-            rows.append(row)
-            if on_row is not None:
-                on_row(rows)
-            del model
-            gc.collect()
+            params = count_parameters(meta_model(config)) / 1e6
+            sizes[preset] = (params, flops_per_sample(config) / 1e9, training_step_flops(config, batch_size) / 1e12)
+        row["params_m"], row["gflops_per_sample"], row["tflop_per_step"] = sizes[preset]
+        row["flop_bound_ms"] = None if peak is None else 1e3 * row["tflop_per_step"] * 1e12 / peak
+        timed = dict.fromkeys(("step_ms", "samples_per_s", "run_s", "study_s", "peak_mem_gib", "wall_s"))
+        start = time.perf_counter()
+        if budget_s is not None and start - t0 > budget_s:
+            out.append({**row, **timed, "error": f"skipped: the budget of {budget_s:g} s was spent"})
+            continue
+        benchutil.log(
+            f"backbones: {preset} {_variant_label(row)} ({row['step']}, cudnn benchmark {row['cudnn_benchmark']})"
+        )
+        model = None
+        try:  # a failing row is reported as such and the others still run
             if cuda:
-                torch.cuda.empty_cache()
-    return rows
+                torch.cuda.reset_peak_memory_stats(dev)
+            model = _build(preset, n_points, n_dof, dev, row)
+            with _cudnn_benchmark(row["cudnn_benchmark"]):
+                rate = bench_training(model, batch, warmup=max(2, steps // 4), steps=steps, graphed=row["graphed"])
+        except Exception as exc:
+            row["error"] = f"{type(exc).__name__}: {exc}"
+            benchutil.log(f"backbones: {preset} FAILED: {row['error']}")
+        else:
+            step_ms = 1000.0 * batch_size / rate
+            timed.update(step_ms=step_ms, samples_per_s=rate, run_s=RUN_STEPS * step_ms / 1000.0)
+            timed["study_s"] = SEEDS * timed["run_s"]
+            if cuda:
+                timed["peak_mem_gib"] = torch.cuda.max_memory_allocated(dev) / 2**30
+        timed["wall_s"] = time.perf_counter() - start
+        out.append({**row, **timed})
+        out = ordered(out)
+        if on_row is not None:
+            on_row(out)
+        del model
+        gc.collect()
+        if cuda:
+            torch.cuda.empty_cache()
+    return ordered(out)
 
 
 def _self_time_us(event, cuda: bool) -> float:
@@ -248,7 +321,7 @@ def format_profile(preset: str, profiled: dict, device: str) -> str:
 
 
 def profile(backbones: list[str], device: str, batch_size: int, n_points: int, n_dof: int, steps: int = 3) -> dict:
-    """:func:`profile_step` of each backbone's sweep model (matrix upsampling, cuDNN benchmark off), or the error
+    """:func:`profile_step` of each backbone's sweep model (its default path, cuDNN benchmark off), or the error
     that stopped it, by preset."""
     dev = torch.device(device)
     batch = _random_batch(batch_size, n_points, n_dof, dev)
@@ -258,7 +331,7 @@ def profile(backbones: list[str], device: str, batch_size: int, n_points: int, n
         benchutil.log(f"backbones: profiling {preset}")
         model = None
         try:
-            model = _build(preset, n_points, n_dof, dev, "matmul" if backbone == "cnn" else None)
+            model = _build(preset, n_points, n_dof, dev, VARIANTS[backbone][-1])
             with _cudnn_benchmark(False):
                 out[preset] = profile_step(model, batch, steps)
         except Exception as exc:
@@ -270,20 +343,45 @@ def profile(backbones: list[str], device: str, batch_size: int, n_points: int, n
     return out
 
 
+def _num(value, spec: str) -> str:
+    return "" if value is None else format(value, spec)
+
+
 def format_table(rows: list[dict]) -> str:
-    header = ["preset", "params", "GFLOPs/sample", "variant", "cudnn benchmark", "ms/step", "samples/s", "speed"]
-    header += [f"run of {RUN_STEPS:,} steps", f"{SEEDS} seeds"]
+    header = ["preset", "path", "step", "cudnn benchmark", "ms/step", "samples/s", "speed", "FLOP-bound ms"]
+    header += ["of peak", "peak memory", f"run of {RUN_STEPS:,} steps", f"{SEEDS} seeds"]
     body = []
     for r in rows:
-        head = [r["preset"], f"{r['params_m']:.2f}M", f"{r['gflops_per_sample']:.3g}", _variant_label(r)]
-        head.append("on" if r["cudnn_benchmark"] else "off")
+        path = _variant_label(r) + (" (default)" if r.get("default") and len(VARIANTS[r["backbone"]]) > 1 else "")
+        head = [r["preset"], path, r["step"].split(",")[0], "on" if r["cudnn_benchmark"] else "off"]
         if r["error"]:
-            body.append([*head, f"failed: {r['error'][:80]}", "", "", "", ""])
+            skipped = r["error"].startswith("skipped")
+            body.append([*head, r["error"][:80] if skipped else f"failed: {r['error'][:80]}"])
+            body[-1] += [""] * (len(header) - len(body[-1]))
             continue
-        speed = "—" if r["speedup"] is None else f"{r['speedup']:.2f}x"  # the reference variant failed
-        timed = [f"{r['step_ms']:.2f}", f"{r['samples_per_s']:,.0f}", speed, f"{r['run_s']:,.0f} s"]
-        body.append([*head, *timed, f"{r['study_s'] / 60:,.1f} min"])
-    return benchutil.markdown_table(header, body, ["l", "r", "r", "l", "l", "r", "r", "r", "r", "r"])
+        speed = "—" if r.get("speedup") is None else f"{r['speedup']:.2f}x"
+        bound = r.get("flop_bound_ms")
+        share = "" if bound is None else f"{100 * bound / r['step_ms']:.0f}%"
+        memory = "" if r.get("peak_mem_gib") is None else f"{r['peak_mem_gib']:.1f} GiB"
+        timed = [f"{r['step_ms']:.2f}", f"{r['samples_per_s']:,.0f}", speed, _num(bound, ".2f"), share, memory]
+        body.append([*head, *timed, f"{r['run_s']:,.0f} s", f"{r['study_s'] / 60:,.1f} min"])
+    align = ["l", "l", "l", "l"] + ["r"] * (len(header) - 4)
+    return benchutil.markdown_table(header, body, align)
+
+
+def format_sizes(rows: list[dict], peak: float | None) -> str:
+    """One line per preset: parameters, inference GFLOPs per sample, TFLOPs per training step, FLOP-bound time."""
+    lines, seen = [], set()
+    for r in rows:
+        if r["preset"] in seen:
+            continue
+        seen.add(r["preset"])
+        bound = "" if peak is None else f", FLOP-bound {1e3 * r['tflop_per_step'] * 1e12 / peak:.2f} ms"
+        lines.append(
+            f"- {r['preset']}: {r['params_m']:.2f}M parameters, {r['gflops_per_sample']:.3g} GFLOPs per sample "
+            f"(inference), {r['tflop_per_step']:.3g} TFLOPs per training step at batch {r['batch_size']}{bound}"
+        )
+    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -294,14 +392,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--backbones", nargs="+", choices=list(PRESETS), default=list(PRESETS), help="default all")
     parser.add_argument("--batch-size", type=int, help="training batch (default 256, the sweep's; 4 with --quick)")
     parser.add_argument("--points", type=int, help=f"material points N (default {N_POINTS}; 256 with --quick)")
-    parser.add_argument("--steps", type=int, help="timed steps per variant (default 20; 2 with --quick)")
+    parser.add_argument("--steps", type=int, help="timed steps per row (default 20; 2 with --quick)")
     parser.add_argument("--quick", action="store_true", help="small settings for a CPU smoke run")
-    parser.add_argument("--json", metavar="FILE", help="also write the rows and the run's metadata as JSON")
-    parser.add_argument("--markdown", metavar="FILE", help="also write the table as Markdown")
+    parser.add_argument("--only-defaults", action="store_true", help="time only each backbone's default path")
+    parser.add_argument("--budget", type=float, metavar="S", help="skip the rows that would start after S seconds")
+    parser.add_argument("--json", metavar="FILE", help="also write the rows, profiles and metadata as JSON")
+    parser.add_argument("--markdown", metavar="FILE", help="also write the report as Markdown")
     parser.add_argument(
-        "--profile", metavar="FILE", help="also profile each backbone's eager step and write where its time goes"
+        "--profile",
+        nargs="?",
+        const="",
+        metavar="FILE",
+        help="also profile each backbone's eager default step: in the report (and the JSON), and in FILE if given",
     )
     args = parser.parse_args(argv)
+    t0 = time.perf_counter()
     batch = args.batch_size or (4 if args.quick else 256)
     points = args.points or (256 if args.quick else N_POINTS)
     steps = args.steps or (2 if args.quick else 20)
@@ -309,32 +414,58 @@ def main(argv: list[str] | None = None) -> int:
         if value < 1:
             parser.error(f"{name} must be >= 1, got {value}")
     meta = benchutil.metadata(args.device)
+    cuda = torch.device(args.device).type == "cuda"
+    peak = peak_bf16_flops(meta["device_name"]) if cuda else None
+    meta["peak_bf16_tflops"] = None if peak is None else peak / 1e12
+    state: dict = {"rows": [], "profiles": {}}
 
-    def report(rows: list[dict]) -> str:  # rewritten after every row: a timeout keeps the rows that finished
+    def report(rows: list[dict] | None = None) -> str:  # rewritten after every row: a timeout keeps what finished
+        if rows is not None:
+            state["rows"] = rows
+        rows = state["rows"]
+        peak_text = (
+            "none: no bf16 peak known here" if peak is None else f"at the dense bf16 peak, {peak / 1e12:g} TFLOP/s"
+        )
         text = (
-            f"{meta['device_name']} (`{args.device}`), {meta['date']}, commit {meta['git']['label']}; "
-            f"batch {batch}, N = {points}, {steps} timed steps per row; training steps only.\n\n"
+            f"{meta['device_name']} (`{args.device}`), {meta['date']}, commit {meta['git']['label']}, torch "
+            f"{torch.__version__}; batch {batch}, N = {points}, median of {steps} timed steps per row; training steps "
+            f"only; FLOP-bound time: the step's FLOPs {peak_text}.\n\n{format_sizes(rows, peak)}\n\n"
             f"{format_table(rows)}\n"
         )
+        sections = [
+            f"### {preset}: failed: {p['error']}\n" if "error" in p else format_profile(preset, p, args.device)
+            for preset, p in state["profiles"].items()
+        ]
+        if sections:
+            text += "\n## Where each default's eager step spends its time (torch.profiler)\n\n" + "\n".join(sections)
         if args.json:
-            benchutil.write_json(args.json, {"meta": meta, "rows": rows})
+            benchutil.write_json(args.json, {"meta": meta, "rows": rows, "profiles": state["profiles"]})
         if args.markdown:
             benchutil.write_text(args.markdown, text)
         return text
 
-    rows = run(args.backbones, args.device, batch, points, N_DOF, steps, on_row=report)
+    wanted = plan(args.backbones, cuda)
+    if args.only_defaults:
+        wanted = [r for r in wanted if r["default"] and not r["cudnn_benchmark"] and r["graphed"] == cuda]
+    first = [r for r in wanted if r["default"] and not r["cudnn_benchmark"] and r["graphed"] == cuda]
+    rest = [r for r in wanted if r not in first]
+    common = dict(batch_size=batch, n_points=points, n_dof=N_DOF, steps=steps, on_row=report, t0=t0)
+    rows = run(args.backbones, args.device, rows=first, budget_s=args.budget, **common)
+    if args.profile is not None:
+        for backbone in args.backbones:
+            if args.budget is not None and time.perf_counter() - t0 > args.budget:
+                state["profiles"][PRESETS[backbone]] = {"error": f"skipped: the budget of {args.budget:g} s was spent"}
+                continue
+            state["profiles"].update(profile([backbone], args.device, batch, points, N_DOF))
+            report()
+        if args.profile:
+            sections = [
+                f"## {preset}: failed: {p['error']}\n" if "error" in p else format_profile(preset, p, args.device)
+                for preset, p in state["profiles"].items()
+            ]
+            benchutil.write_text(args.profile, "\n".join(sections))
+    rows = run(args.backbones, args.device, rows=rest, done=rows, budget_s=args.budget, **common)
     print(report(rows))
-    if args.profile:
-        profiles = profile(args.backbones, args.device, batch, points, N_DOF)
-        sections = [
-            f"## {preset}: failed: {p['error']}\n" if "error" in p else format_profile(preset, p, args.device)
-            for preset, p in profiles.items()
-        ]
-        head = f"{meta['device_name']} (`{args.device}`), {meta['date']}, commit {meta['git']['label']}; batch {batch}"
-        benchutil.write_text(args.profile, f"{head}, N = {points}; eager training steps.\n\n" + "\n".join(sections))
-        if args.json:
-            benchutil.write_json(args.json, {"meta": meta, "rows": rows, "profiles": profiles})
-        print("\n".join(sections))
     return 0
 
 

@@ -32,7 +32,7 @@ python tools/sweep.py "$STUDY" --data-only --out "$ROOT" --data-workers "$(($(np
   > "$OUT/data.log" 2>&1 &
 data=$!
 if [ "$STUDY" = backbone ] && [ "${BENCH:-1}" != 0 ]; then
-  timeout 240 python tools/bench_backbones.py --device "${DEVICE:-cuda:0}" --json "$OUT/bench_backbones.json" \
+  timeout 240 python tools/bench_backbones.py --device "${DEVICE:-cuda:0}" --budget 180 --json "$OUT/bench_backbones.json" \
     --markdown "$OUT/bench_backbones.md" --profile "$OUT/profile_backbones.md" > "$OUT/bench_stdout.txt" 2>&1
   echo "bench_backbones.py: status $? after $((SECONDS - t0)) s"
 fi
