@@ -1,9 +1,9 @@
 """The backbones' faster paths compute what the paths they replace compute (CPU; float64, float32 and bf16).
 
 Each faster path keeps the one it replaces selectable by a class attribute (for the GPU benchmark's
-before-vs-after): ``GATLayer.aggregate`` ("embedding_bag" / "gather"), ``TransformerBackbone.expand_by``
-("broadcast" / "repeat_interleave"), ``CNNBackbone.layout`` ("channels_last" / "ncl"); the CNN's interpolation
-matrix is made once (the buffer ``upsampling``) instead of at every step.
+before-vs-after): ``GATLayer.aggregate`` ("gather_table" or "embedding_bag" / "gather"),
+``TransformerBackbone.expand_by`` ("broadcast" / "repeat_interleave"), ``CNNBackbone.layout`` ("channels_last" /
+"ncl"); the CNN's interpolation matrix is made once (the buffer ``upsampling``) instead of at every step.
 """
 
 import itertools
@@ -18,11 +18,9 @@ from mgwarp.model.backbones import (
     GNNBackbone,
     TransformerBackbone,
     cnn_token_length,
-    knn_graph,
     linear_upsampling,
-    neighbour_sum,
-    neighbour_tables,
 )
+from mgwarp.model.neighbours import gather_neighbours, gather_rows, knn_graph, neighbour_sum, neighbour_tables
 from mgwarp.model.profiling import training_step_flops
 
 #: bf16 autocast: how far the faster path's loss and gradients may be from the old path's, relative to the
@@ -59,6 +57,11 @@ def test_neighbour_tables_list_every_edge_once_per_head_and_batch():
     assert all(t.dtype == torch.int32 for t in tables)
     for b, i, h in itertools.product(range(batch), range(n), range(heads)):
         assert tables.forward[(b * n + i) * heads + h].tolist() == (b * n + nbr[i]).tolist()
+    assert tables.edges.tolist() == [b * n + int(m) for b in range(batch) for m in nbr.reshape(-1)]
+    edge_offsets = tables.edge_offsets.tolist() + [len(tables.edge_reverse)]
+    for b, m in itertools.product(range(batch), range(n)):
+        got = sorted(tables.edge_reverse[edge_offsets[b * n + m] : edge_offsets[b * n + m + 1]].tolist())
+        assert got == [b * n * k + e for e in range(n * k) if nbr.reshape(-1)[e] == m], (b, m)
     offsets = tables.reverse_offsets.tolist() + [len(tables.reverse)]
     assert offsets[0] == 0 and all(a <= c for a, c in zip(offsets, offsets[1:], strict=False))
     for b, m in itertools.product(range(batch), range(n)):
@@ -94,6 +97,51 @@ def test_neighbour_sum_equals_the_gathered_product_with_its_gradients(dtype):
     tol = {"rtol": 1e-12, "atol": 1e-12} if dtype == torch.float64 else {"rtol": 1e-5, "atol": 1e-6}
     for name, got, want in zip(("sum", "d y", "d alpha"), *results, strict=True):
         torch.testing.assert_close(got, want, msg=name, **tol)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_gather_neighbours_equals_indexing_with_its_gradient(dtype):
+    torch.manual_seed(4)
+    n, k, batch, c = 13, 4, 3, 5
+    nbr = knn_graph(torch.rand(n, 3), k)
+    x0, weights = torch.randn(batch, n, c, dtype=dtype), torch.randn(batch, n, k, c, dtype=dtype)
+    results = []
+    for fn in (lambda x: gather_neighbours(x, nbr, neighbour_tables(nbr, batch, 1)), lambda x: x[:, nbr]):
+        x = x0.clone().requires_grad_(True)
+        out = fn(x)
+        (out * weights).sum().backward()
+        results.append((out.detach(), x.grad))
+    assert torch.equal(results[0][0], results[1][0])
+    tol = {"rtol": 1e-12, "atol": 1e-12} if dtype == torch.float64 else {"rtol": 1e-5, "atol": 1e-6}
+    torch.testing.assert_close(results[0][1], results[1][1], **tol)
+
+
+def test_gather_neighbours_in_bf16_rounds_the_summed_gradient_once():
+    """In another dtype: the values of gather_rows (bit-equal); the gradient is the float32 sum of the bf16 edge
+    gradients rounded once to bf16 (gather_rows sums them in float32 and keeps float32), in x's dtype: the two
+    within bf16 rounding (2**-8 relative)."""
+    torch.manual_seed(5)
+    nbr = knn_graph(torch.rand(11, 3), 4)
+    x0, weights = torch.randn(2, 11, 6), torch.randn(2, 11, 4, 6)
+    results = []
+    for fn in (
+        lambda x: gather_neighbours(x, nbr, neighbour_tables(nbr, 2, 1), torch.bfloat16),
+        lambda x: gather_rows(x, nbr.reshape(-1), torch.bfloat16).view(2, 11, 4, 6),
+    ):
+        x = x0.clone().requires_grad_(True)
+        out = fn(x)
+        (out * weights.bfloat16()).sum().backward()
+        results.append((out.detach(), x.grad))
+    (out_table, grad_table), (out_rows, grad_rows) = results
+    assert out_table.dtype == torch.bfloat16 and torch.equal(out_table, out_rows)
+    assert grad_table.dtype == torch.float32 and torch.equal(grad_table, grad_table.bfloat16().float())
+    torch.testing.assert_close(grad_table, grad_rows, rtol=2**-8, atol=1e-6)  # within bf16 rounding of the sum
+
+
+def test_gather_neighbours_refuses_tables_of_another_batch_size():
+    nbr = knn_graph(torch.rand(8, 3), 3)
+    with pytest.raises(ValueError, match="do not match tables of"):
+        gather_neighbours(torch.randn(2, 8, 4), nbr, neighbour_tables(nbr, 3, 1))
 
 
 def test_neighbour_sum_in_another_dtype_returns_it_and_the_inputs_gradients_in_theirs():
@@ -141,6 +189,7 @@ def _loss_and_grads(model, config, precision: str):
 
 #: (backbone, (class, attribute), faster value, old value)
 PATHS = [
+    ("gnn", (GATLayer, "aggregate"), "gather_table", "gather"),
     ("gnn", (GATLayer, "aggregate"), "embedding_bag", "gather"),
     ("transformer", (TransformerBackbone, "expand_by"), "broadcast", "repeat_interleave"),
     ("cnn", (CNNBackbone, "layout"), "channels_last", "ncl"),
@@ -150,7 +199,7 @@ TOLERANCE = {"float64": 1e-10, "float32": 1e-5, "bf16": BF16_RTOL}
 
 
 @pytest.mark.parametrize("precision", ["float64", "float32", "bf16"])
-@pytest.mark.parametrize(("backbone", "attribute", "fast", "old"), PATHS, ids=[p[0] for p in PATHS])
+@pytest.mark.parametrize(("backbone", "attribute", "fast", "old"), PATHS, ids=[f"{p[0]}-{p[2]}" for p in PATHS])
 def test_a_training_step_of_the_faster_path_equals_the_old_one(backbone, attribute, fast, old, precision, monkeypatch):
     """The whole model's losses and every parameter gradient with the faster and the old path of one backbone,
     in float64, float32 and under bf16 autocast (:data:`TOLERANCE`).
@@ -184,13 +233,13 @@ def test_a_training_step_of_the_faster_path_equals_the_old_one(backbone, attribu
 
 def test_the_faster_paths_are_the_defaults_and_the_old_values_are_named_in_errors():
     assert (GATLayer.aggregate, TransformerBackbone.expand_by, CNNBackbone.layout) == (
-        "embedding_bag",
+        "gather_table",
         "broadcast",
         "channels_last",
     )
     layer = GATLayer(8, 2, 0.0)
     layer.aggregate = "scatter"
-    with pytest.raises(ValueError, match="aggregate must be 'embedding_bag' or 'gather'"):
+    with pytest.raises(ValueError, match="aggregate must be 'gather_table', 'gather' or 'embedding_bag'"):
         layer(torch.randn(1, 5, 8), knn_graph(torch.rand(5, 3), 2))
     transformer = TransformerBackbone(_config("transformer"))
     transformer.expand_by = "tile"
@@ -236,10 +285,10 @@ def test_cnn_interpolation_matrix_is_made_once_and_not_saved():
 def test_flops_count_the_neighbour_sum_as_the_product_it_replaces(monkeypatch):
     config = _config("gnn", n_points=40)
     counts = {}
-    for mode in ("embedding_bag", "gather"):
+    for mode in ("embedding_bag", "gather_table", "gather"):
         monkeypatch.setattr(GATLayer, "aggregate", mode)
         counts[mode] = [flops_per_sample(config)] + [training_step_flops(config, b) for b in (4, 8, 12)]
-    assert counts["embedding_bag"] == counts["gather"]
+    assert counts["embedding_bag"] == counts["gather_table"] == counts["gather"]
     forward, step4, step8, step12 = counts["gather"]
     assert step12 - step8 == step8 - step4  # affine in the batch (the layers' weight folding is per step)
     assert 2 * 4 * forward < step8 - step4 < 4 * 4 * forward  # backward about twice the forward, plus the noise head

@@ -31,8 +31,9 @@ from mgwarp.model import (
     save_model,
     scale_parameter_count,
 )
-from mgwarp.model.backbones import CNNBackbone, GATLayer, gather_rows, knn_graph, linear_upsampling
+from mgwarp.model.backbones import CNNBackbone, GATLayer, linear_upsampling
 from mgwarp.model.loss import morphoguard_loss
+from mgwarp.model.neighbours import gather_rows, knn_graph
 from mgwarp.model.profiling import meta_model
 
 N, DOF, B = 64, 5, 3

@@ -313,19 +313,21 @@ def test_bench_backbones_times_every_cnn_path_and_projects_a_full_run(tmp_path, 
     assert type(model.backbone).layout == "channels_last"  # set on the module, not its class
 
 
-def test_bench_backbones_times_the_gnn_gathers_and_its_embedding_bag_sum(tmp_path):
+def test_bench_backbones_times_every_gnn_path(tmp_path):
     bench = _load("bench_backbones")
     seen = []  # the report is rewritten after every row
     rows = bench.run(["gnn"], "cpu", batch_size=2, n_points=32, steps=1, on_row=lambda r: seen.append(len(r)))
-    assert seen == [1, 2, 3]
+    assert seen == [1, 2, 3, 4]
     assert [(r["aggregate"], r["gather"], r["upsample"], r["cudnn_benchmark"], r["error"]) for r in rows] == [
         ("gather", "float32", None, False, None),
         ("gather", "compute dtype", None, False, None),
         ("embedding_bag", None, None, False, None),
+        ("gather_table", "compute dtype", None, False, None),
     ]
     assert rows[0]["speedup"] == 1.0 and all(r["step_ms"] > 0 for r in rows)
     table = bench.format_table(rows)
-    assert "| gather compute dtype |" in table and "| embedding_bag sum (default) |" in table
+    assert "| gather compute dtype, index-add backward |" in table and "| embedding_bag sums |" in table
+    assert "| gather compute dtype, reverse-table backward (default) |" in table
     model = bench._build("gnn_gat4x128", 32, 14, "cpu", {"aggregate": "gather", "gather": "float32"})
     assert [(layer.aggregate, layer.gather_in_compute_dtype) for layer in model.backbone.layers] == [
         ("gather", False)
@@ -361,10 +363,10 @@ def test_bench_backbones_plan_times_the_defaults_first_and_reports_them_last_per
 def test_bench_backbones_skips_the_rows_past_its_budget(capsys):
     bench = _load("bench_backbones")
     rows = bench.run(["mlp", "gnn"], "cpu", batch_size=2, n_points=32, steps=1, budget_s=0.0)
-    assert [r["error"] for r in rows] == ["skipped: the budget of 0 s was spent"] * 4
+    assert [r["error"] for r in rows] == ["skipped: the budget of 0 s was spent"] * 5
     assert all(r["step_ms"] is None and r["speedup"] is None for r in rows)
     assert bench.format_table(rows).count("| skipped: skipped: the budget") == 0
-    assert bench.format_table(rows).count("| skipped: the budget of 0 s was spent |") == 4
+    assert bench.format_table(rows).count("| skipped: the budget of 0 s was spent |") == 5
 
 
 def test_bench_backbones_states_the_flop_bound_time_at_the_named_gpus_bf16_peak():
@@ -393,7 +395,7 @@ def test_gpu_backbones_script_writes_one_markdown_and_one_json(tmp_path):
     assert done.returncode == 0, done.stdout + done.stderr
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["backbones.json", "backbones.md"]
     report = json.loads((tmp_path / "out" / "backbones.json").read_text())
-    assert len(report["rows"]) == 9 and all(r["error"].startswith("skipped") for r in report["rows"])
+    assert len(report["rows"]) == 10 and all(r["error"].startswith("skipped") for r in report["rows"])
     assert set(report["profiles"]) == {"mlp_1_5m", "cnn_resnet18", "transformer_6x512", "gnn_gat4x128"}
     assert "bench_backbones.py: status 0" in done.stdout and "| skipped: the budget of 0 s was spent |" in done.stdout
     bad = subprocess.run(["bash", "tools/gpu_backbones.sh", "soon"], cwd=root, env=env, capture_output=True, text=True)

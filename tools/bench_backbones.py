@@ -13,8 +13,9 @@ before):
   matrix; Conv1d on (B, C, L) tensors and (the default) 2-D convolutions on channels-last tensors; on CUDA,
   each matrix path also with ``torch.backends.cudnn.benchmark`` on (``sweep.py --cudnn-benchmark``);
 - Transformer: the tokens expanded by ``repeat_interleave`` and (the default) by broadcasting;
-- GNN: the neighbours gathered in float32, in the compute dtype, and (the default) no gather: the
-  ``embedding_bag`` neighbour sum over fixed tables (``GATLayer.aggregate``).
+- GNN: the neighbours gathered in float32 and in the compute dtype, with the gather's backward an atomic
+  index-add; no gathered tensor in the forward pass (``embedding_bag`` weighted sums); and (the default) gathered
+  in the compute dtype with the backward summed over the graph's reverse table (``GATLayer.aggregate``).
 
 On CUDA every path runs CUDA-graph steps (as the sweep does), and each default also eager steps. The defaults
 are timed first, then (``--profile``) each default's eager step runs under ``torch.profiler`` (the kernels that
@@ -70,6 +71,7 @@ VARIANTS: dict[str, list[dict]] = {
         {"aggregate": "gather", "gather": "float32"},
         {"aggregate": "gather", "gather": "compute dtype"},
         {"aggregate": "embedding_bag"},
+        {"aggregate": "gather_table", "gather": "compute dtype"},
     ],
 }
 
@@ -115,9 +117,11 @@ def _variant_label(row: dict) -> str:
     if row.get("expand_by"):
         parts.append(f"expand by {row['expand_by'].replace('_', ' ')}")
     if row.get("aggregate") == "gather":
-        parts.append(f"gather {row['gather']}")
+        parts.append(f"gather {row['gather']}, index-add backward")
+    elif row.get("aggregate") == "gather_table":
+        parts.append(f"gather {row['gather']}, reverse-table backward")
     elif row.get("aggregate"):
-        parts.append("embedding_bag sum")
+        parts.append("embedding_bag sums")
     return ", ".join(parts) or "—"
 
 

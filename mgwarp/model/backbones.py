@@ -17,13 +17,20 @@ Every backbone is built as ``cls(config, reference_points)`` and exposes:
 from __future__ import annotations
 
 import math
-from contextlib import nullcontext
-from functools import partial
-from typing import TYPE_CHECKING, ClassVar, NamedTuple
+from typing import TYPE_CHECKING, ClassVar
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from mgwarp.model.neighbours import (
+    NeighbourTables,
+    gather_neighbours,
+    gather_rows,
+    knn_graph,
+    neighbour_sum,
+    neighbour_tables,
+)
 
 if TYPE_CHECKING:
     from mgwarp.model.config import ModelConfig
@@ -282,166 +289,6 @@ class TransformerBackbone(nn.Module):
         )
 
 
-def knn_graph(points: torch.Tensor, k: int) -> torch.Tensor:
-    """Indices of the k nearest neighbours of every point, itself first.
-
-    Args:
-        points: (N, 3) positions.
-        k: Neighbours per point (self included), k <= N.
-
-    Returns:
-        (N, k) int64 indices.
-    """
-    return torch.cdist(points, points).topk(k, dim=1, largest=False).indices
-
-
-class _GatherRows(torch.autograd.Function):
-    """``x.to(dtype).index_select(1, index)``, whose backward adds the gradient into a zero tensor of x's dtype.
-
-    The same values and gradients as ``x.index_select(1, index).to(dtype)`` (a cast commutes with a gather; the
-    backward of either casts the incoming gradient to x's dtype and index-adds it), without making the gathered
-    tensor in x's dtype first: under bf16 autocast, a float32 gather k times the size of x that a matrix product
-    would then cast.
-    """
-
-    @staticmethod
-    def forward(ctx, x: torch.Tensor, index: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
-        ctx.save_for_backward(index)
-        ctx.shape, ctx.in_dtype = x.shape, x.dtype
-        return x.to(dtype).index_select(1, index)
-
-    @staticmethod
-    def backward(ctx, grad: torch.Tensor):
-        (index,) = ctx.saved_tensors
-        out = torch.zeros(ctx.shape, dtype=ctx.in_dtype, device=grad.device)
-        return out.index_add_(1, index, grad.to(ctx.in_dtype)), None, None
-
-
-def gather_rows(x: torch.Tensor, index: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
-    """Rows ``index`` of x (B, N, C) along dim 1, as ``dtype`` (default x's): (B, len(index), C)."""
-    if dtype is None or dtype == x.dtype:
-        return x.index_select(1, index)
-    return _GatherRows.apply(x, index, dtype)
-
-
-class NeighbourTables(NamedTuple):
-    """Index tables of :func:`neighbour_sum` for one batch size (:func:`neighbour_tables`), int32.
-
-    Attributes:
-        forward: (B N H, k) rows of the (B N, C) features summed into each bag (b, i, h): b N + nbr[i, j].
-        reverse: (B N k H,) rows of the (B N H, C) incoming gradient summed into each bag (b, m), grouped by m:
-            every (i, j, h) with nbr[i, j] = m, as (b N + i) H + h.
-        reverse_weight: (B N k H,) where each reverse entry's weight is in the (B N H k,) flat weights:
-            ((b N + i) H + h) k + j.
-        reverse_offsets: (B N,) start of each bag (b, m) in ``reverse``.
-    """
-
-    forward: torch.Tensor
-    reverse: torch.Tensor
-    reverse_weight: torch.Tensor
-    reverse_offsets: torch.Tensor
-
-
-def neighbour_tables(neighbors: torch.Tensor, batch: int, heads: int) -> NeighbourTables:
-    """The tables of :func:`neighbour_sum` for ``neighbors`` (N, k) at ``batch`` and ``heads``, on its device.
-
-    Built on the CPU from the graph and copied (outside any CUDA-graph capture: the graph step's eager warm-up
-    steps build them); on the meta device, tables of the right shapes.
-
-    Raises:
-        ValueError: An index out of [0, N), or tables of 2**31 entries or more.
-    """
-    n, k = neighbors.shape
-    if batch * n * k * heads >= 2**31:
-        raise ValueError(f"neighbour_tables: {batch} x {n} x {k} x {heads} entries do not fit int32 indices")
-    device = neighbors.device
-    if device.type == "meta":
-        empty = partial(torch.zeros, dtype=torch.int32, device=device)
-        return NeighbourTables(
-            empty(batch * n * heads, k), empty(batch * n * k * heads), empty(batch * n * k * heads), empty(batch * n)
-        )
-    if device.type == "cuda" and torch.cuda.is_current_stream_capturing():
-        raise RuntimeError("neighbour_tables: built during a CUDA-graph capture; run the step once eagerly first")
-    nbr = neighbors.detach().to("cpu", torch.int64)
-    if nbr.numel() and (int(nbr.min()) < 0 or int(nbr.max()) >= n):
-        raise ValueError(f"neighbour_tables: neighbour indices must lie in [0, {n})")
-    b = torch.arange(batch).view(batch, 1, 1, 1)
-    forward = (b * n + nbr.view(1, n, 1, k)).expand(batch, n, heads, k).reshape(batch * n * heads, k)
-    target = nbr.reshape(-1)  # edge e = i k + j -> m
-    order = torch.sort(target, stable=True).indices  # edges grouped by target m
-    i, j = (order // k).view(-1, 1), (order % k).view(-1, 1)
-    h = torch.arange(heads).view(1, heads)
-    rows = (i * heads + h).reshape(-1)  # per edge of m's group, every head: (i H + h) for b = 0
-    weight = ((i * heads + h) * k + j).reshape(-1)
-    reverse = (b.view(batch, 1) * (n * heads) + rows).reshape(-1)
-    reverse_weight = (b.view(batch, 1) * (n * heads * k) + weight).reshape(-1)
-    starts = torch.cumsum(torch.bincount(target, minlength=n) * heads, 0) - torch.bincount(target, minlength=n) * heads
-    offsets = (b.view(batch, 1) * (n * k * heads) + starts).reshape(-1)
-    tables = (forward, reverse, reverse_weight, offsets)
-    return NeighbourTables(*(t.to(device=device, dtype=torch.int32) for t in tables))
-
-
-class _NeighbourSum(torch.autograd.Function):
-    """:func:`neighbour_sum`: forward and backward as ``F.embedding_bag`` sums over the fixed graph's tables."""
-
-    @staticmethod
-    def forward(ctx, y, alpha, tables, dtype):
-        b, n, c = y.shape
-        k, heads = alpha.shape[2], alpha.shape[3]
-        with torch.autocast(y.device.type, enabled=False) if y.device.type in ("cuda", "cpu") else nullcontext():
-            rows = y.detach().to(dtype).reshape(b * n, c)
-            weights = alpha.detach().to(dtype).transpose(2, 3).reshape(b * n * heads, k)
-            pooled = F.embedding_bag(tables.forward, rows, mode="sum", per_sample_weights=weights)
-        ctx.save_for_backward(rows, weights)
-        ctx.tables, ctx.shape, ctx.dtypes = tables, (b, n, c, k, heads), (y.dtype, alpha.dtype)
-        return pooled.view(b, n, heads, c)
-
-    @staticmethod
-    def backward(ctx, grad):
-        rows, weights = ctx.saved_tensors
-        tables, (b, n, c, k, heads) = ctx.tables, ctx.shape
-        grad_y = grad_alpha = None
-        device = rows.device.type
-        with torch.autocast(device, enabled=False) if device in ("cuda", "cpu") else nullcontext():
-            g = grad.to(rows.dtype).reshape(b * n * heads, c)
-            if ctx.needs_input_grad[0]:  # d y[b, m] = sum over (i, j, h) with nbr[i, j] = m of alpha g[b, i, h]
-                reverse_weights = weights.reshape(-1).index_select(0, tables.reverse_weight)
-                grad_y = F.embedding_bag(
-                    tables.reverse, g, tables.reverse_offsets, mode="sum", per_sample_weights=reverse_weights
-                )
-                grad_y = grad_y.view(b, n, c).to(ctx.dtypes[0])
-            if ctx.needs_input_grad[1]:  # d alpha[b, i, j, h] = g[b, i, h] . y[b, nbr[i, j]]: embedding_bag's own
-                with torch.enable_grad():
-                    w = weights.detach().requires_grad_(True)
-                    out = F.embedding_bag(tables.forward, rows, mode="sum", per_sample_weights=w)
-                    (grad_w,) = torch.autograd.grad(out, w, g)
-                grad_alpha = grad_w.view(b, n, heads, k).transpose(2, 3).to(ctx.dtypes[1])
-        return grad_y, grad_alpha, None, None
-
-
-def neighbour_sum(
-    y: torch.Tensor, alpha: torch.Tensor, tables: NeighbourTables, dtype: torch.dtype | None = None
-) -> torch.Tensor:
-    """``pooled[b, i, h] = sum_j alpha[b, i, j, h] y[b, nbr[i, j]]`` for y (B, N, C), alpha (B, N, k, H): (B, N, H, C).
-
-    The same values as gathering the neighbours, (B, N, k, C), and multiplying by alpha, without making that
-    tensor: the forward is one ``F.embedding_bag`` weighted sum over the (B N, C) rows of y per bag (b, i, h); the
-    backward sums the incoming gradient into y over the graph's reverse table (another ``embedding_bag``: no
-    atomics, no sort) and takes alpha's gradient from ``embedding_bag``'s per-sample-weight backward (a fused dot
-    product per edge). Both inputs are cast to ``dtype`` (default y's) and the sums accumulate in float32 at
-    least; the result is in ``dtype``, the gradients in the inputs' dtypes. ``tables``: :func:`neighbour_tables`.
-    """
-    if dtype is None:
-        dtype = y.dtype
-    b, n, _ = y.shape
-    if alpha.shape[:2] != (b, n) or tables.forward.shape != (b * n * alpha.shape[3], alpha.shape[2]):
-        raise ValueError(
-            f"neighbour_sum: y {tuple(y.shape)} and alpha {tuple(alpha.shape)} do not match tables made for "
-            f"{tables.forward.shape[0]} bags of {tables.forward.shape[1]} neighbours"
-        )
-    return _NeighbourSum.apply(y, alpha, tables, dtype)
-
-
 class GATLayer(nn.Module):
     """Graph-attention layer (Velickovic et al.) on a fixed k-NN graph, in a pre-norm residual block.
 
@@ -457,16 +304,19 @@ class GATLayer(nn.Module):
     at a third of the memory traffic); ``gather_in_compute_dtype = False`` (an attribute, for comparison)
     gathers in float32.
 
-    ``aggregate = "embedding_bag"`` (the default) does not gather at all: :func:`neighbour_sum` forms
-    sum_j alpha_ij y_j from the rows of y, and its backward sums over the graph's reverse table, instead of a
-    (B, N, k, C) gathered tensor, its (B, N, k, C) gradient and the atomic index-add of that gradient into y.
-    ``aggregate = "gather"`` (an attribute, for comparison; the same values) gathers as described above.
+    How sum_j alpha_ij y_j is formed, ``aggregate`` (an attribute; the same values each way):
+
+    - ``"gather_table"`` (the default): gathered as above (:func:`gather_neighbours`), the gather's backward a sum
+      over the graph's reverse table, instead of a float32 copy of the (B, N, k, C) gradient index-added into y
+      with atomics;
+    - ``"gather"``: gathered as above, the gather's backward an index-add (what the layer ran before);
+    - ``"embedding_bag"``: no gathered tensor in the forward pass: :func:`neighbour_sum`'s ``embedding_bag`` sums.
     """
 
     #: Gather the neighbours' features in the autocast dtype (True) or in the features' own dtype (False).
     gather_in_compute_dtype: bool = True
-    #: How sum_j alpha_ij y_j is formed: ``"embedding_bag"`` (:func:`neighbour_sum`) or ``"gather"``.
-    aggregate: str = "embedding_bag"
+    #: How sum_j alpha_ij y_j is formed: ``"gather_table"``, ``"gather"`` or ``"embedding_bag"``.
+    aggregate: str = "gather_table"
 
     def __init__(self, dim: int, heads: int, dropout: float) -> None:
         super().__init__()
@@ -494,14 +344,21 @@ class GATLayer(nn.Module):
         kind = y.device.type
         autocast = kind in ("cuda", "cpu") and torch.is_autocast_enabled(kind)  # (no autocast on "meta")
         dtype = torch.get_autocast_dtype(kind) if autocast else None
-        if self.aggregate == "embedding_bag":
+        gather_dtype = dtype if self.gather_in_compute_dtype else None
+        if self.aggregate in ("gather_table", "embedding_bag"):
             tables = neighbour_tables(neighbors, b, heads) if tables is None else tables
-            pooled = neighbour_sum(y, alpha, tables, dtype)  # sum_j alpha_ij y_j, (B, N, H, C)
-        elif self.aggregate == "gather":
-            neighbours = gather_rows(y, flat, dtype if self.gather_in_compute_dtype else None).view(b, n, k, c)
+        if self.aggregate == "gather_table":
+            neighbours = gather_neighbours(y, neighbors, tables, gather_dtype)
             pooled = alpha.transpose(2, 3) @ neighbours  # sum_j alpha_ij y_j, (B, N, H, C)
+        elif self.aggregate == "gather":
+            neighbours = gather_rows(y, flat, gather_dtype).view(b, n, k, c)
+            pooled = alpha.transpose(2, 3) @ neighbours
+        elif self.aggregate == "embedding_bag":
+            pooled = neighbour_sum(y, alpha, tables, dtype)
         else:
-            raise ValueError(f"GATLayer.aggregate must be 'embedding_bag' or 'gather', got {self.aggregate!r}")
+            raise ValueError(
+                f"GATLayer.aggregate must be 'gather_table', 'gather' or 'embedding_bag', got {self.aggregate!r}"
+            )
         w_out = torch.einsum("phc,hcd->phd", self.out.weight.view(c, heads, c), w).reshape(c, heads * c)
         x = x + F.linear(pooled.reshape(b, n, heads * c), w_out, self.out.bias)
         return x + self.ffn(self.norm2(x))
@@ -545,7 +402,7 @@ class GNNBackbone(nn.Module):
     def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, N, C) -> g (B, C), t (B, N, C)."""
         x = z
-        uses_tables = any(layer.aggregate == "embedding_bag" for layer in self.layers)
+        uses_tables = any(layer.aggregate in ("gather_table", "embedding_bag") for layer in self.layers)
         tables = self.tables(z.shape[0]) if uses_tables else None
         for layer in self.layers:
             x = layer(x, self.neighbors, tables)

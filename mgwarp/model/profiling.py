@@ -27,9 +27,12 @@ def meta_model(config: ModelConfig) -> MorphoGuard:
 
 
 def _embedding_bag_flops(weight_shape, indices_shape, *args, **kwargs) -> int:
-    """2 FLOPs per (index, feature) of an ``embedding_bag`` weighted sum (the GNN's :func:`neighbour_sum`): the
-    multiply-accumulates of the product it replaces."""
-    return 2 * math.prod(indices_shape) * weight_shape[-1]
+    """2 FLOPs per (index, feature) of an ``embedding_bag`` weighted sum (the GNN's
+    :func:`~mgwarp.model.neighbours.neighbour_sum`): the multiply-accumulates of the product it replaces. An
+    unweighted sum (the reverse-table backward of :func:`~mgwarp.model.neighbours.gather_neighbours`, in place
+    of an index-add) counts none, as ``FlopCounterMode`` counts no index-add."""
+    weighted = kwargs.get("per_sample_weights", args[4] if len(args) > 4 else None) is not None
+    return 2 * math.prod(indices_shape) * weight_shape[-1] if weighted else 0
 
 
 #: FLOP formulas ``FlopCounterMode`` lacks, for the ops the models run (``_embedding_bag_forward_only`` where no

@@ -1,0 +1,230 @@
+"""Gathers and sums over a fixed neighbour graph (the GNN backbone's k-NN graph of the material points).
+
+A node i of the (N, k) graph ``neighbors`` has k neighbours nbr[i, j], itself first. Features are batched,
+(B, N, C). :func:`gather_rows` gathers the neighbours' rows, optionally in another dtype; :func:`gather_neighbours`
+gathers them too, with a backward that sums each node's incoming edge gradients over the graph's reverse table
+(:class:`NeighbourTables`) instead of index-adding them; :func:`neighbour_sum` forms the attention-weighted sums
+sum_j alpha_ij y_j without a gathered tensor. The tables are int32, made once per batch size on the CPU.
+"""
+
+from __future__ import annotations
+
+from contextlib import nullcontext
+from functools import partial
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+
+
+def knn_graph(points: torch.Tensor, k: int) -> torch.Tensor:
+    """Indices of the k nearest neighbours of every point, itself first.
+
+    Args:
+        points: (N, 3) positions.
+        k: Neighbours per point (self included), k <= N.
+
+    Returns:
+        (N, k) int64 indices.
+    """
+    return torch.cdist(points, points).topk(k, dim=1, largest=False).indices
+
+
+class _GatherRows(torch.autograd.Function):
+    """``x.to(dtype).index_select(1, index)``, whose backward adds the gradient into a zero tensor of x's dtype.
+
+    The same values and gradients as ``x.index_select(1, index).to(dtype)`` (a cast commutes with a gather; the
+    backward of either casts the incoming gradient to x's dtype and index-adds it), without making the gathered
+    tensor in x's dtype first: under bf16 autocast, a float32 gather k times the size of x that a matrix product
+    would then cast.
+    """
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, index: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+        ctx.save_for_backward(index)
+        ctx.shape, ctx.in_dtype = x.shape, x.dtype
+        return x.to(dtype).index_select(1, index)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        (index,) = ctx.saved_tensors
+        out = torch.zeros(ctx.shape, dtype=ctx.in_dtype, device=grad.device)
+        return out.index_add_(1, index, grad.to(ctx.in_dtype)), None, None
+
+
+def gather_rows(x: torch.Tensor, index: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
+    """Rows ``index`` of x (B, N, C) along dim 1, as ``dtype`` (default x's): (B, len(index), C)."""
+    if dtype is None or dtype == x.dtype:
+        return x.index_select(1, index)
+    return _GatherRows.apply(x, index, dtype)
+
+
+class NeighbourTables(NamedTuple):
+    """Index tables of a fixed neighbour graph (N, k) for one batch size B and H heads (:func:`neighbour_tables`),
+    int32. Edge e = i k + j of node i points to its neighbour nbr[i, j]; the reverse bags group the edges by the
+    node they point to, m.
+
+    Attributes:
+        edge_reverse: (B N k,) the rows b N k + e of a (B N k, C) per-edge tensor, grouped by bag (b, m).
+        edge_offsets: (B N,) start of each bag (b, m) in ``edge_reverse``.
+        edges: (B N k,) the neighbour of every edge as a row of a (B N, C) per-node tensor: b N + nbr[i, j].
+        forward: (B N H, k) the rows b N + nbr[i, j] summed into each bag (b, i, h).
+        reverse: (B N k H,) the rows (b N + i) H + h of a (B N H, C) tensor, for every edge (i, j) and head h,
+            grouped by bag (b, m = nbr[i, j]).
+        reverse_weight: (B N k H,) where each ``reverse`` entry's weight is in the (B N H k,) flat weights of the
+            ``forward`` bags: ((b N + i) H + h) k + j.
+        reverse_offsets: (B N,) start of each bag (b, m) in ``reverse``.
+    """
+
+    edge_reverse: torch.Tensor
+    edge_offsets: torch.Tensor
+    edges: torch.Tensor
+    forward: torch.Tensor
+    reverse: torch.Tensor
+    reverse_weight: torch.Tensor
+    reverse_offsets: torch.Tensor
+
+
+def neighbour_tables(neighbors: torch.Tensor, batch: int, heads: int) -> NeighbourTables:
+    """:class:`NeighbourTables` of ``neighbors`` (N, k) at ``batch`` and ``heads``, on the graph's device.
+
+    Built on the CPU and copied: outside any CUDA-graph capture (the graph step's eager warm-up steps build
+    them); on the meta device, tables of the right shapes.
+
+    Raises:
+        ValueError: An index out of [0, N), or tables of 2**31 entries or more.
+        RuntimeError: Called during a CUDA-graph capture.
+    """
+    n, k = neighbors.shape
+    if batch * n * k * heads >= 2**31:
+        raise ValueError(f"neighbour_tables: {batch} x {n} x {k} x {heads} entries do not fit int32 indices")
+    device = neighbors.device
+    if device.type == "meta":
+        empty = partial(torch.zeros, dtype=torch.int32, device=device)
+        edges, nodes, entries = batch * n * k, batch * n, batch * n * k * heads
+        shapes = ((edges,), (nodes,), (edges,), (nodes * heads, k), (entries,), (entries,), (nodes,))
+        return NeighbourTables(*(empty(shape) for shape in shapes))
+    if device.type == "cuda" and torch.cuda.is_current_stream_capturing():
+        raise RuntimeError("neighbour_tables: built during a CUDA-graph capture; run the step once eagerly first")
+    nbr = neighbors.detach().to("cpu", torch.int64)
+    if nbr.numel() and (int(nbr.min()) < 0 or int(nbr.max()) >= n):
+        raise ValueError(f"neighbour_tables: neighbour indices must lie in [0, {n})")
+    b = torch.arange(batch).view(batch, 1)
+    target = nbr.reshape(-1)  # edge e = i k + j -> m
+    order = torch.sort(target, stable=True).indices  # the edges grouped by the node they point to
+    in_degree = torch.bincount(target, minlength=n)
+    starts = torch.cumsum(in_degree, 0) - in_degree
+    edge_reverse = b * (n * k) + order
+    edge_offsets = b * (n * k) + starts
+    edges = b * n + target
+    forward = (b.view(batch, 1, 1, 1) * n + nbr.view(1, n, 1, k)).expand(batch, n, heads, k)
+    i, j = (order // k).view(-1, 1), (order % k).view(-1, 1)
+    h = torch.arange(heads).view(1, heads)
+    reverse = b * (n * heads) + (i * heads + h).reshape(-1)  # per edge of m's group, every head
+    reverse_weight = b * (n * heads * k) + ((i * heads + h) * k + j).reshape(-1)
+    reverse_offsets = b * (n * k * heads) + starts * heads
+    flat = (edge_reverse, edge_offsets, edges, forward, reverse, reverse_weight, reverse_offsets)
+    shaped = [t.reshape(-1) for t in flat]
+    shaped[3] = forward.reshape(batch * n * heads, k)
+    return NeighbourTables(*(t.to(device=device, dtype=torch.int32) for t in shaped))
+
+
+def _no_autocast(device: torch.device):
+    """Autocast off on ``device`` (the embedding_bag sums run in the dtypes they are given)."""
+    return torch.autocast(device.type, enabled=False) if device.type in ("cuda", "cpu") else nullcontext()
+
+
+class _GatherRowsByTable(torch.autograd.Function):
+    """:func:`gather_neighbours`: the gather of :func:`gather_rows`, whose backward sums over the reverse table."""
+
+    @staticmethod
+    def forward(ctx, x, index, tables, dtype):
+        ctx.tables, ctx.shape, ctx.in_dtype = tables, x.shape, x.dtype
+        return x.detach().to(dtype).index_select(1, index)
+
+    @staticmethod
+    def backward(ctx, grad):
+        b, n, c = ctx.shape
+        with _no_autocast(grad.device):
+            rows = grad.contiguous().view(-1, c)  # (B N k, C), in the gather's dtype
+            summed = F.embedding_bag(ctx.tables.edge_reverse, rows, ctx.tables.edge_offsets, mode="sum")
+        return summed.view(b, n, c).to(ctx.in_dtype), None, None, None
+
+
+def gather_neighbours(
+    x: torch.Tensor, neighbors: torch.Tensor, tables: NeighbourTables, dtype: torch.dtype | None = None
+) -> torch.Tensor:
+    """The neighbours' rows of x (B, N, C) as ``dtype`` (default x's): (B, N, k, C), ``x[:, neighbors]``.
+
+    The values of :func:`gather_rows`; the backward sums each node's incoming edge gradients over the graph's
+    reverse table (one ``F.embedding_bag`` sum: no atomics, and no float32 copy of the (B, N, k, C) gradient),
+    in float32 and rounded once to ``dtype``, then cast to x's dtype, where index-adding sums the ``dtype`` edge
+    gradients in x's dtype. ``tables``: :func:`neighbour_tables` of ``neighbors`` at x's batch size.
+    """
+    b, n, c = x.shape
+    k = neighbors.shape[1]
+    if tables.edge_offsets.shape != (b * n,) or tables.edge_reverse.shape != (b * n * k,):
+        raise ValueError(
+            f"gather_neighbours: x {tuple(x.shape)} and neighbors {tuple(neighbors.shape)} do not match tables of "
+            f"{tables.edge_offsets.shape[0]} bags and {tables.edge_reverse.shape[0]} edges"
+        )
+    index = neighbors.reshape(-1)
+    return _GatherRowsByTable.apply(x, index, tables, x.dtype if dtype is None else dtype).view(b, n, k, c)
+
+
+class _NeighbourSum(torch.autograd.Function):
+    """:func:`neighbour_sum`: the sums as ``F.embedding_bag`` over the fixed graph's tables."""
+
+    @staticmethod
+    def forward(ctx, y, alpha, tables, dtype):
+        b, n, c = y.shape
+        k, heads = alpha.shape[2], alpha.shape[3]
+        with _no_autocast(y.device):
+            rows = y.detach().to(dtype).reshape(b * n, c)
+            weights = alpha.detach().to(dtype).transpose(2, 3).reshape(b * n * heads, k)
+            pooled = F.embedding_bag(tables.forward, rows, mode="sum", per_sample_weights=weights)
+        ctx.save_for_backward(rows, weights)
+        ctx.tables, ctx.shape, ctx.dtypes = tables, (b, n, c, k, heads), (y.dtype, alpha.dtype)
+        return pooled.view(b, n, heads, c)
+
+    @staticmethod
+    def backward(ctx, grad):
+        rows, weights = ctx.saved_tensors
+        tables, (b, n, c, k, heads) = ctx.tables, ctx.shape
+        grad_y = grad_alpha = None
+        with _no_autocast(rows.device):
+            g = grad.to(rows.dtype).reshape(b * n * heads, c)
+            if ctx.needs_input_grad[0]:  # d y[b, m] = sum over (i, j, h) with nbr[i, j] = m of alpha g[b, i, h]
+                reverse_weights = weights.reshape(-1).index_select(0, tables.reverse_weight)
+                grad_y = F.embedding_bag(
+                    tables.reverse, g, tables.reverse_offsets, mode="sum", per_sample_weights=reverse_weights
+                )
+                grad_y = grad_y.view(b, n, c).to(ctx.dtypes[0])
+            if ctx.needs_input_grad[1]:  # d alpha[b, i, j, h] = g[b, i, h] . y[b, nbr[i, j]]
+                neighbours = rows.index_select(0, tables.edges).view(b * n, k, c)
+                grad_w = torch.bmm(g.view(b * n, heads, c), neighbours.transpose(1, 2))  # (B N, H, k)
+                grad_alpha = grad_w.view(b, n, heads, k).transpose(2, 3).to(ctx.dtypes[1])
+        return grad_y, grad_alpha, None, None
+
+
+def neighbour_sum(
+    y: torch.Tensor, alpha: torch.Tensor, tables: NeighbourTables, dtype: torch.dtype | None = None
+) -> torch.Tensor:
+    """``pooled[b, i, h] = sum_j alpha[b, i, j, h] y[b, nbr[i, j]]`` for y (B, N, C), alpha (B, N, k, H): (B, N, H, C).
+
+    The values of gathering the neighbours, (B, N, k, C), and multiplying by alpha, without making that tensor
+    in the forward pass: one ``F.embedding_bag`` weighted sum over the (B N, C) rows of y per bag (b, i, h). The
+    backward sums the incoming gradient into y over the graph's reverse table (a second ``embedding_bag``: no
+    atomics) and forms alpha's gradient from the gathered neighbours (one batched product, as the gathering path
+    does). Both inputs are cast to ``dtype`` (default y's), the sums accumulate in float32 at least and are
+    rounded to ``dtype``; the gradients come in the inputs' dtypes. ``tables``: :func:`neighbour_tables`.
+    """
+    if dtype is None:
+        dtype = y.dtype
+    b, n, _ = y.shape
+    if alpha.shape[:2] != (b, n) or tables.forward.shape != (b * n * alpha.shape[3], alpha.shape[2]):
+        raise ValueError(
+            f"neighbour_sum: y {tuple(y.shape)} and alpha {tuple(alpha.shape)} do not match tables made for "
+            f"{tables.forward.shape[0]} bags of {tables.forward.shape[1]} neighbours"
+        )
+    return _NeighbourSum.apply(y, alpha, tables, dtype)
