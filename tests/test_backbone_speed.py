@@ -176,6 +176,27 @@ def test_gnn_backbone_keeps_its_tables_per_batch_size_and_remakes_them_for_a_loa
     assert len(model._tables) == 3
 
 
+@pytest.mark.parametrize("aggregate", ["gather_table", "embedding_bag"])
+def test_gnn_inference_gathers_and_makes_no_tables(aggregate, monkeypatch):
+    """Without a gradient to record (evaluation, the learned controller) every path gathers, with the values of
+    "gather", and makes no index tables (which cannot be made inside a CUDA-graph capture)."""
+    config = _config("gnn")
+    torch.manual_seed(0)
+    model = GNNBackbone(config, torch.rand(config.n_points, 3)).eval()
+    z = torch.randn(5, config.n_points, config.width)
+    monkeypatch.setattr(GATLayer, "aggregate", "gather")
+    with torch.no_grad():
+        want = model(z)
+    monkeypatch.setattr(GATLayer, "aggregate", aggregate)
+    with torch.no_grad():
+        got = model(z)
+    assert model._tables == {}
+    for a, b in zip(got, want, strict=True):
+        assert torch.equal(a, b)
+    model(z.requires_grad_(True))  # training: the tables of that batch size
+    assert [key[0] for key in model._tables] == [5]
+
+
 def _loss_and_grads(model, config, precision: str):
     model.zero_grad()
     dtype = torch.float64 if precision == "float64" else torch.float32

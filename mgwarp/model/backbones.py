@@ -311,6 +311,10 @@ class GATLayer(nn.Module):
       with atomics;
     - ``"gather"``: gathered as above, the gather's backward an index-add (what the layer ran before);
     - ``"embedding_bag"``: no gathered tensor in the forward pass: :func:`neighbour_sum`'s ``embedding_bag`` sums.
+
+    Without a backward pass to serve (no gradient recorded: inference, evaluation) every setting gathers as
+    ``"gather"`` does, so the index tables (made once per batch size, outside any CUDA-graph capture) are made
+    for training batches only.
     """
 
     #: Gather the neighbours' features in the autocast dtype (True) or in the features' own dtype (False).
@@ -345,20 +349,22 @@ class GATLayer(nn.Module):
         autocast = kind in ("cuda", "cpu") and torch.is_autocast_enabled(kind)  # (no autocast on "meta")
         dtype = torch.get_autocast_dtype(kind) if autocast else None
         gather_dtype = dtype if self.gather_in_compute_dtype else None
-        if self.aggregate in ("gather_table", "embedding_bag"):
-            tables = neighbour_tables(neighbors, b, heads) if tables is None else tables
-        if self.aggregate == "gather_table":
-            neighbours = gather_neighbours(y, neighbors, tables, gather_dtype)
-            pooled = alpha.transpose(2, 3) @ neighbours  # sum_j alpha_ij y_j, (B, N, H, C)
-        elif self.aggregate == "gather":
-            neighbours = gather_rows(y, flat, gather_dtype).view(b, n, k, c)
-            pooled = alpha.transpose(2, 3) @ neighbours
-        elif self.aggregate == "embedding_bag":
-            pooled = neighbour_sum(y, alpha, tables, dtype)
-        else:
+        if self.aggregate not in ("gather_table", "gather", "embedding_bag"):
             raise ValueError(
                 f"GATLayer.aggregate must be 'gather_table', 'gather' or 'embedding_bag', got {self.aggregate!r}"
             )
+        # the tables serve the backward pass: without one (inference, evaluation) every path gathers
+        aggregate = self.aggregate if torch.is_grad_enabled() and (y.requires_grad or alpha.requires_grad) else "gather"
+        if aggregate != "gather":
+            tables = neighbour_tables(neighbors, b, heads) if tables is None else tables
+        if aggregate == "gather_table":
+            neighbours = gather_neighbours(y, neighbors, tables, gather_dtype)
+            pooled = alpha.transpose(2, 3) @ neighbours  # sum_j alpha_ij y_j, (B, N, H, C)
+        elif aggregate == "gather":
+            neighbours = gather_rows(y, flat, gather_dtype).view(b, n, k, c)
+            pooled = alpha.transpose(2, 3) @ neighbours
+        else:
+            pooled = neighbour_sum(y, alpha, tables, dtype)
         w_out = torch.einsum("phc,hcd->phd", self.out.weight.view(c, heads, c), w).reshape(c, heads * c)
         x = x + F.linear(pooled.reshape(b, n, heads * c), w_out, self.out.bias)
         return x + self.ffn(self.norm2(x))
@@ -402,7 +408,8 @@ class GNNBackbone(nn.Module):
     def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, N, C) -> g (B, C), t (B, N, C)."""
         x = z
-        uses_tables = any(layer.aggregate in ("gather_table", "embedding_bag") for layer in self.layers)
+        training = torch.is_grad_enabled() and (z.requires_grad or any(p.requires_grad for p in self.parameters()))
+        uses_tables = training and any(layer.aggregate != "gather" for layer in self.layers)
         tables = self.tables(z.shape[0]) if uses_tables else None
         for layer in self.layers:
             x = layer(x, self.neighbors, tables)
