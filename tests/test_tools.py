@@ -316,8 +316,10 @@ def test_bench_backbones_times_every_cnn_path_and_projects_a_full_run(tmp_path, 
 def test_bench_backbones_times_every_gnn_path(tmp_path):
     bench = _load("bench_backbones")
     seen = []  # the report is rewritten after every row
-    rows = bench.run(["gnn"], "cpu", batch_size=2, n_points=32, steps=1, on_row=lambda r: seen.append(len(r)))
-    assert seen == [1, 2, 3, 4]
+    on_row = lambda r: seen.append([x["error"] for x in r])  # noqa: E731
+    rows = bench.run(["gnn"], "cpu", batch_size=2, n_points=32, steps=1, on_row=on_row)
+    assert [errors.count(None) for errors in seen] == [1, 2, 3, 4]
+    assert seen[0] == ["skipped: not timed yet"] * 3 + [None]  # the default first, listed last
     assert [(r["aggregate"], r["gather"], r["upsample"], r["cudnn_benchmark"], r["error"]) for r in rows] == [
         ("gather", "float32", None, False, None),
         ("gather", "compute dtype", None, False, None),
@@ -367,6 +369,26 @@ def test_bench_backbones_skips_the_rows_past_its_budget(capsys):
     assert all(r["step_ms"] is None and r["speedup"] is None for r in rows)
     assert bench.format_table(rows).count("| skipped: skipped: the budget") == 0
     assert bench.format_table(rows).count("| skipped: the budget of 0 s was spent |") == 5
+
+
+def test_bench_backbones_rounds_take_turns_and_report_the_median(monkeypatch):
+    bench = _load("bench_backbones")
+    calls, times = [], iter([10.0, 50.0, 30.0, 20.0, 20.0, 40.0])  # samples/s of each timing in call order
+
+    def timed(model, batch, **kwargs):
+        calls.append(type(model.backbone).__name__)
+        return next(times)
+
+    monkeypatch.setattr(bench, "bench_training", timed)
+    rows = bench.run(["mlp", "transformer"], "cpu", batch_size=2, n_points=16, steps=1, rounds=2)
+    assert calls == ["MLPBackbone", "TransformerBackbone", "TransformerBackbone"] * 2
+    by_path = {(r["preset"], r["expand_by"]): r for r in rows}
+    mlp = by_path["mlp_1_5m", None]
+    assert mlp["step_ms_rounds"] == [200.0, 100.0] and mlp["step_ms"] == 150.0  # 2 samples / (10, 20) per s
+    assert by_path["transformer_6x512", "broadcast"]["step_ms_rounds"] == [40.0, 100.0]  # the default first
+    assert by_path["transformer_6x512", "repeat_interleave"]["step_ms_rounds"] == pytest.approx([2000 / 30, 50.0])
+    with pytest.raises(ValueError, match="rounds must be >= 1"):
+        bench.run(["mlp"], "cpu", rounds=0)
 
 
 def test_bench_backbones_states_the_flop_bound_time_at_the_named_gpus_bf16_peak():

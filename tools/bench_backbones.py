@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import gc
+import statistics
 import sys
 import time
 from collections.abc import Callable
@@ -189,19 +190,25 @@ def run(
     done: list[dict] | None = None,
     budget_s: float | None = None,
     t0: float | None = None,
+    rounds: int = 1,
 ) -> list[dict]:
     """Times ``rows`` (default: :func:`plan` of ``backbones``): each gets ``step_ms``, ``samples_per_s``,
     ``run_s`` / ``study_s`` (``RUN_STEPS`` steps, and ``SEEDS`` runs of them, at that step time), ``tflop_per_step``,
-    ``flop_bound_ms`` (None without a known peak), ``peak_mem_gib`` (CUDA), ``wall_s``, or ``error``; a row that
-    would start ``budget_s`` after ``t0`` is skipped (``error`` says so). Returns ``done`` plus these rows,
-    :func:`ordered`; ``on_row`` gets that list after each row (e.g. to rewrite the report files)."""
+    ``flop_bound_ms`` (None without a known peak), ``peak_mem_gib`` (CUDA), ``wall_s``, or ``error``. With
+    ``rounds`` > 1 every row is timed once per round, the rows taking turns (so that a load that comes and goes on
+    a shared machine falls on all of them alike): ``step_ms`` is the median of the rounds' medians, each kept in
+    ``step_ms_rounds``. A timing that would start ``budget_s`` after ``t0`` is skipped (a row with no timing says
+    so in ``error``). Returns ``done`` plus these rows, :func:`ordered`; ``on_row`` gets that list after each
+    timing (e.g. to rewrite the report files)."""
+    if rounds < 1:
+        raise ValueError(f"run: rounds must be >= 1, got {rounds}")
     dev = torch.device(device)
     cuda = dev.type == "cuda"
     t0 = time.perf_counter() if t0 is None else t0
     peak = peak_bf16_flops(benchutil.device_name(str(dev))) if cuda else None
     batch = _random_batch(batch_size, n_points, n_dof, dev)
-    out = list(done or [])
     sizes: dict[str, tuple[float, float, float]] = {}
+    prepared = []
     for row in plan(backbones, cuda) if rows is None else rows:
         row = {**row, "device": str(dev), "batch_size": batch_size, "n_points": n_points, "error": None}
         preset = row["preset"]
@@ -212,40 +219,52 @@ def run(
             sizes[preset] = (params, flops_per_sample(config) / 1e9, training_step_flops(config, batch_size) / 1e12)
         row["params_m"], row["gflops_per_sample"], row["tflop_per_step"] = sizes[preset]
         row["flop_bound_ms"] = None if peak is None else 1e3 * row["tflop_per_step"] * 1e12 / peak
-        timed = dict.fromkeys(("step_ms", "samples_per_s", "run_s", "study_s", "peak_mem_gib", "wall_s"))
-        start = time.perf_counter()
-        if budget_s is not None and start - t0 > budget_s:
-            out.append({**row, **timed, "error": f"skipped: the budget of {budget_s:g} s was spent"})
-            continue
-        benchutil.log(
-            f"backbones: {preset} {_variant_label(row)} ({row['step']}, cudnn benchmark {row['cudnn_benchmark']})"
-        )
-        model = None
-        try:  # a failing row is reported as such and the others still run
+        row.update(dict.fromkeys(("step_ms", "samples_per_s", "run_s", "study_s", "peak_mem_gib")), wall_s=0.0)
+        row["step_ms_rounds"] = []
+        prepared.append(row)
+
+    def report(final: bool = False) -> list[dict]:  # copies: a row not timed yet is listed as such
+        untimed = "skipped: not timed yet"
+        if final and budget_s is not None:
+            untimed = f"skipped: the budget of {budget_s:g} s was spent"
+        shown = [{**r, "error": r["error"] or (None if r["step_ms_rounds"] else untimed)} for r in prepared]
+        return ordered(list(done or []) + shown)
+
+    for _ in range(rounds):
+        for row in prepared:
+            start = time.perf_counter()
+            if (budget_s is not None and start - t0 > budget_s) or row["error"]:
+                continue  # out of time, or failed in an earlier round
+            benchutil.log(
+                f"backbones: {row['preset']} {_variant_label(row)} ({row['step']}, cudnn benchmark "
+                f"{row['cudnn_benchmark']})"
+            )
+            model = None
+            try:  # a failing row is reported as such and the others still run
+                if cuda:
+                    torch.cuda.reset_peak_memory_stats(dev)
+                model = _build(row["preset"], n_points, n_dof, dev, row)
+                with _cudnn_benchmark(row["cudnn_benchmark"]):
+                    rate = bench_training(model, batch, warmup=max(2, steps // 4), steps=steps, graphed=row["graphed"])
+            except Exception as exc:
+                row["error"] = f"{type(exc).__name__}: {exc}"
+                benchutil.log(f"backbones: {row['preset']} FAILED: {row['error']}")
+            else:
+                row["step_ms_rounds"].append(1000.0 * batch_size / rate)
+                step_ms = float(statistics.median(row["step_ms_rounds"]))
+                row.update(step_ms=step_ms, samples_per_s=1000.0 * batch_size / step_ms)
+                row.update(run_s=RUN_STEPS * step_ms / 1000.0, study_s=SEEDS * RUN_STEPS * step_ms / 1000.0)
+                if cuda:
+                    memory = torch.cuda.max_memory_allocated(dev) / 2**30
+                    row["peak_mem_gib"] = max(memory, row["peak_mem_gib"] or 0.0)
+            row["wall_s"] += time.perf_counter() - start
+            if on_row is not None:
+                on_row(report())
+            del model
+            gc.collect()
             if cuda:
-                torch.cuda.reset_peak_memory_stats(dev)
-            model = _build(preset, n_points, n_dof, dev, row)
-            with _cudnn_benchmark(row["cudnn_benchmark"]):
-                rate = bench_training(model, batch, warmup=max(2, steps // 4), steps=steps, graphed=row["graphed"])
-        except Exception as exc:
-            row["error"] = f"{type(exc).__name__}: {exc}"
-            benchutil.log(f"backbones: {preset} FAILED: {row['error']}")
-        else:
-            step_ms = 1000.0 * batch_size / rate
-            timed.update(step_ms=step_ms, samples_per_s=rate, run_s=RUN_STEPS * step_ms / 1000.0)
-            timed["study_s"] = SEEDS * timed["run_s"]
-            if cuda:
-                timed["peak_mem_gib"] = torch.cuda.max_memory_allocated(dev) / 2**30
-        timed["wall_s"] = time.perf_counter() - start
-        out.append({**row, **timed})
-        out = ordered(out)
-        if on_row is not None:
-            on_row(out)
-        del model
-        gc.collect()
-        if cuda:
-            torch.cuda.empty_cache()
-    return ordered(out)
+                torch.cuda.empty_cache()
+    return report(final=True)
 
 
 def _self_time_us(event, cuda: bool) -> float:
@@ -400,6 +419,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="small settings for a CPU smoke run")
     parser.add_argument("--only-defaults", action="store_true", help="time only each backbone's default path")
     parser.add_argument("--budget", type=float, metavar="S", help="skip the rows that would start after S seconds")
+    parser.add_argument(
+        "--rounds", type=int, default=1, metavar="R", help="time every row R times, the rows taking turns (median)"
+    )
     parser.add_argument("--json", metavar="FILE", help="also write the rows, profiles and metadata as JSON")
     parser.add_argument("--markdown", metavar="FILE", help="also write the report as Markdown")
     parser.add_argument(
@@ -414,7 +436,7 @@ def main(argv: list[str] | None = None) -> int:
     batch = args.batch_size or (4 if args.quick else 256)
     points = args.points or (256 if args.quick else N_POINTS)
     steps = args.steps or (2 if args.quick else 20)
-    for name, value in (("--batch-size", batch), ("--points", points), ("--steps", steps)):
+    for name, value in (("--batch-size", batch), ("--points", points), ("--steps", steps), ("--rounds", args.rounds)):
         if value < 1:
             parser.error(f"{name} must be >= 1, got {value}")
     meta = benchutil.metadata(args.device)
@@ -432,7 +454,9 @@ def main(argv: list[str] | None = None) -> int:
         )
         text = (
             f"{meta['device_name']} (`{args.device}`), {meta['date']}, commit {meta['git']['label']}, torch "
-            f"{torch.__version__}; batch {batch}, N = {points}, median of {steps} timed steps per row; training steps "
+            f"{torch.__version__}; batch {batch}, N = {points}, median of {steps} timed steps per row"
+            + (f" (and of {args.rounds} rounds, the rows taking turns)" if args.rounds > 1 else "")
+            + "; training steps "
             f"only; FLOP-bound time: the step's FLOPs {peak_text}.\n\n{format_sizes(rows, peak)}\n\n"
             f"{format_table(rows)}\n"
         )
@@ -453,7 +477,7 @@ def main(argv: list[str] | None = None) -> int:
         wanted = [r for r in wanted if r["default"] and not r["cudnn_benchmark"] and r["graphed"] == cuda]
     first = [r for r in wanted if r["default"] and not r["cudnn_benchmark"] and r["graphed"] == cuda]
     rest = [r for r in wanted if r not in first]
-    common = dict(batch_size=batch, n_points=points, n_dof=N_DOF, steps=steps, on_row=report, t0=t0)
+    common = dict(batch_size=batch, n_points=points, n_dof=N_DOF, steps=steps, on_row=report, t0=t0, rounds=args.rounds)
     rows = run(args.backbones, args.device, rows=first, budget_s=args.budget, **common)
     if args.profile is not None:
         for backbone in args.backbones:
