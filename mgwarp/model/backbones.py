@@ -23,6 +23,15 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from mgwarp.model.neighbours import (
+    NeighbourTables,
+    gather_neighbours,
+    gather_rows,
+    knn_graph,
+    neighbour_sum,
+    neighbour_tables,
+)
+
 if TYPE_CHECKING:
     from mgwarp.model.config import ModelConfig
 
@@ -104,6 +113,17 @@ def linear_upsampling(
     return F.interpolate(eye, size=length_out, mode="linear", align_corners=False)[0].T.to(dtype)
 
 
+def cnn_token_length(n_points: int, kernel_size: int) -> int:
+    """L', the length of :class:`CNNBackbone`'s final feature map for a sequence of ``n_points``: the stem's
+    stride-2 convolution (7 taps, padding 3) and max pooling (3, stride 2, padding 1), then the stride-2 first
+    block of stages 2-4 (``kernel_size`` taps, padding ``kernel_size // 2``)."""
+    length = (n_points + 2 * 3 - 7) // 2 + 1
+    length = (length + 2 * 1 - 3) // 2 + 1
+    for _ in range(3):
+        length = (length + 2 * (kernel_size // 2) - kernel_size) // 2 + 1
+    return length
+
+
 def _conv_2d(x: torch.Tensor, conv: nn.Conv1d) -> torch.Tensor:
     """``conv`` on (B, C, 1, L) as a 2-D convolution of height 1 (the weight viewed as (C_out, C_in, 1, k))."""
     weight = conv.weight.unsqueeze(2).contiguous(memory_format=torch.channels_last)
@@ -127,22 +147,24 @@ class CNNBackbone(nn.Module):
     depth = 2 and k = 9 taps (as many as ResNet-18's 3x3 kernels) this has ~11.2M parameters. t is the final
     feature map, (B, L', 8w) with L' ~ N/32; :meth:`expand` interpolates it linearly back to length N.
 
-    The interpolation is a product with its (N, L') matrix (:func:`linear_upsampling`): on CUDA,
+    The interpolation is a product with its (N, L') matrix (:func:`linear_upsampling`, made once at
+    construction as the buffer ``upsampling``, float64, not saved with the model): on CUDA,
     ``F.interpolate``'s linear 1-D kernels run one thread per output sample that loops over batch x channels,
     and the backward adds with atomics, which made them most of a training step at N = 1038, batch 256 and 512
     channels. ``upsample = "interpolate"`` (an attribute, not a setting: the results are the same) runs
     ``F.interpolate`` for comparison.
 
-    ``layout = "channels_last"`` (an attribute, for comparison; the same parameters and results) runs the
-    network as 2-D convolutions of height 1 on channels-last tensors, (B, C, 1, L) stored as (B, L, C): the
-    layout of the input z and of t, and the one cuDNN's tensor-core kernels read without transposing.
+    ``layout = "channels_last"`` (the default) runs the network as 2-D convolutions of height 1 on channels-last
+    tensors, (B, C, 1, L) stored as (B, L, C): the layout of the input z and of t, and the one cuDNN's
+    tensor-core kernels read without transposing. ``layout = "ncl"`` (an attribute, for comparison; the same
+    parameters and results) runs the Conv1d modules on (B, C, L) tensors.
     """
 
     per_point: ClassVar[bool] = True
     #: How t is brought back to length N: ``"matmul"`` or ``"interpolate"`` (the same values).
     upsample: str = "matmul"
-    #: Memory layout of the convolutions: ``"ncl"`` (Conv1d) or ``"channels_last"`` (the same values).
-    layout: str = "ncl"
+    #: Memory layout of the convolutions: ``"channels_last"`` or ``"ncl"`` (Conv1d; the same values).
+    layout: str = "channels_last"
 
     def __init__(self, config: ModelConfig, reference_points: torch.Tensor | None = None) -> None:
         super().__init__()
@@ -159,6 +181,9 @@ class CNNBackbone(nn.Module):
         self.drop = nn.Dropout(config.dropout)
         self.out_dim = self.token_dim = 8 * w
         self.n_points = config.n_points
+        # the (N, L') interpolation matrix, made once (float64; cast to t's dtype by expand); not saved with the model
+        length = cnn_token_length(config.n_points, config.kernel_size)
+        self.register_buffer("upsampling", linear_upsampling(length, config.n_points, dtype=torch.float64), False)
 
     def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, N, C) -> g (B, 8w), t (B, L', 8w)."""
@@ -192,7 +217,10 @@ class CNNBackbone(nn.Module):
         if self.upsample == "interpolate":
             return F.interpolate(y.transpose(1, 2), size=n, mode="linear", align_corners=False).transpose(1, 2)
         if self.upsample == "matmul":
-            return torch.matmul(linear_upsampling(y.shape[1], n, y.device, y.dtype), y)  # (N, L') @ (B, L', c)
+            matrix = self.upsampling
+            if matrix.shape != (n, y.shape[1]):  # a sequence of another length than the config's N gives
+                matrix = linear_upsampling(y.shape[1], n, y.device, torch.float64)
+            return torch.matmul(matrix.to(y.dtype), y)  # (N, L') @ (B, L', c)
         raise ValueError(f"CNNBackbone.upsample must be 'matmul' or 'interpolate', got {self.upsample!r}")
 
 
@@ -221,9 +249,15 @@ class TransformerBackbone(nn.Module):
     tokens, embedded by Linear(P*C, D) plus a learned position embedding (the MP order is fixed, so a token's
     index identifies its body region), passed through ``depth`` :class:`TransformerBlock` and a LayerNorm, and
     mean-pooled into g. t holds the T tokens; :meth:`expand` repeats every token for its P points.
+
+    :meth:`expand` repeats by broadcasting (a copy whose backward sums over the P copies);
+    ``expand_by = "repeat_interleave"`` (an attribute, for comparison; the same values and gradients) runs
+    ``Tensor.repeat_interleave``, an index gather whose backward adds with atomics.
     """
 
     per_point: ClassVar[bool] = True
+    #: How :meth:`expand` repeats the tokens: ``"broadcast"`` or ``"repeat_interleave"`` (the same values).
+    expand_by: str = "broadcast"
 
     def __init__(self, config: ModelConfig, reference_points: torch.Tensor | None = None) -> None:
         super().__init__()
@@ -245,49 +279,14 @@ class TransformerBackbone(nn.Module):
 
     def expand(self, y: torch.Tensor) -> torch.Tensor:
         """(B, T, c) -> (B, N, c): every token repeated for its P points (the padding's dropped)."""
-        return y.repeat_interleave(self.patch, dim=1)[:, : self.n_points]
-
-
-def knn_graph(points: torch.Tensor, k: int) -> torch.Tensor:
-    """Indices of the k nearest neighbours of every point, itself first.
-
-    Args:
-        points: (N, 3) positions.
-        k: Neighbours per point (self included), k <= N.
-
-    Returns:
-        (N, k) int64 indices.
-    """
-    return torch.cdist(points, points).topk(k, dim=1, largest=False).indices
-
-
-class _GatherRows(torch.autograd.Function):
-    """``x.to(dtype).index_select(1, index)``, whose backward adds the gradient into a zero tensor of x's dtype.
-
-    The same values and gradients as ``x.index_select(1, index).to(dtype)`` (a cast commutes with a gather; the
-    backward of either casts the incoming gradient to x's dtype and index-adds it), without making the gathered
-    tensor in x's dtype first: under bf16 autocast, a float32 gather k times the size of x that a matrix product
-    would then cast.
-    """
-
-    @staticmethod
-    def forward(ctx, x: torch.Tensor, index: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
-        ctx.save_for_backward(index)
-        ctx.shape, ctx.in_dtype = x.shape, x.dtype
-        return x.to(dtype).index_select(1, index)
-
-    @staticmethod
-    def backward(ctx, grad: torch.Tensor):
-        (index,) = ctx.saved_tensors
-        out = torch.zeros(ctx.shape, dtype=ctx.in_dtype, device=grad.device)
-        return out.index_add_(1, index, grad.to(ctx.in_dtype)), None, None
-
-
-def gather_rows(x: torch.Tensor, index: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
-    """Rows ``index`` of x (B, N, C) along dim 1, as ``dtype`` (default x's): (B, len(index), C)."""
-    if dtype is None or dtype == x.dtype:
-        return x.index_select(1, index)
-    return _GatherRows.apply(x, index, dtype)
+        if self.expand_by == "broadcast":
+            b, t, c = y.shape
+            return y.unsqueeze(2).expand(b, t, self.patch, c).reshape(b, t * self.patch, c)[:, : self.n_points]
+        if self.expand_by == "repeat_interleave":
+            return y.repeat_interleave(self.patch, dim=1)[:, : self.n_points]
+        raise ValueError(
+            f"TransformerBackbone.expand_by must be 'broadcast' or 'repeat_interleave', got {self.expand_by!r}"
+        )
 
 
 class GATLayer(nn.Module):
@@ -304,10 +303,24 @@ class GATLayer(nn.Module):
     autocast dtype (:func:`gather_rows`; the same values and gradients as gathering in float32 and casting,
     at a third of the memory traffic); ``gather_in_compute_dtype = False`` (an attribute, for comparison)
     gathers in float32.
+
+    How sum_j alpha_ij y_j is formed, ``aggregate`` (an attribute; the same values each way):
+
+    - ``"gather_table"`` (the default): gathered as above (:func:`gather_neighbours`), the gather's backward a sum
+      over the graph's reverse table, instead of a float32 copy of the (B, N, k, C) gradient index-added into y
+      with atomics;
+    - ``"gather"``: gathered as above, the gather's backward an index-add (what the layer ran before);
+    - ``"embedding_bag"``: no gathered tensor in the forward pass: :func:`neighbour_sum`'s ``embedding_bag`` sums.
+
+    Without a backward pass to serve (no gradient recorded: inference, evaluation) every setting gathers as
+    ``"gather"`` does, so the index tables (made once per batch size, outside any CUDA-graph capture) are made
+    for training batches only.
     """
 
     #: Gather the neighbours' features in the autocast dtype (True) or in the features' own dtype (False).
     gather_in_compute_dtype: bool = True
+    #: How sum_j alpha_ij y_j is formed: ``"gather_table"``, ``"gather"`` or ``"embedding_bag"``.
+    aggregate: str = "gather_table"
 
     def __init__(self, dim: int, heads: int, dropout: float) -> None:
         super().__init__()
@@ -320,8 +333,9 @@ class GATLayer(nn.Module):
         self.ffn = nn.Sequential(nn.Linear(dim, 2 * dim), nn.GELU(), nn.Dropout(dropout), nn.Linear(2 * dim, dim))
         self.drop = nn.Dropout(dropout)
 
-    def forward(self, x: torch.Tensor, neighbors: torch.Tensor) -> torch.Tensor:
-        """x (B, N, C), neighbors (N, k) -> (B, N, C)."""
+    def forward(self, x: torch.Tensor, neighbors: torch.Tensor, tables: NeighbourTables | None = None) -> torch.Tensor:
+        """x (B, N, C), neighbors (N, k) -> (B, N, C). ``tables``: :func:`neighbour_tables` of ``neighbors`` at
+        x's batch size and this layer's heads (made here if None; :class:`GNNBackbone` keeps them per batch size)."""
         b, n, c = x.shape
         heads, k = self.heads, neighbors.shape[1]
         flat = neighbors.reshape(-1)
@@ -334,8 +348,23 @@ class GATLayer(nn.Module):
         kind = y.device.type
         autocast = kind in ("cuda", "cpu") and torch.is_autocast_enabled(kind)  # (no autocast on "meta")
         dtype = torch.get_autocast_dtype(kind) if autocast else None
-        neighbours = gather_rows(y, flat, dtype if self.gather_in_compute_dtype else None).view(b, n, k, c)
-        pooled = alpha.transpose(2, 3) @ neighbours  # sum_j alpha_ij y_j, (B, N, H, C)
+        gather_dtype = dtype if self.gather_in_compute_dtype else None
+        if self.aggregate not in ("gather_table", "gather", "embedding_bag"):
+            raise ValueError(
+                f"GATLayer.aggregate must be 'gather_table', 'gather' or 'embedding_bag', got {self.aggregate!r}"
+            )
+        # the tables serve the backward pass: without one (inference, evaluation) every path gathers
+        aggregate = self.aggregate if torch.is_grad_enabled() and (y.requires_grad or alpha.requires_grad) else "gather"
+        if aggregate != "gather":
+            tables = neighbour_tables(neighbors, b, heads) if tables is None else tables
+        if aggregate == "gather_table":
+            neighbours = gather_neighbours(y, neighbors, tables, gather_dtype)
+            pooled = alpha.transpose(2, 3) @ neighbours  # sum_j alpha_ij y_j, (B, N, H, C)
+        elif aggregate == "gather":
+            neighbours = gather_rows(y, flat, gather_dtype).view(b, n, k, c)
+            pooled = alpha.transpose(2, 3) @ neighbours
+        else:
+            pooled = neighbour_sum(y, alpha, tables, dtype)
         w_out = torch.einsum("phc,hcd->phd", self.out.weight.view(c, heads, c), w).reshape(c, heads * c)
         x = x + F.linear(pooled.reshape(b, n, heads * c), w_out, self.out.bias)
         return x + self.ffn(self.norm2(x))
@@ -365,12 +394,25 @@ class GNNBackbone(nn.Module):
         self.layers = nn.ModuleList(GATLayer(config.width, config.heads, config.dropout) for _ in range(config.depth))
         self.norm = nn.LayerNorm(config.width)
         self.out_dim = self.token_dim = config.width
+        self.heads = config.heads
+        self._tables: dict[tuple[int, str, int], NeighbourTables] = {}  # (batch, device) -> the layers' index tables
+
+    def tables(self, batch: int) -> NeighbourTables:
+        """:func:`neighbour_tables` of the graph at ``batch``, made once per batch size, device and value of the
+        graph (a loaded state dict writes ``neighbors`` in place, which bumps its version counter)."""
+        key = (batch, str(self.neighbors.device), self.neighbors._version)
+        if key not in self._tables:
+            self._tables[key] = neighbour_tables(self.neighbors, batch, self.heads)
+        return self._tables[key]
 
     def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, N, C) -> g (B, C), t (B, N, C)."""
         x = z
+        training = torch.is_grad_enabled() and (z.requires_grad or any(p.requires_grad for p in self.parameters()))
+        uses_tables = training and any(layer.aggregate != "gather" for layer in self.layers)
+        tables = self.tables(z.shape[0]) if uses_tables else None
         for layer in self.layers:
-            x = layer(x, self.neighbors)
+            x = layer(x, self.neighbors, tables)
         x = self.norm(x)
         return x.mean(dim=1), x
 
