@@ -140,7 +140,7 @@ class IKSolver:
             bodies = np.concatenate([bodies, np.setdiff1d(np.arange(robot.body_count), bodies)]).astype(np.int32)
             body_slot = np.empty(robot.body_count, dtype=np.int32)
             body_slot[bodies] = np.arange(robot.body_count, dtype=np.int32)
-            from .collision import ClearanceTerm
+            from .collision.objective import ClearanceTerm
 
             self.clearance = ClearanceTerm(clearance, skin, batch, dev, body_slot)
         self.targeted_body = wp.array(bodies, dtype=int, device=dev)
