@@ -84,6 +84,15 @@ class ClearanceObjective:
             out.append(m)
         return out[0], out[1]
 
+    @classmethod
+    def for_control(cls, pairs: ContactPairs, table: Table | None = Table(), **changes) -> ClearanceObjective:
+        """The closed-loop controllers' safety net (``dls``, and ``hybrid``'s DLS iterations): self targets inside
+        21 mm MP-centre distance (the planner keeps 22 mm, contact is 20 mm) and table targets for spheres below the
+        top, weight 500 each (a tracker's ~700 targets pull the other way: weight 50 lets the arm into the torso);
+        ``changes`` replace fields. Inside the plan's clearances it is inactive, and the solve is the plain one."""
+        values = {"self_margin": 0.021, "table_clearance": 0.0, "self_weight": 500.0, "table_weight": 500.0}
+        return cls(pairs, table=table, **{**values, **changes})
+
 
 class ClearanceTerm:
     """The device side of a :class:`ClearanceObjective` for ``batch`` IK problems: every iteration,

@@ -216,7 +216,8 @@ class LearnedController(Controller):
 
 
 class HybridController(Controller):
-    """The learned step, then ``iterations`` DLS iterations from it towards Mg, then the per-step joint limit."""
+    """The learned step, then ``iterations`` DLS iterations from it towards Mg, then the per-step joint limit.
+    ``clearance``: the DLS iterations' ``mgwarp.collision.ClearanceObjective`` (None: off)."""
 
     name = "hybrid"
 
@@ -231,10 +232,13 @@ class HybridController(Controller):
         gain: float | None = None,
         max_step: float = DEFAULT_MAX_STEP,
         policy: PolicyConfig | None = None,
+        clearance=None,
     ):
         super().__init__(robot, skin, n_worlds, device, max_step)
         self.learned = LearnedController(robot, skin, checkpoint, n_worlds, device, gain, max_step, policy)
-        self.dls = DLSController(robot, skin, n_worlds, device, iterations=iterations, max_step=max_step)
+        self.dls = DLSController(
+            robot, skin, n_worlds, device, iterations=iterations, max_step=max_step, clearance=clearance
+        )
         self.iterations = int(iterations)
 
     def command(self, q, m0, mg):
@@ -273,14 +277,18 @@ def make_controller(
     gain: float | None = None,
     max_step: float = DEFAULT_MAX_STEP,
     policy: PolicyConfig | None = None,
+    clearance=None,
 ) -> Controller:
     """Controller by name for ``n_worlds`` worlds. ``learned`` and ``hybrid`` run ``checkpoint`` (default: the
     shipped model, ``SHIPPED_MODEL``) with the run-time law ``policy`` (``PolicyConfig()``; ``gain`` replaces its
-    gain)."""
+    gain). ``clearance``: the ``mgwarp.collision.ClearanceObjective`` of the DLS IK of ``dls`` and ``hybrid``
+    (None: off; ``learned`` has no IK)."""
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
     if name == "dls":
-        return DLSController(robot, skin, n_worlds, device, max_step=max_step)
+        return DLSController(robot, skin, n_worlds, device, max_step=max_step, clearance=clearance)
     if name == "learned":
         return LearnedController(robot, skin, checkpoint, n_worlds, device, gain, max_step, policy)
-    return HybridController(robot, skin, checkpoint, n_worlds, device, gain=gain, max_step=max_step, policy=policy)
+    return HybridController(
+        robot, skin, checkpoint, n_worlds, device, gain=gain, max_step=max_step, policy=policy, clearance=clearance
+    )

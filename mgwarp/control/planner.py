@@ -40,6 +40,7 @@ import numpy as np
 import torch
 import warp as wp
 
+from ..collision import ClearanceObjective, Table, self_contact_pairs
 from ..ik import IKSolver
 from ..kernels.fk import launch_skin_points
 from ..robot import Robot
@@ -60,6 +61,8 @@ class Push:
         region: Skin region that pushes (its name's prefix before ``_`` names the arm, e.g. ``left_hand``).
         steer: This push's steering gain (None: ``PlannerConfig.steer``).
         mode: ``"point"``, ``"face"`` or ``"line"`` (see the module docstring).
+        height: A face push's contact height as a fraction of the object's height above its base (None:
+            ``PlannerConfig.face_height``).
     """
 
     obj: str
@@ -67,11 +70,19 @@ class Push:
     region: str
     steer: float | None = None
     mode: str = "point"
+    height: float | None = None
 
 
 @dataclass
 class PlannerConfig:
-    """Speeds and clearances of the push planner (lengths in metres, per control step where marked)."""
+    """Speeds and clearances of the push planner (lengths in metres, per control step where marked).
+
+    ``avoidance`` (default on) keeps the planned body clear of itself and of the table: the planner's IK carries a
+    ``mgwarp.collision.ClearanceObjective`` over the whole skin (MP centres of checked link pairs at least
+    ``self_margin`` apart, MP spheres ``table_gap`` above the table top) and face pushes aim at ``face_height`` (or
+    their ``Push.height``). ``avoidance=False`` gives the plans from before (no clearance terms, face pushes at the
+    object's mid-height), in which face-pushing hands dip up to 15 mm into the table and forearms touch the torso.
+    """
 
     approach_step: float = 0.004  # per control step
     push_step: float = 0.001  # per control step
@@ -91,6 +102,12 @@ class PlannerConfig:
     rest_weight: float = 5e-5  # pull of the planned posture towards the start posture (away from limits)
     table_clearance: float | None = 0.005  # MP surfaces of line-pushing arms stay this far above the table [m]
     face_table_clearance: float | None = -0.01  # the same for face-pushing arms (< 0: the MP spheres may dip in)
+    face_height: float = 0.5  # a face push's contact MP aims this fraction of the object's height above its base
+    avoidance: bool = True  # self and table clearance in the planned configurations (see the class docstring)
+    self_margin: float = 0.022  # MP-centre distance the plan keeps between checked link pairs [m] (contact: 0.02)
+    self_weight: float = 50.0  # IK weight of an active self-clearance target
+    table_gap: float = 0.003  # gap the plan keeps between the MP spheres and the table top [m]
+    table_weight: float = 50.0  # IK weight of an active table-clearance target
     line_standoff: float = 0.03  # start of a line push, behind the object's face [m]
     flat_steer_angle: float = 0.2  # largest steering tilt of a face or line push from its push line [rad]
     line_side: float = 0.7  # a line push scores its link's MPs whose normal is within acos(0.7) of the push
@@ -242,8 +259,10 @@ class PushPlanner:
         config: Planner settings.
         table_top: Height of the table top [m] (default: the lowest object base at the first ``plan``).
         device: Warp/torch device of the planner's tensors and IK.
-        clearance: A ``mgwarp.collision.ClearanceObjective`` (made with ``skin=`` the robot's skin) for the
-            planner's IK: self-clearance as one-sided objectives in every solve (None: off).
+        pairs: The link pairs the plan keeps apart with ``config.avoidance`` (default:
+            ``mgwarp.collision.self_contact_pairs`` at world 0's ``q0``, spheres of ``mp_radius``).
+        table: The table the plan keeps clear of with ``config.avoidance`` (a ``mgwarp.collision.Table``; default:
+            the scene's default table at ``table_top``; none when ``table_top`` is None).
 
     Attributes:
         q_plan: ``(n_worlds, n_dof)`` float32 planned configuration (torch).
@@ -266,16 +285,19 @@ class PushPlanner:
         config: PlannerConfig | None = None,
         table_top: float | None = None,
         device: wp.context.Devicelike = "cpu",
-        clearance=None,
+        pairs=None,
+        table=None,
     ):
         if int(n_worlds) < 1:
             raise ValueError(f"n_worlds must be >= 1, got {n_worlds}")
         skin.check_robot(robot)
         self.robot, self.skin, self.stages = robot, skin, stages
-        self._clearance_objective = clearance
         self.n_worlds = E = int(n_worlds)
         self.cfg = config or PlannerConfig()
         self.mp_radius = float(mp_radius)
+        if table_top is None and table is not None:
+            table_top = table.top
+        self._clearance_objective = self._objective(q0, pairs, table, table_top) if self.cfg.avoidance else None
         self.device = str(wp.get_device(device))
         self.torch_device = wp.device_to_torch(self.device)
         self.object_names = list(objects)
@@ -321,6 +343,25 @@ class PushPlanner:
         self.mg = wp.to_torch(self._points_wp)
         self._normals_t = wp.to_torch(self._normals_wp)
         self.reset(q0)
+
+    def _objective(self, q0, pairs, table, table_top):
+        """The planner IK's ``ClearanceObjective`` (self and table terms over the whole skin)."""
+        cfg = self.cfg
+        if pairs is None:
+            q_start = np.asarray(q0, dtype=np.float32).reshape(-1, self.robot.dof_count)[0]
+            pairs = self_contact_pairs(self.robot, self.skin, radius=self.mp_radius, q_start=q_start)
+        if table is None and table_top is not None:
+            table = Table(top=float(table_top))
+        return ClearanceObjective(
+            pairs,
+            table=table,
+            radius=self.mp_radius,
+            self_margin=cfg.self_margin,
+            table_clearance=cfg.table_gap,
+            self_weight=cfg.self_weight,
+            table_weight=cfg.table_weight,
+            skin=self.skin,
+        )
 
     # static structure -------------------------------------------------------------------------------------------
     def _arms_and_joints(self) -> None:
@@ -526,7 +567,16 @@ class PushPlanner:
         delta = _where(self.started[:, i], steered, delta)
         d = delta / torch.linalg.vector_norm(delta, dim=-1, keepdim=True).clamp_min(1e-9)
         half = object_extent(p.kind, p.size, _yaw(pose[:, 3:]), d)
-        return d, torch.cat([pose[:, :2] - d * half[:, None], pose[:, 2:3]], dim=-1)
+        return d, torch.cat([pose[:, :2] - d * half[:, None], self._contact_height(p, pose)], dim=-1)
+
+    def _contact_height(self, p: _PushInfo, pose: torch.Tensor) -> torch.Tensor:
+        """``(E, 1)`` height [m] a push aims at on the object's face: its centre, a face push's ``face_height`` of
+        the object's height above its base."""
+        z = pose[:, 2:3]
+        if p.mode != "face" or not self.cfg.avoidance:
+            return z
+        height = self.cfg.face_height if p.push.height is None else p.push.height
+        return z + (height - 0.5) * 2.0 * self._half_height[p.obj]
 
     def _push_frame(self, p: _PushInfo, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Pusher normal (unit xy), the point it aims at (at the object's centre height) and the normal (unit xy)
@@ -546,7 +596,7 @@ class PushPlanner:
         turn = torch.atan2(nf[:, 0] * d[:, 1] - nf[:, 1] * d[:, 0], _dot(nf, d)).clamp(-limit, limit)
         n = torch.stack([torch.cos(heading + turn), torch.sin(heading + turn)], dim=-1)
         extent = self._const(("extent", p.index), lambda: torch.tensor(p.size[:2], dtype=torch.float64))[k % 2]
-        return n, torch.cat([pose[:, :2] - nf * extent[:, None] / 2, pose[:, 2:3]], dim=-1), nf
+        return n, torch.cat([pose[:, :2] - nf * extent[:, None] / 2, self._contact_height(p, pose)], dim=-1), nf
 
     def _axis_points(self, p: _PushInfo) -> tuple[torch.Tensor, torch.Tensor]:
         """World midpoint and unit direction of a line push's limb axis at ``q_plan``, ``(E, 3)`` each."""

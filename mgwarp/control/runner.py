@@ -35,7 +35,14 @@ import numpy as np
 import torch
 import warp as wp
 
-from ..collision import clearance_summary
+from ..collision import (
+    Clearance,
+    ClearanceMonitor,
+    ClearanceObjective,
+    Table,
+    clearance_summary,
+    self_contact_pairs,
+)
 from ..robot import Robot
 from ..sim.config import SceneConfig
 from ..sim.scene import Scene, warp_device
@@ -123,7 +130,10 @@ class ClosedLoop:
         max_steps: Steps at most (``spec.max_steps``); the logs hold this many.
         capture: Capture the step in a CUDA graph; None (default): on CUDA.
         checkpoint, gain: For controllers given by name.
-        planner_clearance: A ``mgwarp.collision.ClearanceObjective`` for the planner's IK (None: off).
+        avoidance: Collision-free pushing (default): the planner plans with its clearance terms
+            (``PlannerConfig.avoidance``) and a controller given by name (``dls``, ``hybrid``) gets
+            ``ClearanceObjective.for_control`` in its DLS IK. False: neither (the runs from before; the planner
+            config's ``avoidance`` is switched off too).
     """
 
     def __init__(
@@ -141,7 +151,7 @@ class ClosedLoop:
         capture: bool | None = None,
         checkpoint=None,
         gain: float | None = None,
-        planner_clearance=None,
+        avoidance: bool = True,
     ):
         self.spec, self.robot, self.skin = spec, robot, skin
         self.device = warp_device(device)
@@ -150,8 +160,14 @@ class ClosedLoop:
         self.capture = dev.is_cuda if capture is None else bool(capture)
         if self.capture and not dev.is_cuda:
             raise ValueError("the closed loop runs torch ops: a captured step needs a CUDA device (capture=False)")
+        self.avoidance = bool(avoidance)
+        c = scene_config or SceneConfig()
+        self.contact_pairs = self_contact_pairs(robot, skin, radius=c.mp_radius, q_start=spec.q0)
+        self.table = Table(c.table_height, tuple(c.table_center), tuple(c.table_size[:2]))
         if isinstance(controller, str):
             kw = {} if gain is None else {"gain": gain}
+            if self.avoidance:
+                kw["clearance"] = ClearanceObjective.for_control(self.contact_pairs, self.table)
             controller = make_controller(controller, robot, skin, E, self.device, checkpoint=checkpoint, **kw)
         if controller.n_worlds != E or controller.device != self.device:
             raise ValueError(
@@ -168,6 +184,9 @@ class ClosedLoop:
             robot, skin, spec.objects, E, scene_config, self.device, object_offsets=self.object_offsets, capture=False
         )
         shapes = {o.name: (o.kind, tuple(o.size)) for o in spec.objects}
+        planner_config = planner_config or PlannerConfig()
+        if not self.avoidance:
+            planner_config = dataclasses.replace(planner_config, avoidance=False)
         self.planner = PushPlanner(
             robot,
             skin,
@@ -179,7 +198,8 @@ class ClosedLoop:
             planner_config,
             table_top=self.scene.table_top,
             device=self.device,
-            clearance=planner_clearance,
+            pairs=self.contact_pairs,
+            table=self.table,
         )
         self._streams = contextlib.nullcontext
         self._torch_stream = None
@@ -192,12 +212,7 @@ class ClosedLoop:
             self._streams = lambda: _both_streams(stream, wp_stream)
             self._torch_stream = stream
         self._allocate()
-        from ..collision import Clearance, ClearanceMonitor, Table, self_contact_pairs
-
-        c = self.scene.config
-        self.contact_pairs = self_contact_pairs(robot, skin, radius=c.mp_radius, q_start=spec.q0)
-        table = Table(c.table_height, tuple(c.table_center), tuple(c.table_size[:2]))
-        clearance = Clearance(skin, self.contact_pairs, table=table, radius=c.mp_radius, device=self.device)
+        clearance = Clearance(skin, self.contact_pairs, table=self.table, radius=c.mp_radius, device=self.device)
         self.clearance = ClearanceMonitor(clearance, E)
         self._replay = None
         self.reset()
@@ -499,6 +514,7 @@ class ClosedLoop:
             "device": self.device,
             "n_worlds": self.n_worlds,
             "captured": self._replay is not None,
+            "avoidance": self.avoidance,
             "perturbation": {
                 "q0_std_rad": self.perturbation.q0_std,
                 "object_xy_std_m": self.perturbation.object_xy_std,

@@ -60,9 +60,11 @@ def make_task(name: str, robot: Robot) -> TaskSpec:
             ObjectSpec("box_a", "box", (0.07, 0.07, 0.07), (0.30, 0.22)),
             ObjectSpec("cylinder_b", "cylinder", (0.035, 0.08), (0.44, -0.10)),
         ]
+        # the hands push 65% up the objects' faces: at mid-height the wrists, kept clear of the table, cannot follow
+        # the boxes to their targets (a hand at 50% reaches them only by dipping 10-15 mm into the table)
         stages = [
-            [Push("box_a", (0.30, 0.08), "left_hand", mode="face")],
-            [Push("cylinder_b", (0.44, 0.04), "right_hand", mode="face")],
+            [Push("box_a", (0.30, 0.08), "left_hand", mode="face", height=0.65)],
+            [Push("cylinder_b", (0.44, 0.04), "right_hand", mode="face", height=0.65)],
         ]
     elif name == "simultaneous":  # the left forearm and the right hand push one box each, at the same time
         # The shipped arm cannot lay its forearm (4 cm radius) on a 7 cm box on this table: with the wrist and hand
