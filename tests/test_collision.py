@@ -425,7 +425,7 @@ def test_ik_clearance_ends_a_colliding_solution_clear(robot, skin, pairs, device
 
 
 @pytest.mark.parametrize("term", ["self", "table"])
-def test_ik_clearance_gradient_matches_finite_differences(robot, skin, pairs, term):
+def test_ik_clearance_gradient_matches_finite_differences(robot, skin, pairs, term, device):
     """The clearance term's JᵀWr equals −∂E/∂q by central differences, E the term's energy with its active set
     and (self term) each MP's partner held at their positions at q: ``½ Σ w (m − |x_i(q) − y_i|)²`` over the MPs
     inside the margin, ``½ Σ w (floor − z_i(q))²`` over those below the floor; the IK's own targets weigh 0."""
@@ -441,7 +441,7 @@ def test_ik_clearance_gradient_matches_finite_differences(robot, skin, pairs, te
         if term == "self"
         else ClearanceObjective(pairs, self_points=[], table_clearance=0.004, table_weight=w)
     )
-    s = IKSolver(robot, skin, [0], 1, error_damping=0.0, clearance=objective)
+    s = IKSolver(robot, skin, [0], 1, device=device, error_damping=0.0, clearance=objective)
     s.weights.zero_()
     s.reset(q[None].astype(np.float32))
     s._accumulate()
@@ -511,6 +511,7 @@ def test_a_clearance_dataset_has_no_state_in_self_contact_or_in_the_table(robot,
     plain, p_plain = states(plain_cfg, "plain")
     clear, p_clear = states(clear_cfg, "clear")
     assert len(p_clear) == len(p_plain) >= 300 and clear.n_pairs == plain.n_pairs == 300
+    brute = {}
     for points, want_clear in ((p_clear, True), (p_plain, False)):
         x = points.astype(np.float64)
         closest = np.full(len(x), np.inf)
@@ -520,10 +521,20 @@ def test_a_clearance_dataset_has_no_state_in_self_contact_or_in_the_table(robot,
             closest = np.minimum(closest, np.sqrt(np.maximum(d2.min(axis=(1, 2)), 0.0)))
         in_contact = closest < 2 * RADIUS
         in_table = Table().depth(points) > 0
+        brute[want_clear] = (in_contact, in_table)
         if want_clear:
             assert not in_contact.any() and not in_table.any()
         else:
             assert in_contact.mean() > 0.05  # today's traversals collide
+    from mgwarp.data.report import collision_shares
+
+    for data, want_clear in ((clear, True), (plain, False)):  # the dataset report's shares of the train states
+        shares = collision_shares(data, "train", max_states=10**6)
+        n = len(data.split("train").q)
+        in_contact, in_table = (x[:n] for x in brute[want_clear])  # the states are stored train, val, test
+        assert shares["states"] == n > 0
+        assert shares["self_contact_share"] == pytest.approx(in_contact.mean(), abs=1e-12)
+        assert shares["table_share"] == pytest.approx(in_table.mean(), abs=1e-12)
     traversal = clear.config["traversal"]
     assert traversal["clearance"] is True and traversal["clearance_margin"] == 0.025
     assert "clearance" not in plain.config["traversal"]

@@ -119,6 +119,20 @@ def test_run_task_is_a_one_world_loop(robot, skin):
     assert set(s) >= {"contact_error_median_mm", "object_final_error_mm", "table_depth_max_mm", "stray_contact_steps"}
 
 
+def test_success_needs_a_collision_free_run_and_reached_keeps_the_object_bound(robot, skin):
+    """The simultaneous task with dls as before (``avoidance=False``) and by default: the old plan delivers both
+    boxes (``reached``) with the right forearm in the torso and the hand in the table, so it is no ``success``; the
+    default plan delivers them collision-free (measured on the CPU: 137 self-contact steps and a 9.2 mm table dip
+    before, 0 and 0.0 mm now)."""
+    old = run_task(make_task("simultaneous", robot), robot, skin, "dls", avoidance=False).summary
+    assert old["reached"] and not old["success"] and not old["collision_free"], old
+    assert old["self_contact_steps"] > 50 and old["table_depth_max_mm"] > 5.0, old
+    new = run_task(make_task("simultaneous", robot), robot, skin, "dls").summary
+    assert new["success"] and new["reached"] and new["collision_free"], new
+    assert new["self_contact_steps"] == 0 and new["table_depth_max_mm"] <= 2.0 and new["stray_contact_steps"] == 0
+    assert new["contact_error_max_mm"] < 5.0, new
+
+
 def test_perturbations_are_drawn_within_the_limits_and_world_zero_is_nominal(robot):
     spec = make_task("sequential", robot)
     q0, off = Perturbation(q0_std=0.5, object_xy_std=0.01, object_yaw_std=0.1, seed=1).draw(spec.q0, robot, 50, 2)
@@ -180,5 +194,11 @@ def test_tasks_command_writes_summaries_csv_and_plots(tmp_path, capsys):
     assert (out / "simultaneous_dls_worlds.csv").read_text().count("\n") == 3
     assert (out / "plots" / "simultaneous_dls_worlds.png").is_file() and (out / "summary.md").is_file()
     assert "| simultaneous | dls | 2 |" in capsys.readouterr().out
+    assert summary["avoidance"] and summary["planner"]["avoidance"] and "reached_rate" in summary
+    assert "success,reached,collision_free" in (out / "simultaneous_dls_worlds.csv").read_text()
+    assert main([*argv, "--no-avoidance"]) == 0
+    summary = json.loads((out / "simultaneous_dls_summary.json").read_text())
+    assert not summary["avoidance"] and not summary["planner"]["avoidance"]
+    capsys.readouterr()
     assert main([*argv, "--planner-option", "stear=2"]) == 2
     assert "expected KEY=VALUE with KEY one of" in capsys.readouterr().err

@@ -6,8 +6,9 @@
 Each run is one world of ``mgwarp.control.runner.ClosedLoop``; its commanded configurations are taken from the
 ``recorder`` hook, their morphologies rebuilt by FK and measured with ``mgwarp.collision.run_clearance`` (the
 runner's own summary counts the same self-contact steps). ``--avoid`` gives the controller's DLS IK the clearance
-objectives (``DLSController(clearance=ClearanceObjective(...))``), ``--planner-avoid`` the planner's IK the self
-term (``ClosedLoop(planner_clearance=...)``). Writes
+objectives (``DLSController(clearance=ClearanceObjective(...))``), ``--planner-avoid`` plans with the planner's
+avoidance (``PlannerConfig(avoidance=True)``, today's default: self and table terms in its IK, the tasks' face
+heights; the ``results/clearance`` runs of 2026-12-25 were made before, with its self term alone). Writes
 ``OUT/<task>_<controller><suffix>.json`` (the run's summary plus the clearance numbers) and ``.npz`` (per-step q
 and clearance) and ``_clearance.png`` (clearance over time).
 """
@@ -53,16 +54,6 @@ def avoiding_dls(
     return DLSController(robot, skin, clearance=objective, **kw)
 
 
-def planner_objective(skin, pairs, args):
-    """The self-clearance objective of the push planner's IK (on the robot's whole skin; the planner keeps its own
-    table and object clearances)."""
-    from mgwarp.collision import ClearanceObjective
-
-    return ClearanceObjective(
-        pairs, table=None, self_margin=args.planner_margin, self_weight=args.planner_weight, skin=skin
-    )
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, default=Path("results/clearance"))
@@ -99,12 +90,13 @@ def main(argv: list[str] | None = None) -> int:
         else:
             ctrl = DLSController(robot, skin)
         rec = _QRecorder()
-        planner_config = None
-        if args.face_table_clearance is not None:
-            from mgwarp.control.planner import PlannerConfig
+        from mgwarp.control.planner import PlannerConfig
 
-            planner_config = PlannerConfig(face_table_clearance=args.face_table_clearance)
-        objective = planner_objective(skin, pairs, args) if args.planner_avoid else None
+        planner_config = PlannerConfig(
+            avoidance=args.planner_avoid, self_margin=args.planner_margin, self_weight=args.planner_weight
+        )
+        if args.face_table_clearance is not None:
+            planner_config.face_table_clearance = args.face_table_clearance
         t0 = time.perf_counter()
         loop = ClosedLoop(
             spec,
@@ -113,7 +105,6 @@ def main(argv: list[str] | None = None) -> int:
             ctrl,
             planner_config=planner_config,
             max_steps=args.max_steps,
-            planner_clearance=objective,
         )
         result = TaskResult.from_run(loop.run(recorder=rec))
         wall = time.perf_counter() - t0

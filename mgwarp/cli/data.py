@@ -113,6 +113,12 @@ def cmd_data_report(args: argparse.Namespace) -> int:
                 continue
             p = s.get("ks_pvalue_vs_train")
             print(f"| {key} | {split} | {s['mean']:.4g} | {s['std']:.4g} | {'' if p is None else f'{p:.3f}'} |")
+    for split, c in report["collisions"].items():
+        if c["states"]:
+            print(
+                f"{split}: {100 * c['self_contact_share']:.2f}% of {c['states']} states in self-contact, "
+                f"{100 * c['table_share']:.2f}% in the table"
+            )
     print(f"plot: {Path(args.out or args.path) / 'split_distributions.png'}")
     warning = incomplete_warning(read_manifest(args.path), args.path)
     if warning:

@@ -73,6 +73,7 @@ def cmd_tasks(args: argparse.Namespace) -> int:
         usd=not args.no_usd,
         log=lambda line: print(line, flush=True),
         capture=False if args.eager else None,
+        avoidance=not args.no_avoidance,
     )
     print((out / "summary.md").read_text())
     print(f"summaries, per-world CSV and plots under {out}")
@@ -102,6 +103,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     tasks.add_argument("--fast", action="store_true", help="SceneConfig.fast(): 2 substeps, one collision pass")
     tasks.add_argument("--no-usd", action="store_true", help="no USD stage for one-world runs")
     tasks.add_argument("--eager", action="store_true", help="no CUDA-graph capture of the step (CUDA)")
+    tasks.add_argument(
+        "--no-avoidance",
+        action="store_true",
+        help="the plans and controllers from before collision-free pushing (ClosedLoop(avoidance=False))",
+    )
     tasks.add_argument(
         "--planner-option",
         action="append",

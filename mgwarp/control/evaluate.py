@@ -37,10 +37,11 @@ def run_tasks(
     progress: bool | None = None,
     log=print,
     capture: bool | None = None,
+    avoidance: bool = True,
 ) -> list[RunResult]:
     """Every task with every controller, ``n_worlds`` worlds each; with ``out``, files per run (see the module
     docstring; USD of world 0 when ``usd`` and ``n_worlds == 1``; ``capture`` as ``ClosedLoop``'s, recording runs
-    eagerly). Returns the results in (task, controller) order."""
+    eagerly; ``avoidance`` as ``ClosedLoop``'s). Returns the results in (task, controller) order."""
     results = []
     for task in tasks:
         for name in controllers:
@@ -59,6 +60,7 @@ def run_tasks(
                 max_steps,
                 capture=False if record else capture,
                 checkpoint=checkpoint,
+                avoidance=avoidance,
             )
             recorder = None
             if record:
@@ -71,7 +73,8 @@ def run_tasks(
             results.append(result)
             s = result.summary
             log(
-                f"{task} / {name}: {n_worlds} world(s), success {100 * s['success_rate']:.0f}%, "
+                f"{task} / {name}: {n_worlds} world(s), success {100 * s['success_rate']:.0f}% "
+                f"(reached {100 * s['reached_rate']:.0f}%), "
                 f"{s['steps_run']} steps in {s['seconds']:.1f} s"
             )
             if out is not None:
@@ -95,6 +98,8 @@ def write_run(result: RunResult, spec, out: Path) -> list[Path]:
         [
             "world",
             "success",
+            "reached",
+            "collision_free",
             "finished",
             "steps",
             *(f"{n}_final_error_mm" for n in names),
@@ -109,6 +114,8 @@ def write_run(result: RunResult, spec, out: Path) -> list[Path]:
             [
                 e,
                 s["success"],
+                s["reached"],
+                s["collision_free"],
                 s["finished"],
                 s["steps"],
                 *(s["object_final_error_mm"][n] for n in names),
@@ -188,10 +195,10 @@ def results_table(results: list[RunResult]) -> str:
         )
     if many:
         text += ("\n" if text else "") + (
-            "| task | controller | worlds | success | finished | final object error median / p95 / max [mm] "
+            "| task | controller | worlds | success | reached | finished | final object error median / p95 / max [mm] "
             "| contact error p95 / max [mm] | table press max, worst world [mm] | stray-contact worlds "
             "| self-contact worlds | collision-free | world-steps/s |\n"
-            "|---|---|---:|---:|---:|---|---|---:|---:|---:|---:|---:|\n"
+            "|---|---|---:|---:|---:|---:|---|---|---:|---:|---:|---:|---:|\n"
         )
 
         def f(x):
@@ -205,6 +212,7 @@ def results_table(results: list[RunResult]) -> str:
             c = s["contact_error_mm"]
             text += (
                 f"| {s['task']} | {s['controller']} | {s['n_worlds']} | {100 * s['success_rate']:.1f}% "
+                f"| {100 * s['reached_rate']:.1f}% "
                 f"| {100 * s['finished_rate']:.1f}% | {finals} | {f(c['p95'])} / {f(c['max'])} "
                 f"| {f(s['table_depth_max_mm']['max'])} | {s['stray_contact_worlds']} "
                 f"| {s['self_contact_worlds']} | {100 * s['collision_free_rate']:.1f}% "

@@ -13,7 +13,8 @@ Metrics per world (``RunResult.worlds``; the keys of a one-world run's summary):
 - contact-point error: ``|achieved - planned|`` of the pushing MPs (those ``PushPlanner.scored``) [mm], over the
   steps before the world finished: median / p95 / max;
 - final object error: the object's xy distance to its target when the world finished (or at the last step);
-- ``success``: the world finished, no push failed and every pushed object ends within ``SUCCESS_TOLERANCE``;
+- ``reached``: the world finished, no push failed and every pushed object ends within ``SUCCESS_TOLERANCE``;
+- ``success``: ``reached`` without collision: ``collision_free`` (below) and no stray-contact step;
 - stray contact: steps in which an MP pushed an object that no active push is pushing;
 - table press: the deepest reach of an MP sphere below the table top (over the table's footprint) and the steps
   deeper than 1 mm;
@@ -470,6 +471,13 @@ class ClosedLoop:
                 top=3,
             )
             table_max = float(1e3 * log["table_depth"][:, e].max(initial=0.0))
+            reached = bool(
+                done[e]
+                and not failed_pushes
+                and all(v < 1e3 * SUCCESS_TOLERANCE for v in final_err.values() if v is not None)
+            )
+            collision_free = cs["self_contact_steps"] == 0 and table_max <= 1e3 * COLLISION_FREE_DEPTH
+            stray_steps = int(log["stray"][:, e].sum())
             worlds.append(
                 {
                     "task": self.spec.name,
@@ -484,19 +492,16 @@ class ClosedLoop:
                     "contact_error_p95_mm": float(1e3 * np.percentile(err, 95)) if err.size else None,
                     "contact_error_max_mm": float(1e3 * err.max()) if err.size else None,
                     "object_final_error_mm": final_err,
-                    "success": bool(
-                        done[e]
-                        and not failed_pushes
-                        and all(v < 1e3 * SUCCESS_TOLERANCE for v in final_err.values() if v is not None)
-                    ),
+                    "success": bool(reached and collision_free and stray_steps == 0),
+                    "reached": reached,
                     "failed_pushes": failed_pushes,
-                    "stray_contact_steps": int(log["stray"][:, e].sum()),
+                    "stray_contact_steps": stray_steps,
                     "table_depth_max_mm": table_max,
                     "table_press_steps": int((log["table_depth"][:, e] > PRESS_DEPTH).sum()),
                     "self_contact_steps": cs["self_contact_steps"],
                     "self_overlap_max_mm": cs["self_overlap_max_mm"],
                     "closest_pairs": cs["closest_pairs"],
-                    "collision_free": cs["self_contact_steps"] == 0 and table_max <= 1e3 * COLLISION_FREE_DEPTH,
+                    "collision_free": collision_free,
                     "control_step_ms_median": float(np.median(step_ms)) if step_ms.size else None,
                 }
             )
@@ -529,6 +534,7 @@ class ClosedLoop:
             "world_steps_per_s": self.n_worlds * self.steps / seconds if seconds > 0 else None,
             "finished_world_steps": env_steps,
             "success_rate": float(np.mean([w["success"] for w in worlds])),
+            "reached_rate": float(np.mean([w["reached"] for w in worlds])),
             "finished_rate": float(np.mean([w["finished"] for w in worlds])),
             "contact_error_mm": _stats(err),
             "world_contact_error_max_mm": _stats(

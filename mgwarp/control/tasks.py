@@ -132,9 +132,10 @@ def run_task(
     device: str = "cpu",
     checkpoint=None,
     progress: bool | None = None,
+    avoidance: bool = True,
 ) -> TaskResult:
-    """Run a task closed-loop in one world (``ClosedLoop`` with ``n_worlds=1``); ``recorder`` (an
-    ``mgwarp.usd.UsdRecorder`` at ``fps = 1 / control_dt``) gets every control step."""
+    """Run a task closed-loop in one world (``ClosedLoop`` with ``n_worlds=1``; ``avoidance`` as its); ``recorder``
+    (an ``mgwarp.usd.UsdRecorder`` at ``fps = 1 / control_dt``) gets every control step."""
     from .runner import ClosedLoop
 
     loop = ClosedLoop(
@@ -149,16 +150,19 @@ def run_task(
         max_steps=max_steps,
         capture=False if recorder is not None else None,
         checkpoint=checkpoint,
+        avoidance=avoidance,
     )
     return TaskResult.from_run(loop.run(progress=progress, recorder=recorder))
 
 
 def summary_table(results: list[TaskResult]) -> str:
-    """Markdown table of task summaries."""
+    """Markdown table of task summaries: ``success`` (the objects reached without collision) beside ``reached``
+    (the objects within the tolerance, collisions or not)."""
     head = (
-        "| task | controller | steps | success | contact err median / p95 / max [mm] | final object error [mm] "
-        "| stray-contact steps | table press max [mm] / steps > 1 mm | self-contact steps | control step [ms] |\n"
-        "|---|---|---:|---|---|---|---:|---|---:|---:|\n"
+        "| task | controller | steps | success | reached | contact err median / p95 / max [mm] "
+        "| final object error [mm] | stray-contact steps | table press max [mm] / steps > 1 mm | self-contact steps "
+        "| control step [ms] |\n"
+        "|---|---|---:|---|---|---|---|---:|---|---:|---:|\n"
     )
 
     def f(x):
@@ -170,11 +174,16 @@ def summary_table(results: list[TaskResult]) -> str:
         finals = ", ".join(f"{n} {f(e)}" for n, e in s["object_final_error_mm"].items())
         rows += (
             f"| {s['task']} | {s['controller']} | {s['steps']} | {'yes' if s['success'] else 'no'} "
+            f"| {_yes(s.get('reached'))} "
             f"| {f(s['contact_error_median_mm'])} / {f(s['contact_error_p95_mm'])} / {f(s['contact_error_max_mm'])} "
             f"| {finals} | {s['stray_contact_steps']} | {f(s['table_depth_max_mm'])} / {s['table_press_steps']} "
             f"| {s.get('self_contact_steps', 'n/a')} | {f(s['control_step_ms_median'])} |\n"
         )
     return head + rows
+
+
+def _yes(flag) -> str:
+    return "n/a" if flag is None else ("yes" if flag else "no")
 
 
 def plot_result(result: TaskResult, spec: TaskSpec, out: Path) -> list[Path]:

@@ -1,4 +1,5 @@
-"""Per-split distributions of the motion features, compared across splits (the paper's Fig. 2c)."""
+"""Per-split distributions of the motion features, compared across splits (the paper's Fig. 2c), and the share of
+stored states in collision (self-contact, table)."""
 
 from __future__ import annotations
 
@@ -33,8 +34,32 @@ def motion_features(dataset: Dataset, split: str, max_pairs: int = 20000, seed: 
     return {"interval": data.interval[take], "dq_norm": np.linalg.norm(qg - q0, axis=1), "dm_mean_mm": 1000 * dm}
 
 
+def collision_shares(dataset: Dataset, split: str, max_states: int = 20000, seed: int = 0) -> dict:
+    """Share of (up to ``max_states`` of) a split's stored states in self-contact (MP spheres of checked link pairs
+    overlapping: ``mgwarp.data.traversal.clearance_pairs``, 10 mm spheres) and in the scene's default table (an MP
+    sphere below its top over its footprint), measured by ``mgwarp.collision.run_clearance``."""
+    from ..collision import Table, run_clearance
+    from .traversal import clearance_pairs
+
+    q = dataset.split(split).q
+    if len(q) == 0:
+        return {"states": 0, "self_contact_share": None, "table_share": None, "either_share": None}
+    take = np.sort(np.random.default_rng(seed).permutation(len(q))[:max_states])
+    pairs = clearance_pairs(dataset.robot, dataset.skin)
+    points = Kinematics(dataset.robot, dataset.skin).points(q[take])
+    r = run_clearance(points, dataset.skin, pairs, Table())
+    self_contact, table = r.self_contacts != 0, r.table_depth > 0
+    return {
+        "states": int(len(take)),
+        "self_contact_share": float(self_contact.mean()),
+        "table_share": float(table.mean()),
+        "either_share": float((self_contact | table).mean()),
+    }
+
+
 def split_report(dataset_path: str | Path, out: str | Path | None = None, max_pairs: int = 20000) -> dict:
-    """Summary statistics per split, two-sample KS tests of val/test against train, and a histogram PNG.
+    """Summary statistics per split, two-sample KS tests of val/test against train, a histogram PNG, and the share of
+    states in collision per split (``collisions``: :func:`collision_shares`, up to ``max_pairs`` states each).
 
     Returns a dict (also written as ``split_report.json`` beside ``split_distributions.png`` in ``out``,
     default: the dataset folder).
@@ -49,6 +74,7 @@ def split_report(dataset_path: str | Path, out: str | Path | None = None, max_pa
     out.mkdir(parents=True, exist_ok=True)
     features = {s: motion_features(dataset, s, max_pairs) for s in SPLITS}
     report: dict = {"pairs": {s: int(len(features[s]["interval"])) for s in SPLITS}, "features": {}}
+    report["collisions"] = {s: collision_shares(dataset, s, max_pairs) for s in SPLITS}
     fig, axes = plt.subplots(1, len(FEATURES), figsize=(4.2 * len(FEATURES), 3.4))
     for ax, (label, key) in zip(axes, FEATURES.items(), strict=True):
         entry = {}
