@@ -10,7 +10,7 @@ import torch
 
 from mgwarp import Skin
 from mgwarp.control.controllers import make_controller
-from mgwarp.control.planner import LimbAxis, Push, PushPlanner
+from mgwarp.control.planner import LimbAxis, PlannerConfig, Push, PushPlanner
 from mgwarp.control.runner import table_depth
 from mgwarp.control.tasks import TASKS, make_task, plot_result, run_task, summary_table
 from mgwarp.data.store import generate_dataset
@@ -143,9 +143,10 @@ def test_forearm_line_push_drives_the_box_along_its_push_line(robot, skin):
 
 
 def test_hand_pushes_of_the_cylinder_reach_its_target_and_the_flat_hand_dips_less(robot, skin):
-    """The sequential task's cylinder push alone, as a point push and as a face push: both bring the cylinder to its
-    target; the face-pushing hand is held with its MP centres above the table top (face_table_clearance), so its
-    spheres dip far less below the top than the free hand of the point push (measured: 15 vs 32 mm)."""
+    """The sequential task's cylinder push alone, as a point push and as a face push, with the plans from before
+    collision-free pushing (``avoidance=False``: the planner's own table floor alone): both bring the cylinder to
+    its target; the face-pushing hand is held with its MP centres above the table top (face_table_clearance), so
+    its spheres dip far less below the top than the free hand of the point push (measured: 15 vs 32 mm)."""
     dips = {}
     for mode in ("point", "face"):
         spec = make_task("sequential", robot)
@@ -153,7 +154,7 @@ def test_hand_pushes_of_the_cylinder_reach_its_target_and_the_flat_hand_dips_les
         assert (push.obj, push.region, push.mode) == ("cylinder_b", "right_hand", "face")
         push.mode = mode
         spec.stages = [[push]]
-        s = run_task(spec, robot, skin, make_controller("dls", robot, skin), max_steps=600).summary
+        s = run_task(spec, robot, skin, make_controller("dls", robot, skin), max_steps=600, avoidance=False).summary
         assert s["finished"] and not s["failed_pushes"], (mode, s)
         assert s["object_final_error_mm"]["cylinder_b"] < 20.0, (mode, s)
         assert s["stray_contact_steps"] == 0
@@ -190,6 +191,26 @@ def test_pushing_arms_are_held_above_the_table_except_their_pushing_mps(robot, s
     active[0, 1] = False  # an idle arm is left free
     _, weights = (t[0].numpy() for t in planner._clearance(poses, active))
     assert not weights[arm == "right"].any() and weights[lifted_left].all()
+
+
+def test_planner_avoidance_objective_and_face_height_and_the_opt_out(robot, skin):
+    """By default the planner's IK carries the clearance objective (self pairs from the start pose, the table at
+    table_top, the config's margins) and a face push aims ``Push.height`` up its object (sequential: 65% of the
+    7 cm box, 10.5 mm over its centre); ``PlannerConfig(avoidance=False)`` has neither (the old plan)."""
+    spec = make_task("sequential", robot)
+    shapes = {o.name: (o.kind, tuple(o.size)) for o in spec.objects}
+    pose = torch.tensor([[0.30, 0.22, 0.785, 0.0, 0.0, 0.0, 1.0]], dtype=torch.float64)
+    on = PushPlanner(robot, skin, shapes, spec.stages, spec.q0, 1, 0.01, table_top=0.75)
+    off = PushPlanner(robot, skin, shapes, spec.stages, spec.q0, 1, 0.01, PlannerConfig(avoidance=False), 0.75)
+    term = on.solver.clearance
+    assert term is not None and off.solver.clearance is None
+    o = term.objective
+    assert (o.self_margin, o.table_clearance, o.table.top) == (0.022, 0.003, 0.75) and o.pairs.n_pairs > 10
+    assert o.skin is skin and term.clearance.pairs.to_dict() == o.pairs.to_dict()
+    box = on.pushes[0]
+    assert (box.push.mode, box.push.height) == ("face", 0.65)
+    assert float(on._contact_height(box, pose)[0, 0]) == pytest.approx(0.785 + 0.15 * 0.07, abs=1e-9)
+    assert float(off._contact_height(off.pushes[0], pose)[0, 0]) == pytest.approx(0.785, abs=1e-9)
 
 
 def test_table_depth_counts_mp_spheres_below_the_table_top():
