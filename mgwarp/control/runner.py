@@ -13,7 +13,8 @@ Metrics per world (``RunResult.worlds``; the keys of a one-world run's summary):
 - contact-point error: ``|achieved - planned|`` of the pushing MPs (those ``PushPlanner.scored``) [mm], over the
   steps before the world finished: median / p95 / max;
 - final object error: the object's xy distance to its target when the world finished (or at the last step);
-- ``success``: the world finished, no push failed and every pushed object ends within ``SUCCESS_TOLERANCE``;
+- ``reached``: the world finished, no push failed and every pushed object ends within ``SUCCESS_TOLERANCE``;
+- ``success``: ``reached`` without collision: ``collision_free`` (below) and no stray-contact step;
 - stray contact: steps in which an MP pushed an object that no active push is pushing;
 - table press: the deepest reach of an MP sphere below the table top (over the table's footprint) and the steps
   deeper than 1 mm;
@@ -35,7 +36,14 @@ import numpy as np
 import torch
 import warp as wp
 
-from ..collision import clearance_summary
+from ..collision import (
+    Clearance,
+    ClearanceMonitor,
+    ClearanceObjective,
+    Table,
+    clearance_summary,
+    self_contact_pairs,
+)
 from ..robot import Robot
 from ..sim.config import SceneConfig
 from ..sim.scene import Scene, warp_device
@@ -127,7 +135,10 @@ class ClosedLoop:
         max_steps: Steps at most (``spec.max_steps``); the logs hold this many.
         capture: Capture the step in a CUDA graph; None (default): on CUDA.
         checkpoint, gain: For controllers given by name.
-        planner_clearance: A ``mgwarp.collision.ClearanceObjective`` for the planner's IK (None: off).
+        avoidance: Collision-free pushing (default): the planner plans with its clearance terms
+            (``PlannerConfig.avoidance``) and a controller given by name (``dls``, ``hybrid``) gets
+            ``ClearanceObjective.for_control`` in its DLS IK. False: neither (the runs from before; the planner
+            config's ``avoidance`` is switched off too).
     """
 
     def __init__(
@@ -145,7 +156,7 @@ class ClosedLoop:
         capture: bool | None = None,
         checkpoint=None,
         gain: float | None = None,
-        planner_clearance=None,
+        avoidance: bool = True,
     ):
         self.spec, self.robot, self.skin = spec, robot, skin
         self.device = warp_device(device)
@@ -154,8 +165,14 @@ class ClosedLoop:
         self.capture = dev.is_cuda if capture is None else bool(capture)
         if self.capture and not dev.is_cuda:
             raise ValueError("the closed loop runs torch ops: a captured step needs a CUDA device (capture=False)")
+        self.avoidance = bool(avoidance)
+        c = scene_config or SceneConfig()
+        self.contact_pairs = self_contact_pairs(robot, skin, radius=c.mp_radius, q_start=spec.q0)
+        self.table = Table(c.table_height, tuple(c.table_center), tuple(c.table_size[:2]))
         if isinstance(controller, str):
             kw = {} if gain is None else {"gain": gain}
+            if self.avoidance:
+                kw["clearance"] = ClearanceObjective.for_control(self.contact_pairs, self.table)
             controller = make_controller(controller, robot, skin, E, self.device, checkpoint=checkpoint, **kw)
         if controller.n_worlds != E or controller.device != self.device:
             raise ValueError(
@@ -172,6 +189,9 @@ class ClosedLoop:
             robot, skin, spec.objects, E, scene_config, self.device, object_offsets=self.object_offsets, capture=False
         )
         shapes = {o.name: (o.kind, tuple(o.size)) for o in spec.objects}
+        planner_config = planner_config or PlannerConfig()
+        if not self.avoidance:
+            planner_config = dataclasses.replace(planner_config, avoidance=False)
         self.planner = PushPlanner(
             robot,
             skin,
@@ -183,7 +203,8 @@ class ClosedLoop:
             planner_config,
             table_top=self.scene.table_top,
             device=self.device,
-            clearance=planner_clearance,
+            pairs=self.contact_pairs,
+            table=self.table,
         )
         self._streams = contextlib.nullcontext
         self._torch_stream = None
@@ -196,12 +217,7 @@ class ClosedLoop:
             self._streams = lambda: _both_streams(stream, wp_stream)
             self._torch_stream = stream
         self._allocate()
-        from ..collision import Clearance, ClearanceMonitor, Table, self_contact_pairs
-
-        c = self.scene.config
-        self.contact_pairs = self_contact_pairs(robot, skin, radius=c.mp_radius, q_start=spec.q0)
-        table = Table(c.table_height, tuple(c.table_center), tuple(c.table_size[:2]))
-        clearance = Clearance(skin, self.contact_pairs, table=table, radius=c.mp_radius, device=self.device)
+        clearance = Clearance(skin, self.contact_pairs, table=self.table, radius=c.mp_radius, device=self.device)
         self.clearance = ClearanceMonitor(clearance, E)
         self._replay = None
         self.reset()
@@ -467,6 +483,13 @@ class ClosedLoop:
                 top=3,
             )
             table_max = float(1e3 * log["table_depth"][:, e].max(initial=0.0))
+            reached = bool(
+                done[e]
+                and not failed_pushes
+                and all(v < 1e3 * SUCCESS_TOLERANCE for v in final_err.values() if v is not None)
+            )
+            collision_free = cs["self_contact_steps"] == 0 and table_max <= 1e3 * COLLISION_FREE_DEPTH
+            stray_steps = int(log["stray"][:, e].sum())
             worlds.append(
                 {
                     "task": self.spec.name,
@@ -481,19 +504,16 @@ class ClosedLoop:
                     "contact_error_p95_mm": float(1e3 * np.percentile(err, 95)) if err.size else None,
                     "contact_error_max_mm": float(1e3 * err.max()) if err.size else None,
                     "object_final_error_mm": final_err,
-                    "success": bool(
-                        done[e]
-                        and not failed_pushes
-                        and all(v < 1e3 * SUCCESS_TOLERANCE for v in final_err.values() if v is not None)
-                    ),
+                    "success": bool(reached and collision_free and stray_steps == 0),
+                    "reached": reached,
                     "failed_pushes": failed_pushes,
-                    "stray_contact_steps": int(log["stray"][:, e].sum()),
+                    "stray_contact_steps": stray_steps,
                     "table_depth_max_mm": table_max,
                     "table_press_steps": int((log["table_depth"][:, e] > PRESS_DEPTH).sum()),
                     "self_contact_steps": cs["self_contact_steps"],
                     "self_overlap_max_mm": cs["self_overlap_max_mm"],
                     "closest_pairs": cs["closest_pairs"],
-                    "collision_free": cs["self_contact_steps"] == 0 and table_max <= 1e3 * COLLISION_FREE_DEPTH,
+                    "collision_free": collision_free,
                     "control_step_ms_median": float(np.median(step_ms)) if step_ms.size else None,
                 }
             )
@@ -511,6 +531,7 @@ class ClosedLoop:
             "device": self.device,
             "n_worlds": self.n_worlds,
             "captured": self._replay is not None,
+            "avoidance": self.avoidance,
             "perturbation": {
                 "q0_std_rad": self.perturbation.q0_std,
                 "object_xy_std_m": self.perturbation.object_xy_std,
@@ -526,6 +547,7 @@ class ClosedLoop:
             "world_steps_per_s": self.n_worlds * self.steps / seconds if seconds > 0 else None,
             "finished_world_steps": env_steps,
             "success_rate": float(np.mean([w["success"] for w in worlds])),
+            "reached_rate": float(np.mean([w["reached"] for w in worlds])),
             "finished_rate": float(np.mean([w["finished"] for w in worlds])),
             "contact_error_mm": _stats(err),
             "world_contact_error_max_mm": _stats(
