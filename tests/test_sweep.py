@@ -1,4 +1,5 @@
-"""tools/sweep.py: a tiny backbone sweep end to end (tables, curves, skipping finished runs) and its statistics."""
+"""mgwarp sweep (mgwarp.studies): a tiny backbone sweep end to end (tables, curves, skipping finished runs) and its
+statistics."""
 
 from __future__ import annotations
 
@@ -15,23 +16,31 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from scipy import stats
+from scipy import stats as scipy_stats
+
+from mgwarp.studies import definitions, runs, stats
+from mgwarp.studies import sweep as sweep_lib
+from mgwarp.studies import tables as study_tables
 
 PAPER_COLUMNS = ("Val Loss", "Val Std", "Rel Improvement (%)", "p-value", "Sig")
 #: Smallest useful sweep: 2 seeds x 1 epoch x 2 steps of 16 pairs, widths / 64, 5000 generated pairs.
 TINY = ["--tiny", "--seeds", "2", "--epochs", "1", "--steps-per-epoch", "2", "--batch-size", "16", "--shrink", "64"]
 
 
-def _load():
+def _load_cli():
     path = Path(__file__).resolve().parents[1] / "tools" / "sweep.py"
-    spec = importlib.util.spec_from_file_location("sweep", path)
+    spec = importlib.util.spec_from_file_location("sweep_cli", path)
     module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up
     spec.loader.exec_module(module)
     return module
 
 
-sweep = _load()
+sweep_cli = _load_cli()
+
+
+def run_sweep(argv: list[str]) -> int:
+    """``mgwarp sweep ARGV``'s handler, called directly (a KeyboardInterrupt reaches the test)."""
+    return sweep_cli.main(argv)
 
 
 def _table_header(markdown: str) -> list[str]:
@@ -47,13 +56,13 @@ def _run_dirs(out: Path) -> dict[Path, float]:
 def tiny_sweep(tmp_path_factory):
     out = tmp_path_factory.mktemp("sweep")
     args = ["backbone", *TINY, "--pairs", "5000", "--out", str(out), "--no-progress"]
-    assert sweep.main(args) == 0
+    assert run_sweep(args) == 0
     return out, args
 
 
 def test_tiny_sweep_writes_tables_and_curves(tiny_sweep):
     out, _ = tiny_sweep
-    study = sweep.STUDIES["backbone"]
+    study = definitions.STUDIES["backbone"]
     folder = out / "backbone"
     tables = [t for t in (folder / "table.md").read_text().split("\n\n") if t.startswith("| Variant")]
     ours, by_pair, paper = tables
@@ -76,7 +85,8 @@ def test_tiny_sweep_writes_tables_and_curves(tiny_sweep):
         expected = 100 * (float(base["Val Loss"]) - float(r["Val Loss"])) / float(base["Val Loss"])
         assert float(r["Rel Improvement (%)"]) == pytest.approx(expected)
 
-    assert _table_header(by_pair) == list(sweep.PAIR_COLUMNS) and len(by_pair.splitlines()) == 2 + len(study.variants)
+    assert _table_header(by_pair) == list(study_tables.PAIR_COLUMNS)
+    assert len(by_pair.splitlines()) == 2 + len(study.variants)
     with open(folder / "runs.csv", newline="") as f:
         run_rows = list(csv.DictReader(f))
     assert len(run_rows) == 2 * len(study.variants)
@@ -92,20 +102,20 @@ def test_tiny_sweep_writes_tables_and_curves(tiny_sweep):
         assert int(pair_rows[v.name]["Seeds"]) == 2
     base_pairs = [float(r["Val Loss (pairs)"]) for r in run_rows if r["Key"] == study.variants[0].name]
     other = [float(r["Val Loss (pairs)"]) for r in run_rows if r["Key"] == study.variants[1].name]
-    expected_p = stats.ttest_ind(base_pairs, other, equal_var=False).pvalue
+    expected_p = scipy_stats.ttest_ind(base_pairs, other, equal_var=False).pvalue
     assert float(pair_rows[study.variants[1].name]["p-value"]) == pytest.approx(expected_p)
     assert (folder / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     for v in study.variants:
         for seed in (0, 1):
-            run = sweep.run_dir(out, "backbone", v.name, seed)
-            assert (run / sweep.RESULT_FILE).is_file() and (run / "metrics.csv").is_file()
+            run = runs.run_dir(out, "backbone", v.name, seed)
+            assert (run / runs.RESULT_FILE).is_file() and (run / "metrics.csv").is_file()
 
 
 def test_second_invocation_skips_finished_runs(tiny_sweep, capsys):
     out, args = tiny_sweep
     before = _run_dirs(out)
     capsys.readouterr()
-    assert sweep.main(args) == 0
+    assert run_sweep(args) == 0
     lines = capsys.readouterr().out.splitlines()
     assert sum("skipped (finished" in line for line in lines) == 8
     assert not any(": training" in line for line in lines)
@@ -116,12 +126,12 @@ def test_result_files_alone_continue_on_a_fresh_machine(tiny_sweep, tmp_path, ca
     """A new OUT holding only the result.json files (as carried between sessions): the data is regenerated
     bit-identically on the CPU and every finished run is skipped."""
     out, args = tiny_sweep
-    for result in (out / "backbone").glob(f"*/seed*/{sweep.RESULT_FILE}"):
+    for result in (out / "backbone").glob(f"*/seed*/{runs.RESULT_FILE}"):
         target = tmp_path / result.relative_to(out)
         target.parent.mkdir(parents=True)
         shutil.copy(result, target)
     capsys.readouterr()
-    assert sweep.main([*args[:-3], "--out", str(tmp_path), "--no-progress"]) == 0
+    assert run_sweep([*args[:-3], "--out", str(tmp_path), "--no-progress"]) == 0
     assert capsys.readouterr().out.count("skipped (finished") == 8
     assert (tmp_path / "data-tiny" / "manifest.json").is_file()
 
@@ -133,15 +143,15 @@ def test_a_finished_run_that_lost_its_result_files_keeps_its_history_and_trainin
     out, args = tiny_sweep
     copy = tmp_path / "out"
     shutil.copytree(out, copy)
-    run = sweep.run_dir(copy, "backbone", "mlp", 1)
-    saved = json.loads((run / sweep.RESULT_FILE).read_text())
+    run = runs.run_dir(copy, "backbone", "mlp", 1)
+    saved = json.loads((run / runs.RESULT_FILE).read_text())
     metrics = (run / "metrics.csv").read_text()
-    for name in (sweep.RESULT_FILE, "metrics.csv", "loss.png"):
+    for name in (runs.RESULT_FILE, "metrics.csv", "loss.png"):
         (run / name).unlink()
     capsys.readouterr()
-    assert sweep.main([*args[:-3], "--out", str(copy), "--no-progress"]) == 0
+    assert run_sweep([*args[:-3], "--out", str(copy), "--no-progress"]) == 0
     assert capsys.readouterr().out.count("skipped (finished") == 7
-    again = json.loads((run / sweep.RESULT_FILE).read_text())
+    again = json.loads((run / runs.RESULT_FILE).read_text())
     assert again["history"] == saved["history"] and again["best_val_loss"] == saved["best_val_loss"]
     assert (run / "metrics.csv").read_text() == metrics and (run / "loss.png").is_file()
     with open(copy / "backbone" / "runs.csv") as f:
@@ -155,13 +165,13 @@ def test_by_pair_set_holds_unseen_pairs_of_trained_traversals(tiny_sweep):
 
     data = tiny_sweep[0] / "data-tiny"
     train, val = DatasetPairs(data, "train", 16, shuffle=False), DatasetPairs(data, "val", 16, shuffle=False)
-    pairs = sweep.by_pair_set(train, val).pairs.numpy()
+    pairs = runs.by_pair_set(train, val).pairs.numpy()
     assert len(pairs) == len(val.pairs) and len(np.unique(pairs, axis=0)) == len(pairs)
     own = {tuple(p) for p in train.split_data.pairs.tolist()}
     assert not own & {tuple(p) for p in pairs.tolist()}  # no training pair
     steps = len(train.split_data.q) // len(train.split_data.traversal_id)
     assert set((pairs[:, 0] // steps).tolist()) <= set((train.split_data.pairs[:, 0] // steps).tolist())
-    assert np.array_equal(sweep.by_pair_set(train, val).pairs.numpy(), pairs)  # fixed
+    assert np.array_equal(runs.by_pair_set(train, val).pairs.numpy(), pairs)  # fixed
 
 
 def test_runs_finished_without_the_by_pair_loss_get_it(tiny_sweep, tmp_path, capsys):
@@ -170,7 +180,7 @@ def test_runs_finished_without_the_by_pair_loss_get_it(tiny_sweep, tmp_path, cap
     out, args = tiny_sweep
     copy = tmp_path / "out"
     shutil.copytree(out, copy)
-    first, second = (sweep.run_dir(copy, "backbone", "mlp", seed) / sweep.RESULT_FILE for seed in (0, 1))
+    first, second = (runs.run_dir(copy, "backbone", "mlp", seed) / runs.RESULT_FILE for seed in (0, 1))
     measured = json.loads(first.read_text())["val_loss_by_pair"]
     for path in (first, second):
         result = json.loads(path.read_text())
@@ -178,7 +188,7 @@ def test_runs_finished_without_the_by_pair_loss_get_it(tiny_sweep, tmp_path, cap
         path.write_text(json.dumps(result))
     shutil.rmtree(second.parent / "checkpoints")
     kept = second.read_text()
-    assert sweep.main([*args[:-3], "--out", str(copy), "--no-progress"]) == 0
+    assert run_sweep([*args[:-3], "--out", str(copy), "--no-progress"]) == 0
     assert ": training" not in capsys.readouterr().out
     assert json.loads(first.read_text())["val_loss_by_pair"] == pytest.approx(measured, rel=1e-6)
     assert second.read_text() == kept
@@ -190,7 +200,7 @@ def test_runs_finished_without_the_by_pair_loss_get_it(tiny_sweep, tmp_path, cap
 def test_max_minutes_stops_after_the_current_run(tiny_sweep, tmp_path, capsys):
     data = tiny_sweep[0] / "data-tiny"
     args = ["backbone", *TINY, "--data", str(data), "--out", str(tmp_path), "--no-progress", "--max-minutes", "0"]
-    assert sweep.main(args) == 0
+    assert run_sweep(args) == 0
     text = capsys.readouterr().out
     assert text.count(": training") == 1 and "1/8 runs finished (incomplete" in text
     with open(tmp_path / "backbone" / "table.csv", newline="") as f:
@@ -204,26 +214,26 @@ def test_time_limit_stops_a_run_after_an_epoch_and_the_next_call_finishes_it(tin
     data = tiny_sweep[0] / "data-tiny"
     args = ["backbone", *TINY, "--epochs", "2", "--seeds", "1", "--variants", "mlp", "--data", str(data)]
     args += ["--no-progress"]
-    assert sweep.main([*args, "--out", str(tmp_path / "whole")]) == 0
-    assert sweep.main([*args, "--out", str(tmp_path / "cut"), "--time-limit", "0.001"]) == 0
+    assert run_sweep([*args, "--out", str(tmp_path / "whole")]) == 0
+    assert run_sweep([*args, "--out", str(tmp_path / "cut"), "--time-limit", "0.001"]) == 0
     out = capsys.readouterr().out
     assert "mlp seed0: stopped after its last epoch that fitted the --time-limit" in out
     assert "0/1 runs finished (incomplete" in out
     run = tmp_path / "cut" / "backbone" / "mlp" / "seed0"
     assert not (run / "result.json").exists() and (run / "checkpoints" / "epoch_0001").is_dir()
-    assert sweep.main([*args, "--out", str(tmp_path / "cut")]) == 0
+    assert run_sweep([*args, "--out", str(tmp_path / "cut")]) == 0
     got = json.loads((run / "result.json").read_text())
     want = json.loads((tmp_path / "whole" / "backbone" / "mlp" / "seed0" / "result.json").read_text())
     assert [r["val_loss"] for r in got["history"]] == [r["val_loss"] for r in want["history"]]
     assert got["val_loss_by_pair"] == want["val_loss_by_pair"]
-    assert sweep.main([*args, "--out", str(tmp_path / "x"), "--time-limit", "0"]) == 1
+    assert run_sweep([*args, "--out", str(tmp_path / "x"), "--time-limit", "0"]) == 1
 
 
 def test_a_sweep_killed_mid_run_has_tables_of_the_runs_it_finished(tiny_sweep, tmp_path, monkeypatch, capsys):
     """Killed while training its second run (as a device window ends), a sweep leaves tables holding the first."""
     data = tiny_sweep[0] / "data-tiny"
     args = ["backbone", *TINY, "--data", str(data), "--out", str(tmp_path), "--no-progress"]
-    train_run, calls = sweep.train_run, []
+    train_run, calls = sweep_lib.train_run, []
 
     def killed_on_the_second(*a, **k):
         calls.append(1)
@@ -231,9 +241,9 @@ def test_a_sweep_killed_mid_run_has_tables_of_the_runs_it_finished(tiny_sweep, t
             raise KeyboardInterrupt
         return train_run(*a, **k)
 
-    monkeypatch.setattr(sweep, "train_run", killed_on_the_second)
+    monkeypatch.setattr(sweep_lib, "train_run", killed_on_the_second)
     with pytest.raises(KeyboardInterrupt):
-        sweep.main(args)
+        run_sweep(args)
     with open(tmp_path / "backbone" / "table.csv", newline="") as f:
         assert [int(r["Seeds"]) for r in csv.DictReader(f)] == [1, 0, 0, 0]
     with open(tmp_path / "backbone" / "runs.csv", newline="") as f:
@@ -248,14 +258,14 @@ def test_variants_trains_only_those_and_tables_every_finished_run(tiny_sweep, tm
     base = ["backbone", *TINY, "--data", str(out / "data-tiny"), "--out", str(tmp_path), "--no-progress"]
     for variants, trained, seeds in ((["cnn"], "cnn", [0, 2, 0, 0]), (["mlp"], "mlp", [2, 2, 0, 0])):
         capsys.readouterr()
-        assert sweep.main([*base, "--variants", *variants]) == 0
+        assert run_sweep([*base, "--variants", *variants]) == 0
         text = capsys.readouterr().out
         assert text.count(": training") == 2 and text.count(f"backbone {trained} seed") == 4  # training + done
         assert "2/2 runs finished (complete" in text
         with open(tmp_path / "backbone" / "table.csv", newline="") as f:
             assert [int(r["Seeds"]) for r in csv.DictReader(f)] == seeds
     with pytest.raises(SystemExit):
-        sweep.main([*base, "--variants", "resnet"])
+        run_sweep([*base, "--variants", "resnet"])
     assert "invalid choice: 'resnet'" in capsys.readouterr().err
 
 
@@ -267,7 +277,7 @@ def test_only_seeds_trains_only_those_seeds(tiny_sweep, tmp_path, capsys):
     base += ["--variants", "cnn"]
     for seed, expected in ((1, [("cnn", "1")]), (0, [("cnn", "0"), ("cnn", "1")])):
         capsys.readouterr()
-        assert sweep.main([*base, "--only-seeds", str(seed)]) == 0
+        assert run_sweep([*base, "--only-seeds", str(seed)]) == 0
         text = capsys.readouterr().out
         assert text.count(": training") == 1 and f"backbone cnn seed{seed}: training" in text
         assert "1/1 runs finished (complete" in text
@@ -275,7 +285,7 @@ def test_only_seeds_trains_only_those_seeds(tiny_sweep, tmp_path, capsys):
             assert [(r["Key"], r["Seed"]) for r in csv.DictReader(f)] == expected
     assert sorted(p.name for p in (tmp_path / "backbone" / "cnn").iterdir()) == ["seed0", "seed1"]
     with pytest.raises(SystemExit):
-        sweep.main([*base, "--only-seeds", "0", "2", "5"])
+        run_sweep([*base, "--only-seeds", "0", "2", "5"])
     assert "--only-seeds 2 5: outside the seeds 0..1 of --seeds" in capsys.readouterr().err
 
 
@@ -284,11 +294,11 @@ def test_data_only_prepares_the_data_the_runs_were_keyed_to(tiny_sweep, tmp_path
     runs recorded (the same data, regenerated)."""
     out, args = tiny_sweep
     capsys.readouterr()
-    assert sweep.main([*args[:-3], "--out", str(tmp_path), "--no-progress", "--data-only"]) == 0
+    assert run_sweep([*args[:-3], "--out", str(tmp_path), "--no-progress", "--data-only"]) == 0
     text = capsys.readouterr().out
     assert "data ready:" in text and ": training" not in text
     assert (tmp_path / "data-tiny" / "manifest.json").is_file() and not (tmp_path / "backbone").exists()
-    result = json.loads(next((out / "backbone").glob(f"*/seed0/{sweep.RESULT_FILE}")).read_text())
+    result = json.loads(next((out / "backbone").glob(f"*/seed0/{runs.RESULT_FILE}")).read_text())
     assert f"({result['train']['data']})" in text
 
 
@@ -297,45 +307,45 @@ def test_runs_where_tells_merged_runs_apart():
     gpu = {"train": {"device": "cuda:0", "amp": True}}
     gpu_fp32 = {"train": {"device": "cuda:0", "amp": False}}
     cpu = {"train": {"device": "cpu", "amp": True}}  # amp is ignored on the CPU
-    assert [sweep.run_precision(r["train"]) for r in (gpu, gpu_fp32, cpu)] == ["bf16", "float32", "float32"]
-    assert sweep.runs_where([gpu, cpu, cpu]) == "cuda:0 (bf16) 1 run, cpu (float32) 2 runs"
-    assert sweep.runs_where([cpu, gpu_fp32]) == "cpu (float32) 1 run, cuda:0 (float32) 1 run"
-    assert sweep.runs_where([]) == "no finished run"
+    assert [runs.run_precision(r["train"]) for r in (gpu, gpu_fp32, cpu)] == ["bf16", "float32", "float32"]
+    assert runs.runs_where([gpu, cpu, cpu]) == "cuda:0 (bf16) 1 run, cpu (float32) 2 runs"
+    assert runs.runs_where([cpu, gpu_fp32]) == "cpu (float32) 1 run, cuda:0 (float32) 1 run"
+    assert runs.runs_where([]) == "no finished run"
 
 
 def test_changed_settings_are_refused(tiny_sweep, capsys):
     out, args = tiny_sweep
-    assert sweep.main([*args, "--lr", "0.01"]) == 1
+    assert run_sweep([*args, "--lr", "0.01"]) == 1
     assert "finished with other settings (lr:" in capsys.readouterr().err
 
 
 def test_help_names_every_study(capsys):
     with pytest.raises(SystemExit) as exit_info:
-        sweep.main(["--help"])
+        run_sweep(["--help"])
     assert exit_info.value.code == 0
     text = capsys.readouterr().out
     assert all(name in text for name in ("backbone", "scale", "fusion"))
     with pytest.raises(SystemExit):
-        sweep.main(["scale", "--help"])
+        run_sweep(["scale", "--help"])
     assert "--max-minutes" in capsys.readouterr().out
 
 
 def test_relative_improvement_sign():
-    assert sweep.relative_improvement(0.0292, 0.0178) == pytest.approx(39.04, abs=0.01)  # the paper's 10M row
-    assert sweep.relative_improvement(0.0159, 0.0232) == pytest.approx(-45.91, abs=0.01)  # worse: negative
-    assert sweep.relative_improvement(2.0, 2.0) == 0.0
+    assert stats.relative_improvement(0.0292, 0.0178) == pytest.approx(39.04, abs=0.01)  # the paper's 10M row
+    assert stats.relative_improvement(0.0159, 0.0232) == pytest.approx(-45.91, abs=0.01)  # worse: negative
+    assert stats.relative_improvement(2.0, 2.0) == 0.0
 
 
 def test_welch_p_value_matches_scipy_and_the_formula():
     a, b = [0.031, 0.027, 0.029, 0.033], [0.018, 0.021, 0.016]
-    expected = stats.ttest_ind(a, b, equal_var=False).pvalue
-    assert sweep.welch_p_value(a, b) == pytest.approx(expected, rel=1e-12)
+    expected = scipy_stats.ttest_ind(a, b, equal_var=False).pvalue
+    assert stats.welch_p_value(a, b) == pytest.approx(expected, rel=1e-12)
     va, vb = np.var(a, ddof=1) / len(a), np.var(b, ddof=1) / len(b)  # Welch-Satterthwaite, by hand
     t = (np.mean(a) - np.mean(b)) / math.sqrt(va + vb)
     df = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))
-    assert sweep.welch_p_value(a, b) == pytest.approx(2 * stats.t.sf(abs(t), df), rel=1e-9)
-    assert math.isnan(sweep.welch_p_value([0.1], b)) and math.isnan(sweep.welch_p_value([1, 1], [1, 1]))
-    assert [sweep.significance(p) for p in (0.001, 0.03, 0.2, math.nan)] == ["**", "*", "ns", "ns"]
+    assert stats.welch_p_value(a, b) == pytest.approx(2 * scipy_stats.t.sf(abs(t), df), rel=1e-9)
+    assert math.isnan(stats.welch_p_value([0.1], b)) and math.isnan(stats.welch_p_value([1, 1], [1, 1]))
+    assert [stats.significance(p) for p in (0.001, 0.03, 0.2, math.nan)] == ["**", "*", "ns", "ns"]
 
 
 def test_summarize_on_fixed_runs():
@@ -344,40 +354,41 @@ def test_summarize_on_fixed_runs():
         "better": [{"val": [0.2, 0.20], "train": [0.2, 0.1]}, {"val": [0.3, 0.22], "train": [0.2, 0.1]}],
         "missing": [],
     }
-    s = sweep.summarize(runs, "base")
+    s = stats.summarize(runs, "base")
     assert s["base"]["val_loss"] == pytest.approx(0.31) and s["base"]["sig"] == "—"
     assert s["base"]["val_std"] == pytest.approx(np.std([0.29, 0.33], ddof=1))
     assert s["base"]["val_std_epochs"] == pytest.approx(np.mean([np.std([0.3, 0.31, 0.29], ddof=1), 0.17 * 2**-0.5]))
     assert s["better"]["rel_improvement"] == pytest.approx(100 * (0.31 - 0.21) / 0.31)
-    assert s["better"]["p_value"] == pytest.approx(stats.ttest_ind([0.29, 0.33], [0.20, 0.22], equal_var=False).pvalue)
+    welch = scipy_stats.ttest_ind([0.29, 0.33], [0.20, 0.22], equal_var=False).pvalue
+    assert s["better"]["p_value"] == pytest.approx(welch)
     assert s["better"]["train_loss"] == pytest.approx(0.1) and s["better"]["seeds"] == 2
     assert s["missing"]["seeds"] == 0 and math.isnan(s["missing"]["val_loss"]) and s["missing"]["sig"] == ""
-    assert sweep.summarize(runs, "base", "pairs")["base"]["seeds"] == 0  # not measured
+    assert stats.summarize(runs, "base", "pairs")["base"]["seeds"] == 0  # not measured
     runs["base"][0]["pairs"], runs["base"][1]["pairs"] = 0.02, math.nan
     runs["better"][0]["pairs"], runs["better"][1]["pairs"] = 0.01, 0.012
-    pairs = sweep.summarize(runs, "base", "pairs")
+    pairs = stats.summarize(runs, "base", "pairs")
     assert pairs["base"]["val_loss"] == pytest.approx(0.02) and pairs["base"]["seeds"] == 1  # the seeds measured
     assert pairs["better"]["val_loss"] == pytest.approx(0.011) and pairs["better"]["rel_improvement"] == pytest.approx(
         45
     )
     assert math.isnan(pairs["better"]["val_std_epochs"]) and pairs["better"]["train_loss"] == pytest.approx(0.1)
     with pytest.raises(ValueError, match="metric"):
-        sweep.summarize(runs, "base", "test")
-    one_seed = sweep.summarize({"base": runs["base"][:1], "better": runs["better"][:1]}, "base")
+        stats.summarize(runs, "base", "test")
+    one_seed = stats.summarize({"base": runs["base"][:1], "better": runs["better"][:1]}, "base")
     assert math.isnan(one_seed["better"]["p_value"]) and one_seed["better"]["sig"] == "—"  # no p-value: no "ns"
 
 
 def test_shrink_keeps_depths_and_divides_widths():
-    study = sweep.STUDIES["backbone"]
+    study = definitions.STUDIES["backbone"]
     full = {v.name: v.model_config(1000, 14) for v in study.variants}
     tiny = {v.name: v.model_config(100, 14, shrink=16, knn=4) for v in study.variants}
     assert tiny["mlp"].hidden_dims == (32, 32, 16, 8) and tiny["mlp"].depth == full["mlp"].depth
     assert tiny["transformer"].width == 32 and tiny["transformer"].width % tiny["transformer"].heads == 0
     assert tiny["cnn"].width == 4 and tiny["cnn"].depth == full["cnn"].depth
     assert (tiny["gnn"].knn, full["gnn"].knn, tiny["gnn"].width) == (4, 16, 8)
-    assert [s.name for s in sweep.STUDIES.values()] == ["backbone", "scale", "fusion"]
-    assert [v.name for v in sweep.STUDIES["fusion"].variants][0] == "additive"
-    assert sweep.STUDIES["scale"].baseline.name == "small_5m"
+    assert [s.name for s in definitions.STUDIES.values()] == ["backbone", "scale", "fusion"]
+    assert [v.name for v in definitions.STUDIES["fusion"].variants][0] == "additive"
+    assert definitions.STUDIES["scale"].baseline.name == "small_5m"
 
 
 def test_mean_predictor_reference():
@@ -389,11 +400,11 @@ def test_mean_predictor_reference():
     q = rng.normal(size=(200, 3))
     pairs = rng.integers(0, 200, size=(500, 2))
     train = Source(q, pairs)
-    assert sweep.mean_predictor_loss(train, train) == pytest.approx(1.0, abs=1 / 400)
+    assert runs.mean_predictor_loss(train, train) == pytest.approx(1.0, abs=1 / 400)
     shifted = Source(q, pairs[:, ::-1].copy())  # dq -> -dq: the mean flips sign, the spread stays
     dq = q[pairs[:, 1]] - q[pairs[:, 0]]
     expected = np.mean(((-dq - dq.mean(0)) / dq.std(0, ddof=1)) ** 2)
-    assert sweep.mean_predictor_loss(train, shifted) == pytest.approx(expected)
+    assert runs.mean_predictor_loss(train, shifted) == pytest.approx(expected)
 
 
 def test_gpu_sweep_script_resumes_outside_the_checkout_and_packs_the_results(tiny_sweep, tmp_path):
@@ -554,7 +565,7 @@ def test_a_run_locked_by_another_process_is_skipped_then_trained_once_released(t
     out, _ = tiny_sweep
     base = ["backbone", *TINY[:2], "1", *TINY[3:], "--data", str(out / "data-tiny"), "--out", str(tmp_path)]
     base += ["--no-progress", "--variants", "mlp"]
-    run = sweep.run_dir(tmp_path, "backbone", "mlp", 0)
+    run = runs.run_dir(tmp_path, "backbone", "mlp", 0)
     ctx = multiprocessing.get_context("spawn")
     locked, release = ctx.Event(), ctx.Event()
     holder = ctx.Process(target=_hold_run_lock, args=(str(run), locked, release))
@@ -562,69 +573,68 @@ def test_a_run_locked_by_another_process_is_skipped_then_trained_once_released(t
     try:
         assert locked.wait(60)
         capsys.readouterr()
-        assert sweep.main(base) == 0
+        assert run_sweep(base) == 0
         text = capsys.readouterr().out
         assert "mlp seed0: skipped (another process of this OUT is training it)" in text and ": training" not in text
-        assert not (run / sweep.RESULT_FILE).exists()
+        assert not (run / runs.RESULT_FILE).exists()
     finally:
         release.set()
         holder.join(60)
-    assert sweep.main(base) == 0
-    assert "mlp seed0: training" in capsys.readouterr().out and (run / sweep.RESULT_FILE).is_file()
+    assert run_sweep(base) == 0
+    assert "mlp seed0: training" in capsys.readouterr().out and (run / runs.RESULT_FILE).is_file()
     assert (tmp_path / "backbone" / ".locks" / "mlp-seed0.lock").is_file()
     assert sorted(p.name for p in (tmp_path / "backbone" / "mlp").iterdir()) == ["seed0"]
 
 
 def _hold_run_lock(run: str, locked, release) -> None:
-    with sweep.run_lock(run) as mine:
+    with runs.run_lock(run) as mine:
         assert mine
         locked.set()
         release.wait(120)
 
 
 def test_run_lock_is_exclusive_within_a_process_too(tmp_path):
-    run = sweep.run_dir(tmp_path, "scale", "small_5m", 2)
-    with sweep.run_lock(run) as first, sweep.run_lock(run) as second:
+    run = runs.run_dir(tmp_path, "scale", "small_5m", 2)
+    with runs.run_lock(run) as first, runs.run_lock(run) as second:
         assert first and not second  # flock locks belong to the open file: a second open is refused
-    with sweep.run_lock(run) as again:
+    with runs.run_lock(run) as again:
         assert again
 
 
-def test_worker_argv_replaces_device_data_and_time_limit():
-    argv = ["fusion", "--devices", "cuda:0", "cuda:1", "--seeds", "2", "--time-limit", "500", "--device=cpu"]
-    argv += ["--variants", "additive", "concat", "--data", "/d/old", "--cudnn-benchmark"]
-    got = sweep.worker_argv(argv, "cuda:0", "/d/new", 480.5)
-    assert got == [
+def test_worker_settings_replace_device_data_and_time_limit():
+    """A --devices worker gets the sweep's resolved settings on its device, with the data made for it and what is
+    left of the time limit, through JSON unchanged (one pass per epoch stays one pass: not resolved again)."""
+    import dataclasses
+
+    from mgwarp.studies.config import SweepConfig
+
+    settings = SweepConfig(
         "fusion",
-        "--seeds",
-        "2",
-        "--variants",
-        "additive",
-        "concat",
-        "--cudnn-benchmark",
-        "--device",
-        "cuda:0",
-        "--data",
-        "/d/new",
-        "--time-limit",
-        "480.500",
-    ]
-    assert sweep.worker_argv(["scale", "--devices=all"], "cpu", "d", None) == [
-        "scale",
-        "--device",
-        "cpu",
-        "--data",
-        "d",
-    ]
+        seeds=2,
+        devices=["cuda:0", "cuda:1"],
+        time_limit=500.0,
+        variants=["additive", "concat"],
+        data="/d/old",
+        cudnn_benchmark=True,
+        steps_per_epoch=0,
+    ).resolved()
+    assert settings.steps_per_epoch is None and settings.epochs == 20  # the full mode's default filled in
+    got = sweep_lib.worker_settings(settings, "cuda:0", "/d/new", 480.5)
+    assert (got.devices, got.device, got.data, got.time_limit) == (None, "cuda:0", "/d/new", 480.5)
+    back = dataclasses.replace(got, devices=["cuda:0", "cuda:1"], device="cpu", data="/d/old", time_limit=500.0)
+    assert back == settings
+    assert SweepConfig(**json.loads(json.dumps(dataclasses.asdict(got)))) == got  # what the worker process reads
+    with pytest.raises(ValueError, match="--only-seeds 2: outside the seeds 0..1 of --seeds"):
+        SweepConfig("scale", seeds=2, only_seeds=[0, 2]).resolved()
 
 
 def test_devices_all_is_every_cuda_device_or_a_clear_error(monkeypatch):
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
-    assert sweep.expand_devices(["all"]) == ["cuda:0", "cuda:1"]
+    assert sweep_lib.expand_devices(["all"]) == ["cuda:0", "cuda:1"]
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 0)
     with pytest.raises(ValueError, match="--devices all: torch sees no CUDA device"):
-        sweep.expand_devices(["all"])
-    assert sweep.expand_devices(["cpu", "cpu"]) == ["cpu", "cpu"]
+        sweep_lib.expand_devices(["all"])
+    assert sweep_lib.expand_devices(["cpu", "cpu"]) == ["cpu", "cpu"]
 
 
 def test_devices_pool_trains_every_run_once_across_workers(tiny_sweep, tmp_path, capfd):
@@ -633,12 +643,12 @@ def test_devices_pool_trains_every_run_once_across_workers(tiny_sweep, tmp_path,
     out, _ = tiny_sweep
     args = ["backbone", *TINY[:2], "2", *TINY[3:], "--data", str(out / "data-tiny"), "--out", str(tmp_path)]
     args += ["--no-progress", "--variants", "mlp", "gnn", "--devices", "cpu", "cpu"]
-    assert sweep.main(args) == 0
+    assert run_sweep(args) == 0
     text = capfd.readouterr().out
     for name in ("mlp", "gnn"):
         for seed in (0, 1):
             assert text.count(f"backbone {name} seed{seed}: training") == 1, text
-            assert (sweep.run_dir(tmp_path, "backbone", name, seed) / sweep.RESULT_FILE).is_file()
+            assert (runs.run_dir(tmp_path, "backbone", name, seed) / runs.RESULT_FILE).is_file()
     assert "[cpu #0] " in text and "[cpu #1] " in text
     assert "4/4 runs finished (complete)" in text.splitlines()[-1]
     assert "run the same command again" not in text  # a worker that ends first names the runs still in training
@@ -659,7 +669,7 @@ def test_estimate_counts_what_is_left_from_the_run_folders_and_a_bench_file(tmp_
     mlp = tmp_path / "backbone" / "mlp"
     (mlp / "seed0").mkdir(parents=True)
     history = [{"epoch": 1, "epoch_time_s": 1.0}, {"epoch": 2, "epoch_time_s": 3.0}]
-    (mlp / "seed0" / sweep.RESULT_FILE).write_text(json.dumps({"history": history}))
+    (mlp / "seed0" / runs.RESULT_FILE).write_text(json.dumps({"history": history}))
     (mlp / "seed1").mkdir()
     (mlp / "seed1" / "metrics.csv").write_text("epoch,step,val_loss,epoch_time_s\n1,100,0.5,2.0\n")
     rows = [
@@ -673,11 +683,11 @@ def test_estimate_counts_what_is_left_from_the_run_folders_and_a_bench_file(tmp_
     transformer = tmp_path / "backbone" / "transformer" / "seed0"  # a finished run on the other kind of device
     transformer.mkdir(parents=True)
     done_on_cpu = {"train": {"device": "cpu"}, "history": [{"epoch": e, "epoch_time_s": 500.0} for e in (1, 2)]}
-    (transformer / sweep.RESULT_FILE).write_text(json.dumps(done_on_cpu))
+    (transformer / runs.RESULT_FILE).write_text(json.dumps(done_on_cpu))
     bench = tmp_path / "bench.json"
     bench.write_text(json.dumps({"meta": {}, "rows": rows}))
     args = ["backbone", "--out", str(tmp_path), "--seeds", "3", "--epochs", "4", "--steps-per-epoch", "100"]
-    assert sweep.main([*args, "--estimate", "--bench", str(bench)]) == 0
+    assert run_sweep([*args, "--estimate", "--bench", str(bench)]) == 0
     text = capsys.readouterr().out
     assert "| MLP | 1/3 | 1/4 | 1 | 2 (cpu runs) | 14 |" in text  # (1 + 3 + 2) / 3 s per epoch x (3 + 4) epochs
     assert "| CNN | 0/3 | — | 3 | 1 (bench) | 12 |" in text  # 10 ms x 100 steps x 12 epochs
@@ -685,15 +695,15 @@ def test_estimate_counts_what_is_left_from_the_run_folders_and_a_bench_file(tmp_
     assert "| GNN | 0/3 | — | 3 | — | — |" in text
     assert "4,026 s (1.12 h) of training steps left, plus gnn (no epoch measured yet)" in text
     cuda = [*args, "--estimate", "--bench", str(bench), "--device", "cuda:0"]
-    assert sweep.main(cuda) == 0  # the CPU run's epochs say nothing of a GPU: the bench's step time instead
+    assert run_sweep(cuda) == 0  # the CPU run's epochs say nothing of a GPU: the bench's step time instead
     assert "| Transformer | 1/3 | — | 2 | 3 (bench) | 24 |" in capsys.readouterr().out
     on_cpu = tmp_path / "bench_cpu.json"
     on_cpu.write_text(json.dumps({"meta": {"device": "cpu"}, "rows": rows}))
-    assert sweep.main([*cuda[:-3], str(on_cpu), "--device", "cuda:0"]) == 1
+    assert run_sweep([*cuda[:-3], str(on_cpu), "--device", "cuda:0"]) == 1
     assert "timed on cpu, but the estimate is for --device cuda:0" in capsys.readouterr().err
     (tmp_path / "other.json").write_text("[1, 2]")
-    assert sweep.main([*args, "--estimate", "--bench", str(tmp_path / "other.json")]) == 1
+    assert run_sweep([*args, "--estimate", "--bench", str(tmp_path / "other.json")]) == 1
     assert "not a tools/bench_backbones.py --json file" in capsys.readouterr().err
-    assert sweep.main([*args, "--estimate", "--bench", str(bench), "--cudnn-benchmark"]) == 0
+    assert run_sweep([*args, "--estimate", "--bench", str(bench), "--cudnn-benchmark"]) == 0
     assert "| CNN | 0/3 | — | 3 | 0.5 (bench) | 6 |" in capsys.readouterr().out
     assert not (tmp_path / "backbone" / "table.md").exists()  # nothing written, nothing trained
