@@ -1,4 +1,4 @@
-"""tools/run_transfer.py: an unfinished run packed into parts, checked, and resumed on another machine."""
+"""tools/remote/run_transfer.py: an unfinished run packed into parts, checked, and resumed on another machine."""
 
 from __future__ import annotations
 
@@ -15,8 +15,8 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _load(name: str):
-    spec = importlib.util.spec_from_file_location(name, REPO / "tools" / f"{name}.py")
+def _load(name: str, folder: str = "tools/remote"):
+    spec = importlib.util.spec_from_file_location(name, REPO / folder / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module
     spec.loader.exec_module(module)
@@ -129,7 +129,7 @@ def test_stage_groups_checked_parts_into_folders_under_the_carry_size(tmp_path, 
     assert transfer.main(["stage", str(parts), "--out", str(up), "--carry-mib", "0.1"]) == 0
     folders = sorted(up.iterdir())
     assert len(folders) >= 3 and all(sum(p.stat().st_size for p in f.iterdir()) <= 0.1 * (1 << 20) for f in folders)
-    assert "bash tools/gpu_sweep.sh --receive" in capsys.readouterr().out
+    assert "bash tools/remote/gpu_sweep.sh --receive" in capsys.readouterr().out
     assert transfer.unpack(folders, tmp_path / "b")[0].startswith("backbone/gnn/seed2: resumable from epoch 4")
 
 
@@ -139,7 +139,7 @@ def test_a_run_cut_off_on_one_machine_finishes_on_another_as_if_never_stopped(tm
     the same run trained without a stop."""
     import mgwarp.train
 
-    sweep = _load("sweep")
+    sweep = _load("sweep", "tools")
     tiny = ["--tiny", "--seeds", "1", "--epochs", "2", "--steps-per-epoch", "2", "--batch-size", "16", "--shrink", "64"]
     tiny += ["--pairs", "5000", "--variants", "mlp", "--no-progress"]
     reference = tmp_path / "reference"
@@ -162,7 +162,7 @@ def test_a_run_cut_off_on_one_machine_finishes_on_another_as_if_never_stopped(tm
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}", "DEVICE": "cpu"}
 
     def script(*args: str, **extra: str) -> str:
-        done = subprocess.run(["bash", "tools/gpu_sweep.sh", *args], cwd=REPO, env={**env, **extra},
+        done = subprocess.run(["bash", "tools/remote/gpu_sweep.sh", *args], cwd=REPO, env={**env, **extra},
                               capture_output=True, text=True)  # fmt: skip
         assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
         return done.stdout

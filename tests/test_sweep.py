@@ -408,7 +408,7 @@ def test_mean_predictor_reference():
 
 
 def test_gpu_sweep_script_resumes_outside_the_checkout_and_packs_the_results(tiny_sweep, tmp_path):
-    """tools/gpu_sweep.sh (here on the CPU): runs under SWEEP_ROOT, seeded from the tracked results; a second
+    """tools/remote/gpu_sweep.sh (here on the CPU): runs under SWEEP_ROOT, seeded from the tracked results; a second
     call skips the finished run; the archive holds result files but no checkpoints, weights or data."""
     import os
     import subprocess
@@ -428,7 +428,7 @@ def test_gpu_sweep_script_resumes_outside_the_checkout_and_packs_the_results(tin
 
     def call(rc: int = 0, **extra: str) -> str:
         done = subprocess.run(
-            ["bash", "tools/gpu_sweep.sh", "backbone", "0", *tiny],
+            ["bash", "tools/remote/gpu_sweep.sh", "backbone", "0", *tiny],
             cwd=repo,
             env={**env, **extra},
             capture_output=True,
@@ -437,7 +437,7 @@ def test_gpu_sweep_script_resumes_outside_the_checkout_and_packs_the_results(tin
         assert done.returncode == rc, done.stdout[-2000:] + done.stderr[-2000:]
         return done.stdout
 
-    shown = subprocess.run(["bash", "tools/gpu_sweep.sh", "--help"], cwd=repo, capture_output=True, text=True)
+    shown = subprocess.run(["bash", "tools/remote/gpu_sweep.sh", "--help"], cwd=repo, capture_output=True, text=True)
     assert shown.returncode == 0 and "Usage" in shown.stdout and "SWEEP_ROOT" in shown.stdout
     assert ": training" in call()
     with tarfile.open(out / "backbone.tgz") as archive:
@@ -516,14 +516,14 @@ def test_gpu_sweep_detached_sweep_outlives_its_call_and_is_followed_by_wait(tiny
     tiny = [*TINY[:2], "1", *TINY[3:], "--data", str(tiny_sweep[0] / "data-tiny"), "--variants", "mlp"]
 
     def call(*args: str, rc: int = 0) -> str:
-        done = subprocess.run(["bash", "tools/gpu_sweep.sh", *args], cwd=repo, env=env, capture_output=True, text=True)
+        done = subprocess.run(["bash", "tools/remote/gpu_sweep.sh", *args], cwd=repo, env=env, capture_output=True, text=True)
         assert done.returncode == rc, done.stdout[-2000:] + done.stderr[-2000:]
         return done.stdout + done.stderr
 
     assert "SECONDS must be a whole number >= 60" in call("--start", "backbone", "10", rc=1)
     assert "no detached sweep was started" in call("--wait", "backbone", "1", rc=1)
     start = subprocess.Popen(  # the session's first call: the data, then `gpu_sweep.sh --start`
-        ["bash", "tools/gpu_study_session.sh", "backbone", "300", *tiny],
+        ["bash", "tools/remote/gpu_study_session.sh", "backbone", "300", *tiny],
         cwd=repo,
         env={**env, "BENCH": "0"},
         stdout=subprocess.PIPE,

@@ -266,10 +266,10 @@ def test_bench_data_compares_worker_processes_with_one(robot):
 
 
 def test_gpu_model_join_checks_the_parts(tmp_path):
-    """`tools/gpu_model.sh --join` rebuilds the model file the GPU call split into 15 MiB parts, or refuses."""
+    """`tools/remote/gpu_model.sh --join` rebuilds the model file the GPU call split into 15 MiB parts, or refuses."""
     import subprocess
 
-    script = Path(__file__).resolve().parents[1] / "tools" / "gpu_model.sh"
+    script = Path(__file__).resolve().parents[1] / "tools" / "remote" / "gpu_model.sh"
     data = np.random.default_rng(0).bytes(33 * 2**20)  # three parts: 15 + 15 + 3 MiB
     (tmp_path / "best.safetensors").write_bytes(data)
     digest = subprocess.run(["sha256sum", "best.safetensors"], cwd=tmp_path, check=True, capture_output=True)

@@ -2,29 +2,29 @@
 # The first call of a GPU session for a full study: the data generated on the CPU while the backbones are timed and
 # profiled on the GPU (backbone study only), then the sweep started detached for the rest of the session.
 # Usage (on the GPU machine, from the repository root, after the wheels are installed):
-#   bash tools/gpu_study_session.sh STUDY SECONDS [sweep arguments]   # STUDY: backbone, scale, fusion
+#   bash tools/remote/gpu_study_session.sh STUDY SECONDS [sweep arguments]   # STUDY: backbone, scale, fusion
 #
 # SECONDS: how long the work of this call and the sweep may take together, from now: the session's device time
 # left minus what must come after the sweep (the --send calls of an unfinished run, about a minute each). The
-# sweep runs on after this call returns; follow it with `bash tools/gpu_sweep.sh --wait STUDY`, one call after
+# sweep runs on after this call returns; follow it with `bash tools/remote/gpu_sweep.sh --wait STUDY`, one call after
 # another, until it ends (status 0, or 124 if it was cut by SECONDS), then send what is unfinished
-# (`bash tools/gpu_sweep.sh --send STUDY K`). BENCH=0 skips the benchmark. Writes under $OUT: data.log, estimate.md
+# (`bash tools/remote/gpu_sweep.sh --send STUDY K`). BENCH=0 skips the benchmark. Writes under $OUT: data.log, estimate.md
 # (what is left of the study and its training time: sweep.py --estimate) and, for the backbone study,
 # bench_backbones.{md,json} and profile_backbones.md (tools/bench_backbones.py --profile).
-# From the environment as tools/gpu_sweep.sh: DEVICE, SWEEP_ROOT, WARP_CACHE_PATH, ...
+# From the environment as tools/remote/gpu_sweep.sh: DEVICE, SWEEP_ROOT, WARP_CACHE_PATH, ...
 set -uo pipefail
 case "${1:-}" in -h | --help | "")
   sed -n '2,/^set /p' "$0" | sed '$d; s/^# \{0,1\}//'
   [ -n "${1:-}" ]; exit $? ;;
 esac
 STUDY=$1
-FOR=${2:?usage: bash tools/gpu_study_session.sh STUDY SECONDS [sweep arguments]}
+FOR=${2:?usage: bash tools/remote/gpu_study_session.sh STUDY SECONDS [sweep arguments]}
 [[ $FOR =~ ^[0-9]+$ ]] || { echo "gpu_study_session.sh: SECONDS must be a whole number, got $FOR" >&2; exit 1; }
 shift 2
 OUT=${OUT:-/tmp/gpu_out}
 ROOT=${SWEEP_ROOT:-/tmp/mgwarp_sweep}
 export PYTHONUNBUFFERED=1
-source tools/gpu_env.sh
+source tools/remote/gpu_env.sh
 mkdir -p "$OUT" "$ROOT"
 t0=$SECONDS
 # two cores left to the benchmark's host side (the data does not depend on the number of workers)
@@ -40,7 +40,7 @@ wait "$data"
 rc=$?
 echo "data: status $rc after $((SECONDS - t0)) s"; tail -n 3 "$OUT/data.log"
 ((rc == 0)) || exit "$rc"
-bash tools/gpu_sweep.sh --start "$STUDY" "$((FOR - (SECONDS - t0)))" "$@" || exit
+bash tools/remote/gpu_sweep.sh --start "$STUDY" "$((FOR - (SECONDS - t0)))" "$@" || exit
 bench=()
 [ -s "$OUT/bench_backbones.json" ] && bench=(--bench "$OUT/bench_backbones.json")
 python tools/sweep.py "$STUDY" --estimate --device "${DEVICE:-cuda:0}" --out "$ROOT" "${bench[@]}" "$@" \

@@ -6,14 +6,14 @@
 #   2. the same in one nominal world (the one-world loop on the GPU);
 #   3. the CUDA variants of the closed-loop tests (runner, worlds, collision);
 #   4. tools/bench_control.py: one world and many, eager vs captured, dls and learned.
-# Usage on the GPU machine: WARP_CACHE_PATH=runs/cuda_cache bash tools/gpu_eval.sh   (results under $OUT)
+# Usage on the GPU machine: WARP_CACHE_PATH=runs/cuda_cache bash tools/remote/gpu_eval.sh   (results under $OUT)
 # A captured run that fails is retried eagerly (--eager), so one call always brings numbers back.
 set -uo pipefail
 OUT=${OUT:-/tmp/gpu_out}
 WORLDS=${WORLDS:-1024}
 mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1
-source tools/gpu_env.sh
+source tools/remote/gpu_env.sh
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
 git log --oneline -1 2>/dev/null | cat
 t0=$SECONDS

@@ -9,12 +9,12 @@ for the backbone study's CNN and Transformer is 130-340 MB with ``best.safetenso
 ``--part-mib`` MiB, with a manifest of SHA-256 digests. ``unpack`` checks every part and the whole, and puts the
 run in place atomically, unless the destination already holds that epoch or a later one, or the finished run.
 
-    python tools/run_transfer.py pack ROOT/backbone --out PARTS          # every unfinished run of the study
-    python tools/run_transfer.py batch PARTS 0 --dest $OUT               # the first call's share of the parts
-    python tools/run_transfer.py stage PARTS... --out .gpujob/up          # here: verify, group for carrying
-    python tools/run_transfer.py unpack PARTS... --root ROOT             # there: put the runs back
+    python tools/remote/run_transfer.py pack ROOT/backbone --out PARTS          # every unfinished run of the study
+    python tools/remote/run_transfer.py batch PARTS 0 --dest $OUT               # the first call's share of the parts
+    python tools/remote/run_transfer.py stage PARTS... --out .gpujob/up          # here: verify, group for carrying
+    python tools/remote/run_transfer.py unpack PARTS... --root ROOT             # there: put the runs back
 
-``tools/gpu_sweep.sh --send`` and ``--receive`` run these on the lent machine.
+``tools/remote/gpu_sweep.sh --send`` and ``--receive`` run these on the lent machine.
 """
 
 from __future__ import annotations
@@ -389,7 +389,7 @@ def _cmd_stage(args: argparse.Namespace) -> int:
             shutil.copy2(path, folder / path.name)
     print(f"{len(groups)} folders of at most {args.carry_mib} MiB under {out}; one call each, in order:")
     for i in range(len(groups)):
-        print(f'  carry=["{out}/{i:02d}"]  command: bash tools/gpu_sweep.sh --receive {out}/{i:02d}')
+        print(f'  carry=["{out}/{i:02d}"]  command: bash tools/remote/gpu_sweep.sh --receive {out}/{i:02d}')
     return 0
 
 

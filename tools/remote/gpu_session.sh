@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # One GPU lease: the benchmark report (tools/bench.py), then the CUDA test variants, results written under $OUT.
-# Usage (on the GPU machine, after the wheels are installed): bash tools/gpu_session.sh
+# Usage (on the GPU machine, after the wheels are installed): bash tools/remote/gpu_session.sh
 #
 # Time: bench.py <= 240 s (sections that would start after 180 s are skipped and reported as such; the report
 # files are rewritten after every section, so a timeout keeps what finished), the per-kernel breakdown of a
@@ -12,7 +12,7 @@ set -uo pipefail
 OUT=${OUT:-/tmp/gpu_out}
 mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1
-source tools/gpu_env.sh
+source tools/remote/gpu_env.sh
 t0=$SECONDS
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=csv > "$OUT/gpu.txt" 2>&1
 timeout 240 python tools/bench.py --device cuda:0 --only fk,jacobian,data,train,infer,control,ik --budget 180 \

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One GPU call of a model-recommendation study, resumable across calls and sessions.
 # Usage (on the GPU machine, from the repository root, after the wheels are installed):
-#   bash tools/gpu_sweep.sh STUDY [MINUTES] [more tools/sweep.py arguments]      # STUDY: backbone, scale, fusion
+#   bash tools/remote/gpu_sweep.sh STUDY [MINUTES] [more tools/sweep.py arguments]      # STUDY: backbone, scale, fusion
 #
 # Runs go under $SWEEP_ROOT (default /tmp/mgwarp_sweep), outside the checkout: the lent machine refreshes the
 # working tree before each call and drops files git does not ignore, such as a run's result.json. The folder
@@ -14,19 +14,19 @@
 # is always written: a run stops after the last epoch that fits 15 s before the limit (sweep.py --time-limit;
 # the timeout at LIMIT itself is for an epoch that outlasts its estimate), and resumes in the next call.
 # A sweep that outlasts one call (the lent machine ends what a call leaves running, except a new process session):
-#   bash tools/gpu_sweep.sh --start STUDY SECONDS [sweep arguments]   # starts it detached, returns at once
-#   bash tools/gpu_sweep.sh --wait STUDY [SECONDS]     # follows its log until it ends or SECONDS pass (default
+#   bash tools/remote/gpu_sweep.sh --start STUDY SECONDS [sweep arguments]   # starts it detached, returns at once
+#   bash tools/remote/gpu_sweep.sh --wait STUDY [SECONDS]     # follows its log until it ends or SECONDS pass (default
 #                                                      # LIMIT - 15), then writes $OUT/STUDY.tgz and STUDY.log;
 #                                                      # status 75 while it still runs, else the sweep's status
 # The detached sweep trains through the gaps between calls and stops after the last epoch that ends 15 s before
 # SECONDS, checkpointed; it runs the code as it was at --start (a copy under $SWEEP_ROOT/.job), and its log has a
 # line per epoch of each run.
 # Across sessions (the machine goes back after a lease, and its checkpoints with it), an unfinished run travels in
-# parts of 15 MiB (tools/run_transfer.py):
-#   bash tools/gpu_sweep.sh --send STUDY K     # there, the session's last calls, K = 0, 1, ... until "all sent":
+# parts of 15 MiB (tools/remote/run_transfer.py):
+#   bash tools/remote/gpu_sweep.sh --send STUDY K     # there, the session's last calls, K = 0, 1, ... until "all sent":
 #                                              # the newest checkpoint of every unfinished run, batch K in $OUT
-#   python tools/run_transfer.py stage FETCHED... --out .gpujob/up   # here: check the parts, group them
-#   bash tools/gpu_sweep.sh --receive DIR      # there, next session, one call per group, carrying DIR
+#   python tools/remote/run_transfer.py stage FETCHED... --out .gpujob/up   # here: check the parts, group them
+#   bash tools/remote/gpu_sweep.sh --receive DIR      # there, next session, one call per group, carrying DIR
 # The next sweep call (or --start) puts the received runs under the sweep folder and resumes them.
 # On a machine of several GPUs the sweep trains on all of them (sweep.py --devices all: one worker per GPU, the
 # runs shared out by their locks) unless DEVICE names one.
@@ -57,12 +57,12 @@ refuse_if_running() {
 # The study's folder seeded from the tracked results, and any received runs put in place.
 prepare() {
   export PYTHONUNBUFFERED=1
-  source tools/gpu_env.sh
+  source tools/remote/gpu_env.sh
   mkdir -p "$OUT" "$ROOT"
   local tracked=${SWEEP_RESULTS:-results/sweep}
   [ -d "$tracked/$STUDY" ] && cp -rn "$tracked/$STUDY" "$ROOT/"
   if [ -d "$PARTS_IN" ]; then
-    python tools/run_transfer.py unpack "$PARTS_IN" --root "$ROOT" ||
+    python tools/remote/run_transfer.py unpack "$PARTS_IN" --root "$ROOT" ||
       die "the received parts in $PARTS_IN are not usable (above); receive them again or remove them"
   fi
   return 0
@@ -76,21 +76,21 @@ case "${1:-}" in -h | --help | "")
   sed -n '2,/^set /p' "$0" | sed '$d; s/^# \{0,1\}//'
   [ -n "${1:-}" ]; exit $? ;;
 --send)
-  STUDY=${2:?usage: bash tools/gpu_sweep.sh --send STUDY [K]}
+  STUDY=${2:?usage: bash tools/remote/gpu_sweep.sh --send STUDY [K]}
   refuse_if_running
   [ -d "$ROOT/$STUDY" ] || die "no $ROOT/$STUDY on this machine"
   mkdir -p "$OUT"
-  python tools/run_transfer.py pack "$ROOT/$STUDY" --out "$PARTS_OUT/$STUDY" &&
-    python tools/run_transfer.py batch "$PARTS_OUT/$STUDY" "${3:-0}" --dest "$OUT"
+  python tools/remote/run_transfer.py pack "$ROOT/$STUDY" --out "$PARTS_OUT/$STUDY" &&
+    python tools/remote/run_transfer.py batch "$PARTS_OUT/$STUDY" "${3:-0}" --dest "$OUT"
   exit $? ;;
 --receive)
-  DIR=${2:?usage: bash tools/gpu_sweep.sh --receive DIR}
+  DIR=${2:?usage: bash tools/remote/gpu_sweep.sh --receive DIR}
   [ -d "$DIR" ] || die "no folder $DIR (carry it)"
   mkdir -p "$PARTS_IN" && cp -p "$DIR"/* "$PARTS_IN"/ && echo "received $(ls "$DIR" | wc -l) files; $PARTS_IN holds $(ls "$PARTS_IN" | wc -l)"
   exit $? ;;
 --start)
-  STUDY=${2:?usage: bash tools/gpu_sweep.sh --start STUDY SECONDS [sweep arguments]}
-  FOR=${3:?usage: bash tools/gpu_sweep.sh --start STUDY SECONDS [sweep arguments]}
+  STUDY=${2:?usage: bash tools/remote/gpu_sweep.sh --start STUDY SECONDS [sweep arguments]}
+  FOR=${3:?usage: bash tools/remote/gpu_sweep.sh --start STUDY SECONDS [sweep arguments]}
   [[ $FOR =~ ^[0-9]+$ ]] && ((FOR >= 60)) || die "--start $STUDY $FOR: SECONDS must be a whole number >= 60"
   shift 3
   refuse_if_running
@@ -112,7 +112,7 @@ case "${1:-}" in -h | --help | "")
   echo "gpu_sweep.sh: $STUDY sweep started detached (pid $(cat "$JOB/pid")) for at most $FOR s; log $JOB/log"
   exit 0 ;;
 --wait)
-  STUDY=${2:?usage: bash tools/gpu_sweep.sh --wait STUDY [SECONDS]}
+  STUDY=${2:?usage: bash tools/remote/gpu_sweep.sh --wait STUDY [SECONDS]}
   WAIT=${3:-$((LIMIT - 15))}
   [[ $WAIT =~ ^[0-9]+$ ]] || die "--wait $STUDY $WAIT: SECONDS must be a whole number"
   [ -f "$JOB/study" ] || die "no detached sweep was started on this machine (--start)"
@@ -136,7 +136,7 @@ case "${1:-}" in -h | --help | "")
   echo "gpu_sweep.sh: the detached $STUDY sweep ended with status $rc"
   exit "$rc" ;;
 esac
-STUDY=${1:?usage: bash tools/gpu_sweep.sh STUDY [MINUTES] [sweep arguments]}
+STUDY=${1:?usage: bash tools/remote/gpu_sweep.sh STUDY [MINUTES] [sweep arguments]}
 MINUTES=${2:-7}
 shift $(($# < 2 ? $# : 2))
 refuse_if_running
