@@ -1,5 +1,6 @@
-"""tools/bench.py: the fk, jacobian and ik sections at --quick sizes on CPU, the report's structure, the recorded
-agreement of Warp with its baselines, target checks and failure isolation (no timing asserted)."""
+"""tools/bench.py (mgwarp.bench.report): the fk, jacobian and ik sections at --quick sizes on CPU, the report's
+structure, the recorded agreement of Warp with its baselines, target checks and failure isolation (no timing
+asserted)."""
 
 from __future__ import annotations
 
@@ -12,17 +13,19 @@ from pathlib import Path
 
 import pytest
 
+from mgwarp.bench import report as bench_report
+from mgwarp.bench import util
+
 ROOT = Path(__file__).resolve().parents[1]
 SECTIONS = ["fk", "jacobian", "ik"]
 TOL_FK_M = 1e-5  # float32 MP positions vs float64 references [m]
 TOL_JAC = 1e-4  # float32 Jacobian entries vs float64 central differences [m/rad]
 
 
-def _load(name: str):
-    path = ROOT / "tools" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(name, path)
+def _tool(name: str):
+    """``tools/NAME.py`` as a module (a command line over mgwarp.bench)."""
+    spec = importlib.util.spec_from_file_location(name, ROOT / "tools" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module  # dataclasses look their module up
     spec.loader.exec_module(module)
     return module
 
@@ -67,7 +70,7 @@ def test_report_structure(run):
 
 def test_fk_rows_agree_with_baselines(run):
     report, _, _ = run
-    bench = _load("bench")
+    bench = bench_report
     rows = report["sections"]["fk"]["rows"]
     assert [r["batch"] for r in rows] == bench.SIZES["quick"]["fk"]["batches"]
     for r in rows:
@@ -117,7 +120,7 @@ def test_targets_have_booleans(run):
 
 
 def test_target_helper_and_peak_table():
-    benchutil = _load("benchutil")
+    benchutil = util
     assert benchutil.target("t", 0.4, 0.5, "<=", "ms")["met"] is True
     assert benchutil.target("t", 0.6, 0.5, "<=", "ms")["met"] is False
     assert benchutil.target("t", 12.0, 10.0, ">=", "x", applicable=False)["met"] is False
@@ -131,7 +134,7 @@ def test_target_helper_and_peak_table():
 
 
 def test_control_rate_from_rows():
-    bench = _load("bench")
+    bench = bench_report
     rows = [
         {"envs": 1, "mode": "eager", "controller": "dls", "steps_per_s": 300.0, "ms_per_step": 3.3},
         {"envs": 1, "mode": "captured", "controller": "dls", "steps_per_s": 1500.0, "ms_per_step": 0.67},
@@ -149,13 +152,13 @@ def test_control_rate_from_rows():
 def test_fast_scene_row_is_the_scenes_fast_setting():
     from mgwarp.sim import SceneConfig
 
-    fast, config = _load("bench").FAST_SCENE, SceneConfig().fast()
+    fast, config = bench_report.FAST_SCENE, SceneConfig().fast()
     assert config.collide_every == config.substeps == fast["substeps"]
     assert fast["collide"] == "step"  # bench_control: collide_every = substeps
 
 
 def test_failing_section_is_reported_and_others_run(tmp_path, monkeypatch):
-    bench = _load("bench")
+    bench = bench_report
 
     def boom(ctx, rows):
         rows.append({"partial": 1})
@@ -171,7 +174,7 @@ def test_failing_section_is_reported_and_others_run(tmp_path, monkeypatch):
     }
     monkeypatch.setattr(bench, "_sections", lambda: sections)
     out = tmp_path / "r.json"
-    assert bench.main(["--device", "cpu", "--only", "fk,data", "--json", str(out)]) == 1
+    assert _tool("bench").main(["--device", "cpu", "--only", "fk,data", "--json", str(out)]) == 1
     report = json.loads(out.read_text())
     fk, data = report["sections"]["fk"], report["sections"]["data"]
     assert fk["status"] == "error" and "kernel exploded" in fk["error"] and fk["rows"] == [{"partial": 1}]

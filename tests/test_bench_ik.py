@@ -1,10 +1,9 @@
-"""tools/bench_ik.py runs at tiny sizes on CPU, and both IK solvers reach easy targets (no timing asserted)."""
+"""mgwarp.bench.ik (tools/bench_ik.py) at tiny sizes on CPU: both IK solvers reach easy targets (no timing
+asserted)."""
 
 from __future__ import annotations
 
-import importlib.util
 import math
-from pathlib import Path
 
 import pytest
 
@@ -28,11 +27,9 @@ SOLVE_FIELDS = {
 
 @pytest.fixture(scope="module")
 def bench():
-    path = Path(__file__).resolve().parents[1] / "tools" / "bench_ik.py"
-    spec = importlib.util.spec_from_file_location("bench_ik", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    from mgwarp.bench import ik
+
+    return ik
 
 
 def test_target_points(bench, skin):

@@ -516,7 +516,8 @@ def test_gpu_sweep_detached_sweep_outlives_its_call_and_is_followed_by_wait(tiny
     tiny = [*TINY[:2], "1", *TINY[3:], "--data", str(tiny_sweep[0] / "data-tiny"), "--variants", "mlp"]
 
     def call(*args: str, rc: int = 0) -> str:
-        done = subprocess.run(["bash", "tools/remote/gpu_sweep.sh", *args], cwd=repo, env=env, capture_output=True, text=True)
+        script = ["bash", "tools/remote/gpu_sweep.sh", *args]
+        done = subprocess.run(script, cwd=repo, env=env, capture_output=True, text=True)
         assert done.returncode == rc, done.stdout[-2000:] + done.stderr[-2000:]
         return done.stdout + done.stderr
 

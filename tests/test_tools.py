@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 import importlib.util
 import json
 from pathlib import Path
@@ -9,6 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import warp as wp
+
+from mgwarp.cli import main as mgwarp_main
 
 
 def _load(name: str):
@@ -43,7 +46,7 @@ def _tiny_run(tmp_path: Path, pairs: int):
 
 
 def test_bench_fk_rows_agree(device, monkeypatch):
-    bench = _load("bench_fk")
+    bench = importlib.import_module("mgwarp.bench.fk")
     rows = bench.run(device, [1, 3, 7], repeats=1, spacing=0.05)
     assert [r["batch"] for r in rows] == [1, 3, 7] and rows[0]["n_points"] == 249
     for r in rows:
@@ -55,7 +58,7 @@ def test_bench_fk_rows_agree(device, monkeypatch):
 
 
 def test_bench_jacobian_rows_agree(device):
-    bench = _load("bench_fk")
+    bench = importlib.import_module("mgwarp.bench.fk")
     rows = bench.run_jacobian(device, [3], [5, None], repeats=1, spacing=0.05, warmup=1)
     assert [r["n_points"] for r in rows][0] == 5
     for r in rows:
@@ -68,7 +71,7 @@ def test_benchutil_measure_clocks(device):
     """Every clock gives positive per-call times on every device (CUDA events on GPU), with a calibrated inner."""
     import torch
 
-    benchutil = _load("benchutil")
+    benchutil = importlib.import_module("mgwarp.bench.util")
     x = torch.rand(1 << 16, device=device)
     with benchutil.same_stream(device):  # Warp events then see torch's work: one stream
         for clock in ("warp", "torch", "wall"):
@@ -89,7 +92,7 @@ def test_dual_arm_asset_is_generated_by_its_tool():
 def test_bench_ddp_regenerates_until_the_train_split_is_big_enough(tmp_path, monkeypatch):
     import json
 
-    tool = _load("bench_ddp")
+    tool = importlib.import_module("mgwarp.bench.ddp")
     made = []
 
     def fake_dataset(out, pairs, device, spacing, threads):  # a lumpy split: 60% of the pairs in train
@@ -133,7 +136,7 @@ def test_probe_learned_law_tables_and_skin_check(tmp_path, capsys):
     from mgwarp.control.learned import PolicyConfig
     from mgwarp.kinematics import Kinematics
 
-    tool = _load("probe_learned")
+    tool = importlib.import_module("mgwarp.studies.probe")
     robot, skin, _, run = _tiny_run(tmp_path, 2000)
 
     law = PolicyConfig(iterations=1, gain=0.5, structural_zero=False)  # the one-shot law the tool probes
@@ -157,7 +160,7 @@ def test_probe_learned_law_tables_and_skin_check(tmp_path, capsys):
 
     out = tmp_path / "probe"
     argv = ["--checkpoint", run, "--data", str(tmp_path / "data"), "--gains", "0,0.5", "--steps", "2", "--pairs", "3"]
-    assert tool.main(argv + ["--out", str(out)]) == 0
+    assert mgwarp_main(["study", "probe", *argv, "--out", str(out)]) == 0
     text = (out / "probe.md").read_text()
     assert "| gain | pairs | start error median [mm] | final median [mm] |" in text
     assert all(f"| {name} |" in text for name in robot.joint_names) and (out / "convergence.png").stat().st_size > 0
@@ -166,7 +169,7 @@ def test_probe_learned_law_tables_and_skin_check(tmp_path, capsys):
 
     other = dataclasses.replace(skin, local_position=skin.local_position + np.float32(0.01))
     other.save(tmp_path / "other.npz")
-    assert tool.main(argv + ["--skin", str(tmp_path / "other.npz"), "--out", str(out)]) == 2
+    assert mgwarp_main(["study", "probe", *argv, "--skin", str(tmp_path / "other.npz"), "--out", str(out)]) == 2
     assert "has another skin than" in capsys.readouterr().err
 
 
@@ -223,7 +226,7 @@ def test_split_gap_fresh_pairs_and_table(tmp_path, capsys):
     from mgwarp.data.stream import DatasetPairs
     from mgwarp.train import evaluate
 
-    tool = _load("split_gap")
+    tool = importlib.import_module("mgwarp.studies.split_gap")
     robot, skin, data, run = _tiny_run(tmp_path, 3000)
 
     source = DatasetPairs(data, "train", batch_size=64, shuffle=False)
@@ -246,18 +249,19 @@ def test_split_gap_fresh_pairs_and_table(tmp_path, capsys):
     assert rows["fresh pairs, train traversals"]["samples"] == len(fresh_default) > 0
     assert rows["train pairs"]["traversals"] == rows["fresh pairs, train traversals"]["traversals"] == len(paired)
 
-    assert tool.main(["--run", run, "--data", str(data), "--pairs", "100", "--out", str(tmp_path / "gap")]) == 0
+    gap = ["study", "split-gap", "--run", run, "--data", str(data), "--pairs", "100", "--out", str(tmp_path / "gap")]
+    assert mgwarp_main(gap) == 0
     table = (tmp_path / "gap" / "split_gap.md").read_text()
     assert "| fresh pairs, train traversals |" in table and "| 100 / " in table
     assert json.loads((tmp_path / "gap" / "split_gap.json").read_text())["val pairs"]["samples"] <= 100
-    assert tool.main(["--run", str(tmp_path / "missing"), "--data", str(data)]) == 2
+    assert mgwarp_main(["study", "split-gap", "--run", str(tmp_path / "missing"), "--data", str(data)]) == 2
     assert "missing" in capsys.readouterr().err
 
 
 def test_bench_data_compares_worker_processes_with_one(robot):
     from mgwarp import Skin
 
-    bench = _load("bench_data")
+    bench = importlib.import_module("mgwarp.bench.data")
     skin = Skin.sample(robot, spacing=0.08)
     row = bench.run("cpu", 3000, 4, batch_size=64, batches=1, robot=robot, skin=skin, workers=2)
     assert row["workers"] == 2 and row["workers_generate_s"] > 0 and row["shards"] > 1
@@ -375,11 +379,7 @@ def test_bench_backbones_profile_reports_a_failure_by_preset(monkeypatch):
 
 
 def _bench_control():
-    path = Path(__file__).resolve().parents[1] / "tools" / "bench_control.py"
-    spec = importlib.util.spec_from_file_location("bench_control", path)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
-    return bench
+    return importlib.import_module("mgwarp.bench.control")
 
 
 def test_bench_control_runs(device):
@@ -408,7 +408,8 @@ def test_bench_control_kernel_breakdown_and_scene_settings(capsys):
     assert [k["ms_per_step"] for k in kernels] == sorted((k["ms_per_step"] for k in kernels), reverse=True)
     assert kernels[0]["name"] in bench.format_kernels(row)
     common = ["--device", "cpu", "--envs", "1", "--steps", "2", "--warmup", "1", "--spacing", "0.05"]
-    assert bench.main([*common, "--substeps", "3", "2", "--solver-option", "warn_constraint_overflow=false"]) == 0
+    tool = _load("bench_control")
+    assert tool.main([*common, "--substeps", "3", "2", "--solver-option", "warn_constraint_overflow=false"]) == 0
     out = capsys.readouterr().out
     assert "| steel, 3 substeps, warn_constraint_overflow=False | dls | 1 |" in out
     every = bench.run("cpu", [1], steps=2, warmup=1, spacing=0.05, modes=("eager",), substeps=[3, 2])
@@ -416,6 +417,6 @@ def test_bench_control_kernel_breakdown_and_scene_settings(capsys):
     assert every[0]["launches_per_step"] > every[1]["launches_per_step"] > 0
     assert once[0]["launches_per_step"] < every[0]["launches_per_step"] and once[0]["collide"] == "step"
     with pytest.raises(SystemExit):
-        bench.main([*common, "--solver-option", "no_equals_sign"])
+        tool.main([*common, "--solver-option", "no_equals_sign"])
     with pytest.raises(ValueError, match="SolverSteel has no option"):
         bench.run("cpu", [1], steps=1, warmup=0, spacing=0.05, modes=("eager",), solver_options={"bogus": 1})

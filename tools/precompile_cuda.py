@@ -48,11 +48,10 @@ def run_workload(name: str) -> None:
                 loop = ClosedLoop(make_task(task, robot), robot, skin, "dls", 2, "cpu", config, max_steps=2)
                 loop.run(progress=False)
     elif name == "ik":  # tools/bench.py's ik section: mgwarp's IK and newton.ik's LM at its target counts
-        sys.path.insert(0, str(Path(__file__).resolve().parent))
-        import bench
-        import bench_ik
+        from mgwarp.bench import ik as bench_ik
+        from mgwarp.bench.report import SIZES
 
-        sizes = bench.SIZES["gpu"]["ik"]
+        sizes = SIZES["gpu"]["ik"]
         common = {"device": "cpu", "robot": robot, "skin": skin}
         bench_ik.run(batches=[2], n_targets=sizes["targets"], iterations=1, repeats=1, **common)
         bench_ik.run_traverse(batches=[2], n_targets=sizes["traverse_targets"], steps=2, **common)
