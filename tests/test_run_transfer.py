@@ -12,11 +12,14 @@ from pathlib import Path
 
 import pytest
 
+from mgwarp.cli import build_parser
+from mgwarp.cli import main as mgwarp_main
+
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _load(name: str, folder: str = "tools/remote"):
-    spec = importlib.util.spec_from_file_location(name, REPO / folder / f"{name}.py")
+def _load(name: str):
+    spec = importlib.util.spec_from_file_location(name, REPO / "tools" / "remote" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module
     spec.loader.exec_module(module)
@@ -139,11 +142,10 @@ def test_a_run_cut_off_on_one_machine_finishes_on_another_as_if_never_stopped(tm
     the same run trained without a stop."""
     import mgwarp.train
 
-    sweep = _load("sweep", "tools")
     tiny = ["--tiny", "--seeds", "1", "--epochs", "2", "--steps-per-epoch", "2", "--batch-size", "16", "--shrink", "64"]
     tiny += ["--pairs", "5000", "--variants", "mlp", "--no-progress"]
     reference = tmp_path / "reference"
-    assert sweep.main(["backbone", *tiny, "--out", str(reference), "--checkpoint-every", "1"]) == 0
+    assert mgwarp_main(["sweep", "backbone", *tiny, "--out", str(reference), "--checkpoint-every", "1"]) == 0
     data = reference / "data-tiny"
 
     save, saved = mgwarp.train.save_checkpoint, []
@@ -155,7 +157,9 @@ def test_a_run_cut_off_on_one_machine_finishes_on_another_as_if_never_stopped(tm
     monkeypatch.setattr(mgwarp.train, "save_checkpoint", killed_after_the_first)
     machine_a = tmp_path / "machine_a"
     with pytest.raises(KeyboardInterrupt):
-        sweep.main(["backbone", *tiny, "--out", str(machine_a), "--data", str(data), "--checkpoint-every", "1"])
+        cut = ["sweep", "backbone", *tiny, "--out", str(machine_a), "--data", str(data), "--checkpoint-every", "1"]
+        args = build_parser().parse_args(cut)
+        args.func(args)  # not through mgwarp's main, which would turn the interrupt into status 130
     monkeypatch.setattr(mgwarp.train, "save_checkpoint", save)
     assert [p.name for p in saved] == ["epoch_0001"]
 

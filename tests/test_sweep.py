@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import importlib.util
 import json
 import math
 import re
@@ -18,6 +17,7 @@ import pytest
 import torch
 from scipy import stats as scipy_stats
 
+from mgwarp.cli import build_parser
 from mgwarp.studies import definitions, runs, stats
 from mgwarp.studies import sweep as sweep_lib
 from mgwarp.studies import tables as study_tables
@@ -27,20 +27,10 @@ PAPER_COLUMNS = ("Val Loss", "Val Std", "Rel Improvement (%)", "p-value", "Sig")
 TINY = ["--tiny", "--seeds", "2", "--epochs", "1", "--steps-per-epoch", "2", "--batch-size", "16", "--shrink", "64"]
 
 
-def _load_cli():
-    path = Path(__file__).resolve().parents[1] / "tools" / "sweep.py"
-    spec = importlib.util.spec_from_file_location("sweep_cli", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-sweep_cli = _load_cli()
-
-
 def run_sweep(argv: list[str]) -> int:
-    """``mgwarp sweep ARGV``'s handler, called directly (a KeyboardInterrupt reaches the test)."""
-    return sweep_cli.main(argv)
+    """``mgwarp sweep ARGV``, its handler called directly (a KeyboardInterrupt reaches the test)."""
+    args = build_parser().parse_args(["sweep", *argv])
+    return args.func(args)
 
 
 def _table_header(markdown: str) -> list[str]:
@@ -469,16 +459,16 @@ def _kill_session(sid: int) -> None:
 
 
 def _gated_python(folder: Path, gate: Path) -> None:
-    """A ``python`` in ``folder`` that, for the detached sweep only (its copy under ``.job/src``), waits until
-    ``gate`` exists before it runs: the test decides when the sweep may start training, so the checks made while
-    it runs do not race it."""
+    """A ``python`` in ``folder`` that, for the detached sweep only (``.job/sweep.py``, which runs the copy of the code
+    under ``.job/src``), waits until ``gate`` exists before it runs: the test decides when the sweep may start
+    training, so the checks made while it runs do not race it."""
     import shlex
 
     folder.mkdir()
     script = folder / "python"
     script.write_text(
         "#!/usr/bin/env bash\n"
-        'case "${1:-}" in */.job/src/tools/sweep.py)\n'
+        'case "${1:-}" in */.job/sweep.py)\n'
         f"  for _ in $(seq 12000); do [ -e {shlex.quote(str(gate))} ] && break; sleep 0.05; done\n"
         f"  [ -e {shlex.quote(str(gate))} ] || {{ echo 'gated python: no go-ahead in 600 s' >&2; exit 1; }} ;;\n"
         "esac\n"

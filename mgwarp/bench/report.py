@@ -20,7 +20,7 @@ Sections (``--only`` picks some, comma-separated, and runs them in the order giv
 Correctness comes before timing: fk and jacobian poison their outputs with NaN, require every entry written,
 and record the max abs difference of Warp and of each baseline to float64 references computed without Warp.
 
-Timing (tools/util.py): warm-up calls, then the median of repeats, spread = (p90 - p10) / median. On CUDA,
+Timing (mgwarp.bench.util): warm-up calls, then the median of repeats, spread = (p90 - p10) / median. On CUDA,
 device regions are timed with CUDA events (wp.Event / torch.cuda.Event; Warp and torch share torch's stream),
 short calls back to back between one event pair; regions mixing host and device work (IK solves host -> host,
 dataset generation, batch pipelines) use a synchronised perf_counter. On CPU everything uses perf_counter.

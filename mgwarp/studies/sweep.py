@@ -89,6 +89,10 @@ from mgwarp.studies.tables import (
 )
 from mgwarp.train import TrainConfig
 
+#: The folder holding the mgwarp package that runs, where a ``devices`` worker starts so that it runs the same code
+#: (a copy of the checkout for a detached sweep, ``tools/remote/gpu_sweep.sh --start``).
+CODE_ROOT = Path(__file__).resolve().parents[2]
+
 
 def prepare_data(settings: SweepConfig) -> Path:
     """The dataset folder: ``--data``, or one generated (resumably) into ``OUT/data[-tiny]`` on ``--data-device``.
@@ -396,10 +400,11 @@ def run_pool(settings: SweepConfig) -> int:
                 env["CUDA_VISIBLE_DEVICES"] = device.partition(":")[2] or "0"
                 local = "cuda:0"
             left = None if stop_by is None else max(1.0, stop_by - time.time())
-            worker = dataclasses.asdict(worker_settings(settings, local, data, left))
+            worker = dataclasses.asdict(worker_settings(settings, local, Path(data).resolve(), left))
+            worker["out"] = str(Path(settings.out).resolve())
             cmd = [sys.executable, "-m", "mgwarp.studies.sweep", json.dumps(worker)]
-            proc = subprocess.Popen(
-                cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1
+            proc = subprocess.Popen(  # run from the folder holding this mgwarp: `-m` puts it first on sys.path
+                cmd, env=env, cwd=CODE_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1
             )
             procs.append(proc)
             reader = threading.Thread(target=relay, args=(f"{device} #{k}", proc.stdout), daemon=True)

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One GPU call: train one full-size model of a study, run it in the batched closed loop there, and send it back.
 # Usage (on the GPU machine, from the repository root, after the wheels are installed):
-#   bash tools/remote/gpu_model.sh [STUDY VARIANT SEED [more tools/sweep.py arguments]]
+#   bash tools/remote/gpu_model.sh [STUDY VARIANT SEED [more mgwarp sweep arguments]]
 # Default: fusion additive 0, the paper's choice (medium_25m, additive fusion; 1.3M pairs, 20 x 1000 steps).
 # The run trains under $MODEL_ROOT (default /tmp/mgwarp_model), not seeded from the tracked results, so it trains
 # even where the study has finished; the data is generated there (about 90 s) unless already there. Then
@@ -33,7 +33,7 @@ export PYTHONUNBUFFERED=1
 source tools/remote/gpu_env.sh
 mkdir -p "$OUT" "$ROOT"
 t0=$SECONDS
-python tools/sweep.py "$STUDY" --device "$DEVICE" --out "$ROOT" --variants "$VARIANT" --only-seeds "$SEED" \
+python -m mgwarp.cli sweep "$STUDY" --device "$DEVICE" --out "$ROOT" --variants "$VARIANT" --only-seeds "$SEED" \
   --no-progress "$@" > "$OUT/train.log" 2>&1
 rc=$?
 echo "[train] rc=$rc at $((SECONDS - t0)) s"

@@ -9,7 +9,7 @@
 # sweep runs on after this call returns; follow it with `bash tools/remote/gpu_sweep.sh --wait STUDY`, one call after
 # another, until it ends (status 0, or 124 if it was cut by SECONDS), then send what is unfinished
 # (`bash tools/remote/gpu_sweep.sh --send STUDY K`). BENCH=0 skips the benchmark. Writes under $OUT: data.log, estimate.md
-# (what is left of the study and its training time: sweep.py --estimate) and, for the backbone study,
+# (what is left of the study and its training time: mgwarp sweep --estimate) and, for the backbone study,
 # bench_backbones.{md,json} and profile_backbones.md (tools/bench_backbones.py --profile).
 # From the environment as tools/remote/gpu_sweep.sh: DEVICE, SWEEP_ROOT, WARP_CACHE_PATH, ...
 set -uo pipefail
@@ -28,7 +28,7 @@ source tools/remote/gpu_env.sh
 mkdir -p "$OUT" "$ROOT"
 t0=$SECONDS
 # two cores left to the benchmark's host side (the data does not depend on the number of workers)
-python tools/sweep.py "$STUDY" --data-only --out "$ROOT" --data-workers "$(($(nproc) > 3 ? $(nproc) - 2 : 1))" "$@" \
+python -m mgwarp.cli sweep "$STUDY" --data-only --out "$ROOT" --data-workers "$(($(nproc) > 3 ? $(nproc) - 2 : 1))" "$@" \
   > "$OUT/data.log" 2>&1 &
 data=$!
 if [ "$STUDY" = backbone ] && [ "${BENCH:-1}" != 0 ]; then
@@ -43,5 +43,5 @@ echo "data: status $rc after $((SECONDS - t0)) s"; tail -n 3 "$OUT/data.log"
 bash tools/remote/gpu_sweep.sh --start "$STUDY" "$((FOR - (SECONDS - t0)))" "$@" || exit
 bench=()
 [ -s "$OUT/bench_backbones.json" ] && bench=(--bench "$OUT/bench_backbones.json")
-python tools/sweep.py "$STUDY" --estimate --device "${DEVICE:-cuda:0}" --out "$ROOT" "${bench[@]}" "$@" \
+python -m mgwarp.cli sweep "$STUDY" --estimate --device "${DEVICE:-cuda:0}" --out "$ROOT" "${bench[@]}" "$@" \
   | tee "$OUT/estimate.md"

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One GPU call of a model-recommendation study, resumable across calls and sessions.
 # Usage (on the GPU machine, from the repository root, after the wheels are installed):
-#   bash tools/remote/gpu_sweep.sh STUDY [MINUTES] [more tools/sweep.py arguments]      # STUDY: backbone, scale, fusion
+#   bash tools/remote/gpu_sweep.sh STUDY [MINUTES] [more mgwarp sweep arguments]      # STUDY: backbone, scale, fusion
 #
 # Runs go under $SWEEP_ROOT (default /tmp/mgwarp_sweep), outside the checkout: the lent machine refreshes the
 # working tree before each call and drops files git does not ignore, such as a run's result.json. The folder
@@ -11,7 +11,7 @@
 # run in progress. The call ends with $OUT/STUDY.tgz: the study's folder without data, checkpoints, weights or
 # TensorBoard logs; on the development machine `tar xzf STUDY.tgz -C results/sweep` and commit.
 # The sweep ends within LIMIT seconds (default 560, under the lent machine's 600 s per command), so the archive
-# is always written: a run stops after the last epoch that fits 15 s before the limit (sweep.py --time-limit;
+# is always written: a run stops after the last epoch that fits 15 s before the limit (mgwarp sweep --time-limit;
 # the timeout at LIMIT itself is for an epoch that outlasts its estimate), and resumes in the next call.
 # A sweep that outlasts one call (the lent machine ends what a call leaves running, except a new process session):
 #   bash tools/remote/gpu_sweep.sh --start STUDY SECONDS [sweep arguments]   # starts it detached, returns at once
@@ -28,7 +28,7 @@
 #   python tools/remote/run_transfer.py stage FETCHED... --out .gpujob/up   # here: check the parts, group them
 #   bash tools/remote/gpu_sweep.sh --receive DIR      # there, next session, one call per group, carrying DIR
 # The next sweep call (or --start) puts the received runs under the sweep folder and resumes them.
-# On a machine of several GPUs the sweep trains on all of them (sweep.py --devices all: one worker per GPU, the
+# On a machine of several GPUs the sweep trains on all of them (mgwarp sweep --devices all: one worker per GPU, the
 # runs shared out by their locks) unless DEVICE names one.
 # From the environment: DEVICE (default cuda:0), SWEEP_RESULTS (the tracked results, default results/sweep),
 # WARP_CACHE_PATH (a carried kernel cache), LIMIT, PARTS_IN (received parts, default /tmp/mgwarp_parts_in),
@@ -104,7 +104,9 @@ case "${1:-}" in -h | --help | "")
   fi
   export PYTHONPATH="$JOB/src${PYTHONPATH:+:$PYTHONPATH}"
   echo "$STUDY" > "$JOB/study"
-  setsid bash -c 'echo $$ > "$0/pid"; timeout "$1" python "$0/src/tools/sweep.py" "${@:2}"; echo $? > "$0/rc.tmp"; mv "$0/rc.tmp" "$0/rc"' \
+  # `mgwarp sweep` from the copy: a script's own folder, not the working directory, leads sys.path
+  printf 'import sys\nfrom mgwarp.cli import main\nsys.exit(main(["sweep", *sys.argv[1:]]))\n' > "$JOB/sweep.py"
+  setsid bash -c 'echo $$ > "$0/pid"; timeout "$1" python "$0/sweep.py" "${@:2}"; echo $? > "$0/rc.tmp"; mv "$0/rc.tmp" "$0/rc"' \
     "$JOB" "$FOR" "$STUDY" "${DEVICE_ARGS[@]}" --out "$ROOT" --time-limit "$((FOR - 15))" \
     --checkpoint-every 1 "$@" > "$JOB/log" 2>&1 < /dev/null &
   for _ in $(seq 50); do [ -s "$JOB/pid" ] && break; sleep 0.1; done
@@ -141,7 +143,7 @@ MINUTES=${2:-7}
 shift $(($# < 2 ? $# : 2))
 refuse_if_running
 prepare
-timeout "$LIMIT" python tools/sweep.py "$STUDY" "${DEVICE_ARGS[@]}" --out "$ROOT" --max-minutes "$MINUTES" \
+timeout "$LIMIT" python -m mgwarp.cli sweep "$STUDY" "${DEVICE_ARGS[@]}" --out "$ROOT" --max-minutes "$MINUTES" \
   --time-limit "$(( LIMIT > 40 ? LIMIT - 15 : LIMIT ))" --checkpoint-every 1 --no-progress "$@"
 rc=$?
 archive "$STUDY"

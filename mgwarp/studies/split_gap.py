@@ -1,10 +1,10 @@
 """How much of a model's validation loss is the split by traversal: one model on four kinds of pairs.
 
-    python tools/split_gap.py --run results/sweep/fusion/additive/seed0 --data results/sweep/data
-    python tools/split_gap.py --run runs/demo/model --data runs/demo/data --pairs 20000 --device cuda:0
+    mgwarp study split-gap --run results/sweep/fusion/additive/seed0 --data results/sweep/data
+    mgwarp study split-gap --run runs/demo/model --data runs/demo/data --pairs 20000 --device cuda:0
 
 The dataset splits by traversal (98/1/1): no validation pair shares a state with training. A split by pair, as a
-reader of the paper might assume, would put neighbours of every validation pair into training. This tool
+reader of the paper might assume, would put neighbours of every validation pair into training. This study
 evaluates one trained model (eval mode, no noise; ``mgwarp.train.evaluate``) on:
 
 - ``train pairs``: pairs it was trained on (a random sample of the training split);
@@ -20,14 +20,11 @@ seen and the loss on unseen traversals is generalisation across the workspace, n
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 
-from mgwarp.cli.common import check_device, quiet_warp, run_command
 from mgwarp.data.pairs import FRESH_PAIRS_SEED, fresh_pairs, paired_traversals
 from mgwarp.fileio import write_text_atomic
 
@@ -60,6 +57,7 @@ def split_gap(run: str, data: str, pairs: int, batch_size: int, device: str, see
 
 
 def format_table(rows: dict, run: str, data: str) -> str:
+    """:func:`split_gap`'s rows as Markdown."""
     head = "| pairs | traversals | evaluated / available | val loss (L_m) | joint error [deg] | morph error [mm] |"
     lines = [f"Model `{run}`, data `{data}`.", "", head, "|---|---:|---:|---:|---:|---:|"]
     for name, r in rows.items():
@@ -70,40 +68,27 @@ def format_table(rows: dict, run: str, data: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="split_gap.py",
-        description="One trained model's loss on training pairs, fresh pairs of the training traversals, and the "
-        "held-out traversals: how much of the validation loss is the split by traversal.",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="example:\n  python tools/split_gap.py --run runs/demo/model --data runs/demo/data",
-    )
-    parser.add_argument("--run", required=True, help="run directory, checkpoint folder or .safetensors model")
-    parser.add_argument("--data", required=True, help="the dataset folder the model was trained on")
-    parser.add_argument("--pairs", type=int, default=50_000, help="pairs evaluated per kind (default %(default)s)")
-    parser.add_argument("--batch-size", type=int, default=1024, help="evaluation batch (default %(default)s)")
-    parser.add_argument("--device", default="cpu", help="torch/Warp device (default %(default)s)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the pair sampling (default %(default)s)")
-    parser.add_argument("--out", help="output folder (default: the run directory, or the model file's folder)")
-    args = parser.parse_args(argv)
-    if args.pairs < 1 or args.batch_size < 1:
-        parser.error("--pairs and --batch-size must be >= 1")
+def run_split_gap(
+    run: str,
+    data: str,
+    pairs: int = 50_000,
+    batch_size: int = 1024,
+    device: str = "cpu",
+    seed: int = 0,
+    out: str | None = None,
+) -> str:
+    """:func:`split_gap` of the model in ``run`` on ``data``, written as ``OUT/split_gap.md`` and ``.json`` (OUT:
+    ``out``, else the run directory or the model file's folder); returns the table and the files written.
 
-    def work() -> int:
-        quiet_warp()
-        device = check_device(args.device)
-        rows = split_gap(args.run, args.data, args.pairs, args.batch_size, device, args.seed)
-        run = Path(args.run)
-        out = Path(args.out) if args.out else (run if run.is_dir() else run.parent)
-        out.mkdir(parents=True, exist_ok=True)
-        table = format_table(rows, args.run, args.data)
-        write_text_atomic(out / "split_gap.md", table)
-        write_text_atomic(out / "split_gap.json", json.dumps(rows, indent=1))
-        print(table + f"written: {out / 'split_gap.md'}, {out / 'split_gap.json'}")
-        return 0
-
-    return run_command("split_gap.py", work)
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    Raises:
+        ValueError: ``pairs`` or ``batch_size`` below 1.
+    """
+    if pairs < 1 or batch_size < 1:
+        raise ValueError("--pairs and --batch-size must be >= 1")
+    rows = split_gap(run, data, pairs, batch_size, device, seed)
+    folder = Path(out) if out else (Path(run) if Path(run).is_dir() else Path(run).parent)
+    folder.mkdir(parents=True, exist_ok=True)
+    table = format_table(rows, run, data)
+    write_text_atomic(folder / "split_gap.md", table)
+    write_text_atomic(folder / "split_gap.json", json.dumps(rows, indent=1))
+    return table + f"written: {folder / 'split_gap.md'}, {folder / 'split_gap.json'}"

@@ -1,8 +1,8 @@
 """Fixed-goal probe of the learned controller: how close does iterating MorphoGuard bring the body to a reachable
 target morphology at each gain, and which joints does it leave uncorrected?
 
-    python tools/probe_learned.py --checkpoint runs/demo/model --data runs/demo/data
-    python tools/probe_learned.py --checkpoint runs/otf --gains 0.1,0.2,0.5 --steps 300 --pairs 64
+    mgwarp study probe --checkpoint runs/demo/model --data runs/demo/data
+    mgwarp study probe --checkpoint runs/otf --gains 0.1,0.2,0.5 --steps 300 --pairs 64
 
 Goals: pairs (q0, qg) of the test split of ``--data`` (10-150 steps apart along a traversal, as in training), or
 without ``--data`` of fresh traversals of the checkpoint's skin with their own seed. From q0, every step applies
@@ -16,16 +16,15 @@ the final |q - qg|), ``OUT/probe.json`` and ``OUT/convergence.png`` (error again
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
 from mgwarp import Robot
-from mgwarp.cli.common import check_device, quiet_warp, run_command
 from mgwarp.control.controllers import LearnedController, checkpoint_skin, moving_points
 from mgwarp.control.learned import PolicyConfig
 from mgwarp.data.pairs import IntervalMixture, build_pairs
@@ -35,7 +34,8 @@ from mgwarp.fileio import atomic_write, write_text_atomic
 from mgwarp.kinematics import Kinematics
 from mgwarp.skin import Skin
 
-FRESH_SEED = 7_919  # seed of the probe's own traversals (the dataset tools default to 0)
+#: Seed of the probe's own traversals (the dataset tools default to 0).
+FRESH_SEED = 7_919
 
 
 def goal_pairs(
@@ -134,68 +134,56 @@ def plot(results: dict[float, dict], path: Path) -> None:
     plt.close(fig)
 
 
-def parse_gains(text: str) -> list[float]:
-    try:
-        gains = [float(g) for g in text.split(",") if g.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"gains must be a comma list of numbers, got {text!r}") from None
-    if not gains or not all(np.isfinite(g) and g >= 0 for g in gains):
-        raise argparse.ArgumentTypeError(f"gains must be finite and >= 0, got {text!r}")
-    return gains
+def run_probe(
+    checkpoint: str,
+    gains: Sequence[float] = (0.2, 0.5, 1.0),
+    data: str | None = None,
+    skin_file: str | None = None,
+    steps: int = 150,
+    pairs: int = 32,
+    seed: int = 0,
+    device: str = "cpu",
+    out: str | Path = "runs/probe",
+) -> str:
+    """The probe of ``checkpoint`` (a run folder or model file) at each gain on ``pairs`` goals of ``data``'s test
+    split (None: fresh traversals), ``steps`` control steps each, the model on ``device``, with the skin of
+    ``skin_file`` (None: the checkpoint's, else the dataset's); writes ``OUT/probe.md``, ``probe.json`` and
+    ``convergence.png`` and returns the Markdown.
 
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--checkpoint", required=True, help="training run folder or model file")
-    parser.add_argument("--data", help="dataset folder: goals from its test split (default: fresh traversals)")
-    parser.add_argument("--skin", help="skin file (default: the checkpoint's, else --data's)")
-    parser.add_argument("--gains", type=parse_gains, default=[0.2, 0.5, 1.0], help="comma list (default 0.2,0.5,1)")
-    parser.add_argument("--steps", type=int, default=150, help="control steps per goal (default %(default)s)")
-    parser.add_argument("--pairs", type=int, default=32, help="goals (default %(default)s)")
-    parser.add_argument("--seed", type=int, default=0, help="goal sampling seed (default %(default)s)")
-    parser.add_argument("--device", default="cpu", help="torch device of the model (default %(default)s)")
-    parser.add_argument("--out", default="runs/probe", help="output folder (default %(default)s)")
-    args = parser.parse_args(argv)
-    if args.steps < 1 or args.pairs < 1:
-        parser.error("--steps and --pairs must be >= 1")
-    quiet_warp()
-    return run_command(parser.prog, _run, args)
-
-
-def _run(args: argparse.Namespace) -> int:
+    Raises:
+        ValueError: ``steps`` or ``pairs`` below 1, or a dataset with another skin than the model's.
+    """
+    if steps < 1 or pairs < 1:
+        raise ValueError("--steps and --pairs must be >= 1")
     robot = Robot.default()
-    data = Dataset(args.data) if args.data is not None else None
-    if args.skin:
-        skin = Skin.load(args.skin, robot=robot)
+    dataset = Dataset(data) if data is not None else None
+    if skin_file:
+        skin = Skin.load(skin_file, robot=robot)
     else:
-        skin = checkpoint_skin(args.checkpoint, robot, default=data.skin if data is not None else None)
-    if data is not None and (difference := skin.point_difference(data.skin)) is not None:
-        raise ValueError(
-            f"the dataset {args.data} has another skin than {skin.source or args.checkpoint}: {difference}"
-        )
+        skin = checkpoint_skin(checkpoint, robot, default=dataset.skin if dataset is not None else None)
+    if dataset is not None and (difference := skin.point_difference(dataset.skin)) is not None:
+        raise ValueError(f"the dataset {data} has another skin than {skin.source or checkpoint}: {difference}")
     # the one-shot law the gains are probed for: one evaluation per step, no structural zero
     law = PolicyConfig(iterations=1, gain=1.0, structural_zero=False)
-    controller = LearnedController(robot, skin, args.checkpoint, device=check_device(args.device), policy=law)
+    controller = LearnedController(robot, skin, checkpoint, device=device, policy=law)
     kin = Kinematics(robot, skin)
-    q0, qg, intervals = goal_pairs(robot, skin, data, args.pairs, args.seed)
-    results = probe(controller, kin, q0, qg, args.gains, args.steps)
+    q0, qg, intervals = goal_pairs(robot, skin, dataset, pairs, seed)
+    results = probe(controller, kin, q0, qg, list(gains), steps)
 
-    out = Path(args.out)
+    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    source = f"test split of {args.data}" if args.data else f"fresh traversals (seed {FRESH_SEED + args.seed})"
+    source = f"test split of {data}" if data else f"fresh traversals (seed {FRESH_SEED + seed})"
     header = (
-        f"Learned controller {args.checkpoint} on {len(q0)} fixed goals ({source}; intervals "
-        f"{intervals.min()}-{intervals.max()} steps), {args.steps} steps, max step {controller.max_step} rad. "
+        f"Learned controller {checkpoint} on {len(q0)} fixed goals ({source}; intervals "
+        f"{intervals.min()}-{intervals.max()} steps), {steps} steps, max step {controller.max_step} rad. "
         "Morphology error: mean distance to Mg over the movable MPs."
     )
     text = report(results, qg, robot.joint_names, header)
     write_text_atomic(out / "probe.md", text)
     record = {
-        "checkpoint": str(args.checkpoint),
+        "checkpoint": str(checkpoint),
         "source": source,
-        "steps": args.steps,
+        "steps": steps,
         "gains": {
             f"{g:g}": {
                 "start_error_mm": (1e3 * r["error"][0]).tolist(),
@@ -208,10 +196,4 @@ def _run(args: argparse.Namespace) -> int:
     }
     write_text_atomic(out / "probe.json", json.dumps(record, indent=1))
     plot(results, out / "convergence.png")
-    print(text)
-    print(f"wrote {out / 'probe.md'}, {out / 'probe.json'}, {out / 'convergence.png'}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    return text

@@ -6,10 +6,11 @@ import argparse
 import dataclasses
 import os
 import sys
-from collections.abc import Sequence
 
-from mgwarp.studies.config import MODES, SweepConfig
-from mgwarp.studies.definitions import STUDIES
+from ..studies.config import MODES, SweepConfig
+from ..studies.definitions import STUDIES
+
+SYNOPSIS = ("mgwarp sweep STUDY [--tiny]         the paper's backbone, scale or fusion study, resumable",)
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
@@ -25,7 +26,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     import torch
     import warp as wp
 
-    from mgwarp.studies import runs, sweep
+    from ..studies import runs, sweep
 
     wp.config.quiet = True
     wp.config.log_level = wp.LOG_WARNING
@@ -43,7 +44,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         torch.set_num_threads(threads)
 
 
-def add_sweep_parser(subparsers: argparse._SubParsersAction) -> None:
+def register(subparsers: argparse._SubParsersAction) -> None:
     """Registers ``sweep {backbone,scale,fusion} [options]`` on the ``mgwarp`` command's subparsers."""
     tiny, full = MODES["tiny"], MODES["full"]
 
@@ -191,15 +192,3 @@ def add_sweep_parser(subparsers: argparse._SubParsersAction) -> None:
             help=f"train only these variants (default: all of {', '.join(names)}); the tables list every variant "
             "and its finished runs",
         )
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python tools/sweep.py STUDY [options]`` (until ``mgwarp sweep`` is registered in the CLI package)."""
-    parser = argparse.ArgumentParser(prog="sweep.py")
-    add_sweep_parser(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["sweep", *(sys.argv[1:] if argv is None else argv)])
-    return args.func(args)
-
-
-if __name__ == "__main__":
-    sys.exit(main())
