@@ -133,8 +133,8 @@ def launch_body_transforms(
 @wp.func
 def item_and_point(t: int, n: int, inv_n: float):
     """Batch item ``b`` and MP ``i`` of the flat index ``t = b * n + i``: a float-reciprocal guess, corrected
-    exactly, in 32-bit arithmetic (a two-dimensional launch unravels its index by a 64-bit division and remainder;
-    the per-MP kernel was SM-bound, and this split took 26% less time on an H200: BENCHMARKS.md)."""
+    exactly, in 32-bit arithmetic (no 64-bit division and remainder, which a two-dimensional launch spends on
+    unravelling its index)."""
     b = int(float(t) * inv_n)
     i = t - b * n
     while i < 0:
@@ -200,10 +200,9 @@ def launch_skin_points(
 ) -> None:
     """World positions (and normals, when both normal arrays are given) of every MP for every batch item.
 
-    One thread per MP and batch item. On CUDA a one-dimensional launch of ``batch * n_points`` threads (fewer than
-    2³¹): on an H200 it (with flat array views) took 26% less time than the two-dimensional launch at batch 65536;
-    on the CPU the two-dimensional launch is ~13% faster, so positions use it there. (Several MPs, 16-byte stores
-    or a batch loop per thread were slower on an H100.) BENCHMARKS.md has the numbers."""
+    One thread per MP and batch item: on CUDA a one-dimensional launch of ``batch * n_points`` threads (fewer than
+    2³¹) over flat array views (:func:`item_and_point`), on the CPU the two-dimensional launch ``(batch, n_points)``
+    for positions alone. BENCHMARKS.md compares the layouts."""
     batch, n = body_q.shape[0], point_body.shape[0]
     if batch * n == 0:
         return
