@@ -1,6 +1,7 @@
-"""The settings of a training run, and the command-line defaults of ``mgwarp train`` / ``mgwarp eval``.
+"""The settings of a training run (:class:`TrainConfig`) and of a local-moves run (:class:`LocalTrainConfig`), and
+the command-line defaults of ``mgwarp train`` / ``mgwarp eval`` / ``mgwarp train-local``.
 
-Kept apart from :mod:`mgwarp.train` (which imports torch), so that ``--help`` can show the defaults without it.
+Imports no torch, so that ``--help`` can show the defaults without it.
 """
 
 from __future__ import annotations
@@ -18,6 +19,23 @@ ON_THE_FLY_STEPS_PER_EPOCH = 1000
 ON_THE_FLY_EVAL_BATCHES = 16
 #: ``torch.distributed`` backends of ``mgwarp train --distributed``.
 DISTRIBUTED_BACKENDS = ("nccl", "gloo")
+#: TrainConfig fields that may differ when a run is resumed (none changes the losses or weights); all others must
+#: match the saved run.
+RESUMABLE_FIELDS = (
+    "device",
+    "out_dir",
+    "progress",
+    "compile",
+    "cuda_graph",
+    "checkpoint_every",
+    "keep_checkpoints",
+    "stop_by",
+    "cudnn_benchmark",
+)
+#: ``mgwarp train``'s model preset on the CPU when neither --preset nor --config names one: the paper's smallest
+#: scale (5.8M parameters; a step of 256 pairs takes ~0.21 s on one core of the 2-core development CPU, against
+#: ~1.06 s for the 26M DEFAULT_PRESET).
+CPU_PRESET = "small_5m"
 #: Smallest value of each integer TrainConfig field.
 _INT_MINIMA = {
     "epochs": 1,
@@ -29,6 +47,12 @@ _INT_MINIMA = {
     "val_batches": 0,
     "seed": 0,
 }
+
+
+def default_preset(device: str) -> str:
+    """The model preset ``mgwarp train`` starts a run with on ``device`` when none is given: :data:`CPU_PRESET` on
+    the CPU, the paper's :data:`~mgwarp.model.presets.DEFAULT_PRESET` on a GPU."""
+    return CPU_PRESET if str(device).split(":")[0] == "cpu" else DEFAULT_PRESET
 
 
 @dataclasses.dataclass
