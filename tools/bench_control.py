@@ -12,7 +12,18 @@ from pathlib import Path
 import warp as wp
 
 from mgwarp.bench import control
-from mgwarp.bench.control import COLLIDE_MODES, _solver_option, format_kernels, format_table, run
+from mgwarp.bench.control import COLLIDE_MODES, format_kernels, format_table, run
+
+
+def _solver_option(text: str) -> tuple[str, object]:
+    """``KEY=VALUE`` of ``--solver-option``; VALUE read as JSON (true, 3, 0.5, "x"), else kept as a string."""
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
 
 
 def main(argv=None) -> int:

@@ -29,10 +29,8 @@ argument of the Newton solver, repeatable); the table's scene column names them.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import itertools
-import json
 import tempfile
 import time
 from pathlib import Path
@@ -296,17 +294,6 @@ def scene_label(row: dict) -> str:
     if row.get("solver_options"):
         label += ", " + ", ".join(f"{k}={v}" for k, v in sorted(row["solver_options"].items()))
     return label
-
-
-def _solver_option(text: str) -> tuple[str, object]:
-    """``KEY=VALUE`` of ``--solver-option``; VALUE read as JSON (true, 3, 0.5, "x"), else kept as a string."""
-    key, sep, value = text.partition("=")
-    if not sep or not key:
-        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
-    try:
-        return key, json.loads(value)
-    except json.JSONDecodeError:
-        return key, value
 
 
 def _f(row: dict | None, key: str) -> str:

@@ -18,7 +18,7 @@ import sys
 from .common import quiet_warp, run_command
 
 #: The verb modules of ``mgwarp.cli``, in the order ``mgwarp --help`` lists them.
-VERBS = ("robot", "skin", "data", "model", "train", "eval", "export", "tasks", "demo", "sweep", "study")
+VERBS = ("robot", "skin", "data", "model", "train", "eval", "export", "tasks", "demo", "sweep", "study", "bench")
 
 #: What Ctrl-C leaves behind: every file is written atomically, every finished shard/checkpoint is kept.
 INTERRUPTED = "what was written is complete — rerun with --resume to continue (mgwarp demo: rerun the same command)"
