@@ -424,13 +424,10 @@ def test_bench_train_rows():
 
 
 def _bench_train():
-    import importlib.util
+    """The training benchmark's library (``tools/bench_train.py`` is its command line)."""
+    import mgwarp.bench.train
 
-    path = Path(__file__).resolve().parents[1] / "tools" / "bench_train.py"
-    spec = importlib.util.spec_from_file_location("bench_train", path)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
-    return bench
+    return mgwarp.bench.train
 
 
 def test_bench_train_times_a_whole_round_after_the_first(monkeypatch):
