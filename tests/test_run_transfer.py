@@ -1,4 +1,4 @@
-"""tools/run_transfer.py: an unfinished run packed into parts, checked, and resumed on another machine."""
+"""tools/remote/run_transfer.py: an unfinished run packed into parts, checked, and resumed on another machine."""
 
 from __future__ import annotations
 
@@ -12,11 +12,14 @@ from pathlib import Path
 
 import pytest
 
+from mgwarp.cli import build_parser
+from mgwarp.cli import main as mgwarp_main
+
 REPO = Path(__file__).resolve().parents[1]
 
 
 def _load(name: str):
-    spec = importlib.util.spec_from_file_location(name, REPO / "tools" / f"{name}.py")
+    spec = importlib.util.spec_from_file_location(name, REPO / "tools" / "remote" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module
     spec.loader.exec_module(module)
@@ -129,7 +132,7 @@ def test_stage_groups_checked_parts_into_folders_under_the_carry_size(tmp_path, 
     assert transfer.main(["stage", str(parts), "--out", str(up), "--carry-mib", "0.1"]) == 0
     folders = sorted(up.iterdir())
     assert len(folders) >= 3 and all(sum(p.stat().st_size for p in f.iterdir()) <= 0.1 * (1 << 20) for f in folders)
-    assert "bash tools/gpu_sweep.sh --receive" in capsys.readouterr().out
+    assert "bash tools/remote/gpu_sweep.sh --receive" in capsys.readouterr().out
     assert transfer.unpack(folders, tmp_path / "b")[0].startswith("backbone/gnn/seed2: resumable from epoch 4")
 
 
@@ -139,11 +142,10 @@ def test_a_run_cut_off_on_one_machine_finishes_on_another_as_if_never_stopped(tm
     the same run trained without a stop."""
     import mgwarp.train.runs
 
-    sweep = _load("sweep")
     tiny = ["--tiny", "--seeds", "1", "--epochs", "2", "--steps-per-epoch", "2", "--batch-size", "16", "--shrink", "64"]
     tiny += ["--pairs", "5000", "--variants", "mlp", "--no-progress"]
     reference = tmp_path / "reference"
-    assert sweep.main(["backbone", *tiny, "--out", str(reference), "--checkpoint-every", "1"]) == 0
+    assert mgwarp_main(["sweep", "backbone", *tiny, "--out", str(reference), "--checkpoint-every", "1"]) == 0
     data = reference / "data-tiny"
 
     save, saved = mgwarp.train.runs.save_checkpoint, []
@@ -155,14 +157,16 @@ def test_a_run_cut_off_on_one_machine_finishes_on_another_as_if_never_stopped(tm
     monkeypatch.setattr(mgwarp.train.runs, "save_checkpoint", killed_after_the_first)
     machine_a = tmp_path / "machine_a"
     with pytest.raises(KeyboardInterrupt):
-        sweep.main(["backbone", *tiny, "--out", str(machine_a), "--data", str(data), "--checkpoint-every", "1"])
+        cut = ["sweep", "backbone", *tiny, "--out", str(machine_a), "--data", str(data), "--checkpoint-every", "1"]
+        args = build_parser().parse_args(cut)
+        args.func(args)  # not through mgwarp's main, which would turn the interrupt into status 130
     monkeypatch.setattr(mgwarp.train.runs, "save_checkpoint", save)
     assert [p.name for p in saved] == ["epoch_0001"]
 
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}", "DEVICE": "cpu"}
 
     def script(*args: str, **extra: str) -> str:
-        done = subprocess.run(["bash", "tools/gpu_sweep.sh", *args], cwd=REPO, env={**env, **extra},
+        done = subprocess.run(["bash", "tools/remote/gpu_sweep.sh", *args], cwd=REPO, env={**env, **extra},
                               capture_output=True, text=True)  # fmt: skip
         assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
         return done.stdout

@@ -5,9 +5,9 @@
 
 Each run is ``mgwarp.control.runner.ClosedLoop`` with the controller given by name (so ``dls`` and ``hybrid`` get
 the default avoidance in their DLS IK), on a task of ``mgwarp.control.tasks.make_task`` changed by a variant of
-``tools/variants_learned.py`` (``none``: the task as shipped). Prints one row per run (steps, success, reached,
-self-contact steps, table dip, contact-point error median / max, final object errors) and writes them as JSON to
-``--out`` (``avoidance_on.json`` / ``avoidance_off.json``).
+``mgwarp.studies.learned.task_variant`` (``mgwarp study variants``; ``none``: the task as shipped). Prints one row
+per run (steps, success, reached, self-contact steps, table dip, contact-point error median / max, final object
+errors) and writes them as JSON to ``--out`` (``avoidance_on.json`` / ``avoidance_off.json``).
 """
 
 from __future__ import annotations
@@ -20,15 +20,13 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from variants_learned import VARIANTS, variant  # noqa: E402
-
-from mgwarp.cli.common import quiet_warp  # noqa: E402
-from mgwarp.control.runner import ClosedLoop  # noqa: E402
-from mgwarp.control.tasks import TASKS, make_task  # noqa: E402
-from mgwarp.robot import Robot  # noqa: E402
+from mgwarp.cli.common import quiet_warp
+from mgwarp.control.runner import ClosedLoop
+from mgwarp.control.tasks import TASKS, make_task
+from mgwarp.robot import Robot
 from mgwarp.skin import Skin  # noqa: E402
+from mgwarp.studies.learned import VARIANTS
+from mgwarp.studies.learned import task_variant as variant
 
 KEYS = (
     "steps",

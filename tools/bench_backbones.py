@@ -1,6 +1,6 @@
 """Training step time of the backbone study's models at full size, before and after their faster paths.
 
-Each backbone preset of ``tools/sweep.py backbone`` (``mlp_1_5m``, ``cnn_resnet18``, ``transformer_6x512``,
+Each backbone preset of ``mgwarp sweep backbone`` (``mlp_1_5m``, ``cnn_resnet18``, ``transformer_6x512``,
 ``gnn_gat4x128``) runs optimiser steps on one resident random batch as the sweep trains them (bf16 autocast on
 CUDA, eager float32 on the CPU): median step time, samples/s, peak memory (CUDA), the time of the sweep's 20,000
 steps per run and of its 3 seeds (training steps only), and beside it the FLOP-bound time: the step's FLOPs
@@ -42,9 +42,8 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import benchutil  # noqa: E402
-from bench_train import _step_fn, bench_training  # noqa: E402
-
+from mgwarp.bench import util as benchutil  # noqa: E402
+from mgwarp.bench.train import _step_fn, bench_training  # noqa: E402
 from mgwarp.model import build_model, count_parameters, flops_per_sample, get_preset  # noqa: E402
 from mgwarp.model.profiling import meta_model, training_step_flops  # noqa: E402
 

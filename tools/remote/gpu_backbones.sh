@@ -5,9 +5,9 @@
 # (tools/bench_backbones.py --profile). Meanwhile the sweep's 1.3M pairs are generated on the machine's CPU into
 # $SWEEP_ROOT, so that a sweep started by the next call (while the machine is warm) trains at once.
 # Usage (on the GPU machine, from the repository root, after the wheels are installed):
-#   bash tools/gpu_backbones.sh [BUDGET]     # BUDGET: seconds after which no further row starts (default 330)
+#   bash tools/remote/gpu_backbones.sh [BUDGET]     # BUDGET: seconds after which no further row starts (default 330)
 # Writes $OUT/backbones.md and $OUT/backbones.json, nothing else; prints the report. DATA=0 skips the data.
-# From the environment as tools/gpu_sweep.sh: DEVICE (default cuda:0), SWEEP_ROOT (default /tmp/mgwarp_sweep).
+# From the environment as tools/remote/gpu_sweep.sh: DEVICE (default cuda:0), SWEEP_ROOT (default /tmp/mgwarp_sweep).
 set -uo pipefail
 case "${1:-}" in -h | --help)
   sed -n '2,/^set /p' "$0" | sed '$d; s/^# \{0,1\}//'
@@ -18,12 +18,12 @@ BUDGET=${1:-330}
 OUT=${OUT:-/tmp/gpu_out}
 ROOT=${SWEEP_ROOT:-/tmp/mgwarp_sweep}
 export PYTHONUNBUFFERED=1
-source tools/gpu_env.sh
+source tools/remote/gpu_env.sh
 mkdir -p "$OUT" "$ROOT"
 t0=$SECONDS
 data=
 if [ "${DATA:-1}" != 0 ]; then  # two cores left to the benchmark's host side (the data does not depend on them)
-  python tools/sweep.py backbone --data-only --out "$ROOT" --data-workers "$(($(nproc) > 3 ? $(nproc) - 2 : 1))" \
+  python -m mgwarp.cli sweep backbone --data-only --out "$ROOT" --data-workers "$(($(nproc) > 3 ? $(nproc) - 2 : 1))" \
     > "$ROOT/data.log" 2>&1 &
   data=$!
 fi

@@ -4,13 +4,13 @@
 # NOISE_OFF, the same recipe without it; 4 and 1 evaluations per step; WORLDS noise draws per point) and the CUDA
 # runs of the observation-noise test (eager and captured).
 # Usage on the GPU machine: WARP_CACHE_PATH=runs/cuda_cache NOISE_OFF=runs/I_noiseoff_5k/model.safetensors \
-#   bash tools/gpu_noise.sh   (results under $OUT)
+#   bash tools/remote/gpu_noise.sh   (results under $OUT)
 set -uo pipefail
 OUT=${OUT:-/tmp/gpu_out}
 WORLDS=${WORLDS:-256}
 mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1
-source tools/gpu_env.sh
+source tools/remote/gpu_env.sh
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
 t0=$SECONDS
 timeout "${LIMIT_TESTS:-120}" python -m pytest -q -x -k "observation_noise and cuda" tests/test_runner.py \
