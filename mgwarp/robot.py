@@ -148,13 +148,23 @@ class Robot:
     # construction -----------------------------------------------------------------------------------------------
     @classmethod
     def from_file(
-        cls, path: str | Path, floating: bool = False, allow_missing_meshes: bool = False, **importer_kwargs
+        cls,
+        path: str | Path,
+        floating: bool = False,
+        allow_missing_meshes: bool = False,
+        fuse_capsules: bool = True,
+        **importer_kwargs,
     ) -> Robot:
         """Load a URDF (``.urdf``), MJCF (``.xml``/``.mjcf``) or USD (``.usd*``) file through Newton.
+
+        A URDF capsule written the URDF way (a ``<cylinder>`` and a ``<sphere>`` of its radius centred on each end
+        cap, as separate ``<collision>`` elements of one link) loads as one capsule shape (see the module function
+        ``fuse_urdf_capsules``), unless ``fuse_capsules=False``.
 
         Args:
             path: Robot description file.
             floating: Keep a free root joint; mgwarp's kinematics need ``False`` (fixed base).
+            fuse_capsules: Load URDF capsules written as cylinder + two spheres as one capsule shape (True).
             allow_missing_meshes: Load a robot whose meshes cannot all be found (``package://`` URIs that do not
                 resolve, missing files), warning per mesh: those links get no geometry and no skin. False
                 (default): an error naming them.
@@ -176,12 +186,15 @@ class Robot:
             given = [str(d) for d in importer_kwargs.get("package_dirs") or []]
             if own or given:
                 importer_kwargs = {**importer_kwargs, "package_dirs": given + [d for d in own if d not in given]}
+        source = str(path)
+        if suffix in URDF_SUFFIXES and fuse_capsules:
+            source, importer_kwargs = _urdf_source(path, importer_kwargs)
         builder = newton.ModelBuilder()
         try:
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always")
                 if suffix in URDF_SUFFIXES:
-                    builder.add_urdf(str(path), floating=floating, **importer_kwargs)
+                    builder.add_urdf(source, floating=floating, **importer_kwargs)
                 elif suffix in MJCF_SUFFIXES:
                     builder.add_mjcf(str(path), floating=floating, **importer_kwargs)
                 elif suffix in USD_SUFFIXES:
@@ -326,6 +339,98 @@ class Robot:
 _MISSING_ASSET = re.compile(r"Asset file (.+) does not exist$")  # Newton importers' warning for a missing mesh
 #: Newton's URDF importer's warnings for a ``package://`` / ``model://`` URI it could not resolve (the mesh skipped)
 _UNRESOLVED_URI = re.compile(r'resolve (?:package "[^"]*" in )?(?:model:// )?URI "([^"]+)"')
+
+
+#: Tolerances of ``fuse_urdf_capsules``: sphere centre off the cylinder's end-cap centre [m], radius mismatch [m]
+CAPSULE_FUSE_ATOL = 1e-6
+
+
+def fuse_urdf_capsules(root: ElementTree.Element) -> int:
+    """Replace, in a URDF tree, each capsule written the URDF way by one ``<capsule>`` element; returns how many.
+
+    URDF has no capsule: a capsule is written as a ``<cylinder radius="r" length="l">`` plus two
+    ``<sphere radius="r">`` collisions of the same link centred on the cylinder's end caps (``±l/2`` along its
+    axis). Such a triple becomes one collision, the cylinder's, with ``<capsule radius="r" height="l">`` (Newton's
+    URDF dialect: ``height`` is the cylinder part), so that Newton builds one capsule shape (the same solid, one
+    contact surface, skin without points inside the union). The sphere collisions are removed.
+    """
+    fused = 0
+    for link in root.iter("link"):
+        collisions = link.findall("collision")
+        spheres = []
+        for c in collisions:
+            geo = c.find("geometry")
+            kids = list(geo) if geo is not None else []
+            if len(kids) == 1 and kids[0].tag == "sphere":
+                spheres.append((c, float(kids[0].get("radius") or "1"), _origin(c)[0]))
+        for c in collisions:
+            geo = c.find("geometry")
+            kids = list(geo) if geo is not None else []
+            if len(kids) != 1 or kids[0].tag != "cylinder" or c.find("material") is not None:
+                continue
+            radius, length = float(kids[0].get("radius") or "1"), float(kids[0].get("length") or "1")
+            centre, rotation = _origin(c)
+            ends = [centre + rotation[:, 2] * (sign * length / 2) for sign in (1.0, -1.0)]
+            caps = []
+            for end in ends:
+                match = next(
+                    (
+                        s
+                        for s in spheres
+                        if s not in caps
+                        and abs(s[1] - radius) <= CAPSULE_FUSE_ATOL
+                        and np.linalg.norm(s[2] - end) <= CAPSULE_FUSE_ATOL
+                    ),
+                    None,
+                )
+                if match is None:
+                    break
+                caps.append(match)
+            if len(caps) != 2:
+                continue
+            cylinder = kids[0]
+            geo.remove(cylinder)
+            ElementTree.SubElement(
+                geo, "capsule", radius=cylinder.get("radius") or "1", height=cylinder.get("length") or "1"
+            )
+            for cap in caps:
+                link.remove(cap[0])
+                spheres.remove(cap)
+            fused += 1
+    return fused
+
+
+def _origin(element: ElementTree.Element) -> tuple[np.ndarray, np.ndarray]:
+    """Position and rotation matrix of a URDF element's ``<origin xyz rpy>`` (fixed-axis roll, pitch, yaw)."""
+    origin = element.find("origin")
+    xyz = np.zeros(3) if origin is None else np.array([float(v) for v in (origin.get("xyz") or "0 0 0").split()])
+    r, p, y = (0.0, 0.0, 0.0) if origin is None else (float(v) for v in (origin.get("rpy") or "0 0 0").split())
+    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    return xyz, rz @ ry @ rx
+
+
+def _urdf_source(path: Path, importer_kwargs: dict) -> tuple[str, dict]:
+    """What to hand Newton's URDF importer: the file path, or, when ``fuse_urdf_capsules`` changed the tree, the changed
+    XML text with relative mesh paths made absolute and the folder Newton searches beside a URDF file for
+    ``package://`` URIs (three levels up) added to ``package_dirs``, so that meshes resolve as from the file."""
+    try:
+        root = ElementTree.parse(path).getroot()
+    except (OSError, ElementTree.ParseError):
+        return str(path), importer_kwargs  # Newton's importer reports it
+    if root.tag != "robot" or not fuse_urdf_capsules(root):
+        return str(path), importer_kwargs
+    for mesh in root.iter("mesh"):
+        name = mesh.get("filename")
+        if name and "://" not in name and not name.lower().startswith("file:") and not Path(name).is_absolute():
+            mesh.set("filename", str(path.parent / name))
+    if any((mesh.get("filename") or "").startswith("package://") for mesh in root.iter("mesh")):
+        beside = str(path.parents[2]) if len(path.parents) > 2 else str(path.anchor)
+        dirs = [str(d) for d in importer_kwargs.get("package_dirs") or []]
+        importer_kwargs = {**importer_kwargs, "package_dirs": dirs + ([beside] if beside not in dirs else [])}
+    return ElementTree.tostring(root, encoding="unicode"), importer_kwargs
 
 
 def _enclosing_package_dirs(urdf: Path) -> list[str]:

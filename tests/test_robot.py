@@ -7,6 +7,7 @@ import sys
 import zipfile
 from pathlib import Path
 
+import newton
 import numpy as np
 import pytest
 
@@ -186,3 +187,91 @@ def test_unresolved_package_meshes_are_an_error_naming_them(tmp_path):
         Robot.from_file(copy, allow_missing_meshes=True)
     found = Robot.from_file(copy, package_dirs=[str(source.parents[4])])  # the folder holding the package
     assert found.dof_count == Robot.from_file(source).dof_count
+
+
+def test_shipped_robot_is_valid_urdf_for_urdfdom(robot, capfd):
+    """urdfdom (ROS's and Pinocchio's parser) reads every link, joint and collision of ``dual_arm.urdf`` without an
+    error (a ``<capsule>`` used to make it drop six collisions), and Pinocchio's FK of it equals ours."""
+    from xml.etree import ElementTree
+
+    pin = pytest.importorskip("pinocchio")  # dev dependency ("pin")
+    from mgwarp.kinematics import Kinematics
+
+    path = str(mgwarp.default_robot_path())
+    capfd.readouterr()
+    model = pin.buildModelFromUrdf(path)
+    geoms = pin.buildGeomFromUrdf(model, path, pin.GeometryType.COLLISION)
+    err = capfd.readouterr().err
+    assert "rror" not in err, err
+    assert geoms.ngeoms == len(ElementTree.parse(path).getroot().findall("link/collision")) == 28
+    assert model.nq == robot.dof_count
+    data = model.createData()
+    q = robot.sample_q(4, seed=3)
+    X = Kinematics(robot).link_transforms(q)
+    for b in range(len(q)):
+        q_pin = np.zeros(model.nq)
+        for d, name in enumerate(robot.joint_names):
+            q_pin[model.idx_qs[model.getJointId(name)]] = q[b, d]
+        pin.framesForwardKinematics(model, data, q_pin)
+        for i, link in enumerate(robot.link_names):
+            T = data.oMf[model.getFrameId(link)]
+            np.testing.assert_allclose(X[b, i, :3, 3], T.translation, atol=1e-5)
+            np.testing.assert_allclose(X[b, i, :3, :3], T.rotation, atol=1e-5)
+
+
+def _capsule_urdf(path: Path, collisions: str) -> Path:
+    path.write_text(
+        f'<robot name="c"><link name="base">{BOX}</link><link name="arm">{collisions}</link>'
+        '<joint name="j" type="revolute"><parent link="base"/><child link="arm"/><axis xyz="0 0 1"/>'
+        '<limit lower="-1" upper="1" effort="1" velocity="1"/></joint></robot>'
+    )
+    return path
+
+
+def test_capsule_written_as_cylinder_and_spheres_loads_as_one_capsule(robot, tmp_path):
+    """A cylinder with a sphere of its radius on each end cap becomes one capsule shape, the same as Newton builds
+    from a ``<capsule>`` element (the shipped robot: six of them); any other cylinder and spheres stay as they are."""
+    gt = newton.GeoType
+    types = robot.model("cpu").shape_type.numpy()
+    assert (types == gt.CAPSULE).sum() == 6 and (types == gt.SPHERE).sum() == 5  # head, shoulders, wrist pitch
+
+    rpy, centre = (0.3, -0.7, 1.1), np.array([0.02, -0.05, 0.3])
+    axis = _rotation(rpy)[:, 2]
+    ends = [centre + axis * s * 0.08 for s in (1, -1)]
+
+    def origin(xyz, with_rpy=True):
+        return f'<origin xyz="{" ".join(f"{v:.9f}" for v in xyz)}"' + (
+            f' rpy="{" ".join(map(str, rpy))}"/>' if with_rpy else "/>"
+        )
+
+    cyl = f'<collision>{origin(centre)}<geometry><cylinder radius="0.03" length="0.16"/></geometry></collision>'
+
+    def sphere(p, r="0.03"):
+        return f'<collision>{origin(p, False)}<geometry><sphere radius="{r}"/></geometry></collision>'
+
+    direct = f'<collision>{origin(centre)}<geometry><capsule radius="0.03" height="0.16"/></geometry></collision>'
+    fused = Robot.from_file(_capsule_urdf(tmp_path / "fused.urdf", sphere(ends[0]) + cyl + sphere(ends[1])))
+    want = Robot.from_file(_capsule_urdf(tmp_path / "direct.urdf", direct), fuse_capsules=False)
+    a, b = fused.model("cpu"), want.model("cpu")
+    assert a.shape_type.numpy().tolist() == b.shape_type.numpy().tolist() == [gt.BOX, gt.CAPSULE]
+    np.testing.assert_array_equal(a.shape_scale.numpy(), b.shape_scale.numpy())
+    np.testing.assert_allclose(a.shape_transform.numpy(), b.shape_transform.numpy(), atol=1e-6)
+
+    for label, collisions in {
+        "radius differs": sphere(ends[0], "0.031") + cyl + sphere(ends[1]),
+        "off the end cap": sphere(ends[0] + 0.01) + cyl + sphere(ends[1]),
+        "one sphere": cyl + sphere(ends[1]),
+    }.items():
+        kept = Robot.from_file(_capsule_urdf(tmp_path / "kept.urdf", collisions)).model("cpu").shape_type.numpy()
+        assert gt.CAPSULE not in kept and (kept == gt.CYLINDER).sum() == 1, label
+    plain = Robot.from_file(
+        _capsule_urdf(tmp_path / "p.urdf", sphere(ends[0]) + cyl + sphere(ends[1])), fuse_capsules=False
+    )
+    assert plain.model("cpu").shape_type.numpy().tolist() == [gt.BOX, gt.SPHERE, gt.CYLINDER, gt.SPHERE]
+
+
+def _rotation(rpy) -> np.ndarray:
+    """URDF fixed-axis roll-pitch-yaw as a matrix (Rz @ Ry @ Rx), independent of mgwarp.robot's helper."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_euler("xyz", rpy).as_matrix()

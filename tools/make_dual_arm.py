@@ -1,8 +1,9 @@
 """Write the shipped dual-arm robot, ``mgwarp/assets/dual_arm.urdf``.
 
 Two 7-DoF arms (shoulder pitch/roll/yaw, elbow, wrist yaw/pitch/roll) on a fixed torso, with human-like link
-lengths (upper arm 0.30 m, forearm 0.28 m) and capsule/box/sphere collision geometry on every link. Z is up, X
-points forward (towards the table), Y to the robot's left. At q = 0 the arms hang straight down.
+lengths (upper arm 0.30 m, forearm 0.28 m) and capsule/box/sphere collision geometry on every link (a capsule
+as a cylinder plus two spheres: URDF has no capsule). Z is up, X points forward (towards the table), Y to the
+robot's left. At q = 0 the arms hang straight down.
 
 Usage: ``python tools/make_dual_arm.py [--out PATH]``. The file is generated so that the numbers live in one
 readable place; the URDF is then the robot's only kinematic description.
@@ -45,7 +46,11 @@ def _inertial(mass: float, ixx: float, iyy: float, izz: float, xyz=(0.0, 0.0, 0.
 
 
 def _capsule_link(name: str, radius: float, length: float, mass: float) -> str:
-    """A link whose capsule runs from its origin down to z = -length."""
+    """A link whose capsule runs from its origin down to z = -length.
+
+    URDF has no capsule: it is written the URDF way, a cylinder and a sphere of its radius on each end cap, which
+    ``Robot.from_file`` loads back as one capsule (``mgwarp.robot.fuse_urdf_capsules``).
+    """
     cyl = length - 2.0 * radius
     i_long = 0.5 * mass * radius**2
     i_tr = mass * (3 * radius**2 + length**2) / 12.0
@@ -53,8 +58,12 @@ def _capsule_link(name: str, radius: float, length: float, mass: float) -> str:
         f'  <link name="{name}">\n'
         + _inertial(mass, i_tr, i_tr, i_long, (0, 0, -length / 2))
         + f'    <collision><origin xyz="0 0 {-length / 2:g}"/>'
-        f'<geometry><capsule radius="{radius:g}" height="{cyl:g}"/></geometry></collision>\n'
-        f"  </link>\n"
+        f'<geometry><cylinder radius="{radius:g}" length="{cyl:g}"/></geometry></collision>\n'
+        + "".join(
+            f'    <collision><origin xyz="0 0 {z:g}"/><geometry><sphere radius="{radius:g}"/></geometry></collision>\n'
+            for z in (-length / 2 + cyl / 2, -length / 2 - cyl / 2)
+        )
+        + "  </link>\n"
     )
 
 

@@ -19,15 +19,21 @@
   </link>
   <link name="left_upper_arm">
     <inertial><origin xyz="0 0 -0.09"/><mass value="1.5"/><inertia ixx="0.00480937" ixy="0" ixz="0" iyy="0.00480937" iyz="0" izz="0.00151875"/></inertial>
-    <collision><origin xyz="0 0 -0.09"/><geometry><capsule radius="0.045" height="0.09"/></geometry></collision>
+    <collision><origin xyz="0 0 -0.09"/><geometry><cylinder radius="0.045" length="0.09"/></geometry></collision>
+    <collision><origin xyz="0 0 -0.045"/><geometry><sphere radius="0.045"/></geometry></collision>
+    <collision><origin xyz="0 0 -0.135"/><geometry><sphere radius="0.045"/></geometry></collision>
   </link>
   <link name="left_forearm">
     <inertial><origin xyz="0 0 -0.07"/><mass value="0.8"/><inertia ixx="0.00162667" ixy="0" ixz="0" iyy="0.00162667" iyz="0" izz="0.00064"/></inertial>
-    <collision><origin xyz="0 0 -0.07"/><geometry><capsule radius="0.04" height="0.06"/></geometry></collision>
+    <collision><origin xyz="0 0 -0.07"/><geometry><cylinder radius="0.04" length="0.06"/></geometry></collision>
+    <collision><origin xyz="0 0 -0.04"/><geometry><sphere radius="0.04"/></geometry></collision>
+    <collision><origin xyz="0 0 -0.1"/><geometry><sphere radius="0.04"/></geometry></collision>
   </link>
   <link name="left_wrist">
     <inertial><origin xyz="0 0 -0.05"/><mass value="0.4"/><inertia ixx="0.000455833" ixy="0" ixz="0" iyy="0.000455833" iyz="0" izz="0.000245"/></inertial>
-    <collision><origin xyz="0 0 -0.05"/><geometry><capsule radius="0.035" height="0.03"/></geometry></collision>
+    <collision><origin xyz="0 0 -0.05"/><geometry><cylinder radius="0.035" length="0.03"/></geometry></collision>
+    <collision><origin xyz="0 0 -0.035"/><geometry><sphere radius="0.035"/></geometry></collision>
+    <collision><origin xyz="0 0 -0.065"/><geometry><sphere radius="0.035"/></geometry></collision>
   </link>
   <link name="left_wrist_pitch_link">
     <inertial><origin xyz="0 0 0"/><mass value="0.2"/><inertia ixx="7.2e-05" ixy="0" ixz="0" iyy="7.2e-05" iyz="0" izz="7.2e-05"/></inertial>
@@ -82,15 +88,21 @@
   </link>
   <link name="right_upper_arm">
     <inertial><origin xyz="0 0 -0.09"/><mass value="1.5"/><inertia ixx="0.00480937" ixy="0" ixz="0" iyy="0.00480937" iyz="0" izz="0.00151875"/></inertial>
-    <collision><origin xyz="0 0 -0.09"/><geometry><capsule radius="0.045" height="0.09"/></geometry></collision>
+    <collision><origin xyz="0 0 -0.09"/><geometry><cylinder radius="0.045" length="0.09"/></geometry></collision>
+    <collision><origin xyz="0 0 -0.045"/><geometry><sphere radius="0.045"/></geometry></collision>
+    <collision><origin xyz="0 0 -0.135"/><geometry><sphere radius="0.045"/></geometry></collision>
   </link>
   <link name="right_forearm">
     <inertial><origin xyz="0 0 -0.07"/><mass value="0.8"/><inertia ixx="0.00162667" ixy="0" ixz="0" iyy="0.00162667" iyz="0" izz="0.00064"/></inertial>
-    <collision><origin xyz="0 0 -0.07"/><geometry><capsule radius="0.04" height="0.06"/></geometry></collision>
+    <collision><origin xyz="0 0 -0.07"/><geometry><cylinder radius="0.04" length="0.06"/></geometry></collision>
+    <collision><origin xyz="0 0 -0.04"/><geometry><sphere radius="0.04"/></geometry></collision>
+    <collision><origin xyz="0 0 -0.1"/><geometry><sphere radius="0.04"/></geometry></collision>
   </link>
   <link name="right_wrist">
     <inertial><origin xyz="0 0 -0.05"/><mass value="0.4"/><inertia ixx="0.000455833" ixy="0" ixz="0" iyy="0.000455833" iyz="0" izz="0.000245"/></inertial>
-    <collision><origin xyz="0 0 -0.05"/><geometry><capsule radius="0.035" height="0.03"/></geometry></collision>
+    <collision><origin xyz="0 0 -0.05"/><geometry><cylinder radius="0.035" length="0.03"/></geometry></collision>
+    <collision><origin xyz="0 0 -0.035"/><geometry><sphere radius="0.035"/></geometry></collision>
+    <collision><origin xyz="0 0 -0.065"/><geometry><sphere radius="0.035"/></geometry></collision>
   </link>
   <link name="right_wrist_pitch_link">
     <inertial><origin xyz="0 0 0"/><mass value="0.2"/><inertia ixx="7.2e-05" ixy="0" ixz="0" iyy="7.2e-05" iyz="0" izz="7.2e-05"/></inertial>
