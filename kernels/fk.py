@@ -1,7 +1,9 @@
 """Batched forward kinematics: body transforms of an articulation, and skin material-point (MP) positions.
 
 Joints are read from a Newton model's flat joint arrays. Supported joint types: revolute, prismatic, fixed.
-Every launch is batched first: ``joint_q`` is ``(batch, joint_coord_count)`` and outputs are ``(batch, ...)``.
+Every launch is batched first: ``joint_q`` is ``(batch, dof_count)`` and outputs are ``(batch, ...)``. A joint's
+coordinate is ``joint_q_scale[j] * joint_q[b, joint_q_index[j]] + joint_q_offset[j]``: scale 1 and offset 0 for an
+independent joint, the mimic rule (multiplier, offset, the leader's column) for a mimic joint.
 """
 
 from __future__ import annotations
@@ -31,7 +33,9 @@ def chain_body_transforms(
     joint_type: wp.array[int],
     joint_parent: wp.array[int],
     joint_child: wp.array[int],
-    joint_q_start: wp.array[int],
+    joint_q_index: wp.array[int],
+    joint_q_scale: wp.array[float],
+    joint_q_offset: wp.array[float],
     joint_qd_start: wp.array[int],
     joint_X_p: wp.array[wp.transform],
     joint_X_c: wp.array[wp.transform],
@@ -49,7 +53,7 @@ def chain_body_transforms(
         q = 0.0
         axis = wp.vec3(0.0)
         if jt == JOINT_REVOLUTE or jt == JOINT_PRISMATIC:
-            q = joint_q[q_row, joint_q_start[j]]
+            q = joint_q_scale[j] * joint_q[q_row, joint_q_index[j]] + joint_q_offset[j]
             axis = joint_axis[joint_qd_start[j]]
         parent = joint_parent[j]
         X_wp = root_transform
@@ -65,13 +69,15 @@ def eval_batched_body_transforms(
     joint_type: wp.array[int],
     joint_parent: wp.array[int],  # parent body, -1 = world
     joint_child: wp.array[int],
-    joint_q_start: wp.array[int],
+    joint_q_index: wp.array[int],  # (joint_count,) the column of joint_q driving each joint
+    joint_q_scale: wp.array[float],  # (joint_count,) 1, or a mimic joint's multiplier
+    joint_q_offset: wp.array[float],  # (joint_count,) 0, or a mimic joint's offset [rad or m]
     joint_qd_start: wp.array[int],
     joint_X_p: wp.array[wp.transform],
     joint_X_c: wp.array[wp.transform],
     joint_axis: wp.array[wp.vec3],  # (joint_dof_count,)
     root_transform: wp.transform,  # world pose of the articulation root frame
-    joint_q: wp.array2d[float],  # (batch, joint_coord_count)
+    joint_q: wp.array2d[float],  # (batch, dof_count)
     # outputs
     body_q: wp.array2d[wp.transform],  # (batch, body_count)
 ):
@@ -81,7 +87,9 @@ def eval_batched_body_transforms(
         joint_type,
         joint_parent,
         joint_child,
-        joint_q_start,
+        joint_q_index,
+        joint_q_scale,
+        joint_q_offset,
         joint_qd_start,
         joint_X_p,
         joint_X_c,
@@ -99,7 +107,9 @@ def launch_body_transforms(
     joint_type: wp.array,
     joint_parent: wp.array,
     joint_child: wp.array,
-    joint_q_start: wp.array,
+    joint_q_index: wp.array,
+    joint_q_scale: wp.array,
+    joint_q_offset: wp.array,
     joint_qd_start: wp.array,
     joint_X_p: wp.array,
     joint_X_c: wp.array,
@@ -108,7 +118,7 @@ def launch_body_transforms(
     joint_q: wp.array,
     body_q: wp.array,
 ) -> None:
-    """Body world transforms for a batch of joint configurations: ``joint_q (B, n_coord) -> body_q (B, n_body)``."""
+    """Body world transforms for a batch of joint configurations: ``joint_q (B, n_dof) -> body_q (B, n_body)``."""
     wp.launch(
         eval_batched_body_transforms,
         dim=joint_q.shape[0],
@@ -117,7 +127,9 @@ def launch_body_transforms(
             joint_type,
             joint_parent,
             joint_child,
-            joint_q_start,
+            joint_q_index,
+            joint_q_scale,
+            joint_q_offset,
             joint_qd_start,
             joint_X_p,
             joint_X_c,
@@ -243,17 +255,19 @@ def eval_pair_body_transforms(
     joint_type: wp.array[int],
     joint_parent: wp.array[int],
     joint_child: wp.array[int],
-    joint_q_start: wp.array[int],
+    joint_q_index: wp.array[int],  # (joint_count,) the column of joint_q driving each joint
+    joint_q_scale: wp.array[float],  # (joint_count,) 1, or a mimic joint's multiplier
+    joint_q_offset: wp.array[float],  # (joint_count,) 0, or a mimic joint's offset [rad or m]
     joint_qd_start: wp.array[int],
     joint_X_p: wp.array[wp.transform],
     joint_X_c: wp.array[wp.transform],
     joint_axis: wp.array[wp.vec3],
     root_transform: wp.transform,
-    states: wp.array2d[float],  # (n_states, joint_coord_count)
+    states: wp.array2d[float],  # (n_states, dof_count)
     pairs: wp.array2d[wp.int64],  # (B, 2) state indices (start, goal)
     # outputs
-    q0: wp.array2d[float],  # (B, joint_coord_count) start configuration
-    dq: wp.array2d[float],  # (B, joint_coord_count) goal - start
+    q0: wp.array2d[float],  # (B, dof_count) start configuration
+    dq: wp.array2d[float],  # (B, dof_count) goal - start
     body_q: wp.array2d[wp.transform],  # (2 B, body_count): starts, then goals
 ):
     """One thread per configuration: thread t < B the start of pair t (also writing q0 and dq), B + t its goal."""
@@ -270,7 +284,9 @@ def eval_pair_body_transforms(
         joint_type,
         joint_parent,
         joint_child,
-        joint_q_start,
+        joint_q_index,
+        joint_q_scale,
+        joint_q_offset,
         joint_qd_start,
         joint_X_p,
         joint_X_c,
@@ -336,7 +352,9 @@ def launch_pair_batch(
             robot.joint_type,
             robot.joint_parent,
             robot.joint_child,
-            robot.joint_q_start,
+            robot.joint_q_index,
+            robot.joint_q_scale,
+            robot.joint_q_offset,
             robot.joint_qd_start,
             robot.joint_X_p,
             robot.joint_X_c,

@@ -5,7 +5,8 @@ robot's bodies (skin MPs or any point in a body frame), shared by every problem 
 
 1. ``accumulate_target_moments`` (dim ``(batch, n_targets)``): each target's weighted moments (of its point's
    offset from the body origin and of its residual) added onto its body, 18 numbers per (problem, body).
-2. ``eval_dof_world_axes`` (dim ``(batch, n_dof)``): each dof's world axis and anchor, once per iteration.
+2. ``eval_dof_world_axes`` (dim ``(batch, n_motion)``): each movable joint's world axis and anchor, once per
+   iteration (mimic joints included: a dof's Jacobian column sums its joint's and its mimic joints').
 3. ``assemble_normal_equations`` (dim ``(batch, n_dof (n_dof + 1) / 2)``): one entry of ``JᵀWJ``
    ``(batch, n_dof, n_dof)`` per thread (and ``JᵀWr`` ``(batch, n_dof)`` on the diagonal), summed over the targeted
    bodies from their moments (exact: no dense Jacobian is stored), plus the weighted squared error and the
@@ -73,31 +74,34 @@ def accumulate_target_moments(
 
 @wp.kernel
 def eval_dof_world_axes(
-    dof_joint: wp.array[int],  # (n_dof,)
+    motion_joint: wp.array[int],  # (n_motion,) every movable joint, Newton's dof order
     joint_parent: wp.array[int],
     joint_X_p: wp.array[wp.transform],
     joint_axis: wp.array[wp.vec3],
     root_transform: wp.transform,
     body_q: wp.array2d[wp.transform],  # (batch, body_count)
     # outputs
-    dof_axis: wp.array2d[wp.vec3],  # (batch, n_dof) world axis a
-    dof_anchor: wp.array2d[wp.vec3],  # (batch, n_dof) world anchor o [m]
+    dof_axis: wp.array2d[wp.vec3],  # (batch, n_motion) world axis a
+    dof_anchor: wp.array2d[wp.vec3],  # (batch, n_motion) world anchor o [m]
 ):
-    b, i = wp.tid()
-    a, o = dof_world_axis(i, b, dof_joint, joint_parent, joint_X_p, joint_axis, root_transform, body_q)
-    dof_axis[b, i] = a
-    dof_anchor[b, i] = o
+    b, m = wp.tid()
+    a, o = dof_world_axis(m, b, motion_joint, joint_parent, joint_X_p, joint_axis, root_transform, body_q)
+    dof_axis[b, m] = a
+    dof_anchor[b, m] = o
 
 
 @wp.kernel
 def assemble_normal_equations(
-    dof_joint: wp.array[int],  # (n_dof,)
-    body_dof_mask: wp.array2d[int],  # (body_count, n_dof) 1 where the dof's joint carries the body
+    motion_joint: wp.array[int],  # (n_motion,)
+    motion_scale: wp.array[float],  # (n_motion,) 1, or a mimic joint's multiplier
+    dof_motion_start: wp.array[int],  # (n_dof + 1,) the motions of dof d: dof_motion[start[d]:start[d + 1]]
+    dof_motion: wp.array[int],  # (n_motion,)
+    body_motion_mask: wp.array2d[int],  # (body_count, n_motion) 1 where the motion's joint carries the body
     dof_pair_row: wp.array[int],  # (n_pairs,) i of each upper-triangle entry (i <= j); pair 0 is (0, 0)
     dof_pair_col: wp.array[int],  # (n_pairs,) j
     joint_type: wp.array[int],
-    dof_axis: wp.array2d[wp.vec3],  # (batch, n_dof) from eval_dof_world_axes
-    dof_anchor: wp.array2d[wp.vec3],  # (batch, n_dof)
+    dof_axis: wp.array2d[wp.vec3],  # (batch, n_motion) from eval_dof_world_axes
+    dof_anchor: wp.array2d[wp.vec3],  # (batch, n_motion)
     body_q: wp.array2d[wp.transform],  # (batch, body_count)
     targeted_body: wp.array[int],  # (n_targeted_bodies,) the bodies with targets
     moments: wp.array3d[float],  # (batch, n_targeted_bodies, MOMENT_COUNT) from accumulate_target_moments
@@ -112,13 +116,11 @@ def assemble_normal_equations(
     ``g = a × (c - o)``; prismatic: s = 0, ``g = a``; a the world axis, o the anchor, c the body origin, d = p - c),
     so each body's sum of ``w colᵢ·colⱼ`` and ``w colᵢ·r`` follows from its moments exactly:
     ``sᵢsⱼ((aᵢ·aⱼ) tr S₂ - aᵢ·S₂aⱼ) + sᵢ gⱼ·(aᵢ × S₁) + sⱼ gᵢ·(aⱼ × S₁) + S₀ gᵢ·gⱼ`` and ``sᵢ aᵢ·R₁ + gᵢ·R₀``.
+    A dof's column is the sum over the motions it drives (its joint, and its mimic joints times their multipliers),
+    so the entry is the sum of these terms over the pairs of motions (one pair without mimic joints).
     No atomics: the outputs need no zeroing."""
     b, pair = wp.tid()
     i, j = dof_pair_row[pair], dof_pair_col[pair]
-    ai, oi = dof_axis[b, i], dof_anchor[b, i]
-    aj, oj = dof_axis[b, j], dof_anchor[b, j]
-    si = dof_is_revolute(i, dof_joint, joint_type)
-    sj = dof_is_revolute(j, dof_joint, joint_type)
     value = float(0.0)
     rhs = float(0.0)
     err_sq = float(0.0)
@@ -130,22 +132,32 @@ def assemble_normal_equations(
             if pair == 0:
                 err_sq += moments[b, slot, 16]
                 err_max = wp.max(err_max, moments[b, slot, 17])
-            if body_dof_mask[body, i] != 0 and body_dof_mask[body, j] != 0:
-                c = wp.transform_get_translation(body_q[b, body])
-                gi = dof_column(ai, oi, si, c)
-                gj = dof_column(aj, oj, sj, c)
-                s1 = wp.vec3(moments[b, slot, 1], moments[b, slot, 2], moments[b, slot, 3])
-                xx, xy, xz = moments[b, slot, 4], moments[b, slot, 5], moments[b, slot, 6]
-                yy, yz, zz = moments[b, slot, 7], moments[b, slot, 8], moments[b, slot, 9]
-                s2 = wp.mat33(xx, xy, xz, xy, yy, yz, xz, yz, zz)
-                # entry = sⱼ aⱼ·pᵢ + gⱼ·hᵢ (S₂ symmetric, triple products rearranged)
-                pi = si * ((xx + yy + zz) * ai - s2 * ai) + wp.cross(s1, gi)
-                hi = si * wp.cross(ai, s1) + s0 * gi
-                value += sj * wp.dot(aj, pi) + wp.dot(gj, hi)
-                if i == j:
-                    r0 = wp.vec3(moments[b, slot, 10], moments[b, slot, 11], moments[b, slot, 12])
-                    r1 = wp.vec3(moments[b, slot, 13], moments[b, slot, 14], moments[b, slot, 15])
-                    rhs += si * wp.dot(ai, r1) + wp.dot(gi, r0)
+            c = wp.transform_get_translation(body_q[b, body])
+            s1 = wp.vec3(moments[b, slot, 1], moments[b, slot, 2], moments[b, slot, 3])
+            xx, xy, xz = moments[b, slot, 4], moments[b, slot, 5], moments[b, slot, 6]
+            yy, yz, zz = moments[b, slot, 7], moments[b, slot, 8], moments[b, slot, 9]
+            s2 = wp.mat33(xx, xy, xz, xy, yy, yz, xz, yz, zz)
+            for ki in range(dof_motion_start[i], dof_motion_start[i + 1]):
+                mi = dof_motion[ki]
+                if body_motion_mask[body, mi] != 0:
+                    ai, oi = dof_axis[b, mi], dof_anchor[b, mi]
+                    si = dof_is_revolute(mi, motion_joint, joint_type)
+                    gi = dof_column(ai, oi, si, c)
+                    # entry = sⱼ aⱼ·pᵢ + gⱼ·hᵢ (S₂ symmetric, triple products rearranged)
+                    pi = si * ((xx + yy + zz) * ai - s2 * ai) + wp.cross(s1, gi)
+                    hi = si * wp.cross(ai, s1) + s0 * gi
+                    for kj in range(dof_motion_start[j], dof_motion_start[j + 1]):
+                        mj = dof_motion[kj]
+                        if body_motion_mask[body, mj] != 0:
+                            aj, oj = dof_axis[b, mj], dof_anchor[b, mj]
+                            sj = dof_is_revolute(mj, motion_joint, joint_type)
+                            gj = dof_column(aj, oj, sj, c)
+                            w = motion_scale[mi] * motion_scale[mj]
+                            value += w * (sj * wp.dot(aj, pi) + wp.dot(gj, hi))
+                    if i == j:
+                        r0 = wp.vec3(moments[b, slot, 10], moments[b, slot, 11], moments[b, slot, 12])
+                        r1 = wp.vec3(moments[b, slot, 13], moments[b, slot, 14], moments[b, slot, 15])
+                        rhs += motion_scale[mi] * (si * wp.dot(ai, r1) + wp.dot(gi, r0))
     jtj[b, i, j] = value
     jtj[b, j, i] = value
     if i == j:
@@ -280,14 +292,15 @@ def launch_accumulate(
     error_max: wp.array,
     extra: tuple[wp.array, wp.array, wp.array, wp.array, wp.array] | None = None,
 ) -> None:
-    """Gather every target's moments on its body (``moments`` zeroed first) and every dof's world axis, then
-    assemble the normal equations from them, one upper-triangle entry per thread. ``targeted_body`` ``(n_b,)``:
+    """Gather every target's moments on its body (``moments`` zeroed first) and every movable joint's world axis,
+    then assemble the normal equations from them, one upper-triangle entry per thread. ``targeted_body`` ``(n_b,)``:
     the distinct bodies of the targets, ``target_body``, ``target_slot`` and ``target_local`` ``(1, n_targets)``
     (shared by every problem) or ``(batch, n_targets)`` (a point per problem): each target's body, its index
     into ``targeted_body`` (:func:`targeted_bodies`) and its offset in the body frame [m]; scratch: ``moments``
-    ``(batch, n_b, MOMENT_COUNT)``, ``dof_axis`` and ``dof_anchor`` ``(batch, n_dof)`` ``wp.vec3``; ``arrays``:
-    ``RobotArrays``. ``extra``: a second set of targets ``(body, slot, local, position, weight)`` of the same
-    layout (e.g. clearance push-out targets) accumulated into the same moments, so both enter one solve."""
+    ``(batch, n_b, MOMENT_COUNT)``, ``dof_axis`` and ``dof_anchor`` ``(batch, n_motion)`` ``wp.vec3`` (one per
+    movable joint, mimic joints included); ``arrays``: ``RobotArrays``. ``extra``: a second set of targets
+    ``(body, slot, local, position, weight)`` of the same layout (e.g. clearance push-out targets) accumulated
+    into the same moments, so both enter one solve."""
     moments.zero_()
     device = body_q.device
     wp.launch(
@@ -309,7 +322,7 @@ def launch_accumulate(
         eval_dof_world_axes,
         dim=dof_axis.shape,
         inputs=[
-            arrays.dof_joint,
+            arrays.motion_joint,
             arrays.joint_parent,
             arrays.joint_X_p,
             arrays.joint_axis,
@@ -323,8 +336,11 @@ def launch_accumulate(
         assemble_normal_equations,
         dim=(body_q.shape[0], arrays.dof_pair_row.shape[0]),
         inputs=[
-            arrays.dof_joint,
-            arrays.body_dof_mask,
+            arrays.motion_joint,
+            arrays.motion_scale,
+            arrays.dof_motion_start,
+            arrays.dof_motion,
+            arrays.body_motion_mask,
             arrays.dof_pair_row,
             arrays.dof_pair_col,
             arrays.joint_type,

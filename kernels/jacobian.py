@@ -1,8 +1,10 @@
 """Position Jacobians of skin material points (MPs) with respect to the joint coordinates.
 
-For a point p on body k, column d of J = dp/dq is ``axis_w x (p - anchor_w)`` for a revolute degree of freedom
-and ``axis_w`` for a prismatic one, for every joint on the chain from body k to the root; other columns are 0.
-The joint anchor and axis in world follow from the parent's transform, ``X_wp * X_pj``.
+For a point p on body k, the column of a joint (a *motion*: every movable joint, mimic joints included) is
+``axis_w x (p - anchor_w)`` for a revolute joint and ``axis_w`` for a prismatic one, for every joint on the chain from
+body k to the root, 0 for the others. Column d of J = dp/dq is the sum of the columns of the motions q[d] drives
+(its own joint, and each mimic joint following it times its multiplier: the chain rule). The joint anchor and axis
+in world follow from the parent's transform, ``X_wp * X_pj``.
 """
 
 from __future__ import annotations
@@ -42,7 +44,8 @@ def dof_world_axis(
     root_transform: wp.transform,
     body_q: wp.array2d[wp.transform],
 ):
-    """World axis ``a`` and anchor ``o`` [m] of ``dof`` in batch item ``b``."""
+    """World axis ``a`` and anchor ``o`` [m] of ``dof`` (a motion: Newton's dof index, into ``joint_axis``) in batch
+    item ``b``; ``dof_joint`` maps it to its joint."""
     X_wj = joint_world_frame(dof_joint[dof], b, joint_parent, joint_X_p, root_transform, body_q)
     return wp.transform_vector(X_wj, joint_axis[dof]), wp.transform_get_translation(X_wj)
 
@@ -65,8 +68,10 @@ def dof_is_revolute(dof: int, dof_joint: wp.array[int], joint_type: wp.array[int
 
 @wp.kernel
 def eval_point_jacobians(
-    dof_joint: wp.array[int],  # (n_dof,) the joint of each dof
-    body_dof_mask: wp.array2d[int],  # (body_count, n_dof) 1 where the dof's joint carries the body
+    motion_joint: wp.array[int],  # (n_motion,) the joint of each motion (movable joint, Newton's dof order)
+    motion_dof: wp.array[int],  # (n_motion,) the column of q driving it
+    motion_scale: wp.array[float],  # (n_motion,) d(joint coordinate) / d(q[motion_dof])
+    body_motion_mask: wp.array2d[int],  # (body_count, n_motion) 1 where the motion's joint carries the body
     joint_type: wp.array[int],
     joint_parent: wp.array[int],
     joint_X_p: wp.array[wp.transform],
@@ -77,20 +82,24 @@ def eval_point_jacobians(
     body_q: wp.array2d[wp.transform],  # (batch, body_count)
     # outputs
     point_world: wp.array2d[wp.vec3],  # (batch, n_sel) [m]
-    jacobian: wp.array4d[float],  # (batch, n_sel, 3, joint_dof_count) [m/rad or m/m]
+    jacobian: wp.array4d[float],  # (batch, n_sel, 3, n_dof) [m/rad or m/m]
 ):
     b, i = wp.tid()
     body = point_body[i]
     p = wp.transform_point(body_q[b, body], point_local[i])
     point_world[b, i] = p
     for d in range(jacobian.shape[3]):
-        column = wp.vec3(0.0)
-        if body_dof_mask[body, d] != 0:
-            a, o = dof_world_axis(d, b, dof_joint, joint_parent, joint_X_p, joint_axis, root_transform, body_q)
-            column = dof_column(a, o, dof_is_revolute(d, dof_joint, joint_type), p)
-        jacobian[b, i, 0, d] = column[0]
-        jacobian[b, i, 1, d] = column[1]
-        jacobian[b, i, 2, d] = column[2]
+        jacobian[b, i, 0, d] = 0.0
+        jacobian[b, i, 1, d] = 0.0
+        jacobian[b, i, 2, d] = 0.0
+    for m in range(motion_joint.shape[0]):
+        if body_motion_mask[body, m] != 0:
+            a, o = dof_world_axis(m, b, motion_joint, joint_parent, joint_X_p, joint_axis, root_transform, body_q)
+            column = motion_scale[m] * dof_column(a, o, dof_is_revolute(m, motion_joint, joint_type), p)
+            d = motion_dof[m]
+            jacobian[b, i, 0, d] += column[0]
+            jacobian[b, i, 1, d] += column[1]
+            jacobian[b, i, 2, d] += column[2]
 
 
 def launch_point_jacobians(
@@ -103,15 +112,18 @@ def launch_point_jacobians(
 ) -> None:
     """Positions ``(B, n_sel)`` and position Jacobians ``(B, n_sel, 3, n_dof)`` of the selected MPs.
 
-    ``arrays``: the robot's ``RobotArrays`` (``Robot.arrays``). One thread per (item, MP), looping over the dofs:
-    the columns of the dofs that carry the MP's body (``body_dof_mask``) from their world axes, the rest 0."""
+    ``arrays``: the robot's ``RobotArrays`` (``Robot.arrays``). One thread per (item, MP), looping over the motions:
+    the columns of the joints that carry the MP's body (``body_motion_mask``) from their world axes, added into the
+    column of the dof driving each (times a mimic joint's multiplier), the rest 0."""
     a = arrays
     wp.launch(
         eval_point_jacobians,
         dim=(body_q.shape[0], point_body.shape[0]),
         inputs=[
-            a.dof_joint,
-            a.body_dof_mask,
+            a.motion_joint,
+            a.motion_dof,
+            a.motion_scale,
+            a.body_motion_mask,
             a.joint_type,
             a.joint_parent,
             a.joint_X_p,

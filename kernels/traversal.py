@@ -78,7 +78,9 @@ def plan_traversal_targets(
     joint_type: wp.array[int],
     joint_parent: wp.array[int],
     joint_child: wp.array[int],
-    joint_q_start: wp.array[int],
+    joint_q_index: wp.array[int],
+    joint_q_scale: wp.array[float],
+    joint_q_offset: wp.array[float],
     joint_qd_start: wp.array[int],
     joint_X_p: wp.array[wp.transform],
     joint_X_c: wp.array[wp.transform],
@@ -112,8 +114,8 @@ def plan_traversal_targets(
         q_start[i, d] = q
         q_work[i, d] = q
     chain_body_transforms(
-        joint_order, joint_type, joint_parent, joint_child, joint_q_start, joint_qd_start, joint_X_p, joint_X_c,
-        joint_axis, root_transform, q_work, i, body_work, i,
+        joint_order, joint_type, joint_parent, joint_child, joint_q_index, joint_q_scale, joint_q_offset,
+        joint_qd_start, joint_X_p, joint_X_c, joint_axis, root_transform, q_work, i, body_work, i,
     )  # fmt: skip
     for k in range(n_tracked):
         targets[0, i, k] = wp.transform_point(body_work[i, point_body[k]], point_local[k])
@@ -132,8 +134,8 @@ def plan_traversal_targets(
                 a = q_a[i, d]
                 q_work[i, d] = float(wp.float64(a) + s * wp.float64(q_b[i, d] - a))
             chain_body_transforms(
-                joint_order, joint_type, joint_parent, joint_child, joint_q_start, joint_qd_start, joint_X_p,
-                joint_X_c, joint_axis, root_transform, q_work, i, body_work, i,
+                joint_order, joint_type, joint_parent, joint_child, joint_q_index, joint_q_scale, joint_q_offset,
+                joint_qd_start, joint_X_p, joint_X_c, joint_axis, root_transform, q_work, i, body_work, i,
             )  # fmt: skip
             largest = wp.float64(0.0)
             for k in range(n_tracked):
@@ -175,8 +177,8 @@ def plan_traversal_targets(
                 a = q_a[i, d]
                 q_work[i, d] = float(wp.float64(a) + s * wp.float64(q_b[i, d] - a))
             chain_body_transforms(
-                joint_order, joint_type, joint_parent, joint_child, joint_q_start, joint_qd_start, joint_X_p,
-                joint_X_c, joint_axis, root_transform, q_work, i, body_work, i,
+                joint_order, joint_type, joint_parent, joint_child, joint_q_index, joint_q_scale, joint_q_offset,
+                joint_qd_start, joint_X_p, joint_X_c, joint_axis, root_transform, q_work, i, body_work, i,
             )  # fmt: skip
             for k in range(n_tracked):
                 targets[count + t - 1, i, k] = wp.transform_point(body_work[i, point_body[k]], point_local[k])
@@ -224,7 +226,9 @@ def launch_plan_traversals(
             R.joint_type,
             R.joint_parent,
             R.joint_child,
-            R.joint_q_start,
+            R.joint_q_index,
+            R.joint_q_scale,
+            R.joint_q_offset,
             R.joint_qd_start,
             R.joint_X_p,
             R.joint_X_c,

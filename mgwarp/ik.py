@@ -145,8 +145,8 @@ class IKSolver:
             self.clearance = ClearanceTerm(clearance, skin, batch, dev, body_slot)
         self.targeted_body = wp.array(bodies, dtype=int, device=dev)
         self.moments = wp.zeros((batch, len(bodies), MOMENT_COUNT), dtype=float, device=dev)
-        self.dof_axis = wp.zeros((batch, n), dtype=wp.vec3, device=dev)
-        self.dof_anchor = wp.zeros((batch, n), dtype=wp.vec3, device=dev)
+        self.dof_axis = wp.zeros((batch, robot.motion_count), dtype=wp.vec3, device=dev)  # mimic joints included
+        self.dof_anchor = wp.zeros((batch, robot.motion_count), dtype=wp.vec3, device=dev)
         self.jtj = wp.zeros((batch, n, n), dtype=float, device=dev)
         self.jtr = wp.zeros((batch, n), dtype=float, device=dev)
         self.chol = wp.zeros((batch, n, n), dtype=float, device=dev)

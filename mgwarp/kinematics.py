@@ -195,12 +195,13 @@ class Kinematics:
         skin = self._require_skin()
         m = self.robot.model("cpu")
         root = self.robot.arrays("cpu").root_transform
+        q_index, q_scale, q_offset = self.robot.joint_coordinate_map()
         fk = TorchSkinFK(
             joint_order=self.robot.joint_order,
             joint_type=m.joint_type.numpy(),
             joint_parent=m.joint_parent.numpy(),
             joint_child=m.joint_child.numpy(),
-            joint_q_start=m.joint_q_start.numpy()[: m.joint_count],
+            joint_q_start=q_index,
             joint_qd_start=m.joint_qd_start.numpy()[: m.joint_count],
             joint_X_p=m.joint_X_p.numpy(),
             joint_X_c=m.joint_X_c.numpy(),
@@ -209,6 +210,8 @@ class Kinematics:
             point_local=skin.local_position,
             root_transform=np.array(list(root), dtype=np.float64),
             dtype=dtype or torch.float32,
+            joint_q_scale=q_scale,
+            joint_q_offset=q_offset,
         )
         return fk.to(device)
 

@@ -48,25 +48,33 @@ class RobotArrays:
     joint_type: wp.array
     joint_parent: wp.array
     joint_child: wp.array
-    joint_q_start: wp.array
+    joint_q_index: wp.array  # (joint_count,) int, the column of q that drives the joint (a mimic joint: its leader's)
+    joint_q_scale: wp.array  # (joint_count,) float, joint coordinate = scale * q[joint_q_index] + offset
+    joint_q_offset: wp.array  # (joint_count,) float [rad or m]
     joint_qd_start: wp.array
     joint_X_p: wp.array
     joint_X_c: wp.array
     joint_axis: wp.array
-    dof_joint: wp.array  # (dof_count,) int, the (one-dof) joint of each dof
-    body_dof_mask: wp.array  # (body_count, dof_count) int, 1 where the dof's joint carries the body
+    motion_joint: wp.array  # (motion_count,) int, the movable joints in Newton's dof order (mimic joints included)
+    motion_dof: wp.array  # (motion_count,) int, the column of q that drives each (itself, or its leader's)
+    motion_scale: wp.array  # (motion_count,) float, d(joint coordinate) / d(q[motion_dof]): 1, or the multiplier
+    dof_motion_start: wp.array  # (dof_count + 1,) int, the motions of dof d are dof_motion[start[d]:start[d + 1]]
+    dof_motion: wp.array  # (motion_count,) int, motions grouped by dof, the dof's own joint first
+    body_motion_mask: wp.array  # (body_count, motion_count) int, 1 where the motion's joint carries the body
     dof_pair_row: wp.array  # (dof_count (dof_count + 1) / 2,) int, row i of each upper-triangle entry (i <= j)
     dof_pair_col: wp.array  # same shape, column j; entry 0 is (0, 0)
     root_transform: wp.transform
 
     def body_transforms(self, joint_q: wp.array, body_q: wp.array) -> None:
-        """Launch the batched FK kernel: ``joint_q (B, n_coord) -> body_q (B, n_body)``."""
+        """Launch the batched FK kernel: ``joint_q (B, dof_count) -> body_q (B, n_body)``."""
         launch_body_transforms(
             self.joint_order,
             self.joint_type,
             self.joint_parent,
             self.joint_child,
-            self.joint_q_start,
+            self.joint_q_index,
+            self.joint_q_scale,
+            self.joint_q_offset,
             self.joint_qd_start,
             self.joint_X_p,
             self.joint_X_c,
@@ -85,14 +93,20 @@ class Robot:
         source: Path of the robot file.
         builder: The ``newton.ModelBuilder`` holding this robot alone (replicate it into scenes).
         link_names: Body names, ``(body_count,)``, in Newton's body order.
-        joint_names: Names of the movable joints, in the order of ``q``.
+        joint_names: Names of the independent movable joints, in the order of ``q`` (mimic joints are not in ``q``:
+            they follow their leader, see ``mimic``).
+        mimic: ``{follower: (leader, multiplier, offset)}``, the mimic joints (URDF ``<mimic>``): the follower's
+            coordinate is ``multiplier * q[leader] + offset`` in FK, Jacobians (chain rule into the leader's column),
+            IK and the scene.
         joint_limits: ``(dof_count, 2)`` lower/upper limits [rad or m], float64 (as loaded: huge for continuous
             joints; clamping to them is harmless, sampling within them is not: see ``sampling_limits``).
         continuous: ``(dof_count,)`` bool, joints without limits (URDF ``continuous``).
         body_joint: ``(body_count,)`` joint whose child is the body (-1: none).
-        dof_joint: ``(dof_count,)`` joint of each dof (every movable joint has one).
-        body_dof_mask: ``(body_count, dof_count)`` bool, True where the dof's joint lies on the chain from the body
-            to the root (the nonzero columns of the body's point Jacobians).
+        dof_joint: ``(dof_count,)`` joint of each dof (every independent movable joint has one).
+        motion_joint: ``(motion_count,)`` every movable joint (mimic joints included), in Newton's coordinate order.
+        motion_dof: ``(motion_count,)`` the dof (column of ``q``) driving each motion; ``motion_scale`` its factor.
+        body_dof_mask: ``(body_count, dof_count)`` bool, True where the dof's joint (or a mimic joint following it)
+            lies on the chain from the body to the root (the nonzero columns of the body's point Jacobians).
     """
 
     def __init__(self, builder: newton.ModelBuilder, name: str, source: Path | None = None):
@@ -122,28 +136,39 @@ class Robot:
             self.link_names = list(model.body_label)
         movable = [j for j, t in enumerate(joint_type) if t != newton.JointType.FIXED]
         qd_start = model.joint_qd_start.numpy()
-        movable.sort(key=lambda j: qd_start[j])
-        self.joint_names = [_short(model.joint_label[j]) for j in movable]
-        if len(set(self.joint_names)) != len(self.joint_names):
-            self.joint_names = [model.joint_label[j] for j in movable]
-        self.joint_limits = np.stack([model.joint_limit_lower.numpy(), model.joint_limit_upper.numpy()], axis=1).astype(
-            np.float64
-        )
+        movable.sort(key=lambda j: qd_start[j])  # one coordinate per movable joint: motion m = qd_start
+        labels = [_short(model.joint_label[j]) for j in range(model.joint_count)]
+        if len({labels[j] for j in movable}) != len(movable):
+            labels = list(model.joint_label)
+        leader = _mimic_leaders(model, movable)
+        independent = [j for j in movable if j not in leader]
+        self.joint_names = [labels[j] for j in independent]
+        self.mimic = {labels[j]: (labels[r], float(mult), float(off)) for j, (r, mult, off) in leader.items()}
+        limits = np.stack([model.joint_limit_lower.numpy(), model.joint_limit_upper.numpy()], axis=1)
+        self.joint_limits = limits[[qd_start[j] for j in independent]].astype(np.float64).reshape(-1, 2)
         self.continuous = np.all(np.abs(self.joint_limits) >= UNBOUNDED_LIMIT, axis=1)
         self.joint_order = _parents_first(model.joint_parent.numpy(), model.joint_child.numpy())
         self.body_joint = np.full(model.body_count, -1, dtype=np.int32)
         self.body_joint[model.joint_child.numpy()] = np.arange(model.joint_count, dtype=np.int32)
         self.body_parent = np.full(model.body_count, -1, dtype=np.int32)
         self.body_parent[model.joint_child.numpy()] = model.joint_parent.numpy()
-        self.dof_joint = np.asarray(movable, dtype=np.int32).reshape(-1)  # one dof per joint: dof d = qd_start
-        self.body_dof_mask = np.zeros((model.body_count, len(movable)), dtype=bool)
+        self.dof_joint = np.asarray(independent, dtype=np.int32).reshape(-1)
+        dof_of = {j: d for d, j in enumerate(independent)}
+        self.motion_joint = np.asarray(movable, dtype=np.int32).reshape(-1)
+        self.motion_dof = np.array([dof_of[leader[j][0]] if j in leader else dof_of[j] for j in movable], np.int32)
+        self.motion_scale = np.array([leader[j][1] if j in leader else 1.0 for j in movable], dtype=np.float32)
+        self.motion_offset = np.array([leader[j][2] if j in leader else 0.0 for j in movable], dtype=np.float32)
+        self.body_motion_mask = np.zeros((model.body_count, len(movable)), dtype=bool)
         joint_parent = model.joint_parent.numpy()
         for body in range(model.body_count):
             joint = self.body_joint[body]
             while joint >= 0:
                 if joint_type[joint] != newton.JointType.FIXED:
-                    self.body_dof_mask[body, qd_start[joint]] = True
+                    self.body_motion_mask[body, qd_start[joint]] = True
                 joint = self.body_joint[joint_parent[joint]] if joint_parent[joint] >= 0 else -1
+        self.body_dof_mask = np.zeros((model.body_count, len(independent)), dtype=bool)
+        for m, d in enumerate(self.motion_dof):
+            self.body_dof_mask[:, d] |= self.body_motion_mask[:, m]
 
     # construction -----------------------------------------------------------------------------------------------
     @classmethod
@@ -251,25 +276,55 @@ class Robot:
         if key not in self._arrays:
             m = self.model(key)
             rows, cols = np.triu_indices(self.dof_count)
+            index, scale, offset = self.joint_coordinate_map()
+            by_dof = np.argsort(self.motion_dof, kind="stable")  # the dof's own joint (lowest index) first
+            start = np.searchsorted(self.motion_dof[by_dof], np.arange(self.dof_count + 1))
             self._arrays[key] = RobotArrays(
                 joint_order=wp.array(self.joint_order, dtype=int, device=key),
                 joint_type=m.joint_type,
                 joint_parent=m.joint_parent,
                 joint_child=m.joint_child,
-                joint_q_start=m.joint_q_start,
+                joint_q_index=wp.array(index, dtype=int, device=key),
+                joint_q_scale=wp.array(scale, dtype=float, device=key),
+                joint_q_offset=wp.array(offset, dtype=float, device=key),
                 joint_qd_start=m.joint_qd_start,
                 joint_X_p=m.joint_X_p,
                 joint_X_c=m.joint_X_c,
                 joint_axis=m.joint_axis,
-                dof_joint=wp.array(self.dof_joint, dtype=int, device=key),
-                body_dof_mask=wp.array(self.body_dof_mask.astype(np.int32), dtype=int, device=key),
+                motion_joint=wp.array(self.motion_joint, dtype=int, device=key),
+                motion_dof=wp.array(self.motion_dof, dtype=int, device=key),
+                motion_scale=wp.array(self.motion_scale, dtype=float, device=key),
+                dof_motion_start=wp.array(start.astype(np.int32), dtype=int, device=key),
+                dof_motion=wp.array(by_dof.astype(np.int32), dtype=int, device=key),
+                body_motion_mask=wp.array(self.body_motion_mask.astype(np.int32), dtype=int, device=key),
                 dof_pair_row=wp.array(rows.astype(np.int32), dtype=int, device=key),
                 dof_pair_col=wp.array(cols.astype(np.int32), dtype=int, device=key),
                 root_transform=wp.transform_identity(),
             )
         return self._arrays[key]
 
+    def joint_coordinate_map(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per joint ``(joint_count,)``: the column of ``q`` driving it (int32; 0 for fixed joints), and the scale and
+        offset (float32) with which: ``joint coordinate = scale * q[index] + offset`` (1 and 0 unless a mimic)."""
+        n = self.model("cpu").joint_count
+        index, scale, offset = np.zeros(n, np.int32), np.ones(n, np.float32), np.zeros(n, np.float32)
+        index[self.motion_joint] = self.motion_dof
+        scale[self.motion_joint] = self.motion_scale
+        offset[self.motion_joint] = self.motion_offset
+        return index, scale, offset
+
+    def coordinates(self, q: np.ndarray) -> np.ndarray:
+        """Newton's ``joint_q`` of this robot for ``q`` ``(..., dof_count)``: ``(..., motion_count)`` float32 with
+        every mimic joint at ``multiplier * q[leader] + offset`` (e.g. for ``newton.eval_fk``)."""
+        q = np.asarray(q, dtype=np.float32)
+        return (q[..., self.motion_dof] * self.motion_scale + self.motion_offset).astype(np.float32)
+
     # description ------------------------------------------------------------------------------------------------
+    @property
+    def motion_count(self) -> int:
+        """Number of movable joints, mimic joints included (Newton's joint coordinates)."""
+        return len(self.motion_joint)
+
     @property
     def dof_count(self) -> int:
         """Number of joint coordinates (length of ``q``)."""
@@ -319,6 +374,8 @@ class Robot:
         h.update("|".join(self.joint_names).encode())
         for arr in (m.joint_X_p, m.joint_X_c, m.joint_axis):
             h.update(np.round(arr.numpy().astype(np.float64), 6).tobytes())
+        if self.mimic:  # robots without mimic joints keep the fingerprint they had before mimic support
+            h.update(repr(sorted((k, v[0], round(v[1], 6), round(v[2], 6)) for k, v in self.mimic.items())).encode())
         return h.hexdigest()[:16]
 
     def summary(self) -> str:
@@ -329,6 +386,8 @@ class Robot:
         lines.append("joints (q order)            lower [rad|m]  upper [rad|m]")
         for name, (lo, hi), free in zip(self.joint_names, self.joint_limits, self.continuous, strict=True):
             lines.append(f"  {name:<26s} {'continuous':>27s}" if free else f"  {name:<26s} {lo:>12.3f}  {hi:>12.3f}")
+        for name, (lead, mult, off) in self.mimic.items():
+            lines.append(f"  {name:<26s} mimic: {mult:g} * {lead} + {off:g}")
         lines.append("links: " + ", ".join(self.link_names))
         return "\n".join(lines)
 
@@ -431,6 +490,26 @@ def _urdf_source(path: Path, importer_kwargs: dict) -> tuple[str, dict]:
         dirs = [str(d) for d in importer_kwargs.get("package_dirs") or []]
         importer_kwargs = {**importer_kwargs, "package_dirs": dirs + ([beside] if beside not in dirs else [])}
     return ElementTree.tostring(root, encoding="unicode"), importer_kwargs
+
+
+def _mimic_leaders(model: newton.Model, movable: list[int]) -> dict[int, tuple[int, float, float]]:
+    """``{follower joint: (leader joint, multiplier, offset)}`` from Newton's ``joint_mimic_*`` arrays (its importers
+    already flatten mimic chains, so every leader is independent)."""
+    reference = getattr(model, "joint_mimic_joint", None)
+    if reference is None:
+        return {}
+    reference, coeffs = reference.numpy(), model.joint_mimic_coeffs.numpy()
+    moving = set(movable)
+    leaders = {}
+    for j in movable:
+        r = int(reference[j])
+        if r >= 0:
+            if r not in moving or int(reference[r]) >= 0:
+                raise RobotError(
+                    f"mimic joint {model.joint_label[j]} follows {model.joint_label[r]}, not an independent joint"
+                )
+            leaders[j] = (r, float(coeffs[j][1]), float(coeffs[j][0]))
+    return leaders
 
 
 def _enclosing_package_dirs(urdf: Path) -> list[str]:

@@ -31,6 +31,7 @@ class UrdfChain:
     def __init__(self, path: Path):
         root = ET.parse(path).getroot()
         self.joints = []
+        self.mimic: dict[str, tuple[str, float, float]] = {}  # follower: (leader, multiplier, offset)
         children = set()
         for j in root.findall("joint"):
             origin = j.find("origin")
@@ -44,9 +45,21 @@ class UrdfChain:
             parent, child = j.find("parent").get("link"), j.find("child").get("link")
             self.joints.append((j.get("name"), j.get("type"), parent, child, T, axis))
             children.add(child)
+            mimic = j.find("mimic")
+            if mimic is not None:  # URDF: q = multiplier * q[joint] + offset
+                self.mimic[j.get("name")] = (
+                    mimic.get("joint"),
+                    float(mimic.get("multiplier", 1)),
+                    float(mimic.get("offset", 0)),
+                )
         self.root = next(link.get("name") for link in root.findall("link") if link.get("name") not in children)
 
     def link_frames(self, q: dict[str, float]) -> dict[str, np.ndarray]:
+        """World frames of every link for ``q`` ``{joint: coordinate}``; a mimic joint not in ``q`` follows its
+        ``<mimic>`` rule."""
+        q = dict(q)
+        for name, (leader, multiplier, offset) in self.mimic.items():
+            q.setdefault(name, multiplier * q[leader] + offset)
         frames = {self.root: np.eye(4)}
         pending = list(self.joints)
         while pending:

@@ -237,7 +237,8 @@ def test_link_transforms_and_frames_match_the_urdf_chain(relative, robot, device
     builder.replicate(robot.builder, batch)
     model = builder.finalize(device=device)
     state = model.state()
-    newton.eval_fk(model, wp.array(q.reshape(-1), dtype=float, device=device), model.joint_qd, state)
+    joint_q = robot.coordinates(q)  # Newton's coordinates: the Panda's mimic finger too
+    newton.eval_fk(model, wp.array(joint_q.reshape(-1), dtype=float, device=device), model.joint_qd, state)
     body_q = state.body_q.numpy().reshape(-1, 7).astype(np.float64)
     expected = np.tile(np.eye(4), (len(body_q), 1, 1))
     expected[:, :3, :3] = Rotation.from_quat(body_q[:, 3:]).as_matrix()  # scalar-last (x, y, z, w), as Warp

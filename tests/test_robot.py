@@ -43,7 +43,7 @@ def test_human_like_link_lengths(robot):
 
 def test_other_formats_load():
     panda = Robot.from_file(robot_data_file("panda_description/urdf/panda_collision.urdf"))
-    assert panda.dof_count == 9 and "panda_link7" in panda.link_names
+    assert panda.dof_count == 8 and "panda_link7" in panda.link_names  # 7 arm joints + finger 1 (finger 2 mimics it)
     assert panda.fingerprint() != Robot.default().fingerprint()
 
 

@@ -48,7 +48,7 @@ class TorchSkinFK(nn.Module):
         joint_type: ``(joint_count,)`` type codes (0 prismatic, 1 revolute, 3 fixed).
         joint_parent: ``(joint_count,)`` parent body, -1 for the world.
         joint_child: ``(joint_count,)`` child body.
-        joint_q_start: ``(joint_count,)`` first coordinate of each joint in ``q``.
+        joint_q_start: ``(joint_count,)`` the column of ``q`` driving each joint (a mimic joint: its leader's).
         joint_qd_start: ``(joint_count,)`` first dof of each joint (index into ``joint_axis``).
         joint_X_p: ``(joint_count, 7)`` joint frame in the parent body, (px, py, pz, qx, qy, qz, qw).
         joint_X_c: ``(joint_count, 7)`` joint frame in the child body.
@@ -56,6 +56,8 @@ class TorchSkinFK(nn.Module):
         point_link: ``(n_points,)`` body of each MP.
         point_local: ``(n_points, 3)`` MP position in its body's frame [m].
         root_transform: ``(7,)`` world pose of the root frame (default identity).
+        joint_q_scale: ``(joint_count,)`` joint coordinate = scale * q[joint_q_start] + offset (default 1).
+        joint_q_offset: ``(joint_count,)`` (default 0) [rad or m]: the mimic rule of mimic joints.
         dtype: Floating type of the buffers and the computation (float32 as the kernel; float64 for tests).
 
     Raises:
@@ -77,6 +79,8 @@ class TorchSkinFK(nn.Module):
         point_local: np.ndarray,
         root_transform: np.ndarray | None = None,
         dtype: torch.dtype = torch.float32,
+        joint_q_scale: np.ndarray | None = None,
+        joint_q_offset: np.ndarray | None = None,
     ) -> None:
         super().__init__()
         joint_type = np.asarray(joint_type, dtype=np.int64).reshape(-1)
@@ -104,6 +108,10 @@ class TorchSkinFK(nn.Module):
         self._parent = [int(p) for p in np.asarray(joint_parent).reshape(-1)]
         self._child = [int(c) for c in np.asarray(joint_child).reshape(-1)]
         self._q_index = [int(s) for s in np.asarray(joint_q_start).reshape(-1)]
+        self._q_scale = [1.0] * n_joints if joint_q_scale is None else [float(v) for v in np.ravel(joint_q_scale)]
+        self._q_offset = [0.0] * n_joints if joint_q_offset is None else [float(v) for v in np.ravel(joint_q_offset)]
+        if len(self._q_scale) != n_joints or len(self._q_offset) != n_joints:
+            raise ValueError(f"joint_q_scale and joint_q_offset must have one entry per joint ({n_joints})")
         qd_start = np.asarray(joint_qd_start, dtype=np.int64).reshape(-1)
         axis = np.asarray(joint_axis, dtype=np.float64).reshape(-1, 3)
         moving = [j for j in range(n_joints) if joint_type[j] != JOINT_FIXED]
@@ -150,10 +158,14 @@ class TorchSkinFK(nn.Module):
             r = r_w @ self.rp[j]  # X_wp * X_p
             p = p_w + (r_w @ self.pp[j][:, None])[..., 0]
             jt = self._type[j]
-            if jt == JOINT_REVOLUTE:
-                r = r @ _axis_angle(self.axis[j], q[:, self._q_index[j]])
-            elif jt == JOINT_PRISMATIC:
-                p = p + (r @ self.axis[j][:, None])[..., 0] * q[:, self._q_index[j], None]
+            if jt in (JOINT_REVOLUTE, JOINT_PRISMATIC):
+                qj = q[:, self._q_index[j]]
+                if self._q_scale[j] != 1.0 or self._q_offset[j] != 0.0:  # a mimic joint
+                    qj = self._q_scale[j] * qj + self._q_offset[j]
+                if jt == JOINT_REVOLUTE:
+                    r = r @ _axis_angle(self.axis[j], qj)
+                else:
+                    p = p + (r @ self.axis[j][:, None])[..., 0] * qj[:, None]
             # * X_c^-1
             child = self._child[j]
             rot[child] = r @ self.rc_inv[j]

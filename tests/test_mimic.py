@@ -1,0 +1,166 @@
+"""Mimic joints (URDF ``<mimic>``): q holds the independent joints; a mimic joint follows
+``multiplier * q[leader] + offset`` in FK (Warp and torch), Jacobians (chain rule into the leader's column) and IK.
+
+References: Pinocchio's own mimic model (``buildModelFromUrdf(..., mimic=True)``, urdfdom's parser) and the float64
+URDF chain of ``tests/reference.py`` with the ``<mimic>`` rule read from the XML.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mgwarp import Robot, Skin
+from mgwarp.ik import IKSolver
+from mgwarp.kernels.ik import launch_accumulate
+from mgwarp.kinematics import Kinematics
+
+from .conftest import robot_data_file
+from .reference import UrdfChain
+
+PANDA = "panda_description/urdf/panda_collision.urdf"
+BAXTER = "baxter_description/urdf/baxter.urdf"
+
+
+@pytest.fixture(scope="module")
+def panda():
+    return Robot.from_file(robot_data_file(PANDA))
+
+
+def test_mimic_joints_are_not_in_q(panda):
+    assert panda.dof_count == 8 and panda.motion_count == 9
+    assert "panda_finger_joint1" in panda.joint_names and "panda_finger_joint2" not in panda.joint_names
+    assert panda.mimic == {"panda_finger_joint2": ("panda_finger_joint1", 1.0, 0.0)}
+    assert "panda_finger_joint2        mimic: 1 * panda_finger_joint1 + 0" in panda.summary()
+    finger = panda.joint_names.index("panda_finger_joint1")
+    assert panda.body_dof_mask[panda.link_index("panda_rightfinger"), finger]  # moved by its leader's dof
+    q = np.zeros((2, 8), np.float32)
+    q[:, finger] = [0.01, 0.03]
+    np.testing.assert_array_equal(panda.coordinates(q)[:, -2:], np.float32([[0.01, 0.01], [0.03, 0.03]]))
+
+
+@pytest.mark.parametrize("relative", [PANDA, BAXTER])
+def test_one_joint_in_q_moves_both_fingers_as_pinocchio(relative, device):
+    """Opening the leader finger alone moves both fingers by the mimic rule (Baxter: multiplier -1): link frames
+    equal Pinocchio's mimic model (its q holds the independent joints too), for random configurations."""
+    pin = pytest.importorskip("pinocchio")
+    path = robot_data_file(relative)
+    robot = Robot.from_file(path)
+    model = pin.buildModelFromUrdf(str(path), mimic=True)
+    assert model.nq == robot.dof_count
+    data = model.createData()
+    kin = Kinematics(robot, device=device)
+    q = robot.sample_q(3, seed=2)
+    X = kin.link_transforms(q)
+    for b in range(len(q)):
+        q_pin = np.zeros(model.nq)
+        for d, name in enumerate(robot.joint_names):
+            q_pin[model.idx_qs[model.getJointId(name)]] = q[b, d]
+        pin.framesForwardKinematics(model, data, q_pin)
+        for i, link in enumerate(robot.link_names):
+            T = data.oMf[model.getFrameId(link)]
+            np.testing.assert_allclose(X[b, i, :3, 3], T.translation, atol=1e-5, err_msg=link)
+            np.testing.assert_allclose(X[b, i, :3, :3], T.rotation, atol=1e-5, err_msg=link)
+    for follower, (leader, multiplier, _) in robot.mimic.items():  # the leader's joint alone moves both fingers
+        d = robot.joint_names.index(leader)
+        q0 = robot.neutral_q()
+        q1 = q0.copy()
+        q1[d] += 0.01 if robot.sampling_limits[d, 1] - q0[d] > 0.01 else -0.01
+        moved = np.linalg.norm(kin.body_transforms(q1)[:, :3] - kin.body_transforms(q0)[:, :3], axis=1)
+        lead_child = _child_link(path, leader)
+        follow_child = _child_link(path, follower)
+        assert moved[robot.link_index(lead_child)] == pytest.approx(0.01, abs=1e-6)
+        assert moved[robot.link_index(follow_child)] == pytest.approx(0.01 * abs(multiplier), abs=1e-6)
+
+
+def _child_link(path, joint: str) -> str:
+    from xml.etree import ElementTree
+
+    (el,) = [j for j in ElementTree.parse(path).getroot().findall("joint") if j.get("name") == joint]
+    return el.find("child").get("link")
+
+
+@pytest.fixture(scope="module")
+def finger_skin(panda):
+    skin = Skin.sample(panda, spacing=0.02)
+    points = np.concatenate(
+        [skin.region_indices(n)[:4] for n in ("panda_leftfinger", "panda_rightfinger", "panda_hand")]
+    )
+    return skin, points
+
+
+def test_jacobian_column_of_the_leader_carries_its_mimic_joints(panda, finger_skin, device):
+    """Jacobians of MPs on both fingers and the hand vs float64 central differences of the URDF chain with the
+    mimic rule: the leader finger's column holds both fingers' motion (the chain rule); the torch FK agrees."""
+    import torch
+
+    skin, points = finger_skin
+    chain = UrdfChain(robot_data_file(PANDA))
+    q = panda.sample_q(2, seed=8, margin=0.005)
+    _, J = Kinematics(panda, skin, device=device).jacobians(q, points=points)
+
+    def fk(qb):
+        return chain.points(
+            dict(zip(panda.joint_names, qb, strict=True)),
+            panda.link_names,
+            skin.link[points],
+            skin.local_position[points],
+        )
+
+    for b in range(len(q)):
+        qb = q[b].astype(np.float64)
+        ref = np.stack([(fk(qb + e) - fk(qb - e)) / 2e-6 for e in np.eye(len(qb)) * 1e-6], axis=-1)
+        np.testing.assert_allclose(J[b], ref, atol=2e-5)
+    finger = panda.joint_names.index("panda_finger_joint1")
+    right = np.isin(points, skin.region_indices("panda_rightfinger"))
+    assert np.abs(J[:, right, :, finger]).max() > 0.5  # prismatic: |dp/dq| = 1 for the follower's MPs too
+    torch_points = Kinematics(panda, skin).torch_fk(dtype=torch.float64)(torch.from_numpy(q).double())
+    np.testing.assert_allclose(torch_points.numpy(), Kinematics(panda, skin).points(q), atol=1e-5)
+
+
+def test_ik_normal_equations_with_a_mimic_joint(panda, finger_skin, device):
+    """JᵀWJ and JᵀWr of the IK kernels (motions summed per dof) equal float64 central differences of the chain."""
+    skin, points = finger_skin
+    chain = UrdfChain(robot_data_file(PANDA))
+    batch, k = 2, len(points)
+    rng = np.random.default_rng(1)
+    q = panda.sample_q(batch, seed=9, margin=0.005)
+    targets = (Kinematics(panda, skin).points(q)[:, points] + rng.normal(0, 0.01, (batch, k, 3))).astype(np.float32)
+    weights = rng.uniform(0.5, 2.0, (batch, k)).astype(np.float32)
+    solver = IKSolver(panda, skin, points, batch, device=device)
+    solver.set_targets(targets, weights)
+    solver.reset(q)
+    solver.arrays.body_transforms(solver.q, solver.body_q)
+    launch_accumulate(
+        solver.arrays,
+        solver.target_body,
+        solver.target_slot,
+        solver.targeted_body,
+        solver.target_local,
+        solver.targets,
+        solver.weights,
+        solver.body_q,
+        solver.moments,
+        solver.dof_axis,
+        solver.dof_anchor,
+        solver.jtj,
+        solver.jtr,
+        solver.error_sq,
+        solver.error_max,
+    )
+
+    def fk(qb):
+        d = dict(zip(panda.joint_names, qb, strict=True))
+        return chain.points(d, panda.link_names, skin.link[points], skin.local_position[points]).reshape(-1)
+
+    for b in range(batch):
+        qb = q[b].astype(np.float64)
+        J = np.stack([(fk(qb + e) - fk(qb - e)) / 2e-6 for e in np.eye(len(qb)) * 1e-6], axis=1)
+        r = targets[b].reshape(-1).astype(np.float64) - fk(qb)
+        w = np.repeat(weights[b].astype(np.float64), 3)
+        np.testing.assert_allclose(solver.jtj.numpy()[b], J.T @ (w[:, None] * J), rtol=1e-4, atol=2e-5)
+        np.testing.assert_allclose(solver.jtr.numpy()[b], J.T @ (w * r), rtol=1e-4, atol=2e-6)
+    result = IKSolver(panda, skin, points, batch, device=device).solve(
+        q + 0.02, Kinematics(panda, skin).points(q)[:, points]
+    )
+    assert np.all(np.asarray(result.error) < 1e-3)
