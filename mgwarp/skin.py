@@ -338,7 +338,7 @@ def _neutral_body_frames(robot: Robot) -> np.ndarray:
     """World-from-body 4x4 matrices at the neutral configuration, ``(body_count, 4, 4)``."""
     model = robot.model("cpu")
     state = model.state()
-    q = wp.array(robot.neutral_q(), dtype=float, device="cpu")
+    q = wp.array(robot.coordinates(robot.neutral_q()), dtype=float, device="cpu")  # mimic joints included
     newton.eval_fk(model, q, model.joint_qd, state)
     return np.stack([_matrix(X) for X in state.body_q.numpy()])
 

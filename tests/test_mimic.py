@@ -164,3 +164,54 @@ def test_ik_normal_equations_with_a_mimic_joint(panda, finger_skin, device):
         q + 0.02, Kinematics(panda, skin).points(q)[:, points]
     )
     assert np.all(np.asarray(result.error) < 1e-3)
+
+
+GRIPPER = """<robot name="gripper">
+  <link name="palm"><collision><geometry><box size="0.1 0.1 0.02"/></geometry></collision></link>
+  <link name="left"><collision><origin xyz="0 0 0.03"/><geometry><box size="0.01 0.02 0.06"/></geometry>
+    </collision></link>
+  <link name="right"><collision><origin xyz="0 0 0.03"/><geometry><box size="0.01 0.02 0.06"/></geometry>
+    </collision></link>
+  <link name="tip"><collision><geometry><sphere radius="0.01"/></geometry></collision></link>
+  <joint name="open" type="prismatic"><parent link="palm"/><child link="left"/><origin xyz="0.02 0 0.01"/>
+    <axis xyz="1 0 0"/><limit lower="0.01" upper="0.05" effort="1" velocity="1"/></joint>
+  <joint name="mirror" type="prismatic"><parent link="palm"/><child link="right"/><origin xyz="-0.02 0 0.01"/>
+    <axis xyz="1 0 0"/><limit lower="-0.2" upper="0.2" effort="1" velocity="1"/>
+    <mimic joint="open" multiplier="-2" offset="0.03"/></joint>
+  <joint name="bend" type="revolute"><parent link="right"/><child link="tip"/><origin xyz="0 0 0.06"/>
+    <axis xyz="0 1 0"/><limit lower="-1" upper="1" effort="1" velocity="1"/>
+    <mimic joint="open" multiplier="10" offset="-0.2"/></joint>
+</robot>"""
+
+
+def test_multiplier_and_offset_of_a_synthetic_gripper(tmp_path, device):
+    """Two mimic joints of one leader with multipliers -2 and 10 and non-zero offsets (a prismatic and a revolute
+    follower): FK equals the float64 URDF chain and the Jacobian its central differences; the skin sampler's
+    neutral frames (Newton's eval_fk of ``Robot.coordinates``) equal our FK's (a q without the mimic coordinates
+    would leave Newton reading past the array)."""
+    from mgwarp.skin import _neutral_body_frames
+
+    path = tmp_path / "gripper.urdf"
+    path.write_text(GRIPPER)
+    robot = Robot.from_file(path)
+    assert robot.joint_names == ["open"] and set(robot.mimic) == {"mirror", "bend"}
+    assert robot.mimic["mirror"] == ("open", -2.0, pytest.approx(0.03))
+    assert robot.mimic["bend"] == ("open", 10.0, pytest.approx(-0.2))
+    chain = UrdfChain(path)
+    kin = Kinematics(robot, device=device)
+    q = np.array([[0.01], [0.027], [0.05]], np.float32)
+    X = kin.link_transforms(q)
+    for b in range(len(q)):
+        ref = chain.link_frames({"open": float(q[b, 0])})
+        np.testing.assert_allclose(X[b], np.stack([ref[n] for n in robot.link_names]), atol=1e-6)
+    np.testing.assert_allclose(_neutral_body_frames(robot), kin.link_transforms(robot.neutral_q()), atol=1e-6)
+    skin = Skin.sample(robot, spacing=0.01)
+    tip = skin.region_indices("tip")
+    _, J = Kinematics(robot, skin, device=device).jacobians(q, points=tip)
+    for b in range(len(q)):
+
+        def fk(v):
+            return chain.points({"open": v}, robot.link_names, skin.link[tip], skin.local_position[tip])
+
+        ref = (fk(float(q[b, 0]) + 1e-6) - fk(float(q[b, 0]) - 1e-6)) / 2e-6
+        np.testing.assert_allclose(J[b, :, :, 0], ref, atol=1e-4)
