@@ -51,6 +51,9 @@ class Kinematics:
         skin: Its skin (required for point queries); checked against the robot.
         device: Warp device for numpy inputs (torch inputs run on their own device).
         check_finite: Reject non-finite ``q`` with a ``ValueError`` (one reduction per call).
+
+    Raises:
+        RobotError: The robot has no movable joints (its links never move: nothing to compute).
     """
 
     def __init__(
@@ -60,6 +63,7 @@ class Kinematics:
         device: wp.context.Devicelike = "cpu",
         check_finite: bool = True,
     ):
+        robot.require_dof("Kinematics (FK, skin points, Jacobians)")
         if skin is not None:
             skin.check_robot(robot)
         self.robot = robot

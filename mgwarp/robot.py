@@ -212,8 +212,8 @@ class Robot:
             if own or given:
                 importer_kwargs = {**importer_kwargs, "package_dirs": given + [d for d in own if d not in given]}
         source = str(path)
-        if suffix in URDF_SUFFIXES and fuse_capsules:
-            source, importer_kwargs = _urdf_source(path, importer_kwargs)
+        if suffix in URDF_SUFFIXES:
+            source, importer_kwargs = _urdf_source(path, importer_kwargs, fuse_capsules)
         builder = newton.ModelBuilder()
         try:
             with warnings.catch_warnings(record=True) as caught:
@@ -471,15 +471,19 @@ def _origin(element: ElementTree.Element) -> tuple[np.ndarray, np.ndarray]:
     return xyz, rz @ ry @ rx
 
 
-def _urdf_source(path: Path, importer_kwargs: dict) -> tuple[str, dict]:
-    """What to hand Newton's URDF importer: the file path, or, when ``fuse_urdf_capsules`` changed the tree, the changed
-    XML text with relative mesh paths made absolute and the folder Newton searches beside a URDF file for
-    ``package://`` URIs (three levels up) added to ``package_dirs``, so that meshes resolve as from the file."""
+def _urdf_source(path: Path, importer_kwargs: dict, fuse: bool = True) -> tuple[str, dict]:
+    """What to hand Newton's URDF importer, after checking that the file is a URDF robot: the file path, or, when
+    ``fuse`` and ``fuse_urdf_capsules`` changed the tree, the changed XML text with relative mesh paths made
+    absolute and the folder Newton searches beside a URDF file for ``package://`` URIs (three levels up) added to
+    ``package_dirs``, so that meshes resolve as from the file."""
     try:
         root = ElementTree.parse(path).getroot()
-    except (OSError, ElementTree.ParseError):
-        return str(path), importer_kwargs  # Newton's importer reports it
-    if root.tag != "robot" or not fuse_urdf_capsules(root):
+    except ElementTree.ParseError as exc:
+        raise RobotError(f"{path}: not a URDF: the file is not well-formed XML ({exc})") from None
+    except OSError as exc:
+        raise RobotError(f"{path}: cannot read robot file ({exc})") from None
+    _check_urdf_tree(path, root)
+    if not fuse or not fuse_urdf_capsules(root):
         return str(path), importer_kwargs
     for mesh in root.iter("mesh"):
         name = mesh.get("filename")
@@ -510,6 +514,26 @@ def _mimic_leaders(model: newton.Model, movable: list[int]) -> dict[int, tuple[i
                 )
             leaders[j] = (r, float(coeffs[j][1]), float(coeffs[j][0]))
     return leaders
+
+
+def _check_urdf_tree(path: Path, root: ElementTree.Element) -> None:
+    """Raise ``RobotError`` for XML that is not a URDF robot: another root element, no link, or a joint naming a
+    link that does not exist (Newton's importer fails on them with ``StopIteration`` or ``KeyError``)."""
+    if root.tag != "robot":
+        raise RobotError(f"{path}: not a URDF: the root element is <{root.tag}>, expected <robot>")
+    links = [link.get("name") for link in root.findall("link")]
+    if not links:
+        raise RobotError(f"{path}: the URDF robot has no <link>")
+    known = set(links)
+    for joint in root.findall("joint"):
+        for end in ("parent", "child"):
+            el = joint.find(end)
+            name = el.get("link") if el is not None else None
+            if name not in known:
+                raise RobotError(
+                    f"{path}: joint {joint.get('name')!r} names {end} link {name!r}, which the URDF does not define"
+                    + ("" if el is not None else f" (no <{end}> element)")
+                )
 
 
 def _enclosing_package_dirs(urdf: Path) -> list[str]:

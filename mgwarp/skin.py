@@ -6,6 +6,7 @@ MPs are sampled evenly (Poisson-disk, minimum spacing) over each link's collisio
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -159,6 +160,18 @@ class Skin:
         if differ.any():
             return f"{int(differ.sum())} of the {self.n_points} MPs differ (id, link or local position)"
         return None
+
+    def points_fingerprint(self) -> str:
+        """A short hash of the MPs in order (count, ids, links, local positions) and of the robot's fingerprint: a
+        model file carries its skin's, so that a skin with other MPs, or the same MPs in another order, is refused
+        wherever the model is loaded (``point_difference`` is the same test when both skins are at hand)."""
+        h = hashlib.sha256()
+        h.update(f"{self.n_points}|{self.robot_fingerprint}|".encode())
+        h.update("|".join(self.link_names).encode())
+        for a in (self.ids.astype(np.int64), self.link.astype(np.int32)):
+            h.update(np.ascontiguousarray(a).tobytes())
+        h.update(np.round(self.local_position.astype(np.float64), 6).tobytes())
+        return h.hexdigest()[:16]
 
     def check_robot(self, robot: Robot) -> None:
         """Raise ``SkinError`` if this skin was made for another robot."""

@@ -354,7 +354,7 @@ def train(cfg: LocalTrainConfig) -> dict[str, Any]:
                 f"{metrics['probe']['final_max_mp_mm_median']:.1f}/{metrics['probe']['final_max_mp_mm_p90']:.1f} mm",
                 flush=True,
             )
-    save_model(model, out / "model.safetensors")
+    save_model(model, out / "model.safetensors", skin)  # the skin's fingerprint in its metadata
     record = {"config": dataclasses.asdict(cfg), "model": mcfg.to_dict(), "train_s": time.time() - t0}
     record["final"] = history[-1] if history else {}
     (out / "train_local.json").write_text(json.dumps(record, indent=1))

@@ -66,16 +66,46 @@ class Controller:
         return torch.minimum(torch.maximum(q + step, self.lower), self.upper)
 
     def command(self, q: torch.Tensor, m0: torch.Tensor, mg: torch.Tensor) -> torch.Tensor:
+        """The next command (device work only, unchecked: the fast path a runner captures; its guard is the
+        scene's ``check``). ``command_numpy`` and ``checked_command`` check their inputs first."""
         raise NotImplementedError
 
+    def check_inputs(self, q: torch.Tensor, m0: torch.Tensor, mg: torch.Tensor) -> None:
+        """Raise ``ValueError`` for inputs of the wrong shape or with NaN/inf, naming the first bad entry (world
+        and joint, or world and MP): every controller refuses them instead of commanding NaN."""
+        n, k = self.robot.dof_count, self.skin.n_points
+        if q.ndim != 2 or q.shape[1] != n or q.shape[0] < 1:
+            raise ValueError(f"q must be (n_worlds, {n}) for robot {self.robot.name}, got {tuple(q.shape)}")
+        for name, m in (("m0", m0), ("mg", mg)):
+            if tuple(m.shape) != (q.shape[0], k, 3):
+                raise ValueError(f"{name} must be ({q.shape[0]}, {k}, 3) (worlds, MPs, xyz), got {tuple(m.shape)}")
+        for name, x in (("q", q), ("m0", m0), ("mg", mg)):
+            bad = torch.nonzero(~torch.isfinite(x))
+            if len(bad):
+                world, index = int(bad[0, 0]), int(bad[0, 1])
+                where = f"joint {self.robot.joint_names[index]}" if name == "q" else f"MP {index}"
+                raise ValueError(
+                    f"{name} contains NaN or inf (first at world {world}, {where}; {len(bad)} entries): "
+                    f"the {self.name} controller refuses non-finite input"
+                )
+
+    def checked_command(self, q: torch.Tensor, m0: torch.Tensor, mg: torch.Tensor) -> torch.Tensor:
+        """``command`` after ``check_inputs`` (host syncs: not for a captured loop)."""
+        self.check_inputs(q, m0, mg)
+        return self.command(q, m0, mg)
+
     def command_numpy(self, q: np.ndarray, m0: np.ndarray, mg: np.ndarray) -> np.ndarray:
-        """``command`` for host arrays: ``(n_dof,)`` / ``(N, 3)`` for one world, or batched; numpy out."""
+        """``command`` for host arrays: ``(n_dof,)`` / ``(N, 3)`` for one world, or batched; numpy out.
+
+        Raises:
+            ValueError: Wrong shapes, or NaN/inf in ``q``, ``m0`` or ``mg`` (``check_inputs``).
+        """
         one = np.ndim(q) == 1
         t = [torch.as_tensor(np.asarray(a, dtype=np.float32), device=self.torch_device) for a in (q, m0, mg)]
         if one:
             t = [a[None] for a in t]
         with torch.no_grad():
-            out = self.command(*t)
+            out = self.checked_command(*t)
         out = out.cpu().numpy()
         return out[0] if one else out
 

@@ -32,16 +32,40 @@ class CheckpointError(ValueError):
     """A checkpoint or run directory is unreadable, incomplete or does not match the requested run."""
 
 
-def save_model(model: MorphoGuard, path: str | Path) -> None:
-    """Writes the state dict (normaliser and gnn graph included) with the config as JSON metadata."""
-    save_weights(model.state_dict(), model.config, path)
+def save_model(model: MorphoGuard, path: str | Path, skin: Skin | None = None) -> None:
+    """Writes the state dict (normaliser and gnn graph included) with the config as JSON metadata; with ``skin``
+    (the skin it is trained for), also the skin's and robot's fingerprints and the joint order, checked by
+    :func:`check_run_skin` wherever the file goes (see :func:`model_skin_metadata`)."""
+    save_weights(model.state_dict(), model.config, path, skin)
 
 
-def save_weights(state_dict: dict[str, torch.Tensor], config: ModelConfig, path: str | Path) -> None:
+def save_weights(
+    state_dict: dict[str, torch.Tensor], config: ModelConfig, path: str | Path, skin: Skin | None = None
+) -> None:
     """:func:`save_model` from a state dict (e.g. a copy kept on the device) and its model's config."""
     tensors = {k: v.detach().cpu().contiguous() for k, v in state_dict.items()}
-    save_file(tensors, str(path), metadata={"config": json.dumps(config.to_dict())})
+    metadata = {"config": json.dumps(config.to_dict())}
+    if skin is not None:
+        metadata["skin"] = json.dumps(
+            {
+                "points_fingerprint": skin.points_fingerprint(),
+                "n_points": skin.n_points,
+                "robot_fingerprint": skin.robot_fingerprint,
+            }
+        )
+    save_file(tensors, str(path), metadata=metadata)
     apply_default_mode(path)  # safetensors creates the file 0600 whatever the umask
+
+
+def model_skin_metadata(path: str | Path) -> dict | None:
+    """The skin a model file was saved for (``points_fingerprint``, ``n_points``, ``robot_fingerprint``), or None
+    for a file saved without one (older files, or ``save_model`` without ``skin``)."""
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            metadata = f.metadata() or {}
+        return json.loads(metadata["skin"]) if "skin" in metadata else None
+    except Exception as exc:
+        raise CheckpointError(f"{path}: not a readable MorphoGuard model ({type(exc).__name__}: {exc})") from exc
 
 
 def load_model(path: str | Path, device: str = "cpu") -> MorphoGuard:
@@ -121,17 +145,32 @@ def run_skin_path(path: str | Path) -> str | None:
 
 
 def check_run_skin(checkpoint: str | Path, skin: Skin) -> None:
-    """Raises SkinError if the training run holding ``checkpoint`` (a run, checkpoint or model file) saved a
-    skin.npz whose MPs differ from ``skin``'s (count, ids, links or local positions): the model reads its i-th
-    input as the i-th MP of its own skin. A model file with neither (no ``MODEL.skin.npz``, outside a run
-    directory) is not checked."""
+    """Raises SkinError if ``skin`` is not the skin the model behind ``checkpoint`` (a run, checkpoint or model
+    file) was trained for: the fingerprint in the model file's metadata (:func:`save_model` with ``skin``), and
+    the skin.npz of its training run or ``MODEL.skin.npz`` beside it, must match ``skin``'s MPs (count, ids,
+    links and local positions, in order): the model reads its i-th input as the i-th MP of its own skin. A model
+    file with none of these (saved without a skin, outside a run directory) cannot be checked."""
+    from mgwarp.skin import SkinError
+
+    try:
+        model_file = resolve_model_file(checkpoint)
+    except FileNotFoundError:
+        model_file = None
+    meta = model_skin_metadata(model_file) if model_file is not None else None
+    if meta is not None and meta.get("points_fingerprint") != skin.points_fingerprint():
+        given = skin.source or "the given skin"
+        same = meta.get("n_points") == skin.n_points and meta.get("robot_fingerprint") == skin.robot_fingerprint
+        raise SkinError(
+            f"{given} is not the skin {model_file} was trained for (skin fingerprint {meta.get('points_fingerprint')}"
+            f", {meta.get('n_points')} MPs; this skin: {skin.points_fingerprint()}, {skin.n_points} MPs"
+            + ("; the same count on the same robot: other MPs or the same MPs in another order" if same else "")
+            + "); use the skin (or a dataset made with it) the model was trained with"
+        )
     saved = run_skin_path(checkpoint)
     if saved is None or (skin.source and Path(skin.source).resolve() == Path(saved).resolve()):
         return
     difference = type(skin).load(saved).point_difference(skin)
     if difference is not None:
-        from mgwarp.skin import SkinError  # loaded already: skin is a Skin
-
         given = skin.source or "the given skin"
         raise SkinError(
             f"{given} is not the skin {checkpoint} was trained for ({saved}): {difference}; use {saved} (or a "
