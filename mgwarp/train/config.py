@@ -1,6 +1,7 @@
-"""The settings of a training run, and the command-line defaults of ``mgwarp train`` / ``mgwarp eval``.
+"""The settings of a training run (:class:`TrainConfig`) and of a local-moves run (:class:`LocalTrainConfig`), and
+the command-line defaults of ``mgwarp train`` / ``mgwarp eval`` / ``mgwarp train-local``.
 
-Kept apart from :mod:`mgwarp.train` (which imports torch), so that ``--help`` can show the defaults without it.
+Imports no torch, so that ``--help`` can show the defaults without it.
 """
 
 from __future__ import annotations
@@ -18,6 +19,23 @@ ON_THE_FLY_STEPS_PER_EPOCH = 1000
 ON_THE_FLY_EVAL_BATCHES = 16
 #: ``torch.distributed`` backends of ``mgwarp train --distributed``.
 DISTRIBUTED_BACKENDS = ("nccl", "gloo")
+#: TrainConfig fields that may differ when a run is resumed (none changes the losses or weights); all others must
+#: match the saved run.
+RESUMABLE_FIELDS = (
+    "device",
+    "out_dir",
+    "progress",
+    "compile",
+    "cuda_graph",
+    "checkpoint_every",
+    "keep_checkpoints",
+    "stop_by",
+    "cudnn_benchmark",
+)
+#: ``mgwarp train``'s model preset on the CPU when neither --preset nor --config names one: the paper's smallest
+#: scale (5.8M parameters; a step of 256 pairs takes ~0.21 s on one core of the 2-core development CPU, against
+#: ~1.06 s for the 26M DEFAULT_PRESET).
+CPU_PRESET = "small_5m"
 #: Smallest value of each integer TrainConfig field.
 _INT_MINIMA = {
     "epochs": 1,
@@ -29,6 +47,12 @@ _INT_MINIMA = {
     "val_batches": 0,
     "seed": 0,
 }
+
+
+def default_preset(device: str) -> str:
+    """The model preset ``mgwarp train`` starts a run with on ``device`` when none is given: :data:`CPU_PRESET` on
+    the CPU, the paper's :data:`~mgwarp.model.presets.DEFAULT_PRESET` on a GPU."""
+    return CPU_PRESET if str(device).split(":")[0] == "cpu" else DEFAULT_PRESET
 
 
 @dataclasses.dataclass
@@ -149,3 +173,50 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.model.{name}={self.model[name]} but the data has {name}={size}")
         base = get_preset(self.preset, n_points, n_dof) if self.preset else ModelConfig(n_points, n_dof)
         return dataclasses.replace(base, **self.model)
+
+
+#: Losses of :class:`LocalTrainConfig` (``mgwarp train-local --loss``).
+LOSSES = ("joint", "rel", "morph", "rel+morph")
+
+
+@dataclasses.dataclass
+class LocalTrainConfig:
+    """Settings of one run (saved in ``train_local.json``)."""
+
+    out: str = "runs/local"
+    data: str = "local"  # local | traversal
+    steps: int = 4000
+    batch_size: int = 256
+    lr: float = 2e-3
+    weight_decay: float = 0.01
+    warmup: int = 100
+    loss: str = "rel"
+    train_zero: bool = True
+    scale_min: float = 1e-3
+    scale_max: float = 0.05
+    p_move: float = 1.0
+    margin: float = 0.05
+    states: str = "uniform"  # uniform | around (the task start pose, jittered by state_noise) | workspace
+    state_noise: float = 0.4
+    uniform_share: float = 0.0  # workspace: share of the pool drawn uniformly within the joint limits instead
+    width: int = 256
+    depth: int = 3
+    encoder_hidden: int = 128
+    fusion: str = "additive"
+    backbone: str = "mlp"
+    noise_std: float = 0.1
+    input_noise_mm: float = 0.0  # observation noise on M0 in training: sigma ~ U(0, this) per pair [mm], per MP
+    lambda_g: float = 1.0
+    seed: int = 0
+    device: str = "cpu"
+    skin_seed: int = 0
+    eval_every: int = 1000
+    threads: int = 0
+
+    def __post_init__(self) -> None:
+        if self.loss not in LOSSES:
+            raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
+        if self.data not in ("local", "traversal"):
+            raise ValueError(f"data must be local or traversal, got {self.data!r}")
+        if not 0 <= self.uniform_share < 1:
+            raise ValueError(f"uniform_share must lie in [0, 1), got {self.uniform_share}")
