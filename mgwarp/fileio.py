@@ -60,6 +60,18 @@ def make_temp_dir(parent: Path, prefix: str) -> Path:
     return tmp
 
 
+def remove_stale_temp_files(folder: Path) -> list[Path]:
+    """Delete the temporary files that :func:`atomic_write` leaves in ``folder`` when its process is killed
+    (``.NAME.XXXXXXXX.tmp``, e.g. ``.loss.png.k3j2h1.tmp``); returns them. Call it only when no writer is running
+    there (resuming a run)."""
+    removed = []
+    for tmp in Path(folder).glob(".*.tmp"):
+        if tmp.is_file() and not tmp.is_symlink():
+            tmp.unlink(missing_ok=True)
+            removed.append(tmp)
+    return removed
+
+
 def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
     """Writes ``path`` through ``write(tmp)`` into a temporary file of the same folder, then ``os.replace``."""
     path = Path(path)

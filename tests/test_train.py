@@ -302,10 +302,12 @@ def test_cli_train_resume_and_eval(tmp_path, monkeypatch, capsys, pairs, robot, 
     assert opened[-1] == ("on-the-fly", 16, None)
     saved = json.loads((out / "config.json").read_text())
     assert saved["train"]["steps_per_epoch"] == 2 and saved["model"]["width"] == 64
-    with pytest.raises(CheckpointError, match="train.epochs: saved 1, now 2"):
-        _cli(["train", "--out", str(out), "--resume", "--epochs", "2"])
+    assert _cli(["train", "--out", str(out), "--resume", "--epochs", "2", "--no-progress"]) == 0  # trained longer
+    assert "2 epochs, 4 steps" in capsys.readouterr().out
+    with pytest.raises(CheckpointError, match="train.epochs: saved 2, now 1"):
+        _cli(["train", "--out", str(out), "--resume", "--epochs", "1"])
     assert _cli(["train", "--out", str(out), "--resume", "--no-progress"]) == 0  # saved settings, nothing left to do
-    assert "1 epochs, 2 steps" in capsys.readouterr().out
+    assert "2 epochs, 4 steps" in capsys.readouterr().out
 
     assert _cli(["eval", str(out), "--data", "somewhere", "--split", "val"]) == 0
     assert opened[-1] == ("somewhere", 256, "val")

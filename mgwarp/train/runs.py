@@ -21,7 +21,7 @@ import torch
 import torch.distributed as dist
 from tqdm.auto import tqdm
 
-from mgwarp.fileio import atomic_write, make_temp_dir, sha256_file, write_text_atomic
+from mgwarp.fileio import atomic_write, make_temp_dir, remove_stale_temp_files, sha256_file, write_text_atomic
 from mgwarp.kinematics import Kinematics
 from mgwarp.model import (
     CheckpointError,
@@ -88,6 +88,7 @@ def save_checkpoint(
     meta: dict[str, Any],
     keep: int,
     rank_rng: list[dict[str, Any]] | None = None,
+    skin: Skin | None = None,
 ) -> Path:
     """Writes ``checkpoints/epoch_NNNN`` atomically and prunes all but the newest ``keep``.
 
@@ -95,6 +96,7 @@ def save_checkpoint(
         meta: JSON-serialisable progress (``epoch`` = completed epochs, ``step``, ``history``, ...).
         rank_rng: RNG states of every rank of a distributed run (saved as ``rng_ranks``; ``rng`` is rank 0's);
             None: this process's state.
+        skin: The run's skin: its fingerprint goes into the model file's metadata (checked wherever it is loaded).
     """
     root = run_dir / "checkpoints"
     root.mkdir(parents=True, exist_ok=True)
@@ -103,7 +105,7 @@ def save_checkpoint(
     final = root / f"epoch_{meta['epoch']:04d}"
     tmp = make_temp_dir(root, prefix=f".{final.name}.")
     try:
-        save_model(model, tmp / "model.safetensors")
+        save_model(model, tmp / "model.safetensors", skin)
         state = {"optimizer": host_floats(optimizer.state_dict()), "scheduler": host_floats(scheduler.state_dict())}
         state["rng"] = rank_rng[0] if rank_rng else _rng_state(generator)
         if rank_rng:
@@ -183,6 +185,8 @@ def _check_same_run(path: Path, saved: dict[str, Any], current: dict[str, Any]) 
         for key in sorted(set(old) | set(new)):
             if section == "train" and key in (*RESUMABLE_FIELDS, "preset", "model"):
                 continue  # the resolved model config is compared instead of preset/model
+            if section == "train" and key == "epochs" and isinstance(old.get(key), int) and new[key] > old[key]:
+                continue  # a run may be trained longer (the schedule then spans the new total: start_run says so)
             if old.get(key) != new.get(key):
                 diffs.append(f"{section}.{key}: saved {old.get(key)!r}, now {new.get(key)!r}")
     if diffs:
@@ -236,6 +240,8 @@ class RunState:
     #: A device copy of the weights of ``best_val_loss`` not yet in best.safetensors (written with the next
     #: checkpoint, so the file always matches a state a resumed run has passed through).
     best_weights: dict[str, torch.Tensor] | None = None
+    #: The run's skin, whose fingerprint every model file of the run carries.
+    skin: Skin | None = None
 
 
 def start_run(
@@ -260,8 +266,14 @@ def start_run(
     checkpoints = list_checkpoints(run_dir)
     if checkpoints and not resume:
         raise ValueError(f"{run_dir} already holds a run; resume it (--resume) or choose another output directory")
+    saved_epochs = None
     if resume and (run_dir / "config.json").exists():
-        _check_same_run(run_dir / "config.json", read_json(run_dir / "config.json", "run config"), record)
+        saved_record = read_json(run_dir / "config.json", "run config")
+        _check_same_run(run_dir / "config.json", saved_record, record)
+        saved_epochs = saved_record.get("train", {}).get("epochs")
+    if resume and rank == 0:
+        for tmp in remove_stale_temp_files(run_dir):  # a killed run's half-written loss.png, metrics.csv, ...
+            tqdm.write(f"mgwarp train: removed {tmp}, left by a run that was stopped while writing it", file=sys.stderr)
     saved = None
     if resume and checkpoints:
         model, saved, meta = load_checkpoint(checkpoints[-1], device)
@@ -287,7 +299,7 @@ def start_run(
     optimizer = build_optimizer(model, config)
     scheduler = build_scheduler(optimizer, config, config.epochs * steps_per_epoch)
     generator = torch.Generator(device=device).manual_seed(rank_seed(config.seed, rank))
-    state = RunState(model, optimizer, scheduler, generator)
+    state = RunState(model, optimizer, scheduler, generator, skin=skin)
     if saved is not None:
         optimizer.load_state_dict(saved["optimizer"])
         scheduler.load_state_dict(saved["scheduler"])
@@ -307,6 +319,19 @@ def start_run(
             )
         state.epoch, state.step, state.history = meta["epoch"], meta["step"], meta["history"]
         state.best_val_loss, state.checkpoint = meta["best_val_loss"], checkpoints[-1]
+        if saved_epochs is not None and saved_epochs != config.epochs:  # trained longer: the schedule is rescaled
+            for group, base, factor in zip(
+                optimizer.param_groups, scheduler.base_lrs, scheduler.lr_lambdas, strict=True
+            ):
+                group["lr"] = base * factor(scheduler.last_epoch)
+            scheduler._last_lr = [group["lr"] for group in optimizer.param_groups]
+            if rank == 0:
+                tqdm.write(
+                    f"mgwarp train: {run_dir} was set up for {saved_epochs} epochs and resumes for {config.epochs}: "
+                    f"the warm-up + cosine schedule now spans {config.epochs} epochs, so the learning rate goes on "
+                    f"from {optimizer.param_groups[0]['lr']:.3g} at step {state.step} of the longer schedule",
+                    file=sys.stderr,
+                )
     return state, saved is not None
 
 
@@ -330,10 +355,10 @@ def save_run(
     if rank == 0:
         if state.best_weights is not None:  # before the checkpoint: a resumed run re-trains to these weights
             best, config = state.best_weights, state.model.config
-            atomic_write(run_dir / "best.safetensors", lambda tmp: save_weights(best, config, tmp))
+            atomic_write(run_dir / "best.safetensors", lambda tmp: save_weights(best, config, tmp, state.skin))
             state.best_weights = None
         state.checkpoint = save_checkpoint(
-            run_dir, state.model, state.optimizer, state.scheduler, state.generator, meta, keep, rank_rng
+            run_dir, state.model, state.optimizer, state.scheduler, state.generator, meta, keep, rank_rng, state.skin
         )
         write_metrics_csv(run_dir / "metrics.csv", state.history)
         plot_curves(run_dir / "loss.png", state.history)
