@@ -113,6 +113,9 @@ class Robot:
         self.builder = builder
         self.name = name
         self.source = source
+        #: The ``from_file`` options that differ from their defaults (package_dirs, allow_missing_meshes,
+        #: fuse_capsules): what a dataset records to load the same robot again.
+        self.load_options: dict = {}
         self._models: dict[str, newton.Model] = {}
         self._arrays: dict[str, RobotArrays] = {}
         model = self.model("cpu")
@@ -205,6 +208,7 @@ class Robot:
         path = Path(path).expanduser().resolve()
         if not path.is_file():
             raise FileNotFoundError(f"robot file not found: {path}")
+        given_dirs = list(importer_kwargs.get("package_dirs") or [])
         suffix = path.suffix.lower()
         if suffix in URDF_SUFFIXES:  # the packages the URDF sits in resolve as ROS tools resolve them
             own = _enclosing_package_dirs(path)
@@ -238,8 +242,9 @@ class Robot:
         if missing or unresolved:  # the importer skips such a mesh: the link would have no geometry and no skin
             where = _mesh_links(path, missing + unresolved) if suffix in URDF_SUFFIXES else {}
 
-            def named(files):
-                return ", ".join(f + (f" (link {', '.join(where[f])})" if where.get(f) else "") for f in files)
+            def named(files, shown=3):
+                text = ", ".join(f + (f" (link {', '.join(where[f])})" if where.get(f) else "") for f in files[:shown])
+                return text + (f" and {len(files) - shown} more" if len(files) > shown else "")
 
             problems = []
             if missing:
@@ -249,13 +254,27 @@ class Robot:
                 problems.append(
                     f"mesh URI not resolved: {named(unresolved)}; searched the URDF's own package tree"
                     + (f" and package_dirs {dirs}" if dirs else "")
-                    + " (pass package_dirs=[FOLDER holding the package] or set ROS_PACKAGE_PATH)"
+                    + " (give the folder holding the package: package_dirs=[DIR], --package-dir DIR, or"
+                    " ROS_PACKAGE_PATH)"
                 )
             text = f"{path}: " + "; ".join(problems)
             if not allow_missing_meshes:
-                raise RobotError(text + "; allow_missing_meshes=True loads it without those meshes (no skin there)")
+                raise RobotError(
+                    text + "; allow_missing_meshes=True (--allow-missing-meshes) loads it without those meshes (no "
+                    "skin there)"
+                )
             warnings.warn(text + ": loaded without them (allow_missing_meshes), those links get no skin", stacklevel=2)
-        return cls(builder, name=path.stem, source=path)
+        robot = cls(builder, name=path.stem, source=path)
+        robot.load_options = {
+            k: v
+            for k, v in (
+                ("package_dirs", [str(Path(d).expanduser().resolve()) for d in given_dirs]),
+                ("allow_missing_meshes", bool(allow_missing_meshes)),
+                ("fuse_capsules", bool(fuse_capsules)),
+            )
+            if v != {"package_dirs": [], "allow_missing_meshes": False, "fuse_capsules": True}[k]
+        }
+        return robot
 
     @classmethod
     def default(cls) -> Robot:

@@ -4,6 +4,7 @@ from its run folder given a skin with the same MPs in another order."""
 
 from __future__ import annotations
 
+import re
 import shutil
 
 import numpy as np
@@ -110,3 +111,64 @@ def test_model_file_alone_refuses_a_skin_with_its_mps_in_another_order(robot, sm
         check_run_skin(alone, shuffled)
     with pytest.raises(SkinError, match=message):
         make_controller("learned", robot, shuffled, checkpoint=alone)
+
+
+def test_data_generate_resume_of_a_folder_without_a_dataset(tmp_path, capsys):
+    """A kill before the first shard leaves nothing: --resume then says so (it used to start a fresh dataset on
+    the default settings, not the killed run's)."""
+    from mgwarp.cli import main
+
+    missing = tmp_path / "never"
+    assert main(["data", "generate", "--resume", "--out", str(missing), "--pairs", "100"]) == 2
+    err = capsys.readouterr().err
+    assert f"--resume: {missing} holds no dataset to resume (the folder does not exist" in err
+    assert len(err.strip().splitlines()) == 1 and not missing.exists()
+    (tmp_path / "empty").mkdir()
+    assert main(["data", "generate", "--resume", "--out", str(tmp_path / "empty")]) == 2
+    assert "holds no dataset to resume (it has no manifest.json" in capsys.readouterr().err
+
+
+def test_cli_panda_outside_its_package_tree(tmp_path, capsys):
+    """The Panda URDF copied out of its package tree: every verb that takes a robot file exits non-zero with one
+    error line naming the first unresolved URI; with --package-dir the robot is the original one (the same
+    skin of hundreds of MPs, the same FK); --allow-missing-meshes loads it with a warning."""
+    from mgwarp.cli import main
+
+    from .conftest import robot_data_file
+
+    source = robot_data_file("panda_description/urdf/panda.urdf")
+    copy = tmp_path / "panda.urdf"
+    shutil.copy(source, copy)
+    share = str(source.parents[4])  # the folder holding the package example-robot-data
+    first = "package://example-robot-data/robots/panda_description/meshes/visual/link0.dae (link panda_link0)"
+    for argv in (
+        ["robot", "info", str(copy)],
+        ["skin", "build", str(copy), "--out", str(tmp_path / "s.npz")],
+        ["data", "generate", "--robot", str(copy), "--out", str(tmp_path / "d"), "--pairs", "10"],
+        ["export", "robot", str(copy), "--out", str(tmp_path / "r.usda")],
+    ):
+        assert main(argv) == 2, argv
+        err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("mgwarp")]
+        assert len(err) == 1 and err[0].startswith(f"mgwarp: error: {copy}: mesh URI not resolved: {first}"), err
+    assert not (tmp_path / "d").exists() and not (tmp_path / "s.npz").exists()
+
+    assert main(["robot", "info", str(source)]) == 0
+    reference = capsys.readouterr().out.split("skin:")[1]
+    assert main(["robot", "info", str(copy), "--package-dir", share]) == 0
+    assert capsys.readouterr().out.split("skin:")[1] == reference  # the same MPs per link
+    assert int(reference.split()[0]) > 600
+    found, original = Robot.from_file(copy, package_dirs=[share]), Robot.from_file(source)
+    q = original.sample_q(4, seed=1)
+    np.testing.assert_array_equal(Kinematics(found).link_transforms(q), Kinematics(original).link_transforms(q))
+    from mgwarp.data.store import Dataset, generate_dataset
+    from mgwarp.data.traversal import TraversalConfig
+
+    data = tmp_path / "panda_data"  # the dataset records how its robot loads, and loads it again so
+    skin = Skin.sample(found, spacing=0.05)
+    generate_dataset(
+        data, 100, found, skin, traversal=TraversalConfig(steps=60), traversals_per_shard=8, progress=False
+    )
+    assert Dataset(data).robot.fingerprint() == found.fingerprint() == original.fingerprint()
+    with pytest.warns(UserWarning, match=rf"mesh URI not resolved: {re.escape(first)}.*loaded without them"):
+        assert main(["robot", "info", str(copy), "--allow-missing-meshes"]) == 0
+    assert "skin:" in capsys.readouterr().out

@@ -252,10 +252,12 @@ def test_resume_after_interruption_gives_the_same_dataset(robot, small_skin, tmp
     part = _generate(tmp_path / "part", robot, small_skin, max_shards=2)
     assert not part["complete"] and len(part["shards"]) == 2
     (tmp_path / "part" / "shard_00002.npz12345.tmp").write_bytes(b"half-written")  # a kill mid-write
+    stale = tmp_path / "part" / ".shard_00002.npz.x8k2m1qz.tmp"  # what fileio.atomic_write leaves when killed
+    stale.write_bytes(b"half-written")
     with pytest.raises(DatasetError, match="resume"):
         _generate(tmp_path / "part", robot, small_skin)
     resumed = _generate(tmp_path / "part", robot, small_skin, resume=True)
-    assert resumed["complete"]
+    assert resumed["complete"] and not stale.exists()
     assert [s["sha256"] for s in resumed["shards"]] == [s["sha256"] for s in full["shards"]]
     with pytest.raises(DatasetError, match="different settings"):
         _generate(tmp_path / "part", robot, small_skin, resume=True, n_pairs=1600)

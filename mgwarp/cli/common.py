@@ -5,7 +5,8 @@
 - :func:`quiet_warp`: no Warp start-up banner or module-load lines.
 - :func:`int_at_least`, :data:`positive_int`: argparse types for counts with a lower bound.
 - :func:`check_device`: a Warp/torch device name that exists on this machine.
-- :func:`skin_options`, :func:`load_robot`, :func:`load_or_sample_skin`: the robot and skin options of the verbs.
+- :func:`skin_options`, :func:`robot_file_options`, :func:`load_robot`, :func:`load_or_sample_skin`: the robot
+  and skin options of the verbs.
 
 Nothing here imports Newton, Warp or torch at module level (``--help`` stays quick).
 """
@@ -93,11 +94,38 @@ def skin_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="sampling seed (default %(default)s)")
 
 
-def load_robot(path: str | None):
-    """The robot in ``path`` (URDF/MJCF/USD), or the shipped dual-arm robot for None."""
+def robot_file_options(parser: argparse.ArgumentParser) -> None:
+    """``--package-dir DIR`` (repeatable) and ``--allow-missing-meshes``: how a robot file's meshes are found."""
+    parser.add_argument(
+        "--package-dir",
+        dest="package_dirs",
+        action="append",
+        metavar="DIR",
+        help="folder holding a package that the robot file's package:// URIs name (repeatable; the URDF's own "
+        "package tree and ROS_PACKAGE_PATH / AMENT_PREFIX_PATH are searched too)",
+    )
+    parser.add_argument(
+        "--allow-missing-meshes",
+        action="store_true",
+        default=None,
+        help="load a robot whose meshes cannot all be found, with a warning per mesh (those links get no skin); "
+        "default: an error naming the first unresolved URI",
+    )
+
+
+def load_robot(path: str | None, args: argparse.Namespace | None = None):
+    """The robot in ``path`` (URDF/MJCF/USD), or the shipped dual-arm robot for None; ``args``: the parsed
+    options of :func:`robot_file_options` (package dirs, allow missing meshes), if the verb has them."""
     from ..robot import Robot
 
-    return Robot.default() if path is None else Robot.from_file(path)
+    package_dirs = getattr(args, "package_dirs", None) or []
+    allow = bool(getattr(args, "allow_missing_meshes", False))
+    if path is None:
+        if package_dirs or allow:
+            raise ValueError("--package-dir and --allow-missing-meshes apply to a robot file; give one")
+        return Robot.default()
+    options = {"package_dirs": package_dirs} if package_dirs else {}
+    return Robot.from_file(path, allow_missing_meshes=allow, **options)
 
 
 def load_or_sample_skin(robot, skin_path: str | None, spacing: float, seed: int):

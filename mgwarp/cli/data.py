@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 
 from ..defaults import DEFAULT_SPACING
-from .common import load_or_sample_skin, load_robot, positive_int
+from .common import load_or_sample_skin, load_robot, positive_int, robot_file_options
 
 SYNOPSIS = (
     "mgwarp data generate --pairs N --out DIR   IK traversals -> pair dataset (resumable)",
@@ -36,7 +36,13 @@ def _generate_settings(args: argparse.Namespace) -> argparse.Namespace:
 
     args = argparse.Namespace(**vars(args))
     saved = {}
-    if args.resume and (Path(args.out) / MANIFEST).is_file():
+    if args.resume and not (Path(args.out) / MANIFEST).is_file():
+        why = "the folder does not exist" if not Path(args.out).exists() else f"it has no {MANIFEST}"
+        raise ValueError(
+            f"--resume: {args.out} holds no dataset to resume ({why}; a run stopped before its first shard saves "
+            "nothing, not even its settings); start it again without --resume, with the options it had"
+        )
+    if args.resume:
         config = read_manifest(args.out)["config"]
         saved = {
             "pairs": config["n_pairs"],
@@ -49,6 +55,11 @@ def _generate_settings(args: argparse.Namespace) -> argparse.Namespace:
         }
         if args.robot is None and config["robot"] != "default":
             args.robot = config["robot"]
+            options = config.get("robot_options", {})  # how the robot was loaded (package dirs, missing meshes)
+            if args.package_dirs is None and options.get("package_dirs"):
+                args.package_dirs = list(options["package_dirs"])
+            if args.allow_missing_meshes is None:
+                args.allow_missing_meshes = options.get("allow_missing_meshes")
         if args.skin is None and args.spacing is None:
             args.skin = str(Path(args.out) / "skin.npz")
     for key, default in _GENERATE_DEFAULTS.items():
@@ -72,7 +83,7 @@ def cmd_data_generate(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise ValueError(f"unknown Warp device {args.device!r} ({exc}); use e.g. 'cpu' or 'cuda:0'") from None
     traversal = TraversalConfig(steps=args.steps, ik_iterations=args.ik_iterations, hold_pinned=args.hold_pinned)
-    robot = load_robot(args.robot)
+    robot = load_robot(args.robot, args)
     robot.require_dof("data generation")
     skin = load_or_sample_skin(robot, args.skin, args.spacing, args.seed)
     t0 = time.perf_counter()
@@ -127,6 +138,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     gen.add_argument("--pairs", type=positive_int, help=f"pairs to generate (paper: 1300000; default 20000{resumed})")
     gen.add_argument("--out", required=True, help="dataset folder")
     gen.add_argument("--robot", help=f"robot file (default: the shipped dual-arm robot{resumed})")
+    robot_file_options(gen)
     gen.add_argument("--skin", help=f"skin file (default: sample one with --spacing/--seed{resumed})")
     gen.add_argument("--steps", type=positive_int, help=f"states per traversal (default 400{resumed})")
     gen.add_argument("--ik-iterations", type=positive_int, help=f"DLS iterations per step (default 3{resumed})")

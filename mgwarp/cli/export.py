@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from ..defaults import COLOR_BY, DEFAULT_SPACING
-from .common import load_or_sample_skin, load_robot
+from .common import load_or_sample_skin, load_robot, robot_file_options
 
 SYNOPSIS = ("mgwarp export robot [PATH] --out F  USD stage of a robot with its skin (+ preview PNG)",)
 
@@ -27,7 +27,7 @@ def cmd_export_robot(args: argparse.Namespace) -> int:
 
     from ..usd import export_robot
 
-    robot = load_robot(args.path)
+    robot = load_robot(args.path, args)
     skin = load_or_sample_skin(robot, args.skin, args.spacing, args.seed)
     if args.q is not None and len(args.q) != robot.dof_count:
         raise ValueError(
@@ -49,6 +49,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     commands = export.add_subparsers(dest="export_command", required=True)
     robot = commands.add_parser("robot", help="a static USD stage of a robot and its skin, with a PNG preview")
     robot.add_argument("path", nargs="?", help="URDF/MJCF/USD file (default: the shipped dual-arm robot)")
+    robot_file_options(robot)
     robot.add_argument("--skin", help="skin file (default: sample one with --spacing/--seed)")
     robot.add_argument("--out", default="robot.usda", help="output .usda/.usd/.usdc file (default %(default)s)")
     robot.add_argument("--q", type=float, nargs="+", metavar="Q", help="joint coordinates [rad|m] (default: neutral)")

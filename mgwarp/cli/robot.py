@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import argparse
 
-from .common import load_or_sample_skin, load_robot, skin_options
+from .common import load_or_sample_skin, load_robot, robot_file_options, skin_options
 
 SYNOPSIS = ("mgwarp robot info [PATH]            links, DoF, limits, MPs per region",)
 
 
 def cmd_robot_info(args: argparse.Namespace) -> int:
-    robot = load_robot(args.path)
+    robot = load_robot(args.path, args)
     print(robot.summary())
     skin = load_or_sample_skin(robot, args.skin, args.spacing, args.seed)
     print(f"\nskin: {skin.n_points} MPs, spacing {skin.spacing * 1000:.1f} mm, seed {skin.seed}")
@@ -24,6 +24,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     commands = robot.add_subparsers(dest="robot_command", required=True)
     info = commands.add_parser("info", help="links, DoF, joint limits and MPs per region")
     info.add_argument("path", nargs="?", help="URDF/MJCF/USD file (default: the shipped dual-arm robot)")
+    robot_file_options(info)
     info.add_argument("--skin", help="skin file to report instead of sampling one")
     skin_options(info)
     info.set_defaults(func=cmd_robot_info)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .common import load_robot, skin_options
+from .common import load_robot, robot_file_options, skin_options
 
 SYNOPSIS = ("mgwarp skin build [PATH] --out F    sample the skin and write it",)
 
@@ -13,7 +13,7 @@ SYNOPSIS = ("mgwarp skin build [PATH] --out F    sample the skin and write it",)
 def cmd_skin_build(args: argparse.Namespace) -> int:
     from ..skin import Skin
 
-    robot = load_robot(args.path)
+    robot = load_robot(args.path, args)
     skin = Skin.sample(robot, spacing=args.spacing, seed=args.seed)
     out = Path(args.out)
     path = skin.save(out / "skin.npz" if out.is_dir() else out)
@@ -26,6 +26,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     commands = skin.add_subparsers(dest="skin_command", required=True)
     build = commands.add_parser("build", help="sample MPs over a robot's collision geometry and save them")
     build.add_argument("path", nargs="?", help="URDF/MJCF/USD file (default: the shipped dual-arm robot)")
+    robot_file_options(build)
     build.add_argument("--out", required=True, help="output .npz file, or a folder to write skin.npz into")
     skin_options(build)
     build.set_defaults(func=cmd_skin_build)

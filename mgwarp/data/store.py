@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
-from ..fileio import sha256_file, write_stream_atomic
+from ..fileio import remove_stale_temp_files, sha256_file, write_stream_atomic
 from ..progress import Progress
 from ..robot import Robot, default_robot_path
 from ..skin import Skin
@@ -40,8 +40,10 @@ def _robot_spec(robot: Robot) -> str:
     return "default" if robot.source == default_robot_path() else str(robot.source)
 
 
-def load_dataset_robot(spec: str) -> Robot:
-    return Robot.default() if spec == "default" else Robot.from_file(spec)
+def load_dataset_robot(spec: str, options: dict | None = None) -> Robot:
+    """The robot a dataset was made with: ``spec`` (its ``robot``: a path or "default") loaded with ``options``
+    (its ``robot_options``, ``Robot.load_options``: package dirs, allow_missing_meshes)."""
+    return Robot.default() if spec == "default" else Robot.from_file(spec, **(options or {}))
 
 
 def generate_dataset(
@@ -108,6 +110,7 @@ def generate_dataset(
         "n_pairs": int(n_pairs),
         "seed": int(seed),
         "robot": robot_spec,
+        **({"robot_options": robot.load_options} if robot.load_options else {}),  # absent: from_file's defaults
         "robot_fingerprint": robot.fingerprint(),
         "n_points": skin.n_points,
         "n_dof": robot.dof_count,
@@ -127,6 +130,7 @@ def generate_dataset(
     job = _ShardJob(
         out=out,
         robot_spec=robot_spec,
+        robot_options=dict(robot.load_options),
         robot_fingerprint=config["robot_fingerprint"],
         skin=skin,
         traversal=traversal,
@@ -147,6 +151,7 @@ def generate_dataset(
         if not resume:
             raise DatasetError(f"{out} already holds a dataset; pass resume=True (--resume) or choose another folder")
         manifest = read_manifest(out)
+        remove_stale_temp_files(out)  # half-written shards or manifest of a killed run
         diff = [k for k in config if manifest["config"].get(k) != config[k]]
         if diff:
             raise DatasetError(f"{out} was generated with different settings ({', '.join(diff)}); cannot resume")
@@ -186,6 +191,7 @@ class _ShardJob:
 
     out: Path
     robot_spec: str
+    robot_options: dict
     robot_fingerprint: str
     skin: Skin
     traversal: TraversalConfig
@@ -247,7 +253,7 @@ def _shard_in_worker(job: _ShardJob, index: int, pairs: np.ndarray) -> dict:
     """:func:`_write_shard` in a worker process, with the robot loaded once per process from its spec."""
     if job.robot_spec not in _worker_robots:
         wp.config.quiet = True
-        robot = load_dataset_robot(job.robot_spec)
+        robot = load_dataset_robot(job.robot_spec, job.robot_options)
         if robot.fingerprint() != job.robot_fingerprint:
             raise DatasetError(f"robot {job.robot_spec} loads differently in a worker process; generate with workers=1")
         _worker_robots[job.robot_spec] = robot
@@ -387,7 +393,7 @@ class Dataset:
         self.path = Path(path)
         self.manifest = read_manifest(self.path)
         self.config = self.manifest["config"]
-        self.robot = load_dataset_robot(self.config["robot"])
+        self.robot = load_dataset_robot(self.config["robot"], self.config.get("robot_options"))
         if self.robot.fingerprint() != self.config["robot_fingerprint"]:
             raise DatasetError(f"{self.path}: the robot {self.config['robot']} changed since the dataset was made")
         self.skin = Skin.load(self.path / "skin.npz", robot=self.robot)
