@@ -3,6 +3,8 @@ torch), so that ``mgwarp VERB --help`` answers at once; the library modules take
 
 #: MP spacing of a sampled skin [m]; about 1,000 MPs on the shipped dual-arm robot.
 DEFAULT_SPACING = 0.025
+#: The skin regions whose outermost MPs the data traversals track (the shipped robot's hands and forearms).
+DEFAULT_TRACKED_REGIONS = ("left_hand", "right_hand", "left_forearm", "right_forearm")
 #: The pushing tasks (``mgwarp.control.tasks``) and the controllers (``mgwarp.control.controllers``).
 TASKS = ("sequential", "simultaneous")
 CONTROLLERS = ("learned", "dls", "hybrid")

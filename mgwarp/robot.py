@@ -236,7 +236,9 @@ class Robot:
         except RobotError:
             raise
         except Exception as exc:  # importers raise many kinds (ParseError, KeyError, ValueError ...)
-            raise RobotError(f"{path}: cannot load robot description: {type(exc).__name__}: {exc}") from exc
+            what = " ".join(str(exc).split())  # one line (pxr's errors span several)
+            hint = " (not a USD stage that can be opened?)" if suffix in USD_SUFFIXES else ""
+            raise RobotError(f"{path}: cannot load robot description{hint}: {type(exc).__name__}: {what}") from exc
         missing = [m.group(1) for w in caught if (m := _MISSING_ASSET.match(str(w.message)))]
         unresolved = [m.group(1) for w in caught if (m := _UNRESOLVED_URI.search(str(w.message)))]
         if missing or unresolved:  # the importer skips such a mesh: the link would have no geometry and no skin

@@ -68,6 +68,7 @@ class Skin:
         spacing: float = DEFAULT_SPACING,
         seed: int = 0,
         regions: dict[str, list[str]] | None = None,
+        exclude_links: list[str] | tuple[str, ...] | None = None,
     ) -> Skin:
         """Cover every link's collision geometry with MPs at least ``spacing`` apart.
 
@@ -76,9 +77,16 @@ class Skin:
             spacing: Minimum distance between MPs of one link [m] (also their approximate spacing).
             seed: Random seed; the same seed gives the same MPs in the same order.
             regions: Optional ``{region: [link names]}``; links not named get a region of their own name.
+            exclude_links: Link names or ``fnmatch`` patterns (``"pedestal"``, ``"*_collision_*"``) that get no
+                skin (e.g. a fixed pedestal, collision-only helper links). The other links' MPs are the same as
+                without it (sampled, then those links' MPs dropped); their geometry still buries MPs of others.
+
+        Raises:
+            SkinError: A bad spacing, a pattern that matches no link (the message lists the links), or no skin left.
         """
         if not np.isfinite(spacing) or spacing <= 0:
             raise SkinError(f"spacing must be a positive number of metres, got {spacing}")
+        excluded = _excluded_links(robot, exclude_links)
         link_of_region = _region_map(robot, regions)
         region_names = sorted(set(link_of_region.values()), key=list(link_of_region.values()).index)
         rng = np.random.default_rng(seed)
@@ -94,11 +102,17 @@ class Skin:
             positions.append(local[keep])
             normals.append(normal[keep])
         link = np.concatenate(links)
+        positions, normals = np.concatenate(positions), np.concatenate(normals)
+        if excluded:
+            keep = ~np.isin(link, sorted(excluded))
+            if not keep.any():
+                raise SkinError(f"exclude_links {list(exclude_links)} leave robot {robot.name} without skin")
+            link, positions, normals = link[keep], positions[keep], normals[keep]
         region = np.array([region_names.index(link_of_region[robot.link_names[b]]) for b in link], dtype=np.int32)
         return cls(
             link=link,
-            local_position=np.concatenate(positions).astype(np.float32),
-            local_normal=np.concatenate(normals).astype(np.float32),
+            local_position=positions.astype(np.float32),
+            local_normal=normals.astype(np.float32),
             region=region,
             region_names=region_names,
             ids=np.arange(len(link), dtype=np.int64),
@@ -262,6 +276,22 @@ class Skin:
 
 
 # sampling helpers -------------------------------------------------------------------------------------------------
+def _excluded_links(robot: Robot, patterns) -> set[int]:
+    """Indices of the links matching any of ``patterns`` (names or ``fnmatch`` patterns); each must match one."""
+    import fnmatch
+
+    found: set[int] = set()
+    for pattern in patterns or ():
+        hits = [i for i, name in enumerate(robot.link_names) if fnmatch.fnmatchcase(name, pattern)]
+        if not hits:
+            raise SkinError(
+                f"exclude_links: {pattern!r} matches no link of robot {robot.name}; links are: "
+                + ", ".join(robot.link_names)
+            )
+        found.update(hits)
+    return found
+
+
 def _region_map(robot: Robot, regions: dict[str, list[str]] | None) -> dict[str, str]:
     link_of_region = {name: name for name in robot.link_names}
     for region, names in (regions or {}).items():

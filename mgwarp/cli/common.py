@@ -88,10 +88,26 @@ def check_device(device: str) -> str:
     return name
 
 
-def skin_options(parser: argparse.ArgumentParser) -> None:
-    """``--spacing`` and ``--seed`` of a sampled skin."""
-    parser.add_argument("--spacing", type=float, default=DEFAULT_SPACING, help="MP spacing [m] (default %(default)s)")
-    parser.add_argument("--seed", type=int, default=0, help="sampling seed (default %(default)s)")
+def skin_options(parser: argparse.ArgumentParser, defaults: bool = True) -> None:
+    """``--spacing``, ``--seed`` and ``--skin-exclude`` of a sampled skin (``defaults=False``: spacing and seed
+    default to None, for verbs that fill them in later)."""
+    if defaults:
+        parser.add_argument(
+            "--spacing", type=float, default=DEFAULT_SPACING, help="MP spacing [m] (default %(default)s)"
+        )
+        parser.add_argument("--seed", type=int, default=0, help="sampling seed (default %(default)s)")
+    skin_exclude_option(parser)
+
+
+def skin_exclude_option(parser: argparse.ArgumentParser) -> None:
+    """``--skin-exclude PATTERN``: links that get no skin."""
+    parser.add_argument(
+        "--skin-exclude",
+        dest="skin_exclude",
+        action="append",
+        metavar="LINK",
+        help="a link (name or fnmatch pattern, e.g. pedestal or '*_collision*') that gets no skin (repeatable)",
+    )
 
 
 def robot_file_options(parser: argparse.ArgumentParser) -> None:
@@ -128,10 +144,13 @@ def load_robot(path: str | None, args: argparse.Namespace | None = None):
     return Robot.from_file(path, allow_missing_meshes=allow, **options)
 
 
-def load_or_sample_skin(robot, skin_path: str | None, spacing: float, seed: int):
-    """The skin in ``skin_path``, or one sampled on ``robot`` at ``spacing`` [m] with ``seed``."""
+def load_or_sample_skin(robot, skin_path: str | None, spacing: float, seed: int, exclude: list[str] | None = None):
+    """The skin in ``skin_path``, or one sampled on ``robot`` at ``spacing`` [m] with ``seed``, without skin on
+    the links ``exclude`` names (``Skin.sample(exclude_links=...)``)."""
     from ..skin import Skin
 
     if skin_path:
+        if exclude:
+            raise ValueError("--skin-exclude applies to a sampled skin, not to a skin file (--skin)")
         return Skin.load(skin_path, robot=robot)
-    return Skin.sample(robot, spacing=spacing, seed=seed)
+    return Skin.sample(robot, spacing=spacing, seed=seed, exclude_links=exclude)

@@ -7,8 +7,8 @@ import sys
 import time
 from pathlib import Path
 
-from ..defaults import DEFAULT_SPACING
-from .common import load_or_sample_skin, load_robot, positive_int, robot_file_options
+from ..defaults import DEFAULT_SPACING, DEFAULT_TRACKED_REGIONS
+from .common import load_or_sample_skin, load_robot, positive_int, robot_file_options, skin_exclude_option
 
 SYNOPSIS = (
     "mgwarp data generate --pairs N --out DIR   IK traversals -> pair dataset (resumable)",
@@ -25,6 +25,7 @@ _GENERATE_DEFAULTS = {
     "traversals_per_shard": 256,
     "store_morphology": False,
     "seed": 0,
+    "tracked_regions": list(DEFAULT_TRACKED_REGIONS),
 }
 
 
@@ -52,6 +53,7 @@ def _generate_settings(args: argparse.Namespace) -> argparse.Namespace:
             "traversals_per_shard": config["traversals_per_shard"],
             "store_morphology": config["store_morphology"],
             "seed": config["seed"],
+            "tracked_regions": list(config["traversal"].get("tracked_regions", DEFAULT_TRACKED_REGIONS)),
         }
         if args.robot is None and config["robot"] != "default":
             args.robot = config["robot"]
@@ -82,10 +84,15 @@ def cmd_data_generate(args: argparse.Namespace) -> int:
         wp.get_device(args.device)
     except ValueError as exc:
         raise ValueError(f"unknown Warp device {args.device!r} ({exc}); use e.g. 'cpu' or 'cuda:0'") from None
-    traversal = TraversalConfig(steps=args.steps, ik_iterations=args.ik_iterations, hold_pinned=args.hold_pinned)
+    traversal = TraversalConfig(
+        steps=args.steps,
+        ik_iterations=args.ik_iterations,
+        hold_pinned=args.hold_pinned,
+        tracked_regions=tuple(args.tracked_regions),
+    )
     robot = load_robot(args.robot, args)
     robot.require_dof("data generation")
-    skin = load_or_sample_skin(robot, args.skin, args.spacing, args.seed)
+    skin = load_or_sample_skin(robot, args.skin, args.spacing, args.seed, args.skin_exclude)
     t0 = time.perf_counter()
     manifest = generate_dataset(
         args.out,
@@ -166,6 +173,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     gen.add_argument("--spacing", type=float, help=f"MP spacing [m] (default {DEFAULT_SPACING}{resumed} skin)")
     gen.add_argument("--seed", type=int, help=f"sampling seed (default 0{resumed})")
+    skin_exclude_option(gen)
+    gen.add_argument(
+        "--tracked-region",
+        dest="tracked_regions",
+        action="append",
+        metavar="REGION",
+        help="a skin region (a link name) whose outermost MP the traversals track (repeatable; default: the shipped "
+        f"robot's hands and forearms{resumed})",
+    )
     gen.set_defaults(func=cmd_data_generate)
     rep = data.add_parser("report", help="per-split motion-feature distributions and KS tests")
     rep.add_argument("path", help="dataset folder")

@@ -27,7 +27,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     robot = load_robot(None)
-    skin = load_or_sample_skin(robot, None, args.spacing, args.seed)
+    skin = load_or_sample_skin(robot, None, args.spacing, args.seed, args.skin_exclude)
     print(f"[1/4] robot {robot.name}: {robot.dof_count} DoF, skin {skin.n_points} MPs", flush=True)
     _check_demo_skin(robot, skin)
     data_dir = out / "data"

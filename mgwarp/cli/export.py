@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from ..defaults import COLOR_BY, DEFAULT_SPACING
-from .common import load_or_sample_skin, load_robot, robot_file_options
+from .common import load_or_sample_skin, load_robot, robot_file_options, skin_exclude_option
 
 SYNOPSIS = ("mgwarp export robot [PATH] --out F  USD stage of a robot with its skin (+ preview PNG)",)
 
@@ -28,7 +28,7 @@ def cmd_export_robot(args: argparse.Namespace) -> int:
     from ..usd import export_robot
 
     robot = load_robot(args.path, args)
-    skin = load_or_sample_skin(robot, args.skin, args.spacing, args.seed)
+    skin = load_or_sample_skin(robot, args.skin, args.spacing, args.seed, args.skin_exclude)
     if args.q is not None and len(args.q) != robot.dof_count:
         raise ValueError(
             f"--q needs {robot.dof_count} values for {robot.name} ({', '.join(robot.joint_names)}), got {len(args.q)}"
@@ -56,4 +56,5 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     robot.add_argument("--color-by", choices=COLOR_BY, default="region", help="MP colours (default %(default)s)")
     robot.add_argument("--spacing", type=float, default=DEFAULT_SPACING, help="MP spacing [m] (default %(default)s)")
     robot.add_argument("--seed", type=int, default=0, help="skin sampling seed (default %(default)s)")
+    skin_exclude_option(robot)
     robot.set_defaults(func=cmd_export_robot)

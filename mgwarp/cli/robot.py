@@ -12,7 +12,7 @@ SYNOPSIS = ("mgwarp robot info [PATH]            links, DoF, limits, MPs per reg
 def cmd_robot_info(args: argparse.Namespace) -> int:
     robot = load_robot(args.path, args)
     print(robot.summary())
-    skin = load_or_sample_skin(robot, args.skin, args.spacing, args.seed)
+    skin = load_or_sample_skin(robot, args.skin, args.spacing, args.seed, args.skin_exclude)
     print(f"\nskin: {skin.n_points} MPs, spacing {skin.spacing * 1000:.1f} mm, seed {skin.seed}")
     for region, count in skin.counts_by_region().items():
         print(f"  {region:<28s} {count:>5d}")

@@ -14,7 +14,7 @@ def cmd_skin_build(args: argparse.Namespace) -> int:
     from ..skin import Skin
 
     robot = load_robot(args.path, args)
-    skin = Skin.sample(robot, spacing=args.spacing, seed=args.seed)
+    skin = Skin.sample(robot, spacing=args.spacing, seed=args.seed, exclude_links=args.skin_exclude)
     out = Path(args.out)
     path = skin.save(out / "skin.npz" if out.is_dir() else out)
     print(f"wrote {path}: {skin.n_points} MPs on {robot.name} ({len(skin.region_names)} regions)")

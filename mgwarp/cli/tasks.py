@@ -44,7 +44,7 @@ def cmd_tasks(args: argparse.Namespace) -> int:
 
     device = check_device(args.device)
     robot = load_robot(None)
-    default = load_or_sample_skin(robot, args.skin, args.spacing, args.seed)
+    default = load_or_sample_skin(robot, args.skin, args.spacing, args.seed, args.skin_exclude)
     skin = checkpoint_skin(args.checkpoint, robot, default)
     perturbation = Perturbation(
         q0_std=args.q0_std,

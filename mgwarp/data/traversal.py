@@ -11,11 +11,13 @@ exactly, whatever batch it runs in.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import asdict, dataclass
 
 import numpy as np
 import warp as wp
 
+from ..defaults import DEFAULT_TRACKED_REGIONS
 from ..ik import IKSolver
 from ..kernels.traversal import (
     SPLITMIX_GOLDEN,
@@ -26,8 +28,6 @@ from ..kernels.traversal import (
 )
 from ..robot import Robot
 from ..skin import Skin
-
-DEFAULT_TRACKED_REGIONS = ("left_hand", "right_hand", "left_forearm", "right_forearm")
 
 
 @dataclass(frozen=True)
@@ -177,14 +177,33 @@ def clear_waypoint_index(
 
 
 def tracked_points(skin: Skin, regions: tuple[str, ...]) -> np.ndarray:
-    """The MP farthest from its link origin in each region present in the skin, ``(n_tracked,)``."""
-    idx = []
+    """The MP farthest from its link origin in each region present in the skin, ``(n_tracked,)``.
+
+    Regions missing from the skin are skipped with a warning naming them (the default regions are the shipped
+    robot's: another robot has none of them); with none present, the outermost MP of the last link with skin is
+    tracked, with a warning saying so (choose regions with ``TraversalConfig(tracked_regions=...)`` or
+    ``data generate --tracked-region NAME``)."""
+    idx, missing = [], []
     for region in regions:
-        if region in skin.region_names:
-            members = skin.region_indices(region)
+        members = skin.region_indices(region) if region in skin.region_names else []
+        if len(members):
             idx.append(members[np.argmax(np.linalg.norm(skin.local_position[members], axis=1))])
+        else:  # not a region of this skin, or one without MPs
+            missing.append(region)
+    if missing:
+        choose = "choose them with tracked_regions (data generate --tracked-region NAME); regions are: " + ", ".join(
+            skin.region_names
+        )
+        if idx:
+            warnings.warn(f"tracked regions {', '.join(missing)} are not in the skin: skipped; {choose}", stacklevel=2)
+        else:
+            last = skin.link.max()
+            warnings.warn(
+                f"none of the tracked regions ({', '.join(missing)}) is in the skin: tracking one MP, the outermost "
+                f"of link {skin.link_names[last]}; {choose}",
+                stacklevel=2,
+            )
     if not idx:
-        # robots without the dual-arm regions: track the outermost MP of the last link that has skin
         last = skin.link.max()
         members = np.flatnonzero(skin.link == last)
         idx.append(members[np.argmax(np.linalg.norm(skin.local_position[members], axis=1))])
