@@ -61,7 +61,7 @@ def test_errors_are_reported_not_raised(tmp_path, capsys):
     bad = tmp_path / "bad.urdf"
     bad.write_text("<robot")
     assert main(["robot", "info", str(bad)]) == 2
-    assert "cannot load" in capsys.readouterr().err
+    assert "not a URDF: the file is not well-formed XML" in capsys.readouterr().err
     np.testing.assert_equal(main(["skin", "build", "--out", str(tmp_path / "s.npz"), "--spacing", "0"]), 2)
 
 
