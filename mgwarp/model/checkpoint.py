@@ -152,27 +152,25 @@ def check_run_skin(checkpoint: str | Path, skin: Skin) -> None:
     file with none of these (saved without a skin, outside a run directory) cannot be checked."""
     from mgwarp.skin import SkinError
 
+    given = skin.source or "the given skin"
+    saved = run_skin_path(checkpoint)  # the run's skin.npz or MODEL.skin.npz: the more telling comparison first
+    if saved is not None and not (skin.source and Path(skin.source).resolve() == Path(saved).resolve()):
+        difference = type(skin).load(saved).point_difference(skin)
+        if difference is not None:
+            raise SkinError(
+                f"{given} is not the skin {checkpoint} was trained for ({saved}): {difference}; use {saved} (or a "
+                "dataset made with it), or a model trained for this skin"
+            )
     try:
         model_file = resolve_model_file(checkpoint)
     except FileNotFoundError:
         model_file = None
     meta = model_skin_metadata(model_file) if model_file is not None else None
     if meta is not None and meta.get("points_fingerprint") != skin.points_fingerprint():
-        given = skin.source or "the given skin"
         same = meta.get("n_points") == skin.n_points and meta.get("robot_fingerprint") == skin.robot_fingerprint
         raise SkinError(
             f"{given} is not the skin {model_file} was trained for (skin fingerprint {meta.get('points_fingerprint')}"
             f", {meta.get('n_points')} MPs; this skin: {skin.points_fingerprint()}, {skin.n_points} MPs"
             + ("; the same count on the same robot: other MPs or the same MPs in another order" if same else "")
             + "); use the skin (or a dataset made with it) the model was trained with"
-        )
-    saved = run_skin_path(checkpoint)
-    if saved is None or (skin.source and Path(skin.source).resolve() == Path(saved).resolve()):
-        return
-    difference = type(skin).load(saved).point_difference(skin)
-    if difference is not None:
-        given = skin.source or "the given skin"
-        raise SkinError(
-            f"{given} is not the skin {checkpoint} was trained for ({saved}): {difference}; use {saved} (or a "
-            "dataset made with it), or a model trained for this skin"
         )
