@@ -51,6 +51,9 @@ class Kinematics:
         skin: Its skin (required for point queries); checked against the robot.
         device: Warp device for numpy inputs (torch inputs run on their own device).
         check_finite: Reject non-finite ``q`` with a ``ValueError`` (one reduction per call).
+
+    Raises:
+        RobotError: The robot has no movable joints (its links never move: nothing to compute).
     """
 
     def __init__(
@@ -60,6 +63,7 @@ class Kinematics:
         device: wp.context.Devicelike = "cpu",
         check_finite: bool = True,
     ):
+        robot.require_dof("Kinematics (FK, skin points, Jacobians)")
         if skin is not None:
             skin.check_robot(robot)
         self.robot = robot
@@ -195,12 +199,13 @@ class Kinematics:
         skin = self._require_skin()
         m = self.robot.model("cpu")
         root = self.robot.arrays("cpu").root_transform
+        q_index, q_scale, q_offset = self.robot.joint_coordinate_map()
         fk = TorchSkinFK(
             joint_order=self.robot.joint_order,
             joint_type=m.joint_type.numpy(),
             joint_parent=m.joint_parent.numpy(),
             joint_child=m.joint_child.numpy(),
-            joint_q_start=m.joint_q_start.numpy()[: m.joint_count],
+            joint_q_start=q_index,
             joint_qd_start=m.joint_qd_start.numpy()[: m.joint_count],
             joint_X_p=m.joint_X_p.numpy(),
             joint_X_c=m.joint_X_c.numpy(),
@@ -209,6 +214,8 @@ class Kinematics:
             point_local=skin.local_position,
             root_transform=np.array(list(root), dtype=np.float64),
             dtype=dtype or torch.float32,
+            joint_q_scale=q_scale,
+            joint_q_offset=q_offset,
         )
         return fk.to(device)
 

@@ -48,25 +48,33 @@ class RobotArrays:
     joint_type: wp.array
     joint_parent: wp.array
     joint_child: wp.array
-    joint_q_start: wp.array
+    joint_q_index: wp.array  # (joint_count,) int, the column of q that drives the joint (a mimic joint: its leader's)
+    joint_q_scale: wp.array  # (joint_count,) float, joint coordinate = scale * q[joint_q_index] + offset
+    joint_q_offset: wp.array  # (joint_count,) float [rad or m]
     joint_qd_start: wp.array
     joint_X_p: wp.array
     joint_X_c: wp.array
     joint_axis: wp.array
-    dof_joint: wp.array  # (dof_count,) int, the (one-dof) joint of each dof
-    body_dof_mask: wp.array  # (body_count, dof_count) int, 1 where the dof's joint carries the body
+    motion_joint: wp.array  # (motion_count,) int, the movable joints in Newton's dof order (mimic joints included)
+    motion_dof: wp.array  # (motion_count,) int, the column of q that drives each (itself, or its leader's)
+    motion_scale: wp.array  # (motion_count,) float, d(joint coordinate) / d(q[motion_dof]): 1, or the multiplier
+    dof_motion_start: wp.array  # (dof_count + 1,) int, the motions of dof d are dof_motion[start[d]:start[d + 1]]
+    dof_motion: wp.array  # (motion_count,) int, motions grouped by dof, the dof's own joint first
+    body_motion_mask: wp.array  # (body_count, motion_count) int, 1 where the motion's joint carries the body
     dof_pair_row: wp.array  # (dof_count (dof_count + 1) / 2,) int, row i of each upper-triangle entry (i <= j)
     dof_pair_col: wp.array  # same shape, column j; entry 0 is (0, 0)
     root_transform: wp.transform
 
     def body_transforms(self, joint_q: wp.array, body_q: wp.array) -> None:
-        """Launch the batched FK kernel: ``joint_q (B, n_coord) -> body_q (B, n_body)``."""
+        """Launch the batched FK kernel: ``joint_q (B, dof_count) -> body_q (B, n_body)``."""
         launch_body_transforms(
             self.joint_order,
             self.joint_type,
             self.joint_parent,
             self.joint_child,
-            self.joint_q_start,
+            self.joint_q_index,
+            self.joint_q_scale,
+            self.joint_q_offset,
             self.joint_qd_start,
             self.joint_X_p,
             self.joint_X_c,
@@ -85,20 +93,29 @@ class Robot:
         source: Path of the robot file.
         builder: The ``newton.ModelBuilder`` holding this robot alone (replicate it into scenes).
         link_names: Body names, ``(body_count,)``, in Newton's body order.
-        joint_names: Names of the movable joints, in the order of ``q``.
+        joint_names: Names of the independent movable joints, in the order of ``q`` (mimic joints are not in ``q``:
+            they follow their leader, see ``mimic``).
+        mimic: ``{follower: (leader, multiplier, offset)}``, the mimic joints (URDF ``<mimic>``): the follower's
+            coordinate is ``multiplier * q[leader] + offset`` in FK, Jacobians (chain rule into the leader's column),
+            IK and the scene.
         joint_limits: ``(dof_count, 2)`` lower/upper limits [rad or m], float64 (as loaded: huge for continuous
             joints; clamping to them is harmless, sampling within them is not: see ``sampling_limits``).
         continuous: ``(dof_count,)`` bool, joints without limits (URDF ``continuous``).
         body_joint: ``(body_count,)`` joint whose child is the body (-1: none).
-        dof_joint: ``(dof_count,)`` joint of each dof (every movable joint has one).
-        body_dof_mask: ``(body_count, dof_count)`` bool, True where the dof's joint lies on the chain from the body
-            to the root (the nonzero columns of the body's point Jacobians).
+        dof_joint: ``(dof_count,)`` joint of each dof (every independent movable joint has one).
+        motion_joint: ``(motion_count,)`` every movable joint (mimic joints included), in Newton's coordinate order.
+        motion_dof: ``(motion_count,)`` the dof (column of ``q``) driving each motion; ``motion_scale`` its factor.
+        body_dof_mask: ``(body_count, dof_count)`` bool, True where the dof's joint (or a mimic joint following it)
+            lies on the chain from the body to the root (the nonzero columns of the body's point Jacobians).
     """
 
     def __init__(self, builder: newton.ModelBuilder, name: str, source: Path | None = None):
         self.builder = builder
         self.name = name
         self.source = source
+        #: The ``from_file`` options that differ from their defaults (package_dirs, allow_missing_meshes,
+        #: fuse_capsules): what a dataset records to load the same robot again.
+        self.load_options: dict = {}
         self._models: dict[str, newton.Model] = {}
         self._arrays: dict[str, RobotArrays] = {}
         model = self.model("cpu")
@@ -122,39 +139,60 @@ class Robot:
             self.link_names = list(model.body_label)
         movable = [j for j, t in enumerate(joint_type) if t != newton.JointType.FIXED]
         qd_start = model.joint_qd_start.numpy()
-        movable.sort(key=lambda j: qd_start[j])
-        self.joint_names = [_short(model.joint_label[j]) for j in movable]
-        if len(set(self.joint_names)) != len(self.joint_names):
-            self.joint_names = [model.joint_label[j] for j in movable]
-        self.joint_limits = np.stack([model.joint_limit_lower.numpy(), model.joint_limit_upper.numpy()], axis=1).astype(
-            np.float64
-        )
+        movable.sort(key=lambda j: qd_start[j])  # one coordinate per movable joint: motion m = qd_start
+        labels = [_short(model.joint_label[j]) for j in range(model.joint_count)]
+        if len({labels[j] for j in movable}) != len(movable):
+            labels = list(model.joint_label)
+        leader = _mimic_leaders(model, movable)
+        independent = [j for j in movable if j not in leader]
+        self.joint_names = [labels[j] for j in independent]
+        self.mimic = {labels[j]: (labels[r], float(mult), float(off)) for j, (r, mult, off) in leader.items()}
+        limits = np.stack([model.joint_limit_lower.numpy(), model.joint_limit_upper.numpy()], axis=1)
+        self.joint_limits = limits[[qd_start[j] for j in independent]].astype(np.float64).reshape(-1, 2)
         self.continuous = np.all(np.abs(self.joint_limits) >= UNBOUNDED_LIMIT, axis=1)
         self.joint_order = _parents_first(model.joint_parent.numpy(), model.joint_child.numpy())
         self.body_joint = np.full(model.body_count, -1, dtype=np.int32)
         self.body_joint[model.joint_child.numpy()] = np.arange(model.joint_count, dtype=np.int32)
         self.body_parent = np.full(model.body_count, -1, dtype=np.int32)
         self.body_parent[model.joint_child.numpy()] = model.joint_parent.numpy()
-        self.dof_joint = np.asarray(movable, dtype=np.int32).reshape(-1)  # one dof per joint: dof d = qd_start
-        self.body_dof_mask = np.zeros((model.body_count, len(movable)), dtype=bool)
+        self.dof_joint = np.asarray(independent, dtype=np.int32).reshape(-1)
+        dof_of = {j: d for d, j in enumerate(independent)}
+        self.motion_joint = np.asarray(movable, dtype=np.int32).reshape(-1)
+        self.motion_dof = np.array([dof_of[leader[j][0]] if j in leader else dof_of[j] for j in movable], np.int32)
+        self.motion_scale = np.array([leader[j][1] if j in leader else 1.0 for j in movable], dtype=np.float32)
+        self.motion_offset = np.array([leader[j][2] if j in leader else 0.0 for j in movable], dtype=np.float32)
+        self.body_motion_mask = np.zeros((model.body_count, len(movable)), dtype=bool)
         joint_parent = model.joint_parent.numpy()
         for body in range(model.body_count):
             joint = self.body_joint[body]
             while joint >= 0:
                 if joint_type[joint] != newton.JointType.FIXED:
-                    self.body_dof_mask[body, qd_start[joint]] = True
+                    self.body_motion_mask[body, qd_start[joint]] = True
                 joint = self.body_joint[joint_parent[joint]] if joint_parent[joint] >= 0 else -1
+        self.body_dof_mask = np.zeros((model.body_count, len(independent)), dtype=bool)
+        for m, d in enumerate(self.motion_dof):
+            self.body_dof_mask[:, d] |= self.body_motion_mask[:, m]
 
     # construction -----------------------------------------------------------------------------------------------
     @classmethod
     def from_file(
-        cls, path: str | Path, floating: bool = False, allow_missing_meshes: bool = False, **importer_kwargs
+        cls,
+        path: str | Path,
+        floating: bool = False,
+        allow_missing_meshes: bool = False,
+        fuse_capsules: bool = True,
+        **importer_kwargs,
     ) -> Robot:
         """Load a URDF (``.urdf``), MJCF (``.xml``/``.mjcf``) or USD (``.usd*``) file through Newton.
+
+        A URDF capsule written the URDF way (a ``<cylinder>`` and a ``<sphere>`` of its radius centred on each end
+        cap, as separate ``<collision>`` elements of one link) loads as one capsule shape (see the module function
+        ``fuse_urdf_capsules``), unless ``fuse_capsules=False``.
 
         Args:
             path: Robot description file.
             floating: Keep a free root joint; mgwarp's kinematics need ``False`` (fixed base).
+            fuse_capsules: Load URDF capsules written as cylinder + two spheres as one capsule shape (True).
             allow_missing_meshes: Load a robot whose meshes cannot all be found (``package://`` URIs that do not
                 resolve, missing files), warning per mesh: those links get no geometry and no skin. False
                 (default): an error naming them.
@@ -170,18 +208,22 @@ class Robot:
         path = Path(path).expanduser().resolve()
         if not path.is_file():
             raise FileNotFoundError(f"robot file not found: {path}")
+        given_dirs = list(importer_kwargs.get("package_dirs") or [])
         suffix = path.suffix.lower()
         if suffix in URDF_SUFFIXES:  # the packages the URDF sits in resolve as ROS tools resolve them
             own = _enclosing_package_dirs(path)
             given = [str(d) for d in importer_kwargs.get("package_dirs") or []]
             if own or given:
                 importer_kwargs = {**importer_kwargs, "package_dirs": given + [d for d in own if d not in given]}
+        source = str(path)
+        if suffix in URDF_SUFFIXES:
+            source, importer_kwargs = _urdf_source(path, importer_kwargs, fuse_capsules)
         builder = newton.ModelBuilder()
         try:
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always")
                 if suffix in URDF_SUFFIXES:
-                    builder.add_urdf(str(path), floating=floating, **importer_kwargs)
+                    builder.add_urdf(source, floating=floating, **importer_kwargs)
                 elif suffix in MJCF_SUFFIXES:
                     builder.add_mjcf(str(path), floating=floating, **importer_kwargs)
                 elif suffix in USD_SUFFIXES:
@@ -194,14 +236,17 @@ class Robot:
         except RobotError:
             raise
         except Exception as exc:  # importers raise many kinds (ParseError, KeyError, ValueError ...)
-            raise RobotError(f"{path}: cannot load robot description: {type(exc).__name__}: {exc}") from exc
+            what = " ".join(str(exc).split())  # one line (pxr's errors span several)
+            hint = " (not a USD stage that can be opened?)" if suffix in USD_SUFFIXES else ""
+            raise RobotError(f"{path}: cannot load robot description{hint}: {type(exc).__name__}: {what}") from exc
         missing = [m.group(1) for w in caught if (m := _MISSING_ASSET.match(str(w.message)))]
         unresolved = [m.group(1) for w in caught if (m := _UNRESOLVED_URI.search(str(w.message)))]
         if missing or unresolved:  # the importer skips such a mesh: the link would have no geometry and no skin
             where = _mesh_links(path, missing + unresolved) if suffix in URDF_SUFFIXES else {}
 
-            def named(files):
-                return ", ".join(f + (f" (link {', '.join(where[f])})" if where.get(f) else "") for f in files)
+            def named(files, shown=3):
+                text = ", ".join(f + (f" (link {', '.join(where[f])})" if where.get(f) else "") for f in files[:shown])
+                return text + (f" and {len(files) - shown} more" if len(files) > shown else "")
 
             problems = []
             if missing:
@@ -211,13 +256,27 @@ class Robot:
                 problems.append(
                     f"mesh URI not resolved: {named(unresolved)}; searched the URDF's own package tree"
                     + (f" and package_dirs {dirs}" if dirs else "")
-                    + " (pass package_dirs=[FOLDER holding the package] or set ROS_PACKAGE_PATH)"
+                    + " (give the folder holding the package: package_dirs=[DIR], --package-dir DIR, or"
+                    " ROS_PACKAGE_PATH)"
                 )
             text = f"{path}: " + "; ".join(problems)
             if not allow_missing_meshes:
-                raise RobotError(text + "; allow_missing_meshes=True loads it without those meshes (no skin there)")
+                raise RobotError(
+                    text + "; allow_missing_meshes=True (--allow-missing-meshes) loads it without those meshes (no "
+                    "skin there)"
+                )
             warnings.warn(text + ": loaded without them (allow_missing_meshes), those links get no skin", stacklevel=2)
-        return cls(builder, name=path.stem, source=path)
+        robot = cls(builder, name=path.stem, source=path)
+        robot.load_options = {
+            k: v
+            for k, v in (
+                ("package_dirs", [str(Path(d).expanduser().resolve()) for d in given_dirs]),
+                ("allow_missing_meshes", bool(allow_missing_meshes)),
+                ("fuse_capsules", bool(fuse_capsules)),
+            )
+            if v != {"package_dirs": [], "allow_missing_meshes": False, "fuse_capsules": True}[k]
+        }
+        return robot
 
     @classmethod
     def default(cls) -> Robot:
@@ -238,25 +297,55 @@ class Robot:
         if key not in self._arrays:
             m = self.model(key)
             rows, cols = np.triu_indices(self.dof_count)
+            index, scale, offset = self.joint_coordinate_map()
+            by_dof = np.argsort(self.motion_dof, kind="stable")  # the dof's own joint (lowest index) first
+            start = np.searchsorted(self.motion_dof[by_dof], np.arange(self.dof_count + 1))
             self._arrays[key] = RobotArrays(
                 joint_order=wp.array(self.joint_order, dtype=int, device=key),
                 joint_type=m.joint_type,
                 joint_parent=m.joint_parent,
                 joint_child=m.joint_child,
-                joint_q_start=m.joint_q_start,
+                joint_q_index=wp.array(index, dtype=int, device=key),
+                joint_q_scale=wp.array(scale, dtype=float, device=key),
+                joint_q_offset=wp.array(offset, dtype=float, device=key),
                 joint_qd_start=m.joint_qd_start,
                 joint_X_p=m.joint_X_p,
                 joint_X_c=m.joint_X_c,
                 joint_axis=m.joint_axis,
-                dof_joint=wp.array(self.dof_joint, dtype=int, device=key),
-                body_dof_mask=wp.array(self.body_dof_mask.astype(np.int32), dtype=int, device=key),
+                motion_joint=wp.array(self.motion_joint, dtype=int, device=key),
+                motion_dof=wp.array(self.motion_dof, dtype=int, device=key),
+                motion_scale=wp.array(self.motion_scale, dtype=float, device=key),
+                dof_motion_start=wp.array(start.astype(np.int32), dtype=int, device=key),
+                dof_motion=wp.array(by_dof.astype(np.int32), dtype=int, device=key),
+                body_motion_mask=wp.array(self.body_motion_mask.astype(np.int32), dtype=int, device=key),
                 dof_pair_row=wp.array(rows.astype(np.int32), dtype=int, device=key),
                 dof_pair_col=wp.array(cols.astype(np.int32), dtype=int, device=key),
                 root_transform=wp.transform_identity(),
             )
         return self._arrays[key]
 
+    def joint_coordinate_map(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per joint ``(joint_count,)``: the column of ``q`` driving it (int32; 0 for fixed joints), and the scale and
+        offset (float32) with which: ``joint coordinate = scale * q[index] + offset`` (1 and 0 unless a mimic)."""
+        n = self.model("cpu").joint_count
+        index, scale, offset = np.zeros(n, np.int32), np.ones(n, np.float32), np.zeros(n, np.float32)
+        index[self.motion_joint] = self.motion_dof
+        scale[self.motion_joint] = self.motion_scale
+        offset[self.motion_joint] = self.motion_offset
+        return index, scale, offset
+
+    def coordinates(self, q: np.ndarray) -> np.ndarray:
+        """Newton's ``joint_q`` of this robot for ``q`` ``(..., dof_count)``: ``(..., motion_count)`` float32 with
+        every mimic joint at ``multiplier * q[leader] + offset`` (e.g. for ``newton.eval_fk``)."""
+        q = np.asarray(q, dtype=np.float32)
+        return (q[..., self.motion_dof] * self.motion_scale + self.motion_offset).astype(np.float32)
+
     # description ------------------------------------------------------------------------------------------------
+    @property
+    def motion_count(self) -> int:
+        """Number of movable joints, mimic joints included (Newton's joint coordinates)."""
+        return len(self.motion_joint)
+
     @property
     def dof_count(self) -> int:
         """Number of joint coordinates (length of ``q``)."""
@@ -306,6 +395,8 @@ class Robot:
         h.update("|".join(self.joint_names).encode())
         for arr in (m.joint_X_p, m.joint_X_c, m.joint_axis):
             h.update(np.round(arr.numpy().astype(np.float64), 6).tobytes())
+        if self.mimic:  # robots without mimic joints keep the fingerprint they had before mimic support
+            h.update(repr(sorted((k, v[0], round(v[1], 6), round(v[2], 6)) for k, v in self.mimic.items())).encode())
         return h.hexdigest()[:16]
 
     def summary(self) -> str:
@@ -316,6 +407,8 @@ class Robot:
         lines.append("joints (q order)            lower [rad|m]  upper [rad|m]")
         for name, (lo, hi), free in zip(self.joint_names, self.joint_limits, self.continuous, strict=True):
             lines.append(f"  {name:<26s} {'continuous':>27s}" if free else f"  {name:<26s} {lo:>12.3f}  {hi:>12.3f}")
+        for name, (lead, mult, off) in self.mimic.items():
+            lines.append(f"  {name:<26s} mimic: {mult:g} * {lead} + {off:g}")
         lines.append("links: " + ", ".join(self.link_names))
         return "\n".join(lines)
 
@@ -326,6 +419,142 @@ class Robot:
 _MISSING_ASSET = re.compile(r"Asset file (.+) does not exist$")  # Newton importers' warning for a missing mesh
 #: Newton's URDF importer's warnings for a ``package://`` / ``model://`` URI it could not resolve (the mesh skipped)
 _UNRESOLVED_URI = re.compile(r'resolve (?:package "[^"]*" in )?(?:model:// )?URI "([^"]+)"')
+
+
+#: Tolerances of ``fuse_urdf_capsules``: sphere centre off the cylinder's end-cap centre [m], radius mismatch [m]
+CAPSULE_FUSE_ATOL = 1e-6
+
+
+def fuse_urdf_capsules(root: ElementTree.Element) -> int:
+    """Replace, in a URDF tree, each capsule written the URDF way by one ``<capsule>`` element; returns how many.
+
+    URDF has no capsule: a capsule is written as a ``<cylinder radius="r" length="l">`` plus two
+    ``<sphere radius="r">`` collisions of the same link centred on the cylinder's end caps (``±l/2`` along its
+    axis). Such a triple becomes one collision, the cylinder's, with ``<capsule radius="r" height="l">`` (Newton's
+    URDF dialect: ``height`` is the cylinder part), so that Newton builds one capsule shape (the same solid, one
+    contact surface, skin without points inside the union). The sphere collisions are removed.
+    """
+    fused = 0
+    for link in root.iter("link"):
+        collisions = link.findall("collision")
+        spheres = []
+        for c in collisions:
+            geo = c.find("geometry")
+            kids = list(geo) if geo is not None else []
+            if len(kids) == 1 and kids[0].tag == "sphere":
+                spheres.append((c, float(kids[0].get("radius") or "1"), _origin(c)[0]))
+        for c in collisions:
+            geo = c.find("geometry")
+            kids = list(geo) if geo is not None else []
+            if len(kids) != 1 or kids[0].tag != "cylinder" or c.find("material") is not None:
+                continue
+            radius, length = float(kids[0].get("radius") or "1"), float(kids[0].get("length") or "1")
+            centre, rotation = _origin(c)
+            ends = [centre + rotation[:, 2] * (sign * length / 2) for sign in (1.0, -1.0)]
+            caps = []
+            for end in ends:
+                match = next(
+                    (
+                        s
+                        for s in spheres
+                        if s not in caps
+                        and abs(s[1] - radius) <= CAPSULE_FUSE_ATOL
+                        and np.linalg.norm(s[2] - end) <= CAPSULE_FUSE_ATOL
+                    ),
+                    None,
+                )
+                if match is None:
+                    break
+                caps.append(match)
+            if len(caps) != 2:
+                continue
+            cylinder = kids[0]
+            geo.remove(cylinder)
+            ElementTree.SubElement(
+                geo, "capsule", radius=cylinder.get("radius") or "1", height=cylinder.get("length") or "1"
+            )
+            for cap in caps:
+                link.remove(cap[0])
+                spheres.remove(cap)
+            fused += 1
+    return fused
+
+
+def _origin(element: ElementTree.Element) -> tuple[np.ndarray, np.ndarray]:
+    """Position and rotation matrix of a URDF element's ``<origin xyz rpy>`` (fixed-axis roll, pitch, yaw)."""
+    origin = element.find("origin")
+    xyz = np.zeros(3) if origin is None else np.array([float(v) for v in (origin.get("xyz") or "0 0 0").split()])
+    r, p, y = (0.0, 0.0, 0.0) if origin is None else (float(v) for v in (origin.get("rpy") or "0 0 0").split())
+    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    return xyz, rz @ ry @ rx
+
+
+def _urdf_source(path: Path, importer_kwargs: dict, fuse: bool = True) -> tuple[str, dict]:
+    """What to hand Newton's URDF importer, after checking that the file is a URDF robot: the file path, or, when
+    ``fuse`` and ``fuse_urdf_capsules`` changed the tree, the changed XML text with relative mesh paths made
+    absolute and the folder Newton searches beside a URDF file for ``package://`` URIs (three levels up) added to
+    ``package_dirs``, so that meshes resolve as from the file."""
+    try:
+        root = ElementTree.parse(path).getroot()
+    except ElementTree.ParseError as exc:
+        raise RobotError(f"{path}: not a URDF: the file is not well-formed XML ({exc})") from None
+    except OSError as exc:
+        raise RobotError(f"{path}: cannot read robot file ({exc})") from None
+    _check_urdf_tree(path, root)
+    if not fuse or not fuse_urdf_capsules(root):
+        return str(path), importer_kwargs
+    for mesh in root.iter("mesh"):
+        name = mesh.get("filename")
+        if name and "://" not in name and not name.lower().startswith("file:") and not Path(name).is_absolute():
+            mesh.set("filename", str(path.parent / name))
+    if any((mesh.get("filename") or "").startswith("package://") for mesh in root.iter("mesh")):
+        beside = str(path.parents[2]) if len(path.parents) > 2 else str(path.anchor)
+        dirs = [str(d) for d in importer_kwargs.get("package_dirs") or []]
+        importer_kwargs = {**importer_kwargs, "package_dirs": dirs + ([beside] if beside not in dirs else [])}
+    return ElementTree.tostring(root, encoding="unicode"), importer_kwargs
+
+
+def _mimic_leaders(model: newton.Model, movable: list[int]) -> dict[int, tuple[int, float, float]]:
+    """``{follower joint: (leader joint, multiplier, offset)}`` from Newton's ``joint_mimic_*`` arrays (its importers
+    already flatten mimic chains, so every leader is independent)."""
+    reference = getattr(model, "joint_mimic_joint", None)
+    if reference is None:
+        return {}
+    reference, coeffs = reference.numpy(), model.joint_mimic_coeffs.numpy()
+    moving = set(movable)
+    leaders = {}
+    for j in movable:
+        r = int(reference[j])
+        if r >= 0:
+            if r not in moving or int(reference[r]) >= 0:
+                raise RobotError(
+                    f"mimic joint {model.joint_label[j]} follows {model.joint_label[r]}, not an independent joint"
+                )
+            leaders[j] = (r, float(coeffs[j][1]), float(coeffs[j][0]))
+    return leaders
+
+
+def _check_urdf_tree(path: Path, root: ElementTree.Element) -> None:
+    """Raise ``RobotError`` for XML that is not a URDF robot: another root element, no link, or a joint naming a
+    link that does not exist (Newton's importer fails on them with ``StopIteration`` or ``KeyError``)."""
+    if root.tag != "robot":
+        raise RobotError(f"{path}: not a URDF: the root element is <{root.tag}>, expected <robot>")
+    links = [link.get("name") for link in root.findall("link")]
+    if not links:
+        raise RobotError(f"{path}: the URDF robot has no <link>")
+    known = set(links)
+    for joint in root.findall("joint"):
+        for end in ("parent", "child"):
+            el = joint.find(end)
+            name = el.get("link") if el is not None else None
+            if name not in known:
+                raise RobotError(
+                    f"{path}: joint {joint.get('name')!r} names {end} link {name!r}, which the URDF does not define"
+                    + ("" if el is not None else f" (no <{end}> element)")
+                )
 
 
 def _enclosing_package_dirs(urdf: Path) -> list[str]:

@@ -6,6 +6,7 @@ MPs are sampled evenly (Poisson-disk, minimum spacing) over each link's collisio
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -67,6 +68,7 @@ class Skin:
         spacing: float = DEFAULT_SPACING,
         seed: int = 0,
         regions: dict[str, list[str]] | None = None,
+        exclude_links: list[str] | tuple[str, ...] | None = None,
     ) -> Skin:
         """Cover every link's collision geometry with MPs at least ``spacing`` apart.
 
@@ -75,9 +77,16 @@ class Skin:
             spacing: Minimum distance between MPs of one link [m] (also their approximate spacing).
             seed: Random seed; the same seed gives the same MPs in the same order.
             regions: Optional ``{region: [link names]}``; links not named get a region of their own name.
+            exclude_links: Link names or ``fnmatch`` patterns (``"pedestal"``, ``"*_collision_*"``) that get no
+                skin (e.g. a fixed pedestal, collision-only helper links). The other links' MPs are the same as
+                without it (sampled, then those links' MPs dropped); their geometry still buries MPs of others.
+
+        Raises:
+            SkinError: A bad spacing, a pattern that matches no link (the message lists the links), or no skin left.
         """
         if not np.isfinite(spacing) or spacing <= 0:
             raise SkinError(f"spacing must be a positive number of metres, got {spacing}")
+        excluded = _excluded_links(robot, exclude_links)
         link_of_region = _region_map(robot, regions)
         region_names = sorted(set(link_of_region.values()), key=list(link_of_region.values()).index)
         rng = np.random.default_rng(seed)
@@ -93,11 +102,17 @@ class Skin:
             positions.append(local[keep])
             normals.append(normal[keep])
         link = np.concatenate(links)
+        positions, normals = np.concatenate(positions), np.concatenate(normals)
+        if excluded:
+            keep = ~np.isin(link, sorted(excluded))
+            if not keep.any():
+                raise SkinError(f"exclude_links {list(exclude_links)} leave robot {robot.name} without skin")
+            link, positions, normals = link[keep], positions[keep], normals[keep]
         region = np.array([region_names.index(link_of_region[robot.link_names[b]]) for b in link], dtype=np.int32)
         return cls(
             link=link,
-            local_position=np.concatenate(positions).astype(np.float32),
-            local_normal=np.concatenate(normals).astype(np.float32),
+            local_position=positions.astype(np.float32),
+            local_normal=normals.astype(np.float32),
             region=region,
             region_names=region_names,
             ids=np.arange(len(link), dtype=np.int64),
@@ -159,6 +174,18 @@ class Skin:
         if differ.any():
             return f"{int(differ.sum())} of the {self.n_points} MPs differ (id, link or local position)"
         return None
+
+    def points_fingerprint(self) -> str:
+        """A short hash of the MPs in order (count, ids, links, local positions) and of the robot's fingerprint: a
+        model file carries its skin's, so that a skin with other MPs, or the same MPs in another order, is refused
+        wherever the model is loaded (``point_difference`` is the same test when both skins are at hand)."""
+        h = hashlib.sha256()
+        h.update(f"{self.n_points}|{self.robot_fingerprint}|".encode())
+        h.update("|".join(self.link_names).encode())
+        for a in (self.ids.astype(np.int64), self.link.astype(np.int32)):
+            h.update(np.ascontiguousarray(a).tobytes())
+        h.update(np.round(self.local_position.astype(np.float64), 6).tobytes())
+        return h.hexdigest()[:16]
 
     def check_robot(self, robot: Robot) -> None:
         """Raise ``SkinError`` if this skin was made for another robot."""
@@ -249,6 +276,22 @@ class Skin:
 
 
 # sampling helpers -------------------------------------------------------------------------------------------------
+def _excluded_links(robot: Robot, patterns) -> set[int]:
+    """Indices of the links matching any of ``patterns`` (names or ``fnmatch`` patterns); each must match one."""
+    import fnmatch
+
+    found: set[int] = set()
+    for pattern in patterns or ():
+        hits = [i for i, name in enumerate(robot.link_names) if fnmatch.fnmatchcase(name, pattern)]
+        if not hits:
+            raise SkinError(
+                f"exclude_links: {pattern!r} matches no link of robot {robot.name}; links are: "
+                + ", ".join(robot.link_names)
+            )
+        found.update(hits)
+    return found
+
+
 def _region_map(robot: Robot, regions: dict[str, list[str]] | None) -> dict[str, str]:
     link_of_region = {name: name for name in robot.link_names}
     for region, names in (regions or {}).items():
@@ -338,7 +381,7 @@ def _neutral_body_frames(robot: Robot) -> np.ndarray:
     """World-from-body 4x4 matrices at the neutral configuration, ``(body_count, 4, 4)``."""
     model = robot.model("cpu")
     state = model.state()
-    q = wp.array(robot.neutral_q(), dtype=float, device="cpu")
+    q = wp.array(robot.coordinates(robot.neutral_q()), dtype=float, device="cpu")  # mimic joints included
     newton.eval_fk(model, q, model.joint_qd, state)
     return np.stack([_matrix(X) for X in state.body_q.numpy()])
 

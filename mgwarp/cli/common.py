@@ -5,7 +5,8 @@
 - :func:`quiet_warp`: no Warp start-up banner or module-load lines.
 - :func:`int_at_least`, :data:`positive_int`: argparse types for counts with a lower bound.
 - :func:`check_device`: a Warp/torch device name that exists on this machine.
-- :func:`skin_options`, :func:`load_robot`, :func:`load_or_sample_skin`: the robot and skin options of the verbs.
+- :func:`skin_options`, :func:`robot_file_options`, :func:`load_robot`, :func:`load_or_sample_skin`: the robot
+  and skin options of the verbs.
 
 Nothing here imports Newton, Warp or torch at module level (``--help`` stays quick).
 """
@@ -87,23 +88,69 @@ def check_device(device: str) -> str:
     return name
 
 
-def skin_options(parser: argparse.ArgumentParser) -> None:
-    """``--spacing`` and ``--seed`` of a sampled skin."""
-    parser.add_argument("--spacing", type=float, default=DEFAULT_SPACING, help="MP spacing [m] (default %(default)s)")
-    parser.add_argument("--seed", type=int, default=0, help="sampling seed (default %(default)s)")
+def skin_options(parser: argparse.ArgumentParser, defaults: bool = True) -> None:
+    """``--spacing``, ``--seed`` and ``--skin-exclude`` of a sampled skin (``defaults=False``: spacing and seed
+    default to None, for verbs that fill them in later)."""
+    if defaults:
+        parser.add_argument(
+            "--spacing", type=float, default=DEFAULT_SPACING, help="MP spacing [m] (default %(default)s)"
+        )
+        parser.add_argument("--seed", type=int, default=0, help="sampling seed (default %(default)s)")
+    skin_exclude_option(parser)
 
 
-def load_robot(path: str | None):
-    """The robot in ``path`` (URDF/MJCF/USD), or the shipped dual-arm robot for None."""
+def skin_exclude_option(parser: argparse.ArgumentParser) -> None:
+    """``--skin-exclude PATTERN``: links that get no skin."""
+    parser.add_argument(
+        "--skin-exclude",
+        dest="skin_exclude",
+        action="append",
+        metavar="LINK",
+        help="a link (name or fnmatch pattern, e.g. pedestal or '*_collision*') that gets no skin (repeatable)",
+    )
+
+
+def robot_file_options(parser: argparse.ArgumentParser) -> None:
+    """``--package-dir DIR`` (repeatable) and ``--allow-missing-meshes``: how a robot file's meshes are found."""
+    parser.add_argument(
+        "--package-dir",
+        dest="package_dirs",
+        action="append",
+        metavar="DIR",
+        help="folder holding a package that the robot file's package:// URIs name (repeatable; the URDF's own "
+        "package tree and ROS_PACKAGE_PATH / AMENT_PREFIX_PATH are searched too)",
+    )
+    parser.add_argument(
+        "--allow-missing-meshes",
+        action="store_true",
+        default=None,
+        help="load a robot whose meshes cannot all be found, with a warning per mesh (those links get no skin); "
+        "default: an error naming the first unresolved URI",
+    )
+
+
+def load_robot(path: str | None, args: argparse.Namespace | None = None):
+    """The robot in ``path`` (URDF/MJCF/USD), or the shipped dual-arm robot for None; ``args``: the parsed
+    options of :func:`robot_file_options` (package dirs, allow missing meshes), if the verb has them."""
     from ..robot import Robot
 
-    return Robot.default() if path is None else Robot.from_file(path)
+    package_dirs = getattr(args, "package_dirs", None) or []
+    allow = bool(getattr(args, "allow_missing_meshes", False))
+    if path is None:
+        if package_dirs or allow:
+            raise ValueError("--package-dir and --allow-missing-meshes apply to a robot file; give one")
+        return Robot.default()
+    options = {"package_dirs": package_dirs} if package_dirs else {}
+    return Robot.from_file(path, allow_missing_meshes=allow, **options)
 
 
-def load_or_sample_skin(robot, skin_path: str | None, spacing: float, seed: int):
-    """The skin in ``skin_path``, or one sampled on ``robot`` at ``spacing`` [m] with ``seed``."""
+def load_or_sample_skin(robot, skin_path: str | None, spacing: float, seed: int, exclude: list[str] | None = None):
+    """The skin in ``skin_path``, or one sampled on ``robot`` at ``spacing`` [m] with ``seed``, without skin on
+    the links ``exclude`` names (``Skin.sample(exclude_links=...)``)."""
     from ..skin import Skin
 
     if skin_path:
+        if exclude:
+            raise ValueError("--skin-exclude applies to a sampled skin, not to a skin file (--skin)")
         return Skin.load(skin_path, robot=robot)
-    return Skin.sample(robot, spacing=spacing, seed=seed)
+    return Skin.sample(robot, spacing=spacing, seed=seed, exclude_links=exclude)
