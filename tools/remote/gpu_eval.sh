@@ -37,7 +37,7 @@ tasks() {  # TAG LIMIT_S ARGS...: one `mgwarp tasks` call (retried eagerly if th
 tasks worlds "${LIMIT_WORLDS:-200}" --worlds "$WORLDS" --q0-std 0.02 --xy-std 0.005 --yaw-std-deg 3 \
   --controller "${controllers[@]}" ${CHECKPOINT:+--checkpoint "$CHECKPOINT"}
 tasks one "${LIMIT_ONE:-90}" --controller "${controllers[@]}" ${CHECKPOINT:+--checkpoint "$CHECKPOINT"}
-timeout "${LIMIT_TESTS:-150}" python -m pytest -q -x -k cuda tests/test_runner.py tests/test_worlds.py \
+timeout "${LIMIT_TESTS:-150}" python -m pytest -q -k cuda tests/test_runner.py tests/test_worlds.py tests/test_kinematics.py \
   tests/test_collision.py -p no:cacheprovider > "$OUT/pytest_cuda.log" 2>&1
 echo "[pytest -k cuda] rc=$? at $((SECONDS - t0)) s: $(tail -n 1 "$OUT/pytest_cuda.log")"
 timeout "${LIMIT_BENCH:-100}" python tools/bench_control.py --device cuda:0 --envs 1 1024 4096 --steps 50 \
