@@ -420,7 +420,9 @@ def test_ik_clearance_ends_a_colliding_solution_clear(robot, skin, pairs, device
         if name == "plain":
             assert np.all(closest < 0.01) and np.all(depth > 0.01)  # deep in the torso and in the table
         else:
-            assert np.all(closest > 0.0245) and np.all(depth < 0.003)  # the 25 mm margin, 20 mm is contact
+            # the 25 mm margin (a soft one-sided term), 20 mm is contact; measured 24.5-25.0 mm on the CPU and
+            # 24.27 / 24.99 mm for the two identical rows on an H200 (CUDA's atomic sums): 1.5 mm of slack
+            assert np.all(closest > 0.0235) and np.all(depth < 0.003)
             assert np.linalg.norm(p[:, pts] - goal[pts], axis=-1).max() < 0.03
 
 
