@@ -41,3 +41,45 @@ def test_task_variants_change_one_thing_each(robot):
     assert len(set(VARIANTS)) == 6
     with pytest.raises(ValueError, match="unknown variant 'tall'; variants are start_s1"):
         task_variant(make_task("sequential", robot), "tall", robot)
+
+
+def test_noise_curve_runs_every_point_and_replots(tmp_path, capsys):
+    """``mgwarp study noise-curve`` for 3 steps of 2 worlds: a dls row per task and one row per (model, law,
+    sigma); ``--replot`` rewrites the CSV and plot from the JSON alone; a bad --model is named."""
+    import json
+
+    from mgwarp.cli import main
+    from mgwarp.control.controllers import SHIPPED_MODEL
+
+    out = tmp_path / "noise"
+    argv = ["study", "noise-curve", "--model", f"on={SHIPPED_MODEL}", "--sigmas-mm", "0", "5", "--tasks"]
+    argv += ["simultaneous", "--worlds", "2", "--max-steps", "3", "--iterations", "1", "--out", str(out)]
+    assert main(argv) == 0
+    rows = json.loads((out / "noise_curve.json").read_text())
+    assert [(r["controller"], r["iterations"], r["sigma_mm"]) for r in rows] == [
+        ("dls", None, 0.0),
+        ("learned_on", 1, 0.0),
+        ("learned_on", 1, 5.0),
+    ]
+    assert all(r["worlds"] == 2 for r in rows)
+    (out / "noise_curve.png").unlink()
+    assert main(["study", "noise-curve", "--replot", "--out", str(out)]) == 0
+    assert (out / "noise_curve.png").stat().st_size > 0 and (out / "noise_curve.csv").read_text().count("\n") == 4
+    assert main(["study", "noise-curve", "--model", "no-equals-sign", "--out", str(out)]) != 0
+    assert "NAME=PATH" in capsys.readouterr().err
+
+
+def test_heldout_compares_training_and_fresh_states(tmp_path):
+    """``mgwarp.studies.heldout.heldout_local`` on a tiny train-local run (uniform states): both losses finite
+    and positive, the fresh draw another one; a folder that is no run is named."""
+    from mgwarp.studies.heldout import heldout_local
+    from mgwarp.train.local import LocalTrainConfig, train_local
+
+    run = tmp_path / "run"
+    train_local(LocalTrainConfig(out=str(run), steps=2, batch_size=8, width=16, depth=1, encoder_hidden=8))
+    (row,) = heldout_local([run], pairs=256, out=tmp_path / "heldout.md", log=lambda line: None)
+    assert row["states"] == "uniform" and row["pool"] == "endless"
+    assert 0 < row["train_states"] and 0 < row["fresh_states"] and row["train_states"] != row["fresh_states"]
+    assert "| run |" in (tmp_path / "heldout.md").read_text() and (tmp_path / "heldout.json").is_file()
+    with pytest.raises(FileNotFoundError, match="train_local.json"):
+        heldout_local([tmp_path], pairs=256)

@@ -130,6 +130,50 @@ def cmd_clearance_data(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_noise_curve(args: argparse.Namespace) -> int:
+    """``mgwarp study noise-curve``."""
+    import json
+
+    from ..studies.noise import noise_curve, write_noise_curve
+
+    if args.replot:
+        write_noise_curve(json.loads((Path(args.out) / "noise_curve.json").read_text()), args.out)
+        print(f"wrote {args.out}/noise_curve.csv, noise_curve.png")
+        return 0
+    models = {}
+    for item in args.model:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            raise ValueError(f"--model expects NAME=PATH, got {item!r}")
+        models[name] = path
+    if not models:
+        raise ValueError("--model NAME=PATH is required (repeatable) unless --replot")
+    log = lambda line: print(line, flush=True)  # noqa: E731
+    device = check_device(args.device)
+    noise_curve(
+        models,
+        args.out,
+        args.sigmas_mm,
+        args.iterations,
+        args.tasks,
+        args.worlds,
+        device,
+        args.seed,
+        args.max_steps,
+        log,
+    )
+    print(f"wrote {args.out}/noise_curve.json, .csv, .png")
+    return 0
+
+
+def cmd_heldout(args: argparse.Namespace) -> int:
+    """``mgwarp study heldout``."""
+    from ..studies.heldout import heldout_local
+
+    heldout_local(args.runs, args.pairs, args.seed, args.out, lambda line: print(line, flush=True))
+    return 0
+
+
 def _add(commands: argparse._SubParsersAction, name: str, func, help: str, module: str) -> argparse.ArgumentParser:
     """A ``mgwarp study NAME`` parser whose description is ``mgwarp.studies.MODULE``'s docstring, read from its
     file: ``--help`` imports nothing heavy."""
@@ -218,3 +262,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-ik", action="store_true", help="clearance: waypoint selection only, no IK term")
     p.add_argument("--hold-pinned", action="store_true", help="TraversalConfig(hold_pinned=True)")
     p.add_argument("--out", type=Path, help="also write the JSON summary here")
+
+    p = _add(commands, "noise-curve", cmd_noise_curve, "the learned controller against observation noise", "noise")
+    p.add_argument("--model", action="append", default=[], metavar="NAME=PATH", help="a model (repeatable)")
+    p.add_argument("--sigmas-mm", type=float, nargs="+", default=[0.0, 1.0, 2.0, 5.0, 10.0], help="noise std [mm]")
+    p.add_argument("--iterations", type=positive_int, nargs="+", default=[4], help="evaluations per step")
+    p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS, help="default: both")
+    p.add_argument("--worlds", type=positive_int, default=64, help="noise draws per point (default %(default)s)")
+    p.add_argument("--device", default="cpu", help="cpu or cuda:N (default %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the noise (default %(default)s)")
+    p.add_argument("--max-steps", type=positive_int, default=None, help="control steps per run (default: the task's)")
+    p.add_argument("--replot", action="store_true", help="only the CSV and plot from --out's noise_curve.json")
+    p.add_argument("--out", default="runs/noise", help="output folder (default %(default)s)")
+
+    p = _add(commands, "heldout", cmd_heldout, "local-pair models: training-state vs fresh-state loss", "heldout")
+    p.add_argument("runs", nargs="+", type=Path, help="mgwarp train-local run folders")
+    p.add_argument("--pairs", type=positive_int, default=2048, help="pairs per evaluation (default %(default)s)")
+    p.add_argument("--seed", type=int, default=777, help="seed of the evaluation moves (default %(default)s)")
+    p.add_argument("--out", type=Path, help="write the table (markdown) and a JSON beside it")

@@ -1,63 +1,53 @@
 """The learned controller against observation noise: success and contact error vs sigma, per model and law.
 
-python tools/noise_curve.py --device cuda:0 --worlds 256 --model on=mgwarp/assets/learned_small.safetensors \
-    --model off=runs/I_noiseoff_5k/model.safetensors --iterations 4 1 --out runs/noise
+    mgwarp study noise-curve --device cuda:0 --worlds 256 --model on=mgwarp/assets/learned_small.safetensors \
+        --model off=runs/I_noiseoff_5k/model.safetensors --iterations 4 1 --out runs/noise
+    mgwarp study noise-curve --replot --out runs/noise      # CSV and plot from a (cut) run's noise_curve.json
 
 Every world of a run starts nominal (no start perturbation); the morphology the controller observes carries
 Gaussian noise of std sigma per MP coordinate, drawn anew every step and in every world
 (``Perturbation.observation_noise``), so a run of E worlds is E noise draws. ``dls`` works from q (its FK), not from
-the observed morphology: it is run once per task, noise-free, as the reference. Writes ``noise_curve.csv``,
-``noise_curve.json`` and ``noise_curve.png`` (success rate and median / max contact error against sigma).
+the observed morphology: it is run once per task, noise-free, as the reference. Writes ``noise_curve.json`` (after
+every run), ``noise_curve.csv`` and ``noise_curve.png`` (success rate and median contact error against sigma).
 """
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
-import sys
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--model", action="append", default=[], metavar="NAME=PATH", help="repeatable")
-    parser.add_argument(
-        "--replot",
-        action="store_true",
-        help="only write the CSV and plot from --out's noise_curve.json (e.g. a cut run)",
-    )
-    parser.add_argument("--sigmas-mm", type=float, nargs="+", default=[0.0, 1.0, 2.0, 5.0, 10.0])
-    parser.add_argument("--iterations", type=int, nargs="+", default=[4], help="model evaluations per step")
-    parser.add_argument("--tasks", nargs="+", default=["sequential", "simultaneous"])
-    parser.add_argument("--worlds", type=int, default=64)
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--max-steps", type=int, default=None, help="control steps per run (default: the task's)")
-    parser.add_argument("--out", default="runs/noise")
-    args = parser.parse_args(argv)
-    out = Path(args.out)
-    if args.replot:
-        _write(json.loads((out / "noise_curve.json").read_text()), out)
-        return 0
-    if not args.model:
-        parser.error("--model NAME=PATH is required (repeatable)")
-
+def noise_curve(
+    models: dict[str, str],
+    out: str | Path,
+    sigmas_mm: Sequence[float] = (0.0, 1.0, 2.0, 5.0, 10.0),
+    iterations: Sequence[int] = (4,),
+    tasks: Sequence[str] = ("sequential", "simultaneous"),
+    worlds: int = 64,
+    device: str = "cpu",
+    seed: int = 0,
+    max_steps: int | None = None,
+    log: Callable[[str], None] = print,
+) -> list[dict]:
+    """One closed loop of ``worlds`` worlds per (task, model, evaluations per step, sigma), plus dls per task;
+    returns the rows (also written under ``out``)."""
     import torch
 
-    from mgwarp.cli.common import quiet_warp
-    from mgwarp.control.controllers import LearnedController, checkpoint_skin, make_controller
-    from mgwarp.control.learned import PolicyConfig
-    from mgwarp.control.runner import ClosedLoop, Perturbation
-    from mgwarp.control.tasks import make_task
-    from mgwarp.robot import Robot
+    from ..control.controllers import LearnedController, checkpoint_skin, make_controller
+    from ..control.learned import PolicyConfig
+    from ..control.runner import ClosedLoop, Perturbation
+    from ..control.tasks import make_task
+    from ..robot import Robot
 
-    quiet_warp()
+    if not models:
+        raise ValueError("noise_curve needs at least one model (NAME=PATH)")
     torch.set_num_threads(1)
-    models = dict(m.split("=", 1) for m in args.model)
     robot = Robot.default()
     skin = checkpoint_skin(next(iter(models.values())), robot)
+    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rows: list[dict] = []
 
@@ -79,43 +69,37 @@ def main(argv: list[str] | None = None) -> int:
             "wall_s": round(time.time() - t0, 1),
         }
         rows.append(row)
-        print(" ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()), flush=True)
+        log(" ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()))
         (out / "noise_curve.json").write_text(json.dumps(rows, indent=1))
 
-    for task in args.tasks:
+    for task in tasks:
         spec = make_task(task, robot)
-        ref = make_controller("dls", robot, skin, args.worlds, args.device)
-        loop = ClosedLoop(spec, robot, skin, ref, args.worlds, args.device, max_steps=args.max_steps)
-        record(task, "dls", None, 0.0, loop)
+        ref = make_controller("dls", robot, skin, worlds, device)
+        record(task, "dls", None, 0.0, ClosedLoop(spec, robot, skin, ref, worlds, device, max_steps=max_steps))
         for name, path in models.items():
-            for iters in args.iterations:
-                controller = LearnedController(
-                    robot, skin, path, args.worlds, args.device, policy=PolicyConfig(iterations=iters)
-                )
-                for sigma in args.sigmas_mm:
-                    pert = Perturbation(observation_noise=1e-3 * sigma, seed=args.seed)
+            for iters in iterations:
+                policy = PolicyConfig(iterations=int(iters))
+                controller = LearnedController(robot, skin, path, worlds, device, policy=policy)
+                for sigma in sigmas_mm:
+                    pert = Perturbation(observation_noise=1e-3 * sigma, seed=seed)
                     loop = ClosedLoop(
-                        spec,
-                        robot,
-                        skin,
-                        controller,
-                        args.worlds,
-                        args.device,
-                        perturbation=pert,
-                        max_steps=args.max_steps,
+                        spec, robot, skin, controller, worlds, device, perturbation=pert, max_steps=max_steps
                     )
-                    record(task, f"learned_{name}", iters, sigma, loop)
-    _write(rows, out)
-    return 0
+                    record(task, f"learned_{name}", int(iters), float(sigma), loop)
+    write_noise_curve(rows, out)
+    return rows
 
 
-def _write(rows: list[dict], out: Path) -> None:
+def write_noise_curve(rows: list[dict], out: str | Path) -> None:
+    """``noise_curve.csv`` and ``noise_curve.png`` of ``rows`` in ``out``."""
+    out = Path(out)
+    if not rows:
+        raise ValueError(f"no rows to write in {out}")
     with (out / "noise_curve.csv").open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
     _plot(rows, out / "noise_curve.png")
-    print(f"wrote {out}/noise_curve.csv, .json, .png")
 
 
 def _plot(rows: list[dict], path: Path) -> None:
@@ -163,7 +147,3 @@ def _plot(rows: list[dict], path: Path) -> None:
     fig.suptitle("learned controller vs observation noise (model name: the paper's noise loss on / off in training)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,6 +1,6 @@
 """Held-out check of local-pair models: the loss on the training states against the loss on fresh states.
 
-python tools/heldout_local.py runs/I_workspace_rel_5k runs/I_noiseoff_5k ... --out results/learned/heldout.md
+    mgwarp study heldout runs/I_workspace_rel_5k runs/I_noiseoff_5k ... --out results/learned/heldout.md
 
 The traversal models memorised (validation loss 0.007 on new pairs of seen traversals, 0.5-0.8 on held-out
 traversals). A local-pair model (``mgwarp train-local``) draws its start states from a pool (``--states``): the
@@ -13,60 +13,58 @@ fresh arm), and the ratio fresh / training is the memorisation measure (the lear
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
-import sys
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
 import torch
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("runs", nargs="+", type=Path, help="train_local run folders (train_local.json, model)")
-    parser.add_argument("--pairs", type=int, default=2048, help="pairs per evaluation (default %(default)s)")
-    parser.add_argument("--seed", type=int, default=777, help="seed of the evaluation moves")
-    parser.add_argument("--out", type=Path, help="write the table (markdown) and a JSON beside it")
-    args = parser.parse_args(argv)
+def heldout_local(
+    runs: Sequence[str | Path],
+    pairs: int = 2048,
+    seed: int = 777,
+    out: str | Path | None = None,
+    log: Callable[[str], None] = print,
+) -> list[dict]:
+    """The training-state and fresh-state loss of each ``mgwarp train-local`` run folder; with ``out``, a markdown
+    table there and its JSON beside it."""
+    from ..data.local import LocalPairs
+    from ..model.checkpoint import load_model
+    from ..robot import Robot
+    from ..skin import Skin
+    from ..train.local import LocalTrainConfig, motion_losses, predict, state_pool
 
-    from mgwarp.cli.common import quiet_warp
-    from mgwarp.data.local import LocalPairs
-    from mgwarp.model.checkpoint import load_model
-    from mgwarp.robot import Robot
-    from mgwarp.skin import Skin
-    from mgwarp.train.local import LocalTrainConfig, motion_losses, predict, state_pool
-
-    quiet_warp()
     torch.set_num_threads(1)
     robot = Robot.default()
     pools: dict[tuple, np.ndarray | None] = {}
 
-    def pool(cfg: LocalTrainConfig, seed: int, skin: Skin) -> np.ndarray | None:
-        key = (cfg.states, seed, cfg.uniform_share, cfg.margin)
+    def pool(cfg: LocalTrainConfig, pool_seed: int, skin: Skin) -> np.ndarray | None:
+        key = (cfg.states, pool_seed, cfg.uniform_share, cfg.margin)
         if key not in pools:
-            states, _ = state_pool(cfg.states, robot, skin, seed)
+            states, _ = state_pool(cfg.states, robot, skin, pool_seed)
             if states is not None and cfg.states == "workspace" and cfg.uniform_share > 0:
                 n = int(round(len(states) * cfg.uniform_share / (1 - cfg.uniform_share)))
-                states = np.concatenate([states, robot.sample_q(n, seed=seed + 5, margin=cfg.margin)])
+                states = np.concatenate([states, robot.sample_q(n, seed=pool_seed + 5, margin=cfg.margin)])
             pools[key] = states
         return pools[key]
 
     @torch.no_grad()
-    def loss(model, cfg: LocalTrainConfig, skin: Skin, states: np.ndarray | None, seed: int) -> float:
+    def loss(model, cfg: LocalTrainConfig, skin: Skin, states: np.ndarray | None, stream_seed: int) -> float:
         source = LocalPairs(
             robot,
             skin,
             256,
             states=states,
             state_noise=cfg.state_noise if cfg.states == "around" else 0.0,
-            seed=seed,
+            seed=stream_seed,
             scale_min=cfg.scale_min,
             scale_max=cfg.scale_max,
             p_move=cfg.p_move,
             margin=cfg.margin,
-            batches=max(1, args.pairs // 256),
+            batches=max(1, pairs // 256),
         )
         total, n = 0.0, 0
         for b in source:
@@ -77,29 +75,32 @@ def main(argv: list[str] | None = None) -> int:
 
     fields = {f.name for f in dataclasses.fields(LocalTrainConfig)}
     rows = []
-    for run in args.runs:
-        record = json.loads((run / "train_local.json").read_text())
+    for run in map(Path, runs):
+        record_file = run / "train_local.json"
+        if not record_file.is_file():
+            raise FileNotFoundError(f"{run}: no train_local.json (not an `mgwarp train-local` run folder)")
+        record = json.loads(record_file.read_text())
         cfg = LocalTrainConfig(**{k: v for k, v in record["config"].items() if k in fields})
         if cfg.data != "local":
-            print(f"{run.name}: data {cfg.data!r} (not local pairs): skipped")
+            log(f"{run.name}: data {cfg.data!r} (not local pairs): skipped")
             continue
         skin = Skin.load(run / "skin.npz")
         model = load_model(run / "model.safetensors").eval()
         train_states = pool(cfg, cfg.seed, skin)
         fresh_states = pool(cfg, cfg.seed + 101, skin)
-        a = loss(model, cfg, skin, train_states, args.seed)
-        b = loss(model, cfg, skin, fresh_states, args.seed + 1)
+        a = loss(model, cfg, skin, train_states, seed)
+        b = loss(model, cfg, skin, fresh_states, seed + 1)
         n_pool = "endless" if train_states is None else str(len(train_states))
         row = {"run": run.name, "states": cfg.states, "pool": n_pool, "train_states": a, "fresh_states": b}
         row["ratio"] = b / a
         rows.append(row)
-        print(
+        log(
             f"{run.name}: states {cfg.states} (pool {n_pool}) rel loss {a:.4f} training states, {b:.4f} fresh: "
-            f"ratio {b / a:.2f}",
-            flush=True,
+            f"ratio {b / a:.2f}"
         )
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
+    if out is not None:
+        out_path = Path(out)
+        out_path.parent.mkdir(parents=True, exist_ok=True)
         lines = [
             "| run | start states (pool) | rel loss, training states | rel loss, fresh states | fresh / training |",
             "|---|---|---:|---:|---:|",
@@ -109,11 +110,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['ratio']:.2f} |"
             for r in rows
         ]
-        args.out.write_text("\n".join(lines) + "\n")
-        args.out.with_suffix(".json").write_text(json.dumps(rows, indent=1))
-        print(f"wrote {args.out}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+        out_path.write_text("\n".join(lines) + "\n")
+        out_path.with_suffix(".json").write_text(json.dumps(rows, indent=1))
+        log(f"wrote {out_path}")
+    return rows
