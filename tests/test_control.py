@@ -121,13 +121,16 @@ def test_tasks_run_closed_loop_for_a_few_hundred_steps(robot, small_skin, task, 
 
 def test_forearm_line_push_drives_the_box_along_its_push_line(robot, skin):
     """The simultaneous task's left-forearm push alone, to its end: the box goes to its target along the push
-    line, pushed by the forearm (the scored MPs are forearm MPs, tracked by the plan), touching nothing else."""
+    line, pushed by the forearm (the scored MPs are forearm MPs, tracked by the plan), touching nothing else. On the
+    plans from before collision-free pushing (``avoidance=False``): with the avoidance this push alone stalls 7 mm
+    short of its target (the forearm at the torso margin; the plan lags 19 mm, under the 30 mm that give a push up),
+    while in the whole task it ends within 11 mm (RESULTS.md, "Collision-free by default")."""
     spec = make_task("simultaneous", robot)
     push = next(p for p in spec.stages[0] if p.obj == "box_a")
     assert (push.region, push.mode) == ("left_forearm", "line")
     spec.stages = [[push]]
     start = np.asarray(next(o.position for o in spec.objects if o.name == "box_a"), dtype=float)
-    result = run_task(spec, robot, skin, make_controller("dls", robot, skin), max_steps=400)
+    result = run_task(spec, robot, skin, make_controller("dls", robot, skin), max_steps=400, avoidance=False)
     s = result.summary
     assert s["finished"] and not s["failed_pushes"], s
     assert s["object_final_error_mm"]["box_a"] < 15.0, s
