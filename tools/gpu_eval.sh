@@ -4,6 +4,7 @@
 #      WORLDS (default 1024) perturbed worlds (q0 + N(0, 0.02 rad), objects moved by N(0, 5 mm) and turned by
 #      N(0, 3 deg); world 0 nominal), every world re-planning from its own poses;
 #   2. the same in one nominal world (the one-world loop on the GPU);
+#      (BEFORE=1: 1. again with --no-avoidance, the runs from before collision-free pushing)
 #   3. the CUDA variants of the closed-loop tests (runner, worlds, collision);
 #   4. tools/bench_control.py: one world and many, eager vs captured, dls and learned.
 # Usage on the GPU machine: WARP_CACHE_PATH=runs/cuda_cache bash tools/gpu_eval.sh   (results under $OUT)
@@ -37,6 +38,10 @@ tasks() {  # TAG LIMIT_S ARGS...: one `mgwarp tasks` call (retried eagerly if th
 tasks worlds "${LIMIT_WORLDS:-200}" --worlds "$WORLDS" --q0-std 0.02 --xy-std 0.005 --yaw-std-deg 3 \
   --controller "${controllers[@]}" ${CHECKPOINT:+--checkpoint "$CHECKPOINT"}
 tasks one "${LIMIT_ONE:-90}" --controller "${controllers[@]}" ${CHECKPOINT:+--checkpoint "$CHECKPOINT"}
+if [ -n "${BEFORE:-}" ]; then  # BEFORE=1: the same perturbed worlds without the avoidance (the runs from before)
+  tasks worlds_before "${LIMIT_WORLDS:-200}" --worlds "$WORLDS" --q0-std 0.02 --xy-std 0.005 --yaw-std-deg 3 \
+    --controller "${controllers[@]}" ${CHECKPOINT:+--checkpoint "$CHECKPOINT"} --no-avoidance
+fi
 timeout "${LIMIT_TESTS:-150}" python -m pytest -q -x -k cuda tests/test_runner.py tests/test_worlds.py \
   tests/test_collision.py -p no:cacheprovider > "$OUT/pytest_cuda.log" 2>&1
 echo "[pytest -k cuda] rc=$? at $((SECONDS - t0)) s: $(tail -n 1 "$OUT/pytest_cuda.log")"
