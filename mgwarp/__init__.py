@@ -6,9 +6,7 @@ line's ``--help`` stay quick.
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
-
+from ._lazy import lazy_exports
 from .defaults import DEFAULT_SPACING
 
 #: Public name -> the submodule that defines it.
@@ -23,13 +21,4 @@ __all__ = ["DEFAULT_SPACING", *sorted(_SUBMODULE)]
 __version__ = "0.1.0"
 
 
-def __getattr__(name: str) -> Any:
-    if name not in _SUBMODULE:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{_SUBMODULE[name]}"), name)
-    globals()[name] = value  # later look-ups skip __getattr__
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted({*globals(), *__all__})
+__getattr__, __dir__ = lazy_exports(__name__, _SUBMODULE, __all__)
