@@ -180,3 +180,21 @@ def test_failing_section_is_reported_and_others_run(tmp_path, monkeypatch):
     assert fk["status"] == "error" and "kernel exploded" in fk["error"] and fk["rows"] == [{"partial": 1}]
     assert len(fk["targets"]) == 2 and all(t["met"] is False and "section failed" in t["note"] for t in fk["targets"])
     assert data["status"] == "ok" and data["notes"] == ["a note"]
+
+
+def test_synchronize_and_measure_work_before_warp_starts(device):
+    """A torch-only benchmark (tools/bench_backbones.py) times with ``util.measure`` in a process where Warp's
+    runtime was never started: synchronising must not need it (it once failed every CUDA row with
+    ``'NoneType' object has no attribute 'get_device'``)."""
+    code = (
+        "import torch\n"
+        "from mgwarp.bench import util\n"
+        f"dev = {device!r}\n"
+        "x = torch.ones(64, 64, device=dev)\n"
+        "util.synchronize(dev)\n"
+        "t = util.measure(lambda: x @ x, dev, clock='torch', warmup=1, repeats=3, inner=1)\n"
+        "assert t.repeats == 3 and t.median_s > 0, t\n"
+        "print('ok')\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0 and done.stdout.strip().endswith("ok"), done.stderr[-2000:]

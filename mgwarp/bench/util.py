@@ -77,6 +77,7 @@ def synchronize(device: str) -> None:
     import torch
     import warp as wp
 
+    wp.init()  # idempotent; a torch-only benchmark has not started Warp's runtime, and syncing it would fail
     wp.synchronize_device(device)
     torch.cuda.synchronize(torch.device(device))
 
