@@ -235,3 +235,34 @@ def test_line_and_face_pushes_need_a_fitting_region(robot, skin):
         PushPlanner(robot, skin, objects, [[Push("box", (0.3, 0.0), "left_hand", mode="edge")]], q0)
     with pytest.raises(ValueError, match="not elongated"):
         PushPlanner(robot, skin, objects, [[Push("box", (0.3, 0.0), "left_hand", mode="line")]], q0, 1, 0.01)
+
+
+def test_a_push_whose_object_does_not_move_retreats_pushes_again_and_ends(robot, skin):
+    """The progress check: box_a held in place (the planner alone, its poses never change) is pushed until its
+    distance to the target has not improved by ``stall_progress`` for ``stall_steps`` steps; then the push
+    retreats, starts once more (``max_repushes``), stalls again and ends, and the next stage begins. Without the
+    check the push would press on until the run's step limit (the contact never lags, so ``max_wait`` never
+    fires)."""
+    spec = make_task("sequential", robot)
+    shapes = {o.name: (o.kind, tuple(o.size)) for o in spec.objects}
+    cfg = PlannerConfig(stall_steps=40, max_repushes=1)
+    planner = PushPlanner(robot, skin, shapes, spec.stages, spec.q0, 1, 0.01, cfg, table_top=0.75)
+    half = {"box": lambda size: size[2] / 2, "cylinder": lambda size: size[1] / 2}
+    rows = [[*o.position[:2], 0.75 + half[o.kind](o.size), 0.0, 0.0, 0.0, 1.0] for o in spec.objects]
+    poses = torch.tensor([rows], dtype=torch.float64)
+    phases, stages = [], []
+    for _ in range(900):
+        planner.plan(poses)
+        phases.append(int(planner.phase[0, 0]))
+        stages.append(int(planner.stage[0]))
+        if stages[-1] == 1:
+            break
+    phases = np.array(phases)
+    pushing = np.flatnonzero(phases == 1)  # PUSH
+    assert len(pushing) and stages[-1] == 1, "box_a's push never ended"
+    starts = pushing[np.flatnonzero(np.diff(np.r_[-2, pushing]) > 1)]
+    ends = pushing[np.flatnonzero(np.diff(np.r_[pushing, 10**9]) > 1)]
+    assert len(starts) == 2 and int(planner.repushes[0, 0]) == 1, (starts, ends)
+    for s, e in zip(starts, ends, strict=True):  # each push: the approach, then stall_steps without progress
+        assert cfg.stall_steps < e - s + 1 < cfg.stall_steps + 120, (s, e)
+    assert not bool(planner.failed[0, 0])

@@ -47,6 +47,11 @@ def run_workload(name: str) -> None:
             for config in (SceneConfig(), SceneConfig().fast()):
                 loop = ClosedLoop(make_task(task, robot), robot, skin, "dls", 2, "cpu", config, max_steps=2)
                 loop.run(progress=False)
+        # Newton loads some narrow-phase kernels only once shapes touch: the default scene's first contacts (the
+        # simultaneous forearm on box_a after ~200 steps, the hands on their objects) compile them here too
+        for task in ("sequential", "simultaneous"):
+            loop = ClosedLoop(make_task(task, robot), robot, skin, "dls", 1, "cpu", SceneConfig(), max_steps=350)
+            loop.run(progress=False)
     elif name == "ik":  # tools/bench.py's ik section: mgwarp's IK and newton.ik's LM at its target counts
         from mgwarp.bench import ik as bench_ik
         from mgwarp.bench.report import SIZES

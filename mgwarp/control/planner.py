@@ -18,6 +18,13 @@ virtual point 5 cm inside the link behind the contact MP keeps the contact norma
   reach decides them), never so low that the link touches the table, and the arm's other MPs (wrist, hand) keep
   clear of the table top.
 
+A push ends when its object is there (within ``tolerance`` along the push line, or past its target), or when it
+is stuck: its object has not come ``stall_progress`` closer to the target in ``stall_steps`` steps (a contact that
+presses without lagging, as when the arm cannot follow the object further, would otherwise press on until the
+run's step limit). It then retreats (a retreat that cannot follow its path counts as done after
+``retreat_wait``), and a push that left its object farther than ``repush_tolerance`` from the target starts
+again from the object's pose then, up to ``max_repushes`` times.
+
 Face and line pushes steer at most ``flat_steer_angle`` off their push line. When two arms push, each arm's
 configuration comes from its own IK problem (the solver scales every joint's step by the largest one, so in one
 joint solve a slow arm would slow the other). Arms that are not pushing hold their hand and forearm still. The
@@ -96,6 +103,9 @@ class PlannerConfig:
     orientation_weight: float = 0.05  # weight of the virtual point that turns the contact normal to the push
     track_tolerance: float = 0.015  # approach waits while the planned MP is farther than this from its waypoint
     max_wait: int = 300  # control steps of waiting before a push is given up
+    retreat_wait: int = 60  # control steps a retreat waits for the IK before it counts as done (the arm is away)
+    stall_steps: int = 150  # a push whose object came no `stall_progress` closer to its target in this many steps
+    stall_progress: float = 0.001  # ... retreats (and starts again while repushes are left) [m]
     ik_iterations: int = 4
     joint_step: float = 0.005  # largest joint change per IK iteration [rad]
     damping: float = 5e-3
@@ -516,6 +526,9 @@ class PushPlanner:
             "scored": torch.full((E, self.n_scored), -1, dtype=torch.int64, device=tdev),
             "finished": torch.zeros(E, dtype=torch.bool, device=tdev),
             "repushes": torch.zeros((E, P), dtype=torch.int64, device=tdev),
+            # progress of a push: the object's closest distance to its target so far, steps since it improved
+            "best": torch.full((E, P), float("inf"), dtype=f64, device=tdev),
+            "stalled": torch.zeros((E, P), dtype=torch.int64, device=tdev),
         }
         # the state lives in the same tensors from the first reset on (a captured step reads and writes them)
         for name, value in fresh.items():
@@ -676,8 +689,11 @@ class PushPlanner:
         moving = act & ((phase == APPROACH) | (phase == RETREAT))
         pushing = act & (phase == PUSH)
 
-        # approach / retreat: follow the path, or wait while the IK catches up (and give up after max_wait)
+        # approach / retreat: follow the path, or wait while the IK catches up (and give up after max_wait); a
+        # retreat that cannot follow its path counts as done after retreat_wait (the arm has backed off)
         wait = moving & (lag > cfg.track_tolerance)
+        retreat_stuck = wait & (phase == RETREAT) & (waiting + 1 > cfg.retreat_wait)
+        wait = wait & ~retreat_stuck
         give_up = wait & (waiting + 1 > cfg.max_wait)
         go = moving & ~wait
         step = torch.full((E,), cfg.approach_step, dtype=torch.float64, device=desired.device)
@@ -693,7 +709,7 @@ class PushPlanner:
             d_new = _where(reach, way, _where(part, d_new + to / dist.clamp_min(1e-12)[:, None] * step[:, None], d_new))
             step = torch.where(reach, step - dist, torch.where(part, torch.zeros_like(step), step))
             at = at + reach.long()
-        path_done = go & (at >= self.path_end[:, i])
+        path_done = (go & (at >= self.path_end[:, i])) | retreat_stuck
         # a retreat that leaves the object off its target starts a new push from the object's pose now
         off = torch.linalg.vector_norm(p.target - poses[:, p.obj, :2], dim=-1) > cfg.repush_tolerance
         again = path_done & (phase == RETREAT) & off & (self.repushes[:, i] < cfg.max_repushes)
@@ -704,6 +720,9 @@ class PushPlanner:
         self.has_aim[:, i] &= ~again
         self.repushes[:, i] += again.long()
         self.failed[:, i] |= give_up & (phase == APPROACH)
+        entering = path_done & (phase == APPROACH)  # a push starts: its progress is measured from here
+        self.best[:, i] = torch.where(entering, float("inf"), self.best[:, i])
+        self.stalled[:, i] = torch.where(entering, 0, self.stalled[:, i])
         new_wait = torch.where(wait, waiting + 1, torch.where(go, 0, waiting))
         new_desired = _where(go, d_new, desired)
         new_at = torch.where(go, at, self.path_at[:, i])
@@ -723,7 +742,15 @@ class PushPlanner:
         to_target = p.target - pose[:, :2]
         remaining = _dot(to_target, dirn)
         aimed = remaining / torch.linalg.vector_norm(to_target, dim=-1).clamp_min(1e-9)
-        there = live & ((remaining < cfg.tolerance) | (aimed < 0.3))  # there, or passed it along the push line
+        # progress: a push that has not brought its object stall_progress closer for stall_steps steps is stuck
+        dist = torch.linalg.vector_norm(to_target, dim=-1)
+        improved = dist < self.best[:, i] - cfg.stall_progress
+        self.best[:, i] = torch.where(live & improved, dist, self.best[:, i])
+        stalled = torch.where(live, torch.where(improved, 0, self.stalled[:, i] + 1), self.stalled[:, i])
+        self.stalled[:, i] = stalled
+        stuck = live & (stalled > cfg.stall_steps)
+        # there, or passed it along the push line, or stuck (then retreat, and start again while repushes are left)
+        there = live & ((remaining < cfg.tolerance) | (aimed < 0.3) | stuck)
         base = planned if p.mode != "point" else desired  # a flat pusher retreats from where the plan is
         back = base - _xy0(dirn) * cfg.standoff
         lift = self._const("lift", lambda: torch.tensor([0.0, 0.0, cfg.lift], dtype=torch.float64))
