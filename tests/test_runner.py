@@ -182,8 +182,16 @@ def test_observation_noise_reaches_the_controller_only_and_repeats(robot, skin, 
     assert np.abs(q_noisy - clean._q.cpu().numpy()).max() > 1e-5, "the noisy observations changed the commands"
     seen.clear()
     b = loop.run(progress=False)
-    np.testing.assert_array_equal(np.stack(seen), noise)  # the reset re-seeds the draw
-    np.testing.assert_array_equal(a.log["object_xy"], b.log["object_xy"])
+    # the reset re-seeds the draw. On CUDA, Newton's contact atomics leave the morphology of a rerun 1 ulp (1.2e-7 m
+    # at 1 m) off in places (measured on an H200), and the observed noise is (M + n) - M in float32; on the CPU
+    # both runs are bit-identical
+    cuda = wp.get_device(device).is_cuda
+    same = (
+        (lambda x, y: np.testing.assert_allclose(x, y, rtol=0, atol=2.5e-7)) if cuda else np.testing.assert_array_equal
+    )
+    same(np.stack(seen), noise)
+    near = (lambda x, y: np.testing.assert_allclose(x, y, rtol=0, atol=1e-5)) if cuda else np.testing.assert_array_equal
+    near(a.log["object_xy"], b.log["object_xy"])
     with pytest.raises(ValueError, match="observation_noise"):
         ClosedLoop(spec, robot, skin, "dls", 1, device, perturbation=Perturbation(observation_noise=float("nan")))
     if wp.get_device(device).is_cuda:  # the draw inside the captured graph: repeats after a reset, and acts
@@ -194,8 +202,8 @@ def test_observation_noise_reaches_the_controller_only_and_repeats(robot, skin, 
         c1 = captured.run(progress=False)
         q1 = captured._q.cpu().numpy().copy()
         c2 = captured.run(progress=False)
-        np.testing.assert_array_equal(q1, captured._q.cpu().numpy())
-        np.testing.assert_array_equal(c1.log["object_xy"], c2.log["object_xy"])
+        near(q1, captured._q.cpu().numpy())
+        near(c1.log["object_xy"], c2.log["object_xy"])
         assert np.abs(q1 - clean._q.cpu().numpy()).max() > 1e-5
 
 
