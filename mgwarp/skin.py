@@ -354,10 +354,12 @@ def _shape_mesh(geo_type: int, scale: np.ndarray, source) -> trimesh.Trimesh | N
 
 
 def collision_shapes(robot: Robot) -> list[CollisionShape]:
-    """The robot's collision shapes attached to bodies, with their surfaces."""
+    """The robot's collision shapes attached to bodies, with their surfaces, grouped by body in body order (each
+    body's shapes in the model's order: what URDF and MJCF importers give; Newton's USD importer adds shapes by
+    type, so without the grouping a stage's skin would depend on which types its links mix)."""
     b = robot.builder
     shapes = []
-    for s in range(len(b.shape_type)):
+    for s in sorted(range(len(b.shape_type)), key=lambda s: b.shape_body[s]):
         body = b.shape_body[s]
         if body < 0 or not (b.shape_flags[s] & newton.ShapeFlags.COLLIDE_SHAPES):
             continue

@@ -4,7 +4,7 @@ Stage layout (Z up, metres, ``timeCodesPerSecond = fps``, one time code per reco
 
     /World                              Xform, the default prim
       Robot/<link>                      Xform, time-sampled ``xformOp:transform`` = the link's world transform
-        <link>/shape_<i>                the link's collision shapes in the link frame (Cube, Sphere, Capsule,
+        <link>/shape_<iii>              the link's collision shapes in the link frame (Cube, Sphere, Capsule,
                                         Cylinder, or Mesh for other types)
       Skin                              Points: time-sampled MP positions, per-point displayColor and widths
       Objects/<name>                    Xform with time-sampled pose; child ``geom`` (Cube, Cylinder or Sphere)
@@ -257,15 +257,17 @@ class UsdRecorder:
         stage.SetTimeCodesPerSecond(self.fps)
         stage.SetFramesPerSecond(self.fps)
         stage.SetDefaultPrim(UsdGeom.Xform.Define(stage, "/World").GetPrim())
-        UsdGeom.Scope.Define(stage, "/World/Robot")
+        UsdGeom.Xform.Define(stage, "/World/Robot")  # an Xform: the articulation root of a physics export
         UsdGeom.Scope.Define(stage, "/World/Objects")
 
         self.link_paths = [f"/World/Robot/{n}" for n in _unique_identifiers(robot.link_names)]
         self._link_ops = [UsdGeom.Xform.Define(stage, p).AddTransformOp() for p in self.link_paths]
         counts = np.zeros(robot.body_count, dtype=int)
+        self.shape_paths: list[str] = []  # one per shape of collision_shapes(robot), in that order
         for shape in collision_shapes(robot):
-            path_ = f"{self.link_paths[shape.body]}/shape_{counts[shape.body]}"
+            path_ = f"{self.link_paths[shape.body]}/shape_{counts[shape.body]:03d}"  # path order = shape order
             _define_shape(stage, path_, shape.geo_type, shape.scale, shape.mesh, shape.body_from_shape, ROBOT_COLOR)
+            self.shape_paths.append(path_)
             counts[shape.body] += 1
 
         self._skin = UsdGeom.Points.Define(stage, "/World/Skin")
@@ -555,6 +557,11 @@ class UsdRecorder:
 def export_robot(robot: Robot, skin: Skin, path: str | Path, q: Any | None = None, color_by: str = "region") -> Path:
     """Write a static stage of ``robot`` at ``q`` with its ``skin`` (time code 0 only), plus its preview PNG.
 
+    The stage is also a physics USD (``mgwarp.usd_physics.author_robot_physics``: rigid bodies with mass and
+    inertia, colliders, joints with axes, limits and frames, mimic joints, an articulation root at
+    ``/World/Robot``), so ``Robot.from_file`` (``mgwarp robot info``) loads it back as the same robot: the same
+    links, joints, limits and FK.
+
     Args:
         robot: The robot.
         skin: Its skin.
@@ -565,6 +572,13 @@ def export_robot(robot: Robot, skin: Skin, path: str | Path, q: Any | None = Non
     Returns:
         The stage path; the preview is ``<stem>_preview.png`` beside it.
     """
+    from .usd_physics import author_robot_physics
+
     recorder = UsdRecorder(path, robot, skin, color_by=color_by)
-    recorder.record(0.0, robot.neutral_q() if q is None else q)
+    q = robot.neutral_q() if q is None else q
+    recorder.record(0.0, q)
+    world_from_link = _matrices(recorder.kinematics.body_transforms(np.asarray(q, dtype=np.float32)))
+    author_robot_physics(
+        recorder.stage, robot, "/World/Robot", recorder.link_paths, recorder.shape_paths, world_from_link
+    )
     return recorder.close()

@@ -103,10 +103,11 @@ def test_collision_shapes_sit_in_the_link_frame(recording, robot, skin):
     data, rec, stage = recording
     k = N_FRAMES - 1
     body = Kinematics(robot, skin).body_transforms(data["qs"][k])
-    count = {}
-    for shape in collision_shapes(robot):
-        i = count[shape.body] = count.get(shape.body, -1) + 1
-        prim = stage.GetPrimAtPath(f"/World/Robot/{robot.link_names[shape.body]}/shape_{i}")
+    shapes = collision_shapes(robot)
+    assert len(rec.shape_paths) == len(shapes)
+    for shape, path in zip(shapes, rec.shape_paths, strict=True):
+        assert path.startswith(f"/World/Robot/{robot.link_names[shape.body]}/shape_")
+        prim = stage.GetPrimAtPath(path)
         link_from_shape = shape.body_from_shape.copy()
         if prim.GetTypeName() == "Cube":  # unit half extents, scaled
             assert prim.GetAttribute("size").Get() == 2.0
@@ -119,7 +120,6 @@ def test_collision_shapes_sit_in_the_link_frame(recording, robot, skin):
         expected = gf_transform(body[shape.body])
         expected = Gf.Matrix4d(link_from_shape.T.tolist()) * expected  # row vectors: shape, then link
         assert_matrix_close(world(stage, str(prim.GetPath()), FIRST + k), expected)
-    assert sum(v + 1 for v in count.values()) == len(collision_shapes(robot))
 
 
 def test_skin_points_and_colours(recording, robot, skin):
