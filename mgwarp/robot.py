@@ -116,6 +116,10 @@ class Robot:
         #: The ``from_file`` options that differ from their defaults (package_dirs, allow_missing_meshes,
         #: fuse_capsules): what a dataset records to load the same robot again.
         self.load_options: dict = {}
+        #: ``{link: [(kind, file or URI)]}``: meshes that could not be found when the robot was loaded with
+        #: ``allow_missing_meshes`` (kind ``"collision"`` or ``"visual"`` for URDF robots; link ``"?"`` and kind
+        #: ``"mesh"`` where the importer did not say), those shapes missing; empty for a complete robot.
+        self.missing_meshes: dict[str, list[tuple[str, str]]] = {}
         self._models: dict[str, newton.Model] = {}
         self._arrays: dict[str, RobotArrays] = {}
         model = self.model("cpu")
@@ -241,11 +245,15 @@ class Robot:
             raise RobotError(f"{path}: cannot load robot description{hint}: {type(exc).__name__}: {what}") from exc
         missing = [m.group(1) for w in caught if (m := _MISSING_ASSET.match(str(w.message)))]
         unresolved = [m.group(1) for w in caught if (m := _UNRESOLVED_URI.search(str(w.message)))]
+        where: dict[str, list[tuple[str, str]]] = {}  # file -> [(link, kind)]
         if missing or unresolved:  # the importer skips such a mesh: the link would have no geometry and no skin
             where = _mesh_links(path, missing + unresolved) if suffix in URDF_SUFFIXES else {}
 
             def named(files, shown=3):
-                text = ", ".join(f + (f" (link {', '.join(where[f])})" if where.get(f) else "") for f in files[:shown])
+                def links(f):
+                    return sorted({link for link, _ in where.get(f, [])}, key=[w[0] for w in where[f]].index)
+
+                text = ", ".join(f + (f" (link {', '.join(links(f))})" if where.get(f) else "") for f in files[:shown])
                 return text + (f" and {len(files) - shown} more" if len(files) > shown else "")
 
             problems = []
@@ -267,6 +275,9 @@ class Robot:
                 )
             warnings.warn(text + ": loaded without them (allow_missing_meshes), those links get no skin", stacklevel=2)
         robot = cls(builder, name=path.stem, source=path)
+        for f in missing + unresolved:
+            for link, kind in where.get(f, [("?", "mesh")]):
+                robot.missing_meshes.setdefault(link, []).append((kind, f))
         robot.load_options = {
             k: v
             for k, v in (
@@ -573,19 +584,35 @@ def _enclosing_package_dirs(urdf: Path) -> list[str]:
     return dirs
 
 
-def _mesh_links(urdf: Path, files: list[str]) -> dict[str, list[str]]:
-    """Names of the URDF links whose ``<mesh filename>`` refers to each of ``files`` (matched by file name)."""
+def _mesh_links(urdf: Path, files: list[str]) -> dict[str, list[tuple[str, str]]]:
+    """For each of ``files`` (a URI as the URDF writes it, or a mesh path the importer looked for), the links whose
+    ``<visual>`` / ``<collision>`` ``<mesh filename>`` names it, as ``(link, "visual" | "collision")``: the same
+    string, the same resolved path, or failing both the same file name."""
     try:
         root = ElementTree.parse(urdf).getroot()
     except (OSError, ElementTree.ParseError):
         return {}
-    found: dict[str, list[str]] = {}
+    meshes = []  # (link, kind, filename)
     for link in root.iter("link"):
-        for mesh in link.iter("mesh"):
-            name = Path(mesh.get("filename", "")).name
-            for f in files:
-                if name and Path(f).name == name and link.get("name") not in found.setdefault(f, []):
-                    found[f].append(link.get("name", "?"))
+        for kind in ("visual", "collision"):
+            for element in link.findall(kind):
+                for mesh in element.iter("mesh"):
+                    meshes.append((link.get("name", "?"), kind, mesh.get("filename", "")))
+
+    def same_file(name: str, f: str) -> bool:
+        if name == f:
+            return True
+        if "://" in name or "://" in f or not name:
+            return False
+        return (urdf.parent / name).resolve() == Path(f).resolve()
+
+    found: dict[str, list[tuple[str, str]]] = {}
+    for f in files:
+        hits = [(link, kind) for link, kind, name in meshes if same_file(name, f)]
+        if not hits:
+            hits = [(link, kind) for link, kind, name in meshes if name and Path(name).name == Path(f).name]
+        if hits:
+            found[f] = list(dict.fromkeys(hits))
     return found
 
 

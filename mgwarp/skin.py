@@ -275,6 +275,41 @@ class Skin:
         return skin
 
 
+def missing_mesh_losses(robot: Robot, skin: Skin) -> list[dict]:
+    """What the meshes missing from ``robot`` (``Robot.missing_meshes``: loaded with ``allow_missing_meshes``) cost
+    ``skin``, one row per link that lost a mesh, in link order.
+
+    Skin lies on collision geometry only: a link that lost collision meshes has lost the MPs they would have
+    carried (their count cannot be known without the meshes); one with no collision shape left carries none.
+    Missing visual meshes cost no MPs.
+
+    Returns:
+        ``[{"link", "collision_missing", "visual_missing", "collision_left", "mps"}]``: the link's name, how many
+        of its collision and visual meshes are missing (a mesh of unknown kind counts as collision), how many
+        collision shapes it still has, and its MPs in ``skin``.
+    """
+    b = robot.builder
+    left = np.zeros(robot.body_count, dtype=int)
+    for s in range(len(b.shape_type)):
+        if b.shape_body[s] >= 0 and b.shape_flags[s] & newton.ShapeFlags.COLLIDE_SHAPES:
+            left[b.shape_body[s]] += 1
+    mps = np.bincount(skin.link, minlength=robot.body_count)
+    rows = []
+    for link in sorted(robot.missing_meshes, key=lambda n: robot.link_names.index(n) if n in robot.link_names else -1):
+        kinds = [kind for kind, _ in robot.missing_meshes[link]]
+        index = robot.link_names.index(link) if link in robot.link_names else None
+        rows.append(
+            {
+                "link": link,
+                "collision_missing": sum(kind != "visual" for kind in kinds),
+                "visual_missing": kinds.count("visual"),
+                "collision_left": int(left[index]) if index is not None else 0,
+                "mps": int(mps[index]) if index is not None else 0,
+            }
+        )
+    return rows
+
+
 # sampling helpers -------------------------------------------------------------------------------------------------
 def _excluded_links(robot: Robot, patterns) -> set[int]:
     """Indices of the links matching any of ``patterns`` (names or ``fnmatch`` patterns); each must match one."""

@@ -171,4 +171,62 @@ def test_cli_panda_outside_its_package_tree(tmp_path, capsys):
     assert Dataset(data).robot.fingerprint() == found.fingerprint() == original.fingerprint()
     with pytest.warns(UserWarning, match=rf"mesh URI not resolved: {re.escape(first)}.*loaded without them"):
         assert main(["robot", "info", str(copy), "--allow-missing-meshes"]) == 0
-    assert "skin:" in capsys.readouterr().out
+    out, err = capsys.readouterr()
+    assert "skin:" in out
+    # the MPs lost per link: every link whose collision mesh is missing is named with the MPs it carries now (0:
+    # no collision geometry left); exactly the links that carry MPs in the full skin and none here
+    full = dict(line.split() for line in reference.strip().splitlines()[1:])
+    degraded = dict(line.split() for line in out.split("skin:")[1].strip().splitlines()[1:])
+    lost = {name for name in full if int(full[name]) > 0 and int(degraded[name]) == 0}
+    assert len(lost) == 9 and sum(int(full[n]) - int(degraded[n]) for n in full) > 600
+    warned = [line for line in err.splitlines() if line.startswith("  panda_")]
+    assert {line.split(":")[0].strip() for line in warned} == lost, err
+    assert all(
+        "0 MPs (1 collision mesh missing; no collision geometry left: all its skin is lost)" in line for line in warned
+    )
+    assert (
+        f"{len(lost)} links lost collision meshes" in err
+        and f"the skin has {int(out.split('skin:')[1].split()[0])} MPs" in err
+    )
+    assert (
+        "visual meshes only, no MPs lost (skin lies on collision geometry): panda_leftfinger, panda_rightfinger" in err
+    )
+
+
+def test_missing_mesh_losses_per_link(tmp_path):
+    """allow_missing_meshes: each link that lost a mesh is listed with the kind of mesh, the collision shapes it
+    keeps and its MPs (a link without collision geometry has none; missing visual meshes cost none)."""
+    from mgwarp.skin import missing_mesh_losses
+
+    (tmp_path / "arm.urdf").write_text("""<robot name="arm">
+  <link name="base"><collision><geometry><box size="0.1 0.1 0.1"/></geometry></collision></link>
+  <link name="both"><collision><geometry><mesh filename="meshes/gone.stl"/></geometry></collision>
+    <collision><origin xyz="0 0 0.1"/><geometry><sphere radius="0.04"/></geometry></collision></link>
+  <link name="bare"><collision><geometry><mesh filename="meshes/also_gone.stl"/></geometry></collision></link>
+  <link name="looks"><visual><geometry><mesh filename="meshes/paint.stl"/></geometry></visual>
+    <collision><geometry><box size="0.05 0.05 0.05"/></geometry></collision></link>
+  <joint name="j1" type="revolute"><parent link="base"/><child link="both"/><origin xyz="0 0 0.2"/>
+    <axis xyz="0 1 0"/><limit lower="-1" upper="1" effort="1" velocity="1"/></joint>
+  <joint name="j2" type="revolute"><parent link="both"/><child link="bare"/><origin xyz="0 0 0.3"/>
+    <axis xyz="0 1 0"/><limit lower="-1" upper="1" effort="1" velocity="1"/></joint>
+  <joint name="j3" type="revolute"><parent link="bare"/><child link="looks"/><origin xyz="0 0 0.3"/>
+    <axis xyz="1 0 0"/><limit lower="-1" upper="1" effort="1" velocity="1"/></joint>
+</robot>""")
+    with pytest.raises(RobotError, match=r"mesh file not found: .*gone\.stl \(link both\)"):
+        Robot.from_file(tmp_path / "arm.urdf")
+    with pytest.warns(UserWarning, match="loaded without them"):
+        robot = Robot.from_file(tmp_path / "arm.urdf", allow_missing_meshes=True)
+    skin = Skin.sample(robot, spacing=0.02)
+    rows = {r["link"]: r for r in missing_mesh_losses(robot, skin)}
+    assert list(rows) == ["both", "bare", "looks"]
+    counts = np.bincount(skin.link, minlength=robot.body_count)
+    assert rows["both"] == {
+        "link": "both",
+        "collision_missing": 1,
+        "visual_missing": 0,
+        "collision_left": 1,
+        "mps": int(counts[robot.link_index("both")]),
+    }
+    assert rows["both"]["mps"] > 0 and rows["bare"]["mps"] == 0 and rows["bare"]["collision_left"] == 0
+    assert rows["looks"]["visual_missing"] == 1 and rows["looks"]["collision_missing"] == 0 and rows["looks"]["mps"] > 0
+    assert missing_mesh_losses(Robot.default(), Skin.sample(Robot.default(), spacing=0.06)) == []

@@ -152,5 +152,35 @@ def load_or_sample_skin(robot, skin_path: str | None, spacing: float, seed: int,
     if skin_path:
         if exclude:
             raise ValueError("--skin-exclude applies to a sampled skin, not to a skin file (--skin)")
-        return Skin.load(skin_path, robot=robot)
-    return Skin.sample(robot, spacing=spacing, seed=seed, exclude_links=exclude)
+        skin = Skin.load(skin_path, robot=robot)
+    else:
+        skin = Skin.sample(robot, spacing=spacing, seed=seed, exclude_links=exclude)
+    report_missing_meshes(robot, skin)
+    return skin
+
+
+def report_missing_meshes(robot, skin) -> None:
+    """Print to stderr, for a robot loaded with ``--allow-missing-meshes``, the skin each link that lost meshes
+    carries (``mgwarp.skin.missing_mesh_losses``); nothing for a complete robot."""
+    from ..skin import missing_mesh_losses
+
+    rows = missing_mesh_losses(robot, skin)
+    if not rows:
+        return
+    lost = [r for r in rows if r["collision_missing"]]
+    lines = [
+        f"mgwarp: warning: --allow-missing-meshes: {len(lost)} links lost collision meshes, and with them the MPs "
+        f"those would carry (the skin has {skin.n_points} MPs):"
+    ]
+    for r in lost:
+        what = (
+            "no collision geometry left: all its skin is lost"
+            if r["collision_left"] == 0
+            else f"{r['collision_left']} collision shapes left"
+        )
+        meshes = f"{r['collision_missing']} collision mesh{'es' if r['collision_missing'] > 1 else ''} missing"
+        lines.append(f"  {r['link']}: {r['mps']} MPs ({meshes}; {what})")
+    visual = [r["link"] for r in rows if r["visual_missing"] and not r["collision_missing"]]
+    if visual:
+        lines.append(f"  visual meshes only, no MPs lost (skin lies on collision geometry): {', '.join(visual)}")
+    print("\n".join(lines), file=sys.stderr)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .common import load_robot, robot_file_options, skin_options
+from .common import load_robot, report_missing_meshes, robot_file_options, skin_options
 
 SYNOPSIS = ("mgwarp skin build [PATH] --out F    sample the skin and write it",)
 
@@ -15,6 +15,7 @@ def cmd_skin_build(args: argparse.Namespace) -> int:
 
     robot = load_robot(args.path, args)
     skin = Skin.sample(robot, spacing=args.spacing, seed=args.seed, exclude_links=args.skin_exclude)
+    report_missing_meshes(robot, skin)
     out = Path(args.out)
     path = skin.save(out / "skin.npz" if out.is_dir() else out)
     print(f"wrote {path}: {skin.n_points} MPs on {robot.name} ({len(skin.region_names)} regions)")
