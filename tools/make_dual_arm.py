@@ -49,7 +49,7 @@ def _capsule_link(name: str, radius: float, length: float, mass: float) -> str:
     """A link whose capsule runs from its origin down to z = -length.
 
     URDF has no capsule: it is written the URDF way, a cylinder and a sphere of its radius on each end cap, which
-    ``Robot.from_file`` loads back as one capsule (``mgwarp.robot.fuse_urdf_capsules``).
+    ``Robot.from_file`` loads back as one capsule (``mgwarp.urdf.fuse_urdf_capsules``).
     """
     cyl = length - 2.0 * radius
     i_long = 0.5 * mass * radius**2
