@@ -395,9 +395,11 @@ class Robot:
             raise RobotError(f"{self._where()}: robot has no movable joints; {what} needs at least one")
 
     def sample_q(self, n: int, seed: int = 0, margin: float = 0.0) -> np.ndarray:
-        """``n`` configurations drawn uniformly within ``sampling_limits`` (shrunk by ``margin``), ``(n, dof)``."""
+        """``n`` configurations drawn uniformly within ``sampling_limits`` shrunk by ``margin`` [rad or m] (per
+        joint at most a quarter of its range, e.g. for a gripper finger), ``(n, dof)``."""
         lo, hi = self.sampling_limits.T
-        lo, hi = lo + margin, hi - margin
+        m = np.minimum(margin, (hi - lo) / 4)
+        lo, hi = lo + m, hi - m
         rng = np.random.default_rng(seed)
         return rng.uniform(lo, hi, size=(n, self.dof_count)).astype(np.float32)
 

@@ -12,10 +12,11 @@ from mgwarp import Skin
 from mgwarp.control.controllers import make_controller
 from mgwarp.control.planner import LimbAxis, PlannerConfig, Push, PushPlanner
 from mgwarp.control.runner import table_depth
-from mgwarp.control.tasks import TASKS, make_task, plot_result, run_task, summary_table
+from mgwarp.control.tasks import make_task, plot_result, run_task, summary_table
 from mgwarp.data.store import generate_dataset
 from mgwarp.data.stream import DatasetPairs
 from mgwarp.data.traversal import TraversalConfig
+from mgwarp.defaults import TASKS
 from mgwarp.kinematics import Kinematics
 from mgwarp.sim import SceneConfig
 from mgwarp.train import TrainConfig, train

@@ -411,6 +411,18 @@ def test_normalizer_round_trip():
         Normalizer(4).set_stats(**(stats | {"dq_mean": np.zeros(3)}))
 
 
+def test_a_rarely_moving_joint_gets_the_dq_std_floor():
+    """A joint that moves in 2 of 1,000 samples (std 3e-5) is scaled by MIN_DQ_STD, not by its own std, so its rare
+    moves do not swamp the loss; a constant joint stays centred only, the others keep their std."""
+    rng = np.random.default_rng(1)
+    dq = np.zeros((1000, 3))
+    dq[:, 0] = rng.normal(0, 0.1, 1000)
+    dq[:2, 1] = 1e-3
+    norm = Normalizer(3).fit(rng.normal(size=(1000, 4, 3)), rng.normal(size=(1000, 4, 3)), dq)
+    assert dq[:, 1].std() < normalization.MIN_DQ_STD
+    np.testing.assert_allclose(norm.dq_std.numpy(), [dq[:, 0].std(), normalization.MIN_DQ_STD, 1.0], rtol=1e-5)
+
+
 def test_normalizer_fit_in_chunks_matches_numpy(monkeypatch):
     monkeypatch.setattr(normalization, "FIT_CHUNK", 7)
     rng = np.random.default_rng(0)

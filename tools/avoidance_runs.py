@@ -22,7 +22,8 @@ import torch
 
 from mgwarp.cli.common import quiet_warp
 from mgwarp.control.runner import ClosedLoop
-from mgwarp.control.tasks import TASKS, make_task
+from mgwarp.control.tasks import make_task
+from mgwarp.defaults import TASKS
 from mgwarp.robot import Robot
 from mgwarp.skin import Skin  # noqa: E402
 from mgwarp.studies.learned import VARIANTS

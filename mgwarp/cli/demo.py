@@ -84,7 +84,8 @@ def _demo_hint(out: Path) -> str:
 def _check_demo_skin(robot, skin) -> None:
     """Fail before any data or training if the tasks' planners cannot use this skin (e.g. too coarse a forearm)."""
     from ..control.planner import PushPlanner
-    from ..control.tasks import TASKS, make_task
+    from ..control.tasks import make_task
+    from ..defaults import TASKS
 
     for name in TASKS:
         spec = make_task(name, robot)
@@ -98,7 +99,7 @@ def _check_demo_skin(robot, skin) -> None:
 def _demo_tasks(robot, skin, checkpoint, out: Path, args: argparse.Namespace) -> str:
     from ..control.controllers import SHIPPED_MODEL, checkpoint_skin
     from ..control.evaluate import run_tasks
-    from ..control.tasks import TASKS
+    from ..defaults import TASKS
 
     if checkpoint_skin(SHIPPED_MODEL, robot).point_difference(skin) is None:
         model, which = SHIPPED_MODEL, f"the shipped model ({SHIPPED_MODEL.name}, trained on local moves)"

@@ -6,8 +6,15 @@ import argparse
 import math
 from pathlib import Path
 
-from ..defaults import CONTROLLERS, TASKS
-from .common import check_device, load_or_sample_skin, load_robot, positive_int, skin_options
+from ..defaults import CONTROLLERS, TASK_CHOICES, TASKS
+from .common import (
+    check_device,
+    load_or_sample_skin,
+    load_robot,
+    positive_int,
+    robot_file_options,
+    skin_options,
+)
 
 SYNOPSIS = ("mgwarp tasks --worlds N             the pushing tasks closed-loop in N perturbed worlds",)
 
@@ -43,7 +50,9 @@ def cmd_tasks(args: argparse.Namespace) -> int:
     from ..sim import SceneConfig
 
     device = check_device(args.device)
-    robot = load_robot(None)
+    robot = load_robot(args.robot, args)
+    if args.region is not None and args.task != ["push"]:
+        raise ValueError("--region chooses the pushing region of --task push (the paper's tasks have their own)")
     default = load_or_sample_skin(robot, args.skin, args.spacing, args.seed, args.skin_exclude)
     skin = checkpoint_skin(args.checkpoint, robot, default)
     perturbation = Perturbation(
@@ -75,6 +84,7 @@ def cmd_tasks(args: argparse.Namespace) -> int:
         log=lambda line: print(line, flush=True),
         capture=False if args.eager else None,
         avoidance=not args.no_avoidance,
+        region=args.region,
     )
     print((out / "summary.md").read_text())
     print(f"summaries, per-world CSV and plots under {out}")
@@ -91,7 +101,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "N(0, --yaw-std-deg). Writes TASK_CONTROLLER_summary.json, a per-world CSV, plots and summary.md; with one "
         "world also a USD stage per run.",
     )
-    tasks.add_argument("--task", nargs="+", choices=TASKS, default=list(TASKS), help="tasks (default: both)")
+    tasks.add_argument(
+        "--task",
+        nargs="+",
+        choices=TASK_CHOICES,
+        default=list(TASKS),
+        help="tasks (default: the paper's two; push: one region pushes one box, for any robot)",
+    )
+    tasks.add_argument("--robot", help="robot file (default: the shipped dual-arm robot)")
+    robot_file_options(tasks)
+    tasks.add_argument("--region", help="--task push: the skin region (link) that pushes (default right_hand)")
     tasks.add_argument("--controller", nargs="+", choices=CONTROLLERS, default=["dls"], help="default: dls")
     tasks.add_argument("--checkpoint", help="model file or training run folder (learned, hybrid)")
     tasks.add_argument("--worlds", type=positive_int, default=1, help="worlds per run (default %(default)s)")

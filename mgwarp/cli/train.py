@@ -67,6 +67,8 @@ LOCAL_HELP = {
     "skin_seed": "seed of the sampled default skin",
     "eval_every": "steps between validations",
     "threads": "torch CPU threads (0: torch's default)",
+    "robot": "robot file (URDF/MJCF/USD; empty: the shipped dual-arm robot)",
+    "package_dir": "folder holding the packages the robot file's package:// URIs name",
 }
 
 #: ``mgwarp train-local`` options with a fixed set of values.

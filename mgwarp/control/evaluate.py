@@ -38,14 +38,16 @@ def run_tasks(
     log=print,
     capture: bool | None = None,
     avoidance: bool = True,
+    region: str | None = None,
 ) -> list[RunResult]:
     """Every task with every controller, ``n_worlds`` worlds each; with ``out``, files per run (see the module
     docstring; USD of world 0 when ``usd`` and ``n_worlds == 1``; ``capture`` as ``ClosedLoop``'s, recording runs
-    eagerly; ``avoidance`` as ``ClosedLoop``'s). Returns the results in (task, controller) order."""
+    eagerly; ``avoidance`` as ``ClosedLoop``'s; ``region``: the pushing region of task ``push``). Returns the results
+    in (task, controller) order."""
     results = []
     for task in tasks:
         for name in controllers:
-            spec = make_task(task, robot)
+            spec = make_task(task, robot, region=region if task == "push" else None)
             record = usd and out is not None and n_worlds == 1
             loop = ClosedLoop(
                 spec,

@@ -166,7 +166,7 @@ class ClosedLoop:
         if self.capture and not dev.is_cuda:
             raise ValueError("the closed loop runs torch ops: a captured step needs a CUDA device (capture=False)")
         self.avoidance = bool(avoidance)
-        c = scene_config or SceneConfig()
+        c = scene_config = spec.scene_config(scene_config)  # the task's table (if it places one) over the given
         self.contact_pairs = self_contact_pairs(robot, skin, radius=c.mp_radius, q_start=spec.q0)
         self.table = Table(c.table_height, tuple(c.table_center), tuple(c.table_size[:2]))
         if isinstance(controller, str):

@@ -5,6 +5,9 @@
 - ``simultaneous``: two objects pushed at the same time by two body parts: the side of the left forearm sweeps a
   tall box sideways towards the midline (a line push) while the flat fingertips of the right hand push a small box
   forward (a face push).
+- ``push``: one arm, one box: a skin region (``region``, e.g. a single arm's hand) pushes a 12 cm tall box 12 cm
+  sideways on a table placed for the robot (the simplest closed-loop task, for any robot with a start pose in
+  ``START_POSES`` or its neutral one; see ``push_task``).
 
 Each control step: the planner gives the target morphology Mg (FK of its planned configuration), the controller
 turns (M0, Mg) into the next joint command, and the scene moves the robot and the objects. The contact-point
@@ -14,12 +17,12 @@ error is the distance between the planned position of each pushing MP (in Mg) an
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from ..defaults import TASKS
+from ..defaults import TASK_CHOICES
 from ..robot import Robot
 from ..sim.config import ObjectSpec, SceneConfig
 from ..skin import Skin
@@ -29,32 +32,96 @@ from .planner import PlannerConfig, Push
 
 @dataclass
 class TaskSpec:
-    """Objects, their targets (as stages of pushes) and the start configuration."""
+    """Objects, their targets (as stages of pushes), the start configuration and the task's scene settings.
+
+    Attributes:
+        scene: ``SceneConfig`` fields the task sets (e.g. ``table_height``, ``table_center`` for a table placed
+            for the robot), applied over the scene configuration a run is given; empty: the default table.
+    """
 
     name: str
     objects: list[ObjectSpec]
     stages: list[list[Push]]
     q0: np.ndarray
     max_steps: int = 1500
+    scene: dict = field(default_factory=dict)
+
+    def scene_config(self, config: SceneConfig | None = None) -> SceneConfig:
+        """``config`` (default ``SceneConfig()``) with this task's ``scene`` settings."""
+        return replace(config or SceneConfig(), **self.scene)
+
+
+#: Start poses of the tasks by joint name [rad or m] (joints not named stay at the neutral 0, clipped to the limits):
+#: the shipped robot's arms raised in front of the body, elbows bent, hands above the table; the Panda's "ready"
+#: pose (hand pointing down in front of the base).
+START_POSES = {
+    "left_shoulder_pitch": -0.9,
+    "right_shoulder_pitch": -0.9,
+    "left_elbow": -0.9,
+    "right_elbow": -0.9,
+    "panda_joint2": -0.785,
+    "panda_joint4": -2.356,
+    "panda_joint6": 1.571,
+    "panda_joint7": 0.785,
+}
 
 
 def default_q0(robot: Robot) -> np.ndarray:
-    """Arms raised in front of the body, elbows bent, hands above the table."""
+    """The tasks' start configuration: ``START_POSES`` for the joints it names, the neutral ``q`` for the others."""
     q = robot.neutral_q()
-    for name, value in {
-        "left_shoulder_pitch": -0.9,
-        "right_shoulder_pitch": -0.9,
-        "left_elbow": -0.9,
-        "right_elbow": -0.9,
-    }.items():
+    for name, value in START_POSES.items():
         if name in robot.joint_names:
             q[robot.joint_names.index(name)] = value
     lo, hi = robot.joint_limits.T
     return np.clip(q, lo, hi).astype(np.float32)
 
 
-def make_task(name: str, robot: Robot) -> TaskSpec:
-    """One of the paper's two tasks with default objects and targets on the scene's default table."""
+#: ``push_task``'s geometry [m]: the box's full extents (12 cm tall: a hand whose fingers reach below its skin can
+#: push 65% up its face without pressing them into the table; 10 cm deep along the push: no tipping, half-depth
+#: 5 cm > friction 0.5 x 8 cm contact height), how far below the pushing link's origin at the start pose the table
+#: top lies, the box's start offset from that origin (forward x, sideways y) and the push along -y.
+PUSH_BOX, PUSH_TABLE_DROP, PUSH_START, PUSH_LENGTH = (0.08, 0.10, 0.12), 0.22, (0.08, 0.12), 0.12
+
+
+def push_task(robot: Robot, region: str | None = None, mode: str = "face") -> TaskSpec:
+    """``push``: the link ``region`` (its skin region; default ``right_hand``) pushes a box ``PUSH_LENGTH`` along -y
+    (a face push: the region's flat MPs facing the push, at 65% of the box's height).
+
+    Placed from the robot's start pose (``default_q0``): the table top ``PUSH_TABLE_DROP`` below the pushing link's
+    origin, centred ahead of it; the box starts ``PUSH_START`` from that origin (forward, to the robot's left) and
+    ends ``PUSH_LENGTH`` to the right of its start. The pushing arm goes over, behind and down to it as in the
+    paper's tasks (``PushPlanner``).
+
+    Raises:
+        ValueError: No ``region`` given and the robot has no ``right_hand`` (the message lists its links).
+    """
+    from ..kinematics import Kinematics
+
+    if region is None:
+        if "right_hand" not in robot.link_names:
+            raise ValueError(
+                f"task 'push' on {robot.name} needs the pushing region (a link with skin, e.g. its hand): "
+                f"region=... (mgwarp tasks --region LINK); links are: {', '.join(robot.link_names)}"
+            )
+        region = "right_hand"
+    q0 = default_q0(robot)
+    origin = Kinematics(robot).frame(q0, region)[:3, 3].astype(np.float64)
+    top = float(origin[2] - PUSH_TABLE_DROP)
+    start = (float(origin[0] + PUSH_START[0]), float(origin[1] + PUSH_START[1]))
+    target = (start[0], start[1] - PUSH_LENGTH)
+    objects = [ObjectSpec("box", "box", PUSH_BOX, start)]
+    stages = [[Push("box", target, region, mode=mode, height=0.65 if mode == "face" else None)]]
+    scene = {"table_height": top, "table_center": (float(origin[0] + 0.15), float(origin[1]))}
+    return TaskSpec("push", objects, stages, q0, max_steps=1500, scene=scene)
+
+
+def make_task(name: str, robot: Robot, region: str | None = None) -> TaskSpec:
+    """One of the paper's two tasks with default objects and targets on the scene's default table, or ``push``
+    (``push_task``, with ``region``)."""
+    if name == "push":
+        return push_task(robot, region)
+    if region is not None:
+        raise ValueError(f"task {name!r} has its own pushing regions; region applies to task 'push'")
     if name == "sequential":  # box_a, once delivered, stands between the robot and cylinder_b's push line
         objects = [
             ObjectSpec("box_a", "box", (0.07, 0.07, 0.07), (0.30, 0.22)),
@@ -83,7 +150,7 @@ def make_task(name: str, robot: Robot) -> TaskSpec:
             ]
         ]
     else:
-        raise ValueError(f"unknown task {name!r}; tasks are {', '.join(TASKS)}")
+        raise ValueError(f"unknown task {name!r}; tasks are {', '.join(TASK_CHOICES)}")
     return TaskSpec(name, objects, stages, default_q0(robot))
 
 

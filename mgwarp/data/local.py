@@ -46,7 +46,8 @@ class LocalPairs:
         p_move: Probability that a joint moves in a pair (each joint independently; a pair where none would is
             given one).
         state_noise: Standard deviation of a Gaussian jitter added to pool states [rad or m] (0: the states).
-        margin: Distance kept from the joint limits for ``q0`` [rad or m] (``q0 + dq`` may reach the limits).
+        margin: Distance kept from the joint limits for ``q0`` [rad or m] (``q0 + dq`` may reach the limits), at
+            most a quarter of a joint's range.
         batches: Number of batches of a finite stream (the same ones on every pass), None: endless.
 
     Raises:
@@ -89,8 +90,8 @@ class LocalPairs:
         self.kin = Kinematics(robot, skin, device=self.device)
         limits = torch.as_tensor(robot.sampling_limits, dtype=torch.float32, device=self.torch_device)
         self.lower, self.upper = limits[:, 0], limits[:, 1]
-        if torch.any(self.upper - self.lower <= 2 * self.margin):
-            raise ValueError(f"margin {self.margin} leaves no room inside some joint's limits")
+        # per joint at most a quarter of its range (a gripper finger's 4 cm leave room for no 5 cm margin)
+        self._margins = torch.clamp((self.upper - self.lower) / 4, max=self.margin)
         self.states = None
         if states is not None:
             s = torch.as_tensor(states, dtype=torch.float32, device=self.torch_device)
@@ -121,7 +122,7 @@ class LocalPairs:
     def draw(self, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
         """One batch's ``q0`` and ``dq`` ``(batch_size, n_dof)``, drawn from ``generator``."""
         b, n, dev = self.batch_size, self.robot.dof_count, self.torch_device
-        lo, hi = self.lower + self.margin, self.upper - self.margin
+        lo, hi = self.lower + self._margins, self.upper - self._margins
         if self.states is None:
             q0 = lo + (hi - lo) * torch.rand((b, n), generator=generator, device=dev)
         else:

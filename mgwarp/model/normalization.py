@@ -10,6 +10,10 @@ ArrayLike = np.ndarray | torch.Tensor
 
 #: Standard deviations below this are treated as constant channels and replaced by 1.
 MIN_STD = 1e-6
+#: ``fit`` raises a moving joint's dq std to at least this [rad or m]: a joint that barely moves in the fitting
+#: batches (the Panda's finger in traversal pairs: std 1.8e-5 m) would otherwise weigh its rare moves ~1e4x in the
+#: loss and swamp every other joint (its normalised val error was 180 against 0.02-0.6 for the arm joints).
+MIN_DQ_STD = 1e-3
 #: Samples per chunk when computing statistics.
 FIT_CHUNK = 4096
 
@@ -30,7 +34,8 @@ class Normalizer(nn.Module):
     """Mean/std of M0 (per xyz), dM (per xyz) and dq (per DoF); identity until stats are set.
 
     The six statistics are buffers, so they travel with the model's ``state_dict``. Channels whose std is below
-    :data:`MIN_STD` (e.g. a joint that never moves) get std 1, i.e. they are only centred.
+    :data:`MIN_STD` (e.g. a joint that never moves) get std 1, i.e. they are only centred; ``fit`` gives a joint
+    that moves at least :data:`MIN_DQ_STD`.
 
     Args:
         n_dof: Number of joints.
@@ -102,6 +107,8 @@ class Normalizer(nn.Module):
                     f"{name} must have {ndim} dims, >= 1 sample and {channels} channels last, got {tuple(value.shape)}"
                 )
             stats[f"{name}_mean"], stats[f"{name}_std"] = _channel_stats(value)
+        std = stats["dq_std"]
+        stats["dq_std"] = np.where(std < MIN_STD, std, np.maximum(std, MIN_DQ_STD))  # constant joints: set_stats
         return self.set_stats(**stats)
 
     def normalize_m0(self, m0: torch.Tensor) -> torch.Tensor:

@@ -212,6 +212,8 @@ class LocalTrainConfig:
     skin_seed: int = 0
     eval_every: int = 1000
     threads: int = 0
+    robot: str = ""  # robot file (URDF/MJCF/USD); "": the shipped dual-arm robot
+    package_dir: str = ""  # folder holding the packages the robot file's package:// URIs name ("": its own tree)
 
     def __post_init__(self) -> None:
         if self.loss not in LOSSES:

@@ -151,6 +151,15 @@ def evaluate(model: MorphoGuard, robot: Robot, skin: Skin, kin: Kinematics, seed
     return out
 
 
+def load_robot(cfg: LocalTrainConfig) -> Robot:
+    """The run's robot: ``cfg.robot`` (with ``cfg.package_dir``), or the shipped one."""
+    if not cfg.robot:
+        if cfg.package_dir:
+            raise ValueError("package_dir (--package-dir) applies to a robot file (--robot)")
+        return Robot.default()
+    return Robot.from_file(cfg.robot, **({"package_dirs": [cfg.package_dir]} if cfg.package_dir else {}))
+
+
 def state_pool(kind: str, robot: Robot, skin: Skin, seed: int = 0) -> tuple[np.ndarray | None, float | None]:
     """Start states of the local pairs: ``uniform`` (None: drawn within the joint limits), ``around`` (the
     tasks' start pose, to be jittered) or ``workspace`` (uniform configurations whose hands both lie over the table
@@ -167,6 +176,12 @@ def state_pool(kind: str, robot: Robot, skin: Skin, seed: int = 0) -> tuple[np.n
 
     table = SceneConfig().table_height
     kin = Kinematics(robot, skin)
+    missing = [r for r in ("left_hand", "right_hand") if r not in skin.region_names]
+    if missing:
+        raise ValueError(
+            f"states=workspace keeps the shipped robot's two hands over its table; {robot.name} has no "
+            f"{' or '.join(missing)}: use states=around (the tasks' start pose, jittered) or uniform"
+        )
     hands = [skin.region_indices(r) for r in ("left_hand", "right_hand")]
     keep = []
     for k in range(40):
@@ -222,7 +237,7 @@ def train_local(cfg: LocalTrainConfig) -> dict[str, Any]:
     torch.manual_seed(cfg.seed)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    robot = Robot.default()
+    robot = load_robot(cfg)
     skin = Skin.sample(robot, seed=cfg.skin_seed)
     skin.save(out / "skin.npz")
     kin = Kinematics(robot, skin, device=cfg.device)
