@@ -49,6 +49,19 @@ def test_push_task_is_placed_from_the_robot(panda, robot):
         make_task("sequential", robot, region="left_hand")
 
 
+def test_a_push_table_under_the_floor_is_refused(tmp_path):
+    """A region that starts too low for the table (Baxter's gripper at its neutral pose: 0.2 m) is named."""
+    (tmp_path / "low.urdf").write_text("""<robot name="low">
+  <link name="base"><collision><geometry><box size="0.1 0.1 0.1"/></geometry></collision></link>
+  <link name="tip"><collision><geometry><box size="0.05 0.05 0.05"/></geometry></collision></link>
+  <joint name="j" type="revolute"><parent link="base"/><child link="tip"/><origin xyz="0.3 0 0.15"/>
+    <axis xyz="0 0 1"/><limit lower="-1" upper="1" effort="1" velocity="1"/></joint>
+</robot>""")
+    low = Robot.from_file(tmp_path / "low.urdf")
+    with pytest.raises(ValueError, match=r"task 'push' on low: its table would stand at z = -0\.070 m .*below tip"):
+        make_task("push", low, region="tip")
+
+
 def test_the_panda_pushes_the_box_closed_loop(panda):
     """dls through the same Scene / planner / runner as the paper's tasks: the hand's face pushes the box 12 cm
     to within the success tolerance, without collision."""

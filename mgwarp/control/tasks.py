@@ -93,7 +93,8 @@ def push_task(robot: Robot, region: str | None = None, mode: str = "face") -> Ta
     paper's tasks (``PushPlanner``).
 
     Raises:
-        ValueError: No ``region`` given and the robot has no ``right_hand`` (the message lists its links).
+        ValueError: No ``region`` given and the robot has no ``right_hand`` (the message lists its links), or the
+            table would not stand above the floor (the region starts less than ``PUSH_TABLE_DROP`` above it).
     """
     from ..kinematics import Kinematics
 
@@ -107,6 +108,12 @@ def push_task(robot: Robot, region: str | None = None, mode: str = "face") -> Ta
     q0 = default_q0(robot)
     origin = Kinematics(robot).frame(q0, region)[:3, 3].astype(np.float64)
     top = float(origin[2] - PUSH_TABLE_DROP)
+    if top <= 0:
+        raise ValueError(
+            f"task 'push' on {robot.name}: its table would stand at z = {top:.3f} m ({PUSH_TABLE_DROP} m below "
+            f"{region} at the start pose), not above the scene's floor (z = 0); start from a pose that holds "
+            f"{region} higher (START_POSES)"
+        )
     start = (float(origin[0] + PUSH_START[0]), float(origin[1] + PUSH_START[1]))
     target = (start[0], start[1] - PUSH_LENGTH)
     objects = [ObjectSpec("box", "box", PUSH_BOX, start)]
