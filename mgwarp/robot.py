@@ -12,13 +12,13 @@ import warnings
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from xml.etree import ElementTree
 
 import newton
 import numpy as np
 import warp as wp
 
 from .kernels.fk import launch_body_transforms
+from .urdf import UrdfError, enclosing_package_dirs, mesh_links, urdf_source
 
 SUPPORTED_JOINTS = (newton.JointType.REVOLUTE, newton.JointType.PRISMATIC, newton.JointType.FIXED)
 URDF_SUFFIXES = (".urdf",)
@@ -116,6 +116,10 @@ class Robot:
         #: The ``from_file`` options that differ from their defaults (package_dirs, allow_missing_meshes,
         #: fuse_capsules): what a dataset records to load the same robot again.
         self.load_options: dict = {}
+        #: ``{link: [(kind, file or URI)]}``: meshes that could not be found when the robot was loaded with
+        #: ``allow_missing_meshes`` (kind ``"collision"`` or ``"visual"`` for URDF robots; link ``"?"`` and kind
+        #: ``"mesh"`` where the importer did not say), those shapes missing; empty for a complete robot.
+        self.missing_meshes: dict[str, list[tuple[str, str]]] = {}
         self._models: dict[str, newton.Model] = {}
         self._arrays: dict[str, RobotArrays] = {}
         model = self.model("cpu")
@@ -187,7 +191,7 @@ class Robot:
 
         A URDF capsule written the URDF way (a ``<cylinder>`` and a ``<sphere>`` of its radius centred on each end
         cap, as separate ``<collision>`` elements of one link) loads as one capsule shape (see the module function
-        ``fuse_urdf_capsules``), unless ``fuse_capsules=False``.
+        ``mgwarp.urdf.fuse_urdf_capsules``), unless ``fuse_capsules=False``.
 
         Args:
             path: Robot description file.
@@ -211,13 +215,16 @@ class Robot:
         given_dirs = list(importer_kwargs.get("package_dirs") or [])
         suffix = path.suffix.lower()
         if suffix in URDF_SUFFIXES:  # the packages the URDF sits in resolve as ROS tools resolve them
-            own = _enclosing_package_dirs(path)
+            own = enclosing_package_dirs(path)
             given = [str(d) for d in importer_kwargs.get("package_dirs") or []]
             if own or given:
                 importer_kwargs = {**importer_kwargs, "package_dirs": given + [d for d in own if d not in given]}
         source = str(path)
         if suffix in URDF_SUFFIXES:
-            source, importer_kwargs = _urdf_source(path, importer_kwargs, fuse_capsules)
+            try:
+                source, importer_kwargs = urdf_source(path, importer_kwargs, fuse_capsules)
+            except UrdfError as exc:
+                raise RobotError(str(exc)) from None
         builder = newton.ModelBuilder()
         try:
             with warnings.catch_warnings(record=True) as caught:
@@ -241,11 +248,15 @@ class Robot:
             raise RobotError(f"{path}: cannot load robot description{hint}: {type(exc).__name__}: {what}") from exc
         missing = [m.group(1) for w in caught if (m := _MISSING_ASSET.match(str(w.message)))]
         unresolved = [m.group(1) for w in caught if (m := _UNRESOLVED_URI.search(str(w.message)))]
+        where: dict[str, list[tuple[str, str]]] = {}  # file -> [(link, kind)]
         if missing or unresolved:  # the importer skips such a mesh: the link would have no geometry and no skin
-            where = _mesh_links(path, missing + unresolved) if suffix in URDF_SUFFIXES else {}
+            where = mesh_links(path, missing + unresolved) if suffix in URDF_SUFFIXES else {}
 
             def named(files, shown=3):
-                text = ", ".join(f + (f" (link {', '.join(where[f])})" if where.get(f) else "") for f in files[:shown])
+                def links(f):
+                    return sorted({link for link, _ in where.get(f, [])}, key=[w[0] for w in where[f]].index)
+
+                text = ", ".join(f + (f" (link {', '.join(links(f))})" if where.get(f) else "") for f in files[:shown])
                 return text + (f" and {len(files) - shown} more" if len(files) > shown else "")
 
             problems = []
@@ -267,6 +278,9 @@ class Robot:
                 )
             warnings.warn(text + ": loaded without them (allow_missing_meshes), those links get no skin", stacklevel=2)
         robot = cls(builder, name=path.stem, source=path)
+        for f in missing + unresolved:
+            for link, kind in where.get(f, [("?", "mesh")]):
+                robot.missing_meshes.setdefault(link, []).append((kind, f))
         robot.load_options = {
             k: v
             for k, v in (
@@ -381,9 +395,11 @@ class Robot:
             raise RobotError(f"{self._where()}: robot has no movable joints; {what} needs at least one")
 
     def sample_q(self, n: int, seed: int = 0, margin: float = 0.0) -> np.ndarray:
-        """``n`` configurations drawn uniformly within ``sampling_limits`` (shrunk by ``margin``), ``(n, dof)``."""
+        """``n`` configurations drawn uniformly within ``sampling_limits`` shrunk by ``margin`` [rad or m] (per
+        joint at most a quarter of its range, e.g. for a gripper finger), ``(n, dof)``."""
         lo, hi = self.sampling_limits.T
-        lo, hi = lo + margin, hi - margin
+        m = np.minimum(margin, (hi - lo) / 4)
+        lo, hi = lo + m, hi - m
         rng = np.random.default_rng(seed)
         return rng.uniform(lo, hi, size=(n, self.dof_count)).astype(np.float32)
 
@@ -421,102 +437,6 @@ _MISSING_ASSET = re.compile(r"Asset file (.+) does not exist$")  # Newton import
 _UNRESOLVED_URI = re.compile(r'resolve (?:package "[^"]*" in )?(?:model:// )?URI "([^"]+)"')
 
 
-#: Tolerances of ``fuse_urdf_capsules``: sphere centre off the cylinder's end-cap centre [m], radius mismatch [m]
-CAPSULE_FUSE_ATOL = 1e-6
-
-
-def fuse_urdf_capsules(root: ElementTree.Element) -> int:
-    """Replace, in a URDF tree, each capsule written the URDF way by one ``<capsule>`` element; returns how many.
-
-    URDF has no capsule: a capsule is written as a ``<cylinder radius="r" length="l">`` plus two
-    ``<sphere radius="r">`` collisions of the same link centred on the cylinder's end caps (``±l/2`` along its
-    axis). Such a triple becomes one collision, the cylinder's, with ``<capsule radius="r" height="l">`` (Newton's
-    URDF dialect: ``height`` is the cylinder part), so that Newton builds one capsule shape (the same solid, one
-    contact surface, skin without points inside the union). The sphere collisions are removed.
-    """
-    fused = 0
-    for link in root.iter("link"):
-        collisions = link.findall("collision")
-        spheres = []
-        for c in collisions:
-            geo = c.find("geometry")
-            kids = list(geo) if geo is not None else []
-            if len(kids) == 1 and kids[0].tag == "sphere":
-                spheres.append((c, float(kids[0].get("radius") or "1"), _origin(c)[0]))
-        for c in collisions:
-            geo = c.find("geometry")
-            kids = list(geo) if geo is not None else []
-            if len(kids) != 1 or kids[0].tag != "cylinder" or c.find("material") is not None:
-                continue
-            radius, length = float(kids[0].get("radius") or "1"), float(kids[0].get("length") or "1")
-            centre, rotation = _origin(c)
-            ends = [centre + rotation[:, 2] * (sign * length / 2) for sign in (1.0, -1.0)]
-            caps = []
-            for end in ends:
-                match = next(
-                    (
-                        s
-                        for s in spheres
-                        if s not in caps
-                        and abs(s[1] - radius) <= CAPSULE_FUSE_ATOL
-                        and np.linalg.norm(s[2] - end) <= CAPSULE_FUSE_ATOL
-                    ),
-                    None,
-                )
-                if match is None:
-                    break
-                caps.append(match)
-            if len(caps) != 2:
-                continue
-            cylinder = kids[0]
-            geo.remove(cylinder)
-            ElementTree.SubElement(
-                geo, "capsule", radius=cylinder.get("radius") or "1", height=cylinder.get("length") or "1"
-            )
-            for cap in caps:
-                link.remove(cap[0])
-                spheres.remove(cap)
-            fused += 1
-    return fused
-
-
-def _origin(element: ElementTree.Element) -> tuple[np.ndarray, np.ndarray]:
-    """Position and rotation matrix of a URDF element's ``<origin xyz rpy>`` (fixed-axis roll, pitch, yaw)."""
-    origin = element.find("origin")
-    xyz = np.zeros(3) if origin is None else np.array([float(v) for v in (origin.get("xyz") or "0 0 0").split()])
-    r, p, y = (0.0, 0.0, 0.0) if origin is None else (float(v) for v in (origin.get("rpy") or "0 0 0").split())
-    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
-    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
-    return xyz, rz @ ry @ rx
-
-
-def _urdf_source(path: Path, importer_kwargs: dict, fuse: bool = True) -> tuple[str, dict]:
-    """What to hand Newton's URDF importer, after checking that the file is a URDF robot: the file path, or, when
-    ``fuse`` and ``fuse_urdf_capsules`` changed the tree, the changed XML text with relative mesh paths made
-    absolute and the folder Newton searches beside a URDF file for ``package://`` URIs (three levels up) added to
-    ``package_dirs``, so that meshes resolve as from the file."""
-    try:
-        root = ElementTree.parse(path).getroot()
-    except ElementTree.ParseError as exc:
-        raise RobotError(f"{path}: not a URDF: the file is not well-formed XML ({exc})") from None
-    except OSError as exc:
-        raise RobotError(f"{path}: cannot read robot file ({exc})") from None
-    _check_urdf_tree(path, root)
-    if not fuse or not fuse_urdf_capsules(root):
-        return str(path), importer_kwargs
-    for mesh in root.iter("mesh"):
-        name = mesh.get("filename")
-        if name and "://" not in name and not name.lower().startswith("file:") and not Path(name).is_absolute():
-            mesh.set("filename", str(path.parent / name))
-    if any((mesh.get("filename") or "").startswith("package://") for mesh in root.iter("mesh")):
-        beside = str(path.parents[2]) if len(path.parents) > 2 else str(path.anchor)
-        dirs = [str(d) for d in importer_kwargs.get("package_dirs") or []]
-        importer_kwargs = {**importer_kwargs, "package_dirs": dirs + ([beside] if beside not in dirs else [])}
-    return ElementTree.tostring(root, encoding="unicode"), importer_kwargs
-
-
 def _mimic_leaders(model: newton.Model, movable: list[int]) -> dict[int, tuple[int, float, float]]:
     """``{follower joint: (leader joint, multiplier, offset)}`` from Newton's ``joint_mimic_*`` arrays (its importers
     already flatten mimic chains, so every leader is independent)."""
@@ -535,58 +455,6 @@ def _mimic_leaders(model: newton.Model, movable: list[int]) -> dict[int, tuple[i
                 )
             leaders[j] = (r, float(coeffs[j][1]), float(coeffs[j][0]))
     return leaders
-
-
-def _check_urdf_tree(path: Path, root: ElementTree.Element) -> None:
-    """Raise ``RobotError`` for XML that is not a URDF robot: another root element, no link, or a joint naming a
-    link that does not exist (Newton's importer fails on them with ``StopIteration`` or ``KeyError``)."""
-    if root.tag != "robot":
-        raise RobotError(f"{path}: not a URDF: the root element is <{root.tag}>, expected <robot>")
-    links = [link.get("name") for link in root.findall("link")]
-    if not links:
-        raise RobotError(f"{path}: the URDF robot has no <link>")
-    known = set(links)
-    for joint in root.findall("joint"):
-        for end in ("parent", "child"):
-            el = joint.find(end)
-            name = el.get("link") if el is not None else None
-            if name not in known:
-                raise RobotError(
-                    f"{path}: joint {joint.get('name')!r} names {end} link {name!r}, which the URDF does not define"
-                    + ("" if el is not None else f" (no <{end}> element)")
-                )
-
-
-def _enclosing_package_dirs(urdf: Path) -> list[str]:
-    """For every ``package://NAME/`` the URDF names, the folder above an enclosing folder called NAME (a URDF inside
-    its package tree finds its own meshes without ``ROS_PACKAGE_PATH``)."""
-    try:
-        names = set(re.findall(r"package://([^/\"']+)/", urdf.read_text(errors="replace")))
-    except OSError:
-        return []
-    dirs = []
-    for name in sorted(names):
-        for folder in urdf.parents:
-            if folder.name == name:
-                dirs.append(str(folder.parent))
-                break
-    return dirs
-
-
-def _mesh_links(urdf: Path, files: list[str]) -> dict[str, list[str]]:
-    """Names of the URDF links whose ``<mesh filename>`` refers to each of ``files`` (matched by file name)."""
-    try:
-        root = ElementTree.parse(urdf).getroot()
-    except (OSError, ElementTree.ParseError):
-        return {}
-    found: dict[str, list[str]] = {}
-    for link in root.iter("link"):
-        for mesh in link.iter("mesh"):
-            name = Path(mesh.get("filename", "")).name
-            for f in files:
-                if name and Path(f).name == name and link.get("name") not in found.setdefault(f, []):
-                    found[f].append(link.get("name", "?"))
-    return found
 
 
 def _short(label: str) -> str:
