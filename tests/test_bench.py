@@ -1,6 +1,6 @@
-"""tools/bench.py (mgwarp.bench.report): the fk, jacobian and ik sections at --quick sizes on CPU, the report's
-structure, the recorded agreement of Warp with its baselines, target checks and failure isolation (no timing
-asserted)."""
+"""tools/bench.py (mgwarp.bench.report over mgwarp.bench.sections): the fk, jacobian and ik sections at --quick
+sizes on CPU, the report's structure, the recorded agreement of Warp with its baselines, target checks and failure
+isolation (no timing asserted)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from mgwarp.bench import report as bench_report
+from mgwarp.bench import sections as bench_sections
 from mgwarp.bench import util
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -70,7 +70,7 @@ def test_report_structure(run):
 
 def test_fk_rows_agree_with_baselines(run):
     report, _, _ = run
-    bench = bench_report
+    bench = bench_sections
     rows = report["sections"]["fk"]["rows"]
     assert [r["batch"] for r in rows] == bench.SIZES["quick"]["fk"]["batches"]
     for r in rows:
@@ -134,7 +134,7 @@ def test_target_helper_and_peak_table():
 
 
 def test_control_rate_from_rows():
-    bench = bench_report
+    bench = bench_sections
     rows = [
         {"envs": 1, "mode": "eager", "controller": "dls", "steps_per_s": 300.0, "ms_per_step": 3.3},
         {"envs": 1, "mode": "captured", "controller": "dls", "steps_per_s": 1500.0, "ms_per_step": 0.67},
@@ -152,13 +152,13 @@ def test_control_rate_from_rows():
 def test_fast_scene_row_is_the_scenes_fast_setting():
     from mgwarp.sim import SceneConfig
 
-    fast, config = bench_report.FAST_SCENE, SceneConfig().fast()
+    fast, config = bench_sections.FAST_SCENE, SceneConfig().fast()
     assert config.collide_every == config.substeps == fast["substeps"]
     assert fast["collide"] == "step"  # bench_control: collide_every = substeps
 
 
 def test_failing_section_is_reported_and_others_run(tmp_path, monkeypatch):
-    bench = bench_report
+    bench = bench_sections
 
     def boom(ctx, rows):
         rows.append({"partial": 1})
@@ -172,7 +172,7 @@ def test_failing_section_is_reported_and_others_run(tmp_path, monkeypatch):
         "fk": bench.Section("fk", "broken", boom, lambda rows: "| x |", bench.targets_fk),
         "data": bench.Section("data", "fine", fine, lambda rows: "| x |\n|---:|\n| 1 |", bench._no_targets),
     }
-    monkeypatch.setattr(bench, "_sections", lambda: sections)
+    monkeypatch.setattr(bench, "make_sections", lambda: sections)
     out = tmp_path / "r.json"
     assert _tool("bench").main(["--device", "cpu", "--only", "fk,data", "--json", str(out)]) == 1
     report = json.loads(out.read_text())

@@ -49,7 +49,7 @@ def run_workload(name: str) -> None:
                 loop.run(progress=False)
     elif name == "ik":  # tools/bench.py's ik section: mgwarp's IK and newton.ik's LM at its target counts
         from mgwarp.bench import ik as bench_ik
-        from mgwarp.bench.report import SIZES
+        from mgwarp.bench.sections import SIZES
 
         sizes = SIZES["gpu"]["ik"]
         common = {"device": "cpu", "robot": robot, "skin": skin}

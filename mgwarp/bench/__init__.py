@@ -1,5 +1,8 @@
 """mgwarp's benchmarks, each area beside its baseline: the library behind ``tools/bench.py`` (every section in one
-report, :mod:`~mgwarp.bench.report`) and ``tools/bench_*.py`` (one area each, with more options).
+report) and ``tools/bench_*.py`` (one area each, with more options).
+
+- :mod:`~mgwarp.bench.report`: runs sections in order into one report (JSON + Markdown, targets table);
+- :mod:`~mgwarp.bench.sections`: what each section runs, at which sizes, its table and target checks;
 
 - :mod:`~mgwarp.bench.util`: timing (warm-up, median of repeats, CUDA events), device facts, metadata, Markdown;
 - :mod:`~mgwarp.bench.fk`: skin-MP FK and MP point Jacobians, Warp vs torch and numpy;

@@ -14,7 +14,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     import warp as wp
 
     from ..bench import util
-    from ..bench.report import SECTION_ORDER, Context, render_markdown, run_report
+    from ..bench.report import render_markdown, run_report
+    from ..bench.sections import SECTION_ORDER, Context
 
     wp.config.quiet = not args.verbose
     wp.config.log_level = wp.LOG_INFO if args.verbose else wp.LOG_WARNING
