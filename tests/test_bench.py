@@ -1,23 +1,31 @@
-"""tools/bench.py (mgwarp.bench.report over mgwarp.bench.sections): the fk, jacobian and ik sections at --quick
-sizes on CPU, the report's structure, the recorded agreement of Warp with its baselines, target checks and failure
-isolation (no timing asserted)."""
+"""tools/bench.py (mgwarp.bench.report over mgwarp.bench.sections): the fk, libraries, jacobian and ik sections at
+--quick sizes on CPU, the report's structure, the recorded agreement of Warp with its baselines, target checks and
+failure isolation (no timing asserted); the library baselines (pytorch-kinematics, Pinocchio) against our FK, mimic
+joints included."""
 
 from __future__ import annotations
 
 import importlib.util
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 
+from mgwarp import Robot, Skin
+from mgwarp.bench import libraries, util
 from mgwarp.bench import sections as bench_sections
-from mgwarp.bench import util
+from mgwarp.kinematics import Kinematics
+
+from .test_mimic import GRIPPER
 
 ROOT = Path(__file__).resolve().parents[1]
-SECTIONS = ["fk", "jacobian", "ik"]
+SECTIONS = ["fk", "libraries", "jacobian", "ik"]
 TOL_FK_M = 1e-5  # float32 MP positions vs float64 references [m]
 TOL_JAC = 1e-4  # float32 Jacobian entries vs float64 central differences [m/rad]
 
@@ -35,7 +43,9 @@ def run(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench")
     cmd = [sys.executable, str(ROOT / "tools" / "bench.py"), "--quick", "--device", "cpu", "--only", ",".join(SECTIONS)]
     cmd += ["--json", str(out / "bench.json"), "--markdown", str(out / "bench.md")]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    # one torch/BLAS thread: two threads on a busy 2-core machine made the library rows 10-100x slower
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT, env=env)
     assert proc.returncode == 0, proc.stderr[-4000:]
     return json.loads((out / "bench.json").read_text()), (out / "bench.md").read_text(), proc
 
@@ -83,6 +93,88 @@ def test_fk_rows_agree_with_baselines(run):
         assert r["warp_timing"]["repeats"] >= 1 and r["warp_timing"]["inner"] >= 1
         assert r["warp_frac_of_peak"] is None  # CPU: no peak table entry
         assert r["bytes_moved"] > r["batch"] * r["n_points"] * 12
+
+
+def test_library_rows_agree_with_our_fk(run):
+    """Every installed library has a row at each fk batch size whose MPs agree with Warp's to 1e-6 m; a library that
+    is not installed has one "not installed" row (pytorch-kinematics is in the bench extra, Pinocchio in dev)."""
+    report, markdown, _ = run
+    sec = report["sections"]["libraries"]
+    rows, batches = sec["rows"], bench_sections.SIZES["quick"]["fk"]["batches"]
+    for library in libraries.LIBRARIES:
+        mine = [r for r in rows if r["library"] == library]
+        if libraries.installed(library) is None:
+            assert [r["status"] for r in mine] == ["not installed"]
+            continue
+        assert [r["batch"] for r in mine] == batches and all(r["status"] == "ok" for r in mine), mine
+        for r in mine:
+            assert r["device"] == "cpu" and 0.0 <= r["max_abs_diff_m"] <= bench_sections.LIBRARY_AGREEMENT_M, r
+            assert _finite_positive(r["library_ms"]) and _finite_positive(r["warp_ms"])
+            assert r["library_over_warp"] == pytest.approx(r["library_ms"] / r["warp_ms"])
+        assert f"| {library} {libraries.installed(library)} | cpu |" in markdown
+    assert {t["target"].split(" within")[0] for t in sec["targets"]} == {
+        f"q -> MP agrees with {lib}" for lib in libraries.LIBRARIES
+    }
+
+
+def _library_points(library: str, robot, skin, q: np.ndarray, device: str) -> np.ndarray:
+    if library == "pytorch-kinematics":
+        return libraries.TorchKinematicsPoints(robot, skin, device)(torch.as_tensor(q, device=device)).cpu().numpy()
+    return libraries.PinocchioPoints(robot, skin)(q.astype(np.float64))
+
+
+@pytest.mark.parametrize("library", list(libraries.LIBRARIES))
+def test_library_points_agree_with_our_fk(library, robot, skin, device):
+    """The baselines are independent FKs of the same URDF (pytorch-kinematics in float32, Pinocchio in float64): the
+    MPs they place equal Kinematics.points to 1e-6 m for random configurations of the shipped robot."""
+    if libraries.installed(library) is None:
+        pytest.skip(f"{library} not installed (pip install -e '.[bench]')")
+    if library == "pinocchio" and device != "cpu":
+        pytest.skip("Pinocchio runs on the CPU")
+    q = robot.sample_q(32, seed=5)
+    ours = Kinematics(robot, skin, device=device).points(q)
+    got = _library_points(library, robot, skin, q, device)
+    assert got.shape == ours.shape == (32, skin.n_points, 3)
+    assert np.abs(got - ours).max() <= bench_sections.LIBRARY_AGREEMENT_M
+
+
+@pytest.mark.parametrize("library", list(libraries.LIBRARIES))
+def test_library_points_follow_mimic_joints(library, tmp_path):
+    """A gripper whose two mimic joints follow one leader with multipliers -2 and 10 and offsets: each library sees
+    the followers as ordinary joints and is given ``multiplier * q + offset``; its MPs equal ours, and without the
+    mimic rule (followers at the leader's value) they would not."""
+    if libraries.installed(library) is None:
+        pytest.skip(f"{library} not installed (pip install -e '.[bench]')")
+    path = tmp_path / "gripper.urdf"
+    path.write_text(GRIPPER)
+    robot = Robot.from_file(path)
+    skin = Skin.sample(robot, spacing=0.01)
+    q = np.array([[0.01], [0.027], [0.05]], np.float32)
+    ours = Kinematics(robot, skin).points(q)
+    assert np.abs(_library_points(library, robot, skin, q, "cpu") - ours).max() <= bench_sections.LIBRARY_AGREEMENT_M
+    plain = {name: (leader, 1.0, 0.0) for name, (leader, _, _) in robot.mimic.items()}
+    robot.mimic = plain  # the library's input without the mimic rule
+    assert np.abs(_library_points(library, robot, skin, q, "cpu") - ours).max() > 1e-3
+
+
+def test_library_joint_columns_name_unknown_joints(robot):
+    cols, scale, offset = libraries.joint_columns(robot, robot.joint_names[::-1])
+    np.testing.assert_array_equal(cols, np.arange(robot.dof_count)[::-1])
+    assert (scale == 1).all() and (offset == 0).all()
+    with pytest.raises(ValueError, match="joint 'elbow_typo'"):
+        libraries.joint_columns(robot, ["elbow_typo"])
+
+
+def test_missing_library_gives_a_row_not_a_crash(robot, skin, monkeypatch):
+    monkeypatch.setattr(libraries, "installed", lambda library: None)
+    ctx = bench_sections.Context("cpu", quick=True, _robot=robot, _skin=skin)
+    rows: list = []
+    bench_sections.run_libraries(ctx, rows)
+    assert [(r["library"], r["status"]) for r in rows] == [(lib, "not installed") for lib in libraries.LIBRARIES]
+    table = libraries.format_table(rows)
+    assert table.count("not installed") == len(libraries.LIBRARIES)
+    targets = bench_sections.targets_libraries(ctx, rows)
+    assert all(not t["applicable"] and not t["met"] and t["note"] == "not installed" for t in targets)
 
 
 def test_jacobian_rows_agree_with_baselines(run):

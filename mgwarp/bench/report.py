@@ -6,6 +6,11 @@ Sections (``--only`` picks some, comma-separated, and runs them in the order giv
             Warp q -> MP (articulated FK + skin FK). Per-call time, MPs/s, speedups, achieved bandwidth (fewest
             bytes the kernel must move / time) beside a measured torch copy of the output size and, on GPUs in
             mgwarp.bench.util.PEAK_BANDWIDTH_TBPS, the datasheet HBM peak.
+  libraries q -> MP positions against the libraries users would pick instead, at the fk batch sizes: pytorch-
+            kinematics (its batched FK of the URDF's link frames, then the MPs placed in torch; CPU and, on a CUDA
+            run, CUDA) and Pinocchio (forwardKinematics + updateFramePlacements per configuration, MPs placed in
+            numpy; CPU), each beside Warp q -> MP on the same device, with the largest |MP difference| to Warp.
+            Optional libraries (pip install -e ".[bench]"): a missing one gives a "not installed" row.
   jacobian  MP position Jacobians from q: Warp (FK + Jacobian kernels) vs an analytic batched torch chain and
             torch.func.vmap(jacfwd) through the torch FK chain.
   ik        batched DLS IK (mgwarp.ik) vs newton.ik LM on the same targets, starts and iteration budget, and
@@ -18,7 +23,8 @@ Sections (``--only`` picks some, comma-separated, and runs them in the order giv
   control   closed-loop control step (1 env) and batched-env throughput (tools/bench_control.py).
 
 Correctness comes before timing: fk and jacobian poison their outputs with NaN, require every entry written,
-and record the max abs difference of Warp and of each baseline to float64 references computed without Warp.
+and record the max abs difference of Warp and of each baseline to float64 references computed without Warp;
+libraries records each library's max abs difference to Warp's MPs.
 
 Timing (mgwarp.bench.util): warm-up calls, then the median of repeats, spread = (p90 - p10) / median. On CUDA,
 device regions are timed with CUDA events (wp.Event / torch.cuda.Event; Warp and torch share torch's stream),

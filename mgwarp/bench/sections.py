@@ -18,12 +18,13 @@ from pathlib import Path
 
 from mgwarp.bench import util
 
-SECTION_ORDER = ("fk", "jacobian", "ik", "data", "train", "infer", "control")
+SECTION_ORDER = ("fk", "libraries", "jacobian", "ik", "data", "train", "infer", "control")
 
 #: Default sizes on a GPU, and with --quick (CPU smoke run).
 SIZES = {
     "gpu": {
         "fk": {"batches": [1, 64, 1024, 4096, 16384, 65536], "repeats": 30},
+        "libraries": {"repeats": 10, "cpu_max_batch": 4096},  # the fk batches; CPU rows of a CUDA run up to 4096
         "jacobian": {"batches": [64, 1024, 4096], "points": [64, None], "repeats": 20},
         "ik": {
             "batches": [64, 1024],
@@ -49,6 +50,7 @@ SIZES = {
     },
     "quick": {
         "fk": {"batches": [1, 64, 512], "repeats": 5},
+        "libraries": {"repeats": 5, "cpu_max_batch": None},
         "jacobian": {"batches": [4, 32], "points": [16, None], "repeats": 5},
         "ik": {
             "batches": [16],
@@ -223,6 +225,50 @@ def _write_profile_notes(ctx: Context) -> str:
     )
     util.write_text(out / "PROFILE.md", text)
     return f"Profile mode: commands in {out / 'PROFILE.md'}; Warp FK module sources in {out / 'warp_kernels'}."
+
+
+# libraries ----------------------------------------------------------------------------------------------------------
+#: Agreement asked of q -> MP positions between mgwarp and each library [m].
+LIBRARY_AGREEMENT_M = 1e-6
+
+
+def run_libraries(ctx: Context, rows: list) -> list[str]:
+    bench_libraries = _load("libraries")
+    s = ctx.sizes("libraries")
+    bench = bench_libraries.LibraryBench(
+        ctx.device,
+        ctx.robot,
+        ctx.skin,
+        repeats=ctx.reps(s["repeats"]),
+        warmup=ctx.warm(2),
+        cpu_max_batch=s["cpu_max_batch"],
+    )
+    rows.extend(bench.missing_rows())
+    for batch in ctx.sizes("fk")["batches"]:  # the fk section's batch sizes
+        rows.extend(bench.rows(batch))
+    notes = [
+        "Same q in, MP world positions (batch, N, 3) out, timed per batch beside Warp q->MP (Kinematics.points: "
+        "articulated FK + skin FK) on the library's device; library/Warp > 1 means Warp is faster. "
+        "pytorch-kinematics: Chain.forward_kinematics_tensor (float32), Pinocchio: forwardKinematics + "
+        "updateFramePlacements per configuration (float64); both then place the MPs with one GEMM per link. "
+        "max abs diff: the largest |MP position difference| to Warp over the whole batch, checked before timing."
+    ]
+    if ctx.cuda and s["cpu_max_batch"]:
+        notes.append(f"CPU rows of a CUDA run only up to batch {s['cpu_max_batch']}.")
+    return notes
+
+
+def targets_libraries(ctx: Context, rows: list) -> list[dict]:
+    """Agreement of q -> MP positions with each library, the largest difference over its rows."""
+    out = []
+    for library in _load("libraries").LIBRARIES:
+        mine = [r for r in rows if r["library"] == library]
+        ok = [r["max_abs_diff_m"] for r in mine if r["status"] == "ok"]
+        value = max(ok) if ok else None
+        note = ", ".join(sorted({r["status"] for r in mine if r["status"] != "ok"}))
+        name = f"q -> MP agrees with {library} within {LIBRARY_AGREEMENT_M:g} m"
+        out.append(util.target(name, value, LIBRARY_AGREEMENT_M, "<=", "m", bool(ok), note))
+    return out
 
 
 # jacobian -----------------------------------------------------------------------------------------------------------
@@ -451,6 +497,13 @@ def make_sections() -> dict[str, Section]:
     """The sections; each imports its bench module only when it runs, so one broken import fails one section."""
     return {
         "fk": Section("fk", "Skin-MP forward kinematics", run_fk, _table("fk", "format_table"), targets_fk),
+        "libraries": Section(
+            "libraries",
+            "q -> MP positions vs pytorch-kinematics and Pinocchio",
+            run_libraries,
+            _table("libraries", "format_table"),
+            targets_libraries,
+        ),
         "jacobian": Section(
             "jacobian", "MP point Jacobians", run_jacobian, _table("fk", "format_jacobian_table"), _no_targets
         ),

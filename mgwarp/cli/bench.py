@@ -58,7 +58,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--device", help="Warp/torch device (default: cuda:0 if available, else cpu)")
-    p.add_argument("--only", help="comma-separated sections out of fk,jacobian,ik,data,train,infer,control")
+    p.add_argument("--only", help="comma-separated sections out of fk,libraries,jacobian,ik,data,train,infer,control")
     p.add_argument("--quick", action="store_true", help="small sizes for a CPU smoke run")
     p.add_argument("--repeats", type=int, help="timed repeats for fk, jacobian, ik, train steps, infer")
     p.add_argument("--warmup", type=int, help="warm-up calls for fk and jacobian (default 3)")
