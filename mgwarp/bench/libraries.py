@@ -312,8 +312,8 @@ class LibraryBench:
                 "max_abs_diff_m": diff,
                 "checked_batch_items": batch,
             }
-            if lib == "pytorch-kinematics" or device == "cpu":
-                row["torch_threads"] = torch.get_num_threads()
+            if device == "cpu":
+                row["torch_threads"] = torch.get_num_threads()  # OMP_NUM_THREADS sets it (and numpy's BLAS)
             if device != self.device:  # a CPU row of a CUDA run: also against Warp on the run's device
                 run_ms = self._warp(self.device, q)[1]
                 row |= {
@@ -347,21 +347,24 @@ def run(
 def format_table(rows: list[dict]) -> str:
     """Markdown table of :func:`run` rows."""
     cross = any("run_device_warp_ms" in r for r in rows)
-    head = ["library", "device", "batch", "library [ms]", "Warp q->MP [ms]", "library/Warp"]
+    head = ["library", "device", "batch", "library [ms]", "spread", "Warp q->MP [ms]", "library/Warp"]
     if cross:
         head.append("library/Warp on " + next(r["run_device"] for r in rows if "run_device" in r))
     head += ["max abs diff vs Warp [m]", "note"]
     body = []
     for r in rows:
         if r["status"] != "ok":
-            cells = [r["library"], r["device"], r.get("batch", "—"), "—", "—", "—"] + ["—"] * cross
+            cells = [r["library"], r["device"], r.get("batch", "—"), "—", "—", "—", "—"] + ["—"] * cross
             body.append([str(c) for c in cells + ["—", f"{r['status']}: {r.get('note', '')}".rstrip(": ")]])
             continue
         cells = [f"{r['library']} {r['version']}", r["device"], r["batch"], util.fmt(r["library_ms"])]
+        cells += [f"{100 * r['library_spread']:.0f}%"]
         cells += [util.fmt(r["warp_ms"]), util.fmt(r["library_over_warp"], ".1f") + "x"]
         if cross:
             x = r.get("library_over_run_device_warp")
             cells.append("—" if x is None else util.fmt(x, ".1f") + "x")
         cells += [f"{r['max_abs_diff_m']:.1e}", r["dtype"]]
         body.append([str(c) for c in cells])
-    return util.markdown_table(head, body, ["l", "l"] + ["r"] * (len(head) - 3) + ["l"])
+    table = util.markdown_table(head, body, ["l", "l"] + ["r"] * (len(head) - 3) + ["l"])
+    threads = sorted({r["torch_threads"] for r in rows if "torch_threads" in r})
+    return table + (f"\n\ntorch threads on the CPU: {', '.join(map(str, threads))}." if threads else "")

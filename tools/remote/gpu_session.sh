@@ -6,7 +6,8 @@
 # files are rewritten after every section, so a timeout keeps what finished), the per-kernel breakdown of a
 # one-env control step <= 70 s, the CUDA tests <= 240 s (they took ~180 s on a fresh H100, compiling kernels):
 # the script stays under 9.5 min. The sections with
-# project targets run first, IK (no target) last.
+# project targets run first, then IK (no target) and the library baselines (rows "not installed" unless
+# tools/remote/bench_libraries.sh installed them).
 # pytest -k cuda selects the device-parametrised variants (ids "test_x[cuda:0]", see tests/conftest.py).
 set -uo pipefail
 OUT=${OUT:-/tmp/gpu_out}
@@ -15,7 +16,7 @@ export PYTHONUNBUFFERED=1
 source tools/remote/gpu_env.sh
 t0=$SECONDS
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=csv > "$OUT/gpu.txt" 2>&1
-timeout 240 python tools/bench.py --device cuda:0 --only fk,jacobian,data,train,infer,control,ik --budget 180 \
+timeout 240 python tools/bench.py --device cuda:0 --only fk,jacobian,data,train,infer,control,ik,libraries --budget 180 \
   --json "$OUT/bench.json" --markdown "$OUT/bench.md" > "$OUT/bench_stdout.md" 2> "$OUT/bench_progress.txt"
 echo "bench.py rc=$? at $((SECONDS - t0)) s" >> "$OUT/gpu.txt"
 timeout 70 python tools/bench_control.py --device cuda:0 --envs 1 --modes eager captured --steps 20 --kernel-times 20 \
