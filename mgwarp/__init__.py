@@ -16,6 +16,7 @@ _SUBMODULE = {
     "default_robot_path": "robot",
     "Skin": "skin",
     "SkinError": "skin",
+    "warp_device": "devices",
 }
 __all__ = ["DEFAULT_SPACING", *sorted(_SUBMODULE)]
 __version__ = "0.1.0"

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import warp as wp
 
+from .devices import warp_device
 from .kernels.ik import MOMENT_COUNT, launch_accumulate, launch_solve, targeted_bodies
 from .robot import Robot
 from .skin import Skin
@@ -108,7 +109,7 @@ class IKSolver:
             if not np.isfinite(value) or value <= 0:
                 raise ValueError(f"{name} must be a positive number, got {value}")
         self.robot, self.skin, self.points, self.batch = robot, skin, idx, batch
-        self.device = wp.get_device(device)
+        self.device = wp.get_device(warp_device(device))
         if not np.isfinite(rest_weight) or rest_weight < 0:
             raise ValueError(f"rest_weight must be >= 0, got {rest_weight}")
         self.damping, self.max_step, self.tolerance = float(damping), float(max_step), float(tolerance)

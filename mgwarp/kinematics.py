@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 import warp as wp
 
+from .devices import warp_device
 from .kernels.fk import launch_skin_points
 from .kernels.jacobian import launch_point_jacobians
 from .robot import Robot
@@ -68,7 +69,7 @@ class Kinematics:
             skin.check_robot(robot)
         self.robot = robot
         self.skin = skin
-        self.device = str(wp.get_device(device))
+        self.device = warp_device(device)
         self.check_finite = check_finite
         self._body_q: dict[tuple[str, int], wp.array] = {}
 

@@ -18,6 +18,7 @@ import newton
 import numpy as np
 import warp as wp
 
+from .devices import warp_device
 from .kernels.fk import launch_body_transforms
 
 SUPPORTED_JOINTS = (newton.JointType.REVOLUTE, newton.JointType.PRISMATIC, newton.JointType.FIXED)
@@ -286,14 +287,14 @@ class Robot:
     # device data ------------------------------------------------------------------------------------------------
     def model(self, device: wp.context.Devicelike = "cpu") -> newton.Model:
         """The finalized ``newton.Model`` of this robot on ``device`` (cached)."""
-        key = str(wp.get_device(device))
+        key = warp_device(device)
         if key not in self._models:
             self._models[key] = self.builder.finalize(device=key)
         return self._models[key]
 
     def arrays(self, device: wp.context.Devicelike = "cpu") -> RobotArrays:
         """Joint arrays for the kinematics kernels on ``device`` (cached)."""
-        key = str(wp.get_device(device))
+        key = warp_device(device)
         if key not in self._arrays:
             m = self.model(key)
             rows, cols = np.triu_indices(self.dof_count)

@@ -18,6 +18,7 @@ import warp as wp
 from scipy.spatial import cKDTree
 
 from .defaults import DEFAULT_SPACING
+from .devices import warp_device
 from .fileio import write_stream_atomic
 from .robot import Robot
 
@@ -197,7 +198,7 @@ class Skin:
 
     def arrays(self, device: wp.context.Devicelike = "cpu") -> tuple[wp.array, wp.array, wp.array]:
         """``(link, local_position, local_normal)`` as Warp arrays on ``device`` (cached)."""
-        key = str(wp.get_device(device))
+        key = warp_device(device)
         if key not in self._device_arrays:
             self._device_arrays[key] = (
                 wp.array(self.link, dtype=int, device=key),

@@ -77,12 +77,10 @@ positive_int = int_at_least(1)
 def check_device(device: str) -> str:
     """``device`` if Warp knows it and, for CUDA, torch can use it; else ValueError naming it."""
     import torch
-    import warp as wp
 
-    try:
-        name = str(wp.get_device(device))
-    except (ValueError, RuntimeError) as exc:
-        raise ValueError(f"device {device!r} is not available here ({exc})") from None
+    from ..devices import warp_device
+
+    name = warp_device(device)  # ValueError naming a device Warp does not know here
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"device {device!r}: this torch build or machine has no CUDA")
     return name

@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 import warp as wp
 
+from ..devices import warp_device
 from ..kernels.clearance import launch_clearance, launch_push_out_targets, launch_slot_bounds
 from ..skin import Skin
 from .pairs import ContactPairs, Table
@@ -115,7 +116,7 @@ class Clearance:
         if len(pairs.pairs) and pairs.pairs.max() >= len(skin.link_names):
             raise ValueError("the pair list refers to links the skin does not have")
         self.skin, self.pairs, self.table = skin, pairs, table
-        self.device = wp.get_device(device)
+        self.device = wp.get_device(warp_device(device))
         counts = np.bincount(skin.link, minlength=len(skin.link_names))
         links = np.flatnonzero(counts)  # slots: the links that carry MPs
         slot_of_link = np.full(len(skin.link_names), -1, dtype=np.int32)

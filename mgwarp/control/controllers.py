@@ -22,6 +22,7 @@ import torch
 import warp as wp
 
 from ..defaults import CONTROLLERS
+from ..devices import warp_device
 from ..ik import IKSolver
 from ..robot import Robot
 from ..skin import Skin
@@ -47,8 +48,6 @@ class Controller:
     def __init__(
         self, robot: Robot, skin: Skin, n_worlds: int = 1, device: Any = "cpu", max_step: float = DEFAULT_MAX_STEP
     ):
-        from ..sim.scene import warp_device
-
         if int(n_worlds) < 1:
             raise ValueError(f"n_worlds must be >= 1, got {n_worlds}")
         if not (np.isfinite(max_step) and max_step > 0):

@@ -41,6 +41,7 @@ import torch
 import warp as wp
 
 from ..collision import ClearanceObjective, Table, self_contact_pairs
+from ..devices import warp_device
 from ..ik import IKSolver
 from ..kernels.fk import launch_skin_points
 from ..robot import Robot
@@ -298,7 +299,7 @@ class PushPlanner:
         if table_top is None and table is not None:
             table_top = table.top
         self._clearance_objective = self._objective(q0, pairs, table, table_top) if self.cfg.avoidance else None
-        self.device = str(wp.get_device(device))
+        self.device = warp_device(device)
         self.torch_device = wp.device_to_torch(self.device)
         self.object_names = list(objects)
         self.object_kinds = [objects[n][0] for n in self.object_names]

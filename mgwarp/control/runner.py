@@ -44,9 +44,10 @@ from ..collision import (
     clearance_summary,
     self_contact_pairs,
 )
+from ..devices import warp_device
 from ..robot import Robot
 from ..sim.config import SceneConfig
-from ..sim.scene import Scene, warp_device
+from ..sim.scene import Scene
 from ..skin import Skin
 from .controllers import Controller, make_controller
 from .planner import PlannerConfig, PushPlanner

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 import warp as wp
 
+from ..devices import warp_device
 from ..kinematics import Kinematics
 from ..robot import Robot
 from ..skin import Skin
@@ -80,7 +81,7 @@ class LocalPairs:
             raise ValueError(f"batches must be None (endless) or >= 1, got {batches}")
         skin.check_robot(robot)
         self.robot, self.skin, self.batch_size = robot, skin, int(batch_size)
-        self.device = str(wp.get_device(device))
+        self.device = warp_device(device)
         self.torch_device = torch.device(wp.device_to_torch(self.device))
         self.seed, self.epoch = int(seed), 0
         self.scale_min, self.scale_max, self.p_move = float(scale_min), float(scale_max), float(p_move)

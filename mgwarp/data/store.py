@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
+from ..devices import warp_device
 from ..fileio import remove_stale_temp_files, sha256_file, write_stream_atomic
 from ..progress import Progress
 from ..robot import Robot, default_robot_path
@@ -89,7 +90,7 @@ def generate_dataset(
     if int(workers) != workers or workers < 1:
         raise ValueError(f"workers must be an integer >= 1, got {workers}")
     try:
-        device = str(wp.get_device(device))
+        device = warp_device(device)
     except ValueError as exc:
         raise ValueError(f"unknown Warp device {device!r} ({exc}); use e.g. 'cpu' or 'cuda:0'") from None
     if workers > 1 and device != "cpu":

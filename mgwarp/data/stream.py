@@ -19,6 +19,7 @@ import numpy as np
 import torch
 import warp as wp
 
+from ..devices import warp_device
 from ..kernels.fk import launch_pair_batch
 from ..robot import Robot
 from ..skin import Skin
@@ -64,7 +65,7 @@ class _PairSource:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         skin.check_robot(robot)
         self.robot, self.skin, self.batch_size = robot, skin, batch_size
-        self.device = str(wp.get_device(device))
+        self.device = warp_device(device)
         self.torch_device = torch.device(wp.device_to_torch(self.device))
         self._robot_arrays = robot.arrays(self.device)
         self._skin_link, self._skin_local, _ = skin.arrays(self.device)

@@ -18,6 +18,7 @@ import numpy as np
 import warp as wp
 
 from ..defaults import DEFAULT_TRACKED_REGIONS
+from ..devices import warp_device
 from ..ik import IKSolver
 from ..kernels.traversal import (
     SPLITMIX_GOLDEN,
@@ -274,7 +275,7 @@ def plan_traversals(
     if ids.size == 0:
         raise ValueError("plan_traversals needs at least one traversal id")
     points = np.asarray(points, dtype=np.int64).reshape(-1)
-    dev = wp.get_device(device)
+    dev = wp.get_device(warp_device(device))
     link, local, _ = skin.subset(points).arrays(dev)
     lo, hi = _sampling_range(robot, config, dev)
     q_start = wp.empty((ids.size, robot.dof_count), dtype=float, device=dev)
@@ -349,7 +350,7 @@ class TraversalRunner:
         if n < 1 or slots < 1:
             raise ValueError(f"need n >= 1 traversals and slots >= 1, got {n=}, {slots=}")
         self.robot, self.skin, self.n, self.config, self.seed = robot, skin, int(n), config, seed
-        self.device = wp.get_device(device)
+        self.device = wp.get_device(warp_device(device))
         self.points = tracked_points(skin, config.tracked_regions)
         dev, steps, dof = self.device, config.steps, robot.dof_count
         self.solver = IKSolver(

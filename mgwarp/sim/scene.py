@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import warp as wp
 
+from ..devices import warp_device
 from ..kernels.contact import (
     launch_begin_contact_substep,
     launch_point_shape_contacts,
@@ -52,15 +53,6 @@ class StepInfo:
     object_force: np.ndarray
     object_wrench: np.ndarray
     time: float
-
-
-def warp_device(device: Any) -> str:
-    """The Warp device name of ``device``: a string (``"cpu"``, ``"cuda:0"``), a ``torch.device`` or a Warp device."""
-    if type(device).__module__.startswith("torch"):
-        device = str(device)
-        if device == "cuda":
-            device = "cuda:0"
-    return str(wp.get_device(device))
 
 
 class Scene:
