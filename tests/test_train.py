@@ -445,7 +445,8 @@ def test_bench_train_times_a_whole_round_after_the_first(monkeypatch):
     """On a fake clock, rounds of 1000 batches, a pull 1 s: a round made at its first pull costs 100 s there;
     one made ahead costs 0.05 s more per pull of the round before, and only a fresh stream's first round is made
     at its first pull. Timing the second round whole gives 1.1 s and 1.05 s per batch."""
-    bench = _bench_train()
+    from mgwarp.bench import batches
+
     clock = [0.0]
 
     def source(prefetch: bool):
@@ -464,15 +465,15 @@ def test_bench_train_times_a_whole_round_after_the_first(monkeypatch):
         next_batch.rounds_served = lambda: state["served"]
         return next_batch
 
-    monkeypatch.setattr(bench.time, "perf_counter", lambda: clock[0])
-    assert bench._timed_pulls(source(False), lambda b: None, torch.device("cpu"), 5) == (pytest.approx(1.1), 1000)
-    assert bench._timed_pulls(source(True), lambda b: None, torch.device("cpu"), 5) == (pytest.approx(1.05), 1000)
+    monkeypatch.setattr(batches.time, "perf_counter", lambda: clock[0])
+    assert batches.timed_pulls(source(False), lambda b: None, torch.device("cpu"), 5) == (pytest.approx(1.1), 1000)
+    assert batches.timed_pulls(source(True), lambda b: None, torch.device("cpu"), 5) == (pytest.approx(1.05), 1000)
     short = source(False)
     short.batches_per_round = lambda: 1001  # claims more batches than a round feeds
     with pytest.raises(RuntimeError, match="did not start a new round"):
-        bench._timed_pulls(short, lambda b: None, torch.device("cpu"), 5)
+        batches.timed_pulls(short, lambda b: None, torch.device("cpu"), 5)
     plain = lambda: clock.__setitem__(0, clock[0] + 2.0)  # noqa: E731
-    assert bench._timed_pulls(plain, lambda b: None, torch.device("cpu"), 3) == (pytest.approx(2.0), 3)
+    assert batches.timed_pulls(plain, lambda b: None, torch.device("cpu"), 3) == (pytest.approx(2.0), 3)
 
 
 def test_bench_train_on_the_fly_rows():
@@ -492,6 +493,8 @@ def test_bench_train_on_the_fly_rows():
 def test_bench_train_dataset_rows_and_in_graph_steps():
     """The dataset source of the training benchmark (a generated dataset read by DatasetPairs), and its in-graph
     steps (the CUDA path; on the CPU the same calls run eagerly), which cross an epoch's partial last batch."""
+    from mgwarp.bench import batches
+
     bench = _bench_train()
     rows = bench.run_train(["mlp_1_5m"], "cpu", "dataset", 8, 2, spacing=0.06, data_batches=3, dataset_pairs=600)
     r = rows[0]
@@ -499,7 +502,7 @@ def test_bench_train_dataset_rows_and_in_graph_steps():
     assert r["in_graph_samples_per_s"] is None  # CUDA only
     table = bench.format_train_table(rows)
     assert "| mlp_1_5m | dataset |" in table and "in-graph share" in table
-    next_batch, n_points, n_dof = bench.make_source("dataset", 64, torch.device("cpu"), 0.06, dataset_pairs=600)
+    next_batch, n_points, n_dof = batches.make_source("dataset", 64, torch.device("cpu"), 0.06, dataset_pairs=600)
     source = next_batch.pairs
     assert len(source.pairs) % 64 and len(source) < 12  # the timed steps run into the next epoch
     model = bench._build("mlp_1_5m", n_points, n_dof, torch.device("cpu"))
@@ -510,8 +513,10 @@ def test_bench_train_dataset_rows_and_in_graph_steps():
 def test_bench_train_in_graph_on_the_fly_runs_epochs_as_mgwarp_train():
     """On the fly, the in-graph rows emulate mgwarp train's epochs: two epochs of epoch_steps, the second timed
     whole, with the next epoch's first round made ahead when prefetching."""
+    from mgwarp.bench import batches
+
     bench = _bench_train()
-    next_batch, n_points, n_dof = bench.make_source("onthefly", 16, torch.device("cpu"), 0.06, traversals=2)
+    next_batch, n_points, n_dof = batches.make_source("onthefly", 16, torch.device("cpu"), 0.06, traversals=2)
     source = next_batch.pairs
     source.prefetch = True  # the CUDA default, exercised on the CPU (nothing runs beside the steps here)
     model = bench._build("mlp_1_5m", n_points, n_dof, torch.device("cpu"))

@@ -8,6 +8,8 @@ report) and ``tools/bench_*.py`` (one area each, with more options).
 - :mod:`~mgwarp.bench.fk`: skin-MP FK and MP point Jacobians, Warp vs torch and numpy;
 - :mod:`~mgwarp.bench.ik`: batched DLS IK vs ``newton.ik`` (LM), and traversal tracking;
 - :mod:`~mgwarp.bench.data`: dataset generation and on-the-fly batches;
+- :mod:`~mgwarp.bench.libraries`: q -> MP positions vs pytorch-kinematics and Pinocchio;
+- :mod:`~mgwarp.bench.batches`: the training benchmarks' batch producers, and timing a pull of one;
 - :mod:`~mgwarp.bench.train`: training throughput and inference latency per preset;
 - :mod:`~mgwarp.bench.ddp`: multi-process training throughput;
 - :mod:`~mgwarp.bench.control`: the closed-loop control step, one world and many;

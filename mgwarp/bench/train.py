@@ -3,32 +3,24 @@
 Training: samples/s of full optimiser steps (forward, backward, gradient clipping, AdamW; bf16 autocast on CUDA,
 as ``mgwarp train`` runs them), and with ``--source fk`` or ``--source onthefly`` the share of each step spent
 producing the batch (``fk``: Warp FK of random start/goal configurations; ``onthefly``: ``OnTheFlyPairs`` IK
-traversals). Inference: latency of one batch of 64 (normalise -> network -> denormalise, no input checks), eager
-fp32 and, on CUDA, bf16 autocast, CUDA graph and CUDA graph + bf16; the median of ``--repeats`` synchronised calls.
-The paper's RTX-4090 latencies are printed beside.
+traversals; the batch producers are :mod:`mgwarp.bench.batches`). Inference: latency of one batch of 64
+(normalise -> network -> denormalise, no input checks), eager fp32 and, on CUDA, bf16 autocast, CUDA graph and
+CUDA graph + bf16; the median of ``--repeats`` synchronised calls. The paper's RTX-4090 latencies are printed beside.
 
     python tools/bench_train.py [--device cuda:0] [--presets small_5m medium_25m] [--source fk] [--quick]
 """
 
 from __future__ import annotations
 
-import contextlib
 import gc
 import time
 from collections.abc import Callable
-from pathlib import Path
 
 import torch
-import warp as wp
 
 from mgwarp.bench import util
-from mgwarp.model import (
-    PAPER_N_DOF,
-    PAPER_N_POINTS,
-    build_model,
-    count_parameters,
-    get_preset,
-)
+from mgwarp.bench.batches import Batch, bench_data, make_source, timed_pulls
+from mgwarp.model import build_model, count_parameters, get_preset
 from mgwarp.train import (
     ON_THE_FLY_STEPS_PER_EPOCH,
     GraphedTrainStep,
@@ -47,130 +39,6 @@ PAPER_LATENCY_MS = {
     "xlarge_200m": (35.0, 50.0),
 }
 LATENCY_BATCH = 64
-Batch = tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # m0 (B, N, 3) [m], dm (B, N, 3) [m], dq (B, n_dof) [rad]
-
-
-def make_dataset_pairs(batch: int, device: torch.device, spacing: float, pairs: int, seed: int = 0):
-    """``DatasetPairs`` (train split, shuffled) of a dataset of ``pairs`` pairs generated on ``device`` into a
-    temporary folder, as ``mgwarp train --data DIR`` reads it (the folder goes when the process ends)."""
-    import atexit
-    import shutil
-    import tempfile
-
-    from mgwarp import Robot, Skin
-    from mgwarp.data.store import generate_dataset
-    from mgwarp.data.stream import DatasetPairs
-
-    robot = Robot.default()
-    skin = Skin.sample(robot, spacing=spacing)
-    folder = Path(tempfile.mkdtemp(prefix="bench_train_data_"))
-    atexit.register(shutil.rmtree, folder, ignore_errors=True)
-    generate_dataset(folder / "ds", pairs, robot, skin, seed=seed, device=str(device), progress=False)
-    return DatasetPairs(folder / "ds", "train", batch_size=batch, device=str(device), seed=seed)
-
-
-def make_source(
-    kind: str,
-    batch: int,
-    device: torch.device,
-    spacing: float,
-    seed: int = 0,
-    traversals: int | None = None,
-    dataset_pairs: int = 200_000,
-):
-    """A batch producer and its sizes.
-
-    Args:
-        kind: ``synthetic`` (fixed random tensors), ``fk`` (Warp FK of random pairs), ``onthefly``
-            (``OnTheFlyPairs``) or ``dataset`` (``DatasetPairs`` of a generated dataset, see
-            :func:`make_dataset_pairs`).
-        traversals: ``onthefly`` only: traversals per round (default: ``OnTheFlyPairs``'s, as ``mgwarp train``).
-        dataset_pairs: ``dataset`` only: pairs of the generated dataset.
-
-    Returns:
-        ``(next_batch, n_points, n_dof)``; ``next_batch()`` returns (m0, dm, dq) on ``device``. For ``onthefly``,
-        ``next_batch.new_round()`` makes the next pull run a new round of traversals, and
-        ``next_batch.batches_per_round()`` is how many batches the last round feeds (see :func:`_timed_pulls`).
-        For ``onthefly`` and ``dataset``, ``next_batch.pairs`` is the source (its in-graph batches:
-        :func:`bench_in_graph`).
-    """
-    if kind == "synthetic":
-        g = torch.Generator().manual_seed(seed)
-        m0 = torch.rand(batch, PAPER_N_POINTS, 3, generator=g).to(device)
-        dm = 0.02 * torch.randn(batch, PAPER_N_POINTS, 3, generator=g).to(device)
-        dq = 0.1 * torch.randn(batch, PAPER_N_DOF, generator=g).to(device)
-        return (lambda: (m0, dm, dq)), PAPER_N_POINTS, PAPER_N_DOF
-
-    from mgwarp import Robot, Skin
-
-    robot = Robot.default()
-    skin = Skin.sample(robot, spacing=spacing)
-    if kind == "onthefly":
-        from mgwarp.data.stream import OnTheFlyPairs
-
-        pairs = OnTheFlyPairs(
-            robot,
-            skin,
-            batch,
-            device=str(device),
-            seed=seed,
-            **({} if traversals is None else {"traversals": traversals}),
-        )
-        stream = iter(pairs)
-
-        def next_batch() -> Batch:
-            b = next(stream)
-            return b.m0, b.dm, b.dq
-
-        def new_round() -> None:
-            nonlocal stream
-            stream = iter(pairs)  # a fresh iterator starts with a new round (ids continue)
-
-        next_batch.new_round = new_round
-        next_batch.batches_per_round = lambda: len(pairs.last_pairs) // batch
-        next_batch.rounds_served = lambda: pairs.rounds_served
-        next_batch.pairs = pairs
-        return next_batch, skin.n_points, robot.dof_count
-    if kind == "dataset":
-        pairs = make_dataset_pairs(batch, device, spacing, dataset_pairs, seed)
-        epochs = _epochs(pairs)
-
-        def next_batch() -> Batch:
-            b = next(epochs)
-            return b.m0, b.dm, b.dq
-
-        next_batch.pairs = pairs
-        return next_batch, pairs.skin.n_points, pairs.robot.dof_count
-
-    from mgwarp.kinematics import Kinematics
-
-    kin = Kinematics(robot, skin, device=str(device), check_finite=False)
-    lo, hi = (torch.as_tensor(x, device=device) for x in robot.sampling_limits.T)
-    g = torch.Generator(device=device).manual_seed(seed)
-
-    def next_batch() -> Batch:
-        q0 = lo + (hi - lo) * torch.rand(batch, robot.dof_count, generator=g, device=device)
-        qg = torch.minimum(torch.maximum(q0 + 0.1 * torch.randn(q0.shape, generator=g, device=device), lo), hi)
-        with wp.ScopedStream(wp.stream_from_torch(device)) if device.type == "cuda" else contextlib.nullcontext():
-            m0 = kin.points(q0)
-            mg = kin.points(qg)
-        return m0, mg - m0, qg - q0
-
-    return next_batch, skin.n_points, robot.dof_count
-
-
-def _epochs(source):
-    """The batches of ``source``, epoch after epoch."""
-    epoch = 0
-    while True:
-        source.set_epoch(epoch)
-        yield from source
-        epoch += 1
-
-
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 def _median_ms(fn: Callable[[], object], device: torch.device, warmup: int, repeats: int) -> float:
@@ -211,51 +79,6 @@ def bench_latency(model, m0: torch.Tensor, dm: torch.Tensor, warmup: int, repeat
             out["CUDA graph"] = _median_ms(_graph(forward), device, warmup, repeats)
             out["graph + bf16"] = _median_ms(_graph(forward_bf16), device, warmup, repeats)
     return out
-
-
-def _timed_pulls(next_batch: Callable[[], Batch], work: Callable[[Batch], None], device, pulls: int):
-    """Mean seconds per pull of ``work(next_batch())``, synchronised wall clock, and the pulls timed.
-
-    Plain sources: the mean of ``pulls`` pulls. On-the-fly sources (``next_batch.new_round``) pay for a round of
-    traversals once per round, either all at the round's first pull or, prefetched, spread over the previous
-    round's pulls. So a fresh stream's first round is pulled untimed, and the second round is timed whole, from
-    the pull that serves it (``next_batch.rounds_served()`` counts them) to its last: the round's cost spread
-    over the ``R = next_batch.batches_per_round()`` batches it feeds, whichever way it is paid (``pulls`` unused).
-    """
-    new_round = getattr(next_batch, "new_round", None)
-    if new_round is not None:
-        new_round()
-        served = next_batch.rounds_served
-        work(next_batch())  # the fresh stream's first round (nothing made ahead of it)
-        for _ in range(next_batch.batches_per_round() - 1):
-            work(next_batch())
-        first = served()
-        _sync(device)
-        t0 = time.perf_counter()
-        work(next_batch())
-        if served() != first + 1:
-            raise RuntimeError("the timed pull did not start a new round")
-        pulls = next_batch.batches_per_round()
-        for _ in range(pulls - 1):
-            work(next_batch())
-        _sync(device)
-        if served() != first + 1:
-            raise RuntimeError("a round ended before its batches_per_round() pulls")
-        return (time.perf_counter() - t0) / pulls, pulls
-    _sync(device)
-    t0 = time.perf_counter()
-    for _ in range(pulls):
-        work(next_batch())
-    _sync(device)
-    return (time.perf_counter() - t0) / pulls, pulls
-
-
-def bench_data(next_batch: Callable[[], Batch], device: torch.device, batches: int) -> float:
-    """Mean time to produce one batch [s] from ``batches`` synchronised pulls (on the fly: a whole round's mean,
-    see :func:`_timed_pulls`)."""
-    next_batch()
-    seconds, _ = _timed_pulls(next_batch, lambda batch: None, device, batches)
-    return seconds
 
 
 def _step_fn(model, graphed: bool = False) -> Callable[[Batch], None]:
@@ -303,7 +126,8 @@ def _check_graphed(step) -> None:
 
 def bench_pipeline(model, next_batch: Callable[[], Batch], warmup: int, steps: int, graphed: bool = False):
     """Training samples/s of steps that each pull a fresh batch first: the mean of ``steps`` steps (on the fly: a
-    whole round's mean, see :func:`_timed_pulls`), synchronised wall clock. Returns ``(samples/s, steps timed)``."""
+    whole round's mean, see :func:`~mgwarp.bench.batches.timed_pulls`), synchronised wall clock. Returns
+    ``(samples/s, steps timed)``."""
     device = model.normalizer.dq_mean.device
     step = _step_fn(model, graphed)
     for _ in range(max(warmup, step.graphed.warmup + 1) if graphed else warmup):
@@ -314,7 +138,7 @@ def bench_pipeline(model, next_batch: Callable[[], Batch], warmup: int, steps: i
         sizes.append(len(batch[0]))
         step(batch)
 
-    seconds, n = _timed_pulls(next_batch, work, device, steps)
+    seconds, n = timed_pulls(next_batch, work, device, steps)
     _check_graphed(step)
     return sizes[-1] / seconds, n
 
@@ -346,11 +170,11 @@ def bench_in_graph(model, source, warmup: int, steps: int, epoch_steps: int = ON
             source.set_epoch(epoch)
             items = source.iter_in_graph(graph_batches)
             if epoch == 1:
-                _sync(device)
+                util.synchronize(str(device))
                 t0 = time.perf_counter()
             for _ in range(epoch_steps):
                 work(next(items))
-        _sync(device)
+        util.synchronize(str(device))
         seconds, n = (time.perf_counter() - t0) / epoch_steps, epoch_steps
     else:
         epoch = [0]
@@ -364,7 +188,7 @@ def bench_in_graph(model, source, warmup: int, steps: int, epoch_steps: int = ON
         stream = items()
         for _ in range(max(warmup, graph_step.warmup + 1)):
             work(next(stream))
-        seconds, n = _timed_pulls(lambda: next(stream), work, device, steps)
+        seconds, n = timed_pulls(lambda: next(stream), work, device, steps)
     _check_graphed(step)
     if device.type == "cuda" and graph_step.replays == 0:
         raise RuntimeError("the in-graph training step never replayed its graph")
