@@ -128,6 +128,7 @@ def test_data_generate_resume_of_a_folder_without_a_dataset(tmp_path, capsys):
     assert "holds no dataset to resume (it has no manifest.json" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_cli_panda_outside_its_package_tree(tmp_path, capsys):
     """The Panda URDF copied out of its package tree: every verb that takes a robot file exits non-zero with one
     error line naming the first unresolved URI; with --package-dir the robot is the original one (the same

@@ -62,6 +62,7 @@ def _check_meta(meta: dict) -> None:
     assert {"warp", "torch", "newton", "numpy", "python"} <= meta["versions"].keys()
 
 
+@pytest.mark.slow
 def test_report_structure(run):
     report, markdown, proc = run
     _check_meta(report["meta"])
@@ -78,6 +79,7 @@ def test_report_structure(run):
     assert proc.stdout == markdown
 
 
+@pytest.mark.slow
 def test_fk_rows_agree_with_baselines(run):
     report, _, _ = run
     bench = bench_sections
@@ -95,6 +97,7 @@ def test_fk_rows_agree_with_baselines(run):
         assert r["bytes_moved"] > r["batch"] * r["n_points"] * 12
 
 
+@pytest.mark.slow
 def test_library_rows_agree_with_our_fk(run):
     """Every installed library has a row at each fk batch size whose MPs agree with Warp's to 1e-6 m; a library that
     is not installed has one "not installed" row (pytorch-kinematics is in the bench extra, Pinocchio in dev)."""
@@ -177,6 +180,7 @@ def test_missing_library_gives_a_row_not_a_crash(robot, skin, monkeypatch):
     assert all(not t["applicable"] and not t["met"] and t["note"] == "not installed" for t in targets)
 
 
+@pytest.mark.slow
 def test_jacobian_rows_agree_with_baselines(run):
     report, _, _ = run
     rows = report["sections"]["jacobian"]["rows"]
@@ -190,6 +194,7 @@ def test_jacobian_rows_agree_with_baselines(run):
             assert _finite_positive(r[key]), (key, r[key])
 
 
+@pytest.mark.slow
 def test_ik_rows_compare_both_solvers(run):
     report, _, _ = run
     rows = report["sections"]["ik"]["rows"]
@@ -199,6 +204,7 @@ def test_ik_rows_compare_both_solvers(run):
     assert any(r["table"] == "traverse" for r in rows)
 
 
+@pytest.mark.slow
 def test_targets_have_booleans(run):
     report, markdown, _ = run
     fk = report["sections"]["fk"]["targets"]

@@ -9,6 +9,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from mgwarp import Skin
 from mgwarp.cli import build_parser, main
@@ -36,6 +37,7 @@ def test_skin_build_into_an_existing_folder_writes_skin_npz(tmp_path, capsys, ro
     assert not tmp_path.with_suffix(".npz").exists()
 
 
+@pytest.mark.slow
 def test_demo_runs_the_whole_pipeline(tmp_path, capsys):
     args = ["demo", "--out", str(tmp_path), "--pairs", "3000", "--epochs", "1", "--width", "32", "--depth", "1"]
     assert main([*args, "--max-steps", "20", "--spacing", "0.045"]) == 0

@@ -489,6 +489,7 @@ def test_ik_clearance_gradient_matches_finite_differences(robot, skin, pairs, te
 
 
 # collision-free traversals ------------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_a_clearance_dataset_has_no_state_in_self_contact_or_in_the_table(robot, skin, tmp_path):
     """A small dataset generated with TraversalConfig(clearance=True): every stored state is clear by brute force
     (no MP pair of a checked link pair closer than 20 mm, no MP sphere below the table top over it), while the

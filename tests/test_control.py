@@ -53,6 +53,7 @@ def checkpoint(robot, small_skin, tmp_path_factory):
     return train(config, source, None, robot, small_skin)["run_dir"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["dls", "learned", "hybrid"])
 def test_controllers_reduce_the_morphology_error(robot, small_skin, checkpoint, name):
     kin = Kinematics(robot, small_skin)
@@ -72,6 +73,7 @@ def test_controllers_reduce_the_morphology_error(robot, small_skin, checkpoint, 
     assert np.mean(after) < bound * np.mean(before), (name, np.mean(before), np.mean(after))
 
 
+@pytest.mark.slow
 def test_unknown_controller_missing_checkpoint_and_gain(robot, small_skin, checkpoint):
     with pytest.raises(ValueError, match="unknown controller"):
         make_controller("pid", robot, small_skin)
@@ -82,6 +84,7 @@ def test_unknown_controller_missing_checkpoint_and_gain(robot, small_skin, check
     assert make_controller("hybrid", robot, small_skin, checkpoint=checkpoint, gain=0.7).learned.gain == 0.7
 
 
+@pytest.mark.slow
 def test_another_skin_with_the_same_count_and_a_truncated_model_are_refused(robot, small_skin, checkpoint, tmp_path):
     """The run's skin.npz, not only the MP count, must match; an unreadable model file is a CheckpointError."""
     import dataclasses
@@ -106,6 +109,7 @@ def test_another_skin_with_the_same_count_and_a_truncated_model_are_refused(robo
         make_controller("learned", robot, small_skin, checkpoint=model)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task", TASKS)
 def test_tasks_run_closed_loop_for_a_few_hundred_steps(robot, small_skin, task, tmp_path):
     spec = make_task(task, robot)
@@ -119,6 +123,7 @@ def test_tasks_run_closed_loop_for_a_few_hundred_steps(robot, small_skin, task, 
     assert all(p.is_file() for p in plot_result(result, spec, tmp_path))
 
 
+@pytest.mark.slow
 def test_forearm_line_push_drives_the_box_along_its_push_line(robot, skin):
     """The simultaneous task's left-forearm push alone, to its end: the box goes to its target along the push
     line, pushed by the forearm (the scored MPs are forearm MPs, tracked by the plan), touching nothing else. On the
@@ -145,6 +150,7 @@ def test_forearm_line_push_drives_the_box_along_its_push_line(robot, skin):
     assert s["stray_contact_steps"] == 0
 
 
+@pytest.mark.slow
 def test_hand_pushes_of_the_cylinder_reach_its_target_and_the_flat_hand_dips_less(robot, skin):
     """The sequential task's cylinder push alone, as a point push and as a face push, with the plans from before
     collision-free pushing (``avoidance=False``: the planner's own table floor alone): both bring the cylinder to

@@ -265,6 +265,7 @@ def test_resume_after_interruption_gives_the_same_dataset(robot, small_skin, tmp
         _generate(tmp_path / "part", robot, small_skin, resume=True, n_pairs=1600)
 
 
+@pytest.mark.slow
 def test_worker_processes_write_the_same_dataset(robot, small_skin, tmp_path):
     """Shards made by two spawned worker processes, also when resuming, equal those of one process."""
     full = _generate(tmp_path / "one", robot, small_skin, n_pairs=2500)

@@ -91,6 +91,7 @@ def runs(tmp_path_factory, dataset):
     return root / "ddp", root / "one", ddp
 
 
+@pytest.mark.slow
 def test_two_ranks_train_like_one_process_on_the_global_batch(runs):
     ddp, one, _ = runs
     a, b = _weights(ddp), _weights(one)
@@ -108,6 +109,7 @@ def test_two_ranks_train_like_one_process_on_the_global_batch(runs):
     assert history_a[-1]["train_loss"] < history_a[0]["train_loss"]
 
 
+@pytest.mark.slow
 def test_only_rank_zero_writes_the_run(runs):
     ddp, one, launch = runs
     files = _files(ddp)
@@ -122,6 +124,7 @@ def test_only_rank_zero_writes_the_run(runs):
     assert saved["train"]["batch_size"] == GLOBAL_BATCH and saved["train"]["device"] == "cpu"
 
 
+@pytest.mark.slow
 def test_distributed_resume_equals_the_uninterrupted_run(tmp_path, dataset):
     """With noise injection and dropout on, so that every rank's RNG state must come back from the checkpoint."""
     model = _model_json(tmp_path, dropout=0.1)

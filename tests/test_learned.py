@@ -155,6 +155,7 @@ def test_policy_rejects_bad_inputs(robot, skin):
         PolicyConfig(iterations=0)
 
 
+@pytest.mark.slow
 def test_train_local_smoke(tmp_path):
     from mgwarp.model.checkpoint import load_model
     from mgwarp.train.config import LocalTrainConfig
@@ -171,6 +172,7 @@ def test_train_local_smoke(tmp_path):
         assert load_model(out / "model.safetensors").config.width == 16
 
 
+@pytest.mark.slow
 def test_workspace_states_put_both_hands_over_the_table(robot, skin):
     """The shipped model's training states (``--states workspace``): the configurations (of 40 x 20,000 drawn; at
     most 20,000 kept) within the limits whose hand MPs' centres lie over the table in front, checked on a sample by
@@ -190,6 +192,7 @@ def test_workspace_states_put_both_hands_over_the_table(robot, skin):
         assert np.all((c[:, 2] > table) & (c[:, 2] < table + 0.30))
 
 
+@pytest.mark.slow
 def test_train_local_command_writes_a_run_the_controllers_load(tmp_path, capsys):
     """``mgwarp train-local`` (the command of the shipped model, mgwarp/assets/learned_small.json) on states around
     the tasks' start pose: its options reach LocalTrainConfig and the run folder holds the model and its record."""
@@ -209,6 +212,7 @@ def test_train_local_command_writes_a_run_the_controllers_load(tmp_path, capsys)
     assert "invalid choice: 'huber'" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_shipped_small_model_tracks_the_plan_alone(robot):
     """The shipped CPU model, the network alone with FK feedback, on the first 120 steps of the sequential task:
     a broken model (or the old one-shot law) leaves contact points centimetres from the plan."""

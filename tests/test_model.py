@@ -113,6 +113,7 @@ def test_every_fusion_and_backbone_trains(backbone, fusion, extra):
     assert out.shape == (B, DOF) and torch.isfinite(out).all()
 
 
+@pytest.mark.slow
 def test_tiny_model_overfits_linear_map():
     g = torch.Generator().manual_seed(0)
     n_points, n_dof, samples = 8, 3, 64

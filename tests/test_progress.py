@@ -12,6 +12,8 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 from mgwarp.progress import Progress
 
 LINE = re.compile(
@@ -81,6 +83,7 @@ def test_a_progress_left_without_close_stops_writing_once_collected():
     assert not thread.is_alive()
 
 
+@pytest.mark.slow
 def test_data_generation_and_training_log_progress_when_piped(tmp_path):
     """`mgwarp data generate` and `mgwarp train` with stdout and stderr piped into one stream: progress lines
     (here at every update) with done/total and an ETA, before the summary they lead to."""

@@ -27,6 +27,7 @@ def kin(robot, small_skin):
     return Kinematics(robot, small_skin)
 
 
+@pytest.mark.slow
 def test_a_finished_run_trains_longer_and_cleans_a_killed_writers_temp_files(tmp_path, kin, robot, small_skin, capsys):
     """2 epochs, then resumed with epochs=4: the first two epochs are kept as they were, the next two follow the
     warm-up + cosine schedule of 4 epochs (16 steps) from where the run stood; fewer epochs than saved, or another

@@ -136,6 +136,7 @@ def test_stage_groups_checked_parts_into_folders_under_the_carry_size(tmp_path, 
     assert transfer.unpack(folders, tmp_path / "b")[0].startswith("backbone/gnn/seed2: resumable from epoch 4")
 
 
+@pytest.mark.slow
 def test_a_run_cut_off_on_one_machine_finishes_on_another_as_if_never_stopped(tmp_path, monkeypatch):
     """A tiny sweep run killed after its first of two epochs is sent by `gpu_sweep.sh --send`, staged, received
     into a fresh machine's folders and resumed by the next `gpu_sweep.sh` call there: its metrics are those of

@@ -57,6 +57,7 @@ def _sequential_first_push(robot):
     return spec
 
 
+@pytest.mark.slow
 def test_a_world_of_a_batch_runs_as_it_would_alone(robot, skin, device):
     """Three worlds (world 0 nominal, 1 and 2 perturbed) for 160 steps, through the approach and into the push:
     world 2's logs equal a one-world loop started where world 2 starts."""
@@ -76,6 +77,7 @@ def test_a_world_of_a_batch_runs_as_it_would_alone(robot, skin, device):
     np.testing.assert_allclose(many.log["object_xy"][0, 0, 0], [0.30, 0.22], atol=1e-6)  # world 0 nominal
 
 
+@pytest.mark.slow
 def test_every_world_replans_from_its_own_object_poses(robot, skin):
     """World 1's box starts 2 cm off and turned 5 deg; world 0's box is moved 15 mm / 10 mm in the middle of its
     push (``Scene.move_object``). Each world's planner re-aims from its own box's pose and delivers it; the summary
@@ -119,6 +121,7 @@ def test_run_task_is_a_one_world_loop(robot, skin):
     assert set(s) >= {"contact_error_median_mm", "object_final_error_mm", "table_depth_max_mm", "stray_contact_steps"}
 
 
+@pytest.mark.slow
 def test_success_needs_a_collision_free_run_and_reached_keeps_the_object_bound(robot, skin):
     """The simultaneous task with dls as before (``avoidance=False``) and by default: the old plan delivers both
     boxes (``reached``) with the right forearm in the torso and the hand in the table, so it is no ``success``; the
@@ -145,6 +148,7 @@ def test_perturbations_are_drawn_within_the_limits_and_world_zero_is_nominal(rob
         Perturbation(q0_std=-1.0).draw(spec.q0, robot, 2, 2)
 
 
+@pytest.mark.slow
 def test_observation_noise_reaches_the_controller_only_and_repeats(robot, skin, device):
     """``Perturbation.observation_noise``: the controller sees M + N(0, sigma) per MP coordinate, new every step;
     the learned controller (the shipped model; its first evaluation reads M0) commands otherwise than without

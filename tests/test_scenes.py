@@ -79,6 +79,7 @@ def test_scene_script_help_says_what_runs_where(monkeypatch, capsys):
     assert "device of the whole loop (scene, planner, controller)" in text and "default: the task's length" in text
 
 
+@pytest.mark.slow
 def test_scene_script_hides_warp_module_loads(tmp_path):
     """In a fresh process (the test process has loaded the kernels already): no ``Module ... load`` lines."""
     import subprocess

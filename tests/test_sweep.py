@@ -198,6 +198,7 @@ def test_max_minutes_stops_after_the_current_run(tiny_sweep, tmp_path, capsys):
     assert seeds == [1, 0, 0, 0]
 
 
+@pytest.mark.slow
 def test_time_limit_stops_a_run_after_an_epoch_and_the_next_call_finishes_it(tiny_sweep, tmp_path, capsys):
     """--time-limit already spent: the first run stops after epoch 1 of 2 with a checkpoint and no result, no
     further run starts; the same command without the limit resumes it to the metrics of an unlimited sweep."""
@@ -241,6 +242,7 @@ def test_a_sweep_killed_mid_run_has_tables_of_the_runs_it_finished(tiny_sweep, t
     assert (tmp_path / "backbone" / "curves.png").is_file()
 
 
+@pytest.mark.slow
 def test_variants_trains_only_those_and_tables_every_finished_run(tiny_sweep, tmp_path, capsys):
     """--variants cnn trains only the CNN; a later --variants mlp trains only the MLP, and its tables also hold the
     CNN runs finished before."""
@@ -397,6 +399,7 @@ def test_mean_predictor_reference():
     assert runs.mean_predictor_loss(train, shifted) == pytest.approx(expected)
 
 
+@pytest.mark.slow
 def test_gpu_sweep_script_resumes_outside_the_checkout_and_packs_the_results(tiny_sweep, tmp_path):
     """tools/remote/gpu_sweep.sh (here on the CPU): runs under SWEEP_ROOT, seeded from the tracked results; a second
     call skips the finished run; the archive holds result files but no checkpoints, weights or data."""
@@ -477,6 +480,7 @@ def _gated_python(folder: Path, gate: Path) -> None:
     script.chmod(0o755)
 
 
+@pytest.mark.slow
 def test_gpu_sweep_detached_sweep_outlives_its_call_and_is_followed_by_wait(tiny_sweep, tmp_path):
     """`gpu_study_session.sh` (here on the CPU, no benchmark) makes the data and calls `gpu_sweep.sh --start`,
     which leaves a sweep running in its own session: killing the call's process group, as the lent machine does
@@ -548,6 +552,7 @@ def test_gpu_sweep_detached_sweep_outlives_its_call_and_is_followed_by_wait(tiny
     assert "ended with status 0" in call("--wait", "backbone", "1")  # a finished sweep: its status again
 
 
+@pytest.mark.slow
 def test_a_run_locked_by_another_process_is_skipped_then_trained_once_released(tiny_sweep, tmp_path, capsys):
     """A run whose lock another process holds is skipped (no result), and trained by the next call once the
     lock is released; the lock file lives in OUT/<study>/.locks, not in the run folders."""
@@ -628,6 +633,7 @@ def test_devices_all_is_every_cuda_device_or_a_clear_error(monkeypatch):
     assert sweep_lib.expand_devices(["cpu", "cpu"]) == ["cpu", "cpu"]
 
 
+@pytest.mark.slow
 def test_devices_pool_trains_every_run_once_across_workers(tiny_sweep, tmp_path, capfd):
     """--devices cpu cpu: two worker processes share the runs through their locks; every run is trained exactly
     once, each worker's lines carry its device, and the tables written at the end hold every run."""

@@ -111,6 +111,7 @@ def test_bench_ddp_regenerates_until_the_train_split_is_big_enough(tmp_path, mon
         tool.make_dataset_for(tmp_path / "again", 640, "cpu", None, 1, tries=1)
 
 
+@pytest.mark.slow
 def test_bench_help_describes_every_option_without_the_warp_banner():
     import sys
 
@@ -127,6 +128,7 @@ def test_bench_help_describes_every_option_without_the_warp_banner():
             assert "default" in " ".join(lines[line : line + 3]), (name, option)
 
 
+@pytest.mark.slow
 def test_probe_learned_law_tables_and_skin_check(tmp_path, capsys):
     import dataclasses
     import json
@@ -222,6 +224,7 @@ def test_profile_round_times_rounds_and_names_the_hot_functions(capsys):
     assert "--rounds and --traversals must be >= 1" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_split_gap_fresh_pairs_and_table(tmp_path, capsys):
     from mgwarp.data.pairs import FRESH_PAIRS_SEED, IntervalMixture, fresh_pairs
     from mgwarp.data.stream import DatasetPairs
@@ -259,6 +262,7 @@ def test_split_gap_fresh_pairs_and_table(tmp_path, capsys):
     assert "missing" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_bench_data_compares_worker_processes_with_one(robot):
     from mgwarp import Skin
 
@@ -291,6 +295,7 @@ def test_gpu_model_join_checks_the_parts(tmp_path):
     assert usage.returncode == 0 and "--join DIR" in usage.stdout
 
 
+@pytest.mark.slow
 def test_bench_backbones_times_every_cnn_path_and_projects_a_full_run(tmp_path, capsys):
     bench = _load("bench_backbones")
     out = tmp_path / "bb.json"
@@ -318,6 +323,7 @@ def test_bench_backbones_times_every_cnn_path_and_projects_a_full_run(tmp_path, 
     assert type(model.backbone).layout == "channels_last"  # set on the module, not its class
 
 
+@pytest.mark.slow
 def test_bench_backbones_times_every_gnn_path(tmp_path):
     bench = _load("bench_backbones")
     seen = []  # the report is rewritten after every row
@@ -410,6 +416,7 @@ def test_bench_backbones_states_the_flop_bound_time_at_the_named_gpus_bf16_peak(
     assert "| 4.00 | 64,000 | 2.00x | 1.00 | 25% | 3.2 GiB | 80 s | 4.0 min |" in line
 
 
+@pytest.mark.slow
 def test_gpu_backbones_script_writes_one_markdown_and_one_json(tmp_path):
     """`tools/remote/gpu_backbones.sh` here on the CPU, with no time for any row (BUDGET 0) and no data: the report and
     its JSON in $OUT, every row and profile listed as skipped, and nothing else there."""
@@ -431,6 +438,7 @@ def test_gpu_backbones_script_writes_one_markdown_and_one_json(tmp_path):
     assert bad.returncode == 1 and "BUDGET must be a whole number" in bad.stderr
 
 
+@pytest.mark.slow
 def test_bench_backbones_reports_a_failing_variant_and_runs_the_others(tmp_path, monkeypatch, capsys):
     bench = _load("bench_backbones")
     real = bench.bench_training
@@ -499,6 +507,7 @@ def test_bench_control_runs(device):
     assert "| dls | 2 |" in table and "captured steps/s" in table and "controller alone" in table
 
 
+@pytest.mark.slow
 def test_bench_control_kernel_breakdown_and_scene_settings(capsys):
     """Kernel shares sum to one, the IK kernels are among them; several substep counts and a solver option from
     the command line give one labelled row each, fewer launches with fewer substeps and one collision pass."""

@@ -94,6 +94,7 @@ def tiny_config(out: Path, **overrides) -> TrainConfig:
     return TrainConfig(**(fields | overrides))
 
 
+@pytest.mark.slow
 def test_tiny_model_overfits(tmp_path, pairs, robot, small_skin):
     config = tiny_config(tmp_path, epochs=40, checkpoint_every=40, model=TINY_MODEL | {"noise_std": 0.0})
     summary = train.train(config, *pairs, robot, small_skin)
@@ -106,6 +107,7 @@ def test_tiny_model_overfits(tmp_path, pairs, robot, small_skin):
     assert len((tmp_path / "metrics.csv").read_text().splitlines()) == 41
 
 
+@pytest.mark.slow
 def test_resume_equals_uninterrupted_run(tmp_path, kin, pairs, robot, small_skin):
     _, val = pairs
     config = tiny_config(tmp_path / "a", epochs=4)
@@ -129,6 +131,7 @@ def test_resume_equals_uninterrupted_run(tmp_path, kin, pairs, robot, small_skin
     assert [p.name for p in list_checkpoints(tmp_path / "b")] == ["epoch_0002", "epoch_0004"]  # keep 2
 
 
+@pytest.mark.slow
 def test_a_run_past_its_stop_time_checkpoints_and_resumes_like_an_uninterrupted_run(
     tmp_path, kin, pairs, robot, small_skin, capsys
 ):
@@ -152,6 +155,7 @@ def test_a_run_past_its_stop_time_checkpoints_and_resumes_like_an_uninterrupted_
         dataclasses.replace(config, stop_by=-1.0)
 
 
+@pytest.mark.slow
 def test_best_weights_are_the_best_epochs_with_sparse_checkpoints(tmp_path, kin, pairs, robot, small_skin):
     """best.safetensors holds the weights of the epoch with the lowest val loss, also when checkpoints are written
     only every few epochs (the reference: the same run checkpointing every epoch, all kept)."""
@@ -170,6 +174,7 @@ def test_best_weights_are_the_best_epochs_with_sparse_checkpoints(tmp_path, kin,
     assert run["best_val_loss"] == min(losses)
 
 
+@pytest.mark.slow
 def test_checkpoint_round_trip_and_evaluate(tmp_path, pairs, robot, small_skin):
     summary = train.train(tiny_config(tmp_path, epochs=1), *pairs, robot, small_skin)
     ckpt = Path(summary["checkpoint"])
@@ -186,6 +191,7 @@ def test_checkpoint_round_trip_and_evaluate(tmp_path, pairs, robot, small_skin):
     assert "morphology error [mm]" in table and table.startswith("| metric | value |")
 
 
+@pytest.mark.slow
 def test_corrupt_checkpoint_and_mismatched_config_are_named(tmp_path, pairs, robot, small_skin):
     config = tiny_config(tmp_path, epochs=1)
     summary = train.train(config, *pairs, robot, small_skin)
@@ -209,6 +215,7 @@ def test_corrupt_checkpoint_and_mismatched_config_are_named(tmp_path, pairs, rob
         evaluate(model_file, pairs[1], robot, small_skin)
 
 
+@pytest.mark.slow
 def test_truncated_state_is_detected_on_resume(tmp_path, pairs, robot, small_skin):
     config = tiny_config(tmp_path, epochs=1)
     ckpt = Path(train.train(config, *pairs, robot, small_skin)["checkpoint"])
@@ -295,6 +302,7 @@ def test_cli_model_list_prints_every_preset(capsys):
     assert all(f"| {name} |" in out for name in PRESETS) and "N = 200" in out
 
 
+@pytest.mark.slow
 def test_cli_train_resume_and_eval(tmp_path, monkeypatch, capsys, pairs, robot, small_skin):
     opened = []
 
@@ -326,6 +334,7 @@ def test_cli_train_resume_and_eval(tmp_path, monkeypatch, capsys, pairs, robot, 
         _cli(["train", "--out", str(tmp_path / "new")])
 
 
+@pytest.mark.slow
 def test_cli_time_limit_stops_and_resume_ignores_the_saved_limit(
     tmp_path, monkeypatch, capsys, pairs, robot, small_skin
 ):
@@ -345,6 +354,7 @@ def test_cli_time_limit_stops_and_resume_ignores_the_saved_limit(
         _cli([*base, "--out", str(tmp_path / "other"), "--time-limit", "-5"])
 
 
+@pytest.mark.slow
 def test_cli_on_real_sources(tmp_path, capsys, robot, small_skin):
     """`--data` (DatasetPairs over generated shards) and `--on-the-fly` (OnTheFlyPairs) through the CLI."""
     from mgwarp.data import store
@@ -410,6 +420,7 @@ def test_cli_train_defaults_to_a_cpu_sized_preset_on_the_cpu(tmp_path, monkeypat
     assert resumed.preset == "medium_10m"
 
 
+@pytest.mark.slow
 def test_cli_train_warns_about_an_incomplete_dataset(tmp_path, capsys, robot, small_skin):
     from mgwarp.data import store
     from mgwarp.data.traversal import TraversalConfig
@@ -426,6 +437,7 @@ def test_cli_train_warns_about_an_incomplete_dataset(tmp_path, capsys, robot, sm
     assert f"dataset {data} is incomplete: 1 of about" in err and "of 2000 pairs" in err and "--resume" in err
 
 
+@pytest.mark.slow
 def test_bench_train_rows():
     bench = _bench_train()
     rows = bench.run(["small_5m"], "cpu", "fk", train_batch=2, steps=1, repeats=1, spacing=0.06, data_batches=1)
@@ -476,6 +488,7 @@ def test_bench_train_times_a_whole_round_after_the_first(monkeypatch):
     assert batches.timed_pulls(plain, lambda b: None, torch.device("cpu"), 3) == (pytest.approx(2.0), 3)
 
 
+@pytest.mark.slow
 def test_bench_train_on_the_fly_rows():
     bench = _bench_train()
     rows = bench.run_train(
@@ -490,6 +503,7 @@ def test_bench_train_on_the_fly_rows():
     assert "| mlp_1_5m | onthefly |" in bench.format_train_table(rows)
 
 
+@pytest.mark.slow
 def test_bench_train_dataset_rows_and_in_graph_steps():
     """The dataset source of the training benchmark (a generated dataset read by DatasetPairs), and its in-graph
     steps (the CUDA path; on the CPU the same calls run eagerly), which cross an epoch's partial last batch."""
@@ -510,6 +524,7 @@ def test_bench_train_dataset_rows_and_in_graph_steps():
     assert rate > 0 and steps == 12 and source.epoch >= 1
 
 
+@pytest.mark.slow
 def test_bench_train_in_graph_on_the_fly_runs_epochs_as_mgwarp_train():
     """On the fly, the in-graph rows emulate mgwarp train's epochs: two epochs of epoch_steps, the second timed
     whole, with the next epoch's first round made ahead when prefetching."""
@@ -552,6 +567,7 @@ def test_cli_resume_names_a_missing_run_and_other_data_first(tmp_path, monkeypat
         _cli(["eval", str(out), "--on-the-fly", "--batches", "-1"])
 
 
+@pytest.mark.slow
 def test_warmup_covering_the_whole_run_is_reported(tmp_path, pairs, robot, small_skin, capsys):
     train.train(tiny_config(tmp_path / "a", epochs=1, warmup_steps=10), *pairs, robot, small_skin)
     assert "covers the whole run (4 steps)" in capsys.readouterr().err
@@ -586,6 +602,7 @@ def _batches(dev: torch.device, sizes: list[int], n_points: int = 40):
     return out
 
 
+@pytest.mark.slow
 def test_graphed_train_step_matches_eager_steps(device):
     """Same losses and weights as train_step, step for step, through warm-up, capture, replays, a scheduled lr and
     a batch of another size (eager); on CUDA the steps after the warm-up are graph replays."""
@@ -608,6 +625,7 @@ def test_graphed_train_step_matches_eager_steps(device):
         assert graphed.graph is None and graphed.replays == 0
 
 
+@pytest.mark.slow
 def test_graphed_train_step_draws_new_noise_every_replay(device):
     """With noise injection, bf16 autocast (CUDA) and a seeded generator, the captured step still draws fresh noise
     per step (the generator is registered with the graph) and the losses stay finite."""
@@ -623,6 +641,7 @@ def test_graphed_train_step_draws_new_noise_every_replay(device):
         assert graphed.failure is None and graphed.replays == 4
 
 
+@pytest.mark.slow
 def test_graphed_run_writes_portable_checkpoints(tmp_path, kin, pairs, robot, small_skin, device):
     """``mgwarp train --cuda-graph`` on ``device`` (graphed on CUDA) records float learning rates and writes
     checkpoints whose optimiser state has a float lr and capturable off: a run cut off there resumes on the CPU."""
