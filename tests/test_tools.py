@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import warp as wp
 
+from mgwarp.bench import backbones
 from mgwarp.cli import main as mgwarp_main
 
 
@@ -297,9 +298,14 @@ def test_gpu_model_join_checks_the_parts(tmp_path):
 
 @pytest.mark.slow
 def test_bench_backbones_times_every_cnn_path_and_projects_a_full_run(tmp_path, capsys):
-    bench = _load("bench_backbones")
+    bench = backbones
     out = tmp_path / "bb.json"
-    assert bench.main(["--quick", "--device", "cpu", "--backbones", "cnn", "--points", "64", "--json", str(out)]) == 0
+    assert (
+        _load("bench_backbones").main(
+            ["--quick", "--device", "cpu", "--backbones", "cnn", "--points", "64", "--json", str(out)]
+        )
+        == 0
+    )
     rows = json.loads(out.read_text())["rows"]
     assert [(r["preset"], r["upsample"], r["layout"], r["cudnn_benchmark"], r["default"]) for r in rows] == [
         ("cnn_resnet18", "interpolate", "ncl", False, False),
@@ -325,7 +331,7 @@ def test_bench_backbones_times_every_cnn_path_and_projects_a_full_run(tmp_path, 
 
 @pytest.mark.slow
 def test_bench_backbones_times_every_gnn_path(tmp_path):
-    bench = _load("bench_backbones")
+    bench = backbones
     seen = []  # the report is rewritten after every row
     on_row = lambda r: seen.append([x["error"] for x in r])  # noqa: E731
     rows = bench.run(["gnn"], "cpu", batch_size=2, n_points=32, steps=1, on_row=on_row)
@@ -351,7 +357,7 @@ def test_bench_backbones_plan_times_the_defaults_first_and_reports_them_last_per
     """On CUDA: the defaults' CUDA-graph rows first, then the older paths (the CNN's matrix paths also with cuDNN's
     benchmark on), then the defaults' eager rows; in the report each preset's eager row comes first and its
     default's CUDA-graph row last (a reader taking a preset's last matching row takes the sweep's time)."""
-    bench = _load("bench_backbones")
+    bench = backbones
     wanted = bench.plan(["mlp", "cnn", "gnn"], cuda=True)
     first = [(r["preset"], r["graphed"]) for r in wanted[:3]]
     assert first == [("mlp_1_5m", True), ("cnn_resnet18", True), ("gnn_gat4x128", True)]
@@ -374,7 +380,7 @@ def test_bench_backbones_plan_times_the_defaults_first_and_reports_them_last_per
 
 
 def test_bench_backbones_skips_the_rows_past_its_budget(capsys):
-    bench = _load("bench_backbones")
+    bench = backbones
     rows = bench.run(["mlp", "gnn"], "cpu", batch_size=2, n_points=32, steps=1, budget_s=0.0)
     assert [r["error"] for r in rows] == ["skipped: the budget of 0 s was spent"] * 5
     assert all(r["step_ms"] is None and r["speedup"] is None for r in rows)
@@ -383,7 +389,7 @@ def test_bench_backbones_skips_the_rows_past_its_budget(capsys):
 
 
 def test_bench_backbones_rounds_take_turns_and_report_the_median(monkeypatch):
-    bench = _load("bench_backbones")
+    bench = backbones
     calls, times = [], iter([10.0, 50.0, 30.0, 20.0, 20.0, 40.0])  # samples/s of each timing in call order
 
     def timed(model, batch, **kwargs):
@@ -403,7 +409,7 @@ def test_bench_backbones_rounds_take_turns_and_report_the_median(monkeypatch):
 
 
 def test_bench_backbones_states_the_flop_bound_time_at_the_named_gpus_bf16_peak():
-    bench = _load("bench_backbones")
+    bench = backbones
     assert bench.peak_bf16_flops("NVIDIA H100 80GB HBM3") == pytest.approx(989.4e12)
     assert bench.peak_bf16_flops("NVIDIA H100 PCIe") == pytest.approx(756e12)
     assert bench.peak_bf16_flops("NVIDIA H200") == pytest.approx(989.4e12)
@@ -440,7 +446,7 @@ def test_gpu_backbones_script_writes_one_markdown_and_one_json(tmp_path):
 
 @pytest.mark.slow
 def test_bench_backbones_reports_a_failing_variant_and_runs_the_others(tmp_path, monkeypatch, capsys):
-    bench = _load("bench_backbones")
+    bench = backbones
     real = bench.bench_training
 
     def fails_for_interpolate(model, *args, **kwargs):
@@ -464,10 +470,9 @@ def test_bench_backbones_reports_a_failing_variant_and_runs_the_others(tmp_path,
 
 
 def test_bench_backbones_profile_lists_where_a_step_spends_its_time(tmp_path):
-    bench = _load("bench_backbones")
     out, report = tmp_path / "bb.json", tmp_path / "profile.md"
     args = ["--quick", "--device", "cpu", "--backbones", "mlp", "--points", "32", "--steps", "1"]
-    assert bench.main([*args, "--json", str(out), "--profile", str(report)]) == 0
+    assert _load("bench_backbones").main([*args, "--json", str(out), "--profile", str(report)]) == 0
     profiled = json.loads(out.read_text())["profiles"]["mlp_1_5m"]
     assert profiled["step_ms"] > 0 and profiled["busy_ms"] is None and profiled["kind"] == "operator (CPU self time)"
     rows = profiled["rows"]
@@ -480,7 +485,7 @@ def test_bench_backbones_profile_lists_where_a_step_spends_its_time(tmp_path):
 
 
 def test_bench_backbones_profile_reports_a_failure_by_preset(monkeypatch):
-    bench = _load("bench_backbones")
+    bench = backbones
 
     def fails(*args, **kwargs):
         raise RuntimeError("out of memory")
