@@ -18,6 +18,7 @@ import torch
 import warp as wp
 
 from mgwarp.bench import util
+from mgwarp.data.stream import endless
 from mgwarp.model import PAPER_N_DOF, PAPER_N_POINTS
 
 Batch = tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # m0 (B, N, 3) [m], dm (B, N, 3) [m], dq (B, n_dof) [rad]
@@ -106,7 +107,7 @@ def make_source(
         return next_batch, skin.n_points, robot.dof_count
     if kind == "dataset":
         pairs = make_dataset_pairs(batch, device, spacing, dataset_pairs, seed)
-        epochs = _epochs(pairs)
+        epochs = endless(pairs)
 
         def next_batch() -> Batch:
             b = next(epochs)
@@ -130,15 +131,6 @@ def make_source(
         return m0, mg - m0, qg - q0
 
     return next_batch, skin.n_points, robot.dof_count
-
-
-def _epochs(source):
-    """The batches of ``source``, epoch after epoch."""
-    epoch = 0
-    while True:
-        source.set_epoch(epoch)
-        yield from source
-        epoch += 1
 
 
 def timed_pulls(next_batch: Callable[[], Batch], work: Callable[[Batch], None], device, pulls: int):

@@ -52,6 +52,15 @@ class PairBatch:
     dm: torch.Tensor
 
 
+def endless(source) -> Iterator:
+    """The batches of ``source`` (any source with ``set_epoch``), epoch after epoch without end."""
+    epoch = 0
+    while True:
+        source.set_epoch(epoch)
+        yield from source
+        epoch += 1
+
+
 def _check_rank(rank: int, world_size: int) -> None:
     if not (isinstance(world_size, int) and world_size >= 1 and isinstance(rank, int) and 0 <= rank < world_size):
         raise ValueError(f"need an int world_size >= 1 and 0 <= rank < world_size, got rank={rank}, {world_size=}")

@@ -35,6 +35,7 @@ import torch.nn.functional as F
 
 from ..control.learned import LearnedPolicy, PolicyConfig
 from ..data.local import LocalPairs
+from ..data.stream import endless
 from ..kinematics import Kinematics
 from ..model import ModelConfig, build_model
 from ..model.checkpoint import save_model
@@ -222,14 +223,6 @@ def make_source(cfg: LocalTrainConfig, robot: Robot, skin: Skin):
     return OnTheFlyPairs(robot, skin, cfg.batch_size, device=cfg.device, seed=cfg.seed)
 
 
-def _batches(source):
-    epoch = 0
-    while True:
-        source.set_epoch(epoch)
-        yield from source
-        epoch += 1
-
-
 def train_local(cfg: LocalTrainConfig) -> dict[str, Any]:
     """Trains, evaluates and saves one run; returns its record (also written to ``train_local.json``)."""
     if cfg.threads:
@@ -255,7 +248,7 @@ def train_local(cfg: LocalTrainConfig) -> dict[str, Any]:
     )
     model = build_model(mcfg).to(cfg.device)
     source = make_source(cfg, robot, skin)
-    batches = _batches(source)
+    batches = endless(source)
     first = [next(batches) for _ in range(8)]
     model.normalizer.fit(
         torch.cat([b.m0 for b in first]), torch.cat([b.dm for b in first]), torch.cat([b.dq for b in first])
