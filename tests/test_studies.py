@@ -83,3 +83,20 @@ def test_heldout_compares_training_and_fresh_states(tmp_path):
     assert "| run |" in (tmp_path / "heldout.md").read_text() and (tmp_path / "heldout.json").is_file()
     with pytest.raises(FileNotFoundError, match="train_local.json"):
         heldout_local([tmp_path], pairs=256)
+
+
+@pytest.mark.slow
+def test_heldout_evaluates_a_run_on_its_own_robot(tmp_path):
+    """A train-local run of another robot (the Panda, 8 DoF) is evaluated on that robot, not the shipped one (the
+    study once built every run's pairs on the shipped dual arm)."""
+    from mgwarp.studies.heldout import heldout_local
+    from mgwarp.train.local import LocalTrainConfig, train_local
+
+    from .conftest import robot_data_file
+
+    run = tmp_path / "panda"
+    urdf = robot_data_file("panda_description/urdf/panda.urdf")
+    cfg = LocalTrainConfig(out=str(run), robot=str(urdf), steps=2, batch_size=8, width=16, depth=1, encoder_hidden=8)
+    train_local(cfg)
+    (row,) = heldout_local([run], pairs=256, log=lambda line: None)
+    assert np.isfinite(row["train_states"]) and np.isfinite(row["fresh_states"]) and row["train_states"] > 0

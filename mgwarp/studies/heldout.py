@@ -35,14 +35,14 @@ def heldout_local(
     from ..model.checkpoint import load_model
     from ..robot import Robot
     from ..skin import Skin
-    from ..train.local import LocalTrainConfig, motion_losses, predict, state_pool
+    from ..train.local import LocalTrainConfig, load_robot, motion_losses, predict, state_pool
 
     torch.set_num_threads(1)
-    robot = Robot.default()
+    robots: dict[tuple, Robot] = {}  # each run's own robot (train-local --robot), loaded once
     pools: dict[tuple, np.ndarray | None] = {}
 
-    def pool(cfg: LocalTrainConfig, pool_seed: int, skin: Skin) -> np.ndarray | None:
-        key = (cfg.states, pool_seed, cfg.uniform_share, cfg.margin)
+    def pool(cfg: LocalTrainConfig, pool_seed: int, robot: Robot, skin: Skin) -> np.ndarray | None:
+        key = (cfg.robot, cfg.package_dir, cfg.states, pool_seed, cfg.uniform_share, cfg.margin)
         if key not in pools:
             states, _ = state_pool(cfg.states, robot, skin, pool_seed)
             if states is not None and cfg.states == "workspace" and cfg.uniform_share > 0:
@@ -52,7 +52,7 @@ def heldout_local(
         return pools[key]
 
     @torch.no_grad()
-    def loss(model, cfg: LocalTrainConfig, skin: Skin, states: np.ndarray | None, stream_seed: int) -> float:
+    def loss(model, cfg: LocalTrainConfig, robot: Robot, skin: Skin, states, stream_seed: int) -> float:
         source = LocalPairs(
             robot,
             skin,
@@ -84,12 +84,16 @@ def heldout_local(
         if cfg.data != "local":
             log(f"{run.name}: data {cfg.data!r} (not local pairs): skipped")
             continue
+        key = (cfg.robot, cfg.package_dir)
+        if key not in robots:
+            robots[key] = load_robot(cfg)
+        robot = robots[key]
         skin = Skin.load(run / "skin.npz")
         model = load_model(run / "model.safetensors").eval()
-        train_states = pool(cfg, cfg.seed, skin)
-        fresh_states = pool(cfg, cfg.seed + 101, skin)
-        a = loss(model, cfg, skin, train_states, seed)
-        b = loss(model, cfg, skin, fresh_states, seed + 1)
+        train_states = pool(cfg, cfg.seed, robot, skin)
+        fresh_states = pool(cfg, cfg.seed + 101, robot, skin)
+        a = loss(model, cfg, robot, skin, train_states, seed)
+        b = loss(model, cfg, robot, skin, fresh_states, seed + 1)
         n_pool = "endless" if train_states is None else str(len(train_states))
         row = {"run": run.name, "states": cfg.states, "pool": n_pool, "train_states": a, "fresh_states": b}
         row["ratio"] = b / a
