@@ -127,3 +127,20 @@ def plan_traversal_sequential(robot, kin, points: np.ndarray, config, waypoints:
         out.append(kin.points((qa + s_i[:, None] * (qb - qa)).astype(np.float32))[:, points])
         n, j = n + count, j + 1
     return q_start, np.concatenate(out)[: config.steps].astype(np.float32)
+
+
+def assert_links_match_pinocchio(model, robot, q: np.ndarray, X: np.ndarray, atol: float = 1e-5) -> None:
+    """Pinocchio's frame placements of ``robot``'s links (``model``: its ``pin.Model``, mimic joints reduced as
+    ours are) at each configuration of ``q`` against our link transforms ``X`` ``(B, n_links, 4, 4)``."""
+    import pinocchio as pin
+
+    data = model.createData()
+    for b in range(len(q)):
+        q_pin = np.zeros(model.nq)
+        for d, name in enumerate(robot.joint_names):
+            q_pin[model.idx_qs[model.getJointId(name)]] = q[b, d]
+        pin.framesForwardKinematics(model, data, q_pin)
+        for i, link in enumerate(robot.link_names):
+            T = data.oMf[model.getFrameId(link)]
+            np.testing.assert_allclose(X[b, i, :3, 3], T.translation, atol=atol, err_msg=link)
+            np.testing.assert_allclose(X[b, i, :3, :3], T.rotation, atol=atol, err_msg=link)

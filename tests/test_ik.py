@@ -8,7 +8,7 @@ import torch
 
 from mgwarp import default_robot_path
 from mgwarp.ik import IKSolver
-from mgwarp.kernels.ik import launch_accumulate, targeted_bodies
+from mgwarp.kernels.ik import targeted_bodies
 from mgwarp.kinematics import Kinematics
 
 from .reference import UrdfChain
@@ -129,24 +129,7 @@ def test_normal_equations_match_float64_central_differences(robot, skin, device)
     solver = IKSolver(robot, skin, points, batch, device=device)
     solver.set_targets(targets, weights)
     solver.reset(q)
-    solver.arrays.body_transforms(solver.q, solver.body_q)
-    launch_accumulate(
-        solver.arrays,
-        solver.target_body,
-        solver.target_slot,
-        solver.targeted_body,
-        solver.target_local,
-        solver.targets,
-        solver.weights,
-        solver.body_q,
-        solver.moments,
-        solver.dof_axis,
-        solver.dof_anchor,
-        solver.jtj,
-        solver.jtr,
-        solver.error_sq,
-        solver.error_max,
-    )
+    solver._accumulate()  # FK at q, then the normal equations (no clearance terms)
 
     def fk(qb):
         d = dict(zip(robot.joint_names, qb, strict=True))

@@ -12,11 +12,10 @@ import pytest
 
 from mgwarp import Robot, Skin
 from mgwarp.ik import IKSolver
-from mgwarp.kernels.ik import launch_accumulate
 from mgwarp.kinematics import Kinematics
 
 from .conftest import robot_data_file
-from .reference import UrdfChain
+from .reference import UrdfChain, assert_links_match_pinocchio
 
 PANDA = "panda_description/urdf/panda_collision.urdf"
 BAXTER = "baxter_description/urdf/baxter.urdf"
@@ -48,19 +47,10 @@ def test_one_joint_in_q_moves_both_fingers_as_pinocchio(relative, device):
     robot = Robot.from_file(path)
     model = pin.buildModelFromUrdf(str(path), mimic=True)
     assert model.nq == robot.dof_count
-    data = model.createData()
     kin = Kinematics(robot, device=device)
     q = robot.sample_q(3, seed=2)
     X = kin.link_transforms(q)
-    for b in range(len(q)):
-        q_pin = np.zeros(model.nq)
-        for d, name in enumerate(robot.joint_names):
-            q_pin[model.idx_qs[model.getJointId(name)]] = q[b, d]
-        pin.framesForwardKinematics(model, data, q_pin)
-        for i, link in enumerate(robot.link_names):
-            T = data.oMf[model.getFrameId(link)]
-            np.testing.assert_allclose(X[b, i, :3, 3], T.translation, atol=1e-5, err_msg=link)
-            np.testing.assert_allclose(X[b, i, :3, :3], T.rotation, atol=1e-5, err_msg=link)
+    assert_links_match_pinocchio(model, robot, q, X)
     for follower, (leader, multiplier, _) in robot.mimic.items():  # the leader's joint alone moves both fingers
         d = robot.joint_names.index(leader)
         q0 = robot.neutral_q()
@@ -130,24 +120,7 @@ def test_ik_normal_equations_with_a_mimic_joint(panda, finger_skin, device):
     solver = IKSolver(panda, skin, points, batch, device=device)
     solver.set_targets(targets, weights)
     solver.reset(q)
-    solver.arrays.body_transforms(solver.q, solver.body_q)
-    launch_accumulate(
-        solver.arrays,
-        solver.target_body,
-        solver.target_slot,
-        solver.targeted_body,
-        solver.target_local,
-        solver.targets,
-        solver.weights,
-        solver.body_q,
-        solver.moments,
-        solver.dof_axis,
-        solver.dof_anchor,
-        solver.jtj,
-        solver.jtr,
-        solver.error_sq,
-        solver.error_max,
-    )
+    solver._accumulate()  # FK at q, then the normal equations (no clearance terms)
 
     def fk(qb):
         d = dict(zip(panda.joint_names, qb, strict=True))

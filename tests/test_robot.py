@@ -15,6 +15,7 @@ import mgwarp
 from mgwarp import Robot, RobotError
 
 from .conftest import robot_data_file
+from .reference import assert_links_match_pinocchio
 
 
 def test_shipped_dual_arm_robot(robot):
@@ -205,18 +206,8 @@ def test_shipped_robot_is_valid_urdf_for_urdfdom(robot, capfd):
     assert "rror" not in err, err
     assert geoms.ngeoms == len(ElementTree.parse(path).getroot().findall("link/collision")) == 28
     assert model.nq == robot.dof_count
-    data = model.createData()
     q = robot.sample_q(4, seed=3)
-    X = Kinematics(robot).link_transforms(q)
-    for b in range(len(q)):
-        q_pin = np.zeros(model.nq)
-        for d, name in enumerate(robot.joint_names):
-            q_pin[model.idx_qs[model.getJointId(name)]] = q[b, d]
-        pin.framesForwardKinematics(model, data, q_pin)
-        for i, link in enumerate(robot.link_names):
-            T = data.oMf[model.getFrameId(link)]
-            np.testing.assert_allclose(X[b, i, :3, 3], T.translation, atol=1e-5)
-            np.testing.assert_allclose(X[b, i, :3, :3], T.rotation, atol=1e-5)
+    assert_links_match_pinocchio(model, robot, q, Kinematics(robot).link_transforms(q))
 
 
 def _capsule_urdf(path: Path, collisions: str) -> Path:
