@@ -129,11 +129,9 @@ def _library_points(library: str, robot, skin, q: np.ndarray, device: str) -> np
 @pytest.mark.parametrize("library", list(libraries.LIBRARIES))
 def test_library_points_agree_with_our_fk(library, robot, skin, device):
     """The baselines are independent FKs of the same URDF (pytorch-kinematics in float32, Pinocchio in float64): the
-    MPs they place equal Kinematics.points to 1e-6 m for random configurations of the shipped robot."""
-    if libraries.installed(library) is None:
-        pytest.skip(f"{library} not installed (pip install -e '.[bench]')")
-    if library == "pinocchio" and device != "cpu":
-        pytest.skip("Pinocchio runs on the CPU")
+    MPs they place equal Kinematics.points to 1e-6 m for random configurations of the shipped robot (Pinocchio
+    computes on the CPU whatever the device of ours)."""
+    assert libraries.installed(library) is not None, f"{library} is a dev dependency (pip install -e '.[dev]')"
     q = robot.sample_q(32, seed=5)
     ours = Kinematics(robot, skin, device=device).points(q)
     got = _library_points(library, robot, skin, q, device)
@@ -146,8 +144,7 @@ def test_library_points_follow_mimic_joints(library, tmp_path):
     """A gripper whose two mimic joints follow one leader with multipliers -2 and 10 and offsets: each library sees
     the followers as ordinary joints and is given ``multiplier * q + offset``; its MPs equal ours, and without the
     mimic rule (followers at the leader's value) they would not."""
-    if libraries.installed(library) is None:
-        pytest.skip(f"{library} not installed (pip install -e '.[bench]')")
+    assert libraries.installed(library) is not None, f"{library} is a dev dependency (pip install -e '.[dev]')"
     path = tmp_path / "gripper.urdf"
     path.write_text(GRIPPER)
     robot = Robot.from_file(path)

@@ -42,7 +42,8 @@ def test_mimic_joints_are_not_in_q(panda):
 def test_one_joint_in_q_moves_both_fingers_as_pinocchio(relative, device):
     """Opening the leader finger alone moves both fingers by the mimic rule (Baxter: multiplier -1): link frames
     equal Pinocchio's mimic model (its q holds the independent joints too), for random configurations."""
-    pin = pytest.importorskip("pinocchio")
+    import pinocchio as pin  # dev dependency ("pin")
+
     path = robot_data_file(relative)
     robot = Robot.from_file(path)
     model = pin.buildModelFromUrdf(str(path), mimic=True)

@@ -195,7 +195,8 @@ def test_shipped_robot_is_valid_urdf_for_urdfdom(robot, capfd):
     error (a ``<capsule>`` used to make it drop six collisions), and Pinocchio's FK of it equals ours."""
     from xml.etree import ElementTree
 
-    pin = pytest.importorskip("pinocchio")  # dev dependency ("pin")
+    import pinocchio as pin  # dev dependency ("pin")
+
     from mgwarp.kinematics import Kinematics
 
     path = str(mgwarp.default_robot_path())

@@ -52,7 +52,8 @@ def _usd_arm(path):
 
 
 def test_usd_robot_has_the_kinematics_of_the_same_urdf_robot(tmp_path):
-    pytest.importorskip("newton_usd_schemas")  # a dependency: a fresh install has it
+    import newton_usd_schemas  # noqa: F401  (a dependency: a fresh install has it)
+
     (tmp_path / "arm.urdf").write_text(URDF)
     urdf = Robot.from_file(tmp_path / "arm.urdf")
     usd = Robot.from_file(_usd_arm(tmp_path / "arm.usda"))
