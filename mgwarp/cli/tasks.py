@@ -20,7 +20,8 @@ SYNOPSIS = ("mgwarp tasks --worlds N             the pushing tasks closed-loop i
 
 
 def _planner_config(options: list[str]):
-    """``PlannerConfig`` with ``KEY=VALUE`` overrides (values as numbers; ``none`` for None)."""
+    """``PlannerConfig`` with ``KEY=VALUE`` overrides (each value parsed as its field's type: int, float, bool as
+    true/false, ``none`` for a field that may be None)."""
     import dataclasses
 
     from ..control.planner import PlannerConfig
@@ -31,14 +32,18 @@ def _planner_config(options: list[str]):
         key, sep, value = text.partition("=")
         if not sep or key not in fields:
             raise ValueError(f"--planner-option {text!r}: expected KEY=VALUE with KEY one of {', '.join(fields)}")
+        kind = str(fields[key].type)
         try:
-            values[key] = (
-                None
-                if value.lower() == "none"
-                else (int(value) if key in ("max_wait", "ik_iterations", "max_repushes") else float(value))
-            )
+            if value.lower() == "none" and "None" in kind:
+                values[key] = None
+            elif kind.startswith("bool"):
+                if value.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError(value)
+                values[key] = value.lower() in ("true", "1")
+            else:
+                values[key] = int(value) if kind.startswith("int") else float(value)
         except ValueError:
-            raise ValueError(f"--planner-option {text!r}: {value!r} is not a number") from None
+            raise ValueError(f"--planner-option {text!r}: {value!r} is not a valid {kind}") from None
     return PlannerConfig(**values)
 
 

@@ -121,6 +121,8 @@ class PlannerConfig:
     table_weight: float = 50.0  # IK weight of an active table-clearance target
     line_standoff: float = 0.03  # start of a line push, behind the object's face [m]
     flat_steer_angle: float = 0.2  # largest steering tilt of a face or line push from its push line [rad]
+    round_steer_angle: float | None = None  # the same for a cylinder pushed flat (None: flat_steer_angle) [rad]
+    round_recentre: float | None = None  # face_recentre / line_recentre for a cylinder (None: theirs)
     line_side: float = 0.7  # a line push scores its link's MPs whose normal is within acos(0.7) of the push
     face_turn: float = 0.15  # a face push turns its flat pusher at most this far from the box face [rad]
     face_recentre: float = 0.05  # fraction of its sideways offset a face pusher slides back per step
@@ -575,7 +577,10 @@ class PushPlanner:
         dirn = self.direction[:, i]
         n = torch.stack([-dirn[:, 1], dirn[:, 0]], dim=-1)
         along = _dot(delta, dirn).clamp_min(0.02)
-        limit = along * (1.0 if p.mode == "point" else float(np.tan(self.cfg.flat_steer_angle)))
+        flat = self.cfg.flat_steer_angle
+        if p.kind == "cylinder" and self.cfg.round_steer_angle is not None:
+            flat = self.cfg.round_steer_angle
+        limit = along * (1.0 if p.mode == "point" else float(np.tan(flat)))
         side = torch.clamp(_dot(delta, n) * (1.0 + p.steer), -limit, limit)
         steered = along[:, None] * dirn + side[:, None] * n
         delta = _where(self.started[:, i], steered, delta)
@@ -770,6 +775,8 @@ class PushPlanner:
         lateral = rel - along[:, None] * d3
         along = torch.clamp(along + cfg.push_step, max=cfg.max_lead)
         recentre = {"point": 0.5, "face": cfg.face_recentre, "line": cfg.line_recentre}[p.mode]
+        if p.mode != "point" and p.kind == "cylinder" and cfg.round_recentre is not None:
+            recentre = cfg.round_recentre
         pushed = contact + along[:, None] * d3 + recentre * lateral  # re-aim at the face centre
         if p.mode == "line":  # the axis height is free on the face (the arm's reach decides it)
             low, high = self._line_band(p, pose)
