@@ -215,7 +215,7 @@ def solve_damped_step(
     joint_upper: wp.array[float],
     damping: float,  # λ [m]: adds λ² to the diagonal
     error_damping: float,  # c: adds c Σw|r|² to the diagonal as well (damping that fades as the error does)
-    rest_weight: float,  # μ [m²/rad²]: pull towards rest_q (0: none)
+    rest_weight: wp.array[float],  # (batch,) μ [m²/rad²] of each problem: pull towards rest_q (0: none)
     max_step: float,  # largest |Δq_i| per iteration [rad or m]
     tolerance: float,  # converged when every target is closer than this [m]
     hold_pinned: int,  # 1: a dof at a limit whose Δq points out of range is held and the others re-solved
@@ -247,12 +247,13 @@ def solve_damped_step(
     if active[b] == 0 or converged[b] == 1:
         return
 
-    lam2 = damping * damping + rest_weight
+    mu = rest_weight[b]
+    lam2 = damping * damping + mu
     if error_damping > 0.0:
         lam2 += error_damping * error_sq[b]
     for i in range(n):
         free[b, i] = 1.0
-    damped_solve_free(b, lam2, rest_weight, jtj, jtr, rest_q, q, free, chol, step)
+    damped_solve_free(b, lam2, mu, jtj, jtr, rest_q, q, free, chol, step)
     if hold_pinned != 0:
         # a dof pinned at a limit and pushed further out would only be clamped back, and with the step limit it
         # can shrink every other dof's step to nothing: hold it and solve for the others
@@ -262,7 +263,7 @@ def solve_damped_step(
                 free[b, i] = 0.0
                 held += 1
         if held > 0:
-            damped_solve_free(b, lam2, rest_weight, jtj, jtr, rest_q, q, free, chol, step)
+            damped_solve_free(b, lam2, mu, jtj, jtr, rest_q, q, free, chol, step)
     # limit the step, then project onto the joint limits
     largest = float(0.0)
     for i in range(n):
@@ -370,7 +371,7 @@ def launch_solve(
     joint_lower: wp.array,
     joint_upper: wp.array,
     damping: float,
-    rest_weight: float,
+    rest_weight: wp.array,
     max_step: float,
     tolerance: float,
     jtj: wp.array,

@@ -162,6 +162,7 @@ class IKSolver:
         self.frozen = wp.zeros(batch, dtype=int, device=dev)
         centre = robot.sampling_limits.mean(axis=1).astype(np.float32)
         self.rest_q = wp.array(np.tile(centre, (batch, 1)), dtype=float, device=dev)
+        self.rest_weights = wp.full(batch, self.rest_weight, dtype=float, device=dev)  # μ per problem
         self.capture = bool(capture)
         self.hold_pinned = bool(hold_pinned)
         self._graphs: dict[int, Any] = {}  # iterations -> captured graph
@@ -198,7 +199,7 @@ class IKSolver:
             self.lower,
             self.upper,
             self.damping,
-            self.rest_weight,
+            self.rest_weights,
             self.max_step,
             self.tolerance,
             self.jtj,
@@ -270,6 +271,14 @@ class IKSolver:
     def set_rest(self, rest_q) -> None:
         """Rest posture ``(batch, n_dof)`` that ``rest_weight`` pulls towards."""
         wp.copy(self.rest_q, _as_warp(rest_q, (self.batch, self.robot.dof_count), "rest_q", self.device, float))
+
+    def set_rest_weights(self, weights) -> None:
+        """μ of each problem ``(batch,)`` (>= 0; ``rest_weight`` until set), e.g. a stronger pull towards the rest
+        posture while an arm travels than while it pushes."""
+        w = _as_warp(weights, (self.batch,), "rest weights", self.device, float)
+        if (w.numpy() < 0).any():
+            raise ValueError("rest weights must be >= 0")
+        wp.copy(self.rest_weights, w)
 
     def retarget(self) -> None:
         """Forget convergence and best-so-far after the targets changed, keeping q (warm start for tracking)."""

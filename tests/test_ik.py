@@ -73,9 +73,14 @@ def test_limits_hold_and_unreachable_targets_are_flagged(robot, skin, device):
     np.testing.assert_allclose(err, res.error.cpu().numpy(), rtol=1e-4, atol=1e-6)
 
 
-@pytest.mark.parametrize(("rest_weight", "error_damping"), [(0.0, 0.0), (1e-3, 0.0), (0.0, 0.1), (1e-3, 0.1)])
+@pytest.mark.parametrize(
+    ("rest_weight", "error_damping"),
+    [(0.0, 0.0), (1e-3, 0.0), (0.0, 0.1), (1e-3, 0.1), ((0.0, 1e-3, 5e-4, 2e-3), 0.0)],
+)
 def test_one_step_matches_float64_numpy_reference(robot, skin, device, rest_weight, error_damping):
-    """One step equals (JᵀJ + (λ² + c|r|² + μ)I)⁻¹(Jᵀr + μ(q_rest − q)) with J from float64 central differences."""
+    """One step equals (JᵀJ + (λ² + c|r|² + μ)I)⁻¹(Jᵀr + μ(q_rest − q)) with J from float64 central differences;
+    μ per problem (``set_rest_weights``) as well as one for all."""
+    per_problem = np.broadcast_to(np.asarray(rest_weight, dtype=np.float64), (4,))
     chain = UrdfChain(default_robot_path())
     points = np.array([skin.region_indices("left_hand")[0], skin.region_indices("left_forearm")[0]])
     start, targets, _ = _targets(robot, skin, points, 4, seed=4, noise=0.05)
@@ -88,11 +93,13 @@ def test_one_step_matches_float64_numpy_reference(robot, skin, device, rest_weig
         device=device,
         damping=damping,
         max_step=10.0,
-        rest_weight=rest_weight,
+        rest_weight=float(per_problem[0]),
         error_damping=error_damping,
     )
     rest = robot.sample_q(4, seed=8)
     solver.set_rest(rest)
+    if np.ndim(rest_weight):
+        solver.set_rest_weights(per_problem)
     solver.set_targets(targets)
     solver.reset(start)
     solver.iterate(1)  # one step, then an evaluation (which leaves q)
@@ -106,8 +113,9 @@ def test_one_step_matches_float64_numpy_reference(robot, skin, device, rest_weig
         q = start[b].astype(np.float64)
         J = np.stack([(fk(q + e) - fk(q - e)) / 2e-6 for e in np.eye(len(q)) * 1e-6], axis=1)
         r = targets[b].reshape(-1) - fk(q)
-        A = J.T @ J + (damping**2 + error_damping * (r @ r) + rest_weight) * np.eye(len(q))
-        step = np.linalg.solve(A, J.T @ r + rest_weight * (rest[b] - q))
+        mu = per_problem[b]
+        A = J.T @ J + (damping**2 + error_damping * (r @ r) + mu) * np.eye(len(q))
+        step = np.linalg.solve(A, J.T @ r + mu * (rest[b] - q))
         expected = np.clip(q + step, *robot.joint_limits.T)
         np.testing.assert_allclose(got[b], expected, atol=2e-4)
 
@@ -302,3 +310,14 @@ def test_points_per_problem_equal_one_solver_per_point_set(robot, skin, device):
         solver.set_point_frames(np.full((3, 2), robot.body_count), np.zeros((3, 2, 3)))
     with pytest.raises(ValueError, match="points_per_problem"):
         shared.set_point_frames(np.zeros((3, 2), int), np.zeros((3, 2, 3)))
+
+
+def test_rest_weights_are_checked(robot, skin):
+    """A negative, NaN or mis-shaped per-problem μ is an error naming it."""
+    solver = IKSolver(robot, skin, np.array([skin.region_indices("left_hand")[0]]), 3, rest_weight=1e-4)
+    np.testing.assert_allclose(solver.rest_weights.numpy(), 1e-4)
+    for bad, match in (([1e-4, -1.0, 0.0], ">= 0"), ([1e-4, np.nan, 0.0], "NaN"), ([1e-4, 0.0], "shape")):
+        with pytest.raises(ValueError, match=match):
+            solver.set_rest_weights(np.asarray(bad))
+    solver.set_rest_weights(np.array([0.0, 1e-3, 2e-3]))
+    np.testing.assert_allclose(solver.rest_weights.numpy(), [0.0, 1e-3, 2e-3], rtol=1e-6)

@@ -104,6 +104,8 @@ class PlannerConfig:
     orientation_weight: float = 0.05  # weight of the virtual point that turns the contact normal to the push
     track_tolerance: float = 0.015  # approach waits while the planned MP is farther than this from its waypoint
     max_wait: int = 300  # control steps of waiting before a push is given up
+    relax_wait: int | None = None  # after this many steps of waiting an approach or retreat ...
+    relaxed_tolerance: float = 0.03  # ... follows its path while its lag is under this [m] (None: no relaxing)
     retreat_wait: int = 60  # control steps a retreat waits for the IK before it counts as done (the arm is away)
     stall_steps: int = 150  # a push whose object came no `stall_progress` closer to its target in this many steps
     stall_progress: float = 0.001  # ... retreats (and starts again while repushes are left) [m]
@@ -111,6 +113,7 @@ class PlannerConfig:
     joint_step: float = 0.005  # largest joint change per IK iteration [rad]
     damping: float = 5e-3
     rest_weight: float = 5e-5  # pull of the planned posture towards the start posture (away from limits)
+    travel_rest_weight: float | None = None  # the same for an arm that approaches or retreats (None: rest_weight)
     table_clearance: float | None = 0.005  # MP surfaces of line-pushing arms stay this far above the table [m]
     face_table_clearance: float | None = -0.01  # the same for face-pushing arms (< 0: the MP spheres may dip in)
     face_height: float = 0.5  # a face push's contact MP aims this fraction of the object's height above its base
@@ -490,6 +493,7 @@ class PushPlanner:
         self._ik_q = wp.to_torch(s.q).view(self.n_worlds, self.n_copies, -1)
         self._ik_best = wp.to_torch(s.best_q).view(self.n_worlds, self.n_copies, -1)
         self._ik_rest = wp.to_torch(s.rest_q).view(self.n_worlds, self.n_copies, -1)
+        self._ik_rest_weight = wp.to_torch(s.rest_weights).view(self.n_worlds, self.n_copies)
         self._ik_body = wp.to_torch(s.target_body).view(self.n_worlds, self.n_copies, k)
         self._ik_local = wp.to_torch(s.target_local).view(self.n_worlds, self.n_copies, k, 3)
         self._ik_body.copy_(self._slot_body.to(torch.int32))
@@ -697,7 +701,10 @@ class PushPlanner:
 
         # approach / retreat: follow the path, or wait while the IK catches up (and give up after max_wait); a
         # retreat that cannot follow its path counts as done after retreat_wait (the arm has backed off)
-        wait = moving & (lag > cfg.track_tolerance)
+        tolerance = cfg.track_tolerance
+        if cfg.relax_wait is not None:  # an IK held just off its waypoint (e.g. by a clearance margin) goes on
+            tolerance = torch.where(waiting >= cfg.relax_wait, cfg.relaxed_tolerance, cfg.track_tolerance)
+        wait = moving & (lag > tolerance)
         retreat_stuck = wait & (phase == RETREAT) & (waiting + 1 > cfg.retreat_wait)
         wait = wait & ~retreat_stuck
         give_up = wait & (waiting + 1 > cfg.max_wait)
@@ -987,6 +994,14 @@ class PushPlanner:
             own = (in_copy[..., None] & self._arm_joint_mask[None, None]).any(dim=2)  # (E, G, n_dof)
             apart = (n_groups > 1)[:, None, None]
             rest = torch.where(apart & ~own, self.q_plan[:, None], rest)
+        if cfg.travel_rest_weight is not None:  # a problem with no arm in its push phase travels
+            pushing = torch.zeros((E, A), dtype=torch.bool, device=tdev)
+            for a in range(A):
+                pushing[:, a] = (active & (self.phase == PUSH) & (push_arm[None] == a)).any(dim=1)
+            push_copy = (in_copy & pushing[:, None, :]).any(dim=2)  # (E, G)
+            self._ik_rest_weight.copy_(
+                torch.where(push_copy, cfg.rest_weight, cfg.travel_rest_weight).to(self._ik_rest_weight.dtype)
+            )
         s = self.solver
         self._ik_targets.copy_(targets[:, None].expand(E, G, -1, -1))
         self._ik_weights.copy_(weights)
