@@ -273,3 +273,44 @@ def test_a_push_whose_object_does_not_move_retreats_pushes_again_and_ends(robot,
     for s, e in zip(starts, ends, strict=True):  # each push: the approach, then stall_steps without progress
         assert cfg.stall_steps < e - s + 1 < cfg.stall_steps + 120, (s, e)
     assert not bool(planner.failed[0, 0])
+
+
+def test_travel_rest_weight_applies_while_an_arm_travels_and_relaxed_tolerance_after_waiting(robot, skin):
+    """``travel_rest_weight``: the IK problem of an arm approaching (or retreating from) its push gets that posture
+    pull, one pushing gets ``rest_weight``; ``relax_wait``: an approach whose IK stays off its waypoint by more than
+    ``track_tolerance`` (here: a tolerance too tight to meet) waits ``relax_wait`` steps, then follows its path
+    while the lag is under ``relaxed_tolerance``."""
+    spec = make_task("sequential", robot)
+    shapes = {o.name: (o.kind, tuple(o.size)) for o in spec.objects}
+    half = {"box": lambda size: size[2] / 2, "cylinder": lambda size: size[1] / 2}
+    rows = [[*o.position[:2], 0.75 + half[o.kind](o.size), 0.0, 0.0, 0.0, 1.0] for o in spec.objects]
+    poses = torch.tensor([rows], dtype=torch.float64)
+    cfg = PlannerConfig(rest_weight=5e-5, travel_rest_weight=3e-4)
+    planner = PushPlanner(robot, skin, shapes, spec.stages, spec.q0, 1, 0.01, cfg, table_top=0.75)
+    seen = set()
+    for _ in range(400):
+        planner.plan(poses)
+        phase = int(planner.phase[0, 0])
+        weight = float(planner.solver.rest_weights.numpy()[0])
+        np.testing.assert_allclose(weight, 5e-5 if phase == 1 else 3e-4, rtol=1e-6)  # 1: PUSH
+        seen.add(phase)
+        if phase == 1:
+            break
+    assert seen == {0, 1}, seen  # approached, then pushed
+    default = PushPlanner(robot, skin, shapes, spec.stages, spec.q0, 1, 0.01, PlannerConfig(), table_top=0.75)
+    default.plan(poses)
+    np.testing.assert_allclose(default.solver.rest_weights.numpy(), PlannerConfig().rest_weight, rtol=1e-6)
+
+    def waits(config, steps=80):
+        planner = PushPlanner(robot, skin, shapes, spec.stages, spec.q0, 1, 0.01, config, table_top=0.75)
+        out = []
+        for _ in range(steps):
+            planner.plan(poses)
+            out.append(int(planner.waiting[0, 0]))
+        return np.array(out), int(planner.path_at[0, 0])
+
+    tight = dict(track_tolerance=1e-6, max_wait=1000)
+    held, at_held = waits(PlannerConfig(**tight))
+    assert held[-1] >= 79 and at_held == 0  # never moves on (after its first step): the IK cannot meet 1 um
+    relaxed, at_relaxed = waits(PlannerConfig(**tight, relax_wait=10, relaxed_tolerance=0.03))
+    assert relaxed.max() <= 10 and at_relaxed > 0, (relaxed.max(), at_relaxed)

@@ -104,8 +104,8 @@ class PlannerConfig:
     orientation_weight: float = 0.05  # weight of the virtual point that turns the contact normal to the push
     track_tolerance: float = 0.015  # approach waits while the planned MP is farther than this from its waypoint
     max_wait: int = 300  # control steps of waiting before a push is given up
-    relax_wait: int | None = None  # after this many steps of waiting an approach or retreat ...
-    relaxed_tolerance: float = 0.03  # ... follows its path while its lag is under this [m] (None: no relaxing)
+    relax_wait: int | None = None  # after this many steps of waiting an approach or retreat (None: never) ...
+    relaxed_tolerance: float = 0.03  # ... follows its path while its lag is under this, until back in track [m]
     retreat_wait: int = 60  # control steps a retreat waits for the IK before it counts as done (the arm is away)
     stall_steps: int = 150  # a push whose object came no `stall_progress` closer to its target in this many steps
     stall_progress: float = 0.001  # ... retreats (and starts again while repushes are left) [m]
@@ -536,6 +536,9 @@ class PushPlanner:
             # progress of a push: the object's closest distance to its target so far, steps since it improved
             "best": torch.full((E, P), float("inf"), dtype=f64, device=tdev),
             "stalled": torch.zeros((E, P), dtype=torch.int64, device=tdev),
+            # an approach or retreat that waited relax_wait steps follows its path at relaxed_tolerance until its
+            # lag is back under track_tolerance
+            "relaxed": torch.zeros((E, P), dtype=torch.bool, device=tdev),
         }
         # the state lives in the same tensors from the first reset on (a captured step reads and writes them)
         for name, value in fresh.items():
@@ -703,7 +706,9 @@ class PushPlanner:
         # retreat that cannot follow its path counts as done after retreat_wait (the arm has backed off)
         tolerance = cfg.track_tolerance
         if cfg.relax_wait is not None:  # an IK held just off its waypoint (e.g. by a clearance margin) goes on
-            tolerance = torch.where(waiting >= cfg.relax_wait, cfg.relaxed_tolerance, cfg.track_tolerance)
+            relaxed = (self.relaxed[:, i] | (waiting >= cfg.relax_wait)) & (lag > cfg.track_tolerance)
+            self.relaxed[:, i] = torch.where(act, relaxed, self.relaxed[:, i])
+            tolerance = torch.where(relaxed, cfg.relaxed_tolerance, cfg.track_tolerance)
         wait = moving & (lag > tolerance)
         retreat_stuck = wait & (phase == RETREAT) & (waiting + 1 > cfg.retreat_wait)
         wait = wait & ~retreat_stuck

@@ -4,7 +4,7 @@
 # (default 1024) perturbed worlds (q0 + N(0, 0.02 rad), objects N(0, 5 mm) and N(0, 3 deg); world 0 nominal), by
 # tools/remote/planner_variants.py. The closed loop is launch-bound on the GPU, so PARALLEL (default 4) processes
 # share it, each running every PARALLEL-th variant. CHECKS=1 then runs the CUDA variants of the closed-loop and
-# collision tests and tools/bench_control.py.
+# collision tests and tools/bench_control.py (BENCH=0: not the benchmark).
 # Usage on the GPU machine:
 #   VARIANTS="base rs:round_steer_angle=0.785" WARP_CACHE_PATH=$PWD/runs/cuda_cache bash tools/remote/gpu_planner_sweep.sh
 # Writes $OUT/variants.md (the table), $OUT/summaries.tgz (every run's summary JSON and plots) and the logs.
@@ -41,7 +41,7 @@ if [ "${CHECKS:-0}" = 1 ]; then
     tests/test_collision.py tests/test_control.py tests/test_bench.py -p no:cacheprovider > "$OUT/pytest_cuda.log" 2>&1
   echo "[pytest -k cuda] rc=$? at $((SECONDS - t0)) s: $(tail -n 1 "$OUT/pytest_cuda.log")"
   grep -E "^(FAILED|ERROR)" "$OUT/pytest_cuda.log" | head -20
-  timeout "${LIMIT_BENCH:-90}" python tools/bench_control.py --device cuda:0 --envs 1 4096 16384 --steps 30 \
+  [ "${BENCH:-1}" = 1 ] && timeout "${LIMIT_BENCH:-90}" python tools/bench_control.py --device cuda:0 --envs 1 4096 16384 --steps 30 \
     --modes captured --controller dls --kernel-times 3 --json "$OUT/bench_control.json" > "$OUT/bench_control.log" 2>&1
   echo "[bench_control] rc=$? at $((SECONDS - t0)) s"
   grep "^|\|One env" "$OUT/bench_control.log" | head -60
