@@ -17,10 +17,20 @@ from mgwarp.model.backbones import (
     GATLayer,
     GNNBackbone,
     TransformerBackbone,
+    TransformerBlock,
     cnn_token_length,
     linear_upsampling,
 )
-from mgwarp.model.neighbours import gather_neighbours, gather_rows, knn_graph, neighbour_sum, neighbour_tables
+from mgwarp.model.neighbours import (
+    gather_bits,
+    gather_neighbours,
+    gather_rows,
+    group_size,
+    grouped_neighbour_sum,
+    knn_graph,
+    neighbour_sum,
+    neighbour_tables,
+)
 from mgwarp.model.profiling import training_step_flops
 
 #: bf16 autocast: how far the faster path's loss and gradients may be from the old path's, relative to the
@@ -157,6 +167,66 @@ def test_neighbour_sum_in_another_dtype_returns_it_and_the_inputs_gradients_in_t
     torch.testing.assert_close(out.detach(), want, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize(("batch", "n", "group"), [(3, 10, 8), (2, 12, 4), (3, 7, 8), (1, 5, 1)])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_grouped_neighbour_sum_equals_the_gathered_product_with_its_gradients(batch, n, group, dtype):
+    """Against an explicit gather and einsum, for groups of 8, 4, 2 and 1 nodes (B N = 30, 24, 21, 5: the
+    largest power of two <= group dividing B N), with both gradients; float64 to 1e-12, float32 to 1e-6."""
+    torch.manual_seed(0)
+    k, heads, c = 4, 3, 5
+    nbr = knn_graph(torch.rand(n, 3), k)
+    y = torch.randn(batch, n, c, dtype=dtype, requires_grad=True)
+    alpha = torch.rand(batch, n, heads, k, dtype=dtype, requires_grad=True)
+    got = grouped_neighbour_sum(y, alpha, nbr, neighbour_tables(nbr, batch, heads), group=group)
+    want = _reference_sum(y, alpha.transpose(2, 3), nbr)
+    weights = torch.randn_like(want)
+    grads = [torch.autograd.grad((out * weights).sum(), (y, alpha)) for out in (got, want)]
+    tol = 1e-12 if dtype == torch.float64 else 1e-6
+    torch.testing.assert_close(got, want, rtol=tol, atol=tol)
+    for a, b in zip(*grads, strict=True):
+        torch.testing.assert_close(a, b, rtol=tol, atol=tol)
+
+
+def test_grouped_neighbour_sum_in_bf16_returns_the_inputs_gradients_in_their_dtypes():
+    """Under a compute dtype of bf16: the sum in bf16 within its rounding of the float64 sum of the bf16-rounded
+    inputs; float32 gradients, within bf16 rounding (2 %) of the float64 ones."""
+    torch.manual_seed(1)
+    nbr = knn_graph(torch.rand(16, 3), 4)
+    y = torch.randn(2, 16, 8, requires_grad=True)
+    alpha = torch.rand(2, 16, 2, 4, requires_grad=True)
+    got = grouped_neighbour_sum(y, alpha, nbr, neighbour_tables(nbr, 2, 2), torch.bfloat16)
+    assert got.dtype == torch.bfloat16
+    y64, a64 = (t.detach().to(torch.bfloat16).double().requires_grad_(True) for t in (y, alpha))
+    want = _reference_sum(y64, a64.transpose(2, 3), nbr)
+    torch.testing.assert_close(got.double(), want, rtol=1e-2, atol=1e-2)
+    weights = torch.randn(want.shape, dtype=torch.float64)
+    (got.double() * weights).sum().backward()
+    (want * weights).sum().backward()
+    for t, ref in ((y, y64), (alpha, a64)):
+        assert t.grad.dtype == torch.float32
+        torch.testing.assert_close(t.grad.double(), ref.grad, rtol=0, atol=2e-2 * float(ref.grad.abs().max()))
+
+
+def test_gather_bits_copies_rows_as_wider_integers():
+    torch.manual_seed(0)
+    index = torch.tensor([3, 0, 3, 1])
+    for dtype, c in ((torch.bfloat16, 128), (torch.bfloat16, 6), (torch.float32, 3), (torch.float64, 2)):
+        x = torch.randn(2, 4, c).to(dtype)
+        assert torch.equal(gather_bits(x, index), x.index_select(1, index))
+    assert [group_size(rows, 8) for rows in (30, 24, 21, 5, 256 * 1038)] == [2, 8, 1, 1, 8]
+
+
+def test_grouped_neighbour_sum_refuses_mismatched_shapes_and_missing_tables():
+    nbr = knn_graph(torch.rand(8, 3), 3)
+    y = torch.randn(2, 8, 4, requires_grad=True)
+    with pytest.raises(ValueError, match=r"is not \(B, N, H, k\)"):
+        grouped_neighbour_sum(y, torch.rand(2, 8, 3, 2), nbr, neighbour_tables(nbr, 2, 2))
+    with pytest.raises(ValueError, match="do not match tables of 72 edges"):
+        grouped_neighbour_sum(y, torch.rand(2, 8, 2, 3), nbr, neighbour_tables(nbr, 3, 2))
+    with pytest.raises(ValueError, match="needs the graph's tables"):
+        grouped_neighbour_sum(y, torch.rand(2, 8, 2, 3), nbr, None)
+
+
 def test_neighbour_sum_refuses_tables_of_another_batch_size():
     nbr = knn_graph(torch.rand(8, 3), 3)
     with pytest.raises(ValueError, match="do not match tables made for"):
@@ -176,7 +246,7 @@ def test_gnn_backbone_keeps_its_tables_per_batch_size_and_remakes_them_for_a_loa
     assert len(model._tables) == 3
 
 
-@pytest.mark.parametrize("aggregate", ["gather_table", "embedding_bag"])
+@pytest.mark.parametrize("aggregate", ["grouped", "gather_table", "embedding_bag"])
 def test_gnn_inference_gathers_and_makes_no_tables(aggregate, monkeypatch):
     """Without a gradient to record (evaluation, the learned controller) every path gathers, with the values of
     "gather", and makes no index tables (which cannot be made inside a CUDA-graph capture)."""
@@ -210,9 +280,12 @@ def _loss_and_grads(model, config, precision: str):
 
 #: (backbone, (class, attribute), faster value, old value)
 PATHS = [
+    ("gnn", (GATLayer, "aggregate"), "grouped", "gather"),
     ("gnn", (GATLayer, "aggregate"), "gather_table", "gather"),
     ("gnn", (GATLayer, "aggregate"), "embedding_bag", "gather"),
     ("transformer", (TransformerBackbone, "expand_by"), "broadcast", "repeat_interleave"),
+    ("transformer", (TransformerBlock, "split"), "unbind", "permute"),
+    ("transformer", (TransformerBackbone, "pad_in_compute_dtype"), True, False),
     ("cnn", (CNNBackbone, "layout"), "channels_last", "ncl"),
 ]
 #: Relative tolerance of the losses, and of each gradient against its tensor's largest entry, by precision.
@@ -254,13 +327,19 @@ def test_a_training_step_of_the_faster_path_equals_the_old_one(backbone, attribu
 
 def test_the_faster_paths_are_the_defaults_and_the_old_values_are_named_in_errors():
     assert (GATLayer.aggregate, TransformerBackbone.expand_by, CNNBackbone.layout) == (
-        "gather_table",
+        "grouped",
         "broadcast",
         "channels_last",
     )
+    assert (TransformerBlock.split, TransformerBackbone.pad_in_compute_dtype) == ("unbind", True)
+    block = TransformerBlock(8, 2, 0.0)
+    block.split = "chunk"
+    with pytest.raises(ValueError, match="split must be 'unbind' or 'permute'"):
+        block(torch.randn(1, 3, 8))
     layer = GATLayer(8, 2, 0.0)
     layer.aggregate = "scatter"
-    with pytest.raises(ValueError, match="aggregate must be 'gather_table', 'gather' or 'embedding_bag'"):
+    names = "'grouped', 'gather_table', 'gather', 'embedding_bag'"
+    with pytest.raises(ValueError, match=f"aggregate must be one of {names}"):
         layer(torch.randn(1, 5, 8), knn_graph(torch.rand(5, 3), 2))
     transformer = TransformerBackbone(_config("transformer"))
     transformer.expand_by = "tile"
@@ -306,10 +385,10 @@ def test_cnn_interpolation_matrix_is_made_once_and_not_saved():
 def test_flops_count_the_neighbour_sum_as_the_product_it_replaces(monkeypatch):
     config = _config("gnn", n_points=40)
     counts = {}
-    for mode in ("embedding_bag", "gather_table", "gather"):
+    for mode in ("grouped", "embedding_bag", "gather_table", "gather"):
         monkeypatch.setattr(GATLayer, "aggregate", mode)
         counts[mode] = [flops_per_sample(config)] + [training_step_flops(config, b) for b in (4, 8, 12)]
-    assert counts["embedding_bag"] == counts["gather_table"] == counts["gather"]
+    assert counts["grouped"] == counts["embedding_bag"] == counts["gather_table"] == counts["gather"]
     forward, step4, step8, step12 = counts["gather"]
     assert step12 - step8 == step8 - step4  # affine in the batch (the layers' weight folding is per step)
     assert 2 * 4 * forward < step8 - step4 < 4 * 4 * forward  # backward about twice the forward, plus the noise head

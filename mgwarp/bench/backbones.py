@@ -14,8 +14,9 @@ before):
   each matrix path also with ``torch.backends.cudnn.benchmark`` on (``sweep.py --cudnn-benchmark``);
 - Transformer: the tokens expanded by ``repeat_interleave`` and (the default) by broadcasting;
 - GNN: the neighbours gathered in float32 and in the compute dtype, with the gather's backward an atomic
-  index-add; no gathered tensor in the forward pass (``embedding_bag`` weighted sums); and (the default) gathered
-  in the compute dtype with the backward summed over the graph's reverse table (``GATLayer.aggregate``).
+  index-add; no gathered tensor in the forward pass (``embedding_bag`` weighted sums); gathered in the compute
+  dtype with the backward summed over the graph's reverse table; and (the default) the sums as batched products
+  of groups of 8 nodes (``GATLayer.aggregate = "grouped"``, ``GATLayer.group``; groups of 4 and 16 beside it).
 
 On CUDA every path runs CUDA-graph steps (as the sweep does), and each default also eager steps. The defaults
 are timed first, then (``--profile``) each default's eager step runs under ``torch.profiler`` (the kernels that
@@ -52,7 +53,7 @@ N_POINTS, N_DOF = 1038, 14
 #: Dense bf16 tensor-core peak [TFLOP/s] by device name (NVIDIA datasheets; the first key the name contains).
 PEAK_BF16_TFLOPS = (("H100 PCIe", 756.0), ("H100 NVL", 835.0), ("H100", 989.4), ("H200", 989.4))
 #: The fields of a row that name its path (None where a backbone has no such setting).
-PATH_FIELDS = ("upsample", "layout", "expand_by", "aggregate", "gather")
+PATH_FIELDS = ("upsample", "layout", "expand_by", "aggregate", "gather", "group")
 #: Every path of each backbone, oldest first; the last is the sweep's default. ``gather``: the GNN's gather in
 #: "float32" or in the "compute dtype" (``GATLayer.gather_in_compute_dtype``), with ``aggregate = "gather"``.
 VARIANTS: dict[str, list[dict]] = {
@@ -68,6 +69,9 @@ VARIANTS: dict[str, list[dict]] = {
         {"aggregate": "gather", "gather": "compute dtype"},
         {"aggregate": "embedding_bag"},
         {"aggregate": "gather_table", "gather": "compute dtype"},
+        {"aggregate": "grouped", "group": 4},
+        {"aggregate": "grouped", "group": 16},
+        {"aggregate": "grouped", "group": 8},
     ],
 }
 
@@ -116,6 +120,8 @@ def _variant_label(row: dict) -> str:
         parts.append(f"gather {row['gather']}, index-add backward")
     elif row.get("aggregate") == "gather_table":
         parts.append(f"gather {row['gather']}, reverse-table backward")
+    elif row.get("aggregate") == "grouped":
+        parts.append(f"grouped products of {row['group']} nodes, heads-first softmax")
     elif row.get("aggregate"):
         parts.append("embedding_bag sums")
     return ", ".join(parts) or "—"
@@ -147,6 +153,8 @@ def _build(preset: str, n_points: int, n_dof: int, device: torch.device | str, p
             layer.aggregate = path["aggregate"]
         if "gather" in path:
             layer.gather_in_compute_dtype = path["gather"] == "compute dtype"
+        if "group" in path:
+            layer.group = path["group"]
     return model
 
 

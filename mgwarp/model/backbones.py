@@ -27,6 +27,7 @@ from mgwarp.model.neighbours import (
     NeighbourTables,
     gather_neighbours,
     gather_rows,
+    grouped_neighbour_sum,
     knn_graph,
     neighbour_sum,
     neighbour_tables,
@@ -225,7 +226,16 @@ class CNNBackbone(nn.Module):
 
 
 class TransformerBlock(nn.Module):
-    """Pre-norm transformer encoder layer: multi-head self-attention and a 4x GELU MLP, 12 D^2 + 13 D params."""
+    """Pre-norm transformer encoder layer: multi-head self-attention and a 4x GELU MLP, 12 D^2 + 13 D params.
+
+    q, k and v are views of the one qkv projection. ``split = "unbind"`` (the default) takes them by unbinding its
+    (B, T, 3, H, d) view, so that their gradients are stacked straight into that layout (one copy);
+    ``split = "permute"`` (an attribute, for comparison; the same values) permutes it to (3, B, H, T, d), whose
+    backward stacks the gradients in that order and copies them once more into qkv's layout.
+    """
+
+    #: How q, k, v are taken from the qkv projection: ``"unbind"`` or ``"permute"`` (the same values).
+    split: str = "unbind"
 
     def __init__(self, dim: int, heads: int, dropout: float) -> None:
         super().__init__()
@@ -236,7 +246,13 @@ class TransformerBlock(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b, t, c = x.shape
-        q, k, v = self.qkv(self.norm1(x)).view(b, t, 3, self.heads, c // self.heads).permute(2, 0, 3, 1, 4)
+        qkv = self.qkv(self.norm1(x)).view(b, t, 3, self.heads, c // self.heads)
+        if self.split == "unbind":  # (B, H, T, d) views; their gradients stacked straight into qkv's layout
+            q, k, v = (part.transpose(1, 2) for part in qkv.unbind(2))
+        elif self.split == "permute":
+            q, k, v = qkv.permute(2, 0, 3, 1, 4)
+        else:
+            raise ValueError(f"TransformerBlock.split must be 'unbind' or 'permute', got {self.split!r}")
         a = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
         x = x + self.proj(a.transpose(1, 2).reshape(b, t, c))
         return x + self.mlp(self.norm2(x))
@@ -250,6 +266,9 @@ class TransformerBackbone(nn.Module):
     index identifies its body region), passed through ``depth`` :class:`TransformerBlock` and a LayerNorm, and
     mean-pooled into g. t holds the T tokens; :meth:`expand` repeats every token for its P points.
 
+    Under autocast z is cast to the compute dtype before it is padded (``pad_in_compute_dtype``, an attribute):
+    the padding then copies bf16, not float32, and the embedding's product casts nothing.
+
     :meth:`expand` repeats by broadcasting (a copy whose backward sums over the P copies);
     ``expand_by = "repeat_interleave"`` (an attribute, for comparison; the same values and gradients) runs
     ``Tensor.repeat_interleave``, an index gather whose backward adds with atomics.
@@ -258,6 +277,9 @@ class TransformerBackbone(nn.Module):
     per_point: ClassVar[bool] = True
     #: How :meth:`expand` repeats the tokens: ``"broadcast"`` or ``"repeat_interleave"`` (the same values).
     expand_by: str = "broadcast"
+    #: Under autocast, cast z to the compute dtype before padding it (True) or pad z and let the embedding's
+    #: product cast the padded copy (False); the same values.
+    pad_in_compute_dtype: bool = True
 
     def __init__(self, config: ModelConfig, reference_points: torch.Tensor | None = None) -> None:
         super().__init__()
@@ -273,6 +295,9 @@ class TransformerBackbone(nn.Module):
     def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, N, C) -> g (B, D), t (B, T, D)."""
         b, n, c = z.shape
+        kind = z.device.type
+        if self.pad_in_compute_dtype and kind in ("cuda", "cpu") and torch.is_autocast_enabled(kind):
+            z = z.to(torch.get_autocast_dtype(kind))  # the embedding's cast, made before the padding's copy
         x = F.pad(z, (0, 0, 0, -n % self.patch)).reshape(b, -1, self.patch * c)
         x = self.norm(self.blocks(self.embed(x) + self.pos))
         return x.mean(dim=1), x
@@ -287,6 +312,10 @@ class TransformerBackbone(nn.Module):
         raise ValueError(
             f"TransformerBackbone.expand_by must be 'broadcast' or 'repeat_interleave', got {self.expand_by!r}"
         )
+
+
+#: The settings of :attr:`GATLayer.aggregate`, the default first.
+AGGREGATES = ("grouped", "gather_table", "gather", "embedding_bag")
 
 
 class GATLayer(nn.Module):
@@ -306,9 +335,13 @@ class GATLayer(nn.Module):
 
     How sum_j alpha_ij y_j is formed, ``aggregate`` (an attribute; the same values each way):
 
-    - ``"gather_table"`` (the default): gathered as above (:func:`gather_neighbours`), the gather's backward a sum
-      over the graph's reverse table, instead of a float32 copy of the (B, N, k, C) gradient index-added into y
-      with atomics;
+    - ``"grouped"`` (the default): the scores with the heads before the neighbours (B, N, H, k), the softmax over
+      the last axis; the sums by :func:`grouped_neighbour_sum`, a few large batched products of ``group`` nodes'
+      block-diagonal alpha with their gathered neighbours in place of one (H x k) @ (k x C) product per node,
+      the neighbours gathered as wide integers, y's gradient summed over the graph's reverse table;
+    - ``"gather_table"``: gathered as above (:func:`gather_neighbours`), the gather's backward a sum over the
+      graph's reverse table, instead of a float32 copy of the (B, N, k, C) gradient index-added into y with
+      atomics;
     - ``"gather"``: gathered as above, the gather's backward an index-add (what the layer ran before);
     - ``"embedding_bag"``: no gathered tensor in the forward pass: :func:`neighbour_sum`'s ``embedding_bag`` sums.
 
@@ -319,8 +352,10 @@ class GATLayer(nn.Module):
 
     #: Gather the neighbours' features in the autocast dtype (True) or in the features' own dtype (False).
     gather_in_compute_dtype: bool = True
-    #: How sum_j alpha_ij y_j is formed: ``"gather_table"``, ``"gather"`` or ``"embedding_bag"``.
-    aggregate: str = "gather_table"
+    #: How sum_j alpha_ij y_j is formed: one of :data:`AGGREGATES`.
+    aggregate: str = "grouped"
+    #: Nodes per batched product of the ``"grouped"`` path (:func:`grouped_neighbour_sum`).
+    group: int = 8
 
     def __init__(self, dim: int, heads: int, dropout: float) -> None:
         super().__init__()
@@ -342,32 +377,52 @@ class GATLayer(nn.Module):
         y = self.norm1(x)
         w = self.proj.weight.view(heads, c, c)  # W of every head, (H, C_out, C_in)
         att = torch.einsum("hoc,sho->shc", w, torch.stack((self.att_dst, self.att_src))).reshape(2 * heads, c)
-        s_dst, s_src = (y @ att.T).split(heads, dim=-1)  # a . W y, (B, N, H) each
-        score = F.leaky_relu(s_dst.unsqueeze(2) + s_src.index_select(1, flat).view(b, n, k, heads), 0.2)
-        alpha = self.drop(score.softmax(dim=2))  # (B, N, k, H)
         kind = y.device.type
         autocast = kind in ("cuda", "cpu") and torch.is_autocast_enabled(kind)  # (no autocast on "meta")
         dtype = torch.get_autocast_dtype(kind) if autocast else None
-        gather_dtype = dtype if self.gather_in_compute_dtype else None
-        if self.aggregate not in ("gather_table", "gather", "embedding_bag"):
-            raise ValueError(
-                f"GATLayer.aggregate must be 'gather_table', 'gather' or 'embedding_bag', got {self.aggregate!r}"
-            )
+        if self.aggregate not in AGGREGATES:
+            names = ", ".join(map(repr, AGGREGATES))
+            raise ValueError(f"GATLayer.aggregate must be one of {names}, got {self.aggregate!r}")
         # the tables serve the backward pass: without one (inference, evaluation) every path gathers
-        aggregate = self.aggregate if torch.is_grad_enabled() and (y.requires_grad or alpha.requires_grad) else "gather"
+        training = torch.is_grad_enabled() and (y.requires_grad or self.att_src.requires_grad)
+        aggregate = self.aggregate if training else "gather"
+        if aggregate == "grouped" and kind == "meta":  # FLOP counts: the products of the model, not of the zeros
+            aggregate = "gather_table"
         if aggregate != "gather":
             tables = neighbour_tables(neighbors, b, heads) if tables is None else tables
-        if aggregate == "gather_table":
-            neighbours = gather_neighbours(y, neighbors, tables, gather_dtype)
-            pooled = alpha.transpose(2, 3) @ neighbours  # sum_j alpha_ij y_j, (B, N, H, C)
-        elif aggregate == "gather":
-            neighbours = gather_rows(y, flat, gather_dtype).view(b, n, k, c)
-            pooled = alpha.transpose(2, 3) @ neighbours
+        if aggregate == "grouped":
+            pooled = self._grouped(y, att, neighbors, tables, dtype)
         else:
-            pooled = neighbour_sum(y, alpha, tables, dtype)
+            s_dst, s_src = (y @ att.T).split(heads, dim=-1)  # a . W y, (B, N, H) each
+            score = F.leaky_relu(s_dst.unsqueeze(2) + s_src.index_select(1, flat).view(b, n, k, heads), 0.2)
+            alpha = self.drop(score.softmax(dim=2))  # (B, N, k, H)
+            gather_dtype = dtype if self.gather_in_compute_dtype else None
+            if aggregate == "gather_table":
+                neighbours = gather_neighbours(y, neighbors, tables, gather_dtype)
+                pooled = alpha.transpose(2, 3) @ neighbours  # sum_j alpha_ij y_j, (B, N, H, C)
+            elif aggregate == "gather":
+                neighbours = gather_rows(y, flat, gather_dtype).view(b, n, k, c)
+                pooled = alpha.transpose(2, 3) @ neighbours
+            else:
+                pooled = neighbour_sum(y, alpha, tables, dtype)
         w_out = torch.einsum("phc,hcd->phd", self.out.weight.view(c, heads, c), w).reshape(c, heads * c)
         x = x + F.linear(pooled.reshape(b, n, heads * c), w_out, self.out.bias)
         return x + self.ffn(self.norm2(x))
+
+    def _grouped(
+        self, y: torch.Tensor, att: torch.Tensor, neighbors: torch.Tensor, tables: NeighbourTables, dtype
+    ) -> torch.Tensor:
+        """The ``"grouped"`` path: scores with the heads before the neighbours, (B, N, H, k), so that the softmax
+        runs over the last, contiguous axis; the neighbours' scores gathered with a reverse-table backward
+        (:func:`gather_neighbours`, no atomics); y cast once to the compute dtype for the scores and the gather;
+        the sums by :func:`grouped_neighbour_sum`. (B, N, H, C)."""
+        heads = self.heads
+        rows = y if dtype is None else y.to(dtype)  # what autocast's product and the gather would each cast
+        s_dst, s_src = (rows @ att.T).split(heads, dim=-1)  # (B, N, H) each
+        s_src = gather_neighbours(s_src, neighbors, tables)  # (B, N, k, H), its backward over the reverse table
+        score = F.leaky_relu(s_dst.unsqueeze(3) + s_src.transpose(2, 3), 0.2).contiguous()  # (B, N, H, k)
+        alpha = self.drop(score.softmax(dim=3))
+        return grouped_neighbour_sum(rows, alpha, neighbors, tables, dtype, self.group)
 
 
 class GNNBackbone(nn.Module):

@@ -228,3 +228,108 @@ def neighbour_sum(
             f"{tables.forward.shape[0]} bags of {tables.forward.shape[1]} neighbours"
         )
     return _NeighbourSum.apply(y, alpha, tables, dtype)
+
+
+def _bits_dtype(row_bytes: int) -> torch.dtype:
+    """The widest integer dtype whose size divides ``row_bytes``: rows viewed as it are copied in fewer, wider
+    elements."""
+    for dtype in (torch.int64, torch.int32, torch.int16):
+        if row_bytes % dtype.itemsize == 0:
+            return dtype
+    return torch.uint8
+
+
+def gather_bits(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``x.index_select(1, index)`` for a contiguous x (B, N, C), copied as the widest integer dtype that tiles a
+    row (bf16 rows of 128 as 32 int64): the same bits in a quarter of the elements to index. No gradient."""
+    b, n, c = x.shape
+    bits = _bits_dtype(c * x.element_size())
+    return x.view(bits).index_select(1, index).view(x.dtype).view(b, index.numel(), c)
+
+
+def group_size(rows: int, group: int) -> int:
+    """The largest power of two <= ``group`` that divides ``rows`` (1 at least)."""
+    size = 1
+    while size * 2 <= group and rows % (size * 2) == 0:
+        size *= 2
+    return size
+
+
+class _GroupedNeighbourSum(torch.autograd.Function):
+    """:func:`grouped_neighbour_sum`."""
+
+    @staticmethod
+    def forward(ctx, y, alpha, neighbors, tables, dtype, group):
+        b, n, c = y.shape
+        heads, k = alpha.shape[2], alpha.shape[3]
+        r = group_size(b * n, group)
+        x = b * n // r
+        with _no_autocast(y.device):
+            rows = y.detach().to(dtype).contiguous()
+            neighbours = gather_bits(rows, neighbors.reshape(-1)).view(x, r * k, c)  # (B N / R, R k, C)
+            blocks = rows.new_zeros(x, r, heads, r, k)  # block-diagonal: group member i's alpha^T at (i, i)
+            blocks.diagonal(0, 1, 3).copy_(alpha.detach().to(dtype).reshape(x, r, heads, k).permute(0, 2, 3, 1))
+            blocks = blocks.view(x, r * heads, r * k)
+            pooled = torch.bmm(blocks, neighbours)  # (B N / R, R H, C)
+        ctx.save_for_backward(neighbours, blocks)
+        ctx.tables, ctx.shape, ctx.dtypes = tables, (b, n, c, heads, k, r), (y.dtype, alpha.dtype)
+        return pooled.view(b, n, heads, c)
+
+    @staticmethod
+    def backward(ctx, grad):
+        neighbours, blocks = ctx.saved_tensors
+        b, n, c, heads, k, r = ctx.shape
+        x = b * n // r
+        grad_y = grad_alpha = None
+        with _no_autocast(grad.device):
+            g = grad.to(blocks.dtype).contiguous().view(x, r * heads, c)
+            if ctx.needs_input_grad[1]:  # d alpha[i, h, j] = g[i, h] . y[nbr[i, j]]: the diagonal blocks
+                full = torch.bmm(g, neighbours.transpose(1, 2)).view(x, r, heads, r, k)
+                grad_alpha = full.diagonal(0, 1, 3).permute(0, 3, 1, 2).reshape(b, n, heads, k).to(ctx.dtypes[1])
+            if ctx.needs_input_grad[0]:  # d y[m] = sum over the edges (i, j) into m of sum_h alpha[i, h, j] g[i, h]
+                edges = torch.bmm(blocks.transpose(1, 2), g).view(-1, c)  # (B N k, C), edge e = (b N + i) k + j
+                summed = F.embedding_bag(ctx.tables.edge_reverse, edges, ctx.tables.edge_offsets, mode="sum")
+                grad_y = summed.view(b, n, c).to(ctx.dtypes[0])
+        return grad_y, grad_alpha, None, None, None, None
+
+
+def grouped_neighbour_sum(
+    y: torch.Tensor,
+    alpha: torch.Tensor,
+    neighbors: torch.Tensor,
+    tables: NeighbourTables | None,
+    dtype: torch.dtype | None = None,
+    group: int = 8,
+) -> torch.Tensor:
+    """``pooled[b, i, h] = sum_j alpha[b, i, h, j] y[b, nbr[i, j]]`` for y (B, N, C), alpha (B, N, H, k) (heads
+    before neighbours): (B, N, H, C), as a few large batched products instead of one tiny one per node.
+
+    Per node the sum is a (H x k) @ (k x C) product, too small for a GPU's matrix kernels: one (4 x 16) @ (16 x 128)
+    product per node runs as a million thread blocks of mostly empty tiles. Here ``group`` consecutive nodes
+    (of the flattened B N; a power of two dividing B N, see :func:`group_size`) form one product of their
+    block-diagonal (R H x R k) matrix of alpha with their (R k x C) gathered neighbours: the same sums (the other
+    blocks are exact zeros), R times the multiply-adds, R times fewer and R times larger products. The
+    neighbours are gathered as wide integers (:func:`gather_bits`), in ``dtype`` (default y's; the products
+    accumulate in float32 at least and round to ``dtype``, as autocast's product does).
+
+    The backward forms alpha's gradient as the diagonal blocks of one batched product, the neighbours' gradients
+    as another, and sums those into y over the graph's reverse table (``F.embedding_bag``: no atomics).
+    ``tables``: :func:`neighbour_tables` of ``neighbors`` at y's batch size (needed for y's gradient only).
+    """
+    if dtype is None:
+        dtype = y.dtype
+    b, n, _ = y.shape
+    k = neighbors.shape[1]
+    if alpha.shape[:2] != (b, n) or alpha.shape[3] != k:
+        raise ValueError(
+            f"grouped_neighbour_sum: alpha {tuple(alpha.shape)} is not (B, N, H, k) for y {tuple(y.shape)} and "
+            f"neighbors {tuple(neighbors.shape)}"
+        )
+    if tables is not None and tables.edge_reverse.shape != (b * n * k,):
+        raise ValueError(
+            f"grouped_neighbour_sum: y {tuple(y.shape)} and neighbors {tuple(neighbors.shape)} do not match tables "
+            f"of {tables.edge_reverse.shape[0]} edges"
+        )
+    if tables is None and torch.is_grad_enabled() and y.requires_grad:
+        raise ValueError("grouped_neighbour_sum: y's gradient needs the graph's tables (neighbour_tables)")
+    return _GroupedNeighbourSum.apply(y, alpha, neighbors, tables, dtype, group)
