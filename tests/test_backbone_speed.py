@@ -267,12 +267,13 @@ def test_gnn_inference_gathers_and_makes_no_tables(aggregate, monkeypatch):
     assert [key[0] for key in model._tables] == [5]
 
 
-def _loss_and_grads(model, config, precision: str):
+def _loss_and_grads(model, config, precision: str, device: str = "cpu"):
     model.zero_grad()
     dtype = torch.float64 if precision == "float64" else torch.float32
-    m0, dm, dq = (x.to(dtype) for x in _batch(config))
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
-        losses = model.loss(m0, dm, dq, generator=torch.Generator().manual_seed(5))
+    m0, dm, dq = (x.to(device, dtype) for x in _batch(config))
+    generator = torch.Generator(device).manual_seed(5)
+    with torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+        losses = model.loss(m0, dm, dq, generator=generator)
     losses["loss"].backward()
     grads = {name: p.grad.clone() for name, p in model.named_parameters() if p.grad is not None}
     return {k: v.detach() for k, v in losses.items()}, grads
@@ -286,6 +287,7 @@ PATHS = [
     ("transformer", (TransformerBackbone, "expand_by"), "broadcast", "repeat_interleave"),
     ("transformer", (TransformerBlock, "split"), "unbind", "permute"),
     ("transformer", (TransformerBackbone, "pad_in_compute_dtype"), True, False),
+    ("transformer", (TransformerBackbone, "mse_by"), "tokens", "points"),
     ("cnn", (CNNBackbone, "layout"), "channels_last", "ncl"),
 ]
 #: Relative tolerance of the losses, and of each gradient against its tensor's largest entry, by precision.
@@ -294,9 +296,12 @@ TOLERANCE = {"float64": 1e-10, "float32": 1e-5, "bf16": BF16_RTOL}
 
 @pytest.mark.parametrize("precision", ["float64", "float32", "bf16"])
 @pytest.mark.parametrize(("backbone", "attribute", "fast", "old"), PATHS, ids=[f"{p[0]}-{p[2]}" for p in PATHS])
-def test_a_training_step_of_the_faster_path_equals_the_old_one(backbone, attribute, fast, old, precision, monkeypatch):
+def test_a_training_step_of_the_faster_path_equals_the_old_one(
+    backbone, attribute, fast, old, precision, device, monkeypatch
+):
     """The whole model's losses and every parameter gradient with the faster and the old path of one backbone,
-    in float64, float32 and under bf16 autocast (:data:`TOLERANCE`).
+    in float64, float32 and under bf16 autocast (:data:`TOLERANCE`), on every device (on CUDA: cuBLAS, cuDNN's
+    attention and the CUDA gathers and ``embedding_bag`` sums that the GPU trains with).
 
     The CNN's gradients are compared in float64 only: its BatchNorm layers subtract the mean of the incoming
     gradient, which leaves small differences of large terms, so two summation orders of the same float32
@@ -305,14 +310,14 @@ def test_a_training_step_of_the_faster_path_equals_the_old_one(backbone, attribu
     config = _config(backbone)
     torch.manual_seed(0)
     reference = torch.rand(config.n_points, 3) if backbone == "gnn" else None
-    model = build_model(config, reference).train()
+    model = build_model(config, reference).to(device).train()
     if precision == "float64":
         model = model.double()
     cls, name = attribute
     results = {}
     for value in (fast, old):
         monkeypatch.setattr(cls, name, value)
-        results[value] = _loss_and_grads(model, config, precision)
+        results[value] = _loss_and_grads(model, config, precision, device)
     (loss_fast, grads_fast), (loss_old, grads_old) = results[fast], results[old]
     assert float(loss_fast["loss_g"]) > 0 and grads_fast.keys() == grads_old.keys()
     tol = TOLERANCE[precision]
@@ -332,6 +337,7 @@ def test_the_faster_paths_are_the_defaults_and_the_old_values_are_named_in_error
         "channels_last",
     )
     assert (TransformerBlock.split, TransformerBackbone.pad_in_compute_dtype) == ("unbind", True)
+    assert TransformerBackbone.mse_by == "tokens"
     block = TransformerBlock(8, 2, 0.0)
     block.split = "chunk"
     with pytest.raises(ValueError, match="split must be 'unbind' or 'permute'"):
@@ -345,6 +351,38 @@ def test_the_faster_paths_are_the_defaults_and_the_old_values_are_named_in_error
     transformer.expand_by = "tile"
     with pytest.raises(ValueError, match="expand_by must be 'broadcast' or 'repeat_interleave'"):
         transformer.expand(torch.randn(1, 18, 4))
+
+
+@pytest.mark.parametrize("n_points", [70, 72])  # the last token padded (70 = 17 x 4 + 2), or not
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32, torch.bfloat16])
+def test_transformer_expand_mse_equals_the_mse_of_the_expanded_tokens(n_points, dtype):
+    """The noise loss from the tokens equals ``F.mse_loss`` of the expanded tokens, value and gradient: float64 to
+    1e-12, float32 to 1e-6; bf16 tokens against a float32 target (as under autocast) to float32 rounding, the
+    gradient (summed over each token's points in float32, then rounded once to bf16) within bf16 rounding."""
+    torch.manual_seed(0)
+    backbone = TransformerBackbone(_config("transformer", n_points=n_points))
+    tokens = -(-n_points // backbone.patch)
+    y0 = torch.randn(3, tokens, 5).to(dtype)
+    target = torch.randn(3, n_points, 5, dtype=torch.float64 if dtype == torch.float64 else torch.float32)
+    results = {}
+    for mode in ("tokens", "points"):
+        backbone.mse_by = mode
+        y = y0.clone().requires_grad_(True)
+        loss = backbone.expand_mse(y, target)
+        loss.backward()
+        results[mode] = (loss.detach(), y.grad)
+    (loss, grad), (want_loss, want_grad) = results["tokens"], results["points"]
+    assert loss.dtype == want_loss.dtype and grad.dtype == dtype
+    tol = {torch.float64: 1e-12, torch.float32: 1e-6, torch.bfloat16: 1e-6}[dtype]
+    torch.testing.assert_close(loss, want_loss, rtol=tol, atol=0.0)
+    grad_tol = 1e-2 if dtype == torch.bfloat16 else tol
+    torch.testing.assert_close(grad.double(), want_grad.double(), rtol=grad_tol, atol=grad_tol * 1e-3)
+    backbone.mse_by = "tokens"
+    with pytest.raises(ValueError, match="is not the tokens of target"):
+        backbone.expand_mse(y0[:, 1:], target)
+    backbone.mse_by = "sum"
+    with pytest.raises(ValueError, match="mse_by must be 'tokens' or 'points'"):
+        backbone.expand_mse(y0, target)
 
 
 def test_transformer_expand_by_broadcast_equals_repeat_interleave_with_its_gradient():

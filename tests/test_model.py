@@ -6,6 +6,7 @@ import json
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from mgwarp.model import (
     BACKBONES,
@@ -337,7 +338,8 @@ def test_noise_head_on_tokens_equals_the_head_on_the_expanded_tokens(backbone, u
         noise = cfg.noise_std * torch.randn(z.shape, generator=torch.Generator().manual_seed(7), dtype=z.dtype)
         g, t = model.backbone(z + noise)
         noise_pred = model.noise_head(model.backbone.expand(t))
-        return morphoguard_loss(model.head(g), norm.normalize_dq(dq), noise_pred, noise, cfg.lambda_m, cfg.lambda_g)
+        loss_g = F.mse_loss(noise_pred, noise)
+        return morphoguard_loss(model.head(g), norm.normalize_dq(dq), loss_g, cfg.lambda_m, cfg.lambda_g)
 
     results = []
     for loss_fn in (lambda: model.loss(m0, dm, dq, generator=torch.Generator().manual_seed(7)), expanded_first):

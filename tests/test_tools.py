@@ -395,7 +395,7 @@ def test_bench_backbones_skips_the_rows_past_its_budget(capsys):
 
 def test_bench_backbones_rounds_take_turns_and_report_the_median(monkeypatch):
     bench = backbones
-    calls, times = [], iter([10.0, 50.0, 30.0, 20.0, 20.0, 40.0])  # samples/s of each timing in call order
+    calls, times = [], iter([10.0, 50.0, 30.0, 25.0, 20.0, 20.0, 40.0, 50.0])  # samples/s of each timing in order
 
     def timed(model, batch, **kwargs):
         calls.append(type(model.backbone).__name__)
@@ -403,12 +403,14 @@ def test_bench_backbones_rounds_take_turns_and_report_the_median(monkeypatch):
 
     monkeypatch.setattr(bench, "bench_training", timed)
     rows = bench.run(["mlp", "transformer"], "cpu", batch_size=2, n_points=16, steps=1, rounds=2)
-    assert calls == ["MLPBackbone", "TransformerBackbone", "TransformerBackbone"] * 2
-    by_path = {(r["preset"], r["expand_by"]): r for r in rows}
-    mlp = by_path["mlp_1_5m", None]
+    assert calls == ["MLPBackbone"] + ["TransformerBackbone"] * 3 + ["MLPBackbone"] + ["TransformerBackbone"] * 3
+    by_path = {(r["preset"], r["expand_by"], r["split"]): r for r in rows}
+    mlp = by_path["mlp_1_5m", None, None]
     assert mlp["step_ms_rounds"] == [200.0, 100.0] and mlp["step_ms"] == 150.0  # 2 samples / (10, 20) per s
-    assert by_path["transformer_6x512", "broadcast"]["step_ms_rounds"] == [40.0, 100.0]  # the default first
-    assert by_path["transformer_6x512", "repeat_interleave"]["step_ms_rounds"] == pytest.approx([2000 / 30, 50.0])
+    assert by_path["transformer_6x512", "broadcast", "unbind"]["step_ms_rounds"] == [40.0, 100.0]  # the default first
+    repeat = by_path["transformer_6x512", "repeat_interleave", "permute"]
+    assert repeat["step_ms_rounds"] == pytest.approx([2000 / 30, 50.0])
+    assert by_path["transformer_6x512", "broadcast", "permute"]["step_ms_rounds"] == pytest.approx([80.0, 40.0])
     with pytest.raises(ValueError, match="rounds must be >= 1"):
         bench.run(["mlp"], "cpu", rounds=0)
 
@@ -440,7 +442,7 @@ def test_gpu_backbones_script_writes_one_markdown_and_one_json(tmp_path):
     assert done.returncode == 0, done.stdout + done.stderr
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["backbones.json", "backbones.md"]
     report = json.loads((tmp_path / "out" / "backbones.json").read_text())
-    assert len(report["rows"]) == 10 and all(r["error"].startswith("skipped") for r in report["rows"])
+    assert len(report["rows"]) == 14 and all(r["error"].startswith("skipped") for r in report["rows"])
     assert set(report["profiles"]) == {"mlp_1_5m", "cnn_resnet18", "transformer_6x512", "gnn_gat4x128"}
     assert "bench_backbones.py: status 0" in done.stdout and "| skipped: the budget of 0 s was spent |" in done.stdout
     bad = subprocess.run(

@@ -12,7 +12,10 @@ before):
 - CNN: the upsampling by ``F.interpolate`` (the path of the H100's 130 ms steps) and by the interpolation
   matrix; Conv1d on (B, C, L) tensors and (the default) 2-D convolutions on channels-last tensors; on CUDA,
   each matrix path also with ``torch.backends.cudnn.benchmark`` on (``sweep.py --cudnn-benchmark``);
-- Transformer: the tokens expanded by ``repeat_interleave`` and (the default) by broadcasting;
+- Transformer: the tokens expanded by ``repeat_interleave`` and by broadcasting, q/k/v permuted out of the qkv
+  projection, the padding copied in float32 and the noise MSE on the expanded points (the paths before
+  2026-12-25's second pass); and (the default) q/k/v unbound (``TransformerBlock.split``), the padding in the
+  compute dtype and the noise MSE on the tokens (``TransformerBackbone.pad_in_compute_dtype``, ``mse_by``);
 - GNN: the neighbours gathered in float32 and in the compute dtype, with the gather's backward an atomic
   index-add; no gathered tensor in the forward pass (``embedding_bag`` weighted sums); gathered in the compute
   dtype with the backward summed over the graph's reverse table; and (the default) the sums as batched products
@@ -53,7 +56,7 @@ N_POINTS, N_DOF = 1038, 14
 #: Dense bf16 tensor-core peak [TFLOP/s] by device name (NVIDIA datasheets; the first key the name contains).
 PEAK_BF16_TFLOPS = (("H100 PCIe", 756.0), ("H100 NVL", 835.0), ("H100", 989.4), ("H200", 989.4))
 #: The fields of a row that name its path (None where a backbone has no such setting).
-PATH_FIELDS = ("upsample", "layout", "expand_by", "aggregate", "gather", "group")
+PATH_FIELDS = ("upsample", "layout", "expand_by", "split", "pad", "mse_by", "aggregate", "gather", "group")
 #: Every path of each backbone, oldest first; the last is the sweep's default. ``gather``: the GNN's gather in
 #: "float32" or in the "compute dtype" (``GATLayer.gather_in_compute_dtype``), with ``aggregate = "gather"``.
 VARIANTS: dict[str, list[dict]] = {
@@ -63,7 +66,11 @@ VARIANTS: dict[str, list[dict]] = {
         {"upsample": "matmul", "layout": "ncl"},
         {"upsample": "matmul", "layout": "channels_last"},
     ],
-    "transformer": [{"expand_by": "repeat_interleave"}, {"expand_by": "broadcast"}],
+    "transformer": [
+        {"expand_by": "repeat_interleave", "split": "permute", "pad": "float32", "mse_by": "points"},
+        {"expand_by": "broadcast", "split": "permute", "pad": "float32", "mse_by": "points"},
+        {"expand_by": "broadcast", "split": "unbind", "pad": "compute dtype", "mse_by": "tokens"},
+    ],
     "gnn": [
         {"aggregate": "gather", "gather": "float32"},
         {"aggregate": "gather", "gather": "compute dtype"},
@@ -116,6 +123,8 @@ def _variant_label(row: dict) -> str:
         parts.append("channels last" if row["layout"] == "channels_last" else "Conv1d")
     if row.get("expand_by"):
         parts.append(f"expand by {row['expand_by'].replace('_', ' ')}")
+    if row.get("split"):
+        parts.append(f"q/k/v by {row['split']}, padding in {row['pad']}, noise MSE on {row['mse_by']}")
     if row.get("aggregate") == "gather":
         parts.append(f"gather {row['gather']}, index-add backward")
     elif row.get("aggregate") == "gather_table":
@@ -145,9 +154,13 @@ def _build(preset: str, n_points: int, n_dof: int, device: torch.device | str, p
     model = build_model(config, reference).to(device)
     path = {k: v for k, v in (path or {}).items() if k in PATH_FIELDS and v is not None}
     backbone = model.backbone
-    for key in ("upsample", "layout", "expand_by"):
+    for key in ("upsample", "layout", "expand_by", "mse_by"):
         if key in path:
             setattr(backbone, key, path[key])
+    if "pad" in path:
+        backbone.pad_in_compute_dtype = path["pad"] == "compute dtype"
+    for block in getattr(backbone, "blocks", []) if "split" in path else []:
+        block.split = path["split"]
     for layer in getattr(backbone, "layers", []):
         if "aggregate" in path:
             layer.aggregate = path["aggregate"]

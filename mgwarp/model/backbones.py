@@ -280,6 +280,8 @@ class TransformerBackbone(nn.Module):
     #: Under autocast, cast z to the compute dtype before padding it (True) or pad z and let the embedding's
     #: product cast the padded copy (False); the same values.
     pad_in_compute_dtype: bool = True
+    #: How :meth:`expand_mse` forms the noise loss: ``"tokens"`` or ``"points"`` (the same values).
+    mse_by: str = "tokens"
 
     def __init__(self, config: ModelConfig, reference_points: torch.Tensor | None = None) -> None:
         super().__init__()
@@ -312,6 +314,33 @@ class TransformerBackbone(nn.Module):
         raise ValueError(
             f"TransformerBackbone.expand_by must be 'broadcast' or 'repeat_interleave', got {self.expand_by!r}"
         )
+
+    def expand_mse(self, y: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """``F.mse_loss(self.expand(y), target)`` for y (B, T, c), target (B, N, c), without the expanded tensor.
+
+        ``mse_by = "tokens"`` (the default): every full token's prediction is broadcast against its P points of
+        target viewed as (B, T', P, c) (a view), and the last, partial token's against its points: the same squared
+        differences, in float32 (y cast before, not after, the expansion), summed and divided by B N c. The
+        backward sums each token's P point gradients in float32, where the expansion's backward summed them after
+        the cast to y's dtype. ``mse_by = "points"`` (an attribute, for comparison) expands y first, as before.
+        """
+        if self.mse_by == "points":
+            return F.mse_loss(self.expand(y), target)
+        if self.mse_by != "tokens":
+            raise ValueError(f"TransformerBackbone.mse_by must be 'tokens' or 'points', got {self.mse_by!r}")
+        b, n, c = target.shape
+        p = self.patch
+        full = n // p  # tokens whose P points all exist
+        if y.shape != (b, math.ceil(n / p), c):
+            raise ValueError(f"expand_mse: y {tuple(y.shape)} is not the tokens of target {tuple(target.shape)}")
+        dtype = torch.promote_types(torch.promote_types(y.dtype, target.dtype), torch.float32)
+        y = y.to(dtype)  # the dtype mse_loss runs in (autocast: float32), cast on the tokens
+        points = target[:, : full * p].view(b, full, p, c)
+        total = F.mse_loss(y[:, :full, None].expand(b, full, p, c), points, reduction="sum")
+        if full * p < n:
+            tail = target[:, full * p :]
+            total = total + F.mse_loss(y[:, full, None].expand_as(tail), tail, reduction="sum")
+        return total / target.numel()
 
 
 #: The settings of :attr:`GATLayer.aggregate`, the default first.

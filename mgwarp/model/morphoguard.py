@@ -112,9 +112,22 @@ class MorphoGuard(nn.Module):
             noise = sigma * torch.randn(z.shape, generator=generator, device=z.device, dtype=z.dtype)
             z = z + noise
         g, t = self.backbone(z)
-        noise_pred = None if noise is None else self.backbone.expand(self.noise_head(t))
+        loss_g = None if noise is None else self.noise_loss(t, noise)
         cfg = self.config
-        return morphoguard_loss(self.head(g), norm.normalize_dq(dq), noise_pred, noise, cfg.lambda_m, cfg.lambda_g)
+        return morphoguard_loss(self.head(g), norm.normalize_dq(dq), loss_g, cfg.lambda_m, cfg.lambda_g)
+
+    def noise_loss(self, t: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """L_g = MSE(eps_hat, eps), eps_hat = ``backbone.expand(noise_head(t))``: the noise head runs on the T tokens
+        (see :mod:`~mgwarp.model.backbones`), and a backbone with an ``expand_mse(y, target)`` method (the
+        Transformer's) forms the mean squared error of its expansion without making the expanded (B, N, C) tensor.
+
+        Args:
+            t: The backbone's token features, (B, token_dim) or (B, T, token_dim).
+            noise: The noise eps injected on z, (B, C) or (B, N, C).
+        """
+        y = self.noise_head(t)
+        expand_mse = getattr(self.backbone, "expand_mse", None)
+        return F.mse_loss(self.backbone.expand(y), noise) if expand_mse is None else expand_mse(y, noise)
 
     def _inputs(self, m0: torch.Tensor, dm: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         batch = m0.shape[0] if isinstance(m0, torch.Tensor) and m0.ndim == 3 else -1

@@ -67,8 +67,8 @@ def training_step_flops(config: ModelConfig, batch_size: int) -> int:
         z = model.features(x, x)
         noise = config.noise_std * torch.randn(z.shape, device="meta")
         g, t = model.backbone(z + noise)
-        noise_pred = model.backbone.expand(model.noise_head(t))
-        losses = morphoguard_loss(model.head(g), dq, noise_pred, noise, config.lambda_m, config.lambda_g)
+        loss_g = model.noise_loss(t, noise)
+        losses = morphoguard_loss(model.head(g), dq, loss_g, config.lambda_m, config.lambda_g)
         losses["loss"].backward()
     return counter.get_total_flops()
 

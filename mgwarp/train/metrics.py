@@ -94,7 +94,7 @@ def eval_sums(model: MorphoGuard, kin: Kinematics, batches: Iterable, progress: 
     for batch in tqdm(batches, desc="eval", disable=not progress, leave=False):
         q0, dq, m0, dm = batch_tensors(batch, device)
         pred = model(m0, dm)
-        loss = morphoguard_loss(norm.normalize_dq(pred), norm.normalize_dq(dq), None, None, cfg.lambda_m, 0.0)["loss"]
+        loss = morphoguard_loss(norm.normalize_dq(pred), norm.normalize_dq(dq), None, cfg.lambda_m, 0.0)["loss"]
         joint, morph = joint_error(pred, dq).sum(), morphology_error(kin, q0, pred, m0 + dm).sum()
         sums += torch.stack([loss * q0.shape[0], joint, morph]).double()
         samples, count = samples + q0.shape[0], count + 1

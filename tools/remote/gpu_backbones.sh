@@ -6,7 +6,10 @@
 # $SWEEP_ROOT, so that a sweep started by the next call (while the machine is warm) trains at once.
 # Usage (on the GPU machine, from the repository root, after the wheels are installed):
 #   bash tools/remote/gpu_backbones.sh [BUDGET]     # BUDGET: seconds after which no further row starts (default 330)
-# Writes $OUT/backbones.md and $OUT/backbones.json, nothing else; prints the report. DATA=0 skips the data.
+# Writes $OUT/backbones.md and $OUT/backbones.json; prints the report. DATA=0 skips the data. BACKBONES (default
+# all four: "mlp cnn transformer gnn") picks the backbones timed. CHECK=1 first runs, on the GPU, the tests that
+# compare each faster path's training step with the old one's (tests/test_backbone_speed.py -k training_step,
+# CUDA autocast, cuBLAS/cuDNN): $OUT/equality.txt (pytest's summary), about 30 s.
 # From the environment as tools/remote/gpu_sweep.sh: DEVICE (default cuda:0), SWEEP_ROOT (default /tmp/mgwarp_sweep).
 set -uo pipefail
 case "${1:-}" in -h | --help)
@@ -28,9 +31,16 @@ if [ "${DATA:-1}" != 0 ]; then  # two cores left to the benchmark's host side (t
   data=$!
 fi
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=csv,noheader 2>&1 | head -n 1
+if [ "${CHECK:-0}" = 1 ]; then  # the CUDA variants of the paths' equality tests (the CPU runs them everywhere)
+  timeout 240 python -m pytest -q -p no:cacheprovider tests/test_backbone_speed.py -k "training_step and cuda" \
+    > "$OUT/equality.txt" 2>&1
+  echo "equality tests on CUDA: status $? after $((SECONDS - t0)) s: $(tail -n 1 "$OUT/equality.txt")"
+fi
+read -r -a backbones <<< "${BACKBONES:-mlp cnn transformer gnn}"
 # the last row may start at BUDGET; the slowest (the CNN's F.interpolate path, ~130 ms steps) ends within a minute
 timeout "$((BUDGET + 90))" python tools/bench_backbones.py --device "${DEVICE:-cuda:0}" --budget "$BUDGET" --profile \
-  --json "$OUT/backbones.json" --markdown "$OUT/backbones.md" > /dev/null 2> "$ROOT/bench_progress.txt"
+  --backbones "${backbones[@]}" --json "$OUT/backbones.json" --markdown "$OUT/backbones.md" \
+  > /dev/null 2> "$ROOT/bench_progress.txt"
 rc=$?
 echo "bench_backbones.py: status $rc after $((SECONDS - t0)) s"
 if [ -s "$OUT/backbones.md" ]; then cat "$OUT/backbones.md"; else tail -n 20 "$ROOT/bench_progress.txt"; fi
