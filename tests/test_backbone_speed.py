@@ -28,16 +28,26 @@ from mgwarp.model.neighbours import (
     group_size,
     grouped_neighbour_sum,
     knn_graph,
+    morton_order,
     neighbour_sum,
     neighbour_tables,
+    permute_nodes,
+    permuted_graph,
+    union_neighbour_sum,
+    union_tables,
 )
 from mgwarp.model.profiling import training_step_flops
 
 #: bf16 autocast: how far the faster path's loss and gradients may be from the old path's, relative to the
 #: largest entry of each tensor (both paths round their inputs to bf16 and sum in float32; they differ in where
 #: partial sums are rounded to bf16). Measured on this test's models: the GNN's gradients within 0.75 % of each
-#: tensor's largest entry, the CNN's and the GNN's losses within 0.2 %, the Transformer's paths bit-equal.
+#: tensor's largest entry ("grouped": 1.7 %, layers.1.att_src, whose gradient is a small difference of large
+#: terms), the CNN's and the GNN's losses within 0.2 %, the Transformer's paths bit-equal.
 BF16_RTOL = 2e-2
+#: The GNN's "union" path under bf16 autocast: its layers run on the nodes in another order (Z-order), which
+#: reorders the bf16 sums over the nodes (the layer-norm and bias gradients): measured 2.7 % of a tensor's largest
+#: entry (layers.0.norm2.bias; CPU autocast, whose layer norms run in bf16); every other tensor within 2 %.
+UNION_BF16_RTOL = 4e-2
 
 
 def _config(backbone: str, **overrides) -> ModelConfig:
@@ -207,6 +217,79 @@ def test_grouped_neighbour_sum_in_bf16_returns_the_inputs_gradients_in_their_dty
         torch.testing.assert_close(t.grad.double(), ref.grad, rtol=0, atol=2e-2 * float(ref.grad.abs().max()))
 
 
+@pytest.mark.parametrize(("batch", "n", "group"), [(3, 40, 16), (2, 12, 4), (3, 7, 8), (1, 5, 1)])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_union_neighbour_sum_equals_the_gathered_product_with_its_gradients(batch, n, group, dtype):
+    """Against an explicit gather and einsum, for groups of 16, 4, 1 and 1 nodes, on a graph in Z-order, with both
+    gradients; float64 to 1e-12, float32 to 1e-6."""
+    torch.manual_seed(0)
+    k, heads, c = 6 if n >= 6 else 3, 3, 5
+    points = torch.rand(n, 3)
+    nbr = knn_graph(points[morton_order(points)], k)
+    tables = union_tables(nbr, batch, heads, group)
+    y = torch.randn(batch, n, c, dtype=dtype, requires_grad=True)
+    alpha = torch.rand(batch, n, heads, k, dtype=dtype, requires_grad=True)
+    got = union_neighbour_sum(y, alpha, tables)
+    want = _reference_sum(y, alpha.transpose(2, 3), nbr)
+    weights = torch.randn_like(want)
+    grads = [torch.autograd.grad((out * weights).sum(), (y, alpha)) for out in (got, want)]
+    tol = 1e-12 if dtype == torch.float64 else 1e-6
+    torch.testing.assert_close(got, want, rtol=tol, atol=tol)
+    for a, b in zip(*grads, strict=True):
+        torch.testing.assert_close(a, b, rtol=tol, atol=tol)
+
+
+def test_union_tables_list_every_groups_distinct_neighbours_once():
+    """Brute force: group x of R consecutive (b, i) holds the distinct rows b N + nbr[i, j] of its members (then
+    padding with its first row), alpha's entry (b, i, h, j) lands in row (i mod R) H + h at that row's column, and
+    the reverse bags hold every real union slot of a row once; in Z-order unions are smaller than R k."""
+    torch.manual_seed(0)
+    n, k, batch, heads, group = 24, 4, 2, 2, 8
+    points = torch.rand(n, 3)
+    nbr = knn_graph(points[morton_order(points)], k)
+    t = union_tables(nbr, batch, heads, group)
+    r, x = t.group, batch * n // t.group
+    u = t.union.numel() // x
+    union = t.union.view(x, u).long()
+    rows = [b * n + int(m) for b in range(batch) for m in nbr.reshape(-1)]
+    seen = set()
+    for g in range(x):
+        members = range(g * r, (g + 1) * r)
+        distinct = sorted({rows[f * k + j] for f in members for j in range(k)})
+        assert union[g, : len(distinct)].tolist() == distinct and set(union[g].tolist()) == set(distinct)
+        for f, h, j in itertools.product(members, range(heads), range(k)):
+            pos = int(t.positions[(f * heads + h) * k + j])
+            assert pos // u == g * r * heads + (f - g * r) * heads + h and union[g, pos % u] == rows[f * k + j]
+        seen |= {g * u + p for p in range(len(distinct))}
+    offsets = t.reverse_offsets.tolist() + [len(t.reverse)]
+    assert sorted(t.reverse.tolist()) == sorted(seen)
+    for node in range(batch * n):
+        bag = t.reverse[offsets[node] : offsets[node + 1]].long()
+        assert all(union.view(-1)[bag] == node), node
+    assert u < r * k
+
+
+def test_morton_order_and_the_permuted_graph():
+    torch.manual_seed(0)
+    points = torch.rand(50, 3)
+    order = morton_order(points)
+    assert sorted(order.tolist()) == list(range(50))
+    step = (points[order][1:] - points[order][:-1]).norm(dim=1).mean()
+    assert step < 0.6 * (points[1:] - points[:-1]).norm(dim=1).mean()  # consecutive points are nearer
+    nbr = knn_graph(points, 5)
+    graph = permuted_graph(nbr, order, 2, 3)
+    assert torch.equal(graph.order[graph.inverse], torch.arange(50))
+    assert torch.equal(graph.order[graph.neighbors], nbr[graph.order])  # the same edges, renumbered
+    x = torch.randn(2, 50, 4, dtype=torch.float64, requires_grad=True)
+    moved = permute_nodes(x, graph.order, graph.inverse)
+    assert torch.equal(moved, x[:, graph.order])
+    weights = torch.randn_like(moved)
+    (moved * weights).sum().backward()
+    assert torch.equal(x.grad, weights[:, graph.inverse])
+    with pytest.raises(ValueError, match="must be a permutation"):
+        permuted_graph(nbr, torch.zeros(50, dtype=torch.int64), 2, 3)
+
+
 def test_gather_bits_copies_rows_as_wider_integers():
     torch.manual_seed(0)
     index = torch.tensor([3, 0, 3, 1])
@@ -239,14 +322,18 @@ def test_gnn_backbone_keeps_its_tables_per_batch_size_and_remakes_them_for_a_loa
     model = GNNBackbone(config, torch.rand(config.n_points, 3))
     other = GNNBackbone(config, torch.rand(config.n_points, 3))
     z = torch.randn(3, config.n_points, config.width)
-    model(z), model(z[:2]), model(z)
-    assert sorted(key[0] for key in model._tables) == [2, 3]
+    model(z), model(z[:2]), model(z)  # the "union" path: the renumbered graph and its tables
+    assert sorted(key[0] for key in model._permuted) == [2, 3] and model._tables == {}
     model.load_state_dict(other.state_dict())  # another graph, written into the same buffer
     torch.testing.assert_close(model(z)[1], other(z)[1], rtol=0, atol=0)
-    assert len(model._tables) == 3
+    assert len(model._permuted) == 3
+    for layer in model.layers:
+        layer.aggregate = "gather_table"
+    model(z), model(z[:2])
+    assert sorted(key[0] for key in model._tables) == [2, 3]
 
 
-@pytest.mark.parametrize("aggregate", ["grouped", "gather_table", "embedding_bag"])
+@pytest.mark.parametrize("aggregate", ["grouped", "union", "gather_table", "embedding_bag"])
 def test_gnn_inference_gathers_and_makes_no_tables(aggregate, monkeypatch):
     """Without a gradient to record (evaluation, the learned controller) every path gathers, with the values of
     "gather", and makes no index tables (which cannot be made inside a CUDA-graph capture)."""
@@ -264,7 +351,8 @@ def test_gnn_inference_gathers_and_makes_no_tables(aggregate, monkeypatch):
     for a, b in zip(got, want, strict=True):
         assert torch.equal(a, b)
     model(z.requires_grad_(True))  # training: the tables of that batch size
-    assert [key[0] for key in model._tables] == [5]
+    tables = model._permuted if aggregate == "union" else model._tables
+    assert [key[0] for key in tables] == [5]
 
 
 def _loss_and_grads(model, config, precision: str, device: str = "cpu"):
@@ -282,6 +370,7 @@ def _loss_and_grads(model, config, precision: str, device: str = "cpu"):
 #: (backbone, (class, attribute), faster value, old value)
 PATHS = [
     ("gnn", (GATLayer, "aggregate"), "grouped", "gather"),
+    ("gnn", (GATLayer, "aggregate"), "union", "gather"),
     ("gnn", (GATLayer, "aggregate"), "gather_table", "gather"),
     ("gnn", (GATLayer, "aggregate"), "embedding_bag", "gather"),
     ("transformer", (TransformerBackbone, "expand_by"), "broadcast", "repeat_interleave"),
@@ -321,6 +410,8 @@ def test_a_training_step_of_the_faster_path_equals_the_old_one(
     (loss_fast, grads_fast), (loss_old, grads_old) = results[fast], results[old]
     assert float(loss_fast["loss_g"]) > 0 and grads_fast.keys() == grads_old.keys()
     tol = TOLERANCE[precision]
+    if precision == "bf16" and fast == "union":
+        tol = UNION_BF16_RTOL
     for key in ("loss", "loss_m", "loss_g"):
         torch.testing.assert_close(loss_fast[key], loss_old[key], rtol=tol, atol=0.0, msg=key)
     if backbone == "cnn" and precision != "float64":
@@ -332,7 +423,7 @@ def test_a_training_step_of_the_faster_path_equals_the_old_one(
 
 def test_the_faster_paths_are_the_defaults_and_the_old_values_are_named_in_errors():
     assert (GATLayer.aggregate, TransformerBackbone.expand_by, CNNBackbone.layout) == (
-        "grouped",
+        "union",
         "broadcast",
         "channels_last",
     )
@@ -344,7 +435,7 @@ def test_the_faster_paths_are_the_defaults_and_the_old_values_are_named_in_error
         block(torch.randn(1, 3, 8))
     layer = GATLayer(8, 2, 0.0)
     layer.aggregate = "scatter"
-    names = "'grouped', 'gather_table', 'gather', 'embedding_bag'"
+    names = "'union', 'grouped', 'gather_table', 'gather', 'embedding_bag'"
     with pytest.raises(ValueError, match=f"aggregate must be one of {names}"):
         layer(torch.randn(1, 5, 8), knn_graph(torch.rand(5, 3), 2))
     transformer = TransformerBackbone(_config("transformer"))
@@ -423,10 +514,11 @@ def test_cnn_interpolation_matrix_is_made_once_and_not_saved():
 def test_flops_count_the_neighbour_sum_as_the_product_it_replaces(monkeypatch):
     config = _config("gnn", n_points=40)
     counts = {}
-    for mode in ("grouped", "embedding_bag", "gather_table", "gather"):
+    for mode in ("grouped", "union", "embedding_bag", "gather_table", "gather"):
         monkeypatch.setattr(GATLayer, "aggregate", mode)
         counts[mode] = [flops_per_sample(config)] + [training_step_flops(config, b) for b in (4, 8, 12)]
-    assert counts["grouped"] == counts["embedding_bag"] == counts["gather_table"] == counts["gather"]
+    assert counts["grouped"] == counts["union"] == counts["embedding_bag"] == counts["gather_table"]
+    assert counts["gather_table"] == counts["gather"]
     forward, step4, step8, step12 = counts["gather"]
     assert step12 - step8 == step8 - step4  # affine in the batch (the layers' weight folding is per step)
     assert 2 * 4 * forward < step8 - step4 < 4 * 4 * forward  # backward about twice the forward, plus the noise head

@@ -18,8 +18,9 @@ before):
   compute dtype and the noise MSE on the tokens (``TransformerBackbone.pad_in_compute_dtype``, ``mse_by``);
 - GNN: the neighbours gathered in float32 and in the compute dtype, with the gather's backward an atomic
   index-add; no gathered tensor in the forward pass (``embedding_bag`` weighted sums); gathered in the compute
-  dtype with the backward summed over the graph's reverse table; and (the default) the sums as batched products
-  of groups of 8 nodes (``GATLayer.aggregate = "grouped"``, ``GATLayer.group``; groups of 4 and 16 beside it).
+  dtype with the backward summed over the graph's reverse table; the sums as block-diagonal batched products of
+  groups of 8 nodes (``GATLayer.aggregate = "grouped"``); and (the default) as products of the neighbour unions
+  of groups of 16 nodes in Z-order (``"union"``, ``GATLayer.union_group``; groups of 8 and 32 beside it).
 
 On CUDA every path runs CUDA-graph steps (as the sweep does), and each default also eager steps. The defaults
 are timed first, then (``--profile``) each default's eager step runs under ``torch.profiler`` (the kernels that
@@ -76,9 +77,10 @@ VARIANTS: dict[str, list[dict]] = {
         {"aggregate": "gather", "gather": "compute dtype"},
         {"aggregate": "embedding_bag"},
         {"aggregate": "gather_table", "gather": "compute dtype"},
-        {"aggregate": "grouped", "group": 4},
-        {"aggregate": "grouped", "group": 16},
         {"aggregate": "grouped", "group": 8},
+        {"aggregate": "union", "group": 8},
+        {"aggregate": "union", "group": 32},
+        {"aggregate": "union", "group": 16},
     ],
 }
 
@@ -130,7 +132,9 @@ def _variant_label(row: dict) -> str:
     elif row.get("aggregate") == "gather_table":
         parts.append(f"gather {row['gather']}, reverse-table backward")
     elif row.get("aggregate") == "grouped":
-        parts.append(f"grouped products of {row['group']} nodes, heads-first softmax")
+        parts.append(f"block-diagonal products of {row['group']} nodes, heads-first softmax")
+    elif row.get("aggregate") == "union":
+        parts.append(f"products of {row['group']} nodes' neighbour unions, Z-order, heads-first softmax")
     elif row.get("aggregate"):
         parts.append("embedding_bag sums")
     return ", ".join(parts) or "—"
@@ -166,7 +170,9 @@ def _build(preset: str, n_points: int, n_dof: int, device: torch.device | str, p
             layer.aggregate = path["aggregate"]
         if "gather" in path:
             layer.gather_in_compute_dtype = path["gather"] == "compute dtype"
-        if "group" in path:
+        if "group" in path and path.get("aggregate") == "union":
+            layer.union_group = path["group"]
+        elif "group" in path:
             layer.group = path["group"]
     return model
 

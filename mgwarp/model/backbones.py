@@ -25,12 +25,19 @@ from torch import nn
 
 from mgwarp.model.neighbours import (
     NeighbourTables,
+    PermutedGraph,
+    UnionTables,
     gather_neighbours,
     gather_rows,
     grouped_neighbour_sum,
     knn_graph,
+    morton_order,
     neighbour_sum,
     neighbour_tables,
+    permute_nodes,
+    permuted_graph,
+    union_neighbour_sum,
+    union_tables,
 )
 
 if TYPE_CHECKING:
@@ -344,7 +351,7 @@ class TransformerBackbone(nn.Module):
 
 
 #: The settings of :attr:`GATLayer.aggregate`, the default first.
-AGGREGATES = ("grouped", "gather_table", "gather", "embedding_bag")
+AGGREGATES = ("union", "grouped", "gather_table", "gather", "embedding_bag")
 
 
 class GATLayer(nn.Module):
@@ -364,10 +371,15 @@ class GATLayer(nn.Module):
 
     How sum_j alpha_ij y_j is formed, ``aggregate`` (an attribute; the same values each way):
 
-    - ``"grouped"`` (the default): the scores with the heads before the neighbours (B, N, H, k), the softmax over
-      the last axis; the sums by :func:`grouped_neighbour_sum`, a few large batched products of ``group`` nodes'
-      block-diagonal alpha with their gathered neighbours in place of one (H x k) @ (k x C) product per node,
-      the neighbours gathered as wide integers, y's gradient summed over the graph's reverse table;
+    - ``"union"`` (the default): the scores with the heads before the neighbours (B, N, H, k), the softmax over
+      the last axis; the sums by :func:`union_neighbour_sum`: each group of ``union_group`` (16) consecutive
+      nodes gathers the union of its members' neighbours once (as wide integers) and multiplies it by its dense
+      (R H x U) matrix of alpha, in place of one (H x k) @ (k x C) product per node; y's gradient summed over
+      the unions' reverse table. :class:`GNNBackbone` runs the layers on the nodes in the reference points'
+      Z-order, where consecutive nodes share most neighbours (with dropout > 0 the masks are drawn over the
+      heads-first layout: the same distribution, other draws);
+    - ``"grouped"``: as ``"union"`` without the unions, in the graph's own order: the block-diagonal (R H x R k)
+      matrix of ``group`` (8) nodes' alpha times their R k gathered neighbours (:func:`grouped_neighbour_sum`);
     - ``"gather_table"``: gathered as above (:func:`gather_neighbours`), the gather's backward a sum over the
       graph's reverse table, instead of a float32 copy of the (B, N, k, C) gradient index-added into y with
       atomics;
@@ -382,9 +394,11 @@ class GATLayer(nn.Module):
     #: Gather the neighbours' features in the autocast dtype (True) or in the features' own dtype (False).
     gather_in_compute_dtype: bool = True
     #: How sum_j alpha_ij y_j is formed: one of :data:`AGGREGATES`.
-    aggregate: str = "grouped"
+    aggregate: str = "union"
     #: Nodes per batched product of the ``"grouped"`` path (:func:`grouped_neighbour_sum`).
     group: int = 8
+    #: Nodes per batched product of the ``"union"`` path (:func:`union_neighbour_sum`).
+    union_group: int = 16
 
     def __init__(self, dim: int, heads: int, dropout: float) -> None:
         super().__init__()
@@ -397,9 +411,16 @@ class GATLayer(nn.Module):
         self.ffn = nn.Sequential(nn.Linear(dim, 2 * dim), nn.GELU(), nn.Dropout(dropout), nn.Linear(2 * dim, dim))
         self.drop = nn.Dropout(dropout)
 
-    def forward(self, x: torch.Tensor, neighbors: torch.Tensor, tables: NeighbourTables | None = None) -> torch.Tensor:
+    def forward(
+        self,
+        x: torch.Tensor,
+        neighbors: torch.Tensor,
+        tables: NeighbourTables | None = None,
+        unions: UnionTables | None = None,
+    ) -> torch.Tensor:
         """x (B, N, C), neighbors (N, k) -> (B, N, C). ``tables``: :func:`neighbour_tables` of ``neighbors`` at
-        x's batch size and this layer's heads (made here if None; :class:`GNNBackbone` keeps them per batch size)."""
+        x's batch size and this layer's heads, ``unions`` (the ``"union"`` path): its :func:`union_tables` (made
+        here if None; :class:`GNNBackbone` keeps them per batch size)."""
         b, n, c = x.shape
         heads, k = self.heads, neighbors.shape[1]
         flat = neighbors.reshape(-1)
@@ -413,14 +434,16 @@ class GATLayer(nn.Module):
             names = ", ".join(map(repr, AGGREGATES))
             raise ValueError(f"GATLayer.aggregate must be one of {names}, got {self.aggregate!r}")
         # the tables serve the backward pass: without one (inference, evaluation) every path gathers
-        training = torch.is_grad_enabled() and (y.requires_grad or self.att_src.requires_grad)
+        training = torch.is_grad_enabled() and (y.requires_grad or att.requires_grad)  # alpha's gradient
         aggregate = self.aggregate if training else "gather"
-        if aggregate == "grouped" and kind == "meta":  # FLOP counts: the products of the model, not of the zeros
+        if aggregate in ("grouped", "union") and kind == "meta":  # FLOP counts: the model's products, not the zeros
             aggregate = "gather_table"
         if aggregate != "gather":
             tables = neighbour_tables(neighbors, b, heads) if tables is None else tables
-        if aggregate == "grouped":
-            pooled = self._grouped(y, att, neighbors, tables, dtype)
+        if aggregate == "union" and unions is None:
+            unions = union_tables(neighbors, b, heads, self.union_group)
+        if aggregate in ("grouped", "union"):
+            pooled = self._heads_first(y, att, neighbors, tables, unions if aggregate == "union" else None, dtype)
         else:
             s_dst, s_src = (y @ att.T).split(heads, dim=-1)  # a . W y, (B, N, H) each
             score = F.leaky_relu(s_dst.unsqueeze(2) + s_src.index_select(1, flat).view(b, n, k, heads), 0.2)
@@ -438,19 +461,28 @@ class GATLayer(nn.Module):
         x = x + F.linear(pooled.reshape(b, n, heads * c), w_out, self.out.bias)
         return x + self.ffn(self.norm2(x))
 
-    def _grouped(
-        self, y: torch.Tensor, att: torch.Tensor, neighbors: torch.Tensor, tables: NeighbourTables, dtype
+    def _heads_first(
+        self,
+        y: torch.Tensor,
+        att: torch.Tensor,
+        neighbors: torch.Tensor,
+        tables: NeighbourTables,
+        unions: UnionTables | None,
+        dtype,
     ) -> torch.Tensor:
-        """The ``"grouped"`` path: scores with the heads before the neighbours, (B, N, H, k), so that the softmax
-        runs over the last, contiguous axis; the neighbours' scores gathered with a reverse-table backward
-        (:func:`gather_neighbours`, no atomics); y cast once to the compute dtype for the scores and the gather;
-        the sums by :func:`grouped_neighbour_sum`. (B, N, H, C)."""
+        """The ``"grouped"`` and ``"union"`` paths: scores with the heads before the neighbours, (B, N, H, k), so
+        that the softmax runs over the last, contiguous axis; the neighbours' scores gathered with a reverse-table
+        backward (:func:`gather_neighbours`, no atomics); y cast once to the compute dtype for the scores and the
+        gather; the sums by :func:`grouped_neighbour_sum`, or with ``unions`` by :func:`union_neighbour_sum`.
+        (B, N, H, C)."""
         heads = self.heads
         rows = y if dtype is None else y.to(dtype)  # what autocast's product and the gather would each cast
         s_dst, s_src = (rows @ att.T).split(heads, dim=-1)  # (B, N, H) each
         s_src = gather_neighbours(s_src, neighbors, tables)  # (B, N, k, H), its backward over the reverse table
         score = F.leaky_relu(s_dst.unsqueeze(3) + s_src.transpose(2, 3), 0.2).contiguous()  # (B, N, H, k)
         alpha = self.drop(score.softmax(dim=3))
+        if unions is not None:
+            return union_neighbour_sum(rows, alpha, unions, dtype)
         return grouped_neighbour_sum(rows, alpha, neighbors, tables, dtype, self.group)
 
 
@@ -460,6 +492,10 @@ class GNNBackbone(nn.Module):
     The graph is built once from ``reference_points`` (N, 3), e.g. the material points at the home
     configuration; the points and the (N, k) neighbour indices are buffers, so they are saved with the model.
     t is the per-node output.
+
+    When a training step's layers take the ``"union"`` path, the layers run on the nodes renumbered along the
+    reference points' Z-order (:meth:`permuted`; the layers commute with a renumbering of the nodes and the
+    graph): z is permuted on the way in and t back on the way out (exact copies), g is pooled from t.
     """
 
     per_point: ClassVar[bool] = True
@@ -480,6 +516,7 @@ class GNNBackbone(nn.Module):
         self.out_dim = self.token_dim = config.width
         self.heads = config.heads
         self._tables: dict[tuple[int, str, int], NeighbourTables] = {}  # (batch, device) -> the layers' index tables
+        self._permuted: dict[tuple, PermutedGraph] = {}  # the same for the "union" path's renumbered graph
 
     def tables(self, batch: int) -> NeighbourTables:
         """:func:`neighbour_tables` of the graph at ``batch``, made once per batch size, device and value of the
@@ -489,11 +526,29 @@ class GNNBackbone(nn.Module):
             self._tables[key] = neighbour_tables(self.neighbors, batch, self.heads)
         return self._tables[key]
 
+    def permuted(self, batch: int) -> PermutedGraph:
+        """The graph renumbered along the reference points' Z-order (:func:`morton_order`), with its tables at
+        ``batch`` (:func:`permuted_graph`, groups of the layers' ``union_group``), made once per batch size,
+        device and value of the points and the graph."""
+        group = self.layers[0].union_group
+        key = (batch, str(self.neighbors.device), self.neighbors._version, self.reference_points._version, group)
+        if key not in self._permuted:
+            order = morton_order(self.reference_points)
+            self._permuted[key] = permuted_graph(self.neighbors, order, batch, self.heads, group)
+        return self._permuted[key]
+
     def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, N, C) -> g (B, C), t (B, N, C)."""
         x = z
         training = torch.is_grad_enabled() and (z.requires_grad or any(p.requires_grad for p in self.parameters()))
         uses_tables = training and any(layer.aggregate != "gather" for layer in self.layers)
+        if uses_tables and z.device.type != "meta" and any(layer.aggregate == "union" for layer in self.layers):
+            graph = self.permuted(z.shape[0])  # the layers run on the nodes in Z-order (they commute with it)
+            x = permute_nodes(x, graph.order, graph.inverse)
+            for layer in self.layers:
+                x = layer(x, graph.neighbors, graph.tables, graph.unions)
+            x = permute_nodes(self.norm(x), graph.inverse, graph.order)
+            return x.mean(dim=1), x
         tables = self.tables(z.shape[0]) if uses_tables else None
         for layer in self.layers:
             x = layer(x, self.neighbors, tables)

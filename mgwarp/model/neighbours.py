@@ -333,3 +333,197 @@ def grouped_neighbour_sum(
     if tables is None and torch.is_grad_enabled() and y.requires_grad:
         raise ValueError("grouped_neighbour_sum: y's gradient needs the graph's tables (neighbour_tables)")
     return _GroupedNeighbourSum.apply(y, alpha, neighbors, tables, dtype, group)
+
+
+def morton_order(points: torch.Tensor, bits: int = 10) -> torch.Tensor:
+    """A permutation (N,) int64 that lists ``points`` (N, 3) along a Z-order (Morton) curve of their bounding box:
+    consecutive entries are near each other in space."""
+    p = points.detach().to("cpu", torch.float64)
+    low, span = p.min(0).values, (p.max(0).values - p.min(0).values).clamp_min(1e-12)
+    q = ((p - low) / span * (2**bits - 1)).round().long()
+    code = torch.zeros(len(p), dtype=torch.int64)
+    for bit in range(bits):
+        for axis in range(3):
+            code |= ((q[:, axis] >> bit) & 1) << (3 * bit + axis)
+    return torch.sort(code, stable=True).indices.to(points.device)
+
+
+class UnionTables(NamedTuple):
+    """Index tables of :func:`union_neighbour_sum` for a graph (N, k), batch B, H heads and groups of R nodes
+    (:func:`union_tables`). The B N nodes, flattened, form X = B N / R groups of R consecutive nodes; a group's
+    union lists the distinct rows (b N + m) its members' neighbours are, padded with its first row to U rows (the
+    largest union, rounded up to a multiple of 8).
+
+    Attributes:
+        union: (X U,) int32 the union rows of every group.
+        positions: (B N H k,) int64 where alpha[b, i, h, j] goes in the groups' (X, R H, U) matrices.
+        reverse: (S,) int32 the union slots x U + u that are a real row, grouped by that row (bag b N + m).
+        reverse_offsets: (B N,) int32 start of each bag in ``reverse``.
+        group: R.
+    """
+
+    union: torch.Tensor
+    positions: torch.Tensor
+    reverse: torch.Tensor
+    reverse_offsets: torch.Tensor
+    group: int
+
+
+def union_tables(neighbors: torch.Tensor, batch: int, heads: int, group: int = 16) -> UnionTables:
+    """:class:`UnionTables` of ``neighbors`` (N, k) at ``batch``, ``heads`` and groups of R = :func:`group_size`
+    (B N, ``group``) nodes, built on the CPU and copied to the graph's device (outside any CUDA-graph capture).
+
+    Raises:
+        ValueError: An index out of [0, N), or tables too large for their index dtypes.
+        RuntimeError: Called during a CUDA-graph capture.
+    """
+    n, k = neighbors.shape
+    device = neighbors.device
+    if device.type == "cuda" and torch.cuda.is_current_stream_capturing():
+        raise RuntimeError("union_tables: built during a CUDA-graph capture; run the step once eagerly first")
+    nbr = neighbors.detach().to("cpu", torch.int64)
+    if nbr.numel() and (int(nbr.min()) < 0 or int(nbr.max()) >= n):
+        raise ValueError(f"union_tables: neighbour indices must lie in [0, {n})")
+    r = group_size(batch * n, group)
+    x = batch * n // r
+    rows = (torch.arange(batch).view(batch, 1, 1) * n + nbr.unsqueeze(0)).view(x, r * k)  # global rows b N + m
+    ordered, order = rows.sort(dim=1)
+    new = torch.ones_like(ordered, dtype=torch.bool)
+    new[:, 1:] = ordered[:, 1:] != ordered[:, :-1]
+    slot_sorted = new.cumsum(1) - 1  # each entry's place in its group's union
+    sizes = new.sum(1)
+    u = -(-int(sizes.max()) // 8) * 8  # the largest union, rounded up to 8 rows: 16-byte aligned bf16 products
+    if batch * n * heads * u >= 2**62 or x * u >= 2**31:
+        raise ValueError(f"union_tables: {x} groups of unions of {u} rows do not fit the index dtypes")
+    union = ordered[:, :1].expand(x, u).clone().scatter_(1, slot_sorted, ordered)  # padded with the first row
+    slot = torch.empty_like(slot_sorted).scatter_(1, order, slot_sorted).view(batch * n, 1, k)
+    node_head = torch.arange(batch * n).view(-1, 1, 1) * heads + torch.arange(heads).view(1, heads, 1)
+    positions = (node_head * u + slot).reshape(-1)  # (b N + i, h, j) -> row (i mod R) H + h, column slot
+    real = torch.arange(u).view(1, u) < sizes.view(x, 1)
+    slots = torch.arange(x * u).view(x, u)[real]
+    targets = union[real]
+    by_target = torch.sort(targets, stable=True).indices
+    counts = torch.bincount(targets, minlength=batch * n)
+    offsets = torch.cumsum(counts, 0) - counts
+    as_int = partial(torch.Tensor.to, device=device, dtype=torch.int32)
+    return UnionTables(as_int(union.reshape(-1)), positions.to(device), as_int(slots[by_target]), as_int(offsets), r)
+
+
+class _UnionNeighbourSum(torch.autograd.Function):
+    """:func:`union_neighbour_sum`."""
+
+    @staticmethod
+    def forward(ctx, y, alpha, tables, dtype):
+        b, n, c = y.shape
+        heads, k = alpha.shape[2], alpha.shape[3]
+        r = tables.group
+        x = b * n // r
+        u = tables.union.numel() // x
+        with _no_autocast(y.device):
+            rows = y.detach().to(dtype).contiguous().view(b * n, c)
+            bits = _bits_dtype(c * rows.element_size())
+            union = rows.view(bits).index_select(0, tables.union).view(dtype).view(x, u, c)
+            blocks = rows.new_zeros(x * r * heads * u)
+            blocks.index_copy_(0, tables.positions, alpha.detach().to(dtype).reshape(-1))
+            blocks = blocks.view(x, r * heads, u)
+            pooled = torch.bmm(blocks, union)  # (B N / R, R H, C): the nodes in order
+        ctx.save_for_backward(union, blocks)
+        ctx.tables, ctx.shape, ctx.dtypes = tables, (b, n, c, heads, k), (y.dtype, alpha.dtype)
+        return pooled.view(b, n, heads, c)
+
+    @staticmethod
+    def backward(ctx, grad):
+        union, blocks = ctx.saved_tensors
+        tables, (b, n, c, heads, k) = ctx.tables, ctx.shape
+        x, rh = blocks.shape[0], blocks.shape[1]
+        grad_y = grad_alpha = None
+        with _no_autocast(grad.device):
+            g = grad.to(blocks.dtype).contiguous().view(x, rh, c)
+            if ctx.needs_input_grad[1]:  # d alpha[i, h, j] = g[i, h] . y[nbr[i, j]]: the entries alpha was put in
+                full = torch.bmm(g, union.transpose(1, 2)).view(-1)
+                grad_alpha = full.index_select(0, tables.positions).view(b, n, heads, k).to(ctx.dtypes[1])
+            if ctx.needs_input_grad[0]:  # d y[m] = sum over the union slots holding m of their gradient rows
+                slots = torch.bmm(blocks.transpose(1, 2), g).view(-1, c)  # (B N / R U, C)
+                summed = F.embedding_bag(tables.reverse, slots, tables.reverse_offsets, mode="sum")
+                grad_y = summed.view(b, n, c).to(ctx.dtypes[0])
+        return grad_y, grad_alpha, None, None
+
+
+def union_neighbour_sum(
+    y: torch.Tensor, alpha: torch.Tensor, tables: UnionTables, dtype: torch.dtype | None = None
+) -> torch.Tensor:
+    """``pooled[b, i, h] = sum_j alpha[b, i, h, j] y[b, nbr[i, j]]`` for y (B, N, C), alpha (B, N, H, k): (B, N, H, C),
+    as :func:`grouped_neighbour_sum` forms it, but each group of R consecutive nodes gathers the union of its
+    members' neighbours once (U rows, U <= R k) and multiplies it by its (R H x U) matrix of alpha (zeros where a
+    member does not neighbour a row). Where consecutive nodes are near each other (:func:`morton_order`), U is a
+    fraction of R k: 16 nodes of a 16-NN graph of random points in Z-order share ~76 of their 256 neighbours
+    (padded to the largest union, ~106), so the gathered rows and the neighbours' gradients shrink by that much.
+
+    The backward forms alpha's gradient from one batched product (read at alpha's entries), the union rows'
+    gradients from another, and sums those into y over the union table's reverse (``F.embedding_bag``, no
+    atomics). ``dtype``: as :func:`grouped_neighbour_sum`. ``tables``: :func:`union_tables` of the graph at y's
+    batch size and alpha's heads.
+    """
+    if dtype is None:
+        dtype = y.dtype
+    b, n, _ = y.shape
+    if alpha.shape[:2] != (b, n) or tables.positions.numel() != alpha.numel():
+        raise ValueError(
+            f"union_neighbour_sum: y {tuple(y.shape)} and alpha {tuple(alpha.shape)} do not match tables of "
+            f"{tables.positions.numel()} entries"
+        )
+    return _UnionNeighbourSum.apply(y, alpha, tables, dtype)
+
+
+class _PermuteNodes(torch.autograd.Function):
+    """:func:`permute_nodes`."""
+
+    @staticmethod
+    def forward(ctx, x, order, inverse):
+        ctx.save_for_backward(inverse)
+        return gather_bits(x.detach().contiguous(), order)
+
+    @staticmethod
+    def backward(ctx, grad):
+        (inverse,) = ctx.saved_tensors
+        return gather_bits(grad.contiguous(), inverse), None, None
+
+
+def permute_nodes(x: torch.Tensor, order: torch.Tensor, inverse: torch.Tensor) -> torch.Tensor:
+    """``x[:, order]`` for x (B, N, C) and a permutation ``order`` (N,) with ``inverse[order] = arange(N)``: exact
+    copies both ways (the backward gathers by ``inverse``, no index-add)."""
+    return _PermuteNodes.apply(x, order, inverse)
+
+
+class PermutedGraph(NamedTuple):
+    """A graph renumbered along ``order`` (:func:`permuted_graph`), with its tables at one batch size.
+
+    Attributes:
+        order: (N,) int64 old node of every new node.
+        inverse: (N,) int64 new node of every old node.
+        neighbors: (N, k) the neighbours in the new numbering (new node i's are ``inverse[nbr[order[i]]]``).
+        tables: :func:`neighbour_tables` of the renumbered graph.
+        unions: :func:`union_tables` of the renumbered graph.
+    """
+
+    order: torch.Tensor
+    inverse: torch.Tensor
+    neighbors: torch.Tensor
+    tables: NeighbourTables
+    unions: UnionTables
+
+
+def permuted_graph(
+    neighbors: torch.Tensor, order: torch.Tensor, batch: int, heads: int, group: int = 16
+) -> PermutedGraph:
+    """``neighbors`` (N, k) renumbered along the permutation ``order`` (e.g. :func:`morton_order` of the points),
+    with its :func:`neighbour_tables` and :func:`union_tables` at ``batch``, ``heads`` and ``group``."""
+    n = neighbors.shape[0]
+    if order.shape != (n,) or not torch.equal(torch.sort(order.cpu()).values, torch.arange(n)):
+        raise ValueError(f"permuted_graph: order must be a permutation of the {n} nodes")
+    order = order.to(neighbors.device, torch.int64)
+    inverse = torch.empty_like(order)
+    inverse[order] = torch.arange(n, device=order.device)
+    renumbered = inverse[neighbors[order]]
+    tables = neighbour_tables(renumbered, batch, heads)
+    return PermutedGraph(order, inverse, renumbered, tables, union_tables(renumbered, batch, heads, group))
