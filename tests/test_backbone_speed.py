@@ -371,6 +371,7 @@ def _loss_and_grads(model, config, precision: str, device: str = "cpu"):
 PATHS = [
     ("gnn", (GATLayer, "aggregate"), "grouped", "gather"),
     ("gnn", (GATLayer, "aggregate"), "union", "gather"),
+    ("gnn", (GATLayer, "score_columns"), 64, 8),
     ("gnn", (GATLayer, "aggregate"), "gather_table", "gather"),
     ("gnn", (GATLayer, "aggregate"), "embedding_bag", "gather"),
     ("transformer", (TransformerBackbone, "expand_by"), "broadcast", "repeat_interleave"),
@@ -428,7 +429,7 @@ def test_the_faster_paths_are_the_defaults_and_the_old_values_are_named_in_error
         "channels_last",
     )
     assert (TransformerBlock.split, TransformerBackbone.pad_in_compute_dtype) == ("unbind", True)
-    assert TransformerBackbone.mse_by == "tokens"
+    assert TransformerBackbone.mse_by == "tokens" and GATLayer.score_columns == 64
     block = TransformerBlock(8, 2, 0.0)
     block.split = "chunk"
     with pytest.raises(ValueError, match="split must be 'unbind' or 'permute'"):

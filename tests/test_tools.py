@@ -335,30 +335,34 @@ def test_bench_backbones_times_every_gnn_path(tmp_path):
     seen = []  # the report is rewritten after every row
     on_row = lambda r: seen.append([x["error"] for x in r])  # noqa: E731
     rows = bench.run(["gnn"], "cpu", batch_size=2, n_points=32, steps=1, on_row=on_row)
-    assert [errors.count(None) for errors in seen] == [1, 2, 3, 4, 5, 6, 7, 8]
-    assert seen[0] == ["skipped: not timed yet"] * 7 + [None]  # the default first, listed last
-    assert [(r["aggregate"], r["gather"], r["group"], r["cudnn_benchmark"], r["error"]) for r in rows] == [
-        ("gather", "float32", None, False, None),
-        ("gather", "compute dtype", None, False, None),
-        ("embedding_bag", None, None, False, None),
-        ("gather_table", "compute dtype", None, False, None),
-        ("grouped", None, 8, False, None),
-        ("union", None, 8, False, None),
-        ("union", None, 32, False, None),
-        ("union", None, 16, False, None),
+    assert [errors.count(None) for errors in seen] == [1, 2, 3, 4, 5, 6, 7, 8, 9]
+    assert seen[0] == ["skipped: not timed yet"] * 8 + [None]  # the default first, listed last
+    assert [(r["aggregate"], r["gather"], r["group"], r["score_columns"], r["error"]) for r in rows] == [
+        ("gather", "float32", None, None, None),
+        ("gather", "compute dtype", None, None, None),
+        ("embedding_bag", None, None, None, None),
+        ("gather_table", "compute dtype", None, None, None),
+        ("grouped", None, 8, 64, None),
+        ("union", None, 16, 8, None),
+        ("union", None, 8, 64, None),
+        ("union", None, 32, 64, None),
+        ("union", None, 16, 64, None),
     ]
     assert rows[0]["speedup"] == 1.0 and all(r["step_ms"] > 0 for r in rows)
     table = bench.format_table(rows)
     assert "| gather compute dtype, index-add backward |" in table and "| embedding_bag sums |" in table
-    assert "| products of 16 nodes' neighbour unions, Z-order, heads-first softmax (default) |" in table
+    default = "products of 16 nodes' neighbour unions, Z-order, heads-first softmax, score product of 64 columns"
+    assert f"| {default} (default) |" in table
     model = bench._build("gnn_gat4x128", 32, 14, "cpu", {"aggregate": "gather", "gather": "float32"})
     assert [(layer.aggregate, layer.gather_in_compute_dtype) for layer in model.backbone.layers] == [
         ("gather", False)
     ] * 4
     model = bench._build("gnn_gat4x128", 32, 14, "cpu", {"aggregate": "grouped", "group": 4})
     assert [(layer.aggregate, layer.group) for layer in model.backbone.layers] == [("grouped", 4)] * 4
-    model = bench._build("gnn_gat4x128", 32, 14, "cpu", {"aggregate": "union", "group": 32})
-    assert [(layer.aggregate, layer.union_group) for layer in model.backbone.layers] == [("union", 32)] * 4
+    model = bench._build("gnn_gat4x128", 32, 14, "cpu", {"aggregate": "union", "group": 32, "score_columns": 8})
+    assert [(layer.aggregate, layer.union_group, layer.score_columns) for layer in model.backbone.layers] == [
+        ("union", 32, 8)
+    ] * 4
 
 
 def test_bench_backbones_plan_times_the_defaults_first_and_reports_them_last_per_preset():
@@ -390,10 +394,10 @@ def test_bench_backbones_plan_times_the_defaults_first_and_reports_them_last_per
 def test_bench_backbones_skips_the_rows_past_its_budget(capsys):
     bench = backbones
     rows = bench.run(["mlp", "gnn"], "cpu", batch_size=2, n_points=32, steps=1, budget_s=0.0)
-    assert [r["error"] for r in rows] == ["skipped: the budget of 0 s was spent"] * 9
+    assert [r["error"] for r in rows] == ["skipped: the budget of 0 s was spent"] * 10
     assert all(r["step_ms"] is None and r["speedup"] is None for r in rows)
     assert bench.format_table(rows).count("| skipped: skipped: the budget") == 0
-    assert bench.format_table(rows).count("| skipped: the budget of 0 s was spent |") == 9
+    assert bench.format_table(rows).count("| skipped: the budget of 0 s was spent |") == 10
 
 
 def test_bench_backbones_rounds_take_turns_and_report_the_median(monkeypatch):
@@ -445,7 +449,7 @@ def test_gpu_backbones_script_writes_one_markdown_and_one_json(tmp_path):
     assert done.returncode == 0, done.stdout + done.stderr
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["backbones.json", "backbones.md"]
     report = json.loads((tmp_path / "out" / "backbones.json").read_text())
-    assert len(report["rows"]) == 15 and all(r["error"].startswith("skipped") for r in report["rows"])
+    assert len(report["rows"]) == 16 and all(r["error"].startswith("skipped") for r in report["rows"])
     assert set(report["profiles"]) == {"mlp_1_5m", "cnn_resnet18", "transformer_6x512", "gnn_gat4x128"}
     assert "bench_backbones.py: status 0" in done.stdout and "| skipped: the budget of 0 s was spent |" in done.stdout
     bad = subprocess.run(

@@ -20,7 +20,8 @@ before):
   index-add; no gathered tensor in the forward pass (``embedding_bag`` weighted sums); gathered in the compute
   dtype with the backward summed over the graph's reverse table; the sums as block-diagonal batched products of
   groups of 8 nodes (``GATLayer.aggregate = "grouped"``); and (the default) as products of the neighbour unions
-  of groups of 16 nodes in Z-order (``"union"``, ``GATLayer.union_group``; groups of 8 and 32 beside it).
+  of groups of 16 nodes in Z-order (``"union"``, ``GATLayer.union_group``; groups of 8 and 32 beside it), the
+  scores' product padded to 64 columns (``GATLayer.score_columns``; 8, the unpadded product, beside it).
 
 On CUDA every path runs CUDA-graph steps (as the sweep does), and each default also eager steps. The defaults
 are timed first, then (``--profile``) each default's eager step runs under ``torch.profiler`` (the kernels that
@@ -57,7 +58,18 @@ N_POINTS, N_DOF = 1038, 14
 #: Dense bf16 tensor-core peak [TFLOP/s] by device name (NVIDIA datasheets; the first key the name contains).
 PEAK_BF16_TFLOPS = (("H100 PCIe", 756.0), ("H100 NVL", 835.0), ("H100", 989.4), ("H200", 989.4))
 #: The fields of a row that name its path (None where a backbone has no such setting).
-PATH_FIELDS = ("upsample", "layout", "expand_by", "split", "pad", "mse_by", "aggregate", "gather", "group")
+PATH_FIELDS = (
+    "upsample",
+    "layout",
+    "expand_by",
+    "split",
+    "pad",
+    "mse_by",
+    "aggregate",
+    "gather",
+    "group",
+    "score_columns",
+)
 #: Every path of each backbone, oldest first; the last is the sweep's default. ``gather``: the GNN's gather in
 #: "float32" or in the "compute dtype" (``GATLayer.gather_in_compute_dtype``), with ``aggregate = "gather"``.
 VARIANTS: dict[str, list[dict]] = {
@@ -77,10 +89,11 @@ VARIANTS: dict[str, list[dict]] = {
         {"aggregate": "gather", "gather": "compute dtype"},
         {"aggregate": "embedding_bag"},
         {"aggregate": "gather_table", "gather": "compute dtype"},
-        {"aggregate": "grouped", "group": 8},
-        {"aggregate": "union", "group": 8},
-        {"aggregate": "union", "group": 32},
-        {"aggregate": "union", "group": 16},
+        {"aggregate": "grouped", "group": 8, "score_columns": 64},
+        {"aggregate": "union", "group": 16, "score_columns": 8},
+        {"aggregate": "union", "group": 8, "score_columns": 64},
+        {"aggregate": "union", "group": 32, "score_columns": 64},
+        {"aggregate": "union", "group": 16, "score_columns": 64},
     ],
 }
 
@@ -137,6 +150,8 @@ def _variant_label(row: dict) -> str:
         parts.append(f"products of {row['group']} nodes' neighbour unions, Z-order, heads-first softmax")
     elif row.get("aggregate"):
         parts.append("embedding_bag sums")
+    if row.get("score_columns"):
+        parts.append(f"score product of {row['score_columns']} columns")
     return ", ".join(parts) or "—"
 
 
@@ -170,6 +185,8 @@ def _build(preset: str, n_points: int, n_dof: int, device: torch.device | str, p
             layer.aggregate = path["aggregate"]
         if "gather" in path:
             layer.gather_in_compute_dtype = path["gather"] == "compute dtype"
+        if "score_columns" in path:
+            layer.score_columns = path["score_columns"]
         if "group" in path and path.get("aggregate") == "union":
             layer.union_group = path["group"]
         elif "group" in path:

@@ -399,6 +399,10 @@ class GATLayer(nn.Module):
     group: int = 8
     #: Nodes per batched product of the ``"union"`` path (:func:`union_neighbour_sum`).
     union_group: int = 16
+    #: Columns of the scores' product y (a . W) on the ``"union"`` and ``"grouped"`` paths: the 2 H score columns
+    #: padded with zero columns (zero scores, never read) to this many, so that a GPU runs a product of common
+    #: tiles rather than one of 2 H = 8 columns (0.2 ms for 68 MB on the H200); the same values.
+    score_columns: int = 64
 
     def __init__(self, dim: int, heads: int, dropout: float) -> None:
         super().__init__()
@@ -471,13 +475,15 @@ class GATLayer(nn.Module):
         dtype,
     ) -> torch.Tensor:
         """The ``"grouped"`` and ``"union"`` paths: scores with the heads before the neighbours, (B, N, H, k), so
-        that the softmax runs over the last, contiguous axis; the neighbours' scores gathered with a reverse-table
-        backward (:func:`gather_neighbours`, no atomics); y cast once to the compute dtype for the scores and the
-        gather; the sums by :func:`grouped_neighbour_sum`, or with ``unions`` by :func:`union_neighbour_sum`.
-        (B, N, H, C)."""
+        that the softmax runs over the last, contiguous axis; their product padded to ``score_columns``; the
+        neighbours' scores gathered with a reverse-table backward (:func:`gather_neighbours`, no atomics); y cast
+        once to the compute dtype for the scores and the gather; the sums by :func:`grouped_neighbour_sum`, or
+        with ``unions`` by :func:`union_neighbour_sum`. (B, N, H, C)."""
         heads = self.heads
         rows = y if dtype is None else y.to(dtype)  # what autocast's product and the gather would each cast
-        s_dst, s_src = (rows @ att.T).split(heads, dim=-1)  # (B, N, H) each
+        padding = max(self.score_columns - 2 * heads, 0)  # zero columns: a product wide enough for common tiles
+        scores = rows @ F.pad(att, (0, 0, 0, padding)).T
+        s_dst, s_src = scores[..., :heads], scores[..., heads : 2 * heads]  # (B, N, H) each
         s_src = gather_neighbours(s_src, neighbors, tables)  # (B, N, k, H), its backward over the reverse table
         score = F.leaky_relu(s_dst.unsqueeze(3) + s_src.transpose(2, 3), 0.2).contiguous()  # (B, N, H, k)
         alpha = self.drop(score.softmax(dim=3))
