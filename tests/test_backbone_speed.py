@@ -21,6 +21,7 @@ from mgwarp.model.backbones import (
     cnn_token_length,
     linear_upsampling,
 )
+from mgwarp.model.fusion import AdditiveFusion
 from mgwarp.model.neighbours import (
     gather_bits,
     gather_neighbours,
@@ -44,10 +45,13 @@ from mgwarp.model.profiling import training_step_flops
 #: tensor's largest entry ("grouped": 1.7 %, layers.1.att_src, whose gradient is a small difference of large
 #: terms), the CNN's and the GNN's losses within 0.2 %, the Transformer's paths bit-equal.
 BF16_RTOL = 2e-2
-#: The GNN's "union" path under bf16 autocast: its layers run on the nodes in another order (Z-order), which
-#: reorders the bf16 sums over the nodes (the layer-norm and bias gradients): measured 2.7 % of a tensor's largest
-#: entry (layers.0.norm2.bias; CPU autocast, whose layer norms run in bf16); every other tensor within 2 %.
-UNION_BF16_RTOL = 4e-2
+#: The GNN's heads-first paths ("grouped", "union") under bf16 autocast against "gather": their softmax and sums
+#: run in other layouts and orders, the union path's layers on the nodes in Z-order, which reorders the bf16
+#: sums over the nodes. Measured (CPU autocast, whose layer norms and softmax run in bf16): att_dst of layer 1
+#: 2.8 % of its largest entry on both paths (an ill-conditioned gradient: the softmax over j does not see
+#: s_dst[i] but through the leaky ReLU's kink, so it is a small difference of large terms), the union path's
+#: layer-norm biases 2.6 %; every other tensor within 1.3 %.
+HEADS_FIRST_BF16_RTOL = 4e-2
 
 
 def _config(backbone: str, **overrides) -> ModelConfig:
@@ -379,6 +383,8 @@ PATHS = [
     ("transformer", (TransformerBackbone, "pad_in_compute_dtype"), True, False),
     ("transformer", (TransformerBackbone, "mse_by"), "tokens", "points"),
     ("cnn", (CNNBackbone, "layout"), "channels_last", "ncl"),
+    ("mlp", (AdditiveFusion, "fused"), True, False),
+    ("transformer", (AdditiveFusion, "fused"), True, False),
 ]
 #: Relative tolerance of the losses, and of each gradient against its tensor's largest entry, by precision.
 TOLERANCE = {"float64": 1e-10, "float32": 1e-5, "bf16": BF16_RTOL}
@@ -411,8 +417,8 @@ def test_a_training_step_of_the_faster_path_equals_the_old_one(
     (loss_fast, grads_fast), (loss_old, grads_old) = results[fast], results[old]
     assert float(loss_fast["loss_g"]) > 0 and grads_fast.keys() == grads_old.keys()
     tol = TOLERANCE[precision]
-    if precision == "bf16" and fast == "union":
-        tol = UNION_BF16_RTOL
+    if precision == "bf16" and fast in ("grouped", "union"):
+        tol = HEADS_FIRST_BF16_RTOL
     for key in ("loss", "loss_m", "loss_g"):
         torch.testing.assert_close(loss_fast[key], loss_old[key], rtol=tol, atol=0.0, msg=key)
     if backbone == "cnn" and precision != "float64":
@@ -429,7 +435,7 @@ def test_the_faster_paths_are_the_defaults_and_the_old_values_are_named_in_error
         "channels_last",
     )
     assert (TransformerBlock.split, TransformerBackbone.pad_in_compute_dtype) == ("unbind", True)
-    assert TransformerBackbone.mse_by == "tokens" and GATLayer.score_columns == 64
+    assert TransformerBackbone.mse_by == "tokens" and GATLayer.score_columns == 64 and AdditiveFusion.fused
     block = TransformerBlock(8, 2, 0.0)
     block.split = "chunk"
     with pytest.raises(ValueError, match="split must be 'unbind' or 'permute'"):
@@ -475,6 +481,29 @@ def test_transformer_expand_mse_equals_the_mse_of_the_expanded_tokens(n_points, 
     backbone.mse_by = "sum"
     with pytest.raises(ValueError, match="mse_by must be 'tokens' or 'points'"):
         backbone.expand_mse(y0, target)
+
+
+@pytest.mark.parametrize("backbone", ["mlp", "gnn"])
+@pytest.mark.parametrize("hidden", [0, 16])
+def test_additive_fusion_as_one_product_equals_the_sum_of_the_encoders(backbone, hidden, monkeypatch):
+    """z = e0(M0) + ed(dM) as one product of the concatenated hidden features: float64, values and every
+    gradient to 1e-12, with hidden layers and without (the encoders a single Linear each)."""
+    config = _config(backbone, encoder_hidden=hidden)
+    torch.manual_seed(0)
+    fusion = build_model(config, torch.rand(config.n_points, 3)).fusion.double()
+    m0, dm, _ = (x.double() for x in _batch(config))
+    results = []
+    for fused in (True, False):
+        monkeypatch.setattr(AdditiveFusion, "fused", fused)
+        fusion.zero_grad()
+        z = fusion(m0, dm)
+        (z * torch.linspace(-1, 1, z.numel(), dtype=torch.float64).view_as(z)).sum().backward()
+        results.append((z.detach(), {k: p.grad.clone() for k, p in fusion.named_parameters()}))
+    (z_fused, g_fused), (z_sum, g_sum) = results
+    torch.testing.assert_close(z_fused, z_sum, rtol=1e-12, atol=1e-12)
+    assert g_fused.keys() == g_sum.keys() and len(g_sum) == (4 if hidden == 0 else 8)
+    for key in g_sum:
+        torch.testing.assert_close(g_fused[key], g_sum[key], rtol=1e-12, atol=1e-12, msg=key)
 
 
 def test_transformer_expand_by_broadcast_equals_repeat_interleave_with_its_gradient():

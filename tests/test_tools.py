@@ -350,13 +350,16 @@ def test_bench_backbones_times_every_gnn_path(tmp_path):
     ]
     assert rows[0]["speedup"] == 1.0 and all(r["step_ms"] > 0 for r in rows)
     table = bench.format_table(rows)
-    assert "| gather compute dtype, index-add backward |" in table and "| embedding_bag sums |" in table
-    default = "products of 16 nodes' neighbour unions, Z-order, heads-first softmax, score product of 64 columns"
+    assert "| gather compute dtype, index-add backward, encoders summed |" in table
+    assert "| embedding_bag sums, encoders summed |" in table
+    default = "products of 16 nodes' neighbour unions, Z-order, heads-first softmax, score product of 64 columns, "
+    default += "encoders as one product"
     assert f"| {default} (default) |" in table
-    model = bench._build("gnn_gat4x128", 32, 14, "cpu", {"aggregate": "gather", "gather": "float32"})
+    model = bench._build("gnn_gat4x128", 32, 14, "cpu", {"aggregate": "gather", "gather": "float32", "fused": False})
     assert [(layer.aggregate, layer.gather_in_compute_dtype) for layer in model.backbone.layers] == [
         ("gather", False)
     ] * 4
+    assert not model.fusion.fused and type(model.fusion).fused
     model = bench._build("gnn_gat4x128", 32, 14, "cpu", {"aggregate": "grouped", "group": 4})
     assert [(layer.aggregate, layer.group) for layer in model.backbone.layers] == [("grouped", 4)] * 4
     model = bench._build("gnn_gat4x128", 32, 14, "cpu", {"aggregate": "union", "group": 32, "score_columns": 8})

@@ -9,6 +9,8 @@ dense bf16 peak (:data:`PEAK_BF16_TFLOPS`, by name). Every path a backbone still
 process (:data:`VARIANTS`; the last of each backbone is the one the sweep trains now, the others what it ran
 before):
 
+- every Transformer and GNN path before 2026-12-25's second pass sums the two encoders' outputs, every later one
+  forms z as one product (``AdditiveFusion.fused``);
 - CNN: the upsampling by ``F.interpolate`` (the path of the H100's 130 ms steps) and by the interpolation
   matrix; Conv1d on (B, C, L) tensors and (the default) 2-D convolutions on channels-last tensors; on CUDA,
   each matrix path also with ``torch.backends.cudnn.benchmark`` on (``sweep.py --cudnn-benchmark``);
@@ -69,6 +71,7 @@ PATH_FIELDS = (
     "gather",
     "group",
     "score_columns",
+    "fused",
 )
 #: Every path of each backbone, oldest first; the last is the sweep's default. ``gather``: the GNN's gather in
 #: "float32" or in the "compute dtype" (``GATLayer.gather_in_compute_dtype``), with ``aggregate = "gather"``.
@@ -80,20 +83,20 @@ VARIANTS: dict[str, list[dict]] = {
         {"upsample": "matmul", "layout": "channels_last"},
     ],
     "transformer": [
-        {"expand_by": "repeat_interleave", "split": "permute", "pad": "float32", "mse_by": "points"},
-        {"expand_by": "broadcast", "split": "permute", "pad": "float32", "mse_by": "points"},
-        {"expand_by": "broadcast", "split": "unbind", "pad": "compute dtype", "mse_by": "tokens"},
+        {"expand_by": "repeat_interleave", "split": "permute", "pad": "float32", "mse_by": "points", "fused": False},
+        {"expand_by": "broadcast", "split": "permute", "pad": "float32", "mse_by": "points", "fused": False},
+        {"expand_by": "broadcast", "split": "unbind", "pad": "compute dtype", "mse_by": "tokens", "fused": True},
     ],
     "gnn": [
-        {"aggregate": "gather", "gather": "float32"},
-        {"aggregate": "gather", "gather": "compute dtype"},
-        {"aggregate": "embedding_bag"},
-        {"aggregate": "gather_table", "gather": "compute dtype"},
-        {"aggregate": "grouped", "group": 8, "score_columns": 64},
-        {"aggregate": "union", "group": 16, "score_columns": 8},
-        {"aggregate": "union", "group": 8, "score_columns": 64},
-        {"aggregate": "union", "group": 32, "score_columns": 64},
-        {"aggregate": "union", "group": 16, "score_columns": 64},
+        {"aggregate": "gather", "gather": "float32", "fused": False},
+        {"aggregate": "gather", "gather": "compute dtype", "fused": False},
+        {"aggregate": "embedding_bag", "fused": False},
+        {"aggregate": "gather_table", "gather": "compute dtype", "fused": False},
+        {"aggregate": "grouped", "group": 8, "score_columns": 64, "fused": True},
+        {"aggregate": "union", "group": 16, "score_columns": 8, "fused": True},
+        {"aggregate": "union", "group": 8, "score_columns": 64, "fused": True},
+        {"aggregate": "union", "group": 32, "score_columns": 64, "fused": True},
+        {"aggregate": "union", "group": 16, "score_columns": 64, "fused": True},
     ],
 }
 
@@ -152,6 +155,8 @@ def _variant_label(row: dict) -> str:
         parts.append("embedding_bag sums")
     if row.get("score_columns"):
         parts.append(f"score product of {row['score_columns']} columns")
+    if row.get("fused") is not None:
+        parts.append("encoders as one product" if row["fused"] else "encoders summed")
     return ", ".join(parts) or "—"
 
 
@@ -172,6 +177,8 @@ def _build(preset: str, n_points: int, n_dof: int, device: torch.device | str, p
     reference = torch.rand(n_points, 3) if config.backbone == "gnn" else None
     model = build_model(config, reference).to(device)
     path = {k: v for k, v in (path or {}).items() if k in PATH_FIELDS and v is not None}
+    if "fused" in path:
+        model.fusion.fused = path["fused"]
     backbone = model.backbone
     for key in ("upsample", "layout", "expand_by", "mse_by"):
         if key in path:

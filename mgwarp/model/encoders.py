@@ -6,6 +6,13 @@ import torch
 from torch import nn
 
 
+def _hidden(net: nn.Module, x: torch.Tensor) -> tuple[torch.Tensor, nn.Linear]:
+    """``net`` (a :func:`_mlp`) split before its last Linear layer: (that layer's input for x, the layer)."""
+    if isinstance(net, nn.Linear):
+        return x, net
+    return net[:-1](x), net[-1]
+
+
 def _mlp(in_dim: int, dim: int, hidden: int) -> nn.Module:
     if hidden == 0:
         return nn.Linear(in_dim, dim)
@@ -34,6 +41,10 @@ class FlatEncoder(nn.Module):
         """(B, N, c) -> (B, dim)."""
         return self.net(x.flatten(1))
 
+    def hidden(self, x: torch.Tensor) -> tuple[torch.Tensor, nn.Linear]:
+        """The input of the last Linear layer and that layer: ``forward(x) == last(h)``."""
+        return _hidden(self.net, x.flatten(1))
+
 
 class PointEncoder(nn.Module):
     """Shared per-point MLP (used by the set/sequence backbones).
@@ -54,3 +65,7 @@ class PointEncoder(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(B, N, c) -> (B, N, dim)."""
         return self.net(x)
+
+    def hidden(self, x: torch.Tensor) -> tuple[torch.Tensor, nn.Linear]:
+        """The input of the last Linear layer and that layer: ``forward(x) == last(h)``."""
+        return _hidden(self.net, x)

@@ -11,6 +11,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 if TYPE_CHECKING:
@@ -20,14 +21,28 @@ EncoderFactory = Callable[[int], nn.Module]
 
 
 class AdditiveFusion(nn.Module):
-    """The paper's choice: z = e0(M0) + ed(dM)."""
+    """The paper's choice: z = e0(M0) + ed(dM).
+
+    The two encoders' last Linear layers and the sum are one product (``fused = True``, an attribute; the same
+    parameters and values): z = [h0, hd] @ [W0, Wd]^T + (b0 + bd) for their hidden features h0, hd, one (B, N, C)
+    output instead of two and their sum (for the per-point encoders, the largest tensors of a step but the
+    backbone's), one pass over z's gradient for the weights' and inputs' gradients instead of two.
+    ``fused = False`` runs the encoders and adds their outputs.
+    """
+
+    #: Form z as one product of the encoders' concatenated hidden features (True) or add their outputs (False).
+    fused: bool = True
 
     def __init__(self, make_encoder: EncoderFactory, config: ModelConfig) -> None:
         super().__init__()
         self.enc_m0, self.enc_dm = make_encoder(3), make_encoder(3)
 
     def forward(self, m0: torch.Tensor, dm: torch.Tensor) -> torch.Tensor:
-        return self.enc_m0(m0) + self.enc_dm(dm)
+        if not self.fused:
+            return self.enc_m0(m0) + self.enc_dm(dm)
+        (h0, out0), (hd, outd) = self.enc_m0.hidden(m0), self.enc_dm.hidden(dm)
+        weight = torch.cat((out0.weight, outd.weight), dim=1)
+        return F.linear(torch.cat((h0, hd), dim=-1), weight, out0.bias + outd.bias)
 
 
 class ConcatFusion(nn.Module):
