@@ -335,21 +335,36 @@ def test_bench_backbones_times_every_gnn_path(tmp_path):
     seen = []  # the report is rewritten after every row
     on_row = lambda r: seen.append([x["error"] for x in r])  # noqa: E731
     rows = bench.run(["gnn"], "cpu", batch_size=2, n_points=32, steps=1, on_row=on_row)
-    assert [errors.count(None) for errors in seen] == [1, 2, 3, 4]
-    assert seen[0] == ["skipped: not timed yet"] * 3 + [None]  # the default first, listed last
-    assert [(r["aggregate"], r["gather"], r["upsample"], r["cudnn_benchmark"], r["error"]) for r in rows] == [
-        ("gather", "float32", None, False, None),
-        ("gather", "compute dtype", None, False, None),
-        ("embedding_bag", None, None, False, None),
-        ("gather_table", "compute dtype", None, False, None),
+    assert [errors.count(None) for errors in seen] == [1, 2, 3, 4, 5, 6, 7, 8, 9]
+    assert seen[0] == ["skipped: not timed yet"] * 8 + [None]  # the default first, listed last
+    assert [(r["aggregate"], r["gather"], r["group"], r["score_columns"], r["error"]) for r in rows] == [
+        ("gather", "float32", None, None, None),
+        ("gather", "compute dtype", None, None, None),
+        ("embedding_bag", None, None, None, None),
+        ("gather_table", "compute dtype", None, None, None),
+        ("grouped", None, 8, 64, None),
+        ("union", None, 16, 8, None),
+        ("union", None, 8, 64, None),
+        ("union", None, 32, 64, None),
+        ("union", None, 16, 64, None),
     ]
     assert rows[0]["speedup"] == 1.0 and all(r["step_ms"] > 0 for r in rows)
     table = bench.format_table(rows)
-    assert "| gather compute dtype, index-add backward |" in table and "| embedding_bag sums |" in table
-    assert "| gather compute dtype, reverse-table backward (default) |" in table
-    model = bench._build("gnn_gat4x128", 32, 14, "cpu", {"aggregate": "gather", "gather": "float32"})
+    assert "| gather compute dtype, index-add backward, encoders summed |" in table
+    assert "| embedding_bag sums, encoders summed |" in table
+    default = "products of 16 nodes' neighbour unions, Z-order, heads-first softmax, score product of 64 columns, "
+    default += "encoders as one product"
+    assert f"| {default} (default) |" in table
+    model = bench._build("gnn_gat4x128", 32, 14, "cpu", {"aggregate": "gather", "gather": "float32", "fused": False})
     assert [(layer.aggregate, layer.gather_in_compute_dtype) for layer in model.backbone.layers] == [
         ("gather", False)
+    ] * 4
+    assert not model.fusion.fused and type(model.fusion).fused
+    model = bench._build("gnn_gat4x128", 32, 14, "cpu", {"aggregate": "grouped", "group": 4})
+    assert [(layer.aggregate, layer.group) for layer in model.backbone.layers] == [("grouped", 4)] * 4
+    model = bench._build("gnn_gat4x128", 32, 14, "cpu", {"aggregate": "union", "group": 32, "score_columns": 8})
+    assert [(layer.aggregate, layer.union_group, layer.score_columns) for layer in model.backbone.layers] == [
+        ("union", 32, 8)
     ] * 4
 
 
@@ -382,15 +397,15 @@ def test_bench_backbones_plan_times_the_defaults_first_and_reports_them_last_per
 def test_bench_backbones_skips_the_rows_past_its_budget(capsys):
     bench = backbones
     rows = bench.run(["mlp", "gnn"], "cpu", batch_size=2, n_points=32, steps=1, budget_s=0.0)
-    assert [r["error"] for r in rows] == ["skipped: the budget of 0 s was spent"] * 5
+    assert [r["error"] for r in rows] == ["skipped: the budget of 0 s was spent"] * 10
     assert all(r["step_ms"] is None and r["speedup"] is None for r in rows)
     assert bench.format_table(rows).count("| skipped: skipped: the budget") == 0
-    assert bench.format_table(rows).count("| skipped: the budget of 0 s was spent |") == 5
+    assert bench.format_table(rows).count("| skipped: the budget of 0 s was spent |") == 10
 
 
 def test_bench_backbones_rounds_take_turns_and_report_the_median(monkeypatch):
     bench = backbones
-    calls, times = [], iter([10.0, 50.0, 30.0, 20.0, 20.0, 40.0])  # samples/s of each timing in call order
+    calls, times = [], iter([10.0, 50.0, 30.0, 25.0, 20.0, 20.0, 40.0, 50.0])  # samples/s of each timing in order
 
     def timed(model, batch, **kwargs):
         calls.append(type(model.backbone).__name__)
@@ -398,12 +413,14 @@ def test_bench_backbones_rounds_take_turns_and_report_the_median(monkeypatch):
 
     monkeypatch.setattr(bench, "bench_training", timed)
     rows = bench.run(["mlp", "transformer"], "cpu", batch_size=2, n_points=16, steps=1, rounds=2)
-    assert calls == ["MLPBackbone", "TransformerBackbone", "TransformerBackbone"] * 2
-    by_path = {(r["preset"], r["expand_by"]): r for r in rows}
-    mlp = by_path["mlp_1_5m", None]
+    assert calls == ["MLPBackbone"] + ["TransformerBackbone"] * 3 + ["MLPBackbone"] + ["TransformerBackbone"] * 3
+    by_path = {(r["preset"], r["expand_by"], r["split"]): r for r in rows}
+    mlp = by_path["mlp_1_5m", None, None]
     assert mlp["step_ms_rounds"] == [200.0, 100.0] and mlp["step_ms"] == 150.0  # 2 samples / (10, 20) per s
-    assert by_path["transformer_6x512", "broadcast"]["step_ms_rounds"] == [40.0, 100.0]  # the default first
-    assert by_path["transformer_6x512", "repeat_interleave"]["step_ms_rounds"] == pytest.approx([2000 / 30, 50.0])
+    assert by_path["transformer_6x512", "broadcast", "unbind"]["step_ms_rounds"] == [40.0, 100.0]  # the default first
+    repeat = by_path["transformer_6x512", "repeat_interleave", "permute"]
+    assert repeat["step_ms_rounds"] == pytest.approx([2000 / 30, 50.0])
+    assert by_path["transformer_6x512", "broadcast", "permute"]["step_ms_rounds"] == pytest.approx([80.0, 40.0])
     with pytest.raises(ValueError, match="rounds must be >= 1"):
         bench.run(["mlp"], "cpu", rounds=0)
 
@@ -435,7 +452,7 @@ def test_gpu_backbones_script_writes_one_markdown_and_one_json(tmp_path):
     assert done.returncode == 0, done.stdout + done.stderr
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["backbones.json", "backbones.md"]
     report = json.loads((tmp_path / "out" / "backbones.json").read_text())
-    assert len(report["rows"]) == 10 and all(r["error"].startswith("skipped") for r in report["rows"])
+    assert len(report["rows"]) == 16 and all(r["error"].startswith("skipped") for r in report["rows"])
     assert set(report["profiles"]) == {"mlp_1_5m", "cnn_resnet18", "transformer_6x512", "gnn_gat4x128"}
     assert "bench_backbones.py: status 0" in done.stdout and "| skipped: the budget of 0 s was spent |" in done.stdout
     bad = subprocess.run(

@@ -9,13 +9,21 @@ dense bf16 peak (:data:`PEAK_BF16_TFLOPS`, by name). Every path a backbone still
 process (:data:`VARIANTS`; the last of each backbone is the one the sweep trains now, the others what it ran
 before):
 
+- every Transformer and GNN path before 2026-12-25's second pass sums the two encoders' outputs, every later one
+  forms z as one product (``AdditiveFusion.fused``);
 - CNN: the upsampling by ``F.interpolate`` (the path of the H100's 130 ms steps) and by the interpolation
   matrix; Conv1d on (B, C, L) tensors and (the default) 2-D convolutions on channels-last tensors; on CUDA,
   each matrix path also with ``torch.backends.cudnn.benchmark`` on (``sweep.py --cudnn-benchmark``);
-- Transformer: the tokens expanded by ``repeat_interleave`` and (the default) by broadcasting;
+- Transformer: the tokens expanded by ``repeat_interleave`` and by broadcasting, q/k/v permuted out of the qkv
+  projection, the padding copied in float32 and the noise MSE on the expanded points (the paths before
+  2026-12-25's second pass); and (the default) q/k/v unbound (``TransformerBlock.split``), the padding in the
+  compute dtype and the noise MSE on the tokens (``TransformerBackbone.pad_in_compute_dtype``, ``mse_by``);
 - GNN: the neighbours gathered in float32 and in the compute dtype, with the gather's backward an atomic
-  index-add; no gathered tensor in the forward pass (``embedding_bag`` weighted sums); and (the default) gathered
-  in the compute dtype with the backward summed over the graph's reverse table (``GATLayer.aggregate``).
+  index-add; no gathered tensor in the forward pass (``embedding_bag`` weighted sums); gathered in the compute
+  dtype with the backward summed over the graph's reverse table; the sums as block-diagonal batched products of
+  groups of 8 nodes (``GATLayer.aggregate = "grouped"``); and (the default) as products of the neighbour unions
+  of groups of 16 nodes in Z-order (``"union"``, ``GATLayer.union_group``; groups of 8 and 32 beside it), the
+  scores' product padded to 64 columns (``GATLayer.score_columns``; 8, the unpadded product, beside it).
 
 On CUDA every path runs CUDA-graph steps (as the sweep does), and each default also eager steps. The defaults
 are timed first, then (``--profile``) each default's eager step runs under ``torch.profiler`` (the kernels that
@@ -52,7 +60,19 @@ N_POINTS, N_DOF = 1038, 14
 #: Dense bf16 tensor-core peak [TFLOP/s] by device name (NVIDIA datasheets; the first key the name contains).
 PEAK_BF16_TFLOPS = (("H100 PCIe", 756.0), ("H100 NVL", 835.0), ("H100", 989.4), ("H200", 989.4))
 #: The fields of a row that name its path (None where a backbone has no such setting).
-PATH_FIELDS = ("upsample", "layout", "expand_by", "aggregate", "gather")
+PATH_FIELDS = (
+    "upsample",
+    "layout",
+    "expand_by",
+    "split",
+    "pad",
+    "mse_by",
+    "aggregate",
+    "gather",
+    "group",
+    "score_columns",
+    "fused",
+)
 #: Every path of each backbone, oldest first; the last is the sweep's default. ``gather``: the GNN's gather in
 #: "float32" or in the "compute dtype" (``GATLayer.gather_in_compute_dtype``), with ``aggregate = "gather"``.
 VARIANTS: dict[str, list[dict]] = {
@@ -62,12 +82,21 @@ VARIANTS: dict[str, list[dict]] = {
         {"upsample": "matmul", "layout": "ncl"},
         {"upsample": "matmul", "layout": "channels_last"},
     ],
-    "transformer": [{"expand_by": "repeat_interleave"}, {"expand_by": "broadcast"}],
+    "transformer": [
+        {"expand_by": "repeat_interleave", "split": "permute", "pad": "float32", "mse_by": "points", "fused": False},
+        {"expand_by": "broadcast", "split": "permute", "pad": "float32", "mse_by": "points", "fused": False},
+        {"expand_by": "broadcast", "split": "unbind", "pad": "compute dtype", "mse_by": "tokens", "fused": True},
+    ],
     "gnn": [
-        {"aggregate": "gather", "gather": "float32"},
-        {"aggregate": "gather", "gather": "compute dtype"},
-        {"aggregate": "embedding_bag"},
-        {"aggregate": "gather_table", "gather": "compute dtype"},
+        {"aggregate": "gather", "gather": "float32", "fused": False},
+        {"aggregate": "gather", "gather": "compute dtype", "fused": False},
+        {"aggregate": "embedding_bag", "fused": False},
+        {"aggregate": "gather_table", "gather": "compute dtype", "fused": False},
+        {"aggregate": "grouped", "group": 8, "score_columns": 64, "fused": True},
+        {"aggregate": "union", "group": 16, "score_columns": 8, "fused": True},
+        {"aggregate": "union", "group": 8, "score_columns": 64, "fused": True},
+        {"aggregate": "union", "group": 32, "score_columns": 64, "fused": True},
+        {"aggregate": "union", "group": 16, "score_columns": 64, "fused": True},
     ],
 }
 
@@ -112,12 +141,22 @@ def _variant_label(row: dict) -> str:
         parts.append("channels last" if row["layout"] == "channels_last" else "Conv1d")
     if row.get("expand_by"):
         parts.append(f"expand by {row['expand_by'].replace('_', ' ')}")
+    if row.get("split"):
+        parts.append(f"q/k/v by {row['split']}, padding in {row['pad']}, noise MSE on {row['mse_by']}")
     if row.get("aggregate") == "gather":
         parts.append(f"gather {row['gather']}, index-add backward")
     elif row.get("aggregate") == "gather_table":
         parts.append(f"gather {row['gather']}, reverse-table backward")
+    elif row.get("aggregate") == "grouped":
+        parts.append(f"block-diagonal products of {row['group']} nodes, heads-first softmax")
+    elif row.get("aggregate") == "union":
+        parts.append(f"products of {row['group']} nodes' neighbour unions, Z-order, heads-first softmax")
     elif row.get("aggregate"):
         parts.append("embedding_bag sums")
+    if row.get("score_columns"):
+        parts.append(f"score product of {row['score_columns']} columns")
+    if row.get("fused") is not None:
+        parts.append("encoders as one product" if row["fused"] else "encoders summed")
     return ", ".join(parts) or "—"
 
 
@@ -138,15 +177,27 @@ def _build(preset: str, n_points: int, n_dof: int, device: torch.device | str, p
     reference = torch.rand(n_points, 3) if config.backbone == "gnn" else None
     model = build_model(config, reference).to(device)
     path = {k: v for k, v in (path or {}).items() if k in PATH_FIELDS and v is not None}
+    if "fused" in path:
+        model.fusion.fused = path["fused"]
     backbone = model.backbone
-    for key in ("upsample", "layout", "expand_by"):
+    for key in ("upsample", "layout", "expand_by", "mse_by"):
         if key in path:
             setattr(backbone, key, path[key])
+    if "pad" in path:
+        backbone.pad_in_compute_dtype = path["pad"] == "compute dtype"
+    for block in getattr(backbone, "blocks", []) if "split" in path else []:
+        block.split = path["split"]
     for layer in getattr(backbone, "layers", []):
         if "aggregate" in path:
             layer.aggregate = path["aggregate"]
         if "gather" in path:
             layer.gather_in_compute_dtype = path["gather"] == "compute dtype"
+        if "score_columns" in path:
+            layer.score_columns = path["score_columns"]
+        if "group" in path and path.get("aggregate") == "union":
+            layer.union_group = path["group"]
+        elif "group" in path:
+            layer.group = path["group"]
     return model
 
 

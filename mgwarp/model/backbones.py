@@ -25,11 +25,19 @@ from torch import nn
 
 from mgwarp.model.neighbours import (
     NeighbourTables,
+    PermutedGraph,
+    UnionTables,
     gather_neighbours,
     gather_rows,
+    grouped_neighbour_sum,
     knn_graph,
+    morton_order,
     neighbour_sum,
     neighbour_tables,
+    permute_nodes,
+    permuted_graph,
+    union_neighbour_sum,
+    union_tables,
 )
 
 if TYPE_CHECKING:
@@ -225,7 +233,16 @@ class CNNBackbone(nn.Module):
 
 
 class TransformerBlock(nn.Module):
-    """Pre-norm transformer encoder layer: multi-head self-attention and a 4x GELU MLP, 12 D^2 + 13 D params."""
+    """Pre-norm transformer encoder layer: multi-head self-attention and a 4x GELU MLP, 12 D^2 + 13 D params.
+
+    q, k and v are views of the one qkv projection. ``split = "unbind"`` (the default) takes them by unbinding its
+    (B, T, 3, H, d) view, so that their gradients are stacked straight into that layout (one copy);
+    ``split = "permute"`` (an attribute, for comparison; the same values) permutes it to (3, B, H, T, d), whose
+    backward stacks the gradients in that order and copies them once more into qkv's layout.
+    """
+
+    #: How q, k, v are taken from the qkv projection: ``"unbind"`` or ``"permute"`` (the same values).
+    split: str = "unbind"
 
     def __init__(self, dim: int, heads: int, dropout: float) -> None:
         super().__init__()
@@ -236,7 +253,13 @@ class TransformerBlock(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b, t, c = x.shape
-        q, k, v = self.qkv(self.norm1(x)).view(b, t, 3, self.heads, c // self.heads).permute(2, 0, 3, 1, 4)
+        qkv = self.qkv(self.norm1(x)).view(b, t, 3, self.heads, c // self.heads)
+        if self.split == "unbind":  # (B, H, T, d) views; their gradients stacked straight into qkv's layout
+            q, k, v = (part.transpose(1, 2) for part in qkv.unbind(2))
+        elif self.split == "permute":
+            q, k, v = qkv.permute(2, 0, 3, 1, 4)
+        else:
+            raise ValueError(f"TransformerBlock.split must be 'unbind' or 'permute', got {self.split!r}")
         a = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
         x = x + self.proj(a.transpose(1, 2).reshape(b, t, c))
         return x + self.mlp(self.norm2(x))
@@ -250,6 +273,9 @@ class TransformerBackbone(nn.Module):
     index identifies its body region), passed through ``depth`` :class:`TransformerBlock` and a LayerNorm, and
     mean-pooled into g. t holds the T tokens; :meth:`expand` repeats every token for its P points.
 
+    Under autocast z is cast to the compute dtype before it is padded (``pad_in_compute_dtype``, an attribute):
+    the padding then copies bf16, not float32, and the embedding's product casts nothing.
+
     :meth:`expand` repeats by broadcasting (a copy whose backward sums over the P copies);
     ``expand_by = "repeat_interleave"`` (an attribute, for comparison; the same values and gradients) runs
     ``Tensor.repeat_interleave``, an index gather whose backward adds with atomics.
@@ -258,6 +284,11 @@ class TransformerBackbone(nn.Module):
     per_point: ClassVar[bool] = True
     #: How :meth:`expand` repeats the tokens: ``"broadcast"`` or ``"repeat_interleave"`` (the same values).
     expand_by: str = "broadcast"
+    #: Under autocast, cast z to the compute dtype before padding it (True) or pad z and let the embedding's
+    #: product cast the padded copy (False); the same values.
+    pad_in_compute_dtype: bool = True
+    #: How :meth:`expand_mse` forms the noise loss: ``"tokens"`` or ``"points"`` (the same values).
+    mse_by: str = "tokens"
 
     def __init__(self, config: ModelConfig, reference_points: torch.Tensor | None = None) -> None:
         super().__init__()
@@ -273,6 +304,9 @@ class TransformerBackbone(nn.Module):
     def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, N, C) -> g (B, D), t (B, T, D)."""
         b, n, c = z.shape
+        kind = z.device.type
+        if self.pad_in_compute_dtype and kind in ("cuda", "cpu") and torch.is_autocast_enabled(kind):
+            z = z.to(torch.get_autocast_dtype(kind))  # the embedding's cast, made before the padding's copy
         x = F.pad(z, (0, 0, 0, -n % self.patch)).reshape(b, -1, self.patch * c)
         x = self.norm(self.blocks(self.embed(x) + self.pos))
         return x.mean(dim=1), x
@@ -287,6 +321,37 @@ class TransformerBackbone(nn.Module):
         raise ValueError(
             f"TransformerBackbone.expand_by must be 'broadcast' or 'repeat_interleave', got {self.expand_by!r}"
         )
+
+    def expand_mse(self, y: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """``F.mse_loss(self.expand(y), target)`` for y (B, T, c), target (B, N, c), without the expanded tensor.
+
+        ``mse_by = "tokens"`` (the default): every full token's prediction is broadcast against its P points of
+        target viewed as (B, T', P, c) (a view), and the last, partial token's against its points: the same squared
+        differences, in float32 (y cast before, not after, the expansion), summed and divided by B N c. The
+        backward sums each token's P point gradients in float32, where the expansion's backward summed them after
+        the cast to y's dtype. ``mse_by = "points"`` (an attribute, for comparison) expands y first, as before.
+        """
+        if self.mse_by == "points":
+            return F.mse_loss(self.expand(y), target)
+        if self.mse_by != "tokens":
+            raise ValueError(f"TransformerBackbone.mse_by must be 'tokens' or 'points', got {self.mse_by!r}")
+        b, n, c = target.shape
+        p = self.patch
+        full = n // p  # tokens whose P points all exist
+        if y.shape != (b, math.ceil(n / p), c):
+            raise ValueError(f"expand_mse: y {tuple(y.shape)} is not the tokens of target {tuple(target.shape)}")
+        dtype = torch.promote_types(torch.promote_types(y.dtype, target.dtype), torch.float32)
+        y = y.to(dtype)  # the dtype mse_loss runs in (autocast: float32), cast on the tokens
+        points = target[:, : full * p].view(b, full, p, c)
+        total = F.mse_loss(y[:, :full, None].expand(b, full, p, c), points, reduction="sum")
+        if full * p < n:
+            tail = target[:, full * p :]
+            total = total + F.mse_loss(y[:, full, None].expand_as(tail), tail, reduction="sum")
+        return total / target.numel()
+
+
+#: The settings of :attr:`GATLayer.aggregate`, the default first.
+AGGREGATES = ("union", "grouped", "gather_table", "gather", "embedding_bag")
 
 
 class GATLayer(nn.Module):
@@ -306,9 +371,18 @@ class GATLayer(nn.Module):
 
     How sum_j alpha_ij y_j is formed, ``aggregate`` (an attribute; the same values each way):
 
-    - ``"gather_table"`` (the default): gathered as above (:func:`gather_neighbours`), the gather's backward a sum
-      over the graph's reverse table, instead of a float32 copy of the (B, N, k, C) gradient index-added into y
-      with atomics;
+    - ``"union"`` (the default): the scores with the heads before the neighbours (B, N, H, k), the softmax over
+      the last axis; the sums by :func:`union_neighbour_sum`: each group of ``union_group`` (16) consecutive
+      nodes gathers the union of its members' neighbours once (as wide integers) and multiplies it by its dense
+      (R H x U) matrix of alpha, in place of one (H x k) @ (k x C) product per node; y's gradient summed over
+      the unions' reverse table. :class:`GNNBackbone` runs the layers on the nodes in the reference points'
+      Z-order, where consecutive nodes share most neighbours (with dropout > 0 the masks are drawn over the
+      heads-first layout: the same distribution, other draws);
+    - ``"grouped"``: as ``"union"`` without the unions, in the graph's own order: the block-diagonal (R H x R k)
+      matrix of ``group`` (8) nodes' alpha times their R k gathered neighbours (:func:`grouped_neighbour_sum`);
+    - ``"gather_table"``: gathered as above (:func:`gather_neighbours`), the gather's backward a sum over the
+      graph's reverse table, instead of a float32 copy of the (B, N, k, C) gradient index-added into y with
+      atomics;
     - ``"gather"``: gathered as above, the gather's backward an index-add (what the layer ran before);
     - ``"embedding_bag"``: no gathered tensor in the forward pass: :func:`neighbour_sum`'s ``embedding_bag`` sums.
 
@@ -319,8 +393,16 @@ class GATLayer(nn.Module):
 
     #: Gather the neighbours' features in the autocast dtype (True) or in the features' own dtype (False).
     gather_in_compute_dtype: bool = True
-    #: How sum_j alpha_ij y_j is formed: ``"gather_table"``, ``"gather"`` or ``"embedding_bag"``.
-    aggregate: str = "gather_table"
+    #: How sum_j alpha_ij y_j is formed: one of :data:`AGGREGATES`.
+    aggregate: str = "union"
+    #: Nodes per batched product of the ``"grouped"`` path (:func:`grouped_neighbour_sum`).
+    group: int = 8
+    #: Nodes per batched product of the ``"union"`` path (:func:`union_neighbour_sum`).
+    union_group: int = 16
+    #: Columns of the scores' product y (a . W) on the ``"union"`` and ``"grouped"`` paths: the 2 H score columns
+    #: padded with zero columns (zero scores, never read) to this many, so that a GPU runs a product of common
+    #: tiles rather than one of 2 H = 8 columns (0.2 ms for 68 MB on the H200); the same values.
+    score_columns: int = 64
 
     def __init__(self, dim: int, heads: int, dropout: float) -> None:
         super().__init__()
@@ -333,41 +415,81 @@ class GATLayer(nn.Module):
         self.ffn = nn.Sequential(nn.Linear(dim, 2 * dim), nn.GELU(), nn.Dropout(dropout), nn.Linear(2 * dim, dim))
         self.drop = nn.Dropout(dropout)
 
-    def forward(self, x: torch.Tensor, neighbors: torch.Tensor, tables: NeighbourTables | None = None) -> torch.Tensor:
+    def forward(
+        self,
+        x: torch.Tensor,
+        neighbors: torch.Tensor,
+        tables: NeighbourTables | None = None,
+        unions: UnionTables | None = None,
+    ) -> torch.Tensor:
         """x (B, N, C), neighbors (N, k) -> (B, N, C). ``tables``: :func:`neighbour_tables` of ``neighbors`` at
-        x's batch size and this layer's heads (made here if None; :class:`GNNBackbone` keeps them per batch size)."""
+        x's batch size and this layer's heads, ``unions`` (the ``"union"`` path): its :func:`union_tables` (made
+        here if None; :class:`GNNBackbone` keeps them per batch size)."""
         b, n, c = x.shape
         heads, k = self.heads, neighbors.shape[1]
         flat = neighbors.reshape(-1)
         y = self.norm1(x)
         w = self.proj.weight.view(heads, c, c)  # W of every head, (H, C_out, C_in)
         att = torch.einsum("hoc,sho->shc", w, torch.stack((self.att_dst, self.att_src))).reshape(2 * heads, c)
-        s_dst, s_src = (y @ att.T).split(heads, dim=-1)  # a . W y, (B, N, H) each
-        score = F.leaky_relu(s_dst.unsqueeze(2) + s_src.index_select(1, flat).view(b, n, k, heads), 0.2)
-        alpha = self.drop(score.softmax(dim=2))  # (B, N, k, H)
         kind = y.device.type
         autocast = kind in ("cuda", "cpu") and torch.is_autocast_enabled(kind)  # (no autocast on "meta")
         dtype = torch.get_autocast_dtype(kind) if autocast else None
-        gather_dtype = dtype if self.gather_in_compute_dtype else None
-        if self.aggregate not in ("gather_table", "gather", "embedding_bag"):
-            raise ValueError(
-                f"GATLayer.aggregate must be 'gather_table', 'gather' or 'embedding_bag', got {self.aggregate!r}"
-            )
+        if self.aggregate not in AGGREGATES:
+            names = ", ".join(map(repr, AGGREGATES))
+            raise ValueError(f"GATLayer.aggregate must be one of {names}, got {self.aggregate!r}")
         # the tables serve the backward pass: without one (inference, evaluation) every path gathers
-        aggregate = self.aggregate if torch.is_grad_enabled() and (y.requires_grad or alpha.requires_grad) else "gather"
+        training = torch.is_grad_enabled() and (y.requires_grad or att.requires_grad)  # alpha's gradient
+        aggregate = self.aggregate if training else "gather"
+        if aggregate in ("grouped", "union") and kind == "meta":  # FLOP counts: the model's products, not the zeros
+            aggregate = "gather_table"
         if aggregate != "gather":
             tables = neighbour_tables(neighbors, b, heads) if tables is None else tables
-        if aggregate == "gather_table":
-            neighbours = gather_neighbours(y, neighbors, tables, gather_dtype)
-            pooled = alpha.transpose(2, 3) @ neighbours  # sum_j alpha_ij y_j, (B, N, H, C)
-        elif aggregate == "gather":
-            neighbours = gather_rows(y, flat, gather_dtype).view(b, n, k, c)
-            pooled = alpha.transpose(2, 3) @ neighbours
+        if aggregate == "union" and unions is None:
+            unions = union_tables(neighbors, b, heads, self.union_group)
+        if aggregate in ("grouped", "union"):
+            pooled = self._heads_first(y, att, neighbors, tables, unions if aggregate == "union" else None, dtype)
         else:
-            pooled = neighbour_sum(y, alpha, tables, dtype)
+            s_dst, s_src = (y @ att.T).split(heads, dim=-1)  # a . W y, (B, N, H) each
+            score = F.leaky_relu(s_dst.unsqueeze(2) + s_src.index_select(1, flat).view(b, n, k, heads), 0.2)
+            alpha = self.drop(score.softmax(dim=2))  # (B, N, k, H)
+            gather_dtype = dtype if self.gather_in_compute_dtype else None
+            if aggregate == "gather_table":
+                neighbours = gather_neighbours(y, neighbors, tables, gather_dtype)
+                pooled = alpha.transpose(2, 3) @ neighbours  # sum_j alpha_ij y_j, (B, N, H, C)
+            elif aggregate == "gather":
+                neighbours = gather_rows(y, flat, gather_dtype).view(b, n, k, c)
+                pooled = alpha.transpose(2, 3) @ neighbours
+            else:
+                pooled = neighbour_sum(y, alpha, tables, dtype)
         w_out = torch.einsum("phc,hcd->phd", self.out.weight.view(c, heads, c), w).reshape(c, heads * c)
         x = x + F.linear(pooled.reshape(b, n, heads * c), w_out, self.out.bias)
         return x + self.ffn(self.norm2(x))
+
+    def _heads_first(
+        self,
+        y: torch.Tensor,
+        att: torch.Tensor,
+        neighbors: torch.Tensor,
+        tables: NeighbourTables,
+        unions: UnionTables | None,
+        dtype,
+    ) -> torch.Tensor:
+        """The ``"grouped"`` and ``"union"`` paths: scores with the heads before the neighbours, (B, N, H, k), so
+        that the softmax runs over the last, contiguous axis; their product padded to ``score_columns``; the
+        neighbours' scores gathered with a reverse-table backward (:func:`gather_neighbours`, no atomics); y cast
+        once to the compute dtype for the scores and the gather; the sums by :func:`grouped_neighbour_sum`, or
+        with ``unions`` by :func:`union_neighbour_sum`. (B, N, H, C)."""
+        heads = self.heads
+        rows = y if dtype is None else y.to(dtype)  # what autocast's product and the gather would each cast
+        padding = max(self.score_columns - 2 * heads, 0)  # zero columns: a product wide enough for common tiles
+        scores = rows @ F.pad(att, (0, 0, 0, padding)).T
+        s_dst, s_src = scores[..., :heads], scores[..., heads : 2 * heads]  # (B, N, H) each
+        s_src = gather_neighbours(s_src, neighbors, tables)  # (B, N, k, H), its backward over the reverse table
+        score = F.leaky_relu(s_dst.unsqueeze(3) + s_src.transpose(2, 3), 0.2).contiguous()  # (B, N, H, k)
+        alpha = self.drop(score.softmax(dim=3))
+        if unions is not None:
+            return union_neighbour_sum(rows, alpha, unions, dtype)
+        return grouped_neighbour_sum(rows, alpha, neighbors, tables, dtype, self.group)
 
 
 class GNNBackbone(nn.Module):
@@ -376,6 +498,10 @@ class GNNBackbone(nn.Module):
     The graph is built once from ``reference_points`` (N, 3), e.g. the material points at the home
     configuration; the points and the (N, k) neighbour indices are buffers, so they are saved with the model.
     t is the per-node output.
+
+    When a training step's layers take the ``"union"`` path, the layers run on the nodes renumbered along the
+    reference points' Z-order (:meth:`permuted`; the layers commute with a renumbering of the nodes and the
+    graph): z is permuted on the way in and t back on the way out (exact copies), g is pooled from t.
     """
 
     per_point: ClassVar[bool] = True
@@ -396,6 +522,7 @@ class GNNBackbone(nn.Module):
         self.out_dim = self.token_dim = config.width
         self.heads = config.heads
         self._tables: dict[tuple[int, str, int], NeighbourTables] = {}  # (batch, device) -> the layers' index tables
+        self._permuted: dict[tuple, PermutedGraph] = {}  # the same for the "union" path's renumbered graph
 
     def tables(self, batch: int) -> NeighbourTables:
         """:func:`neighbour_tables` of the graph at ``batch``, made once per batch size, device and value of the
@@ -405,11 +532,29 @@ class GNNBackbone(nn.Module):
             self._tables[key] = neighbour_tables(self.neighbors, batch, self.heads)
         return self._tables[key]
 
+    def permuted(self, batch: int) -> PermutedGraph:
+        """The graph renumbered along the reference points' Z-order (:func:`morton_order`), with its tables at
+        ``batch`` (:func:`permuted_graph`, groups of the layers' ``union_group``), made once per batch size,
+        device and value of the points and the graph."""
+        group = self.layers[0].union_group
+        key = (batch, str(self.neighbors.device), self.neighbors._version, self.reference_points._version, group)
+        if key not in self._permuted:
+            order = morton_order(self.reference_points)
+            self._permuted[key] = permuted_graph(self.neighbors, order, batch, self.heads, group)
+        return self._permuted[key]
+
     def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, N, C) -> g (B, C), t (B, N, C)."""
         x = z
         training = torch.is_grad_enabled() and (z.requires_grad or any(p.requires_grad for p in self.parameters()))
         uses_tables = training and any(layer.aggregate != "gather" for layer in self.layers)
+        if uses_tables and z.device.type != "meta" and any(layer.aggregate == "union" for layer in self.layers):
+            graph = self.permuted(z.shape[0])  # the layers run on the nodes in Z-order (they commute with it)
+            x = permute_nodes(x, graph.order, graph.inverse)
+            for layer in self.layers:
+                x = layer(x, graph.neighbors, graph.tables, graph.unions)
+            x = permute_nodes(self.norm(x), graph.inverse, graph.order)
+            return x.mean(dim=1), x
         tables = self.tables(z.shape[0]) if uses_tables else None
         for layer in self.layers:
             x = layer(x, self.neighbors, tables)
