@@ -7,8 +7,10 @@ joints parents-first, and keeps one finalized model per Warp device.
 from __future__ import annotations
 
 import hashlib
+import math
 import re
 import warnings
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -121,6 +123,9 @@ class Robot:
         #: ``allow_missing_meshes`` (kind ``"collision"`` or ``"visual"`` for URDF robots; link ``"?"`` and kind
         #: ``"mesh"`` where the importer did not say), those shapes missing; empty for a complete robot.
         self.missing_meshes: dict[str, list[tuple[str, str]]] = {}
+        #: ``{joint: value}`` [rad or m]: the start pose given for this robot (``set_start_pose``); the tasks start
+        #: from it over ``mgwarp.control.tasks.START_POSES`` (``default_q0``). Empty: none given.
+        self.start_pose: dict[str, float] = {}
         self._models: dict[str, newton.Model] = {}
         self._arrays: dict[str, RobotArrays] = {}
         model = self.model("cpu")
@@ -186,6 +191,7 @@ class Robot:
         floating: bool = False,
         allow_missing_meshes: bool = False,
         fuse_capsules: bool = True,
+        start_pose: Mapping[str, float] | None = None,
         **importer_kwargs,
     ) -> Robot:
         """Load a URDF (``.urdf``), MJCF (``.xml``/``.mjcf``) or USD (``.usd*``) file through Newton.
@@ -201,6 +207,7 @@ class Robot:
             allow_missing_meshes: Load a robot whose meshes cannot all be found (``package://`` URIs that do not
                 resolve, missing files), warning per mesh: those links get no geometry and no skin. False
                 (default): an error naming them.
+            start_pose: ``{joint: value}`` [rad or m], the tasks' start pose for these joints (``set_start_pose``).
             importer_kwargs: Passed to ``ModelBuilder.add_urdf`` / ``add_mjcf`` / ``add_usd`` (e.g.
                 ``package_dirs=[...]``, the folders holding the URDF's ``package://`` packages).
 
@@ -208,7 +215,7 @@ class Robot:
             FileNotFoundError: The file does not exist.
             RobotError: The file cannot be parsed, refers to a mesh that does not exist or a ``package://`` /
                 ``model://`` URI that does not resolve (unless ``allow_missing_meshes``), or the robot has
-                unsupported joints.
+                unsupported joints, or ``start_pose`` names a joint it does not have or a value outside its limits.
         """
         path = Path(path).expanduser().resolve()
         if not path.is_file():
@@ -291,12 +298,42 @@ class Robot:
             )
             if v != {"package_dirs": [], "allow_missing_meshes": False, "fuse_capsules": True}[k]
         }
+        if start_pose:
+            robot.set_start_pose(start_pose)
         return robot
 
     @classmethod
-    def default(cls) -> Robot:
-        """The shipped dual-arm robot."""
-        return cls.from_file(default_robot_path())
+    def default(cls, start_pose: Mapping[str, float] | None = None) -> Robot:
+        """The shipped dual-arm robot (``start_pose`` as in ``from_file``)."""
+        return cls.from_file(default_robot_path(), start_pose=start_pose)
+
+    def set_start_pose(self, pose: Mapping[str, float]) -> None:
+        """Start the tasks (and ``train-local --states around``, and the self-contact pair list of datasets) with
+        the joints ``pose`` names at its values [rad or m] (the others as ``START_POSES`` or neutral); replaces a
+        pose given before and is recorded in ``load_options`` (a dataset reloads the robot with it).
+
+        Raises:
+            RobotError: ``pose`` names a joint the robot does not have (the message lists its joints), a mimic joint
+                (it follows its leader: set the leader), or a value that is not finite or lies outside the joint's
+                limits.
+        """
+        pose = {str(k): float(v) for k, v in dict(pose).items()}
+        for name, value in pose.items():
+            if name in self.mimic:
+                lead = self.mimic[name][0]
+                raise RobotError(f"start pose: {name} is a mimic joint (it follows {lead}); set {lead} instead")
+            if name not in self.joint_names:
+                raise RobotError(
+                    f"start pose: {self.name} has no joint {name!r}; its joints are: {', '.join(self.joint_names)}"
+                )
+            lo, hi = self.joint_limits[self.joint_names.index(name)]
+            if not (math.isfinite(value) and lo <= value <= hi):
+                raise RobotError(f"start pose: {name} = {value:g} is outside its limits [{lo:g}, {hi:g}]")
+        self.start_pose = pose
+        if pose:
+            self.load_options["start_pose"] = dict(pose)
+        else:
+            self.load_options.pop("start_pose", None)
 
     # device data ------------------------------------------------------------------------------------------------
     def model(self, device: wp.context.Devicelike = "cpu") -> newton.Model:
@@ -426,6 +463,8 @@ class Robot:
             lines.append(f"  {name:<26s} {'continuous':>27s}" if free else f"  {name:<26s} {lo:>12.3f}  {hi:>12.3f}")
         for name, (lead, mult, off) in self.mimic.items():
             lines.append(f"  {name:<26s} mimic: {mult:g} * {lead} + {off:g}")
+        if self.start_pose:
+            lines.append("start pose given: " + ", ".join(f"{k}={v:g}" for k, v in self.start_pose.items()))
         lines.append("links: " + ", ".join(self.link_names))
         return "\n".join(lines)
 
@@ -436,6 +475,23 @@ class Robot:
 _MISSING_ASSET = re.compile(r"Asset file (.+) does not exist$")  # Newton importers' warning for a missing mesh
 #: Newton's URDF importer's warnings for a ``package://`` / ``model://`` URI it could not resolve (the mesh skipped)
 _UNRESOLVED_URI = re.compile(r'resolve (?:package "[^"]*" in )?(?:model:// )?URI "([^"]+)"')
+
+
+def parse_start_pose(items: str | Iterable[str]) -> dict[str, float]:
+    """``{joint: value}`` from ``JOINT=VALUE`` items (a string may hold several, comma-separated), as
+    ``--start-pose`` takes them; ValueError naming an item that is not ``JOINT=NUMBER``."""
+    pose = {}
+    for item in [items] if isinstance(items, str) else list(items):
+        for part in filter(None, (p.strip() for p in item.split(","))):
+            name, sep, value = (t.strip() for t in part.partition("="))
+            try:
+                number = float(value)
+            except ValueError:
+                number = None
+            if not (sep and name) or number is None:
+                raise ValueError(f"start pose: expected JOINT=VALUE (a number, rad or m), got {part!r}")
+            pose[name] = number
+    return pose
 
 
 def _mimic_leaders(model: newton.Model, movable: list[int]) -> dict[int, tuple[int, float, float]]:

@@ -5,8 +5,8 @@
 - :func:`quiet_warp`: no Warp start-up banner or module-load lines.
 - :func:`int_at_least`, :data:`positive_int`: argparse types for counts with a lower bound.
 - :func:`check_device`: a Warp/torch device name that exists on this machine.
-- :func:`skin_options`, :func:`robot_file_options`, :func:`load_robot`, :func:`load_or_sample_skin`: the robot
-  and skin options of the verbs.
+- :func:`skin_options`, :func:`robot_file_options`, :func:`start_pose_option`, :func:`load_robot`,
+  :func:`load_or_sample_skin`: the robot and skin options of the verbs.
 
 Nothing here imports Newton, Warp or torch at module level (``--help`` stays quick).
 """
@@ -127,19 +127,33 @@ def robot_file_options(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def start_pose_option(parser: argparse.ArgumentParser) -> None:
+    """``--start-pose JOINT=VALUE`` (repeatable): the robot's start pose of the tasks (``Robot.set_start_pose``)."""
+    parser.add_argument(
+        "--start-pose",
+        dest="start_pose",
+        action="append",
+        metavar="JOINT=VALUE",
+        help="start the tasks with this joint at VALUE [rad or m] (repeatable, or comma-separated); the joints "
+        "not given as mgwarp.control.tasks.START_POSES has them, else neutral",
+    )
+
+
 def load_robot(path: str | None, args: argparse.Namespace | None = None):
     """The robot in ``path`` (URDF/MJCF/USD), or the shipped dual-arm robot for None; ``args``: the parsed
-    options of :func:`robot_file_options` (package dirs, allow missing meshes), if the verb has them."""
-    from ..robot import Robot
+    options of :func:`robot_file_options` (package dirs, allow missing meshes) and :func:`start_pose_option`, if
+    the verb has them."""
+    from ..robot import Robot, parse_start_pose
 
     package_dirs = getattr(args, "package_dirs", None) or []
     allow = bool(getattr(args, "allow_missing_meshes", False))
+    start_pose = parse_start_pose(getattr(args, "start_pose", None) or [])
     if path is None:
         if package_dirs or allow:
             raise ValueError("--package-dir and --allow-missing-meshes apply to a robot file; give one")
-        return Robot.default()
+        return Robot.default(start_pose=start_pose)
     options = {"package_dirs": package_dirs} if package_dirs else {}
-    return Robot.from_file(path, allow_missing_meshes=allow, **options)
+    return Robot.from_file(path, allow_missing_meshes=allow, start_pose=start_pose, **options)
 
 
 def load_or_sample_skin(robot, skin_path: str | None, spacing: float, seed: int, exclude: list[str] | None = None):

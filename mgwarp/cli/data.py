@@ -8,7 +8,14 @@ import time
 from pathlib import Path
 
 from ..defaults import DEFAULT_SPACING, DEFAULT_TRACKED_REGIONS
-from .common import load_or_sample_skin, load_robot, positive_int, robot_file_options, skin_exclude_option
+from .common import (
+    load_or_sample_skin,
+    load_robot,
+    positive_int,
+    robot_file_options,
+    skin_exclude_option,
+    start_pose_option,
+)
 
 SYNOPSIS = (
     "mgwarp data generate --pairs N --out DIR   IK traversals -> pair dataset (resumable)",
@@ -62,6 +69,9 @@ def _generate_settings(args: argparse.Namespace) -> argparse.Namespace:
                 args.package_dirs = list(options["package_dirs"])
             if args.allow_missing_meshes is None:
                 args.allow_missing_meshes = options.get("allow_missing_meshes")
+        saved_pose = config.get("robot_options", {}).get("start_pose")  # the self-contact pairs' start pose
+        if args.start_pose is None and saved_pose:
+            args.start_pose = [f"{k}={v!r}" for k, v in saved_pose.items()]
         if args.skin is None and args.spacing is None:
             args.skin = str(Path(args.out) / "skin.npz")
     for key, default in _GENERATE_DEFAULTS.items():
@@ -152,6 +162,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     gen.add_argument("--out", required=True, help="dataset folder")
     gen.add_argument("--robot", help=f"robot file (default: the shipped dual-arm robot{resumed})")
     robot_file_options(gen)
+    start_pose_option(gen)
     gen.add_argument("--skin", help=f"skin file (default: sample one with --spacing/--seed{resumed})")
     gen.add_argument("--steps", type=positive_int, help=f"states per traversal (default 400{resumed})")
     gen.add_argument("--ik-iterations", type=positive_int, help=f"DLS iterations per step (default 3{resumed})")

@@ -14,6 +14,7 @@ from .common import (
     positive_int,
     robot_file_options,
     skin_options,
+    start_pose_option,
 )
 
 SYNOPSIS = ("mgwarp tasks --worlds N             the pushing tasks closed-loop in N perturbed worlds",)
@@ -110,6 +111,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     tasks.add_argument("--robot", help="robot file (default: the shipped dual-arm robot)")
     robot_file_options(tasks)
+    start_pose_option(tasks)
     tasks.add_argument("--region", help="--task push: the skin region (link) that pushes (default right_hand)")
     tasks.add_argument("--controller", nargs="+", choices=CONTROLLERS, default=["dls"], help="default: dls")
     tasks.add_argument("--checkpoint", help="model file or training run folder (learned, hybrid)")

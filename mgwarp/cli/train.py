@@ -69,6 +69,8 @@ LOCAL_HELP = {
     "threads": "torch CPU threads (0: torch's default)",
     "robot": "robot file (URDF/MJCF/USD; empty: the shipped dual-arm robot)",
     "package_dir": "folder holding the packages the robot file's package:// URIs name",
+    "skin_exclude": "links without skin: names or fnmatch patterns, comma-separated (e.g. 'pedestal,head_*')",
+    "start_pose": "the robot's start pose, JOINT=VALUE comma-separated [rad or m] (--states around jitters it)",
 }
 
 #: ``mgwarp train-local`` options with a fixed set of values.

@@ -43,8 +43,8 @@ def _robot_spec(robot: Robot) -> str:
 
 def load_dataset_robot(spec: str, options: dict | None = None) -> Robot:
     """The robot a dataset was made with: ``spec`` (its ``robot``: a path or "default") loaded with ``options``
-    (its ``robot_options``, ``Robot.load_options``: package dirs, allow_missing_meshes)."""
-    return Robot.default() if spec == "default" else Robot.from_file(spec, **(options or {}))
+    (its ``robot_options``, ``Robot.load_options``: package dirs, allow_missing_meshes, start pose)."""
+    return Robot.from_file(default_robot_path() if spec == "default" else spec, **(options or {}))
 
 
 def generate_dataset(

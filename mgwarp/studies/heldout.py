@@ -42,7 +42,7 @@ def heldout_local(
     pools: dict[tuple, np.ndarray | None] = {}
 
     def pool(cfg: LocalTrainConfig, pool_seed: int, robot: Robot, skin: Skin) -> np.ndarray | None:
-        key = (cfg.robot, cfg.package_dir, cfg.states, pool_seed, cfg.uniform_share, cfg.margin)
+        key = (cfg.robot, cfg.package_dir, cfg.start_pose, cfg.states, pool_seed, cfg.uniform_share, cfg.margin)
         if key not in pools:
             states, _ = state_pool(cfg.states, robot, skin, pool_seed)
             if states is not None and cfg.states == "workspace" and cfg.uniform_share > 0:
@@ -84,7 +84,7 @@ def heldout_local(
         if cfg.data != "local":
             log(f"{run.name}: data {cfg.data!r} (not local pairs): skipped")
             continue
-        key = (cfg.robot, cfg.package_dir)
+        key = (cfg.robot, cfg.package_dir, cfg.start_pose)
         if key not in robots:
             robots[key] = load_robot(cfg)
         robot = robots[key]

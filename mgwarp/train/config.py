@@ -214,6 +214,8 @@ class LocalTrainConfig:
     threads: int = 0
     robot: str = ""  # robot file (URDF/MJCF/USD); "": the shipped dual-arm robot
     package_dir: str = ""  # folder holding the packages the robot file's package:// URIs name ("": its own tree)
+    skin_exclude: str = ""  # links without skin, comma-separated names or fnmatch patterns (Skin.sample)
+    start_pose: str = ""  # JOINT=VALUE,... the robot's start pose (Robot.set_start_pose; states=around jitters it)
 
     def __post_init__(self) -> None:
         if self.loss not in LOSSES:

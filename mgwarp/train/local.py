@@ -40,7 +40,7 @@ from ..kinematics import Kinematics
 from ..model import ModelConfig, build_model
 from ..model.checkpoint import save_model
 from ..model.morphoguard import MorphoGuard
-from ..robot import Robot
+from ..robot import Robot, parse_start_pose
 from ..skin import Skin
 from .config import LocalTrainConfig
 
@@ -153,12 +153,20 @@ def evaluate(model: MorphoGuard, robot: Robot, skin: Skin, kin: Kinematics, seed
 
 
 def load_robot(cfg: LocalTrainConfig) -> Robot:
-    """The run's robot: ``cfg.robot`` (with ``cfg.package_dir``), or the shipped one."""
+    """The run's robot: ``cfg.robot`` (with ``cfg.package_dir``), or the shipped one, with ``cfg.start_pose``."""
+    start_pose = parse_start_pose(cfg.start_pose)
     if not cfg.robot:
         if cfg.package_dir:
             raise ValueError("package_dir (--package-dir) applies to a robot file (--robot)")
-        return Robot.default()
-    return Robot.from_file(cfg.robot, **({"package_dirs": [cfg.package_dir]} if cfg.package_dir else {}))
+        return Robot.default(start_pose=start_pose)
+    dirs = {"package_dirs": [cfg.package_dir]} if cfg.package_dir else {}
+    return Robot.from_file(cfg.robot, start_pose=start_pose, **dirs)
+
+
+def run_skin(cfg: LocalTrainConfig, robot: Robot) -> Skin:
+    """The run's skin: sampled with ``cfg.skin_seed``, without skin on the links ``cfg.skin_exclude`` names."""
+    exclude = [p.strip() for p in cfg.skin_exclude.split(",") if p.strip()]
+    return Skin.sample(robot, seed=cfg.skin_seed, exclude_links=exclude or None)
 
 
 def state_pool(kind: str, robot: Robot, skin: Skin, seed: int = 0) -> tuple[np.ndarray | None, float | None]:
@@ -231,7 +239,7 @@ def train_local(cfg: LocalTrainConfig) -> dict[str, Any]:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     robot = load_robot(cfg)
-    skin = Skin.sample(robot, seed=cfg.skin_seed)
+    skin = run_skin(cfg, robot)
     skin.save(out / "skin.npz")
     kin = Kinematics(robot, skin, device=cfg.device)
     fk = kin.torch_fk(device=cfg.device) if "morph" in cfg.loss else None
