@@ -7,7 +7,7 @@
   forward (a face push).
 - ``push``: one arm, one box: a skin region (``region``, e.g. a single arm's hand) pushes a 12 cm tall box 12 cm
   sideways on a table placed for the robot (the simplest closed-loop task, for any robot with a start pose in
-  ``START_POSES`` or its neutral one; see ``push_task``).
+  ``START_POSES``, its own ``Robot.start_pose`` or its neutral one; see ``push_task``).
 
 Each control step: the planner gives the target morphology Mg (FK of its planned configuration), the controller
 turns (M0, Mg) into the next joint command, and the scene moves the robot and the objects. The contact-point
@@ -51,9 +51,12 @@ class TaskSpec:
         return replace(config or SceneConfig(), **self.scene)
 
 
-#: Start poses of the tasks by joint name [rad or m] (joints not named stay at the neutral 0, clipped to the limits):
-#: the shipped robot's arms raised in front of the body, elbows bent, hands above the table; the Panda's "ready"
-#: pose (hand pointing down in front of the base).
+#: Start poses of the tasks by joint name [rad or m] (joints not named stay at the neutral 0, clipped to the limits;
+#: a robot's own ``Robot.start_pose``, e.g. ``--start-pose JOINT=VALUE``, goes over them): the shipped robot's arms
+#: raised in front of the body, elbows bent, hands above the table; the Panda's "ready" pose (hand pointing down in
+#: front of the base); Baxter's arms turned forward (s0 -/+ 45 deg from their 45-degree mounts), upper arms raised,
+#: elbows bent, the wrists level and pointing forward (grippers ahead), each wrist 0.81 m ahead and 0.34 m above the
+#: base frame (the ``push`` table 0.12 m above it), the two mirrored.
 START_POSES = {
     "left_shoulder_pitch": -0.9,
     "right_shoulder_pitch": -0.9,
@@ -63,13 +66,22 @@ START_POSES = {
     "panda_joint4": -2.356,
     "panda_joint6": 1.571,
     "panda_joint7": 0.785,
+    "left_s0": -0.785,
+    "left_s1": -0.8,
+    "left_e1": 1.6,
+    "left_w1": -0.8,
+    "right_s0": 0.785,
+    "right_s1": -0.8,
+    "right_e1": 1.6,
+    "right_w1": -0.8,
 }
 
 
 def default_q0(robot: Robot) -> np.ndarray:
-    """The tasks' start configuration: ``START_POSES`` for the joints it names, the neutral ``q`` for the others."""
+    """The tasks' start configuration: the robot's own ``start_pose`` and ``START_POSES`` for the joints they name
+    (the robot's first), the neutral ``q`` for the others, clipped to the limits."""
     q = robot.neutral_q()
-    for name, value in START_POSES.items():
+    for name, value in {**START_POSES, **robot.start_pose}.items():
         if name in robot.joint_names:
             q[robot.joint_names.index(name)] = value
     lo, hi = robot.joint_limits.T
@@ -85,7 +97,8 @@ PUSH_BOX, PUSH_TABLE_DROP, PUSH_START, PUSH_LENGTH = (0.08, 0.10, 0.12), 0.22, (
 
 def push_task(robot: Robot, region: str | None = None, mode: str = "face") -> TaskSpec:
     """``push``: the link ``region`` (its skin region; default ``right_hand``) pushes a box ``PUSH_LENGTH`` along -y
-    (a face push: the region's flat MPs facing the push, at 65% of the box's height).
+    (a face push: the region's MPs facing the push, at 65% of the box's height: a hand's flat face, or the side of
+    a wrist's cylinder, as Baxter's ``left_wrist`` from its start pose in ``START_POSES``).
 
     Placed from the robot's start pose (``default_q0``): the table top ``PUSH_TABLE_DROP`` below the pushing link's
     origin, centred ahead of it; the box starts ``PUSH_START`` from that origin (forward, to the robot's left) and
@@ -93,8 +106,9 @@ def push_task(robot: Robot, region: str | None = None, mode: str = "face") -> Ta
     paper's tasks (``PushPlanner``).
 
     Raises:
-        ValueError: No ``region`` given and the robot has no ``right_hand`` (the message lists its links), or the
-            table would not stand above the floor (the region starts less than ``PUSH_TABLE_DROP`` above it).
+        ValueError: No ``region`` given and the robot has no ``right_hand`` (the message lists its links), the
+            table would not stand above the floor (the region starts less than ``PUSH_TABLE_DROP`` above it), or a
+            link the region carries (a gripper below a wrist) would start at or below the table top.
     """
     from ..kinematics import Kinematics
 
@@ -106,13 +120,23 @@ def push_task(robot: Robot, region: str | None = None, mode: str = "face") -> Ta
             )
         region = "right_hand"
     q0 = default_q0(robot)
-    origin = Kinematics(robot).frame(q0, region)[:3, 3].astype(np.float64)
+    origins = Kinematics(robot).body_transforms(q0)[:, :3].astype(np.float64)  # (body_count, 3) link origins
+    body = robot.link_index(region)
+    origin = origins[body]
     top = float(origin[2] - PUSH_TABLE_DROP)
+    pose = "start from a pose that holds {} higher (Robot.set_start_pose, --start-pose JOINT=VALUE)"
     if top <= 0:
         raise ValueError(
             f"task 'push' on {robot.name}: its table would stand at z = {top:.3f} m ({PUSH_TABLE_DROP} m below "
-            f"{region} at the start pose), not above the scene's floor (z = 0); start from a pose that holds "
-            f"{region} higher (START_POSES)"
+            f"{region} at the start pose), not above the scene's floor (z = 0); " + pose.format(region)
+        )
+    carried = [b for b in range(robot.body_count) if b != body and _carries(robot.body_parent, body, b)]
+    low = [robot.link_names[b] for b in carried if origins[b, 2] <= top]
+    if low:  # e.g. a wrist that pushes with its gripper hanging below it
+        raise ValueError(
+            f"task 'push' on {robot.name}: {region} carries {', '.join(low)}, whose origin would start at or below "
+            f"the table top (z = {top:.3f} m, {PUSH_TABLE_DROP} m below {region}); push with the lowest link or "
+            + pose.format(", ".join(low))
         )
     start = (float(origin[0] + PUSH_START[0]), float(origin[1] + PUSH_START[1]))
     target = (start[0], start[1] - PUSH_LENGTH)
@@ -120,6 +144,15 @@ def push_task(robot: Robot, region: str | None = None, mode: str = "face") -> Ta
     stages = [[Push("box", target, region, mode=mode, height=0.65 if mode == "face" else None)]]
     scene = {"table_height": top, "table_center": (float(origin[0] + 0.15), float(origin[1]))}
     return TaskSpec("push", objects, stages, q0, max_steps=1500, scene=scene)
+
+
+def _carries(body_parent: np.ndarray, link: int, other: int) -> bool:
+    """Whether ``other`` lies below ``link`` in the kinematic tree (moves with it)."""
+    while other >= 0:
+        other = int(body_parent[other])
+        if other == link:
+            return True
+    return False
 
 
 def make_task(name: str, robot: Robot, region: str | None = None) -> TaskSpec:
