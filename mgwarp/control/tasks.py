@@ -134,9 +134,9 @@ def push_task(robot: Robot, region: str | None = None, mode: str = "face") -> Ta
     low = [robot.link_names[b] for b in carried if origins[b, 2] <= top]
     if low:  # e.g. a wrist that pushes with its gripper hanging below it
         raise ValueError(
-            f"task 'push' on {robot.name}: {region} carries {', '.join(low)}, whose origin would start at or below "
-            f"the table top (z = {top:.3f} m, {PUSH_TABLE_DROP} m below {region}); push with the lowest link or "
-            + pose.format(", ".join(low))
+            f"task 'push' on {robot.name}: {region} carries {', '.join(low)}, at the start pose at or below the "
+            f"table top (z = {top:.3f} m, {PUSH_TABLE_DROP} m below {region}); push with the lowest link or "
+            + pose.format("them")
         )
     start = (float(origin[0] + PUSH_START[0]), float(origin[1] + PUSH_START[1]))
     target = (start[0], start[1] - PUSH_LENGTH)
