@@ -1,7 +1,7 @@
 """Baxter (dual arm, example-robot-data) through the single-arm ``push`` task: its start pose in ``START_POSES``
 holds the left wrist above a table that stands above the floor, collision-free (no MP in the table, in the box or
-in self-contact by the pair list of its neutral pose); a start pose a user gives (``Robot.from_file(start_pose=)``,
-``--start-pose``) is the one the tasks start from."""
+in self-contact by the pair list of its neutral pose), and dls pushes the box closed-loop; a start pose a user gives
+(``Robot.from_file(start_pose=)``, ``--start-pose``) is the one the tasks start from."""
 
 from __future__ import annotations
 
@@ -97,3 +97,20 @@ def test_a_start_pose_given_by_the_user_is_applied(baxter, tmp_path):
         make_task("push", given, region="left_wrist")
     given.set_start_pose({})
     assert "start_pose" not in given.load_options and given.start_pose == {}
+
+
+@pytest.mark.slow
+def test_baxter_pushes_the_box_closed_loop(baxter):
+    """dls through the same Scene / planner / runner as the paper's tasks (a 50 mm skin: 611 MPs, ~15 s): the side
+    of the left wrist pushes the box 12 cm to within the success tolerance, without collision."""
+    from mgwarp.control.runner import SUCCESS_TOLERANCE, ClosedLoop
+
+    skin = Skin.sample(baxter, spacing=0.05, exclude_links=EXCLUDE)
+    spec = make_task("push", baxter, region="left_wrist")
+    result = ClosedLoop(spec, baxter, skin, "dls", 1, "cpu", max_steps=500).run(progress=False)
+    world = result.worlds[0]
+    assert world["finished"] and world["success"] and world["collision_free"], world
+    assert world["object_final_error_mm"]["box"] < 1e3 * SUCCESS_TOLERANCE
+    assert world["contact_error_max_mm"] is not None  # the wrist was pushing (scored MPs)
+    moved = result.log["object_xy"][0, 0, 0, 1] - result.log["object_xy"][world["steps"] - 2, 0, 0, 1]
+    assert moved > 0.1
