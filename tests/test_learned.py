@@ -195,17 +195,30 @@ def test_workspace_states_put_both_hands_over_the_table(robot, skin):
 @pytest.mark.slow
 def test_train_local_command_writes_a_run_the_controllers_load(tmp_path, capsys):
     """``mgwarp train-local`` (the command of the shipped model, mgwarp/assets/learned_small.json) on states around
-    the tasks' start pose: its options reach LocalTrainConfig and the run folder holds the model and its record."""
+    the tasks' start pose (one given by --start-pose), without skin on the links --skin-exclude names: its options
+    reach LocalTrainConfig and the run folder holds the model, its skin and its record."""
+    from mgwarp import Skin
     from mgwarp.cli import main
     from mgwarp.model.checkpoint import load_model
+    from mgwarp.train.config import LocalTrainConfig
+    from mgwarp.train.local import load_robot, state_pool
 
     out = tmp_path / "local"
     argv = ["train-local", "--out", str(out), "--steps", "2", "--batch-size", "8", "--width", "16", "--depth", "1"]
     argv += ["--encoder-hidden", "8", "--states", "around", "--no-train-zero", "--eval-every", "2"]
+    argv += ["--skin-exclude", "left_hand, right_fore*", "--start-pose", "left_elbow=-0.5,right_wrist_pitch=0.2"]
     assert main(argv) == 0
     record = json.loads((out / "train_local.json").read_text())
     assert record["config"]["states"] == "around" and record["config"]["train_zero"] is False
     assert record["config"]["steps"] == 2 and "step 2 " in capsys.readouterr().out
+    skin = Skin.load(out / "skin.npz")
+    counts = skin.counts_by_region()
+    assert counts.get("left_hand", 0) == counts.get("right_forearm", 0) == 0 and counts["right_hand"] > 0
+    robot = load_robot(LocalTrainConfig(**record["config"]))
+    assert robot.start_pose == {"left_elbow": -0.5, "right_wrist_pitch": 0.2}
+    (q,), _ = state_pool("around", robot, skin)
+    assert q[robot.joint_names.index("left_elbow")] == pytest.approx(-0.5)
+    assert q[robot.joint_names.index("right_elbow")] == pytest.approx(-0.9)  # START_POSES where none is given
     assert load_model(out / "model.safetensors").config.width == 16
     with pytest.raises(SystemExit):
         main(["train-local", "--out", str(out), "--loss", "huber"])
