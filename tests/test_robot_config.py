@@ -57,3 +57,31 @@ def test_cli_tracked_regions_and_skin_exclusion_are_recorded(tmp_path, capsys):
     assert "complete" in capsys.readouterr().out
     assert main(["skin", "build", "--out", str(tmp_path / "s.npz"), "--skin-exclude", "pedestal"]) == 2
     assert "'pedestal' matches no link" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_cli_start_pose_is_shown_and_recorded(tmp_path, capsys):
+    """``--start-pose``: ``robot info`` prints the task start pose with it, a dataset records it (its robot reloads
+    with it, ``--resume`` keeps it and refuses another), a joint the robot lacks is a one-line error."""
+    from mgwarp.cli import main
+    from mgwarp.data.store import load_dataset_robot
+
+    assert main(["robot", "info", "--start-pose", "left_elbow=-0.5", "--spacing", "0.08"]) == 0
+    shown = capsys.readouterr().out
+    assert "start pose given: left_elbow=-0.5" in shown
+    assert "task start pose (neutral but 4 joints): left_shoulder_pitch=-0.900, left_elbow=-0.500" in shown
+    assert main(["robot", "info", "--start-pose", "left_knee=1"]) == 2
+    assert (
+        "start pose: dual_arm has no joint 'left_knee'; its joints are: left_shoulder_pitch" in capsys.readouterr().err
+    )
+    out = tmp_path / "d"
+    argv = ["data", "generate", "--out", str(out), "--pairs", "40", "--steps", "30", "--traversals-per-shard", "2"]
+    assert main([*argv, "--spacing", "0.06", "--start-pose", "left_elbow=-0.5"]) == 0
+    config = json.loads((out / "manifest.json").read_text())["config"]
+    assert config["robot"] == "default" and config["robot_options"] == {"start_pose": {"left_elbow": -0.5}}
+    assert load_dataset_robot(config["robot"], config["robot_options"]).start_pose == {"left_elbow": -0.5}
+    capsys.readouterr()
+    assert main(["data", "generate", "--out", str(out), "--resume", "--start-pose", "left_elbow=-0.4"]) == 2
+    assert "different settings (robot_options)" in capsys.readouterr().err
+    assert main(["data", "generate", "--out", str(out), "--resume"]) == 0  # the saved start pose
+    assert "complete" in capsys.readouterr().out
