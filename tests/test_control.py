@@ -10,7 +10,8 @@ import torch
 
 from mgwarp import Skin
 from mgwarp.control.controllers import make_controller
-from mgwarp.control.planner import LimbAxis, PlannerConfig, Push, PushPlanner
+from mgwarp.control.planner import PushPlanner
+from mgwarp.control.pushes import LimbAxis, PlannerConfig, Push
 from mgwarp.control.runner import table_depth
 from mgwarp.control.tasks import make_task, plot_result, run_task, summary_table
 from mgwarp.data.store import generate_dataset

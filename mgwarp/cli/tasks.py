@@ -25,7 +25,7 @@ def _planner_config(options: list[str]):
     true/false, ``none`` for a field that may be None)."""
     import dataclasses
 
-    from ..control.planner import PlannerConfig
+    from ..control.pushes import PlannerConfig
 
     fields = {f.name: f for f in dataclasses.fields(PlannerConfig)}
     values = {}

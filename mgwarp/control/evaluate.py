@@ -15,7 +15,7 @@ from ..fileio import write_text_atomic
 from ..robot import Robot
 from ..sim.config import SceneConfig
 from ..skin import Skin
-from .planner import PlannerConfig
+from .pushes import PlannerConfig
 from .runner import SUCCESS_TOLERANCE, ClosedLoop, Perturbation, RunResult
 from .tasks import TaskResult, make_task, plot_result, summary_table
 

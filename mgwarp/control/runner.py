@@ -50,7 +50,8 @@ from ..sim.config import SceneConfig
 from ..sim.scene import Scene
 from ..skin import Skin
 from .controllers import Controller, make_controller
-from .planner import PlannerConfig, PushPlanner
+from .planner import PushPlanner
+from .pushes import PlannerConfig
 
 SUCCESS_TOLERANCE = 0.02  # final object distance to its target counted as delivered [m]
 PRESS_DEPTH = 1e-3  # a table press deeper than this counts as a press step [m]

@@ -27,7 +27,7 @@ from ..robot import Robot
 from ..sim.config import ObjectSpec, SceneConfig
 from ..skin import Skin
 from .controllers import Controller
-from .planner import PlannerConfig, Push
+from .pushes import PlannerConfig, Push
 
 
 @dataclass

@@ -125,7 +125,7 @@ def clearance_runs(
         else:
             ctrl = DLSController(robot, skin)
         rec = _QRecorder()
-        from mgwarp.control.planner import PlannerConfig
+        from mgwarp.control.pushes import PlannerConfig
 
         planner_config = PlannerConfig(avoidance=planner_avoid, self_margin=planner_margin, self_weight=planner_weight)
         if face_table_clearance is not None:
