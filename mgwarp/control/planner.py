@@ -703,7 +703,7 @@ class PushPlanner:
                 out = torch.cat([xy, z[..., None]], dim=-1)
             world = torch.stack([c * out[..., 0] - s * out[..., 1], s * out[..., 0] + c * out[..., 1], out[..., 2]], -1)
             targets = _where(inside, world + pose[:, None, :3], targets)
-            weights = torch.where(inside, 1.0, weights)
+            weights = torch.where(inside, cfg.clearance_weight, weights)
         clearance = {"line": cfg.table_clearance, "face": cfg.face_table_clearance}
         if self._table_top is None:
             return targets, weights
@@ -857,6 +857,10 @@ class PushPlanner:
             own = (in_copy[..., None] & self._arm_joint_mask[None, None]).any(dim=2)  # (E, G, n_dof)
             apart = (n_groups > 1)[:, None, None]
             rest = torch.where(apart & ~own, self.q_plan[:, None], rest)
+        if cfg.travel_rest_weight is not None:  # the stronger pull is the travelling arm's: idle arms rest as planned
+            busy_joint = (busy[..., None] & self._arm_joint_mask[None]).any(dim=1)  # (E, n_dof)
+            idle = ~busy_joint & self._arm_joint_mask.any(dim=0)[None]
+            rest = torch.where(idle[:, None], self.q_plan[:, None], rest)
         if cfg.travel_rest_weight is not None:  # a problem with no arm in its push phase travels
             pushing = torch.zeros((E, A), dtype=torch.bool, device=tdev)
             for a in range(A):

@@ -58,6 +58,7 @@ class PlannerConfig:
     tolerance: float = 0.005  # object position tolerance [m] that ends a push
     steer: float = 5.0  # extra gain on the sideways part of the push direction (0: aim straight at the target)
     clearance: float = 0.02  # arm MPs keep this far from objects they are not pushing [m]
+    clearance_weight: float = 1.0  # IK weight of an arm MP's push-out target from such an object
     orientation_weight: float = 0.05  # weight of the virtual point that turns the contact normal to the push
     track_tolerance: float = 0.015  # approach waits while the planned MP is farther than this from its waypoint
     max_wait: int = 300  # control steps of waiting before a push is given up
