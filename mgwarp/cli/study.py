@@ -130,6 +130,19 @@ def cmd_clearance_data(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_clearance_local(args: argparse.Namespace) -> int:
+    """``mgwarp study clearance-local``."""
+    import json
+
+    from ..studies.clearance import local_clearance
+
+    rows = local_clearance(args.states, args.pairs, args.batch_size, args.seed, log=lambda s: print(s, flush=True))
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(rows, indent=1))
+    return 0
+
+
 def cmd_noise_curve(args: argparse.Namespace) -> int:
     """``mgwarp study noise-curve``."""
     import json
@@ -262,6 +275,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-ik", action="store_true", help="clearance: waypoint selection only, no IK term")
     p.add_argument("--hold-pinned", action="store_true", help="TraversalConfig(hold_pinned=True)")
     p.add_argument("--out", type=Path, help="also write the JSON summary here")
+
+    p = _add(commands, "clearance-local", cmd_clearance_local, "collision shares of train-local's data", "clearance")
+    kinds = ["uniform", "around", "workspace"]
+    p.add_argument("--states", nargs="+", default=kinds, choices=kinds, help="start-state kinds (default: all)")
+    p.add_argument("--pairs", type=int, default=4096, help="pairs drawn per setting (default %(default)s)")
+    p.add_argument("--batch-size", type=int, default=128, help="(default %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="(default %(default)s)")
+    p.add_argument("--out", type=Path, help="also write the JSON rows here")
 
     p = _add(commands, "noise-curve", cmd_noise_curve, "the learned controller against observation noise", "noise")
     p.add_argument("--model", action="append", default=[], metavar="NAME=PATH", help="a model (repeatable)")

@@ -69,6 +69,8 @@ LOCAL_HELP = {
     "threads": "torch CPU threads (0: torch's default)",
     "robot": "robot file (URDF/MJCF/USD; empty: the shipped dual-arm robot)",
     "package_dir": "folder holding the packages the robot file's package:// URIs name",
+    "clearance": "collision-free data: start states and targets with no self-contact and (shipped robot) no MP in "
+    "the table; --no-clearance: the pairs of before",
 }
 
 #: ``mgwarp train-local`` options with a fixed set of values.

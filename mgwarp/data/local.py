@@ -10,6 +10,13 @@ joint limits; ``dq`` is a random move in all joints at a random scale (log-unifo
 inside the joint limits (``dq`` is the clipped move). M0 = FK(q0) and dM = FK(q0 + dq) - M0 come from the Warp
 FK kernel (one launch for both), so the batch is exact by construction.
 
+Collision-free pairs (``clearance``, a :class:`mgwarp.collision.Clearance`): the pool is reduced to its
+collision-free states once (no MP pair of the checked link pairs in contact, no MP sphere in the table, as
+``clearance`` measures them), and a pair whose start (when it is not a pool state as it is: uniform draws, jittered
+states) or target ``q0 + dq`` is not collision-free is dropped and drawn again, so that every ``q0`` and
+``q0 + dq`` of every batch is collision-free. ``states_dropped`` counts the pool states left out, ``drawn`` and
+``rejected`` the pairs drawn and dropped.
+
 Batches are :class:`~mgwarp.data.stream.PairBatch` objects like the traversal sources'. The stream is endless
 (``steps_per_epoch`` of the training sets its epochs), or finite with ``batches`` (the same batches every
 pass: a validation set). Its randomness comes from a torch generator seeded by ``(seed, epoch)``.
@@ -17,7 +24,9 @@ pass: a validation set). Its randomness comes from a torch generator seeded by `
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -28,6 +37,9 @@ from ..kinematics import Kinematics
 from ..robot import Robot
 from ..skin import Skin
 from .stream import PairBatch
+
+if TYPE_CHECKING:
+    from ..collision import Clearance
 
 
 class LocalPairs:
@@ -50,10 +62,16 @@ class LocalPairs:
         margin: Distance kept from the joint limits for ``q0`` [rad or m] (``q0 + dq`` may reach the limits), at
             most a quarter of a joint's range.
         batches: Number of batches of a finite stream (the same ones on every pass), None: endless.
+        clearance: Keep only collision-free starts and targets, as this measures them (see the module
+            docstring); None: no check.
 
     Raises:
-        ValueError: Bad sizes, scales, probabilities or states outside the joint limits.
+        ValueError: Bad sizes, scales, probabilities or states outside the joint limits; a ``clearance`` pool
+            with no collision-free state.
     """
+
+    #: Batches drawn at most to fill one batch of collision-free pairs before giving up (``clearance``).
+    MAX_DRAWS = 100
 
     def __init__(
         self,
@@ -69,6 +87,7 @@ class LocalPairs:
         state_noise: float = 0.0,
         margin: float = 0.0,
         batches: int | None = None,
+        clearance: Clearance | None = None,
     ):
         if int(batch_size) < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
@@ -104,6 +123,15 @@ class LocalPairs:
             if torch.any(s < self.lower - tol) or torch.any(s > self.upper + tol):
                 raise ValueError("states lie outside the robot's joint limits")
             self.states = s.contiguous()
+        self.clearance = clearance
+        self.drawn = self.rejected = self.states_dropped = 0
+        if clearance is not None and clearance.skin.points_fingerprint() != skin.points_fingerprint():
+            raise ValueError("clearance was made for another skin than this one")
+        if clearance is not None and self.states is not None:
+            keep = torch.cat([self.clear(self.kin.points(x.contiguous())) for x in self.states.split(8192)])
+            if not keep.any():
+                raise ValueError(f"none of the {len(keep)} states is collision-free (clearance)")
+            self.states_dropped, self.states = int((~keep).sum()), self.states[keep].contiguous()
 
     def __len__(self) -> int:
         if self.batches is None:
@@ -120,9 +148,9 @@ class LocalPairs:
         g.manual_seed(int(np.random.SeedSequence(key).generate_state(1, np.uint64)[0] >> np.uint64(1)))
         return g
 
-    def draw(self, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-        """One batch's ``q0`` and ``dq`` ``(batch_size, n_dof)``, drawn from ``generator``."""
-        b, n, dev = self.batch_size, self.robot.dof_count, self.torch_device
+    def draw(self, generator: torch.Generator, count: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``count`` (default ``batch_size``) pairs' ``q0`` and ``dq`` ``(count, n_dof)``, drawn from ``generator``."""
+        b, n, dev = self.batch_size if count is None else int(count), self.robot.dof_count, self.torch_device
         lo, hi = self.lower + self._margins, self.upper - self._margins
         if self.states is None:
             q0 = lo + (hi - lo) * torch.rand((b, n), generator=generator, device=dev)
@@ -144,6 +172,37 @@ class LocalPairs:
         q1 = torch.minimum(torch.maximum(q0 + step, self.lower), self.upper)
         return q0.contiguous(), (q1 - q0).contiguous()
 
+    def clear(self, points: torch.Tensor) -> torch.Tensor:
+        """``(B,)`` bool: the morphologies ``points`` ``(B, N, 3)`` [m] that are collision-free by ``clearance``
+        (no MP pair of its link pairs in contact, no MP sphere in its table)."""
+        r = self.clearance.evaluate(points)
+        return (r.self_contacts == 0) & (r.table_depth <= 0)
+
+    def _clear_batch(self, generator: torch.Generator) -> PairBatch:
+        """A batch of collision-free pairs: draws of :meth:`draw` whose start and target are collision-free, in
+        the order drawn. Each draw asks for the pairs still missing over the share of pairs kept so far (plus 10%
+        and 4), so that one draw usually fills the batch."""
+        b = self.batch_size
+        check_start = self.states is None or self.state_noise > 0  # a pool state as it is was checked once
+        q0s, dqs, m0s, m1s, have = [], [], [], [], 0
+        for _ in range(self.MAX_DRAWS):
+            kept = 1.0 if self.drawn == 0 else max(0.05, 1 - self.rejected / self.drawn)
+            n = int(math.ceil(1.1 * (b - have) / kept)) + 4
+            q0, dq = self.draw(generator, n)
+            m = self.kin.points(torch.cat([q0, q0 + dq]).contiguous())
+            ok = self.clear(m).view(2, n).all(0) if check_start else self.clear(m[n:])
+            take = torch.nonzero(ok).squeeze(1)[: b - have]
+            self.drawn, self.rejected = self.drawn + n, self.rejected + int((~ok).sum())
+            q0s.append(q0[take]), dqs.append(dq[take]), m0s.append(m[:n][take]), m1s.append(m[n:][take])
+            have += len(take)
+            if have == b:
+                m0 = torch.cat(m0s)
+                return PairBatch(q0=torch.cat(q0s), dq=torch.cat(dqs), m0=m0, dm=torch.cat(m1s) - m0)
+        raise ValueError(
+            f"only {have} of {self.drawn} drawn pairs are collision-free (start and target): too few for a batch "
+            f"of {b} in {self.MAX_DRAWS} draws; draw smaller moves (scale_max) or states further from contact"
+        )
+
     def make_batch(self, q0: torch.Tensor, dq: torch.Tensor) -> PairBatch:
         """The batch of given starts ``q0`` and moves ``dq`` ``(B, n_dof)``: M0 = FK(q0), dM = FK(q0 + dq) - M0."""
         b = q0.shape[0]
@@ -155,5 +214,5 @@ class LocalPairs:
         g = self._generator()
         k = 0
         while self.batches is None or k < self.batches:
-            yield self.make_batch(*self.draw(g))
+            yield self.make_batch(*self.draw(g)) if self.clearance is None else self._clear_batch(g)
             k += 1

@@ -1,10 +1,12 @@
 """Self-contact and table clearance, measured for RESULTS.md (issue 44): of closed-loop task runs
-(:func:`clearance_runs`) and of freshly generated traversals (:func:`dataset_clearance`).
+(:func:`clearance_runs`), of freshly generated traversals (:func:`dataset_clearance`) and of the learned
+controller's training pairs (:func:`local_clearance`).
 
     mgwarp study clearance-runs --out results/clearance             # dls, both tasks, avoidance off
     mgwarp study clearance-runs --out results/clearance --avoid     # the DLS IK with clearance objectives
     mgwarp study clearance-data                                     # 256 default traversals, seed 0
     mgwarp study clearance-data --clearance                         # the same with TraversalConfig(clearance=True)
+    mgwarp study clearance-local                                    # train-local's pairs, --no-clearance and not
 
 Task runs, one at a time on the CPU: each run is one world of ``mgwarp.control.runner.ClosedLoop``; its commanded
 configurations are taken from the ``recorder`` hook, their morphologies rebuilt by FK and measured with
@@ -255,3 +257,75 @@ def dataset_clearance(
         "tracking_error_p99_mm": float(1e3 * np.percentile(err, 99)),
         "traversal_wall_s": wall,
     }
+
+
+def local_clearance(
+    kinds: Sequence[str] = ("uniform", "around", "workspace"),
+    pairs: int = 4096,
+    batch_size: int = 128,
+    seed: int = 0,
+    log: Callable[[str], None] = print,
+) -> list[dict]:
+    """The collision shares of ``mgwarp train-local``'s data, per start-state kind, without and with its
+    ``clearance`` (the dataset report's definitions, ``mgwarp.train.local.pair_clearance``): the share of the
+    pool's states (``workspace``) and of ``pairs`` drawn pairs' starts ``q0`` and targets ``q0 + dq`` in
+    self-contact, in the table, in either; the pool size, the time to build the source and per batch of
+    ``batch_size`` (the training's defaults otherwise: ``LocalTrainConfig(states=kind, seed=seed)``)."""
+    import torch
+
+    from mgwarp import Robot, Skin
+    from mgwarp.collision import Clearance, Table
+    from mgwarp.data.traversal import clearance_pairs
+    from mgwarp.kinematics import Kinematics
+    from mgwarp.train.config import LocalTrainConfig
+    from mgwarp.train.local import make_source
+
+    torch.set_num_threads(1)
+    robot = Robot.default()
+    skin = Skin.sample(robot)
+    kin = Kinematics(robot, skin)
+    measure = Clearance(skin, clearance_pairs(robot, skin), Table())
+
+    def shares(points) -> dict:
+        r = measure.evaluate(points)
+        s, t = np.asarray(r.self_contacts != 0), np.asarray(r.table_depth > 0)
+        return {"self_contact": float(s.mean()), "table": float(t.mean()), "either": float((s | t).mean())}
+
+    rows = []
+    for kind in kinds:
+        for on in (False, True):
+            cfg = LocalTrainConfig(states=kind, seed=seed, batch_size=batch_size, clearance=on)
+            t0 = time.perf_counter()
+            source = make_source(cfg, robot, skin)
+            setup = time.perf_counter() - t0
+            it = iter(source)
+            next(it)  # compiled and warm
+            q0, q1 = [], []
+            t0 = time.perf_counter()
+            for _ in range(max(1, pairs // batch_size)):
+                b = next(it)
+                q0.append(b.q0), q1.append(b.q0 + b.dq)
+            per_batch = (time.perf_counter() - t0) / len(q0)
+            row = {
+                "states": kind,
+                "clearance": on,
+                "pool_states": None if source.states is None else len(source.states),
+                "pairs": len(q0) * batch_size,
+                "setup_s": setup,
+                "batch_ms": 1e3 * per_batch,
+                "start": shares(kin.points(torch.cat(q0))),
+                "target": shares(kin.points(torch.cat(q1))),
+            }
+            if source.states is not None:
+                row["pool"] = shares(kin.points(source.states))
+            if on:
+                row["pairs_rejected_share"] = source.rejected / max(1, source.drawn)
+            rows.append(row)
+            pool = "" if "pool" not in row else f"pool {row['pool_states']}: {row['pool']['either']:.1%} colliding, "
+            st, tg = row["start"], row["target"]
+            log(
+                f"{kind} clearance {on}: {pool}starts {st['either']:.1%} (self {st['self_contact']:.1%}, table "
+                f"{st['table']:.1%}), targets {tg['either']:.1%} (self {tg['self_contact']:.1%}, table "
+                f"{tg['table']:.1%}); setup {setup:.1f} s, {row['batch_ms']:.1f} ms per batch of {batch_size}"
+            )
+    return rows

@@ -13,7 +13,6 @@ fresh arm), and the ratio fresh / training is the memorisation measure (the lear
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -35,24 +34,20 @@ def heldout_local(
     from ..model.checkpoint import load_model
     from ..robot import Robot
     from ..skin import Skin
-    from ..train.local import LocalTrainConfig, load_robot, motion_losses, predict, state_pool
+    from ..train.local import LocalTrainConfig, load_robot, motion_losses, pair_clearance, predict, training_states
 
     torch.set_num_threads(1)
     robots: dict[tuple, Robot] = {}  # each run's own robot (train-local --robot), loaded once
     pools: dict[tuple, np.ndarray | None] = {}
 
-    def pool(cfg: LocalTrainConfig, pool_seed: int, robot: Robot, skin: Skin) -> np.ndarray | None:
-        key = (cfg.robot, cfg.package_dir, cfg.states, pool_seed, cfg.uniform_share, cfg.margin)
+    def pool(cfg: LocalTrainConfig, pool_seed: int, robot: Robot, skin: Skin, clearance) -> np.ndarray | None:
+        key = (cfg.robot, cfg.package_dir, cfg.states, pool_seed, cfg.uniform_share, cfg.margin, cfg.clearance)
         if key not in pools:
-            states, _ = state_pool(cfg.states, robot, skin, pool_seed)
-            if states is not None and cfg.states == "workspace" and cfg.uniform_share > 0:
-                n = int(round(len(states) * cfg.uniform_share / (1 - cfg.uniform_share)))
-                states = np.concatenate([states, robot.sample_q(n, seed=pool_seed + 5, margin=cfg.margin)])
-            pools[key] = states
+            pools[key] = training_states(cfg, robot, skin, pool_seed, clearance)
         return pools[key]
 
     @torch.no_grad()
-    def loss(model, cfg: LocalTrainConfig, robot: Robot, skin: Skin, states, stream_seed: int) -> float:
+    def loss(model, cfg: LocalTrainConfig, robot: Robot, skin: Skin, states, stream_seed: int, clearance) -> float:
         source = LocalPairs(
             robot,
             skin,
@@ -65,6 +60,7 @@ def heldout_local(
             p_move=cfg.p_move,
             margin=cfg.margin,
             batches=max(1, pairs // 256),
+            clearance=clearance,
         )
         total, n = 0.0, 0
         for b in source:
@@ -73,14 +69,13 @@ def heldout_local(
             total, n = total + float(parts["rel"]) * len(b.q0), n + len(b.q0)
         return total / n
 
-    fields = {f.name for f in dataclasses.fields(LocalTrainConfig)}
     rows = []
     for run in map(Path, runs):
         record_file = run / "train_local.json"
         if not record_file.is_file():
             raise FileNotFoundError(f"{run}: no train_local.json (not an `mgwarp train-local` run folder)")
         record = json.loads(record_file.read_text())
-        cfg = LocalTrainConfig(**{k: v for k, v in record["config"].items() if k in fields})
+        cfg = LocalTrainConfig.from_record(record["config"])
         if cfg.data != "local":
             log(f"{run.name}: data {cfg.data!r} (not local pairs): skipped")
             continue
@@ -90,16 +85,18 @@ def heldout_local(
         robot = robots[key]
         skin = Skin.load(run / "skin.npz")
         model = load_model(run / "model.safetensors").eval()
-        train_states = pool(cfg, cfg.seed, robot, skin)
-        fresh_states = pool(cfg, cfg.seed + 101, robot, skin)
-        a = loss(model, cfg, robot, skin, train_states, seed)
-        b = loss(model, cfg, robot, skin, fresh_states, seed + 1)
+        clearance = pair_clearance(cfg, robot, skin)  # the run's own data: collision-free if it was trained so
+        train_states = pool(cfg, cfg.seed, robot, skin, clearance)
+        fresh_states = pool(cfg, cfg.seed + 101, robot, skin, clearance)
+        a = loss(model, cfg, robot, skin, train_states, seed, clearance)
+        b = loss(model, cfg, robot, skin, fresh_states, seed + 1, clearance)
         n_pool = "endless" if train_states is None else str(len(train_states))
-        row = {"run": run.name, "states": cfg.states, "pool": n_pool, "train_states": a, "fresh_states": b}
+        states = cfg.states + (", collision-free" if cfg.clearance else "")
+        row = {"run": run.name, "states": states, "pool": n_pool, "train_states": a, "fresh_states": b}
         row["ratio"] = b / a
         rows.append(row)
         log(
-            f"{run.name}: states {cfg.states} (pool {n_pool}) rel loss {a:.4f} training states, {b:.4f} fresh: "
+            f"{run.name}: states {states} (pool {n_pool}) rel loss {a:.4f} training states, {b:.4f} fresh: "
             f"ratio {b / a:.2f}"
         )
     if out is not None:

@@ -214,6 +214,17 @@ class LocalTrainConfig:
     threads: int = 0
     robot: str = ""  # robot file (URDF/MJCF/USD); "": the shipped dual-arm robot
     package_dir: str = ""  # folder holding the packages the robot file's package:// URIs name ("": its own tree)
+    clearance: bool = True  # collision-free start states and targets only (mgwarp.train.local.pair_clearance)
+
+    #: Fields added after runs were recorded, with the value that reproduces those runs (``from_record``).
+    BEFORE = {"clearance": False}
+
+    @classmethod
+    def from_record(cls, config: dict) -> LocalTrainConfig:
+        """The settings of a recorded run (``train_local.json``'s ``config``): unknown keys are ignored, and a
+        field the record predates takes the value that run had (``BEFORE``), not today's default."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{**cls.BEFORE, **{k: v for k, v in config.items() if k in names}})
 
     def __post_init__(self) -> None:
         if self.loss not in LOSSES:

@@ -17,6 +17,12 @@ The run folder gets ``model.safetensors`` (loadable by ``mgwarp.model.load_train
 controllers find the skin beside it), ``train_local.json`` (these settings and the metrics) and ``metrics.csv``.
 Validation is on fresh configurations no training pair started from (another seed): the one-shot and iterated
 MP residual of local moves, and a fixed-goal probe of the policy (no physics).
+
+The data are collision-free by default (``--clearance``; :func:`pair_clearance`): the start-state pool holds only
+states with no self-contact and no MP in the table (a ``workspace`` pool as large as without the check), and a pair
+whose start or target collides is drawn again (``LocalPairs(clearance=...)``), so the network learns only moves
+between collision-free states. ``--no-clearance`` gives the pairs of before (the record of the run says how many
+states and pairs were dropped). The held-out metrics below stay on unchecked uniform states, comparable across runs.
 """
 
 from __future__ import annotations
@@ -161,10 +167,38 @@ def load_robot(cfg: LocalTrainConfig) -> Robot:
     return Robot.from_file(cfg.robot, **({"package_dirs": [cfg.package_dir]} if cfg.package_dir else {}))
 
 
-def state_pool(kind: str, robot: Robot, skin: Skin, seed: int = 0) -> tuple[np.ndarray | None, float | None]:
+#: Configurations drawn per round of the ``workspace`` pool, rounds drawn (without ``clearance``) and states kept.
+WORKSPACE_ROUND, WORKSPACE_ROUNDS, WORKSPACE_MAX = 20000, 40, 20000
+#: Rounds drawn at most for a collision-free ``workspace`` pool as large as the one of ``WORKSPACE_ROUNDS``.
+WORKSPACE_CLEAR_ROUNDS = 400
+
+
+def pair_clearance(cfg: LocalTrainConfig, robot: Robot, skin: Skin):
+    """The collision check of ``cfg.clearance`` (None when off): a ``mgwarp.collision.Clearance`` of the dataset
+    report's definitions (``mgwarp.data.report.collision_shares``): 10 mm MP spheres, the link pairs of
+    ``mgwarp.data.traversal.clearance_pairs`` in contact below 20 mm, and, for the shipped robot, the scene's
+    default table (an MP sphere below its top over its footprint); a robot file (``cfg.robot``) is checked for
+    self-contact only (its table is its task's, not known here)."""
+    if not cfg.clearance:
+        return None
+    from ..collision import Clearance, Table
+    from ..data.traversal import clearance_pairs
+
+    return Clearance(skin, clearance_pairs(robot, skin), None if cfg.robot else Table(), device=cfg.device)
+
+
+def state_pool(
+    kind: str, robot: Robot, skin: Skin, seed: int = 0, clearance=None
+) -> tuple[np.ndarray | None, float | None]:
     """Start states of the local pairs: ``uniform`` (None: drawn within the joint limits), ``around`` (the
     tasks' start pose, to be jittered) or ``workspace`` (uniform configurations whose hands both lie over the table
-    in front of the robot: x 0.15-0.65 m, |y| < 0.45 m, 0-0.30 m above the table top)."""
+    in front of the robot: x 0.15-0.65 m, |y| < 0.45 m, 0-0.30 m above the table top; those of
+    ``WORKSPACE_ROUNDS`` rounds of ``WORKSPACE_ROUND`` draws, at most ``WORKSPACE_MAX``).
+
+    With ``clearance`` (a ``mgwarp.collision.Clearance``) the ``workspace`` pool holds only collision-free states
+    and as many as without it: rounds go on (at most ``WORKSPACE_CLEAR_ROUNDS``) until that many are found (fewer
+    if the rounds run out). ``uniform`` and ``around`` are not pools of drawn states: ``LocalPairs(clearance=...)``
+    checks their draws."""
     if kind == "uniform":
         return None, None
     from ..control.tasks import default_q0
@@ -176,7 +210,6 @@ def state_pool(kind: str, robot: Robot, skin: Skin, seed: int = 0) -> tuple[np.n
     from ..sim.config import SceneConfig
 
     table = SceneConfig().table_height
-    kin = Kinematics(robot, skin)
     missing = [r for r in ("left_hand", "right_hand") if r not in skin.region_names]
     if missing:
         raise ValueError(
@@ -184,32 +217,60 @@ def state_pool(kind: str, robot: Robot, skin: Skin, seed: int = 0) -> tuple[np.n
             f"{' or '.join(missing)}: use states=around (the tasks' start pose, jittered) or uniform"
         )
     hands = [skin.region_indices(r) for r in ("left_hand", "right_hand")]
-    keep = []
-    for k in range(40):
-        q = robot.sample_q(20000, seed=seed * 1000 + k, margin=0.05)
-        m = kin.points(q)
+    hand_kin = Kinematics(robot, skin.subset(np.concatenate(hands)))  # the hands' MPs only: the same centres
+    split = len(hands[0])
+
+    def over_table(k: int) -> np.ndarray:
+        q = robot.sample_q(WORKSPACE_ROUND, seed=seed * 1000 + k, margin=0.05)
+        m = hand_kin.points(q)
         ok = np.ones(len(q), bool)
-        for idx in hands:
-            c = m[:, idx].mean(1)
+        for c in (m[:, :split].mean(1), m[:, split:].mean(1)):
             ok &= (c[:, 0] > 0.15) & (c[:, 0] < 0.65) & (np.abs(c[:, 1]) < 0.45)
             ok &= (c[:, 2] > table) & (c[:, 2] < table + 0.30)
-        keep.append(q[ok])
-        if sum(len(x) for x in keep) >= 20000:
+        return q[ok]
+
+    keep = []
+    for k in range(WORKSPACE_ROUNDS):
+        keep.append(over_table(k))
+        if sum(len(x) for x in keep) >= WORKSPACE_MAX:
             break
-    return np.concatenate(keep)[:20000], table
+    states = np.concatenate(keep)[:WORKSPACE_MAX]
+    if clearance is None:
+        return states, table
+    kin = Kinematics(robot, skin, device=clearance.device)
+
+    def clear(q: np.ndarray) -> np.ndarray:
+        if len(q) == 0:
+            return q
+        r = clearance.evaluate(kin.points(q))
+        return q[(r.self_contacts == 0) & (r.table_depth <= 0)]
+
+    target, found = len(states), [clear(x) for x in keep]
+    k = len(keep)
+    while sum(len(x) for x in found) < target and k < WORKSPACE_CLEAR_ROUNDS:
+        found.append(clear(over_table(k)))
+        k += 1
+    return np.concatenate(found)[:target], table
+
+
+def training_states(cfg: LocalTrainConfig, robot: Robot, skin: Skin, seed: int, clearance=None) -> np.ndarray | None:
+    """The pool of start states of a run (``state_pool(cfg.states, ...)``, plus ``cfg.uniform_share`` uniform
+    states beside a ``workspace`` pool); ``seed``: the pool's seed (``cfg.seed`` in training)."""
+    states, _ = state_pool(cfg.states, robot, skin, seed, clearance)
+    if states is not None and cfg.states == "workspace" and cfg.uniform_share > 0:
+        n = int(round(len(states) * cfg.uniform_share / (1 - cfg.uniform_share)))
+        states = np.concatenate([states, robot.sample_q(n, seed=seed + 5, margin=cfg.margin)])
+    return states
 
 
 def make_source(cfg: LocalTrainConfig, robot: Robot, skin: Skin):
     if cfg.data == "local":
-        states, _ = state_pool(cfg.states, robot, skin, cfg.seed)
-        if states is not None and cfg.states == "workspace" and cfg.uniform_share > 0:
-            n = int(round(len(states) * cfg.uniform_share / (1 - cfg.uniform_share)))
-            states = np.concatenate([states, robot.sample_q(n, seed=cfg.seed + 5, margin=cfg.margin)])
+        clearance = pair_clearance(cfg, robot, skin)
         return LocalPairs(
             robot,
             skin,
             cfg.batch_size,
-            states=states,
+            states=training_states(cfg, robot, skin, cfg.seed, clearance),
             state_noise=cfg.state_noise if cfg.states == "around" else 0.0,
             device=cfg.device,
             seed=cfg.seed,
@@ -217,10 +278,22 @@ def make_source(cfg: LocalTrainConfig, robot: Robot, skin: Skin):
             scale_max=cfg.scale_max,
             p_move=cfg.p_move,
             margin=cfg.margin,
+            clearance=clearance,
         )
     from ..data.stream import OnTheFlyPairs
 
     return OnTheFlyPairs(robot, skin, cfg.batch_size, device=cfg.device, seed=cfg.seed)
+
+
+def data_record(source, setup_s: float) -> dict[str, Any]:
+    """What a run's pairs were drawn from: the pool size, and with ``clearance`` the states and pairs dropped."""
+    out: dict[str, Any] = {"setup_s": round(setup_s, 1)}
+    if isinstance(source, LocalPairs):
+        out["pool_states"] = None if source.states is None else len(source.states)
+        if source.clearance is not None:
+            out["pool_states_dropped"] = source.states_dropped
+            out["pairs_drawn"], out["pairs_rejected"] = source.drawn, source.rejected
+    return out
 
 
 def train_local(cfg: LocalTrainConfig) -> dict[str, Any]:
@@ -247,7 +320,10 @@ def train_local(cfg: LocalTrainConfig) -> dict[str, Any]:
         lambda_g=cfg.lambda_g,
     )
     model = build_model(mcfg).to(cfg.device)
+    t_data = time.time()
     source = make_source(cfg, robot, skin)
+    data_s = time.time() - t_data
+    print(f"data {cfg.data}, states {cfg.states}, clearance {cfg.clearance}: {data_record(source, data_s)}")
     batches = endless(source)
     first = [next(batches) for _ in range(8)]
     model.normalizer.fit(
@@ -317,6 +393,7 @@ def train_local(cfg: LocalTrainConfig) -> dict[str, Any]:
             )
     save_model(model, out / "model.safetensors", skin)  # the skin's fingerprint in its metadata
     record = {"config": dataclasses.asdict(cfg), "model": mcfg.to_dict(), "train_s": time.time() - t0}
+    record["data"] = data_record(source, data_s)
     record["final"] = history[-1] if history else {}
     (out / "train_local.json").write_text(json.dumps(record, indent=1))
     with open(out / "metrics.csv", "w", newline="") as f:
