@@ -15,7 +15,8 @@ collision-free states once (no MP pair of the checked link pairs in contact, no 
 ``clearance`` measures them), and a pair whose start (when it is not a pool state as it is: uniform draws, jittered
 states) or target ``q0 + dq`` is not collision-free is dropped and drawn again, so that every ``q0`` and
 ``q0 + dq`` of every batch is collision-free. ``states_dropped`` counts the pool states left out, ``drawn`` and
-``rejected`` the pairs drawn and dropped.
+``rejected`` the pairs drawn and dropped. A target whose MPs all move less than half its pool state's distance from
+self-contact (and less than its distance from the table) cannot collide and is not checked.
 
 Batches are :class:`~mgwarp.data.stream.PairBatch` objects like the traversal sources'. The stream is endless
 (``steps_per_epoch`` of the training sets its epochs), or finite with ``batches`` (the same batches every
@@ -127,11 +128,22 @@ class LocalPairs:
         self.drawn = self.rejected = self.states_dropped = 0
         if clearance is not None and clearance.skin.points_fingerprint() != skin.points_fingerprint():
             raise ValueError("clearance was made for another skin than this one")
+        self.screened = 0
+        self._slack = None
         if clearance is not None and self.states is not None:
-            keep = torch.cat([self.clear(self.kin.points(x.contiguous())) for x in self.states.split(8192)])
+            # the starts a pool state gives (as draw() clamps them), checked once, with their slacks (see _sure)
+            s = torch.minimum(torch.maximum(self.states, self.lower + self._margins), self.upper - self._margins)
+            keep, slack = [], []
+            for x in s.split(8192):
+                points = self.kin.points(x.contiguous())
+                r = clearance.evaluate(points)
+                keep.append((r.self_contacts == 0) & (r.table_depth <= 0))
+                slack.append(self._slacks(points, r))
+            keep = torch.cat(keep)
             if not keep.any():
                 raise ValueError(f"none of the {len(keep)} states is collision-free (clearance)")
-            self.states_dropped, self.states = int((~keep).sum()), self.states[keep].contiguous()
+            self.states_dropped, self.states = int((~keep).sum()), s[keep].contiguous()
+            self._slack = torch.cat(slack)[keep].contiguous()
 
     def __len__(self) -> int:
         if self.batches is None:
@@ -150,7 +162,12 @@ class LocalPairs:
 
     def draw(self, generator: torch.Generator, count: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """``count`` (default ``batch_size``) pairs' ``q0`` and ``dq`` ``(count, n_dof)``, drawn from ``generator``."""
+        return self._draw(generator, count)[:2]
+
+    def _draw(self, generator: torch.Generator, count: int | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`draw`, and the pool state of each pair (``(count,)`` indices; None without a pool)."""
         b, n, dev = self.batch_size if count is None else int(count), self.robot.dof_count, self.torch_device
+        pick = None
         lo, hi = self.lower + self._margins, self.upper - self._margins
         if self.states is None:
             q0 = lo + (hi - lo) * torch.rand((b, n), generator=generator, device=dev)
@@ -170,7 +187,37 @@ class LocalPairs:
             moving[none, forced[none]] = True
             step = step * moving
         q1 = torch.minimum(torch.maximum(q0 + step, self.lower), self.upper)
-        return q0.contiguous(), (q1 - q0).contiguous()
+        return q0.contiguous(), (q1 - q0).contiguous(), pick
+
+    #: Safety margin of :meth:`_sure` against float32 rounding [m].
+    SURE_MARGIN = 1e-5
+
+    def _slacks(self, points: torch.Tensor, r) -> torch.Tensor:
+        """``(B, 2)`` [m] how far a collision-free morphology is from collision: ``[:, 0]`` its closest checked MP
+        pair's distance minus the contact distance (``max_distance`` when none is resolved), ``[:, 1]`` the least,
+        over its MPs, of the larger of the MP's horizontal distance to the table's footprint and the height of its
+        sphere's bottom over the top (``inf`` without a table)."""
+        c = self.clearance
+        closest = torch.as_tensor(r.closest_distance, device=points.device).clamp(max=c.max_distance)
+        out = torch.empty((len(points), 2), dtype=torch.float32, device=points.device)
+        out[:, 0] = closest - c.contact_distance
+        if c.table is None:
+            out[:, 1] = torch.inf
+        else:
+            t = c.table
+            dx = ((points[..., 0] - t.center[0]).abs() - t.size[0] / 2).clamp(min=0)
+            dy = ((points[..., 1] - t.center[1]).abs() - t.size[1] / 2).clamp(min=0)
+            height = points[..., 2] - c.radius - t.top
+            out[:, 1] = torch.maximum(torch.sqrt(dx**2 + dy**2), height).amin(-1)
+        return out
+
+    def _sure(self, slack: torch.Tensor, m0: torch.Tensor, m1: torch.Tensor) -> torch.Tensor:
+        """``(B,)`` bool: targets ``m1`` that are surely collision-free without a check: no MP moves further than
+        ``d`` from its collision-free start ``m0`` with slacks ``slack`` (:meth:`_slacks`), and a checked MP pair
+        comes at most ``2 d`` closer, an MP reaches into the table only by moving at least as far as both its
+        horizontal distance to the footprint and its sphere's height over the top."""
+        d = (m1 - m0).norm(dim=-1).amax(-1) + self.SURE_MARGIN
+        return (2 * d < slack[:, 0]) & (d < slack[:, 1])
 
     def clear(self, points: torch.Tensor) -> torch.Tensor:
         """``(B,)`` bool: the morphologies ``points`` ``(B, N, 3)`` [m] that are collision-free by ``clearance``
@@ -181,16 +228,27 @@ class LocalPairs:
     def _clear_batch(self, generator: torch.Generator) -> PairBatch:
         """A batch of collision-free pairs: draws of :meth:`draw` whose start and target are collision-free, in
         the order drawn. Each draw asks for the pairs still missing over the share of pairs kept so far (plus 10%
-        and 4), so that one draw usually fills the batch."""
+        and 4), so that one draw usually fills the batch. Targets that move no MP far enough from their clear start
+        to collide (:meth:`_sure`) are not checked (``screened`` counts them): the kept pairs are those a check of
+        every target keeps."""
         b = self.batch_size
         check_start = self.states is None or self.state_noise > 0  # a pool state as it is was checked once
         q0s, dqs, m0s, m1s, have = [], [], [], [], 0
         for _ in range(self.MAX_DRAWS):
             kept = 1.0 if self.drawn == 0 else max(0.05, 1 - self.rejected / self.drawn)
             n = int(math.ceil(1.1 * (b - have) / kept)) + 4
-            q0, dq = self.draw(generator, n)
+            q0, dq, pick = self._draw(generator, n)
             m = self.kin.points(torch.cat([q0, q0 + dq]).contiguous())
-            ok = self.clear(m).view(2, n).all(0) if check_start else self.clear(m[n:])
+            if check_start:  # uniform draws or jittered pool states: the starts are checked first
+                r = self.clearance.evaluate(m[:n])
+                ok0, slack = (r.self_contacts == 0) & (r.table_depth <= 0), self._slacks(m[:n], r)
+            else:  # checked pool states
+                ok0, slack = torch.ones(n, dtype=torch.bool, device=m.device), self._slack[pick]
+            ok = ok0 & self._sure(slack, m[:n], m[n:])
+            self.screened += int(ok.sum())
+            unsure = torch.nonzero(ok0 & ~ok).squeeze(1)  # the targets checked
+            if len(unsure):
+                ok[unsure] = self.clear(m[n:][unsure].contiguous())
             take = torch.nonzero(ok).squeeze(1)[: b - have]
             self.drawn, self.rejected = self.drawn + n, self.rejected + int((~ok).sum())
             q0s.append(q0[take]), dqs.append(dq[take]), m0s.append(m[:n][take]), m1s.append(m[n:][take])
