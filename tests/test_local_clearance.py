@@ -1,4 +1,4 @@
-"""Collision-free local pairs (``mgwarp train-local --clearance``, the default): every start and target of a batch is
+"""Collision-free local pairs (``mgwarp train-local --clearance``): every start and target of a batch is
 clear of self-contact and of the table by brute force, the screen that skips checks keeps what a full check keeps,
 and the workspace pool keeps its size."""
 
@@ -46,17 +46,16 @@ def _assert_clear(robot, skin, q) -> None:
 
 
 @pytest.mark.parametrize("kind", ["uniform", "around"])
-def test_train_local_pairs_are_collision_free_by_default(robot, skin, kind):
-    """train-local's default source (uniform draws, and the start pose jittered by 0.4 rad): no start and no target
-    in self-contact (MP centres of a checked link pair closer than 20 mm) or in the table, by brute force; the same
-    draws with --no-clearance collide (45% / 64% of the states: the check is not vacuous)."""
-    cfg = LocalTrainConfig(states=kind, batch_size=64)
-    assert cfg.clearance
+def test_train_local_pairs_with_clearance_are_collision_free(robot, skin, kind):
+    """train-local's source with --clearance (uniform draws, and the start pose jittered by 0.4 rad): no start and no
+    target in self-contact (MP centres of a checked link pair closer than 20 mm) or in the table, by brute force;
+    the same draws without it (the default) collide (45% / 64% of the states: the check is not vacuous)."""
+    cfg = LocalTrainConfig(states=kind, batch_size=64, clearance=True)
     source = make_source(cfg, robot, skin)
     for q in _starts_and_targets(source, 2):
         _assert_clear(robot, skin, q)
     assert source.rejected > 0 and source.drawn >= 128 + source.rejected
-    plain = make_source(LocalTrainConfig(states=kind, batch_size=64, clearance=False), robot, skin)
+    plain = make_source(LocalTrainConfig(states=kind, batch_size=64), robot, skin)
     assert plain.clearance is None
     for q in _starts_and_targets(plain, 1):
         closest, depth = _brute(robot, skin, q)
@@ -117,9 +116,9 @@ def test_clearance_errors_name_the_problem(robot, skin):
         LocalPairs(robot, skin, 8, states=q, clearance=Clearance(skin, clearance_pairs(robot, skin), Table()))
 
 
-def test_recorded_runs_keep_their_data_and_the_cli_switches_it_off(robot, skin):
-    """A run recorded before the option read back as it was trained (no clearance); --no-clearance reaches the
-    config; a robot file is checked for self-contact only (its table is its task's)."""
+def test_recorded_runs_keep_their_data_and_the_cli_switches_it_on(robot, skin):
+    """A run recorded before the option reads back as it was trained (no clearance); --clearance reaches the
+    config (off by default); a robot file is checked for self-contact only (its table is its task's)."""
     import argparse
 
     from mgwarp.cli.train import register
@@ -129,11 +128,11 @@ def test_recorded_runs_keep_their_data_and_the_cli_switches_it_off(robot, skin):
 
     parser = argparse.ArgumentParser()
     register(parser.add_subparsers())
-    assert parser.parse_args(["train-local"]).clearance is True
-    assert parser.parse_args(["train-local", "--no-clearance"]).clearance is False
-    assert pair_clearance(LocalTrainConfig(clearance=False), robot, skin) is None
-    assert pair_clearance(LocalTrainConfig(), robot, skin).table == Table()
-    assert pair_clearance(LocalTrainConfig(robot="other.urdf"), robot, skin).table is None
+    assert parser.parse_args(["train-local"]).clearance is False
+    assert parser.parse_args(["train-local", "--clearance"]).clearance is True
+    assert pair_clearance(LocalTrainConfig(), robot, skin) is None
+    assert pair_clearance(LocalTrainConfig(clearance=True), robot, skin).table == Table()
+    assert pair_clearance(LocalTrainConfig(clearance=True, robot="other.urdf"), robot, skin).table is None
 
 
 @pytest.mark.slow

@@ -537,3 +537,14 @@ def test_bench_control_kernel_breakdown_and_scene_settings(capsys):
         tool.main([*common, "--solver-option", "no_equals_sign"])
     with pytest.raises(ValueError, match="SolverSteel has no option"):
         bench.run("cpu", [1], steps=1, warmup=0, spacing=0.05, modes=("eager",), solver_options={"bogus": 1})
+
+
+def test_learned_oneshot_rates_the_shipped_model_on_both_pools(capsys):
+    """tools/learned_oneshot.py: one row per pool (plain, collision-free) and model; the shipped model's median
+    one-shot residual there is below 0.15 (RESULTS.md: 0.092 and 0.089)."""
+    from mgwarp.control.controllers import SHIPPED_MODEL
+
+    _load("learned_oneshot").main([f"shipped={SHIPPED_MODEL}"])
+    rows = [line for line in capsys.readouterr().out.splitlines() if "one-shot median" in line]
+    assert [r.split(":")[0] for r in rows] == ["fresh plain workspace pool", "fresh collision-free workspace pool"]
+    assert all(float(r.split("median ")[1].split(",")[0]) < 0.15 for r in rows)

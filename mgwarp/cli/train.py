@@ -70,7 +70,7 @@ LOCAL_HELP = {
     "robot": "robot file (URDF/MJCF/USD; empty: the shipped dual-arm robot)",
     "package_dir": "folder holding the packages the robot file's package:// URIs name",
     "clearance": "collision-free data: start states and targets with no self-contact and (shipped robot) no MP in "
-    "the table; --no-clearance: the pairs of before",
+    "the table (off by default: 15-30%% slower per step, and a worse model at the shipped budget; RESULTS.md)",
 }
 
 #: ``mgwarp train-local`` options with a fixed set of values.

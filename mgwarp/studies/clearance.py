@@ -6,7 +6,7 @@ controller's training pairs (:func:`local_clearance`).
     mgwarp study clearance-runs --out results/clearance --avoid     # the DLS IK with clearance objectives
     mgwarp study clearance-data                                     # 256 default traversals, seed 0
     mgwarp study clearance-data --clearance                         # the same with TraversalConfig(clearance=True)
-    mgwarp study clearance-local                                    # train-local's pairs, --no-clearance and not
+    mgwarp study clearance-local                                    # train-local's pairs without and with --clearance
 
 Task runs, one at a time on the CPU: each run is one world of ``mgwarp.control.runner.ClosedLoop``; its commanded
 configurations are taken from the ``recorder`` hook, their morphologies rebuilt by FK and measured with

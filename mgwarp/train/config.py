@@ -214,7 +214,7 @@ class LocalTrainConfig:
     threads: int = 0
     robot: str = ""  # robot file (URDF/MJCF/USD); "": the shipped dual-arm robot
     package_dir: str = ""  # folder holding the packages the robot file's package:// URIs name ("": its own tree)
-    clearance: bool = True  # collision-free start states and targets only (mgwarp.train.local.pair_clearance)
+    clearance: bool = False  # collision-free start states and targets only (mgwarp.train.local.pair_clearance)
 
     #: Fields added after runs were recorded, with the value that reproduces those runs (``from_record``).
     BEFORE = {"clearance": False}

@@ -18,11 +18,14 @@ controllers find the skin beside it), ``train_local.json`` (these settings and t
 Validation is on fresh configurations no training pair started from (another seed): the one-shot and iterated
 MP residual of local moves, and a fixed-goal probe of the policy (no physics).
 
-The data are collision-free by default (``--clearance``; :func:`pair_clearance`): the start-state pool holds only
-states with no self-contact and no MP in the table (a ``workspace`` pool as large as without the check), and a pair
-whose start or target collides is drawn again (``LocalPairs(clearance=...)``), so the network learns only moves
-between collision-free states. ``--no-clearance`` gives the pairs of before (the record of the run says how many
-states and pairs were dropped). The held-out metrics below stay on unchecked uniform states, comparable across runs.
+The data are collision-free with ``--clearance`` (:func:`pair_clearance`): the start-state pool holds only states
+with no self-contact and no MP in the table (a ``workspace`` pool as large as without the check), and a pair whose
+start or target collides is drawn again (``LocalPairs(clearance=...)``), so the network sees only moves between
+collision-free states; the run's record says how many states and pairs were dropped. It is off by default: with
+the shipped model's recipe it costs 15-30% more time per step on the CPU, and the model it gives is worse
+(held-out loss 0.23 against 0.09, the sequential task failed; RESULTS.md, "Collision-free training data"), so the
+default stays the recipe of the shipped model. The held-out metrics below stay on unchecked uniform states,
+comparable across runs.
 """
 
 from __future__ import annotations
