@@ -15,7 +15,7 @@ collision-free states once (no MP pair of the checked link pairs in contact, no 
 ``clearance`` measures them), and a pair whose start (when it is not a pool state as it is: uniform draws, jittered
 states) or target ``q0 + dq`` is not collision-free is dropped and drawn again, so that every ``q0`` and
 ``q0 + dq`` of every batch is collision-free. ``states_dropped`` counts the pool states left out, ``drawn`` and
-``rejected`` the pairs drawn and dropped. A target whose MPs all move less than half its pool state's distance from
+``rejected`` the pairs drawn and dropped. A target whose MPs all move less than half its start's distance from
 self-contact (and less than its distance from the table) cannot collide and is not checked.
 
 Batches are :class:`~mgwarp.data.stream.PairBatch` objects like the traversal sources'. The stream is endless
