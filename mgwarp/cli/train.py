@@ -71,6 +71,8 @@ LOCAL_HELP = {
     "package_dir": "folder holding the packages the robot file's package:// URIs name",
     "skin_exclude": "links without skin: names or fnmatch patterns, comma-separated (e.g. 'pedestal,head_*')",
     "start_pose": "the robot's start pose, JOINT=VALUE comma-separated [rad or m] (--states around jitters it)",
+    "clearance": "collision-free data: start states and targets with no self-contact and (shipped robot) no MP in "
+    "the table (off by default: 15-30%% slower per step, and a worse model at the shipped budget; RESULTS.md)",
 }
 
 #: ``mgwarp train-local`` options with a fixed set of values.
