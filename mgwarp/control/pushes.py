@@ -62,7 +62,7 @@ class PlannerConfig:
     orientation_weight: float = 0.05  # weight of the virtual point that turns the contact normal to the push
     track_tolerance: float = 0.015  # approach waits while the planned MP is farther than this from its waypoint
     max_wait: int = 300  # control steps of waiting before a push is given up
-    relax_wait: int | None = None  # after this many steps of waiting an approach or retreat (None: never) ...
+    relax_wait: int | None = 30  # after this many steps of waiting an approach or retreat (None: never) ...
     relaxed_tolerance: float = 0.03  # ... follows its path while its lag is under this, until back in track [m]
     retreat_wait: int = 60  # control steps a retreat waits for the IK before it counts as done (the arm is away)
     stall_steps: int = 150  # a push whose object came no `stall_progress` closer to its target in this many steps
@@ -71,7 +71,7 @@ class PlannerConfig:
     joint_step: float = 0.005  # largest joint change per IK iteration [rad]
     damping: float = 5e-3
     rest_weight: float = 5e-5  # pull of the planned posture towards the start posture (away from limits)
-    travel_rest_weight: float | None = None  # the same for an arm that approaches or retreats (None: rest_weight)
+    travel_rest_weight: float | None = 2e-4  # the same for an arm that approaches or retreats (None: rest_weight)
     table_clearance: float | None = 0.005  # MP surfaces of line-pushing arms stay this far above the table [m]
     face_table_clearance: float | None = -0.01  # the same for face-pushing arms (< 0: the MP spheres may dip in)
     face_height: float = 0.5  # a face push's contact MP aims this fraction of the object's height above its base
