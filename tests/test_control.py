@@ -298,9 +298,10 @@ def test_travel_rest_weight_applies_while_an_arm_travels_and_relaxed_tolerance_a
         if phase == 1:
             break
     assert seen == {0, 1}, seen  # approached, then pushed
-    default = PushPlanner(robot, skin, shapes, spec.stages, spec.q0, 1, 0.01, PlannerConfig(), table_top=0.75)
+    off = PlannerConfig(travel_rest_weight=None)
+    default = PushPlanner(robot, skin, shapes, spec.stages, spec.q0, 1, 0.01, off, table_top=0.75)
     default.plan(poses)
-    np.testing.assert_allclose(default.solver.rest_weights.numpy(), PlannerConfig().rest_weight, rtol=1e-6)
+    np.testing.assert_allclose(default.solver.rest_weights.numpy(), off.rest_weight, rtol=1e-6)
 
     def waits(config, steps=80):
         planner = PushPlanner(robot, skin, shapes, spec.stages, spec.q0, 1, 0.01, config, table_top=0.75)
@@ -311,7 +312,7 @@ def test_travel_rest_weight_applies_while_an_arm_travels_and_relaxed_tolerance_a
         return np.array(out), int(planner.path_at[0, 0])
 
     tight = dict(track_tolerance=1e-6, max_wait=1000)
-    held, at_held = waits(PlannerConfig(**tight))
+    held, at_held = waits(PlannerConfig(**tight, relax_wait=None))
     assert held[-1] >= 79 and at_held == 0  # never moves on (after its first step): the IK cannot meet 1 um
     relaxed, at_relaxed = waits(PlannerConfig(**tight, relax_wait=10, relaxed_tolerance=0.03))
     assert relaxed.max() <= 10 and at_relaxed > 0, (relaxed.max(), at_relaxed)
