@@ -71,6 +71,16 @@ def _reference_sum(y: torch.Tensor, alpha: torch.Tensor, neighbors: torch.Tensor
     return torch.einsum("bnkh,bnkc->bnhc", alpha, gathered)
 
 
+def _assert_equal_with_gradients(got: torch.Tensor, want: torch.Tensor, inputs: tuple) -> None:
+    """``got`` equals ``want``, and so do their gradients with respect to ``inputs`` (float64 to 1e-12, else 1e-6)."""
+    weights = torch.randn_like(want)
+    grads = [torch.autograd.grad((out * weights).sum(), inputs) for out in (got, want)]
+    tol = 1e-12 if want.dtype == torch.float64 else 1e-6
+    torch.testing.assert_close(got, want, rtol=tol, atol=tol)
+    for a, b in zip(*grads, strict=True):
+        torch.testing.assert_close(a, b, rtol=tol, atol=tol)
+
+
 def test_neighbour_tables_list_every_edge_once_per_head_and_batch():
     """Brute force: forward bag (b, i, h) holds b N + nbr[i, j] for j = 0..k-1; reverse bag (b, m) holds, for
     every (i, j) with nbr[i, j] = m and every head h, the row (b N + i) H + h and the weight ((b N + i) H + h) k + j."""
@@ -193,12 +203,7 @@ def test_grouped_neighbour_sum_equals_the_gathered_product_with_its_gradients(ba
     alpha = torch.rand(batch, n, heads, k, dtype=dtype, requires_grad=True)
     got = grouped_neighbour_sum(y, alpha, nbr, neighbour_tables(nbr, batch, heads), group=group)
     want = _reference_sum(y, alpha.transpose(2, 3), nbr)
-    weights = torch.randn_like(want)
-    grads = [torch.autograd.grad((out * weights).sum(), (y, alpha)) for out in (got, want)]
-    tol = 1e-12 if dtype == torch.float64 else 1e-6
-    torch.testing.assert_close(got, want, rtol=tol, atol=tol)
-    for a, b in zip(*grads, strict=True):
-        torch.testing.assert_close(a, b, rtol=tol, atol=tol)
+    _assert_equal_with_gradients(got, want, (y, alpha))
 
 
 def test_grouped_neighbour_sum_in_bf16_returns_the_inputs_gradients_in_their_dtypes():
@@ -235,12 +240,7 @@ def test_union_neighbour_sum_equals_the_gathered_product_with_its_gradients(batc
     alpha = torch.rand(batch, n, heads, k, dtype=dtype, requires_grad=True)
     got = union_neighbour_sum(y, alpha, tables)
     want = _reference_sum(y, alpha.transpose(2, 3), nbr)
-    weights = torch.randn_like(want)
-    grads = [torch.autograd.grad((out * weights).sum(), (y, alpha)) for out in (got, want)]
-    tol = 1e-12 if dtype == torch.float64 else 1e-6
-    torch.testing.assert_close(got, want, rtol=tol, atol=tol)
-    for a, b in zip(*grads, strict=True):
-        torch.testing.assert_close(a, b, rtol=tol, atol=tol)
+    _assert_equal_with_gradients(got, want, (y, alpha))
 
 
 def test_union_tables_list_every_groups_distinct_neighbours_once():
