@@ -273,12 +273,14 @@ def test_tasks_command_writes_summaries_csv_and_plots(tmp_path, capsys):
 
 def test_planner_options_are_parsed_as_their_fields_types():
     """``--planner-option`` values take their PlannerConfig field's type; a value of the wrong type names it."""
-    from mgwarp.cli.tasks import _planner_config
+    from mgwarp.cli.tasks import planner_config_from_options
 
-    c = _planner_config(["stall_steps=100", "max_repushes=2", "avoidance=false", "relax_wait=none", "steer=2"])
+    c = planner_config_from_options(
+        ["stall_steps=100", "max_repushes=2", "avoidance=false", "relax_wait=none", "steer=2"]
+    )
     assert (c.stall_steps, c.max_repushes, c.avoidance, c.relax_wait, c.steer) == (100, 2, False, None, 2.0)
     assert isinstance(c.stall_steps, int) and isinstance(c.steer, float)
-    c = _planner_config(["travel_rest_weight=2e-4", "relax_wait=30", "table_clearance=none"])
+    c = planner_config_from_options(["travel_rest_weight=2e-4", "relax_wait=30", "table_clearance=none"])
     assert (c.travel_rest_weight, c.relax_wait, c.table_clearance) == (2e-4, 30, None)
     for bad, match in (
         ("stall_steps=1.5", "not a valid int"),
@@ -287,4 +289,4 @@ def test_planner_options_are_parsed_as_their_fields_types():
         ("steer=fast", "not a valid float"),
     ):
         with pytest.raises(ValueError, match=match):
-            _planner_config([bad])
+            planner_config_from_options([bad])

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from ..defaults import CONTROLLERS, TASK_CHOICES, TASKS
 from .common import (
@@ -19,8 +20,11 @@ from .common import (
 
 SYNOPSIS = ("mgwarp tasks --worlds N             the pushing tasks closed-loop in N perturbed worlds",)
 
+if TYPE_CHECKING:
+    from ..control.pushes import PlannerConfig
 
-def _planner_config(options: list[str]):
+
+def planner_config_from_options(options: list[str]) -> PlannerConfig:
     """``PlannerConfig`` with ``KEY=VALUE`` overrides (each value parsed as its field's type: int, float, bool as
     true/false, ``none`` for a field that may be None)."""
     import dataclasses
@@ -70,7 +74,7 @@ def cmd_tasks(args: argparse.Namespace) -> int:
         observation_noise=1e-3 * args.obs_noise_mm,
     )
     config = SceneConfig().fast() if args.fast else SceneConfig()
-    planner = _planner_config(args.planner_option)
+    planner = planner_config_from_options(args.planner_option)
     out = Path(args.out)
     print(f"{len(args.task)} task(s) x {len(args.controller)} controller(s), {args.worlds} world(s) each on {device}")
     run_tasks(

@@ -442,10 +442,7 @@ class PushPlanner:
         dirn = self.direction[:, i]
         n = torch.stack([-dirn[:, 1], dirn[:, 0]], dim=-1)
         along = _dot(delta, dirn).clamp_min(0.02)
-        flat = self.cfg.flat_steer_angle
-        if p.kind == "cylinder" and self.cfg.round_steer_angle is not None:
-            flat = self.cfg.round_steer_angle
-        limit = along * (1.0 if p.mode == "point" else float(np.tan(flat)))
+        limit = along * (1.0 if p.mode == "point" else float(np.tan(self.cfg.flat_steer_angle)))
         side = torch.clamp(_dot(delta, n) * (1.0 + p.steer), -limit, limit)
         steered = along[:, None] * dirn + side[:, None] * n
         delta = _where(self.started[:, i], steered, delta)
@@ -645,8 +642,6 @@ class PushPlanner:
         lateral = rel - along[:, None] * d3
         along = torch.clamp(along + cfg.push_step, max=cfg.max_lead)
         recentre = {"point": 0.5, "face": cfg.face_recentre, "line": cfg.line_recentre}[p.mode]
-        if p.mode != "point" and p.kind == "cylinder" and cfg.round_recentre is not None:
-            recentre = cfg.round_recentre
         pushed = contact + along[:, None] * d3 + recentre * lateral  # re-aim at the face centre
         if p.mode == "line":  # the axis height is free on the face (the arm's reach decides it)
             low, high = self._line_band(p, pose)
@@ -703,7 +698,7 @@ class PushPlanner:
                 out = torch.cat([xy, z[..., None]], dim=-1)
             world = torch.stack([c * out[..., 0] - s * out[..., 1], s * out[..., 0] + c * out[..., 1], out[..., 2]], -1)
             targets = _where(inside, world + pose[:, None, :3], targets)
-            weights = torch.where(inside, cfg.clearance_weight, weights)
+            weights = torch.where(inside, 1.0, weights)
         clearance = {"line": cfg.table_clearance, "face": cfg.face_table_clearance}
         if self._table_top is None:
             return targets, weights

@@ -58,7 +58,6 @@ class PlannerConfig:
     tolerance: float = 0.005  # object position tolerance [m] that ends a push
     steer: float = 5.0  # extra gain on the sideways part of the push direction (0: aim straight at the target)
     clearance: float = 0.02  # arm MPs keep this far from objects they are not pushing [m]
-    clearance_weight: float = 1.0  # IK weight of an arm MP's push-out target from such an object
     orientation_weight: float = 0.05  # weight of the virtual point that turns the contact normal to the push
     track_tolerance: float = 0.015  # approach waits while the planned MP is farther than this from its waypoint
     max_wait: int = 300  # control steps of waiting before a push is given up
@@ -82,8 +81,6 @@ class PlannerConfig:
     table_weight: float = 50.0  # IK weight of an active table-clearance target
     line_standoff: float = 0.03  # start of a line push, behind the object's face [m]
     flat_steer_angle: float = 0.2  # largest steering tilt of a face or line push from its push line [rad]
-    round_steer_angle: float | None = None  # the same for a cylinder pushed flat (None: flat_steer_angle) [rad]
-    round_recentre: float | None = None  # face_recentre / line_recentre for a cylinder (None: theirs)
     line_side: float = 0.7  # a line push scores its link's MPs whose normal is within acos(0.7) of the push
     face_turn: float = 0.15  # a face push turns its flat pusher at most this far from the box face [rad]
     face_recentre: float = 0.05  # fraction of its sideways offset a face pusher slides back per step

@@ -4,7 +4,7 @@ Each variant is ``TAG`` (the defaults) or ``TAG:KEY=VALUE,KEY=VALUE`` (PlannerCo
 dls on each task in ``--worlds`` perturbed worlds (q0 + N(0, 0.02 rad), objects N(0, 5 mm) and N(0, 3 deg), world 0
 nominal), as ``mgwarp tasks`` does. Writes OUT/TAG/ (the summaries, per-world CSVs dropped) and OUT/variants.md.
 
-    python tools/remote/planner_variants.py --out $OUT base rs:round_steer_angle=0.785 rep2:max_repushes=2
+    python tools/remote/planner_variants.py --out $OUT base trw:travel_rest_weight=3e-4 rep2:max_repushes=2
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 from mgwarp import Robot, Skin
-from mgwarp.cli.tasks import _planner_config
+from mgwarp.cli.tasks import planner_config_from_options
 from mgwarp.control.evaluate import run_tasks
 from mgwarp.control.runner import Perturbation
 
@@ -42,7 +42,7 @@ def main() -> None:
     ]
     for variant in args.variants:
         tag, _, options = variant.partition(":")
-        config = _planner_config([o for o in options.split(",") if o])
+        config = planner_config_from_options([o for o in options.split(",") if o])
         out = args.out / tag
         t0 = time.perf_counter()
         run_tasks(
