@@ -369,20 +369,29 @@ def test_bench_backbones_times_every_gnn_path(tmp_path):
 
 
 def test_bench_backbones_plan_times_the_defaults_first_and_reports_them_last_per_preset():
-    """On CUDA: the defaults' CUDA-graph rows first, then the older paths (the CNN's matrix paths also with cuDNN's
-    benchmark on), then the defaults' eager rows; in the report each preset's eager row comes first and its
-    default's CUDA-graph row last (a reader taking a preset's last matching row takes the sweep's time)."""
+    """On CUDA: the defaults' CUDA-graph rows first, then the CNN's and GNN's defaults compiled, then the older
+    paths (the CNN's matrix paths also with cuDNN's benchmark on), then the defaults' eager rows; in the report
+    each preset's eager row comes first and its default's CUDA-graph row last (a reader taking a preset's last
+    matching row takes the sweep's time)."""
     bench = backbones
     wanted = bench.plan(["mlp", "cnn", "gnn"], cuda=True)
     first = [(r["preset"], r["graphed"]) for r in wanted[:3]]
     assert first == [("mlp_1_5m", True), ("cnn_resnet18", True), ("gnn_gat4x128", True)]
-    assert all(r["default"] and not r["cudnn_benchmark"] for r in wanted[:3])
+    assert all(r["default"] and not r["cudnn_benchmark"] and not r["compiled"] for r in wanted[:3])
+    compiled = [(r["preset"], r["graphed"], r["default"]) for r in wanted if r["compiled"]]
+    assert (
+        compiled
+        == [("cnn_resnet18", True, False), ("gnn_gat4x128", True, False)]
+        == [(r["preset"], r["graphed"], r["default"]) for r in wanted[3:5]]
+    )
+    assert not any(r["compiled"] for r in bench.plan(["cnn", "gnn"], cuda=False))
     assert [r["graphed"] for r in wanted[-3:]] == [False] * 3 and all(r["default"] for r in wanted[-3:])
     cnn = [r for r in wanted if r["backbone"] == "cnn"]
     assert sorted((r["upsample"], r["layout"], r["cudnn_benchmark"], r["graphed"]) for r in cnn) == [
         ("interpolate", "ncl", False, True),
         ("matmul", "channels_last", False, False),
         ("matmul", "channels_last", False, True),
+        ("matmul", "channels_last", False, True),  # compiled
         ("matmul", "channels_last", True, True),
         ("matmul", "ncl", False, True),
         ("matmul", "ncl", True, True),
@@ -390,7 +399,7 @@ def test_bench_backbones_plan_times_the_defaults_first_and_reports_them_last_per
     timed = [{**r, "step_ms": 1.0 + i} for i, r in enumerate(wanted)]
     for preset in ("mlp_1_5m", "cnn_resnet18", "gnn_gat4x128"):
         mine = [r for r in bench.ordered(timed) if r["preset"] == preset]
-        assert not mine[0]["graphed"] and mine[-1]["default"] and mine[-1]["graphed"]
+        assert not mine[0]["graphed"] and mine[-1]["default"] and mine[-1]["graphed"] and not mine[-1]["compiled"]
     assert [r["graphed"] for r in bench.plan(["cnn"], cuda=False)] == [False] * 3
 
 

@@ -72,7 +72,11 @@ PATH_FIELDS = (
     "group",
     "score_columns",
     "fused",
+    "compiled",
 )
+#: Backbones whose default is also timed with its training loss under ``torch.compile`` (on CUDA, CUDA-graph steps:
+#: ``mgwarp sweep --compile``).
+COMPILED = ("cnn", "transformer", "gnn")
 #: Every path of each backbone, oldest first; the last is the sweep's default. ``gather``: the GNN's gather in
 #: "float32" or in the "compute dtype" (``GATLayer.gather_in_compute_dtype``), with ``aggregate = "gather"``.
 VARIANTS: dict[str, list[dict]] = {
@@ -110,12 +114,13 @@ def peak_bf16_flops(name: str) -> float | None:
 
 
 def plan(backbones: list[str], cuda: bool) -> list[dict]:
-    """The rows to time, most wanted first: each backbone's default (CUDA-graph steps on CUDA), then the older
+    """The rows to time, most wanted first: each backbone's default (CUDA-graph steps on CUDA), then on CUDA the
+    defaults of :data:`COMPILED` with ``compiled`` (the loss under ``torch.compile``), then the older
     paths (on CUDA the CNN's matrix paths also with cuDNN's benchmark on), then on CUDA each default's eager
     steps. Each row: the path's fields (None where the backbone lacks them), ``cudnn_benchmark``, ``graphed``,
     ``default`` and ``order``: its place in the report (by backbone; eager rows first, the defaults last, so a
     reader that takes a preset's last matching row takes the default's CUDA-graph time)."""
-    wanted: dict[str, list[dict]] = {"default": [], "older": [], "eager": []}
+    wanted: dict[str, list[dict]] = {"default": [], "compiled": [], "older": [], "eager": []}
     for b_index, backbone in enumerate(backbones):
         variants = VARIANTS[backbone]
         for v_index, variant in enumerate(variants):
@@ -126,11 +131,15 @@ def plan(backbones: list[str], cuda: bool) -> list[dict]:
             for bench_on in (False, True) if with_benchmark else (False,):
                 row = {**base, "cudnn_benchmark": bench_on, "graphed": cuda, "order": [b_index, 1, v_index, bench_on]}
                 wanted["default" if default and not bench_on else "older"].append(row)
+            if cuda and default and backbone in COMPILED:
+                compiled = {**base, "compiled": True, "cudnn_benchmark": False, "graphed": True}
+                # reported just before the default: a preset's last row stays the sweep's default step
+                wanted["compiled"].append({**compiled, "default": False, "order": [b_index, 1, v_index - 0.5, 0]})
             if cuda and default:
                 wanted["eager"].append(
                     {**base, "cudnn_benchmark": False, "graphed": False, "order": [b_index, 0, 0, 0]}
                 )
-    return wanted["default"] + wanted["older"] + wanted["eager"]
+    return wanted["default"] + wanted["compiled"] + wanted["older"] + wanted["eager"]
 
 
 def _variant_label(row: dict) -> str:
@@ -157,6 +166,8 @@ def _variant_label(row: dict) -> str:
         parts.append(f"score product of {row['score_columns']} columns")
     if row.get("fused") is not None:
         parts.append("encoders as one product" if row["fused"] else "encoders summed")
+    if row.get("compiled"):
+        parts.append("torch.compile")
     return ", ".join(parts) or "—"
 
 
@@ -291,7 +302,14 @@ def run(
                     torch.cuda.reset_peak_memory_stats(dev)
                 model = _build(row["preset"], n_points, n_dof, dev, row)
                 with _cudnn_benchmark(row["cudnn_benchmark"]):
-                    rate = bench_training(model, batch, warmup=max(2, steps // 4), steps=steps, graphed=row["graphed"])
+                    rate = bench_training(
+                        model,
+                        batch,
+                        warmup=max(2, steps // 4),
+                        steps=steps,
+                        graphed=row["graphed"],
+                        compiled=bool(row.get("compiled")),
+                    )
             except Exception as exc:
                 row["error"] = f"{type(exc).__name__}: {exc}"
                 benchutil.log(f"backbones: {row['preset']} FAILED: {row['error']}")

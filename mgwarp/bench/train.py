@@ -81,18 +81,19 @@ def bench_latency(model, m0: torch.Tensor, dm: torch.Tensor, warmup: int, repeat
     return out
 
 
-def _step_fn(model, graphed: bool = False) -> Callable[[Batch], None]:
+def _step_fn(model, graphed: bool = False, compiled: bool = False) -> Callable[[Batch], None]:
     """One optimiser step on a batch, as ``mgwarp train`` runs it (bf16 autocast on CUDA, clipping, AdamW);
     ``graphed``: replayed from a CUDA graph after a few eager steps (``GraphedTrainStep``, ``mgwarp train``'s
-    default on CUDA)."""
+    default on CUDA); ``compiled``: the loss under ``torch.compile`` (``mgwarp train --compile``)."""
     device = model.normalizer.dq_mean.device
     config = TrainConfig(preset=None)
     optimizer = build_optimizer(model, config)
     params = list(model.parameters())
     amp = device.type == "cuda"
     model.train()
+    loss_fn = torch.compile(model.loss) if compiled else model.loss
     if graphed:
-        graph_step = GraphedTrainStep(model.loss, optimizer, amp=amp, grad_clip=config.grad_clip, params=params)
+        graph_step = GraphedTrainStep(loss_fn, optimizer, amp=amp, grad_clip=config.grad_clip, params=params)
 
         def step(batch: Batch) -> None:
             graph_step(*batch)
@@ -102,15 +103,18 @@ def _step_fn(model, graphed: bool = False) -> Callable[[Batch], None]:
 
     def step(batch: Batch) -> None:
         m0, dm, dq = batch
-        train_step(model.loss, optimizer, m0, dm, dq, amp=amp, grad_clip=config.grad_clip, params=params)
+        train_step(loss_fn, optimizer, m0, dm, dq, amp=amp, grad_clip=config.grad_clip, params=params)
 
     return step
 
 
-def bench_training(model, batch: Batch, warmup: int, steps: int, graphed: bool = False) -> float:
-    """Training samples/s of optimiser steps on one resident batch (no batch production)."""
+def bench_training(
+    model, batch: Batch, warmup: int, steps: int, graphed: bool = False, compiled: bool = False
+) -> float:
+    """Training samples/s of optimiser steps on one resident batch (no batch production); ``compiled``: the loss
+    under ``torch.compile``, compiled in the warm-up steps."""
     device = model.normalizer.dq_mean.device
-    step = _step_fn(model, graphed)
+    step = _step_fn(model, graphed, compiled)
     if graphed:  # the eager warm-up steps and the capture stay out of the timed steps
         warmup = max(warmup, step.graphed.warmup + 1)
     seconds = _median_ms(lambda: step(batch), device, warmup, steps) / 1000.0

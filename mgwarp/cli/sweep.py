@@ -161,6 +161,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=True,
         help="replay each training step from a CUDA graph on CUDA (mgwarp train --cuda-graph; default on)",
     )
+    common.add_argument(
+        "--compile",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="torch.compile each run's training loss (mgwarp train --compile; default off): the same model, "
+        "fused kernels; with --cuda-graph the compiled step is captured",
+    )
 
     parser = subparsers.add_parser(
         "sweep",

@@ -285,12 +285,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         action=argparse.BooleanOptionalAction,
         help="let cuDNN time its convolution algorithms on CUDA (default off)",
     )
-    p.add_argument("--compile", action=argparse.BooleanOptionalAction, help="torch.compile the loss (default off)")
+    p.add_argument(
+        "--compile",
+        action=argparse.BooleanOptionalAction,
+        help="torch.compile the loss (default off; on CUDA the compiled step is captured in the CUDA graph)",
+    )
     p.add_argument(
         "--cuda-graph",
         action=argparse.BooleanOptionalAction,
-        help="on CUDA, replay each optimiser step from one captured CUDA graph (default on; no effect on CPU, "
-        "with --compile or --distributed)",
+        help="on CUDA, replay each optimiser step from one captured CUDA graph (default on; no effect on CPU or "
+        "with --distributed)",
     )
     p.add_argument("--seed", type=int, metavar="N", help=f"seed of weights, noise and data order (default {d.seed})")
     p.add_argument("--device", metavar="DEV", help=f"torch device, e.g. cuda:0 (default {d.device})")

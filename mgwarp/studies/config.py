@@ -73,6 +73,8 @@ class SweepConfig:
         time_limit: End within this many seconds: a run stops after the last epoch that fits, checkpointed.
         progress: Per-epoch lines of each run.
         cuda_graph: Replay each training step from a CUDA graph on CUDA.
+        compile: ``torch.compile`` each run's training loss (``mgwarp train --compile``; with ``cuda_graph`` the
+            compiled step is captured). The same model and loss; a training-speed setting, recorded per run.
         variants: Train only these variants (None: all).
         train_runs: False: only the tables (a ``devices`` sweep once its workers have ended).
     """
@@ -105,6 +107,7 @@ class SweepConfig:
     time_limit: float | None = None
     progress: bool = True
     cuda_graph: bool = True
+    compile: bool = False
     variants: list[str] | None = None
     train_runs: bool = True
 

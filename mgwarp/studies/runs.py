@@ -213,6 +213,7 @@ def estimate(settings: SweepConfig) -> str:
                 and row.get("layout") in (None, "ncl")
                 and row.get("gather") in (None, "compute dtype")
                 and (bool(row.get("cudnn_benchmark")) == bool(settings.cudnn_benchmark))
+                and (bool(row.get("compiled")) == bool(settings.compile))
             ):
                 bench[row["preset"]] = row["step_ms"] / 1000.0
     chosen = [v for v in study.variants if not settings.variants or v.name in settings.variants]

@@ -144,6 +144,7 @@ def run_config(settings: SweepConfig, variant: Variant, model: ModelConfig, seed
         data=data,
         progress=settings.progress,
         cuda_graph=bool(getattr(settings, "cuda_graph", True)),
+        compile=bool(getattr(settings, "compile", False)),
         cudnn_benchmark=bool(getattr(settings, "cudnn_benchmark", False)),
     )
 

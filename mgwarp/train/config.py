@@ -75,10 +75,11 @@ class TrainConfig:
         min_lr_ratio: Final learning rate as a fraction of ``lr``.
         grad_clip: Maximum global gradient norm (0: no clipping).
         amp: bf16 autocast for the training forward pass on CUDA (ignored on CPU).
-        compile: Wrap the training loss in ``torch.compile``.
+        compile: Wrap the training loss in ``torch.compile`` (default mode: Inductor's fused kernels; the first
+            steps compile). With ``cuda_graph`` the compiled step is captured and replayed as the eager one is.
         cuda_graph: On CUDA, replay each optimiser step (forward, backward, clipping, AdamW) from one CUDA graph
-            captured after a few eager steps (:class:`GraphedTrainStep`); ignored on CPU, with ``compile`` and in
-            distributed runs. Batches of another size run eagerly. On by default (8-9x the eager samples/s of
+            captured after a few eager steps (:class:`GraphedTrainStep`); ignored on CPU and in distributed
+            runs. Batches of another size run eagerly. On by default (8-9x the eager samples/s of
             small_5m and medium_25m on an H100, BENCHMARKS.md).
         seed: Seed of the weights, the noise injection and dropout.
         device: Torch device, e.g. ``cpu`` or ``cuda:0``.

@@ -215,7 +215,7 @@ def _train(
     else:
         loss_fn = torch.compile(state.model.loss) if config.compile else state.model.loss
     step_fn, graph_batches = None, None
-    if config.cuda_graph and device.type == "cuda" and world_size == 1 and not config.compile:
+    if config.cuda_graph and device.type == "cuda" and world_size == 1:  # a compiled loss is captured too
         trainable = [p for p in state.model.parameters() if p.requires_grad]
         step_fn = GraphedTrainStep(loss_fn, state.optimizer, state.generator, config.amp, config.grad_clip, trainable)
         graph_batches = _in_graph_batches(train_source)

@@ -9,7 +9,8 @@
 # Writes $OUT/backbones.md and $OUT/backbones.json; prints the report. DATA=0 skips the data. BACKBONES (default
 # all four: "mlp cnn transformer gnn") picks the backbones timed. CHECK=1 first runs, on the GPU, the tests that
 # compare each faster path's training step with the old one's (tests/test_backbone_speed.py -k training_step,
-# CUDA autocast, cuBLAS/cuDNN): $OUT/equality.txt (pytest's summary), about 30 s.
+# CUDA autocast, cuBLAS/cuDNN) and the compiled step, captured in the CUDA graph, with the eager one
+# (tests/test_compile.py): $OUT/equality.txt (pytest's summary), about a minute.
 # From the environment as tools/remote/gpu_sweep.sh: DEVICE (default cuda:0), SWEEP_ROOT (default /tmp/mgwarp_sweep).
 set -uo pipefail
 case "${1:-}" in -h | --help)
@@ -32,7 +33,8 @@ if [ "${DATA:-1}" != 0 ]; then  # two cores left to the benchmark's host side (t
 fi
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=csv,noheader 2>&1 | head -n 1
 if [ "${CHECK:-0}" = 1 ]; then  # the CUDA variants of the paths' equality tests (the CPU runs them everywhere)
-  timeout 240 python -m pytest -q -p no:cacheprovider tests/test_backbone_speed.py -k "training_step and cuda" \
+  timeout 300 python -m pytest -q -p no:cacheprovider tests/test_backbone_speed.py tests/test_compile.py \
+    -k "(training_step and cuda) or (compiled and cuda)" \
     > "$OUT/equality.txt" 2>&1
   echo "equality tests on CUDA: status $? after $((SECONDS - t0)) s: $(tail -n 1 "$OUT/equality.txt")"
 fi
