@@ -79,7 +79,7 @@ def test_a_compiled_training_step_equals_the_eager_one(backbone, device):
         atol = RTOL * float(pe.abs().max()) + WEIGHT_ATOL  # the layer norms' biases start at 0
         torch.testing.assert_close(pc, pe, rtol=0.0, atol=atol, msg=name)
     if torch.device(device).type == "cuda":
-        assert graphed.failure is None and graphed.replays == 2  # 2 warm-up steps, the capture (replayed), 2 more
+        assert graphed.failure is None and graphed.replays == 3  # 2 warm-up steps, the capture (replayed), 2 more
 
 
 def test_sweep_compile_reaches_every_runs_train_config():
