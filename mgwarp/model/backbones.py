@@ -524,14 +524,18 @@ class GNNBackbone(nn.Module):
         self._tables: dict[tuple[int, str, int], NeighbourTables] = {}  # (batch, device) -> the layers' index tables
         self._permuted: dict[tuple, PermutedGraph] = {}  # the same for the "union" path's renumbered graph
 
+    @torch.compiler.disable
     def tables(self, batch: int) -> NeighbourTables:
         """:func:`neighbour_tables` of the graph at ``batch``, made once per batch size, device and value of the
-        graph (a loaded state dict writes ``neighbors`` in place, which bumps its version counter)."""
+        graph (a loaded state dict writes ``neighbors`` in place, which bumps its version counter). Never traced
+        by ``torch.compile`` (neither is :meth:`permuted`): the tables are made eagerly, and a compiled step only
+        reads them, with no guard on the cache."""
         key = (batch, str(self.neighbors.device), self.neighbors._version)
         if key not in self._tables:
             self._tables[key] = neighbour_tables(self.neighbors, batch, self.heads)
         return self._tables[key]
 
+    @torch.compiler.disable
     def permuted(self, batch: int) -> PermutedGraph:
         """The graph renumbered along the reference points' Z-order (:func:`morton_order`), with its tables at
         ``batch`` (:func:`permuted_graph`, groups of the layers' ``union_group``), made once per batch size,

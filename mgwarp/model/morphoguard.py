@@ -143,9 +143,7 @@ class MorphoGuard(nn.Module):
                 f"{name} must have shape {expected} with B >= 1 (n_points={self.config.n_points}, "
                 f"n_dof={self.config.n_dof}), got {tuple(x.shape)}"
             )
-        capturing = x.is_cuda and torch.cuda.is_current_stream_capturing()  # a value check would sync
-        if not capturing and not torch.isfinite(x).all():
-            raise ValueError(f"{name} contains non-finite values (NaN or Inf)")
+        _check_finite(name, x)
         return x.to(self.normalizer.dq_mean.dtype)
 
 
@@ -157,3 +155,13 @@ def build_model(config: ModelConfig, reference_points: torch.Tensor | np.ndarray
         reference_points: (N, 3) material points for the ``gnn`` backbone's k-NN graph.
     """
     return MorphoGuard(config, reference_points)
+
+
+@torch.compiler.disable
+def _check_finite(name: str, x: torch.Tensor) -> None:
+    """Raises on NaN or Inf in x, except during a CUDA-graph capture (a value check would synchronise). Never
+    traced by ``torch.compile``: whether a capture is under way is asked at every call, so that a compiled loss
+    runs the same code when its step is captured as in the eager steps before."""
+    capturing = x.is_cuda and torch.cuda.is_current_stream_capturing()
+    if not capturing and not torch.isfinite(x).all():
+        raise ValueError(f"{name} contains non-finite values (NaN or Inf)")
