@@ -403,6 +403,9 @@ def test_a_training_step_of_the_faster_path_equals_the_old_one(
     gradient, which leaves small differences of large terms, so two summation orders of the same float32
     convolution give gradients up to 16 % of a tensor's largest entry apart (bf16: 77 %), where float64 gives
     them equal to 1e-13: the two layouts compute the same function, whose float32 gradient is that sensitive."""
+    if precision == "float32" and torch.device(device).type == "cuda":  # float32, not TF32 (cuDNN's default)
+        monkeypatch.setattr(torch.backends.cudnn, "allow_tf32", False)
+        monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", False)
     config = _config(backbone)
     torch.manual_seed(0)
     reference = torch.rand(config.n_points, 3) if backbone == "gnn" else None
@@ -420,12 +423,14 @@ def test_a_training_step_of_the_faster_path_equals_the_old_one(
     if precision == "bf16" and fast in ("grouped", "union"):
         tol = HEADS_FIRST_BF16_RTOL
     for key in ("loss", "loss_m", "loss_g"):
-        torch.testing.assert_close(loss_fast[key], loss_old[key], rtol=tol, atol=0.0, msg=key)
+        torch.testing.assert_close(
+            loss_fast[key], loss_old[key], rtol=tol, atol=0.0, msg=lambda m, key=key: f"{key}: {m}"
+        )
     if backbone == "cnn" and precision != "float64":
         return
     for key, grad in grads_fast.items():
         atol = tol * float(grads_old[key].abs().max()) + 1e-30
-        torch.testing.assert_close(grad, grads_old[key], rtol=0.0, atol=atol, msg=key)
+        torch.testing.assert_close(grad, grads_old[key], rtol=0.0, atol=atol, msg=lambda m, key=key: f"{key}: {m}")
 
 
 def test_the_faster_paths_are_the_defaults_and_the_old_values_are_named_in_errors():

@@ -74,10 +74,12 @@ def test_a_compiled_training_step_equals_the_eager_one(backbone, device):
             torch.manual_seed(100 + k)
             got = graphed(*batch)
             for key in ("loss", "loss_m", "loss_g"):
-                torch.testing.assert_close(got[key], want[key], rtol=RTOL, atol=0.0, msg=f"step {k}: {key}")
+                torch.testing.assert_close(
+                    got[key], want[key], rtol=RTOL, atol=0.0, msg=lambda m, k=k, key=key: f"step {k}, {key}: {m}"
+                )
     for (name, pe), pc in zip(eager.named_parameters(), compiled.parameters(), strict=True):
         atol = RTOL * float(pe.abs().max()) + WEIGHT_ATOL  # the layer norms' biases start at 0
-        torch.testing.assert_close(pc, pe, rtol=0.0, atol=atol, msg=name)
+        torch.testing.assert_close(pc, pe, rtol=0.0, atol=atol, msg=lambda m, name=name: f"{name}: {m}")
     if torch.device(device).type == "cuda":
         assert graphed.failure is None and graphed.replays == 3  # 2 warm-up steps, the capture (replayed), 2 more
 
