@@ -8,23 +8,11 @@ import json
 
 import pytest
 
-from mgwarp import Skin, train
-from mgwarp.kinematics import Kinematics
+from mgwarp import train
 from mgwarp.model import CheckpointError
 from mgwarp.model.checkpoint import model_skin_metadata, resolve_model_file
 from mgwarp.train.step import lr_factor
-
-from .test_train import TinyPairs, tiny_config
-
-
-@pytest.fixture(scope="module")
-def small_skin(robot):
-    return Skin.sample(robot, spacing=0.06)
-
-
-@pytest.fixture(scope="module")
-def kin(robot, small_skin):
-    return Kinematics(robot, small_skin)
+from tests.train_support import TinyPairs, kin, small_skin, tiny_config  # noqa: F401 (fixtures by name)
 
 
 @pytest.mark.slow

@@ -1,5 +1,5 @@
 """What the training tests share: a tiny model, a fixed set of pairs in batches, a tiny run's config and the
-module-scoped fixtures of a small skin (tests/test_train.py, tests/test_train_graph.py)."""
+module-scoped fixtures of a small skin (tests/test_train.py, tests/test_train_graph.py, tests/test_resume.py)."""
 
 from __future__ import annotations
 
