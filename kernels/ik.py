@@ -18,7 +18,10 @@ robot's bodies (skin MPs or any point in a body frame), shared by every problem 
    poses (c = μ = 0 is plain DLS).
    With ``hold_pinned``, a dof already at a limit whose Δq points out of range is held there and Δq solved again
    for the other dofs (one active-set pass): otherwise its clamped-away Δq can dominate the step limit and stall
-   the problem.
+   the problem. With adaptive damping (Levenberg-Marquardt's rule), a step that does not lower ``Σw|r|²`` (the
+   targets' and the clearance terms', from the next iteration's evaluation) is rejected: the next iteration
+   starts again from the last accepted configuration with ``ν diag(JᵀWJ)`` added, ν x4 per rejection (/4 per
+   acceptance), so q never gets worse.
 """
 
 from __future__ import annotations
@@ -179,13 +182,15 @@ def damped_solve_free(
     free: wp.array2d[float],
     chol: wp.array3d[float],
     step: wp.array2d[float],
+    diag_scale: float,
 ):
-    """``step[b]`` = Δq of ``(JᵀWJ + (λ² + μ)I) Δq = JᵀWr + μ(q_rest − q)`` over the dofs with ``free`` 1; a dof
-    with ``free`` 0 is held (its row and column replaced by the identity's, its Δq 0). Cholesky into ``chol``."""
+    """``step[b]`` = Δq of ``(JᵀWJ + (σ - 1) diag(JᵀWJ) + (λ² + μ)I) Δq = JᵀWr + μ(q_rest − q)`` (σ =
+    ``diag_scale``, 1: none) over the dofs with ``free`` 1; a dof with ``free`` 0 is held (its row and column
+    replaced by the identity's, its Δq 0). Cholesky into ``chol``."""
     n = q.shape[1]
     for j in range(n):
         fj = free[b, j]
-        s = (jtj[b, j, j] + lam2) * fj + (1.0 - fj)
+        s = (jtj[b, j, j] * diag_scale + lam2) * fj + (1.0 - fj)
         for k in range(j):
             s -= chol[b, j, k] * chol[b, j, k]
         d = wp.sqrt(wp.max(s, 1.0e-12))
@@ -234,6 +239,12 @@ def solve_damped_step(
     step: wp.array2d[float],  # (batch, n_dof) scratch
     free: wp.array2d[float],  # (batch, n_dof) scratch: 1 free, 0 held at its limit
     converged: wp.array[int],  # (batch,)
+    adaptive: int,  # 1: a step must lower error_sq, else it is tried again from base_q, more damped
+    base_q: wp.array2d[float],  # (batch, n_dof) the last accepted configuration (adaptive)
+    base_error_sq: wp.array[float],  # (batch,) its error_sq (inf: none yet, the next q is accepted)
+    base_jtj: wp.array3d[float],  # (batch, n_dof, n_dof) its normal equations
+    base_jtr: wp.array2d[float],  # (batch, n_dof)
+    nu: wp.array[float],  # (batch,) Marquardt's ν: ν diag(JᵀWJ) added; x4 (at least 1e-3) on a rejection, /4 after
 ):
     b = wp.tid()
     n = q.shape[1]
@@ -242,18 +253,40 @@ def solve_damped_step(
         best_error_max[b] = error_max[b]
         for i in range(n):
             best_q[b, i] = q[b, i]
-    if error_max[b] < tolerance:
+    sigma = float(1.0)
+    rejected = int(0)
+    if adaptive != 0:
+        if error_sq[b] < base_error_sq[b]:  # accepted (the first finite q always): the next step starts here
+            base_error_sq[b] = error_sq[b]
+            for i in range(n):
+                base_q[b, i] = q[b, i]
+                base_jtr[b, i] = jtr[b, i]
+                for j in range(n):
+                    base_jtj[b, i, j] = jtj[b, i, j]
+            nu[b] = 0.25 * nu[b]
+            if nu[b] < 1.0e-3:
+                nu[b] = 0.0
+        else:  # rejected: back to base_q (where a frozen or converged problem ends), and a more damped step
+            nu[b] = wp.max(4.0 * nu[b], 1.0e-3)
+            for i in range(n):
+                q[b, i] = base_q[b, i]
+            if active[b] == 0 or converged[b] == 1:
+                return
+            rejected = 1
+        sigma = 1.0 + nu[b]
+    if error_max[b] < tolerance and rejected == 0:
         converged[b] = 1
     if active[b] == 0 or converged[b] == 1:
         return
 
+    # the step from base_*: without adaptive damping they are jtj, jtr and error_sq (launch_solve passes them)
     mu = rest_weight[b]
     lam2 = damping * damping + mu
     if error_damping > 0.0:
-        lam2 += error_damping * error_sq[b]
+        lam2 += error_damping * base_error_sq[b]
     for i in range(n):
         free[b, i] = 1.0
-    damped_solve_free(b, lam2, mu, jtj, jtr, rest_q, q, free, chol, step)
+    damped_solve_free(b, lam2, mu, base_jtj, base_jtr, rest_q, q, free, chol, step, sigma)
     if hold_pinned != 0:
         # a dof pinned at a limit and pushed further out would only be clamped back, and with the step limit it
         # can shrink every other dof's step to nothing: hold it and solve for the others
@@ -263,7 +296,7 @@ def solve_damped_step(
                 free[b, i] = 0.0
                 held += 1
         if held > 0:
-            damped_solve_free(b, lam2, mu, jtj, jtr, rest_q, q, free, chol, step)
+            damped_solve_free(b, lam2, mu, base_jtj, base_jtr, rest_q, q, free, chol, step, sigma)
     # limit the step, then project onto the joint limits
     largest = float(0.0)
     for i in range(n):
@@ -390,9 +423,16 @@ def launch_solve(
     free: wp.array,
     hold_pinned: bool = False,
     error_damping: float = 0.0,
+    adaptive: tuple[wp.array, wp.array, wp.array, wp.array, wp.array] | None = None,
 ) -> None:
     """One damped step per problem (in place on ``q``), tracking the best configuration; ``hold_pinned``: a dof
-    at a limit whose step points out of range is held there and the step re-solved for the others."""
+    at a limit whose step points out of range is held there and the step re-solved for the others.
+    ``adaptive``: ``(base_q, base_error_sq, base_jtj, base_jtr, nu)`` (see ``solve_damped_step``): a step that
+    does not lower ``error_sq`` is rejected and a more damped one tried from the last accepted configuration (one
+    iteration per try, Levenberg-Marquardt's rule); None: every step is taken."""
+    on = int(adaptive is not None)
+    if adaptive is None:  # base_error_sq, base_jtj and base_jtr are error_sq, jtj and jtr; base_q and nu unread
+        adaptive = (step, error_sq, jtj, jtr, error_sq)
     wp.launch(
         solve_damped_step,
         dim=q.shape[0],
@@ -412,6 +452,6 @@ def launch_solve(
             active,
             rest_q,
         ],
-        outputs=[q, best_q, best_error_sq, best_error_max, chol, step, free, converged],
+        outputs=[q, best_q, best_error_sq, best_error_max, chol, step, free, converged, on, *adaptive],
         device=q.device,
     )

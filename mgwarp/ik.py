@@ -79,6 +79,17 @@ class IKSolver:
             of the links they are paired with, and MPs sunk below its table floor, get one-sided push-out
             targets accumulated into the same normal equations (``error_sq`` and ``error_max`` then include
             them). None (default): no clearance term, the solver as before.
+        adaptive_damping: Levenberg-Marquardt's rule: a step is kept only where it lowers ``error_sq`` (the
+            targets' and the clearance terms' weighted squared error, the energy the step descends); a step that
+            does not is rejected, and the next iteration steps again from the last accepted configuration with
+            ``ν diag(JᵀWJ)`` added to the normal equations (ν x4 per rejection, at least 1e-3, /4 per acceptance,
+            0 below 1e-3). ``q`` then never gets worse, and the final evaluation of ``iterate`` brings a rejected
+            try back to the last accepted ``q``: the last iterate is the best one. Without it (default), the
+            one-sided clearance terms' switching active sets keep a nearly undamped solve (``error_damping=0``,
+            λ = 1 mm, 0.2 rad steps) cycling, its last iterate anywhere on the cycle (issue #44: the hand 1-13 mm
+            into the table over 64 rows started 1e-5 rad apart; with it, 1.1-1.3 mm, ``RESULTS.md``). The energy
+            leaves out ``rest_weight``'s pull: keep μ small with it. Callers of ``launch_iteration`` read a try
+            that may yet be rejected.
     """
 
     def __init__(
@@ -97,6 +108,7 @@ class IKSolver:
         error_damping: float = ERROR_DAMPING,
         points_per_problem: bool = False,
         clearance=None,
+        adaptive_damping: bool = False,
     ):
         robot.require_dof("IK")
         skin.check_robot(robot)
@@ -165,6 +177,15 @@ class IKSolver:
         self.rest_weights = wp.full(batch, self.rest_weight, dtype=float, device=dev)  # μ per problem
         self.capture = bool(capture)
         self.hold_pinned = bool(hold_pinned)
+        self.adaptive = None  # (base_q, base_error_sq, base_jtj, base_jtr, nu) of launch_solve
+        if adaptive_damping:
+            self.adaptive = (
+                wp.zeros((batch, n), dtype=float, device=dev),
+                wp.full(batch, np.inf, dtype=float, device=dev),
+                wp.zeros((batch, n, n), dtype=float, device=dev),
+                wp.zeros((batch, n), dtype=float, device=dev),
+                wp.zeros(batch, dtype=float, device=dev),
+            )
         self._graphs: dict[int, Any] = {}  # iterations -> captured graph
 
     # one iteration ----------------------------------------------------------------------------------------------
@@ -218,6 +239,7 @@ class IKSolver:
             self.free,
             hold_pinned=self.hold_pinned,
             error_damping=self.error_damping,
+            adaptive=self.adaptive,
         )
 
     def _iterations(self, iterations: int) -> None:
@@ -281,10 +303,14 @@ class IKSolver:
         wp.copy(self.rest_weights, w)
 
     def retarget(self) -> None:
-        """Forget convergence and best-so-far after the targets changed, keeping q (warm start for tracking)."""
+        """Forget convergence and best-so-far (and adaptive damping's accepted configuration and ν) after the
+        targets changed, keeping q (warm start for tracking)."""
         self.converged.zero_()
         self.best_error_sq.fill_(np.inf)
         self.best_error_max.fill_(np.inf)
+        if self.adaptive is not None:
+            self.adaptive[1].fill_(np.inf)
+            self.adaptive[4].zero_()
 
     def launch_iteration(self) -> None:
         """Launch one DLS iteration of the active problems directly (no graph, no host work): for callers that

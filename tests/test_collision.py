@@ -400,8 +400,9 @@ def test_ik_clearance_is_zero_outside_the_margin(robot, skin, pairs, device):
 
 def test_ik_clearance_ends_a_colliding_solution_clear(robot, skin, pairs, device):
     """Right-hand targets whose plain IK solution drives the forearm into the torso and the hand into the table:
-    with the clearance term the solution is clear of every checked pair (brute force over all MP pairs) and the
-    table dip is small; the hand ends close to its targets."""
+    with the clearance term and ``adaptive_damping`` the last iterate (the trackers command it) is clear of every
+    checked pair (brute force over all MP pairs) and dips little into the table, on every one of 64 rows started
+    1e-5 rad apart (as CUDA's atomic sums perturb a solve); the hand ends close to its targets."""
     from mgwarp.collision import ClearanceObjective, Table
     from mgwarp.ik import IKSolver
 
@@ -409,21 +410,73 @@ def test_ik_clearance_ends_a_colliding_solution_clear(robot, skin, pairs, device
     q0 = default_q0(robot)
     goal = kin.points(_arm_into_torso(robot))
     pts = skin.region_indices("right_hand")
+    rows = 64
+    starts = q0 + np.random.default_rng(0).uniform(-1e-5, 1e-5, (rows, robot.dof_count)).astype(np.float32)
     ends = {}
     for name, objective in (("plain", None), ("avoid", ClearanceObjective(pairs))):
-        s = IKSolver(robot, skin, pts, 2, device=device, error_damping=0.0, clearance=objective)
-        s.solve(np.tile(q0, (2, 1)), np.tile(goal[pts], (2, 1, 1)), iterations=100)
+        s = IKSolver(
+            robot, skin, pts, rows, device=device, error_damping=0.0, clearance=objective, adaptive_damping=True
+        )
+        s.solve(starts, np.tile(goal[pts], (rows, 1, 1)), iterations=100)
         ends[name] = kin.points(s.q.numpy())  # the last iterate (the trackers command it)
+        np.testing.assert_array_equal(s.q.numpy(), s.best_q.numpy())  # with adaptive damping it is the best one
     for name, p in ends.items():
         dmin, _, _ = _brute_clearance(p, skin.link, pairs.pairs)
         closest, depth = dmin.min(axis=1), Table().depth(p)
         if name == "plain":
             assert np.all(closest < 0.01) and np.all(depth > 0.01)  # deep in the torso and in the table
         else:
-            # the 25 mm margin (a soft one-sided term), 20 mm is contact; measured 24.5-25.0 mm on the CPU and
-            # 24.27 / 24.99 mm for the two identical rows on an H200 (CUDA's atomic sums): 1.5 mm of slack
-            assert np.all(closest > 0.0235) and np.all(depth < 0.003)
-            assert np.linalg.norm(p[:, pts] - goal[pts], axis=-1).max() < 0.03
+            # the 25 mm margin (a soft one-sided term), 20 mm is contact: measured (CPU, 64 rows, noise 1e-6, 1e-5
+            # and 1e-4 rad) closest 24.8-24.9 mm at least, table dip 1.13 mm median, 1.26 mm at most, the hand
+            # 12.2-12.3 mm from its targets. Without adaptive_damping the rows end anywhere on a cycle between the
+            # terms' active sets: dip 2.4 mm median, 13.4 mm at most, closest 9.0 mm (H200: 19.0 mm, issue #44).
+            assert np.all(closest > 0.0235) and np.all(depth < 0.002)
+            assert np.ptp(depth) < 5e-4  # the rows agree
+            assert np.linalg.norm(p[:, pts] - goal[pts], axis=-1).max() < 0.015
+
+
+def test_ik_adaptive_damping_never_takes_a_worse_step(robot, skin, pairs, device):
+    """``IKSolver(adaptive_damping=True)``: ``error_sq`` (targets and clearance terms, evaluated again at ``q``) never
+    grows from one ``iterate`` to the next, while the plain steps make it grow at times; ``iterate`` ends at the
+    last accepted configuration, which is the best seen. Without clearance, on reachable targets, it converges as
+    the plain solve does."""
+    from mgwarp.collision import ClearanceObjective
+    from mgwarp.ik import IKSolver
+
+    kin = Kinematics(robot, skin)
+    q0 = default_q0(robot)
+    goal = kin.points(_arm_into_torso(robot))
+    pts = skin.region_indices("right_hand")
+    rows = 8
+    starts = q0 + np.random.default_rng(1).uniform(-1e-5, 1e-5, (rows, robot.dof_count)).astype(np.float32)
+    errors = {}
+    for adaptive in (False, True):
+        s = IKSolver(robot, skin, pts, rows, device=device, error_damping=0.0, clearance=ClearanceObjective(pairs),
+                     adaptive_damping=adaptive, capture=False)  # fmt: skip
+        s.set_targets(np.tile(goal[pts], (rows, 1, 1)))
+        s.reset(starts)
+        errors[adaptive] = []
+        for _ in range(40):
+            s.iterate(1)  # one step, then the evaluation (adaptive: back to the last accepted q if worse)
+            q = s.q.numpy().copy()
+            if adaptive:
+                np.testing.assert_array_equal(q, s.adaptive[0].numpy())
+                np.testing.assert_array_equal(q, s.best_q.numpy())
+            s._accumulate()  # error_sq at q, evaluated again
+            errors[adaptive].append(s.error_sq.numpy().copy())
+            if adaptive:
+                np.testing.assert_array_equal(errors[True][-1], s.best_error_sq.numpy())
+    plain, searched = np.array(errors[False]), np.array(errors[True])
+    assert np.any(np.diff(plain, axis=0) > 0)  # the plain steps do make it worse at times
+    assert np.all(np.diff(searched, axis=0) <= 0) and np.all(searched[-1] < 0.5 * searched[0])
+    # reachable targets, no clearance: the same end as the plain solve
+    q_goal = q0 + np.float32(0.05) * np.sin(np.arange(robot.dof_count, dtype=np.float32))
+    targets = kin.points(q_goal)[pts][None]
+    for adaptive in (False, True):
+        r = IKSolver(robot, skin, pts, 1, device=device, error_damping=0.0, adaptive_damping=adaptive).solve(
+            q0[None], targets, iterations=30
+        )
+        assert r.converged.all() and r.error.max() < 1e-5
 
 
 @pytest.mark.parametrize("term", ["self", "table"])
