@@ -87,9 +87,11 @@ class IKSolver:
             try back to the last accepted ``q``: the last iterate is the best one. Without it (default), the
             one-sided clearance terms' switching active sets keep a nearly undamped solve (``error_damping=0``,
             λ = 1 mm, 0.2 rad steps) cycling, its last iterate anywhere on the cycle (issue #44: the hand 1-13 mm
-            into the table over 64 rows started 1e-5 rad apart; with it, 1.1-1.3 mm, ``RESULTS.md``). The energy
-            leaves out ``rest_weight``'s pull: keep μ small with it. Callers of ``launch_iteration`` read a try
-            that may yet be rejected.
+            into the table over 64 rows started 1e-5 rad apart; with it, 1.1-1.3 mm, ``RESULTS.md``). With it, MPs
+            of bodies no joint moves (the torso) get no clearance targets: the step never saw them, but their
+            errors change as the arm moves, and stalled rows on steps that lowered the energy the step sees. The
+            energy leaves out ``rest_weight``'s pull: keep μ small with it. Callers of ``launch_iteration`` read a
+            try that may yet be rejected.
     """
 
     def __init__(
@@ -155,7 +157,8 @@ class IKSolver:
             body_slot[bodies] = np.arange(robot.body_count, dtype=np.int32)
             from .collision.objective import ClearanceTerm
 
-            self.clearance = ClearanceTerm(clearance, skin, batch, dev, body_slot)
+            moved = robot.body_motion_mask.any(axis=1) if adaptive_damping else None
+            self.clearance = ClearanceTerm(clearance, skin, batch, dev, body_slot, moved=moved)
         self.targeted_body = wp.array(bodies, dtype=int, device=dev)
         self.moments = wp.zeros((batch, len(bodies), MOMENT_COUNT), dtype=float, device=dev)
         self.dof_axis = wp.zeros((batch, robot.motion_count), dtype=wp.vec3, device=dev)  # mimic joints included

@@ -99,7 +99,18 @@ class ClearanceTerm:
     :meth:`launch` computes all MPs' world positions from ``body_q``, their bounding spheres per link and their
     push-out targets and weights (``kernels/clearance.py``), as extra targets for ``launch_accumulate``."""
 
-    def __init__(self, objective: ClearanceObjective, skin: Skin, batch: int, device, body_slot: np.ndarray):
+    def __init__(
+        self,
+        objective: ClearanceObjective,
+        skin: Skin,
+        batch: int,
+        device,
+        body_slot: np.ndarray,
+        moved: np.ndarray | None = None,
+    ):
+        """``moved``: ``(body_count,)`` bool, the bodies some joint moves; where given, MPs of the others (the
+        torso) get no targets: no step can move them, and their targets' errors would only add to ``error_sq``
+        terms whose change no step sees (the IK's adaptive damping compares ``error_sq``, ``IKSolver``)."""
         self.objective = objective
         skin = objective.skin if objective.skin is not None else skin
         self.clearance = Clearance(
@@ -116,6 +127,10 @@ class ClearanceTerm:
         self.slot = wp.array(body_slot[skin.link][None].astype(np.int32), dtype=int, device=dev)  # (1, N)
         self.local2 = wp.array(skin.local_position[None].astype(np.float32), dtype=wp.vec3, device=dev)
         self_mask, table_mask = objective.masks(n)
+        if moved is not None:
+            fixed = ~np.asarray(moved, dtype=bool)[skin.link]
+            self_mask[fixed] = 0
+            table_mask[fixed] = 0
         if objective.self_weight == 0:
             self_mask[:] = 0
         if objective.table_weight == 0 or objective.table is None:
