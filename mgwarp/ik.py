@@ -86,8 +86,8 @@ class IKSolver:
             0 below 1e-3). ``q`` then never gets worse, and the final evaluation of ``iterate`` brings a rejected
             try back to the last accepted ``q``: the last iterate is the best one. Without it (default), the
             one-sided clearance terms' switching active sets keep a nearly undamped solve (``error_damping=0``,
-            λ = 1 mm, 0.2 rad steps) cycling, its last iterate anywhere on the cycle (issue #44: the hand 1-13 mm
-            into the table over 64 rows started 1e-5 rad apart; with it, 1.1-1.3 mm, ``RESULTS.md``). With it, MPs
+            λ = 1 mm, 0.2 rad steps) cycling, its last iterate anywhere on the cycle (issue #44: MP spheres 0-27 mm
+            into the table over 256 rows started 1e-5 rad apart; with it, 1.1-1.2 mm, ``RESULTS.md``). With it, MPs
             of bodies no joint moves (the torso) get no clearance targets: the step never saw them, but their
             errors change as the arm moves, and stalled rows on steps that lowered the energy the step sees. The
             energy leaves out ``rest_weight``'s pull: keep μ small with it. Callers of ``launch_iteration`` read a

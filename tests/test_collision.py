@@ -426,10 +426,12 @@ def test_ik_clearance_ends_a_colliding_solution_clear(robot, skin, pairs, device
         if name == "plain":
             assert np.all(closest < 0.01) and np.all(depth > 0.01)  # deep in the torso and in the table
         else:
-            # the 25 mm margin (a soft one-sided term), 20 mm is contact: measured (CPU, 64 rows, noise 1e-6, 1e-5
-            # and 1e-4 rad) closest 24.8-24.9 mm at least, table dip 1.13 mm median, 1.26 mm at most, the hand
-            # 12.2-12.3 mm from its targets. Without adaptive_damping the rows end anywhere on a cycle between the
-            # terms' active sets: dip 2.4 mm median, 13.4 mm at most, closest 9.0 mm (H200: 19.0 mm, issue #44).
+            # the 25 mm margin (a soft one-sided term), 20 mm is contact. Measured on the CPU
+            # (tools/ik_clearance_rows.py, 256 rows at each of 1e-6, 1e-5 and 1e-4 rad): closest 24.76 mm at least,
+            # table dip 1.10-1.26 mm (spread <= 0.16 mm), the hand 12.3 mm at most from its targets; these 64 rows:
+            # 24.9 mm, 1.18 mm, 12.2 mm. Without adaptive damping the rows end anywhere on a cycle between the
+            # terms' active sets: dip 2.7-3.1 mm median, 19-27 mm at most, closest 5.9 mm (the H200's two
+            # identical rows: 19.0 and 3.6 mm, issue #44). Slack: 1.3 mm, 0.7 mm, 0.34 mm, 2.7 mm.
             assert np.all(closest > 0.0235) and np.all(depth < 0.002)
             assert np.ptp(depth) < 5e-4  # the rows agree
             assert np.linalg.norm(p[:, pts] - goal[pts], axis=-1).max() < 0.015
@@ -466,6 +468,8 @@ def test_ik_adaptive_damping_never_takes_a_worse_step(robot, skin, pairs, device
             errors[adaptive].append(s.error_sq.numpy().copy())
             if adaptive:
                 np.testing.assert_array_equal(errors[True][-1], s.best_error_sq.numpy())
+        torso = skin.link == robot.link_names.index("torso")  # no joint moves it: no targets with adaptive damping
+        assert s.clearance.self_mask.numpy()[:, torso].max() == (0 if adaptive else 1)
     plain, searched = np.array(errors[False]), np.array(errors[True])
     assert np.any(np.diff(plain, axis=0) > 0)  # the plain steps do make it worse at times
     assert np.all(np.diff(searched, axis=0) <= 0) and np.all(searched[-1] < 0.5 * searched[0])
