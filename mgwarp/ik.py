@@ -87,11 +87,11 @@ class IKSolver:
             try back to the last accepted ``q``: the last iterate is the best one. Without it (default), the
             one-sided clearance terms' switching active sets keep a nearly undamped solve (``error_damping=0``,
             λ = 1 mm, 0.2 rad steps) cycling, its last iterate anywhere on the cycle (issue #44: MP spheres 0-27 mm
-            into the table over 256 rows started 1e-5 rad apart; with it, 1.1-1.2 mm, ``RESULTS.md``). With it, MPs
-            of bodies no joint moves (the torso) get no clearance targets: the step never saw them, but their
-            errors change as the arm moves, and stalled rows on steps that lowered the energy the step sees. The
-            energy leaves out ``rest_weight``'s pull: keep μ small with it. Callers of ``launch_iteration`` read a
-            try that may yet be rejected.
+            into the table over 256 rows started 1e-5 rad apart; with it, 1.1-1.3 mm, ``RESULTS.md``). With it, MPs
+            of bodies no joint moves (the torso) get no clearance targets: no step sees them, yet their errors
+            change as the arm moves (a row stalled, every step rejected). The energy leaves out ``rest_weight``'s
+            pull: keep μ small with it. Call ``retarget`` after new targets (``solve`` does); callers of
+            ``launch_iteration`` read a try that may yet be rejected.
     """
 
     def __init__(

@@ -483,6 +483,57 @@ def test_ik_adaptive_damping_never_takes_a_worse_step(robot, skin, pairs, device
         assert r.converged.all() and r.error.max() < 1e-5
 
 
+def test_ik_adaptive_damping_steps_match_a_numpy_reference(robot, skin, pairs, device):
+    """Each iteration of adaptive damping against a float64 numpy reference of Levenberg-Marquardt's rule, fed with
+    the solver's own evaluation at ``q`` (``error_sq``, ``JᵀWJ``, ``JᵀWr``): accept where ``error_sq`` is below
+    the accepted one (store q and its normal equations, ν / 4, 0 below 1e-3), else back to the accepted q with
+    ν x4 (at least 1e-3); then the step ``(JᵀWJ + ν diag(JᵀWJ) + λ²I) Δq = JᵀWr`` of the accepted q's equations,
+    scaled to ``max_step`` and projected onto the limits."""
+    from mgwarp.collision import ClearanceObjective
+    from mgwarp.ik import IKSolver
+
+    kin = Kinematics(robot, skin)
+    q0 = default_q0(robot)
+    goal = kin.points(_arm_into_torso(robot))
+    pts = skin.region_indices("right_hand")
+    rows, lam, max_step = 8, 1e-3, 0.2
+    lo, hi = robot.joint_limits.T.astype(np.float64)
+    starts = q0 + np.random.default_rng(2).uniform(-1e-5, 1e-5, (rows, robot.dof_count)).astype(np.float32)
+    options = dict(damping=lam, max_step=max_step, error_damping=0.0, hold_pinned=False, capture=False)
+    s = IKSolver(robot, skin, pts, rows, device=device, clearance=ClearanceObjective(pairs), adaptive_damping=True,
+                 **options)  # fmt: skip
+    s.set_targets(np.tile(goal[pts], (rows, 1, 1)))
+    s.reset(starts)
+    decisions = {"accepted": 0, "rejected": 0}
+    for _ in range(40):
+        q = s.q.numpy().astype(np.float64)
+        base_q, base_e, base_jtj, base_jtr, nu = (a.numpy().astype(np.float64) for a in s.adaptive)
+        s._accumulate()
+        e, jtj, jtr = (a.numpy().astype(np.float64) for a in (s.error_sq, s.jtj, s.jtr))
+        s._iteration(s.active)
+        for b in range(rows):
+            if np.isfinite(base_e[b]) and abs(e[b] - base_e[b]) <= 1e-6 * base_e[b]:
+                continue  # a tie within float32 rounding: either decision is right
+            if e[b] < base_e[b]:
+                decisions["accepted"] += 1
+                bq, bj, br, n = q[b], jtj[b], jtr[b], 0.25 * nu[b]
+                n = 0.0 if n < 1e-3 else n
+            else:
+                decisions["rejected"] += 1
+                bq, bj, br, n = base_q[b], base_jtj[b], base_jtr[b], max(4 * nu[b], 1e-3)
+            np.testing.assert_allclose(s.adaptive[4].numpy()[b], n, rtol=1e-6)
+            np.testing.assert_allclose(s.adaptive[0].numpy()[b], bq, rtol=0, atol=1e-6)
+            # the step solves the damped equations (a backward-error check: the float32 Cholesky of these
+            # equations, condition ~1e5, is accurate to ~1e-7 in this sense, not in the step itself); a ν 4x off
+            # leaves a residual of ~1e-4 of |A| |Δq|
+            a = bj + n * np.diag(np.diag(bj)) + lam**2 * np.eye(len(bq))
+            step = s.step.numpy()[b].astype(np.float64)
+            assert np.linalg.norm(a @ step - br) < 1e-5 * np.linalg.norm(a) * np.linalg.norm(step)
+            step *= min(1.0, max_step / np.abs(step).max())
+            np.testing.assert_allclose(s.q.numpy()[b], np.clip(bq + step, lo, hi), rtol=0, atol=1e-6)
+    assert decisions["accepted"] >= 40 and decisions["rejected"] >= 10, decisions
+
+
 @pytest.mark.parametrize("term", ["self", "table"])
 def test_ik_clearance_gradient_matches_finite_differences(robot, skin, pairs, term, device):
     """The clearance term's JᵀWr equals −∂E/∂q by central differences, E the term's energy with its active set
