@@ -464,15 +464,15 @@ def test_ik_adaptive_damping_never_takes_a_worse_step(robot, skin, pairs, device
             if adaptive:
                 np.testing.assert_array_equal(q, s.adaptive[0].numpy())
                 np.testing.assert_array_equal(q, s.best_q.numpy())
-            s._accumulate()  # error_sq at q, evaluated again
+            s._accumulate()  # error_sq at q, evaluated again (on CUDA summed in another order: ulps apart)
             errors[adaptive].append(s.error_sq.numpy().copy())
             if adaptive:
-                np.testing.assert_array_equal(errors[True][-1], s.best_error_sq.numpy())
+                np.testing.assert_allclose(errors[True][-1], s.best_error_sq.numpy(), rtol=1e-5)
         torso = skin.link == robot.link_names.index("torso")  # no joint moves it: no targets with adaptive damping
         assert s.clearance.self_mask.numpy()[:, torso].max() == (0 if adaptive else 1)
     plain, searched = np.array(errors[False]), np.array(errors[True])
     assert np.any(np.diff(plain, axis=0) > 0)  # the plain steps do make it worse at times
-    assert np.all(np.diff(searched, axis=0) <= 0) and np.all(searched[-1] < 0.5 * searched[0])
+    assert np.all(np.diff(searched, axis=0) <= 1e-5 * searched[1:]) and np.all(searched[-1] < 0.5 * searched[0])
     # reachable targets, no clearance: the same end as the plain solve
     q_goal = q0 + np.float32(0.05) * np.sin(np.arange(robot.dof_count, dtype=np.float32))
     targets = kin.points(q_goal)[pts][None]

@@ -4,7 +4,8 @@
 #   bash tools/remote/gpu_ik_clearance.sh
 # 1. The CUDA variants of the clearance-IK tests of tests/test_collision.py (ids "test_x[cuda:0]"):
 #    test_ik_clearance_ends_a_colliding_solution_clear (64 rows started 1e-5 rad apart, with adaptive damping),
-#    test_ik_adaptive_damping_never_takes_a_worse_step and the other test_ik_clearance_* tests.
+#    test_ik_adaptive_damping_never_takes_a_worse_step, test_ik_adaptive_damping_steps_match_a_numpy_reference and
+#    the other test_ik_clearance_* tests (6 CUDA tests).
 # 2. tools/ik_clearance_rows.py on cuda:0, 256 rows, the solver before and with adaptive damping, noise 0 (identical
 #    rows: CUDA's atomic sums alone), 1e-6, 1e-5 and 1e-4 rad.
 # Time: the tests <= 300 s (kernels compile on first use), the rows <= 240 s: under 9.5 min.
