@@ -54,6 +54,13 @@ def main(argv=None) -> int:
         default=["eager", "captured"],
         help="eager: launches from Python every step; captured: one CUDA graph replay per step (default: both)",
     )
+    parser.add_argument(
+        "--planner",
+        nargs="+",
+        choices=control.PLANNERS,
+        default=["eager"],
+        help="the planner's torch ops eager and/or through torch.compile, a row each (default eager)",
+    )
     parser.add_argument("--checkpoint", help="learned: run folder or model file (default: an untrained --preset)")
     parser.add_argument(
         "--preset", default="medium_25m", help="model preset of the untrained learned controller (default %(default)s)"
@@ -119,6 +126,7 @@ def main(argv=None) -> int:
         solver_iterations=args.solver_iterations,
         collide=args.collide,
         solver_options=dict(args.solver_option),
+        planners=args.planner,
     )
     print(format_table(rows))
     for row in rows:

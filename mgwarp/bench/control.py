@@ -19,12 +19,17 @@ synchronize, ``time.perf_counter``. The NaN guard (``check``) runs once after th
 ``controller alone``: the robot's share of a step (the planner's Mg and the controller's command, no simulation),
 timed the same way (eager). ``launches/step`` counts ``wp.launch`` calls in one eager step.
 
+Planner, side by side: ``--planner eager compiled`` times every row twice, with the planner's torch ops eager and
+through ``torch.compile`` (``ClosedLoop(compile_planner=True)``; compiled, and checked not to recompile, before the
+capture); the table's planner column tells them apart, ``compile_s`` in the JSON is the loop's build time.
+
 Scene settings, side by side in one run: ``--substeps 5 2`` (a row per substep count), ``--collide step``
 (Newton's collision once per control step instead of every substep), ``--solver-option KEY=VALUE`` (a keyword
 argument of the Newton solver, repeatable); the table's scene column names them.
 
     python tools/bench_control.py --device cuda:0 --envs 1 64 4096 --controller dls learned --json out.json
     python tools/bench_control.py --device cuda:0 --envs 1 --modes captured --substeps 5 2 --collide step
+    python tools/bench_control.py --device cuda:0 --envs 1 4096 --modes captured --planner eager compiled
 """
 
 from __future__ import annotations
@@ -46,6 +51,7 @@ from mgwarp.sim import SceneConfig
 
 TARGET_STEPS_PER_S = 1000.0  # one env, captured, on an H100
 COLLIDE_MODES = ("substep", "step")
+PLANNERS = ("eager", "compiled")  # the planner's torch ops eager, or through torch.compile
 PERTURBATION = Perturbation(q0_std=0.01, object_xy_std=0.005, object_yaw_std=float(np.radians(3.0)))
 TASK = "sequential"
 
@@ -150,6 +156,7 @@ def run(
     solver_iterations: int | None = None,
     collide: str = "substep",
     solver_options: dict | None = None,
+    planners=("eager",),
 ) -> list[dict]:
     """One row per (scene setting, controller, envs, mode) that applies on ``device``: steps/s, env-steps/s,
     ms/step.
@@ -160,7 +167,11 @@ def run(
     solver (``SceneConfig``; default Steel, 12 iterations, its own defaults).
 
     ``kernel_steps > 0`` adds ``kernels`` to the eager rows: :func:`kernel_breakdown` over that many more steps.
+    ``planners``: ``"eager"`` and/or ``"compiled"`` (``ClosedLoop(compile_planner=True)``), a row each.
     """
+    for planner in planners:
+        if planner not in PLANNERS:
+            raise ValueError(f"planners must be among {PLANNERS}, got {planner!r}")
     device = str(wp.get_device(device))
     is_cuda = wp.get_device(device).is_cuda
     robot = Robot.default()
@@ -185,11 +196,12 @@ def run(
                     solver_iterations=solver_iterations,
                     solver_options=dict(solver_options or {}),
                 )
-                for mode in modes:
+                for mode, planner in itertools.product(modes, planners):
                     captured = mode == "captured"
                     if captured and not is_cuda:
                         continue  # torch CPU ops cannot be replayed
                     controller = make_controller(name, robot, skin, n_envs, device, checkpoint=ckpt)
+                    t_build = time.perf_counter()
                     loop = ClosedLoop(
                         spec,
                         robot,
@@ -201,7 +213,9 @@ def run(
                         perturbation=perturbation,
                         max_steps=length,
                         capture=captured,
+                        compile_planner=planner == "compiled",
                     )
+                    build_s = time.perf_counter() - t_build
                     loop.reset()
                     launches = None
                     if not captured:
@@ -212,8 +226,8 @@ def run(
                     p = loop.planner
 
                     def command(loop=loop, p=p, controller=controller):
-                        with loop._streams():
-                            p.plan(loop._poses)
+                        with loop._streams(), loop._plan_stance():
+                            loop._plan(loop._poses)
                             controller.command(loop._q, loop._m, p.mg)
 
                     command_seconds = _time_calls(command, device, 0, steps)
@@ -226,6 +240,8 @@ def run(
                             "controller": name,
                             "envs": n_envs,
                             "mode": mode,
+                            "planner": planner,
+                            "build_s": build_s,
                             "steps": steps,
                             "task": TASK,
                             "substeps": n_sub,
@@ -249,26 +265,29 @@ def run(
 
 def format_table(rows: list[dict]) -> str:
     """Markdown table: eager and captured side by side for each (device, controller, envs)."""
+
+    def key_of(r: dict) -> tuple:
+        return r["device"], scene_label(r), r["controller"], r.get("planner", "eager"), r["envs"]
+
     keys = []
     for r in rows:
-        key = (r["device"], scene_label(r), r["controller"], r["envs"])
-        if key not in keys:
-            keys.append(key)
+        if key_of(r) not in keys:
+            keys.append(key_of(r))
     head = (
-        "| device | scene | controller | envs | eager steps/s | captured steps/s | speed-up | env-steps/s (best) "
-        "| ms/step (best) | launches/step | controller alone steps/s (best) |\n"
-        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|\n"
+        "| device | scene | controller | planner | envs | eager steps/s | captured steps/s | speed-up "
+        "| env-steps/s (best) | ms/step (best) | launches/step | controller alone steps/s (best) |\n"
+        "|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|\n"
     )
     body = ""
     for key in keys:
-        device, solver, controller, envs = key
-        by_mode = {r["mode"]: r for r in rows if (r["device"], scene_label(r), r["controller"], r["envs"]) == key}
+        device, solver, controller, planner, envs = key
+        by_mode = {r["mode"]: r for r in rows if key_of(r) == key}
         eager, captured = by_mode.get("eager"), by_mode.get("captured")
         best = max(by_mode.values(), key=lambda r: r["steps_per_s"])
         speedup = f"{captured['steps_per_s'] / eager['steps_per_s']:.1f}x" if eager and captured else "n/a"
         launches = next((r["launches_per_step"] for r in by_mode.values() if r["launches_per_step"]), None)
         body += (
-            f"| {device} | {solver} | {controller} | {envs} "
+            f"| {device} | {solver} | {controller} | {planner} | {envs} "
             f"| {_f(eager, 'steps_per_s')} | {_f(captured, 'steps_per_s')} "
             f"| {speedup} | {best['env_steps_per_s']:,.0f} | {best['ms_per_step']:.2f} "
             f"| {'n/a' if launches is None else launches} "
@@ -276,7 +295,8 @@ def format_table(rows: list[dict]) -> str:
         )
     one_env = [r for r in rows if r["envs"] == 1 and r["mode"] == "captured" and r["device"].startswith("cuda")]
     notes = "".join(
-        f"\nOne env, {r['controller']}, {scene_label(r)}, captured on {r['device_name']}: "
+        f"\nOne env, {r['controller']}, {scene_label(r)}, {r.get('planner', 'eager')} planner, captured on "
+        f"{r['device_name']}: "
         f"{r['steps_per_s']:,.0f} steps/s "
         f"({'meets' if r['steps_per_s'] >= TARGET_STEPS_PER_S else 'misses'} the {TARGET_STEPS_PER_S:,.0f} steps/s "
         f"target); the controller alone (planner + controller, no simulation) {r['controller_steps_per_s']:,.0f} "

@@ -95,6 +95,7 @@ def cmd_tasks(args: argparse.Namespace) -> int:
         capture=False if args.eager else None,
         avoidance=not args.no_avoidance,
         region=args.region,
+        compile_planner=args.compile_planner,
     )
     print((out / "summary.md").read_text())
     print(f"summaries, per-world CSV and plots under {out}")
@@ -140,6 +141,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     tasks.add_argument("--fast", action="store_true", help="SceneConfig.fast(): 2 substeps, one collision pass")
     tasks.add_argument("--no-usd", action="store_true", help="no USD stage for one-world runs")
     tasks.add_argument("--eager", action="store_true", help="no CUDA-graph capture of the step (CUDA)")
+    tasks.add_argument(
+        "--compile-planner",
+        action="store_true",
+        help="the planner's torch ops through torch.compile, compiled before the capture (ClosedLoop(compile_planner))",
+    )
     tasks.add_argument(
         "--no-avoidance",
         action="store_true",

@@ -39,11 +39,12 @@ def run_tasks(
     capture: bool | None = None,
     avoidance: bool = True,
     region: str | None = None,
+    compile_planner: bool = False,
 ) -> list[RunResult]:
     """Every task with every controller, ``n_worlds`` worlds each; with ``out``, files per run (see the module
     docstring; USD of world 0 when ``usd`` and ``n_worlds == 1``; ``capture`` as ``ClosedLoop``'s, recording runs
-    eagerly; ``avoidance`` as ``ClosedLoop``'s; ``region``: the pushing region of task ``push``). Returns the results
-    in (task, controller) order."""
+    eagerly; ``avoidance`` and ``compile_planner`` as ``ClosedLoop``'s; ``region``: the pushing region of task
+    ``push``). Returns the results in (task, controller) order."""
     results = []
     for task in tasks:
         for name in controllers:
@@ -63,6 +64,7 @@ def run_tasks(
                 capture=False if record else capture,
                 checkpoint=checkpoint,
                 avoidance=avoidance,
+                compile_planner=compile_planner,
             )
             recorder = None
             if record:

@@ -259,7 +259,8 @@ class PushPlanner:
             bodies = np.unique(skin.link[self._arm_of_mp == arm])
             joints[arm] = np.flatnonzero(mask[bodies].any(axis=0))
             used[joints[arm]] += 1
-        self._split = len(self.arms) > 1 and used.max(initial=0) <= 1
+        # a Python bool, not numpy's (a compiled plan branches on it: torch.compile traces numpy values as tensors)
+        self._split = bool(len(self.arms) > 1 and used.max(initial=0) <= 1)
         self.n_copies = len(self.arms) if self._split else 1
         tdev = self.torch_device
         self._arm_joint_mask = torch.zeros((len(self.arms), self.robot.dof_count), dtype=torch.bool, device=tdev)
@@ -315,7 +316,7 @@ class PushPlanner:
         self._avoid_region = torch.as_tensor(skin.region[self._avoid], dtype=torch.int64, device=tdev)
         # scored MPs: a point push scores its contact MP, a face push also its face MPs, a line push its side MPs
         widths = [len(p.members) if p.mode == "line" else 1 + p.n_extra for p in self.pushes]
-        self._score_start = np.concatenate([[0], np.cumsum(widths)]).astype(int)
+        self._score_start = [0, *np.cumsum(widths).tolist()]  # Python ints (a compiled step slices with them)
         self.n_scored = int(self._score_start[-1])
         # one IK problem per (world, copy): a copy per pushing arm when the arms are solved apart
         solver_skin = Skin(
@@ -416,6 +417,13 @@ class PushPlanner:
             t = self._consts[key] = make().to(self.torch_device)
         return t
 
+    @torch.compiler.disable  # Warp launches: a compiled plan runs them eagerly, between its graphs
+    def _ik_iterate(self) -> None:
+        """The IK's iterations from the problems in its buffers (Warp launches, or the CPU graph's replay)."""
+        self.solver.retarget()
+        self.solver.iterate(self.cfg.ik_iterations)
+
+    @torch.compiler.disable  # Warp launches (see _ik_iterate)
     def _fk(self) -> None:
         """Body transforms, MP positions (``mg``) and normals of ``q_plan``."""
         self._robot.body_transforms(self._q_wp, self._body_q)
@@ -864,15 +872,13 @@ class PushPlanner:
             self._ik_rest_weight.copy_(
                 torch.where(push_copy, cfg.rest_weight, cfg.travel_rest_weight).to(self._ik_rest_weight.dtype)
             )
-        s = self.solver
         self._ik_targets.copy_(targets[:, None].expand(E, G, -1, -1))
         self._ik_weights.copy_(weights)
         self._ik_body.copy_(body[:, None].expand(E, G, -1))
         self._ik_local.copy_(local[:, None].expand(E, G, -1, -1))
         self._ik_rest.copy_(rest)
         self._ik_q.copy_(torch.minimum(torch.maximum(self.q_plan, self._lower), self._upper)[:, None].expand(E, G, -1))
-        s.retarget()
-        s.iterate(cfg.ik_iterations)
+        self._ik_iterate()
         best = self._ik_best
         # one problem: its configuration; arms apart: each busy arm's joints from its own problem
         q_next = torch.where((n_groups == 1)[:, None], best[:, 0], self.q_plan)
@@ -888,7 +894,7 @@ class PushPlanner:
         pushing = active & (self.phase == PUSH)
         self.scored.fill_(-1)
         for p in self.pushes:
-            sl = slice(int(self._score_start[p.index]), int(self._score_start[p.index + 1]))
+            sl = slice(self._score_start[p.index], self._score_start[p.index + 1])
             if p.mode == "line":
                 mps = torch.where(self.side[:, p.index, : len(p.members)], p.members_t[None], -1)
             else:

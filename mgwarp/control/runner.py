@@ -141,6 +141,10 @@ class ClosedLoop:
             (``PlannerConfig.avoidance``) and a controller given by name (``dls``, ``hybrid``) gets
             ``ClearanceObjective.for_control`` in its DLS IK. False: neither (the runs from before; the planner
             config's ``avoidance`` is switched off too).
+        compile_planner: Run ``PushPlanner.plan`` through ``torch.compile`` (Inductor fuses its small torch ops
+            into a few kernels; its Warp launches, the IK and the FK, stay eager between the compiled graphs). It
+            is compiled in the constructor (a warm-up that ``reset`` undoes), before a CUDA graph captures it; a
+            later recompilation raises (``torch.compiler.set_stance("fail_on_recompile")``). Off by default.
     """
 
     def __init__(
@@ -159,6 +163,7 @@ class ClosedLoop:
         checkpoint=None,
         gain: float | None = None,
         avoidance: bool = True,
+        compile_planner: bool = False,
     ):
         self.spec, self.robot, self.skin = spec, robot, skin
         self.device = warp_device(device)
@@ -208,6 +213,9 @@ class ClosedLoop:
             pairs=self.contact_pairs,
             table=self.table,
         )
+        self.compile_planner = bool(compile_planner)
+        self._plan = self.planner.plan
+        self._plan_stance = contextlib.nullcontext
         self._streams = contextlib.nullcontext
         self._torch_stream = None
         if dev.is_cuda:
@@ -223,6 +231,8 @@ class ClosedLoop:
         self.clearance = ClearanceMonitor(clearance, E)
         self._replay = None
         self.reset()
+        if self.compile_planner:
+            self._compile_planner()
         if self.capture:
             self._replay = self._capture(self._device_step)
             self.reset()
@@ -256,13 +266,30 @@ class ClosedLoop:
         for i, push in enumerate(p.pushes):
             self._push_obj[i, names.index(push.push.obj)] = True
 
+    def _compile_planner(self) -> None:
+        """``self._plan``: the planner's step through ``torch.compile``, compiled now by three planning steps (one
+        eager, then two compiled; ``reset`` undoes them): the eager step makes the planner's constant tensors
+        (made inside a traced step, they would change what the next step's guards see and recompile it), the
+        first compiled step compiles, the second checks that the compiled code is reused. After this, a
+        recompilation raises instead of compiling inside a CUDA graph's capture (or every step)."""
+        compiled = torch.compile(self.planner.plan, dynamic=False)
+        with self._streams():
+            self.planner.plan(self._poses)
+            compiled(self._poses)
+            with torch.compiler.set_stance("fail_on_recompile"):
+                compiled(self._poses)
+        self._plan = compiled
+        self._plan_stance = lambda: torch.compiler.set_stance("fail_on_recompile")
+        self.reset()
+
     # the step ---------------------------------------------------------------------------------------------------
     def _device_step(self) -> None:
         """One control step of every world: launches only (capturable); the step index lives on the device."""
         s, p, t = self.scene, self.planner, self._t
         poses = self._poses
         q = self._q.clone()
-        p.plan(poses)
+        with self._plan_stance():
+            self._plan(poses)
         newly = p.finished & ~self.done
         self.finish_step.copy_(torch.where(newly, t, self.finish_step))
         self.final_poses.copy_(torch.where(newly[:, None, None], poses, self.final_poses))
@@ -533,6 +560,7 @@ class ClosedLoop:
             "device": self.device,
             "n_worlds": self.n_worlds,
             "captured": self._replay is not None,
+            "compiled_planner": self.compile_planner,
             "avoidance": self.avoidance,
             "perturbation": {
                 "q0_std_rad": self.perturbation.q0_std,
