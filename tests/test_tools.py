@@ -535,7 +535,21 @@ def test_bench_control_runs(device):
     )
     assert rows[0]["launches_per_step"] > 10
     table = bench.format_table(rows)
-    assert "| dls | 2 |" in table and "captured steps/s" in table and "controller alone" in table
+    assert "| dls | eager | 2 |" in table and "captured steps/s" in table and "controller alone" in table
+
+
+@pytest.mark.slow
+def test_bench_control_times_the_compiled_planner_beside_the_eager_one():
+    """``planners=("eager", "compiled")``: a row each, told apart in the table, the compiled one built with
+    ``compile_planner`` (its build time holds the compile); an unknown planner is named."""
+    bench = _bench_control()
+    rows = bench.run("cpu", [1], steps=2, warmup=1, spacing=0.05, modes=("eager",), planners=("eager", "compiled"))
+    assert [r["planner"] for r in rows] == ["eager", "compiled"]
+    assert rows[1]["build_s"] > rows[0]["build_s"] and all(r["steps_per_s"] > 0 for r in rows)
+    table = bench.format_table(rows)
+    assert "| dls | eager | 1 |" in table and "| dls | compiled | 1 |" in table
+    with pytest.raises(ValueError, match="planners must be among"):
+        bench.run("cpu", [1], steps=1, warmup=0, spacing=0.05, planners=("jit",))
 
 
 @pytest.mark.slow
@@ -554,7 +568,7 @@ def test_bench_control_kernel_breakdown_and_scene_settings(capsys):
     tool = _load("bench_control")
     assert tool.main([*common, "--substeps", "3", "2", "--solver-option", "warn_constraint_overflow=false"]) == 0
     out = capsys.readouterr().out
-    assert "| steel, 3 substeps, warn_constraint_overflow=False | dls | 1 |" in out
+    assert "| steel, 3 substeps, warn_constraint_overflow=False | dls | eager | 1 |" in out
     every = bench.run("cpu", [1], steps=2, warmup=1, spacing=0.05, modes=("eager",), substeps=[3, 2])
     once = bench.run("cpu", [1], steps=2, warmup=1, spacing=0.05, modes=("eager",), substeps=3, collide="step")
     assert every[0]["launches_per_step"] > every[1]["launches_per_step"] > 0

@@ -33,8 +33,8 @@ PLANNER_PARTS = ("_start", "_advance", "_solve", "_score", "_clearance", "_push_
 
 def count(fn, cuda: bool = False) -> tuple[collections.Counter, int, int, int]:
     """Top-level aten ops of ``fn()`` by the innermost ``part::`` region around them, its ``wp.launch`` calls, the
-    Inductor kernels it ran on the CPU (``cpp_fused_*`` regions) and, with ``cuda``, the device's kernels, memcpys
-    and memsets."""
+    Inductor kernels it ran on the CPU (``graph_*_cpp_fused_*`` regions) and, with ``cuda``, the device's kernels,
+    memcpys and memsets."""
     launches, launch = [0], wp.launch
 
     def counted(*a, **k):
@@ -56,7 +56,7 @@ def count(fn, cuda: bool = False) -> tuple[collections.Counter, int, int, int]:
         if e.device_type == torch.autograd.DeviceType.CUDA:
             device += 1
             continue
-        if e.name.startswith("cpp_fused"):
+        if "_cpp_fused_" in e.name:  # graph_<n>_cpp_fused_<ops>_<k>
             fused += 1
             continue
         if not e.name.startswith("aten::") or (e.cpu_parent is not None and e.cpu_parent.name.startswith("aten::")):

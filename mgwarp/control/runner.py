@@ -145,6 +145,8 @@ class ClosedLoop:
             into a few kernels; its Warp launches, the IK and the FK, stay eager between the compiled graphs). It
             is compiled in the constructor (a warm-up that ``reset`` undoes), before a CUDA graph captures it; a
             later recompilation raises (``torch.compiler.set_stance("fail_on_recompile")``). Off by default.
+            Loops of the same task and sizes reuse the compiled code; each other one compiles its own, up to
+            dynamo's ``recompile_limit`` (8) per function in one process (not tried beyond that).
     """
 
     def __init__(
