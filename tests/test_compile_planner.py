@@ -76,6 +76,11 @@ def test_compiled_planner_plans_what_the_eager_planner_plans(robot, skin):
 
     eager_ops, compiled_ops = ops(eager), ops(compiled)
     assert compiled_ops < eager_ops / 3, (compiled_ops, eager_ops)
+    # the plan's graphs break only at its Warp launches (the IK's iterations, the FK): a new value-dependent branch
+    # or numpy value in the planner would add a break here (and run its ops eagerly again)
+    explained = torch._dynamo.explain(eager.planner.plan)(eager._poses)
+    reasons = [b.reason for b in explained.break_reasons]
+    assert all("torch.compiler.disable" in r for r in reasons) and len(reasons) <= 4, reasons
 
 
 @pytest.mark.slow
