@@ -316,3 +316,55 @@ def test_travel_rest_weight_applies_while_an_arm_travels_and_relaxed_tolerance_a
     assert held[-1] >= 79 and at_held == 0  # never moves on (after its first step): the IK cannot meet 1 um
     relaxed, at_relaxed = waits(PlannerConfig(**tight, relax_wait=10, relaxed_tolerance=0.03))
     assert relaxed.max() <= 10 and at_relaxed > 0, (relaxed.max(), at_relaxed)
+
+
+@pytest.mark.slow
+def test_round_orientation_weight_holds_the_cylinder_pusher_from_rolling_and_round_upright_levels_it(robot, skin):
+    """The sequential task's cylinder push alone, planned against the objects at their start poses (the planner
+    only): the right hand pushes with its narrow side face, whose 4 MPs lie on one line along the hand, so only
+    the normal point keeps the face from rolling about that line. In the first 60 steps of the push phase the
+    planned contact normal's z falls to -0.52 at the default ``orientation_weight`` (0.05), -0.32 with
+    ``round_orientation_weight`` 2 (the normal point's weight in the push phase only: the approach keeps 0.05) and
+    -0.23 with ``round_upright`` beside it (measured). ``round_upright``: in the push phase the normal point's target
+    is where that point was planned (the contact MP minus 5 cm along its normal, from the FK before the step) in xy,
+    at the contact target's height."""
+    spec = make_task("sequential", robot)
+    shapes = {o.name: (o.kind, tuple(o.size)) for o in spec.objects}
+    half = {"box": lambda size: size[2] / 2, "cylinder": lambda size: size[1] / 2}
+    rows = [[*o.position[:2], 0.75 + half[o.kind](o.size), 0.0, 0.0, 0.0, 1.0] for o in spec.objects]
+    poses = torch.tensor([rows], dtype=torch.float64)
+    stages = [spec.stages[1]]
+    assert (stages[0][0].obj, stages[0][0].mode) == ("cylinder_b", "face")
+
+    def plan(config, steps=60):
+        planner = PushPlanner(robot, skin, shapes, stages, spec.q0, 1, 0.01, config, table_top=0.75)
+        p = planner.pushes[0]
+        normal_z, weights, upright = [], {0: set(), 1: set()}, []  # normal-point weight by phase (1: push)
+        for _ in range(600):
+            contact = int(p.members_t[planner.contact[0, 0]])
+            before = (planner.mg[0, contact] - 0.05 * planner._normals_t[0, contact]).double()
+            was_pushing = int(planner.phase[0, 0]) == 1
+            planner.plan(poses)
+            phase = int(planner.phase[0, 0])
+            if phase in weights:
+                weights[phase].add(round(float(planner.solver.weights.numpy().reshape(-1)[p.normal_slot]), 6))
+            if phase == 1:
+                target = torch.as_tensor(planner.solver.targets.numpy().reshape(-1, 3)[p.normal_slot]).double()
+                if was_pushing:  # the contact MP was chosen before this step
+                    expected = torch.cat([before[:2], planner.desired[0, 0, 2:]])
+                    upright.append(float(torch.linalg.vector_norm(target - expected)))
+                normal_z.append(float(planner._normals_t[0, int(p.members_t[planner.contact[0, 0]]), 2]))
+                if len(normal_z) > steps:
+                    break
+        assert len(normal_z) > steps, "the push phase was not reached"
+        return np.array(normal_z), weights, np.array(upright)
+
+    rolled, w_default, off = plan(PlannerConfig())
+    held, w_round, _ = plan(PlannerConfig(round_orientation_weight=2.0))
+    assert w_default == {0: {0.05}, 1: {0.05}} and w_round == {0: {0.05}, 1: {2.0}}, (w_default, w_round)
+    assert rolled.min() < -0.45, rolled.min()
+    assert held.min() > rolled.min() + 0.15, (held.min(), rolled.min())
+    upright_z, _, level = plan(PlannerConfig(round_orientation_weight=2.0, round_upright=True))
+    assert upright_z.min() > -0.28, upright_z.min()
+    assert level.size >= 10 and level.max() < 1e-5, level  # float32 FK
+    assert off.max() > 1e-3  # without the option the target is another: the point facing the push direction

@@ -51,40 +51,22 @@ from ..ik import IKSolver
 from ..kernels.fk import launch_skin_points
 from ..robot import Robot
 from ..skin import Skin
-from .pushes import APPROACH, DONE, MODES, PUSH, RETREAT, LimbAxis, PlannerConfig, Push, object_extent
-
-
-# torch geometry on (..., k) tensors ------------------------------------------------------------------------------
-def _rotate(quat: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """Rotate ``v`` ``(..., 3)`` by unit quaternions ``quat`` ``(..., 4)`` (x, y, z, w)."""
-    u, w = quat[..., :3], quat[..., 3:]
-    t = 2.0 * torch.cross(u, v, dim=-1)
-    return v + w * t + torch.cross(u, t, dim=-1)
-
-
-def _yaw(quat: torch.Tensor) -> torch.Tensor:
-    x, y, z, w = quat.unbind(-1)
-    return torch.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-
-
-def _unit(v: torch.Tensor) -> torch.Tensor:
-    return v / torch.linalg.vector_norm(v, dim=-1, keepdim=True).clamp_min(1e-9)
-
-
-def _xy0(d: torch.Tensor) -> torch.Tensor:
-    """``(..., 2)`` -> ``(..., 3)`` with z = 0."""
-    return torch.cat([d, torch.zeros_like(d[..., :1])], dim=-1)
-
-
-def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    return (a * b).sum(-1)
-
-
-def _where(mask: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """``torch.where`` with a mask of fewer dimensions, broadcast from the left."""
-    while mask.ndim < a.ndim:
-        mask = mask.unsqueeze(-1)
-    return torch.where(mask, a, b)
+from .pushes import (
+    APPROACH,
+    DONE,
+    MODES,
+    PUSH,
+    RETREAT,
+    LimbAxis,
+    PlannerConfig,
+    Push,
+    _dot,
+    _rotate,
+    _where,
+    _xy0,
+    _yaw,
+    object_extent,
+)
 
 
 class _PushInfo:
@@ -96,6 +78,7 @@ class _PushInfo:
         self.mode = push.mode
         self.obj = planner.object_names.index(push.obj)
         self.kind, self.size = planner.object_kinds[self.obj], planner.object_sizes[self.obj]
+        self.round = self.kind == "cylinder"
         self.target = torch.tensor(push.target, dtype=torch.float64, device=planner.torch_device)
         self.steer = planner.cfg.steer if push.steer is None else float(push.steer)
         self.arm = push.region.split("_", 1)[0]
@@ -640,7 +623,8 @@ class PushPlanner:
         rel = desired - contact
         along = _dot(rel, d3)
         lateral = rel - along[:, None] * d3
-        along = torch.clamp(along + cfg.push_step, max=cfg.max_lead)
+        step = cfg.round_push_step if p.round and cfg.round_push_step is not None else cfg.push_step
+        along = torch.clamp(along + step, max=cfg.max_lead)
         recentre = {"point": 0.5, "face": cfg.face_recentre, "line": cfg.line_recentre}[p.mode]
         pushed = contact + along[:, None] * d3 + recentre * lateral  # re-aim at the face centre
         if p.mode == "line":  # the axis height is free on the face (the arm's reach decides it)
@@ -812,7 +796,14 @@ class PushPlanner:
             local[:, p.normal_slot] = self._skin_local[contact] - 0.05 * self._skin_normal[contact]
             pusher_normal = self._push_frame(p, poses[:, p.obj])[0]
             targets[:, p.normal_slot] = self.desired[:, i] - 0.05 * _xy0(pusher_normal)
-            weights[:, :, p.normal_slot] = mine.float() * cfg.orientation_weight
+            w_normal, pushing = cfg.orientation_weight, self.phase[:, i] == PUSH
+            if p.round and cfg.round_orientation_weight is not None:
+                w_normal = torch.where(pushing, cfg.round_orientation_weight, w_normal)[:, None]
+            if p.round and cfg.round_upright:  # the normal point where it is planned, at the contact's height
+                at = (self.mg[rows, contact] - 0.05 * self._normals_t[rows, contact]).to(torch.float64)
+                upright = torch.cat([at[:, :2], self.desired[:, i, 2:]], dim=-1)
+                targets[:, p.normal_slot] = _where(pushing, upright, targets[:, p.normal_slot])
+            weights[:, :, p.normal_slot] = mine.float() * w_normal
             if p.n_extra:
                 sl = slice(p.extra_slot, p.extra_slot + p.n_extra)
                 extra = mps[:, 1:]

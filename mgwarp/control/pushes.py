@@ -1,5 +1,5 @@
 """What a push is and how the push planner is set (``Push``, ``PlannerConfig``), the object and limb geometry it
-uses (``object_extent``, ``LimbAxis``) and the phases of a push; the planner is
+uses (``object_extent``, ``LimbAxis``, the torch vector helpers) and the phases of a push; the planner is
 :mod:`mgwarp.control.planner`."""
 
 from __future__ import annotations
@@ -47,10 +47,21 @@ class PlannerConfig:
     ``self_margin`` apart, MP spheres ``table_gap`` above the table top) and face pushes aim at ``face_height`` (or
     their ``Push.height``). ``avoidance=False`` gives the plans from before (no clearance terms, face pushes at the
     object's mid-height), in which face-pushing hands dip up to 15 mm into the table and forearms touch the torso.
+
+    Round objects (cylinders): ``round_orientation_weight`` is the IK weight of the normal point (the virtual point
+    5 cm behind the contact MP that turns the contact normal to the push direction) while a push of a cylinder is
+    in its push phase. A hand that pushes with a narrow face, whose face MPs lie on one line, is held against
+    rolling about that line by the normal point alone: at ``orientation_weight`` (0.05) the planned hand of the
+    sequential task rolls its contact normal ~60 degrees down and yaws it during the push, and the cylinder slides
+    off the push line. ``round_upright``: while a cylinder is pushed, the normal point is targeted where it is
+    planned in xy and at the contact target's height, so it holds the contact normal level (no roll) and leaves its
+    heading to the face MPs (flattened onto the plane across the push direction). ``round_push_step`` is a cylinder
+    push's ``push_step``.
     """
 
     approach_step: float = 0.004  # per control step
     push_step: float = 0.001  # per control step
+    round_push_step: float | None = None  # the same for a round object (cylinder; None: push_step)
     lift: float = 0.10  # clearance above the tallest object when moving over objects
     standoff: float = 0.05  # start of a push, behind the object's face
     push_depth: float = 0.004  # planned penetration of the contact MP into the face (makes the push force)
@@ -59,6 +70,8 @@ class PlannerConfig:
     steer: float = 5.0  # extra gain on the sideways part of the push direction (0: aim straight at the target)
     clearance: float = 0.02  # arm MPs keep this far from objects they are not pushing [m]
     orientation_weight: float = 0.05  # weight of the virtual point that turns the contact normal to the push
+    round_orientation_weight: float | None = None  # the same while a cylinder is pushed (None: orientation_weight)
+    round_upright: bool = False  # ... and that point only holds the contact normal level (see the class docstring)
     track_tolerance: float = 0.015  # approach waits while the planned MP is farther than this from its waypoint
     max_wait: int = 300  # control steps of waiting before a push is given up
     relax_wait: int | None = 30  # after this many steps of waiting an approach or retreat (None: never) ...
@@ -149,3 +162,32 @@ class LimbAxis:
         along = local @ u
         centre = basis @ np.array([c1, c2]) + u * (along.max() + along.min()) / 2
         return cls(int(links[0]), centre, u, float(radius), float(np.ptp(along) / 2))
+
+
+# torch geometry on (..., k) tensors, used by the planner ------------------------------------------------------------
+def _rotate(quat: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Rotate ``v`` ``(..., 3)`` by unit quaternions ``quat`` ``(..., 4)`` (x, y, z, w)."""
+    u, w = quat[..., :3], quat[..., 3:]
+    t = 2.0 * torch.cross(u, v, dim=-1)
+    return v + w * t + torch.cross(u, t, dim=-1)
+
+
+def _yaw(quat: torch.Tensor) -> torch.Tensor:
+    x, y, z, w = quat.unbind(-1)
+    return torch.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def _xy0(d: torch.Tensor) -> torch.Tensor:
+    """``(..., 2)`` -> ``(..., 3)`` with z = 0."""
+    return torch.cat([d, torch.zeros_like(d[..., :1])], dim=-1)
+
+
+def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return (a * b).sum(-1)
+
+
+def _where(mask: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``torch.where`` with a mask of fewer dimensions, broadcast from the left."""
+    while mask.ndim < a.ndim:
+        mask = mask.unsqueeze(-1)
+    return torch.where(mask, a, b)
