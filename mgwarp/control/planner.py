@@ -623,8 +623,7 @@ class PushPlanner:
         rel = desired - contact
         along = _dot(rel, d3)
         lateral = rel - along[:, None] * d3
-        step = cfg.round_push_step if p.round and cfg.round_push_step is not None else cfg.push_step
-        along = torch.clamp(along + step, max=cfg.max_lead)
+        along = torch.clamp(along + cfg.push_step, max=cfg.max_lead)
         recentre = {"point": 0.5, "face": cfg.face_recentre, "line": cfg.line_recentre}[p.mode]
         pushed = contact + along[:, None] * d3 + recentre * lateral  # re-aim at the face centre
         if p.mode == "line":  # the axis height is free on the face (the arm's reach decides it)

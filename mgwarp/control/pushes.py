@@ -55,13 +55,12 @@ class PlannerConfig:
     sequential task rolls its contact normal ~60 degrees down and yaws it during the push, and the cylinder slides
     off the push line. ``round_upright``: while a cylinder is pushed, the normal point is targeted where it is
     planned in xy and at the contact target's height, so it holds the contact normal level (no roll) and leaves its
-    heading to the face MPs (flattened onto the plane across the push direction). ``round_push_step`` is a cylinder
-    push's ``push_step``.
+    heading to the face MPs (flattened onto the plane across the push direction). Both are off by default: a
+    held hand reaches less far, and a too stiff hold stalls the push (RESULTS.md, "The cylinder pusher held").
     """
 
     approach_step: float = 0.004  # per control step
     push_step: float = 0.001  # per control step
-    round_push_step: float | None = None  # the same for a round object (cylinder; None: push_step)
     lift: float = 0.10  # clearance above the tallest object when moving over objects
     standoff: float = 0.05  # start of a push, behind the object's face
     push_depth: float = 0.004  # planned penetration of the contact MP into the face (makes the push force)
