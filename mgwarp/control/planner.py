@@ -60,12 +60,12 @@ from .pushes import (
     LimbAxis,
     PlannerConfig,
     Push,
-    _dot,
-    _rotate,
-    _where,
-    _xy0,
-    _yaw,
+    dot,
     object_extent,
+    quat_rotate,
+    quat_yaw,
+    where_left,
+    xy0,
 )
 
 
@@ -432,13 +432,13 @@ class PushPlanner:
         delta = p.target - pose[:, :2]
         dirn = self.direction[:, i]
         n = torch.stack([-dirn[:, 1], dirn[:, 0]], dim=-1)
-        along = _dot(delta, dirn).clamp_min(0.02)
+        along = dot(delta, dirn).clamp_min(0.02)
         limit = along * (1.0 if p.mode == "point" else float(np.tan(self.cfg.flat_steer_angle)))
-        side = torch.clamp(_dot(delta, n) * (1.0 + p.steer), -limit, limit)
+        side = torch.clamp(dot(delta, n) * (1.0 + p.steer), -limit, limit)
         steered = along[:, None] * dirn + side[:, None] * n
-        delta = _where(self.started[:, i], steered, delta)
+        delta = where_left(self.started[:, i], steered, delta)
         d = delta / torch.linalg.vector_norm(delta, dim=-1, keepdim=True).clamp_min(1e-9)
-        half = object_extent(p.kind, p.size, _yaw(pose[:, 3:]), d)
+        half = object_extent(p.kind, p.size, quat_yaw(pose[:, 3:]), d)
         return d, torch.cat([pose[:, :2] - d * half[:, None], self._contact_height(p, pose)], dim=-1)
 
     def _contact_height(self, p: _PushInfo, pose: torch.Tensor) -> torch.Tensor:
@@ -459,13 +459,13 @@ class PushPlanner:
         d, face = self._face_point(p, pose)
         if p.mode == "point" or p.kind != "box":
             return d, face, d
-        yaw = _yaw(pose[:, 3:])
+        yaw = quat_yaw(pose[:, 3:])
         quarter = torch.arange(4, dtype=torch.float64, device=d.device) * (np.pi / 2)
         k = torch.argmax(torch.cos(yaw[:, None] + quarter[None] - torch.atan2(d[:, 1], d[:, 0])[:, None]), dim=1)
         heading = yaw + k.to(torch.float64) * (np.pi / 2)
         nf = torch.stack([torch.cos(heading), torch.sin(heading)], dim=-1)
         limit = self.cfg.face_turn if p.mode == "face" else np.pi
-        turn = torch.atan2(nf[:, 0] * d[:, 1] - nf[:, 1] * d[:, 0], _dot(nf, d)).clamp(-limit, limit)
+        turn = torch.atan2(nf[:, 0] * d[:, 1] - nf[:, 1] * d[:, 0], dot(nf, d)).clamp(-limit, limit)
         n = torch.stack([torch.cos(heading + turn), torch.sin(heading + turn)], dim=-1)
         extent = self._const(("extent", p.index), lambda: torch.tensor(p.size[:2], dtype=torch.float64))[k % 2]
         return n, torch.cat([pose[:, :2] - nf * extent[:, None] / 2, self._contact_height(p, pose)], dim=-1), nf
@@ -475,7 +475,7 @@ class PushPlanner:
         pose = self._body_t[:, p.axis.link].to(torch.float64)
         centre = self._const(("axis_centre", p.index), lambda: torch.as_tensor(p.axis.centre)).expand(len(pose), 3)
         u = self._const(("axis_direction", p.index), lambda: torch.as_tensor(p.axis.direction)).expand(len(pose), 3)
-        return pose[:, :3] + _rotate(pose[:, 3:], centre), _rotate(pose[:, 3:], u)
+        return pose[:, :3] + quat_rotate(pose[:, 3:], centre), quat_rotate(pose[:, 3:], u)
 
     def _line_band(self, p: _PushInfo, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Allowed height range [m] of a line push's axis: on the object's face, the link clear of the table."""
@@ -487,7 +487,7 @@ class PushPlanner:
     def _members_facing(self, p: _PushInfo, d: torch.Tensor) -> torch.Tensor:
         """``(E, n_members)`` normal of each region MP (at ``q_plan``) dotted with the xy direction ``d``."""
         normals = self._normals_t[:, p.members_t].to(torch.float64)
-        return _dot(normals, _xy0(d)[:, None, :])
+        return dot(normals, xy0(d)[:, None, :])
 
     def _side(self, p: _PushInfo, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """A line push's link MPs whose normal faces ``d`` (the ones that touch the face; at least the one facing
@@ -519,24 +519,24 @@ class PushPlanner:
         if p.mode == "line":
             start, _ = self._axis_points(p)
             side, nearest = self._side(p, d)
-            self.side[:, i, : len(p.members)] = _where(start_now, side, self.side[:, i, : len(p.members)])
+            self.side[:, i, : len(p.members)] = where_left(start_now, side, self.side[:, i, : len(p.members)])
             contact = nearest
             behind = cfg.line_standoff + p.axis.radius + self.mp_radius
-            pre = face - _xy0(d) * behind
+            pre = face - xy0(d) * behind
             pre = torch.cat([pre[:, :2], self._line_band(p, pose)[1][:, None]], dim=-1)
         else:
             contact = torch.argmax(self._members_facing(p, d), dim=1)
             start = self.mg[torch.arange(self.n_worlds, device=d.device), p.members_t[contact]].to(torch.float64)
-            pre = face - _xy0(d) * (cfg.standoff + self.mp_radius)
+            pre = face - xy0(d) * (cfg.standoff + self.mp_radius)
         path = torch.stack(
             [torch.cat([start[:, :2], z_lift[:, None]], -1), torch.cat([pre[:, :2], z_lift[:, None]], -1), pre], dim=1
         )
-        self.direction[:, i] = _where(start_now, d, self.direction[:, i])
+        self.direction[:, i] = where_left(start_now, d, self.direction[:, i])
         self.contact[:, i] = torch.where(start_now, contact, self.contact[:, i])
-        self.path[:, i] = _where(start_now, path, self.path[:, i])
+        self.path[:, i] = where_left(start_now, path, self.path[:, i])
         self.path_at[:, i] = torch.where(start_now, 0, self.path_at[:, i])
         self.path_end[:, i] = torch.where(start_now, 3, self.path_end[:, i])
-        self.desired[:, i] = _where(start_now, start, self.desired[:, i])
+        self.desired[:, i] = where_left(start_now, start, self.desired[:, i])
         self.started[:, i] |= start_now
 
     def _advance(self, p: _PushInfo, poses: torch.Tensor, planned: torch.Tensor, act: torch.Tensor) -> None:
@@ -570,7 +570,9 @@ class PushPlanner:
             dist = torch.linalg.vector_norm(to, dim=-1)
             reach = todo & (dist <= step)
             part = todo & ~reach
-            d_new = _where(reach, way, _where(part, d_new + to / dist.clamp_min(1e-12)[:, None] * step[:, None], d_new))
+            d_new = where_left(
+                reach, way, where_left(part, d_new + to / dist.clamp_min(1e-12)[:, None] * step[:, None], d_new)
+            )
             step = torch.where(reach, step - dist, torch.where(part, torch.zeros_like(step), step))
             at = at + reach.long()
         path_done = (go & (at >= self.path_end[:, i])) | retreat_stuck
@@ -588,7 +590,7 @@ class PushPlanner:
         self.best[:, i] = torch.where(entering, float("inf"), self.best[:, i])
         self.stalled[:, i] = torch.where(entering, 0, self.stalled[:, i])
         new_wait = torch.where(wait, waiting + 1, torch.where(go, 0, waiting))
-        new_desired = _where(go, d_new, desired)
+        new_desired = where_left(go, d_new, desired)
         new_at = torch.where(go, at, self.path_at[:, i])
 
         # push: re-aim at the object face, or retreat once the object is there (give up after max_wait lagging)
@@ -600,11 +602,11 @@ class PushPlanner:
         live = pushing & ~stop
         pose = poses[:, p.obj]
         d, face, nf = self._push_frame(p, pose)
-        self.aim[:, i] = _where(live, d, self.aim[:, i])
+        self.aim[:, i] = where_left(live, d, self.aim[:, i])
         self.has_aim[:, i] |= live
         dirn = self.direction[:, i]
         to_target = p.target - pose[:, :2]
-        remaining = _dot(to_target, dirn)
+        remaining = dot(to_target, dirn)
         aimed = remaining / torch.linalg.vector_norm(to_target, dim=-1).clamp_min(1e-9)
         # progress: a push that has not brought its object stall_progress closer for stall_steps steps is stuck
         dist = torch.linalg.vector_norm(to_target, dim=-1)
@@ -616,20 +618,20 @@ class PushPlanner:
         # there, or passed it along the push line, or stuck (then retreat, and start again while repushes are left)
         there = live & ((remaining < cfg.tolerance) | (aimed < 0.3) | stuck)
         base = planned if p.mode != "point" else desired  # a flat pusher retreats from where the plan is
-        back = base - _xy0(dirn) * cfg.standoff
+        back = base - xy0(dirn) * cfg.standoff
         lift = self._const("lift", lambda: torch.tensor([0.0, 0.0, cfg.lift], dtype=torch.float64))
         retreat_path = torch.stack([back, back + lift, back + lift], dim=1)
-        new_desired = _where(there, base, new_desired)
-        self.path[:, i] = _where(there, retreat_path, self.path[:, i])
+        new_desired = where_left(there, base, new_desired)
+        self.path[:, i] = where_left(there, retreat_path, self.path[:, i])
         new_at = torch.where(there, 0, new_at)
         self.path_end[:, i] = torch.where(there, 2, self.path_end[:, i])
         new_phase = torch.where(there, RETREAT, new_phase)
         on = live & ~there
-        d3 = _xy0(d)
+        d3 = xy0(d)
         offset = self.mp_radius - cfg.push_depth + (p.axis.radius if p.mode == "line" else 0.0)
-        contact = face - _xy0(nf) * offset  # on the object's normal through the face point
+        contact = face - xy0(nf) * offset  # on the object's normal through the face point
         rel = desired - contact
-        along = _dot(rel, d3)
+        along = dot(rel, d3)
         lateral = rel - along[:, None] * d3
         along = torch.clamp(along + cfg.push_step, max=cfg.max_lead)
         recentre = {"point": 0.5, "face": cfg.face_recentre, "line": cfg.line_recentre}[p.mode]
@@ -638,13 +640,13 @@ class PushPlanner:
             low, high = self._line_band(p, pose)
             pushed = torch.cat([pushed[:, :2], torch.maximum(torch.minimum(planned[:, 2], high), low)[:, None]], -1)
             side, nearest = self._side(p, d)
-            self.side[:, i, : len(p.members)] = _where(on, side, self.side[:, i, : len(p.members)])
+            self.side[:, i, : len(p.members)] = where_left(on, side, self.side[:, i, : len(p.members)])
             self.contact[:, i] = torch.where(on, nearest, self.contact[:, i])
-        new_desired = _where(on, pushed, new_desired)
+        new_desired = where_left(on, pushed, new_desired)
 
         self.phase[:, i] = torch.where(act, new_phase, phase)
         self.waiting[:, i] = torch.where(act, new_wait, waiting)
-        self.desired[:, i] = _where(act, new_desired, desired)
+        self.desired[:, i] = where_left(act, new_desired, desired)
         self.path_at[:, i] = torch.where(act, new_at, self.path_at[:, i])
 
     def _clearance(self, poses: torch.Tensor, active: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -666,7 +668,7 @@ class PushPlanner:
                     pusher = torch.where(active[:, p.index], self.arms.index(p.arm), pusher)
             exempt = self._avoid_arm[None] == pusher[:, None]
             pose = poses[:, o]
-            yaw = _yaw(pose[:, 3:])
+            yaw = quat_yaw(pose[:, 3:])
             c, s = torch.cos(yaw)[:, None], torch.sin(yaw)[:, None]
             d = targets - pose[:, None, :3]  # to the object's frame: rotate by -yaw about z (no tiny matmuls:
             local = torch.stack(  # a float64 (E, n, 3) @ (E, 3, 3) takes milliseconds on the CPU)
@@ -684,11 +686,11 @@ class PushPlanner:
                 inside = (rho < radius) & (local[..., 2].abs() < half_h) & ~exempt
                 side = (radius - rho) < (half_h - local[..., 2].abs())
                 scale = radius / rho.clamp_min(1e-9)
-                xy = _where(inside & side, local[..., :2] * scale[..., None], local[..., :2])
+                xy = where_left(inside & side, local[..., :2] * scale[..., None], local[..., :2])
                 z = torch.where(inside & ~side, torch.sign(local[..., 2] + 1e-12) * half_h, local[..., 2])
                 out = torch.cat([xy, z[..., None]], dim=-1)
             world = torch.stack([c * out[..., 0] - s * out[..., 1], s * out[..., 0] + c * out[..., 1], out[..., 2]], -1)
-            targets = _where(inside, world + pose[:, None, :3], targets)
+            targets = where_left(inside, world + pose[:, None, :3], targets)
             weights = torch.where(inside, 1.0, weights)
         clearance = {"line": cfg.table_clearance, "face": cfg.face_table_clearance}
         if self._table_top is None:
@@ -719,11 +721,11 @@ class PushPlanner:
         flattened onto the plane through ``desired`` perpendicular to the push direction."""
         i, rows = p.index, torch.arange(self.n_worlds, device=self.torch_device)
         d = torch.where(self.has_aim[:, i, None], self.aim[:, i], self.direction[:, i])
-        d3 = _xy0(d)[:, None]
+        d3 = xy0(d)[:, None]
         mps = self._contact_mps(p)
         pos = self.mg[rows[:, None], mps.clamp_min(0)]  # (E, 1 + n_extra, 3) float32
         offsets = (pos[:, 1:] - pos[:, :1]).to(torch.float64)
-        return self.desired[:, i, None] + offsets - _dot(offsets, d3)[..., None] * d3
+        return self.desired[:, i, None] + offsets - dot(offsets, d3)[..., None] * d3
 
     def plan(self, poses) -> torch.Tensor:
         """Advance every world's active pushes by one control step.
@@ -802,14 +804,14 @@ class PushPlanner:
             body[:, p.normal_slot] = self._skin_link[contact]
             local[:, p.normal_slot] = self._skin_local[contact] - 0.05 * self._skin_normal[contact]
             pusher_normal = self._push_frame(p, poses[:, p.obj])[0]
-            targets[:, p.normal_slot] = self.desired[:, i] - 0.05 * _xy0(pusher_normal)
+            targets[:, p.normal_slot] = self.desired[:, i] - 0.05 * xy0(pusher_normal)
             w_normal, pushing = cfg.orientation_weight, self.phase[:, i] == PUSH
             if p.round and cfg.round_orientation_weight is not None:
                 w_normal = torch.where(pushing, cfg.round_orientation_weight, w_normal)[:, None]
             if p.round and cfg.round_upright:  # the normal point where it is planned, at the contact's height
                 at = (self.mg[rows, contact] - 0.05 * self._normals_t[rows, contact]).to(torch.float64)
                 upright = torch.cat([at[:, :2], self.desired[:, i, 2:]], dim=-1)
-                targets[:, p.normal_slot] = _where(pushing, upright, targets[:, p.normal_slot])
+                targets[:, p.normal_slot] = where_left(pushing, upright, targets[:, p.normal_slot])
             weights[:, :, p.normal_slot] = mine.float() * w_normal
             if p.n_extra:
                 sl = slice(p.extra_slot, p.extra_slot + p.n_extra)
@@ -836,7 +838,7 @@ class PushPlanner:
             centre, u = self._axis_points(p)
             d = torch.where(self.has_aim[:, i, None], self.aim[:, i], self.direction[:, i])
             t = torch.stack([-d[:, 1], d[:, 0], torch.zeros_like(d[:, 0])], dim=-1)
-            t = torch.where((_dot(u, t) >= 0)[:, None], t, -t)
+            t = torch.where((dot(u, t) >= 0)[:, None], t, -t)
             reach = 0.6 * p.axis.half_length
             end = self.desired[:, i] + reach * t
             end = torch.cat([end[:, :2], (centre[:, 2] + reach * u[:, 2])[:, None]], dim=-1)

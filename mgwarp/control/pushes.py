@@ -164,28 +164,30 @@ class LimbAxis:
 
 
 # torch geometry on (..., k) tensors, used by the planner ------------------------------------------------------------
-def _rotate(quat: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+def quat_rotate(quat: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """Rotate ``v`` ``(..., 3)`` by unit quaternions ``quat`` ``(..., 4)`` (x, y, z, w)."""
     u, w = quat[..., :3], quat[..., 3:]
     t = 2.0 * torch.cross(u, v, dim=-1)
     return v + w * t + torch.cross(u, t, dim=-1)
 
 
-def _yaw(quat: torch.Tensor) -> torch.Tensor:
+def quat_yaw(quat: torch.Tensor) -> torch.Tensor:
+    """Yaw angle [rad] of unit quaternions ``quat`` ``(..., 4)`` (x, y, z, w)."""
     x, y, z, w = quat.unbind(-1)
     return torch.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
-def _xy0(d: torch.Tensor) -> torch.Tensor:
+def xy0(d: torch.Tensor) -> torch.Tensor:
     """``(..., 2)`` -> ``(..., 3)`` with z = 0."""
     return torch.cat([d, torch.zeros_like(d[..., :1])], dim=-1)
 
 
-def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+def dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Dot products over the last axis."""
     return (a * b).sum(-1)
 
 
-def _where(mask: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+def where_left(mask: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``torch.where`` with a mask of fewer dimensions, broadcast from the left."""
     while mask.ndim < a.ndim:
         mask = mask.unsqueeze(-1)
