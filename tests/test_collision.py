@@ -398,6 +398,14 @@ def test_ik_clearance_is_zero_outside_the_margin(robot, skin, pairs, device):
     assert avoid.clearance.weight.numpy().max() == 0  # no MP inside a margin at the end either
 
 
+def _torso_rows(robot, skin, rows: int, seed: int):
+    """The right-hand targets of ``_arm_into_torso`` and ``rows`` starts 1e-5 rad apart around the start pose:
+    (Kinematics, goal MPs, the hand's MP indices, starts)."""
+    kin = Kinematics(robot, skin)
+    starts = default_q0(robot) + np.random.default_rng(seed).uniform(-1e-5, 1e-5, (rows, robot.dof_count))
+    return kin, kin.points(_arm_into_torso(robot)), skin.region_indices("right_hand"), starts.astype(np.float32)
+
+
 def test_ik_clearance_ends_a_colliding_solution_clear(robot, skin, pairs, device):
     """Right-hand targets whose plain IK solution drives the forearm into the torso and the hand into the table:
     with the clearance term and ``adaptive_damping`` the last iterate (the trackers command it) is clear of every
@@ -406,12 +414,8 @@ def test_ik_clearance_ends_a_colliding_solution_clear(robot, skin, pairs, device
     from mgwarp.collision import ClearanceObjective, Table
     from mgwarp.ik import IKSolver
 
-    kin = Kinematics(robot, skin)
-    q0 = default_q0(robot)
-    goal = kin.points(_arm_into_torso(robot))
-    pts = skin.region_indices("right_hand")
     rows = 64
-    starts = q0 + np.random.default_rng(0).uniform(-1e-5, 1e-5, (rows, robot.dof_count)).astype(np.float32)
+    kin, goal, pts, starts = _torso_rows(robot, skin, rows, seed=0)
     ends = {}
     for name, objective in (("plain", None), ("avoid", ClearanceObjective(pairs))):
         s = IKSolver(
@@ -445,12 +449,8 @@ def test_ik_adaptive_damping_never_takes_a_worse_step(robot, skin, pairs, device
     from mgwarp.collision import ClearanceObjective
     from mgwarp.ik import IKSolver
 
-    kin = Kinematics(robot, skin)
-    q0 = default_q0(robot)
-    goal = kin.points(_arm_into_torso(robot))
-    pts = skin.region_indices("right_hand")
     rows = 8
-    starts = q0 + np.random.default_rng(1).uniform(-1e-5, 1e-5, (rows, robot.dof_count)).astype(np.float32)
+    kin, goal, pts, starts = _torso_rows(robot, skin, rows, seed=1)
     errors = {}
     for adaptive in (False, True):
         s = IKSolver(robot, skin, pts, rows, device=device, error_damping=0.0, clearance=ClearanceObjective(pairs),
@@ -474,6 +474,7 @@ def test_ik_adaptive_damping_never_takes_a_worse_step(robot, skin, pairs, device
     assert np.any(np.diff(plain, axis=0) > 0)  # the plain steps do make it worse at times
     assert np.all(np.diff(searched, axis=0) <= 1e-5 * searched[1:]) and np.all(searched[-1] < 0.5 * searched[0])
     # reachable targets, no clearance: the same end as the plain solve
+    q0 = default_q0(robot)
     q_goal = q0 + np.float32(0.05) * np.sin(np.arange(robot.dof_count, dtype=np.float32))
     targets = kin.points(q_goal)[pts][None]
     for adaptive in (False, True):
