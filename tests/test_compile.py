@@ -3,7 +3,6 @@ step computes what the eager one computes, and on CUDA it is captured and replay
 graph (:class:`mgwarp.train.GraphedTrainStep`)."""
 
 import copy
-import shutil
 
 import pytest
 import torch
@@ -51,8 +50,6 @@ def test_a_compiled_training_step_equals_the_eager_one(backbone, device):
     """Five optimiser steps of the eager loss and of the compiled one (Inductor drawing its random numbers from
     torch's generators, ``fallback_random``, so that the noise and dropout draws are the same): the same losses
     every step and the same weights after; on CUDA the compiled steps after the warm-up are graph replays."""
-    if torch.device(device).type == "cpu" and shutil.which("g++") is None and shutil.which("c++") is None:
-        pytest.skip("torch.compile on the CPU needs a C++ compiler (g++ or c++ on PATH)")
     import torch._inductor.config as inductor
 
     torch._dynamo.reset()

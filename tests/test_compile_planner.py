@@ -3,8 +3,6 @@ plans, step for step, through a task's pushes; after the constructor's warm-up n
 
 from __future__ import annotations
 
-import shutil
-
 import numpy as np
 import pytest
 import torch
@@ -23,18 +21,12 @@ PLAN_TOL = 1e-12
 WORLD_TOL = 1e-6
 
 
-def _needs_compiler() -> None:
-    if shutil.which("g++") is None and shutil.which("c++") is None:
-        pytest.skip("torch.compile on the CPU needs a C++ compiler (g++ or c++ on PATH)")
-
-
 @pytest.mark.slow
 def test_compiled_planner_plans_what_the_eager_planner_plans(robot, skin):
     """Two worlds (world 1 perturbed) of the sequential task for 400 steps, eager and compiled side by side: box_a's
     push (approach, push, retreat) and the start of cylinder_b's. Every step the same phases, stages and scored MPs
     and the same planned configuration, Mg and desired points; the same object poses and final object errors; the
     compiled step issues a fraction of the eager step's torch ops (the fused kernels are not aten ops)."""
-    _needs_compiler()
     torch._dynamo.reset()
     spec = make_task("sequential", robot)
     perturbation = Perturbation(q0_std=0.01, object_xy_std=0.005, object_yaw_std=float(np.radians(3)), seed=1)
@@ -88,7 +80,6 @@ def test_a_compiled_planner_that_would_recompile_raises(robot, skin):
     """After the warm-up a step that would need new code (here: the planner's settings changed under it, which the
     compiled code's guards see) raises instead of compiling silently, as it must not inside a CUDA graph's
     capture."""
-    _needs_compiler()
     spec = make_task("sequential", robot)
     spec.stages = spec.stages[:1]
     loop = ClosedLoop(spec, robot, skin, "dls", 1, "cpu", max_steps=10, compile_planner=True)
